@@ -1,0 +1,196 @@
+"""The online state estimator of section 3-1: EKF prediction, barometer and UKF range updates.
+
+State x = (p, v, R(δ)) (3-1): position p (3,) m and velocity v (3,) m/s in the world frame (z up),
+attitude R (3, 3) body → world carried as a nominal rotation with a 3-vector error δ in the body
+frame, R_true = R · exp([[δ]]×) (the error-state form of the thesis's reference [18]). The filter
+covariance P (9, 9) is over (δp, δv, δ). The gyro is used directly as the angular velocity.
+
+* ``predict``: (3-2) discretised over one estimator step with the IMU samples of that step
+  averaged; Q from Σacc, Σgyr scaled for the averaging (appendix C's values are per sample).
+* ``update_baro``: linear Kalman update with (3-3), the altitude corrected by the barometer
+  offset o_bar that the offboard side estimates.
+* ``update_range``: the unscented update (3-5)–(3-9) with 2n sigma points from nP = LLᵀ, the bias
+  profile's mean b̄ and variance σ² evaluated at every sigma point's path variable η(p⁽ⁱ⁾).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.rotation import skew, so3_exp
+
+GRAVITY = np.array([0.0, 0.0, -9.81])
+_I3 = np.eye(3)
+
+__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update"]
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Noise levels and initial uncertainty of the online estimator (appendix C defaults).
+
+    accel_noise: σ_acc, m/s² per IMU sample (Σacc = σ² I). gyro_noise: σ_gyr, rad/s per sample.
+    imu_samples_per_step: IMU samples averaged into one estimator step (1 kHz / 200 Hz = 5).
+    baro_noise: σ_bar, m. uwb_noise: σ_uwb, m (LOS). initial_position_std m,
+    initial_velocity_std m/s, initial_attitude_std rad: P0.
+    """
+
+    accel_noise: float = 3.4
+    gyro_noise: float = 0.14
+    imu_samples_per_step: int = 5
+    baro_noise: float = 0.44
+    uwb_noise: float = 0.05
+    initial_position_std: float = 0.1
+    initial_velocity_std: float = 0.1
+    initial_attitude_std: float = 0.05
+
+
+def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
+    """One UKF range update (3-5)–(3-9) on a state whose first three components are position.
+
+    x_p: (3,) prior position, m. P: (n, n) prior covariance, position first. anchor: (3,) m.
+    z: measured range, m. noise_var: Σuwb, m². bias_at: None (no bias) or a function mapping
+    sigma-point positions (k, 3) to (b̄ (k,), σ² (k,)), both in m / m².
+
+    Sigma points x⁽ⁱ⁾ = x⁻ ± (columns of L), nP = LLᵀ, weights 1/(2n). Because L is lower
+    triangular with position first, only the first three column pairs move the position: the other
+    2(n − 3) sigma points share the prior position, so the measurement model is evaluated at 7
+    distinct positions (exactly the 2n-point sums of (3-6)–(3-8)).
+
+    Returns (dx (n,), P_post (n, n), innovation z − ȳ, P_y).
+    """
+    n = P.shape[0]
+    L = np.linalg.cholesky(n * P)
+    Lp = L[:3, :3].T  # rows: position displacement of sigma point pairs j = 0, 1, 2
+    pts = np.empty((7, 3))
+    pts[0] = x_p
+    pts[1:4] = x_p + Lp
+    pts[4:7] = x_p - Lp
+    diff = anchor - pts
+    y = np.sqrt((diff * diff).sum(1))
+    if bias_at is not None:
+        b_mean, b_var = bias_at(pts)
+        y = y + b_mean
+        var_mean = (2 * (n - 3) * b_var[0] + b_var[1:].sum()) / (2 * n)
+    else:
+        var_mean = 0.0
+    # weights: pts[0] stands for 2(n-3) sigma points, pts[1:7] for one each
+    y_bar = (2 * (n - 3) * y[0] + y[1:].sum()) / (2 * n)
+    dy = y - y_bar
+    P_y = (2 * (n - 3) * dy[0] ** 2 + (dy[1:] ** 2).sum()) / (2 * n) + var_mean + noise_var  # (3-7)
+    # (3-8): Σ_i (x⁽ⁱ⁾ − x⁻)(y⁽ⁱ⁾ − ȳ)/(2n); pairs j ≥ 3 contribute L_j (dy0 − dy0) = 0
+    P_xy = L[:, :3] @ (dy[1:4] - dy[4:7]) / (2 * n)
+    K = P_xy / P_y  # (3-9)
+    innovation = z - y_bar
+    dx = K * innovation
+    P_post = P - np.outer(K, K) * P_y
+    return dx, P_post, innovation, P_y
+
+
+class OnlineEstimator:
+    """EKF + UKF online estimator (section 3-1) at the estimator rate.
+
+    Parameters
+    ----------
+    path : protocol.path.ReferencePath, for the path variable of sigma points.
+    anchor_positions : (A, 3) m.
+    config : EstimatorConfig.
+    position, velocity : (3,) initial estimate; attitude : (3, 3) initial R.
+
+    Explicit state: ``p``, ``v``, ``R``, ``P``, ``eta`` (last path variable, m), ``bias``
+    (a protocol.bias.BiasProfiles or None: no bias), ``use_bias_mean`` (False: only σ² enters the
+    range update, the thesis's variance-only experiment F-3), ``baro_offset`` (m).
+    """
+
+    def __init__(self, path, anchor_positions, config: EstimatorConfig | None = None,
+                 position=None, velocity=None, attitude=None, eta: float | None = None):
+        self.path = path
+        self.anchors = np.asarray(anchor_positions, dtype=np.float64)
+        self.config = config or EstimatorConfig()
+        c = self.config
+        self.p = np.array(position if position is not None else path.position(0.0)[0], dtype=np.float64)
+        self.v = np.array(velocity if velocity is not None else np.zeros(3), dtype=np.float64)
+        self.R = np.array(attitude if attitude is not None else np.eye(3), dtype=np.float64)
+        self.P = np.diag([c.initial_position_std ** 2] * 3 + [c.initial_velocity_std ** 2] * 3
+                         + [c.initial_attitude_std ** 2] * 3)
+        self.eta = float(eta) if eta is not None else float(path.path_variable(self.p)[0])
+        self.bias = None
+        self.use_bias_mean = True
+        self.baro_offset = 0.0
+        self._acc_var = c.accel_noise ** 2 / c.imu_samples_per_step
+        self._gyr_var = c.gyro_noise ** 2 / c.imu_samples_per_step
+        self._uwb_var = c.uwb_noise ** 2
+        self._baro_var = c.baro_noise ** 2
+        self._q_dt = None
+
+    # -------------------------------------------------------------- prediction (3-2)
+    def predict(self, acc, gyro, dt: float):
+        """EKF prediction over dt (s) with the step's mean specific force acc (3,) m/s² (body) and
+        mean body rate gyro (3,) rad/s."""
+        R = self.R
+        a_world = R @ acc + GRAVITY
+        self.p = self.p + dt * self.v + (0.5 * dt * dt) * a_world
+        self.v = self.v + dt * a_world
+        self.R = R @ so3_exp(gyro * dt)
+        Ra = R @ skew(acc)
+        F = np.eye(9)
+        F[0:3, 3:6] = dt * _I3
+        F[0:3, 6:9] = -0.5 * dt * dt * Ra
+        F[3:6, 6:9] = -dt * Ra
+        F[6:9, 6:9] = so3_exp(-gyro * dt)
+        P = F @ self.P @ F.T
+        # Q: acceleration noise enters p (½dt²) and v (dt), gyro noise enters δ (dt)
+        self.P = P + self._process_noise(dt)
+
+    def _process_noise(self, dt: float) -> np.ndarray:
+        """Q (9, 9) of one step: acceleration noise into p (½dt²) and v (dt), gyro into δ (dt)."""
+        if dt != self._q_dt:
+            qa = self._acc_var
+            Q = np.zeros((9, 9))
+            Q[0:3, 0:3] = (0.25 * dt ** 4 * qa) * _I3
+            Q[0:3, 3:6] = Q[3:6, 0:3] = (0.5 * dt ** 3 * qa) * _I3
+            Q[3:6, 3:6] = (dt * dt * qa) * _I3
+            Q[6:9, 6:9] = (dt * dt * self._gyr_var) * _I3
+            self._q, self._q_dt = Q, dt
+        return self._q
+
+    # -------------------------------------------------------------- barometer (3-3)
+    def update_baro(self, altitude: float):
+        """Linear Kalman update with a barometer altitude (m), corrected by ``baro_offset``."""
+        P = self.P
+        innovation = altitude - self.baro_offset - self.p[2]
+        s = P[2, 2] + self._baro_var
+        K = P[:, 2] / s
+        self._apply(K * innovation)
+        self.P = P - np.outer(K, P[2, :])
+
+    # -------------------------------------------------------------- range (3-4)–(3-9)
+    def update_range(self, anchor: int, z: float) -> float:
+        """Unscented range update with the measurement z (m) of anchor index ``anchor``.
+
+        Returns the innovation z − ȳ (m)."""
+        bias = self.bias
+        bias_at = None
+        if bias is not None:
+            use_mean = self.use_bias_mean
+
+            def bias_at(pts):
+                eta = self.path.closest(pts, eta_guess=self.eta, window=0.5).eta
+                mean, var = bias.mean_and_variance(anchor, eta)
+                return (mean if use_mean else np.zeros_like(mean)), var
+
+        dx, self.P, innovation, _ = unscented_range_update(
+            self.p, self.P, self.anchors[anchor], z, self._uwb_var, bias_at)
+        self._apply(dx)
+        return innovation
+
+    def _apply(self, dx):
+        self.p = self.p + dx[0:3]
+        self.v = self.v + dx[3:6]
+        self.R = self.R @ so3_exp(dx[6:9])
+
+    def track_path_variable(self) -> float:
+        """Update and return ``eta``, the path variable of the current position estimate."""
+        self.eta = float(self.path.closest(self.p, eta_guess=self.eta, window=0.5).eta[0])
+        return self.eta

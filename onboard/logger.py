@@ -1,0 +1,108 @@
+"""Per-lap (iteration) log: every measurement with its timestamp and anchor id, the onboard
+estimates and, in simulation, the truth — what the offboard side needs (DESIGN.md section 5).
+
+``IterationLogger`` appends in the 200 Hz loop (plain list appends) and turns the lap into
+arrays once, at the lap's end (``finish``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.rotation import quat_from_matrix
+
+__all__ = ["IterationLogger", "LAP_LOG_FIELDS"]
+
+#: name → (shape after the first axis, dtype, unit, meaning) of a finished lap's arrays.
+LAP_LOG_FIELDS = {
+    "imu_time": ((), "f8", "s", "IMU sample times"),
+    "accel": ((3,), "f8", "m/s^2", "specific force, body frame"),
+    "gyro": ((3,), "f8", "rad/s", "body rates"),
+    "baro_time": ((), "f8", "s", "barometer sample times"),
+    "baro_altitude": ((), "f8", "m", "barometer altitude (uncorrected)"),
+    "range_time": ((), "f8", "s", "UWB range times"),
+    "range_anchor": ((), "i4", "-", "anchor index of each range"),
+    "range": ((), "f8", "m", "measured range"),
+    "est_time": ((), "f8", "s", "estimator step times"),
+    "est_position": ((3,), "f8", "m", "onboard position estimate, world"),
+    "est_velocity": ((3,), "f8", "m/s", "onboard velocity estimate, world"),
+    "est_quaternion": ((4,), "f8", "-", "onboard attitude (w, x, y, z), body to world"),
+    "est_eta": ((), "f8", "m", "path variable used by the controller"),
+    # optional, simulation only:
+    "true_position": ((3,), "f8", "m", "true position at est_time"),
+    "true_velocity": ((3,), "f8", "m/s", "true velocity at est_time"),
+    "true_quaternion": ((4,), "f8", "-", "true attitude at est_time"),
+    "range_los": ((), "?", "-", "simulator's line-of-sight truth of each range"),
+}
+
+
+class IterationLogger:
+    """Collects one lap. ``add_*`` in the loop, ``finish()`` → dict of arrays, then it is empty."""
+
+    def __init__(self):
+        self._clear()
+
+    def _clear(self):
+        self._imu_t, self._acc, self._gyr = [], [], []
+        self._baro_t, self._baro = [], []
+        self._rt, self._ra, self._r, self._rlos = [], [], [], []
+        self._et, self._ep, self._ev, self._eR, self._eeta = [], [], [], [], []
+        self._tp, self._tv, self._tq = [], [], []
+
+    def add_imu(self, times, accel, gyro):
+        """times (n,) s, accel (n, 3), gyro (n, 3)."""
+        self._imu_t.append(times)
+        self._acc.append(accel)
+        self._gyr.append(gyro)
+
+    def add_baro(self, time, altitude):
+        self._baro_t.append(time)
+        self._baro.append(altitude)
+
+    def add_range(self, time, anchor, value, los=None):
+        self._rt.append(time)
+        self._ra.append(anchor)
+        self._r.append(value)
+        if los is not None:
+            self._rlos.append(los)
+
+    def add_estimate(self, time, p, v, R, eta):
+        self._et.append(time)
+        self._ep.append(p)
+        self._ev.append(v)
+        self._eR.append(R)
+        self._eeta.append(eta)
+
+    def add_truth(self, p, v, q):
+        """True position, velocity, quaternion at the last estimate's time."""
+        self._tp.append(p)
+        self._tv.append(v)
+        self._tq.append(q)
+
+    def __len__(self):
+        return len(self._et)
+
+    def finish(self) -> dict:
+        """The lap's arrays (see LAP_LOG_FIELDS); the truth fields only if truth was added."""
+        d = {
+            "imu_time": np.concatenate(self._imu_t) if self._imu_t else np.zeros(0),
+            "accel": np.concatenate(self._acc) if self._acc else np.zeros((0, 3)),
+            "gyro": np.concatenate(self._gyr) if self._gyr else np.zeros((0, 3)),
+            "baro_time": np.array(self._baro_t, dtype=np.float64),
+            "baro_altitude": np.array(self._baro, dtype=np.float64),
+            "range_time": np.array(self._rt, dtype=np.float64),
+            "range_anchor": np.array(self._ra, dtype=np.int32),
+            "range": np.array(self._r, dtype=np.float64),
+            "est_time": np.array(self._et, dtype=np.float64),
+            "est_position": np.array(self._ep, dtype=np.float64).reshape(-1, 3),
+            "est_velocity": np.array(self._ev, dtype=np.float64).reshape(-1, 3),
+            "est_quaternion": quat_from_matrix(np.array(self._eR).reshape(-1, 3, 3)),
+            "est_eta": np.array(self._eeta, dtype=np.float64),
+        }
+        if self._tp:
+            d["true_position"] = np.array(self._tp, dtype=np.float64)
+            d["true_velocity"] = np.array(self._tv, dtype=np.float64)
+            d["true_quaternion"] = np.array(self._tq, dtype=np.float64)
+        if self._rlos and len(self._rlos) == len(self._rt):
+            d["range_los"] = np.array(self._rlos, dtype=bool)
+        self._clear()
+        return d

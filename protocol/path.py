@@ -1,0 +1,307 @@
+"""The reference path σ: a closed quintic spline through waypoints, by arc length η.
+
+Both processes must compute the path variable η of a position identically (the vehicle to look up
+its bias profile, the server to file range errors along the path), so the path lives here.
+
+The spline is built by scipy (``make_interp_spline``, k = 5, periodic) in a chord-length
+parameter u; its piecewise-polynomial coefficients are then evaluated by small vectorised
+routines, because the online estimator asks for the closest point of ~20 positions 200 times a
+second and scipy's per-call overhead would dominate there.
+
+Conventions: positions in metres, (M, 3) arrays; η ∈ [0, L) in metres, L = ``length``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import factorial
+
+import numpy as np
+from scipy.interpolate import CubicHermiteSpline, make_interp_spline
+
+__all__ = ["ReferencePath", "ClosestPoint"]
+
+
+
+@dataclass(frozen=True)
+class ClosestPoint:
+    """Result of the closest-point projection (2-3)/(2-4) of M positions.
+
+    eta: (M,) path variable of the closest point, m, in [0, L).
+    foot: (M, 3) the closest point σ(λ*) on the path, m.
+    tangent: (M, 3) unit tangent t at the foot.
+    offset: (M, 3) p − σ(λ*), the transversal error vector (orthogonal to the tangent), m.
+    distance: (M,) ξ = ‖p − σ(λ*)‖ (3-10), m.
+    """
+
+    eta: np.ndarray
+    foot: np.ndarray
+    tangent: np.ndarray
+    offset: np.ndarray
+    distance: np.ndarray
+
+
+def _piecewise_coefficients(spline, breaks: np.ndarray) -> np.ndarray:
+    """Local Taylor coefficients of a scipy BSpline on each piece.
+
+    Returns c with shape (k+1, P, D): on piece i, s(u) = Σ_m c[m, i] (u − breaks[i])^m.
+    """
+    k = spline.k
+    return np.stack([spline(breaks[:-1], nu=m) / factorial(m) for m in range(k + 1)])
+
+
+class ReferencePath:
+    """Closed quintic spline through ``waypoints`` with arc-length parametrisation.
+
+    Parameters
+    ----------
+    waypoints : (N, 3) array, m, N >= 4. The path is closed: the last waypoint joins the first.
+    grid_spacing : float, m. Spacing of the precomputed samples used to seed the closest-point
+        search (the result is then refined by Newton's method to far below 1 mm).
+
+    Attributes
+    ----------
+    length : float, L = η_max, the arc length of one lap, m.
+    """
+
+    def __init__(self, waypoints, grid_spacing: float = 0.01):
+        pts = np.asarray(waypoints, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 4:
+            raise ValueError(f"waypoints must be an (N, 3) array with N >= 4, got shape {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("waypoints must be finite")
+        closed = np.vstack([pts, pts[:1]])
+        chord = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+        if np.any(chord < 1e-6):
+            raise ValueError("consecutive waypoints must differ (a repeated waypoint was given)")
+        u_knots = np.concatenate([[0.0], np.cumsum(chord)])
+        spline = make_interp_spline(u_knots, closed, k=5, bc_type="periodic")
+        self.waypoints = pts
+        self._u_breaks = u_knots
+        self._u_period = float(u_knots[-1])
+        self._coef = _piecewise_coefficients(spline, u_knots)  # (6, P, 3)
+
+        # Arc length η(u) on a fine uniform u-grid by Gauss–Legendre quadrature, then a cubic
+        # Hermite interpolant (derivative ‖σ'(u)‖ known exactly) for η(u) and for u(η).
+        n_grid = max(64, int(np.ceil(self._u_period / grid_spacing)))
+        u_grid = np.linspace(0.0, self._u_period, n_grid + 1)
+        nodes, weights = np.polynomial.legendre.leggauss(8)
+        h = u_grid[1] - u_grid[0]
+        mid = 0.5 * (u_grid[:-1] + u_grid[1:])
+        speed_nodes = self._speed(mid[:, None] + 0.5 * h * nodes[None, :])
+        seg = 0.5 * h * (speed_nodes @ weights)
+        eta_grid = np.concatenate([[0.0], np.cumsum(seg)])
+        speed_grid = self._speed(u_grid)
+        self.length = float(eta_grid[-1])
+        self._eta_of_u = CubicHermiteSpline(u_grid, eta_grid, speed_grid)
+        self._u_of_eta = CubicHermiteSpline(eta_grid, u_grid, 1.0 / speed_grid)
+        # Hermite tables as raw arrays for the fast path.
+        self._eta_coef = self._eta_of_u.c  # (4, n_grid)
+        self._eta_x = self._eta_of_u.x
+        self._ueta_coef = self._u_of_eta.c
+        self._ueta_x = self._u_of_eta.x
+        # Seed samples for the closest-point search, uniform in η.
+        self._grid_step_eta = self.length / n_grid
+        self._grid_u = self._u_from_eta(np.arange(n_grid) * self._grid_step_eta)
+        self._grid_eta = np.arange(n_grid) * self._grid_step_eta
+        _, d1, d2 = self._eval_all(self._grid_u)
+        self._grid_points = self._eval(self._grid_u, 0)
+        t_grid, n_grid_, b_grid, kn_grid = self._frames_from_derivatives(d1, d2)
+        self._grid_tangent = t_grid
+        self._grid_normal = n_grid_
+        self._grid_binormal = b_grid
+        # (S, 12) rows [t, n, b, κn] for the controller's one-point frame lookup
+        self._grid_frames = np.hstack([t_grid, n_grid_, b_grid, kn_grid])
+        self._grid_sq = (self._grid_points * self._grid_points).sum(1)
+        self._grid_curvature = kn_grid
+
+    # ------------------------------------------------------------------ low-level evaluation
+    def _eval(self, u, nu: int = 0) -> np.ndarray:
+        """σ^(nu)(u), u (M,) chord parameter (wrapped), returns (M, 3)."""
+        u = np.mod(u, self._u_period)
+        idx = np.clip(np.searchsorted(self._u_breaks, u, side="right") - 1, 0, self._coef.shape[1] - 1)
+        x = (u - self._u_breaks[idx])[:, None]
+        c = self._coef[:, idx]  # (6, M, 3)
+        k = c.shape[0] - 1
+        out = np.zeros((u.shape[0], 3))
+        for m in range(k, nu - 1, -1):
+            coeff = factorial(m) // factorial(m - nu)
+            out = out * x + coeff * c[m]
+        return out
+
+    def _eval_all(self, u):
+        """σ, σ', σ'' at u (M,), each (M, 3), sharing the piece lookup."""
+        u = np.mod(u, self._u_period)
+        idx = np.clip(np.searchsorted(self._u_breaks, u, side="right") - 1, 0, self._coef.shape[1] - 1)
+        x = (u - self._u_breaks[idx])[:, None]
+        c = self._coef[:, idx]
+        s0 = ((((c[5] * x + c[4]) * x + c[3]) * x + c[2]) * x + c[1]) * x + c[0]
+        s1 = (((5 * c[5] * x + 4 * c[4]) * x + 3 * c[3]) * x + 2 * c[2]) * x + c[1]
+        s2 = ((20 * c[5] * x + 12 * c[4]) * x + 6 * c[3]) * x + 2 * c[2]
+        return s0, s1, s2
+
+    def _speed(self, u) -> np.ndarray:
+        """‖dσ/du‖, u of any shape."""
+        u = np.asarray(u, dtype=np.float64)
+        return np.linalg.norm(self._eval(u.ravel(), 1), axis=1).reshape(u.shape)
+
+    @staticmethod
+    def _hermite(coef, x_breaks, x):
+        idx = np.clip(np.searchsorted(x_breaks, x, side="right") - 1, 0, coef.shape[1] - 1)
+        d = x - x_breaks[idx]
+        c = coef[:, idx]
+        return ((c[0] * d + c[1]) * d + c[2]) * d + c[3]
+
+    def _eta_from_u(self, u) -> np.ndarray:
+        return self._hermite(self._eta_coef, self._eta_x, np.mod(u, self._u_period))
+
+    def _u_from_eta(self, eta) -> np.ndarray:
+        return self._hermite(self._ueta_coef, self._ueta_x, np.mod(eta, self.length))
+
+    # ------------------------------------------------------------------ public API
+    def wrap(self, eta) -> np.ndarray:
+        """η modulo the lap length L, into [0, L)."""
+        return np.mod(eta, self.length)
+
+    def position(self, eta) -> np.ndarray:
+        """σ at path variables eta (M,) m → (M, 3) m."""
+        eta = np.atleast_1d(np.asarray(eta, dtype=np.float64))
+        return self._eval(self._u_from_eta(eta), 0)
+
+    def frames(self, eta):
+        """Frenet–Serret frames along the path (appendix D), from the precomputed samples.
+
+        eta: (M,) m. Returns (tangent, normal, binormal, curvature_vector), each (M, 3):
+        t = dσ/dη, κn = dt/dη (1/m, well defined also where κ → 0), n = κn/κ, b = t × n.
+        Where κ < 1e-9 the normal is taken orthogonal to t in the plane of t and e_z.
+        Linear interpolation between samples ~1 cm apart (then renormalised); use
+        :meth:`frames_exact` for the spline's own derivatives.
+        """
+        eta = np.mod(np.atleast_1d(np.asarray(eta, dtype=np.float64)), self.length)
+        x = eta * (1.0 / self._grid_step_eta)
+        i0 = x.astype(np.int64)
+        w = (x - i0)[:, None]
+        i1 = (i0 + 1) % self._grid_eta.shape[0]
+        i0 = i0 % self._grid_eta.shape[0]
+        out = []
+        for table in (self._grid_tangent, self._grid_normal, self._grid_binormal):
+            v = table[i0] * (1.0 - w) + table[i1] * w
+            out.append(v / np.sqrt((v * v).sum(1))[:, None])
+        kn = self._grid_curvature[i0] * (1.0 - w) + self._grid_curvature[i1] * w
+        return out[0], out[1], out[2], kn
+
+    def frame_at(self, eta: float) -> np.ndarray:
+        """Frenet–Serret frame at one path variable, fast: (12,) = [t, n, b, κn] linearly
+        interpolated between the two neighbouring samples (not renormalised: the samples are
+        ~1 cm apart, so the error is O(κ² h²) ≈ 1e-5)."""
+        x = (float(eta) % self.length) / self._grid_step_eta
+        i0 = int(x)
+        w = x - i0
+        n = self._grid_frames.shape[0]
+        return self._grid_frames[i0 % n] * (1.0 - w) + self._grid_frames[(i0 + 1) % n] * w
+
+    def frames_exact(self, eta):
+        """As :meth:`frames`, from the spline's derivatives at eta (M,)."""
+        eta = np.atleast_1d(np.asarray(eta, dtype=np.float64))
+        _, d1, d2 = self._eval_all(self._u_from_eta(eta))
+        return self._frames_from_derivatives(d1, d2)
+
+    @staticmethod
+    def _frames_from_derivatives(d1, d2):
+        speed2 = np.einsum("ij,ij->i", d1, d1)
+        speed = np.sqrt(speed2)
+        t = d1 / speed[:, None]
+        kappa_n = (d2 - np.einsum("ij,ij->i", d2, t)[:, None] * t) / speed2[:, None]
+        kappa = np.linalg.norm(kappa_n, axis=1)
+        fallback = np.cross(np.cross(t, [0.0, 0.0, 1.0]), t)
+        fb_norm = np.linalg.norm(fallback, axis=1)
+        fallback = np.where(fb_norm[:, None] > 1e-9, fallback / np.maximum(fb_norm, 1e-12)[:, None], [1.0, 0.0, 0.0])
+        n = np.where(kappa[:, None] > 1e-9, kappa_n / np.maximum(kappa, 1e-300)[:, None], fallback)
+        b = np.cross(t, n)
+        return t, n, b, kappa_n
+
+    def closest(self, points, eta_guess=None, window: float = 1.0) -> ClosestPoint:
+        """Closest point (2-3) and its path variable (2-4), vectorised over M positions.
+
+        points: (M, 3) or (3,) m.
+        eta_guess: None for a global search over the whole lap, or a scalar / (M,) array of path
+            variables near which to search (±``window`` m): the fast path for a vehicle whose
+            previous η is known.
+
+        Method: the nearest of the samples σ(η_i) (spacing ~1 cm, uniform in η), then one Newton
+        step of (σ(η) − p)·σ'(η) = 0 on the local second-order model σ(η_i + δ) ≈ σ_i + t_i δ +
+        ½ κn_i δ² (in arc length t·t = 1 and t·κn = 0, so the step is δ = r·t / (1 − r·κn) with
+        r = p − σ_i). The error is far below 1 mm (tested against brute force); the global search
+        adds an exact Newton step on the spline itself.
+        """
+        p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        if eta_guess is None:
+            idx = self._coarse_global(p)
+        else:
+            idx = self._coarse_local(p, eta_guess, window)
+        g = self._grid_points[idx]
+        t = self._grid_tangent[idx]
+        kn = self._grid_curvature[idx]
+        r = p - g
+        a = (r * t).sum(1)
+        denom = 1.0 - (r * kn).sum(1)
+        delta = a / np.maximum(denom, 0.1)
+        lim = self._grid_step_eta
+        delta = np.minimum(np.maximum(delta, -lim), lim)
+        eta = self._grid_eta[idx] + delta
+        if eta_guess is None:
+            eta, foot, t = self._newton_exact(p, eta)
+        else:
+            foot = g + delta[:, None] * (t + 0.5 * delta[:, None] * kn)
+            t = t + delta[:, None] * kn
+            t = t / np.sqrt((t * t).sum(1))[:, None]
+        off = p - foot
+        return ClosestPoint(
+            eta=np.mod(eta, self.length),
+            foot=foot,
+            tangent=t,
+            offset=off,
+            distance=np.sqrt((off * off).sum(1)),
+        )
+
+    def _newton_exact(self, p, eta):
+        """One Newton step on the exact spline from η (M,); returns (η, σ(η), t(η))."""
+        u = self._u_from_eta(eta)
+        s0, s1, s2 = self._eval_all(u)
+        r = s0 - p
+        f = (r * s1).sum(1)
+        df = (s1 * s1).sum(1) + (r * s2).sum(1)
+        u = u - f / np.maximum(df, 1e-12)
+        s0, s1, _ = self._eval_all(u)
+        return self._eta_from_u(u), s0, s1 / np.sqrt((s1 * s1).sum(1))[:, None]
+
+    def path_variable(self, points, eta_guess=None) -> np.ndarray:
+        """η (2-3)/(2-4) of positions (M, 3) → (M,) m. See :meth:`closest`."""
+        return self.closest(points, eta_guess).eta
+
+    def _coarse_global(self, p, chunk: int = 2048) -> np.ndarray:
+        grid = self._grid_points
+        out = np.empty(p.shape[0], dtype=np.int64)
+        g2 = self._grid_sq
+        for start in range(0, p.shape[0], chunk):
+            q = p[start:start + chunk]
+            d2 = g2[None, :] - 2.0 * q @ grid.T
+            out[start:start + chunk] = np.argmin(d2, axis=1)
+        return out
+
+    def _coarse_local(self, p, eta_guess, window) -> np.ndarray:
+        """Index of the nearest sample within ±window m of eta_guess (scalar: one window shared
+        by all points, searched with one matrix product; (M,): a window per point)."""
+        n = self._grid_points.shape[0]
+        half = int(np.ceil(window / self._grid_step_eta))
+        offsets = np.arange(-half, half + 1)
+        guess = np.asarray(eta_guess, dtype=np.float64)
+        if guess.ndim == 0:
+            idx = (int(float(guess) / self._grid_step_eta) + offsets) % n  # (W,)
+            cand = self._grid_points[idx]
+            d2 = self._grid_sq[idx][None, :] - 2.0 * (p @ cand.T)
+            return idx[d2.argmin(1)]
+        centre = (guess * (1.0 / self._grid_step_eta)).astype(np.int64)
+        idx = (centre[:, None] + offsets[None, :]) % n  # (M, W)
+        d = self._grid_points[idx] - p[:, None, :]  # (M, W, 3)
+        d2 = (d * d).sum(2)
+        return idx[np.arange(p.shape[0]), d2.argmin(1)]

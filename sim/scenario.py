@@ -1,0 +1,507 @@
+"""Scenario files: anchors, reference path, obstacles, bias mode, sensor and vehicle settings.
+
+A scenario is a TOML file (format in ``sim/README.md``, DESIGN.md section 6). The shipped ones
+live in ``sim/scenarios/<name>.toml`` and are loaded by name (``load_scenario("A")``); any other
+file is loaded by path. Parsing validates every field and raises :class:`ScenarioError` with a
+one-line message naming the file and the offending field; unknown keys are errors too, so a
+typo never silently falls back to a default.
+
+Units are SI throughout: metres, seconds, hertz, radians. Arrays are float64 and read-only.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli backport
+    import tomli as tomllib  # type: ignore[no-redef]
+
+__all__ = [
+    "BIAS_MODES",
+    "MIN_ANCHORS",
+    "MIN_WAYPOINTS",
+    "ScenarioError",
+    "SensorConfig",
+    "VehicleConfig",
+    "Obstacles",
+    "Scenario",
+    "load_scenario",
+    "parse_scenario",
+    "shipped_scenarios",
+    "scenarios_dir",
+]
+
+#: Allowed values of ``[bias] mode``: ray-cast through obstacles, truncated Fourier profile of the
+#: true eta (N_b = 11), or piece-wise linear profile of the true eta (N_b = 100).
+BIAS_MODES = ("field", "match", "mismatch")
+MIN_ANCHORS = 4
+MIN_WAYPOINTS = 4
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be read or does not validate; the message is one line."""
+
+
+def _readonly(x, shape_tail: tuple[int, ...] | None = None) -> np.ndarray:
+    """Return a read-only float64 copy of ``x``."""
+    a = np.array(x, dtype=np.float64)
+    if shape_tail is not None and a.shape[a.ndim - len(shape_tail):] != shape_tail:
+        a = a.reshape((-1,) + shape_tail)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor rates and noise levels (thesis appendix C defaults).
+
+    Attributes:
+        imu_rate: IMU sample rate, Hz.
+        accel_noise: accelerometer white-noise std per sample, m/s^2 (each axis).
+        gyro_noise: gyroscope white-noise std per sample, rad/s (each axis).
+        baro_rate: barometer sample rate, Hz.
+        baro_noise: barometer white-noise std, m.
+        baro_drift: random-walk intensity of the barometer offset, m/sqrt(s).
+        baro_initial_offset: barometer offset at t = 0, m.
+        uwb_rate: UWB range rate, Hz (one anchor per measurement, round robin).
+        uwb_noise: UWB range noise std in line of sight, m.
+    """
+
+    imu_rate: float = 1000.0
+    accel_noise: float = 3.4
+    gyro_noise: float = 0.14
+    baro_rate: float = 50.0
+    baro_noise: float = 0.44
+    baro_drift: float = 0.01
+    baro_initial_offset: float = 0.3
+    uwb_rate: float = 200.0
+    uwb_noise: float = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleConfig:
+    """Simulated vehicle settings.
+
+    Attributes:
+        rate_time_constant: first-order lag of the inner body-rate loop, s.
+        thrust_time_constant: first-order lag of the collective thrust, s.
+        drag: linear drag coefficient, 1/s.
+        start_offset: (3,) initial position relative to the path's first waypoint, m.
+    """
+
+    rate_time_constant: float = 0.03
+    thrust_time_constant: float = 0.03
+    drag: float = 0.1
+    start_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "start_offset", _readonly(self.start_offset).reshape(3))
+        self.start_offset.setflags(write=False)
+
+
+@dataclass(frozen=True, eq=False)
+class Obstacles:
+    """B axis-aligned obstacle boxes (B may be 0).
+
+    Attributes:
+        names: B names.
+        lower: (B, 3) minimum corners, m.
+        upper: (B, 3) maximum corners, m (``upper > lower`` on every axis).
+        bias_per_m: (B,) range bias per metre of anchor-tag segment inside the box, m/m.
+        noise_per_m: (B,) extra range-noise std per metre inside the box, m/m.
+    """
+
+    names: tuple[str, ...] = ()
+    lower: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    upper: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    bias_per_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    noise_per_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "names", tuple(self.names))
+        for name, tail in (("lower", (3,)), ("upper", (3,)), ("bias_per_m", None), ("noise_per_m", None)):
+            object.__setattr__(self, name, _readonly(getattr(self, name), tail))
+        b = len(self.names)
+        if not (self.lower.shape == self.upper.shape == (b, 3) and self.bias_per_m.shape == self.noise_per_m.shape == (b,)):
+            raise ValueError(
+                f"Obstacles: inconsistent shapes: {b} names, lower {self.lower.shape}, upper {self.upper.shape}, "
+                f"bias_per_m {self.bias_per_m.shape}, noise_per_m {self.noise_per_m.shape}"
+            )
+
+    def __len__(self) -> int:
+        """Number of boxes B."""
+        return len(self.names)
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated scenario.
+
+    Attributes:
+        name: scenario name (the file's ``name``).
+        description: free text ("" when absent).
+        source: where it was read from (a file path, or ``"<string>"``).
+        waypoints: (N, 3) closed reference path waypoints, m, N >= 4 (the last joins the first).
+        reference_speed: reference path speed d(eta)/dt, m/s.
+        anchor_positions: (A, 3) anchor positions, m, A >= 4.
+        antenna_offsets: (A,) constant range offset of each anchor's antenna, m.
+        obstacles: the obstacle boxes.
+        bias_mode: one of :data:`BIAS_MODES`.
+        bias_noise: whether sensor noise is simulated (False: deterministic match/mismatch runs).
+        sensors: sensor rates and noise levels.
+        vehicle: vehicle settings.
+    """
+
+    name: str
+    description: str
+    source: str
+    waypoints: np.ndarray
+    reference_speed: float
+    anchor_positions: np.ndarray
+    antenna_offsets: np.ndarray
+    obstacles: Obstacles = field(default_factory=Obstacles)
+    bias_mode: str = "field"
+    bias_noise: bool = True
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "waypoints", _readonly(self.waypoints, (3,)))
+        object.__setattr__(self, "anchor_positions", _readonly(self.anchor_positions, (3,)))
+        object.__setattr__(self, "antenna_offsets", _readonly(self.antenna_offsets).reshape(-1))
+        self.antenna_offsets.setflags(write=False)
+        if self.antenna_offsets.shape != (self.anchor_positions.shape[0],):
+            raise ValueError(
+                f"Scenario: antenna_offsets {self.antenna_offsets.shape} does not match "
+                f"anchor_positions {self.anchor_positions.shape}"
+            )
+        if self.bias_mode not in BIAS_MODES:
+            raise ValueError(f"Scenario: bias_mode must be one of {', '.join(BIAS_MODES)}, got {self.bias_mode!r}")
+
+    @property
+    def n_anchors(self) -> int:
+        """Number of anchors A."""
+        return int(self.anchor_positions.shape[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation helpers. Every error goes through _Ctx.fail so that messages share one format.
+
+
+def _render(value: Any) -> str:
+    """TOML-like rendering: booleans as true/false, lists element-wise, tables as "a table"."""
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return "[" + ", ".join(_render(v) for v in value) + "]"
+    return repr(value)
+
+
+def _show(value: Any) -> str:
+    """A short one-line rendering of a TOML value for error messages."""
+    text = " ".join(_render(value).split())
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+class _Ctx:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, message: str) -> NoReturn:
+        text = " ".join(f"scenario '{self.source}': {message}".split())
+        raise ScenarioError(text)
+
+    # -- structure ---------------------------------------------------------------------------
+    def table(self, value: Any, where: str) -> dict:
+        if not isinstance(value, dict):
+            self.fail(f"{where} must be a table, got {_show(value)}")
+        return value
+
+    def keys(self, table: dict, allowed: tuple[str, ...], prefix: str) -> None:
+        for key in table:
+            if key not in allowed:
+                self.fail(f"unknown key '{prefix}{key}' (allowed here: {', '.join(allowed)})")
+
+    def get(self, table: dict, key: str, prefix: str, default: Any = None, *, required: bool = False) -> Any:
+        if key in table:
+            return table[key]
+        if required:
+            self.fail(f"missing field '{prefix}{key}'")
+        return default
+
+    # -- values ------------------------------------------------------------------------------
+    def number(self, value: Any, where: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(f"{where} must be a number, got {_show(value)}")
+        try:
+            x = float(value)
+        except OverflowError:
+            x = math.inf
+        if not math.isfinite(x):
+            self.fail(f"{where} must be a finite number, got {_show(value)}")
+        if positive and not x > 0.0:
+            self.fail(f"{where} must be > 0, got {_show(value)}")
+        if nonnegative and not x >= 0.0:
+            self.fail(f"{where} must be >= 0, got {_show(value)}")
+        return x
+
+    def vec3(self, value: Any, where: str) -> list[float]:
+        if (
+            not isinstance(value, list)
+            or len(value) != 3
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
+        ):
+            self.fail(f"{where} must be a list of 3 numbers, got {_show(value)}")
+        return [self.number(v, f"{where}[{k}]") for k, v in enumerate(value)]
+
+    def string(self, value: Any, where: str, *, nonempty: bool = False) -> str:
+        if not isinstance(value, str):
+            self.fail(f"{where} must be a string, got {_show(value)}")
+        if nonempty and not value.strip():
+            self.fail(f"{where} must not be empty")
+        return value
+
+    def boolean(self, value: Any, where: str) -> bool:
+        if not isinstance(value, bool):
+            self.fail(f"{where} must be true or false, got {_show(value)}")
+        return value
+
+    def array_of_tables(self, value: Any, where: str) -> list[dict]:
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            self.fail(f"{where} must be an array of tables ([[{where}]] sections), got {_show(value)}")
+        return value
+
+
+_TOP_KEYS = ("name", "description", "path", "anchors", "obstacles", "bias", "sensors", "vehicle")
+_PATH_KEYS = ("waypoints", "reference_speed")
+_ANCHOR_KEYS = ("position", "antenna_offset")
+_OBSTACLE_KEYS = ("name", "min", "max", "bias_per_m", "noise_per_m")
+_BIAS_KEYS = ("mode", "noise")
+_SENSOR_RATES = ("imu_rate", "baro_rate", "uwb_rate")
+_SENSOR_NONNEGATIVE = ("accel_noise", "gyro_noise", "baro_noise", "baro_drift", "uwb_noise")
+_SENSOR_SIGNED = ("baro_initial_offset",)
+_SENSOR_KEYS = ("imu_rate", "accel_noise", "gyro_noise", "baro_rate", "baro_noise", "baro_drift",
+                "baro_initial_offset", "uwb_rate", "uwb_noise")
+_VEHICLE_KEYS = ("rate_time_constant", "thrust_time_constant", "drag", "start_offset")
+
+assert set(_SENSOR_KEYS) == set(_SENSOR_RATES + _SENSOR_NONNEGATIVE + _SENSOR_SIGNED)
+
+
+def _parse_path(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, float]:
+    path = ctx.table(ctx.get(doc, "path", "", required=True), "path")
+    ctx.keys(path, _PATH_KEYS, "path.")
+    raw = ctx.get(path, "waypoints", "path.", required=True)
+    if not isinstance(raw, list):
+        ctx.fail(f"path.waypoints must be a list of points [x, y, z], got {_show(raw)}")
+    if len(raw) < MIN_WAYPOINTS:
+        ctx.fail(f"path.waypoints needs at least {MIN_WAYPOINTS} points, got {len(raw)}")
+    waypoints = np.array([ctx.vec3(p, f"path.waypoints[{i}]") for i, p in enumerate(raw)], dtype=np.float64)
+    # The path is closed: a zero-length segment (repeated point, or the first point repeated at
+    # the end) has no direction and breaks the spline's arc-length parametrisation.
+    n = len(waypoints)
+    for i in range(n):
+        j = (i + 1) % n
+        if np.linalg.norm(waypoints[j] - waypoints[i]) < 1e-9:
+            hint = " (the path is closed: do not repeat the first point at the end)" if j == 0 else ""
+            ctx.fail(f"path.waypoints[{i}] and path.waypoints[{j}] are the same point{hint}")
+    speed = ctx.number(ctx.get(path, "reference_speed", "path.", 1.5), "path.reference_speed", positive=True)
+    return waypoints, speed
+
+
+def _parse_anchors(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, np.ndarray]:
+    anchors = ctx.array_of_tables(ctx.get(doc, "anchors", "", required=True), "anchors")
+    if len(anchors) < MIN_ANCHORS:
+        ctx.fail(f"needs at least {MIN_ANCHORS} anchors, got {len(anchors)}")
+    positions, offsets = [], []
+    for i, a in enumerate(anchors):
+        prefix = f"anchors[{i}]."
+        ctx.keys(a, _ANCHOR_KEYS, prefix)
+        positions.append(ctx.vec3(ctx.get(a, "position", prefix, required=True), prefix + "position"))
+        offsets.append(ctx.number(ctx.get(a, "antenna_offset", prefix, 0.0), prefix + "antenna_offset"))
+    return np.array(positions, dtype=np.float64), np.array(offsets, dtype=np.float64)
+
+
+def _parse_obstacles(ctx: _Ctx, doc: dict) -> Obstacles:
+    boxes = ctx.array_of_tables(ctx.get(doc, "obstacles", "", []), "obstacles")
+    names, lower, upper, bias, noise = [], [], [], [], []
+    for i, o in enumerate(boxes):
+        prefix = f"obstacles[{i}]."
+        ctx.keys(o, _OBSTACLE_KEYS, prefix)
+        names.append(ctx.string(ctx.get(o, "name", prefix, f"obstacle {i}"), prefix + "name"))
+        lo = ctx.vec3(ctx.get(o, "min", prefix, required=True), prefix + "min")
+        hi = ctx.vec3(ctx.get(o, "max", prefix, required=True), prefix + "max")
+        for k, axis in enumerate("xyz"):
+            if not lo[k] < hi[k]:
+                ctx.fail(f"{prefix}min must be < {prefix}max on every axis, got {axis}: {lo[k]:g} >= {hi[k]:g}")
+        lower.append(lo)
+        upper.append(hi)
+        bias.append(ctx.number(ctx.get(o, "bias_per_m", prefix, required=True), prefix + "bias_per_m",
+                               nonnegative=True))
+        noise.append(ctx.number(ctx.get(o, "noise_per_m", prefix, required=True), prefix + "noise_per_m",
+                                nonnegative=True))
+    return Obstacles(
+        names=tuple(names),
+        lower=np.array(lower, dtype=np.float64).reshape(-1, 3),
+        upper=np.array(upper, dtype=np.float64).reshape(-1, 3),
+        bias_per_m=np.array(bias, dtype=np.float64),
+        noise_per_m=np.array(noise, dtype=np.float64),
+    )
+
+
+def _parse_bias(ctx: _Ctx, doc: dict) -> tuple[str, bool]:
+    bias = ctx.table(ctx.get(doc, "bias", "", {}), "bias")
+    ctx.keys(bias, _BIAS_KEYS, "bias.")
+    mode = ctx.string(ctx.get(bias, "mode", "bias.", "field"), "bias.mode")
+    if mode not in BIAS_MODES:
+        ctx.fail(f"bias.mode must be one of {', '.join(repr(m) for m in BIAS_MODES)}, got {_show(mode)}")
+    noise = ctx.boolean(ctx.get(bias, "noise", "bias.", True), "bias.noise")
+    return mode, noise
+
+
+def _parse_sensors(ctx: _Ctx, doc: dict) -> SensorConfig:
+    sensors = ctx.table(ctx.get(doc, "sensors", "", {}), "sensors")
+    ctx.keys(sensors, _SENSOR_KEYS, "sensors.")
+    defaults = SensorConfig()
+    values = {}
+    for key in _SENSOR_KEYS:
+        values[key] = ctx.number(
+            ctx.get(sensors, key, "sensors.", getattr(defaults, key)),
+            f"sensors.{key}",
+            positive=key in _SENSOR_RATES,
+            nonnegative=key in _SENSOR_NONNEGATIVE,
+        )
+    return SensorConfig(**values)
+
+
+def _parse_vehicle(ctx: _Ctx, doc: dict) -> VehicleConfig:
+    vehicle = ctx.table(ctx.get(doc, "vehicle", "", {}), "vehicle")
+    ctx.keys(vehicle, _VEHICLE_KEYS, "vehicle.")
+    defaults = VehicleConfig()
+    return VehicleConfig(
+        rate_time_constant=ctx.number(ctx.get(vehicle, "rate_time_constant", "vehicle.", defaults.rate_time_constant),
+                                      "vehicle.rate_time_constant", positive=True),
+        thrust_time_constant=ctx.number(
+            ctx.get(vehicle, "thrust_time_constant", "vehicle.", defaults.thrust_time_constant),
+            "vehicle.thrust_time_constant", positive=True),
+        drag=ctx.number(ctx.get(vehicle, "drag", "vehicle.", defaults.drag), "vehicle.drag", nonnegative=True),
+        start_offset=np.array(
+            ctx.vec3(ctx.get(vehicle, "start_offset", "vehicle.", [0.0, 0.0, 0.0]), "vehicle.start_offset")
+        ),
+    )
+
+
+def parse_scenario(text: str, source: str = "<string>") -> Scenario:
+    """Parse and validate scenario TOML text.
+
+    Args:
+        text: the TOML document.
+        source: name used in error messages and stored as ``Scenario.source``.
+
+    Returns:
+        The validated :class:`Scenario`.
+
+    Raises:
+        ScenarioError: not valid TOML, a missing, mistyped, out-of-range or unknown field; the
+            message is one line naming ``source`` and the field.
+    """
+    ctx = _Ctx(str(source))
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        problem = str(exc)
+    else:
+        problem = None
+    if problem is not None:
+        ctx.fail(f"not valid TOML: {problem}")
+    ctx.keys(doc, _TOP_KEYS, "")
+    name = ctx.string(ctx.get(doc, "name", "", required=True), "name", nonempty=True)
+    description = ctx.string(ctx.get(doc, "description", "", ""), "description")
+    waypoints, speed = _parse_path(ctx, doc)
+    anchor_positions, antenna_offsets = _parse_anchors(ctx, doc)
+    obstacles = _parse_obstacles(ctx, doc)
+    bias_mode, bias_noise = _parse_bias(ctx, doc)
+    sensors = _parse_sensors(ctx, doc)
+    vehicle = _parse_vehicle(ctx, doc)
+    return Scenario(
+        name=name,
+        description=description,
+        source=str(source),
+        waypoints=waypoints,
+        reference_speed=speed,
+        anchor_positions=anchor_positions,
+        antenna_offsets=antenna_offsets,
+        obstacles=obstacles,
+        bias_mode=bias_mode,
+        bias_noise=bias_noise,
+        sensors=sensors,
+        vehicle=vehicle,
+    )
+
+
+def scenarios_dir() -> Path:
+    """The folder of the shipped scenario files, ``sim/scenarios``."""
+    return Path(__file__).resolve().parent / "scenarios"
+
+
+def shipped_scenarios() -> list[str]:
+    """Sorted names of the shipped scenarios (``sim/scenarios/<name>.toml``); may be empty."""
+    folder = scenarios_dir()
+    if not folder.is_dir():
+        return []
+    return sorted(p.stem for p in folder.glob("*.toml") if p.is_file())
+
+
+def _shipped_hint() -> str:
+    names = shipped_scenarios()
+    return f"shipped scenarios: {', '.join(names)}" if names else "no scenarios are shipped"
+
+
+def load_scenario(name_or_path: str | os.PathLike) -> Scenario:
+    """Load a shipped scenario by name, or a scenario file by path.
+
+    A string that is the name of a shipped scenario (``"A"``, ``"B"``, see
+    :func:`shipped_scenarios`) loads ``sim/scenarios/<name>.toml``; anything else is a file path.
+
+    Args:
+        name_or_path: a shipped name or a path to a TOML file.
+
+    Returns:
+        The validated :class:`Scenario`; its ``source`` is the file's path.
+
+    Raises:
+        ScenarioError: unknown name or missing file (the message lists the shipped names), an
+            unreadable file, or any validation error of :func:`parse_scenario`.
+    """
+    text_arg = os.fspath(name_or_path)
+    if isinstance(text_arg, bytes):
+        text_arg = os.fsdecode(text_arg)
+    shipped = shipped_scenarios()
+    if isinstance(name_or_path, str) and name_or_path in shipped:
+        path = scenarios_dir() / f"{name_or_path}.toml"
+        source = str(path)
+    else:
+        path = Path(text_arg)
+        source = text_arg
+    if not path.is_file():
+        looks_like_name = isinstance(name_or_path, str) and not path.suffix and os.sep not in text_arg \
+            and "/" not in text_arg
+        what = "unknown scenario name and no such file" if looks_like_name else (
+            "is a directory, not a file" if path.is_dir() else "no such file")
+        raise ScenarioError(" ".join(f"scenario '{source}': {what} ({_shipped_hint()})".split()))
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"scenario '{source}': not valid TOML: file is not UTF-8 ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise ScenarioError(" ".join(f"scenario '{source}': cannot read file: {exc.strerror or exc}".split())) from None
+    return parse_scenario(text, source)
