@@ -76,17 +76,18 @@ class PathFollowingController:
         self._int_xi1 = self._int_xi2 = 0.0
         self._int_speed = 0.0
 
-    def command(self, p, v, R, dt: float, closest=None) -> ControlCommand:
+    def command(self, p, v, R, dt: float, track=None) -> ControlCommand:
         """One step: p (3,) m, v (3,) m/s, R (3, 3) body → world, dt s (integration period).
 
-        closest: the path's ClosestPoint of p if the caller has it already (saves a search)."""
+        track: (η, p − σ(λ*)) of p from ``path.track`` if the caller has it already."""
         c = self.config
         path = self.path
-        cp = closest if closest is not None else path.closest(p, eta_guess=self.eta, window=0.5)
-        eta = float(cp.eta[0])
+        if track is None:
+            track = path.track(p, self.eta)
+        eta = float(track[0])
         self.eta = eta
         tx, ty, tz, nx, ny, nz, bx, by, bz, kx, ky, kz = path.frame_at(eta).tolist()
-        ex, ey, ez = cp.offset[0].tolist()
+        ex, ey, ez = track[1].tolist()
         vx, vy, vz = v.tolist()
         xi1 = ex * nx + ey * ny + ez * nz
         xi2 = ex * bx + ey * by + ez * bz

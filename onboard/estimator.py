@@ -53,16 +53,25 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
     z: measured range, m. noise_var: Σuwb, m². bias_at: None (no bias) or a function mapping
     sigma-point positions (k, 3) to (b̄ (k,), σ² (k,)), both in m / m².
 
-    Sigma points x⁽ⁱ⁾ = x⁻ ± (columns of L), nP = LLᵀ, weights 1/(2n). Because L is lower
-    triangular with position first, only the first three column pairs move the position: the other
-    2(n − 3) sigma points share the prior position, so the measurement model is evaluated at 7
-    distinct positions (exactly the 2n-point sums of (3-6)–(3-8)).
+    Sigma points x⁽ⁱ⁾ = x⁻ ± (columns of L), nP = LLᵀ (lower Cholesky), weights 1/(2n) (3-6).
+    Computed exactly but cheaply: with position first, only the first three column pairs of L
+    move the position, so the other 2(n − 3) sigma points share the prior position and the
+    measurement model is evaluated at 7 distinct positions. Those three columns are
+    [L₁₁; L₂₁] = nP[:, :3] L₁₁⁻ᵀ with L₁₁ = chol(nP₁₁), so (3-8) needs only the 3×3 factor:
+    P_xy = nP[:, :3] L₁₁⁻ᵀ w, w_j = (y⁽ʲ⁺⁾ − y⁽ʲ⁻⁾)/(2n).
 
     Returns (dx (n,), P_post (n, n), innovation z − ȳ, P_y).
     """
     n = P.shape[0]
-    L = np.linalg.cholesky(n * P)
-    Lp = L[:3, :3].T  # rows: position displacement of sigma point pairs j = 0, 1, 2
+    # 3×3 Cholesky of n·P_pp on floats (numpy's per-call cost exceeds the arithmetic here)
+    a00, a01, a02 = n * P[0, 0], n * P[0, 1], n * P[0, 2]
+    a11, a12, a22 = n * P[1, 1], n * P[1, 2], n * P[2, 2]
+    l00 = a00 ** 0.5
+    l10, l20 = a01 / l00, a02 / l00
+    l11 = (a11 - l10 * l10) ** 0.5
+    l21 = (a12 - l20 * l10) / l11
+    l22 = (a22 - l20 * l20 - l21 * l21) ** 0.5
+    Lp = np.array([[l00, l10, l20], [0.0, l11, l21], [0.0, 0.0, l22]])  # row j: column j of L₁₁
     pts = np.empty((7, 3))
     pts[0] = x_p
     pts[1:4] = x_p + Lp
@@ -75,12 +84,18 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
         var_mean = (2 * (n - 3) * b_var[0] + b_var[1:].sum()) / (2 * n)
     else:
         var_mean = 0.0
-    # weights: pts[0] stands for 2(n-3) sigma points, pts[1:7] for one each
-    y_bar = (2 * (n - 3) * y[0] + y[1:].sum()) / (2 * n)
-    dy = y - y_bar
-    P_y = (2 * (n - 3) * dy[0] ** 2 + (dy[1:] ** 2).sum()) / (2 * n) + var_mean + noise_var  # (3-7)
-    # (3-8): Σ_i (x⁽ⁱ⁾ − x⁻)(y⁽ⁱ⁾ − ȳ)/(2n); pairs j ≥ 3 contribute L_j (dy0 − dy0) = 0
-    P_xy = L[:, :3] @ (dy[1:4] - dy[4:7]) / (2 * n)
+    y = y.tolist()
+    # pts[0] stands for 2(n − 3) sigma points, pts[1:7] for one each
+    m0 = 2 * (n - 3)
+    y_bar = (m0 * y[0] + sum(y[1:])) / (2 * n)
+    dy = [v - y_bar for v in y]
+    P_y = (m0 * dy[0] ** 2 + sum(d * d for d in dy[1:])) / (2 * n) + var_mean + noise_var  # (3-7)
+    w0, w1, w2 = [(dy[1 + j] - dy[4 + j]) / (2 * n) for j in range(3)]
+    # u = L₁₁⁻ᵀ w (back substitution with the upper-triangular L₁₁ᵀ)
+    u2 = w2 / l22
+    u1 = (w1 - l21 * u2) / l11
+    u0 = (w0 - l10 * u1 - l20 * u2) / l00
+    P_xy = P[:, :3] @ np.array([n * u0, n * u1, n * u2])  # (3-8)
     K = P_xy / P_y  # (3-9)
     innovation = z - y_bar
     dx = K * innovation
@@ -123,6 +138,8 @@ class OnlineEstimator:
         self._uwb_var = c.uwb_noise ** 2
         self._baro_var = c.baro_noise ** 2
         self._q_dt = None
+        self._F = np.eye(9)
+        self._F_dt = None
 
     # -------------------------------------------------------------- prediction (3-2)
     def predict(self, acc, gyro, dt: float):
@@ -132,16 +149,17 @@ class OnlineEstimator:
         a_world = R @ acc + GRAVITY
         self.p = self.p + dt * self.v + (0.5 * dt * dt) * a_world
         self.v = self.v + dt * a_world
-        self.R = R @ so3_exp(gyro * dt)
+        dR = so3_exp(gyro * dt)
+        self.R = R @ dR
         Ra = R @ skew(acc)
-        F = np.eye(9)
-        F[0:3, 3:6] = dt * _I3
-        F[0:3, 6:9] = -0.5 * dt * dt * Ra
+        F = self._F
+        if dt != self._F_dt:
+            F[0:3, 3:6] = dt * _I3
+            self._F_dt = dt
+        F[0:3, 6:9] = (-0.5 * dt * dt) * Ra
         F[3:6, 6:9] = -dt * Ra
-        F[6:9, 6:9] = so3_exp(-gyro * dt)
-        P = F @ self.P @ F.T
-        # Q: acceleration noise enters p (½dt²) and v (dt), gyro noise enters δ (dt)
-        self.P = P + self._process_noise(dt)
+        F[6:9, 6:9] = dR.T  # exp(−[[ω dt]]×)
+        self.P = F @ self.P @ F.T + self._process_noise(dt)
 
     def _process_noise(self, dt: float) -> np.ndarray:
         """Q (9, 9) of one step: acceleration noise into p (½dt²) and v (dt), gyro into δ (dt)."""
@@ -192,5 +210,5 @@ class OnlineEstimator:
 
     def track_path_variable(self) -> float:
         """Update and return ``eta``, the path variable of the current position estimate."""
-        self.eta = float(self.path.closest(self.p, eta_guess=self.eta, window=0.5).eta[0])
+        self.eta = self.path.track(self.p, self.eta)[0]
         return self.eta

@@ -8,6 +8,7 @@ updates replace between laps.
 from __future__ import annotations
 
 import math
+from time import perf_counter
 
 import numpy as np
 
@@ -38,6 +39,8 @@ class FlightStack:
         self._eta_unwrapped = self.estimator.eta if self.estimator.eta < 0.5 * path.length else self.estimator.eta - path.length
         self._eta_prev = self.estimator.eta
         self.laps_completed = 0
+        #: wall seconds spent in the estimator, the controller and the logger (benchmarks)
+        self.timing = {"estimator": 0.0, "controller": 0.0, "logger": 0.0}
 
     @property
     def bias(self):
@@ -59,21 +62,30 @@ class FlightStack:
         """
         est = self.estimator
         log = self.logger
+        t0 = perf_counter()
         est.predict(accel.mean(axis=0), gyro.mean(axis=0), self.dt)
-        log.add_imu(imu_time, accel, gyro)
         if baro is not None:
             est.update_baro(baro[1])
-            log.add_baro(baro[0], baro[1])
         if range_meas is not None:
             est.update_range(int(range_meas[1]), float(range_meas[2]))
-            log.add_range(range_meas[0], range_meas[1], range_meas[2], range_meas[3] if len(range_meas) > 3 else None)
-        closest = self.path.closest(est.p, eta_guess=est.eta, window=0.5)
-        est.eta = float(closest.eta[0])
+        track = self.path.track(est.p, est.eta)
+        est.eta = track[0]
+        t1 = perf_counter()
         if control_state is None:
-            cmd = self.controller.command(est.p, est.v, est.R, self.dt, closest=closest)
+            cmd = self.controller.command(est.p, est.v, est.R, self.dt, track=track)
         else:
             cmd = self.controller.command(control_state[0], control_state[1], control_state[2], self.dt)
+        t2 = perf_counter()
+        log.add_imu(imu_time, accel, gyro)
+        if baro is not None:
+            log.add_baro(baro[0], baro[1])
+        if range_meas is not None:
+            log.add_range(range_meas[0], range_meas[1], range_meas[2], range_meas[3] if len(range_meas) > 3 else None)
         log.add_estimate(time, est.p, est.v, est.R, cmd.eta)
+        timing = self.timing
+        timing["estimator"] += t1 - t0
+        timing["controller"] += t2 - t1
+        timing["logger"] += perf_counter() - t2
         # lap detection on the unwrapped controller η
         L = self.path.length
         d = (cmd.eta - self._eta_prev + 0.5 * L) % L - 0.5 * L

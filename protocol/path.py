@@ -112,6 +112,12 @@ class ReferencePath:
         # (S, 12) rows [t, n, b, κn] for the controller's one-point frame lookup
         self._grid_frames = np.hstack([t_grid, n_grid_, b_grid, kn_grid])
         self._grid_sq = (self._grid_points * self._grid_points).sum(1)
+        self._grid_table = np.hstack([self._grid_points, t_grid, kn_grid, self._grid_eta[:, None]])
+        # the samples padded by 2 m (or one lap) at both ends: a local window is then a slice
+        self._pad = min(int(np.ceil(2.0 / self._grid_step_eta)), n_grid)
+        pad_idx = np.arange(-self._pad, n_grid + self._pad) % n_grid
+        self._padded_points = self._grid_points[pad_idx]
+        self._padded_sq = self._grid_sq[pad_idx]
         self._grid_curvature = kn_grid
 
     # ------------------------------------------------------------------ low-level evaluation
@@ -238,21 +244,19 @@ class ReferencePath:
             idx = self._coarse_global(p)
         else:
             idx = self._coarse_local(p, eta_guess, window)
-        g = self._grid_points[idx]
-        t = self._grid_tangent[idx]
-        kn = self._grid_curvature[idx]
+        row = self._grid_table[idx]  # (M, 10): σ_i, t_i, κn_i, η_i
+        g, t, kn = row[:, 0:3], row[:, 3:6], row[:, 6:9]
         r = p - g
-        a = (r * t).sum(1)
-        denom = 1.0 - (r * kn).sum(1)
-        delta = a / np.maximum(denom, 0.1)
+        delta = (r * t).sum(1) / np.maximum(1.0 - (r * kn).sum(1), 0.1)
         lim = self._grid_step_eta
         delta = np.minimum(np.maximum(delta, -lim), lim)
-        eta = self._grid_eta[idx] + delta
+        eta = row[:, 9] + delta
         if eta_guess is None:
             eta, foot, t = self._newton_exact(p, eta)
         else:
-            foot = g + delta[:, None] * (t + 0.5 * delta[:, None] * kn)
-            t = t + delta[:, None] * kn
+            d = delta[:, None]
+            foot = g + d * (t + 0.5 * d * kn)
+            t = t + d * kn
             t = t / np.sqrt((t * t).sum(1))[:, None]
         off = p - foot
         return ClosestPoint(
@@ -262,6 +266,37 @@ class ReferencePath:
             offset=off,
             distance=np.sqrt((off * off).sum(1)),
         )
+
+    def track(self, point, eta_guess: float):
+        """Closest point of ONE position near a known path variable — the 200 Hz fast path.
+
+        point: (3,) m; eta_guess: m, e.g. the previous step's η. Newton steps of the local model
+        of :meth:`closest` from sample to sample on Python floats (a vehicle moves < 1 cm per
+        step, so one or two steps do); falls back to :meth:`closest` with a ±0.5 m window if it
+        has not settled within 4 steps.
+        Returns (eta m, offset (3,) = p − σ(λ*) m, tangent (3,)).
+        """
+        px, py, pz = float(point[0]), float(point[1]), float(point[2])
+        h = self._grid_step_eta
+        n = self._grid_table.shape[0]
+        eta = float(eta_guess) % self.length
+        table = self._grid_table
+        for _ in range(4):
+            i = int(eta / h + 0.5) % n
+            gx, gy, gz, tx, ty, tz, kx, ky, kz, ei = table[i].tolist()
+            rx, ry, rz = px - gx, py - gy, pz - gz
+            delta = (rx * tx + ry * ty + rz * tz) / max(1.0 - (rx * kx + ry * ky + rz * kz), 0.1)
+            if -h <= delta <= h:
+                fx = gx + delta * (tx + 0.5 * delta * kx)
+                fy = gy + delta * (ty + 0.5 * delta * ky)
+                fz = gz + delta * (tz + 0.5 * delta * kz)
+                ux, uy, uz = tx + delta * kx, ty + delta * ky, tz + delta * kz
+                un = (ux * ux + uy * uy + uz * uz) ** -0.5
+                return ((ei + delta) % self.length, np.array([px - fx, py - fy, pz - fz]),
+                        np.array([ux * un, uy * un, uz * un]))
+            eta = (ei + max(min(delta, 0.5), -0.5)) % self.length
+        cp = self.closest(point, eta_guess=float(eta_guess), window=0.5)
+        return float(cp.eta[0]), cp.offset[0], cp.tangent[0]
 
     def _newton_exact(self, p, eta):
         """One Newton step on the exact spline from η (M,); returns (η, σ(η), t(η))."""
@@ -290,17 +325,19 @@ class ReferencePath:
 
     def _coarse_local(self, p, eta_guess, window) -> np.ndarray:
         """Index of the nearest sample within ±window m of eta_guess (scalar: one window shared
-        by all points, searched with one matrix product; (M,): a window per point)."""
+        by all points, a slice of the padded sample table searched with one matrix product;
+        (M,): a window per point)."""
         n = self._grid_points.shape[0]
-        half = int(np.ceil(window / self._grid_step_eta))
-        offsets = np.arange(-half, half + 1)
+        half = min(int(np.ceil(window / self._grid_step_eta)), self._pad)
         guess = np.asarray(eta_guess, dtype=np.float64)
         if guess.ndim == 0:
-            idx = (int(float(guess) / self._grid_step_eta) + offsets) % n  # (W,)
-            cand = self._grid_points[idx]
-            d2 = self._grid_sq[idx][None, :] - 2.0 * (p @ cand.T)
-            return idx[d2.argmin(1)]
-        centre = (guess * (1.0 / self._grid_step_eta)).astype(np.int64)
+            centre = int((float(guess) % self.length) / self._grid_step_eta) % n
+            lo = centre + self._pad - half  # index into the padded table
+            cand = self._padded_points[lo:lo + 2 * half + 1]
+            d2 = self._padded_sq[lo:lo + 2 * half + 1] - 2.0 * (p @ cand.T)
+            return (d2.argmin(1) + (lo - self._pad)) % n
+        offsets = np.arange(-half, half + 1)
+        centre = (np.mod(guess, self.length) * (1.0 / self._grid_step_eta)).astype(np.int64)
         idx = (centre[:, None] + offsets[None, :]) % n  # (M, W)
         d = self._grid_points[idx] - p[:, None, :]  # (M, W, 3)
         d2 = (d * d).sum(2)

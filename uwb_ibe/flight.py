@@ -11,6 +11,7 @@ the vehicle new bias profiles θ; here the frameworks are:
 """
 from __future__ import annotations
 
+import math
 import time as _time
 from dataclasses import dataclass, field
 
@@ -42,6 +43,7 @@ class FlightResult:
     sim_time_s: float = 0.0
     wall_time_s: float = 0.0
     logs: list = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
 
 
 def estimator_config_for(scenario) -> EstimatorConfig:
@@ -80,20 +82,25 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, bias_update=Non
     control_truth = framework == "truth"
     cmd = None
     thrust, rate = 9.81, np.zeros(3)
+    sim_wall = 0.0
+    steps = 0
     while len(result.iterations) < iterations:
+        t_sim = _time.perf_counter()
         meas = world.step(thrust, rate)
+        sim_wall += _time.perf_counter() - t_sim
         r = meas.range
         rng = (r.time, r.anchor, r.range, r.los) if r is not None else None
-        R_true = vehicle.R
-        p_true, v_true = vehicle.p, vehicle.v
-        state = (p_true, v_true, R_true) if control_truth else None
+        p_true, v_true, q_true = vehicle.p, vehicle.v, vehicle.q
+        state = (p_true, v_true, vehicle.R) if control_truth else None
         cmd, finished = stack.step(world.time, meas.imu_time, meas.accel, meas.gyro, meas.baro, rng, state)
-        stack.logger.add_truth(p_true, v_true, vehicle.q)
+        stack.logger.add_truth(p_true, v_true, q_true)
         thrust, rate = cmd.thrust, cmd.body_rate
-        est_p = stack.estimator.p
-        if not (np.all(np.isfinite(est_p)) and np.max(np.abs(p_true)) < 100.0):
-            raise FlightDiverged(f"lap {len(result.iterations) + 1} at t = {world.time:.2f} s: "
-                                 f"true position {np.round(p_true, 2).tolist()}, estimate {np.round(est_p, 2).tolist()}")
+        steps += 1
+        if steps % 20 == 0:
+            est_p = stack.estimator.p
+            if not (math.isfinite(float(est_p.sum())) and float(np.abs(p_true).max()) < 100.0):
+                raise FlightDiverged(f"lap {len(result.iterations) + 1} at t = {world.time:.2f} s: true position "
+                                     f"{np.round(p_true, 2).tolist()}, estimate {np.round(est_p, 2).tolist()}")
         timed_out = world.time - lap_start > max_lap_time
         if finished or timed_out:
             log = stack.logger.finish()
@@ -118,6 +125,7 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, bias_update=Non
             lap_start = world.time
     result.sim_time_s = world.time
     result.wall_time_s = _time.perf_counter() - wall0
+    result.timing = {"dynamics_and_sensors": sim_wall, **stack.timing}
     return result
 
 

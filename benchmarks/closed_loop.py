@@ -1,0 +1,54 @@
+"""Benchmark: closed-loop simulation speed (simulated seconds per wall second).
+
+Flies setup A with the local frameworks and prints the real-time ratio and the share of wall
+time spent in the dynamics + sensors (sim), the online estimator, the controller and the
+logger, plus the machine it ran on. Not a test: it asserts nothing.
+
+    .venv/bin/python benchmarks/closed_loop.py [--laps 10] [--setup A] [--frameworks base,oracle,truth]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+
+from sim.scenario import load_scenario
+from uwb_ibe.flight import fly
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} logical cores, Python {platform.python_version()}, {platform.system()}"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--laps", type=int, default=10)
+    ap.add_argument("--setup", default="A")
+    ap.add_argument("--frameworks", default="base,oracle,truth")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    scenario = load_scenario(args.setup)
+    print(f"machine: {machine()}")
+    print(f"setup {args.setup}, {args.laps} laps, seed {args.seed}, one process (one core)")
+    print(f"{'framework':10s} {'sim s':>8s} {'wall s':>8s} {'ratio':>7s}   share: sim  estimator  controller  logger  other")
+    for fw in args.frameworks.split(","):
+        r = fly(scenario, fw, args.laps, args.seed)
+        t = r.timing
+        other = r.wall_time_s - sum(t.values())
+        share = [t["dynamics_and_sensors"], t["estimator"], t["controller"], t["logger"], other]
+        print(f"{fw:10s} {r.sim_time_s:8.1f} {r.wall_time_s:8.2f} {r.sim_time_s / r.wall_time_s:6.1f}x   "
+              + "  ".join(f"{100 * x / r.wall_time_s:4.0f}%" for x in share), flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""``metrics.json`` (DESIGN.md section 4): the per-lap evaluation of one run."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+SCHEMA = "uwb-ibe/metrics/1"
+
+__all__ = ["SCHEMA", "metrics_document", "write_json_atomic"]
+
+
+def metrics_document(framework: str, setup: str, seed: int, result) -> dict:
+    """The metrics document of a FlightResult: schema, framework, setup, seed, iterations
+    (one row per lap, counted from 1), sim_time_s and wall_time_s."""
+    return {
+        "schema": SCHEMA,
+        "framework": framework,
+        "setup": setup,
+        "seed": int(seed),
+        "iterations": result.iterations,
+        "sim_time_s": round(float(result.sim_time_s), 6),
+        "wall_time_s": round(float(result.wall_time_s), 3),
+    }
+
+
+def write_json_atomic(path, doc: dict) -> None:
+    """Write ``doc`` as JSON to ``path`` via a temporary file and a rename, so a crash never
+    leaves a half-written file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(doc, fh, indent=1)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
