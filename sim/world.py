@@ -75,8 +75,8 @@ class World:
         self._step_index = 0
         self._baro_period = 1.0 / s.baro_rate
         self._uwb_period = 1.0 / s.uwb_rate
-        self._next_baro = 0.0
-        self._next_uwb = 0.0
+        self._next_baro = self._baro_period
+        self._next_uwb = self._uwb_period
         self._next_anchor = 0
         self.baro_offset = float(s.baro_initial_offset)
         self._eta = float(path.path_variable(start)[0])

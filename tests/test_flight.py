@@ -1,0 +1,86 @@
+"""Closed-loop flight: the sim wired to the onboard stack (uwb_ibe.flight)."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from protocol.path import ReferencePath
+from sim.bias_field import along_path_profile
+from sim.scenario import load_scenario
+from uwb_ibe.flight import fly
+
+
+@pytest.fixture(scope="module")
+def setup_a():
+    return load_scenario("A")
+
+
+@pytest.mark.parametrize("name", ["A", "B"])
+def test_shipped_setup_geometry(name):
+    """Appendix-A-like constraints: a lap of 10–20 s; everywhere on the path all but two
+    anchors in line of sight (A: at least 5 of 7); at least 3 anchors lose it somewhere."""
+    sc = load_scenario(name)
+    path = ReferencePath(sc.waypoints)
+    lap_time = path.length / sc.reference_speed
+    assert 10.0 <= lap_time <= 20.0
+    prof = along_path_profile(sc, path, n_samples=4000)
+    los_count = prof.los.sum(axis=0)
+    assert los_count.min() >= sc.n_anchors - 2
+    assert (~prof.los).any(axis=1).sum() >= 3
+    # the bias is zero exactly where the line of sight is clear
+    assert np.all(prof.bias[prof.los] == 0.0)
+    assert np.all(prof.bias[~prof.los] > 0.0)
+
+
+def test_truth_tracks_the_path(setup_a):
+    """Flying on the true state (appendix D): tracking error well below 5 cm from lap 2."""
+    res = fly(setup_a, "truth", 2, seed=3)
+    lap2 = res.iterations[1]
+    assert lap2["mae_xi"] < 0.05
+    assert 10.0 <= lap2["duration_s"] <= 20.0
+    # one range per 5 ms control step, every anchor in turn
+    assert abs(lap2["n_range"] - 200 * lap2["duration_s"]) <= 2
+
+
+def test_same_seed_same_flight_and_other_seed_differs(setup_a):
+    a = fly(setup_a, "base", 1, seed=11).iterations
+    b = fly(setup_a, "base", 1, seed=11).iterations
+    c = fly(setup_a, "base", 1, seed=12).iterations
+    assert a == b
+    assert a[0]["mae_p"] != c[0]["mae_p"]
+
+
+def test_oracle_beats_base(setup_a):
+    """The true bias profile in the estimator must cut the position error (the issue asks 40 %
+    over the whole run; two laps of one seed must already show most of it)."""
+    base = fly(setup_a, "base", 2, seed=5).iterations[1]
+    oracle = fly(setup_a, "oracle", 2, seed=5).iterations[1]
+    assert oracle["mae_p"] < 0.6 * base["mae_p"]
+    assert oracle["mae_xi"] < base["mae_xi"]
+
+
+def test_noise_free_flight_without_obstacles_is_accurate(setup_a):
+    """No noise, no obstacles, no antenna offsets: the estimator must follow the truth closely
+    (an independent check of the estimator/dynamics conventions: a sign error in gravity, the
+    specific force or the attitude would show up as metres of error)."""
+    sc = dataclasses.replace(setup_a, bias_noise=False, obstacles=type(setup_a.obstacles)(),
+                             antenna_offsets=np.zeros(setup_a.n_anchors))
+    res = fly(sc, "base", 1, seed=0, keep_logs=True)
+    log = res.logs[0]
+    err = np.linalg.norm(log["est_position"] - log["true_position"], axis=1)
+    assert np.median(err) < 0.01
+    assert res.iterations[0]["mae_xi"] < 0.05
+
+
+def test_lap_log_holds_every_measurement(setup_a):
+    res = fly(setup_a, "base", 1, seed=2, keep_logs=True)
+    log = res.logs[0]
+    n_steps = log["est_time"].size
+    assert log["imu_time"].size == 5 * n_steps
+    assert np.allclose(np.diff(log["imu_time"]), 1e-3)
+    assert np.allclose(np.diff(log["range_time"]), 5e-3)
+    assert np.all(np.diff(log["range_anchor"]) % setup_a.n_anchors == 1)
+    assert np.allclose(np.diff(log["baro_time"]), 0.02)
+    assert log["true_position"].shape == log["est_position"].shape == (n_steps, 3)
+    assert log["range_los"].dtype == bool and (~log["range_los"]).any()
+    assert np.allclose(np.linalg.norm(log["est_quaternion"], axis=1), 1.0)
