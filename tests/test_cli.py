@@ -64,6 +64,7 @@ def test_fly_writes_metrics(tmp_path):
 
 
 def test_every_command_has_help():
-    for args in (["--help"], ["onboard", "--help"], ["onboard", "fly", "--help"], ["demo", "--help"]):
+    for args in (["--help"], ["onboard", "--help"], ["onboard", "fly", "--help"], ["demo", "--help"],
+                 ["offboard", "--help"], ["offboard", "serve", "--help"]):
         res = CliRunner().invoke(main, args)
         assert res.exit_code == 0 and "Usage" in res.output

@@ -13,6 +13,7 @@ import click
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
 FRAMEWORKS_LOCAL = ("truth", "base", "oracle")
+FRAMEWORKS_ALL = FRAMEWORKS_LOCAL + ("mc",)
 
 
 def _load_scenario(setup: str):
@@ -30,20 +31,38 @@ def _lap_line(row: dict) -> str:
             f"ξ {row['mae_xi']:.3f} m  ξ̇ {row['mae_xi_dot']:.3f} m/s")
 
 
-def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Path | None, quiet: bool = False):
-    from uwb_ibe.flight import FlightDiverged, fly
+def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Path | None, quiet: bool = False,
+                server: str | None = None, mode: str = "lockstep", timeout: float = 30.0, vehicle_id: str | None = None):
+    from uwb_ibe.flight import SERVER_FRAMEWORKS, FlightDiverged, fly, hello_body
 
     scenario = _load_scenario(setup)
     total = iterations
+    link = None
+    if framework in SERVER_FRAMEWORKS:
+        if server is None:
+            raise click.ClickException(f"framework {framework} learns offboard: give --server URL "
+                                       "(start a server with `uwb-ibe offboard serve`)")
+        from onboard.link import LinkClient
+
+        vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
+        link = LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout, mode=mode,
+                          log=lambda msg: click.echo(msg, err=True))
 
     def progress(row):
         if not quiet:
-            click.echo(f"[{framework} seed {seed}] {row['iteration']}/{total}  " + _lap_line(row)[8:], err=True)
+            extra = f"  θ after {row['offboard_latency_s']:.2f} s" if "offboard_latency_s" in row else ""
+            extra += "  (degraded: no θ)" if row.get("degraded") else ""
+            click.echo(f"[{framework} seed {seed}] {row['iteration']}/{total}  " + _lap_line(row)[8:] + extra, err=True)
 
     try:
-        result = fly(scenario, framework, iterations, seed, on_lap=progress)
+        result = fly(scenario, framework, iterations, seed, on_lap=progress, link=link)
     except FlightDiverged as exc:
         raise click.ClickException(f"flight diverged: {exc}") from None
+    except ConnectionRefusedError as exc:
+        raise click.ClickException(str(exc)) from None
+    finally:
+        if link is not None:
+            link.close()
     doc = metrics_document(framework, scenario.name, seed, result)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -70,46 +89,153 @@ def onboard():
 @onboard.command("fly")
 @click.option("--setup", default="A", show_default=True,
               help="Scenario: a shipped name (A, B) or the path of a scenario TOML file.")
-@click.option("--framework", type=click.Choice(FRAMEWORKS_LOCAL), default="base", show_default=True,
+@click.option("--framework", type=click.Choice(FRAMEWORKS_ALL), default="base", show_default=True,
               help="truth: controller fed the true state; base: no bias estimation; oracle: the "
-                   "estimator uses the true along-path bias profile (N_b = 50).")
+                   "estimator uses the true along-path bias profile (N_b = 50); mc: the server learns "
+                   "θ from the true range errors (needs --server).")
 @click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True,
               help="Number of laps (iterations) to fly.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of the simulation's random generator: the same seed gives the same flight.")
+@click.option("--server", default=None, metavar="URL",
+              help="Offboard server endpoint, e.g. tcp://127.0.0.1:5555 (frameworks that learn offboard).")
+@click.option("--mode", type=click.Choice(["lockstep", "realtime"]), default="lockstep", show_default=True,
+              help="lockstep: wait at each lap's end for θ (reproducible); realtime: pace the simulation "
+                   "to the wall clock and apply θ when it arrives.")
+@click.option("--timeout", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
+              help="Seconds a lap's end waits for θ in lockstep mode (and for the server's welcome); "
+                   "after it the vehicle flies on with the last θ.")
+@click.option("--vehicle-id", default=None, help="Session id on the server [default: SETUP-FRAMEWORK-seedSEED].")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("out"), show_default=True,
               help="Directory for metrics.json (created if missing).")
 @click.option("--quiet", is_flag=True, help="No per-lap progress lines on stderr.")
-def onboard_fly(setup, framework, iterations, seed, out, quiet):
+def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehicle_id, out, quiet):
     """Fly ITERATIONS laps of a scenario and write OUT/metrics.json.
 
     Progress: one line per lap on stderr (duration s, MAE of position m, velocity m/s, tracking
     error ξ m and its rate ξ̇ m/s against the simulator's truth).
     """
-    doc = _fly_to_dir(setup, framework, iterations, seed, out, quiet)
+    doc = _fly_to_dir(setup, framework, iterations, seed, out, quiet, server, mode, timeout, vehicle_id)
     click.echo(f"wrote {out / 'metrics.json'}  ({len(doc['iterations'])} laps, "
                f"{doc['sim_time_s']:.1f} s simulated in {doc['wall_time_s']:.1f} s)")
 
 
+@main.group()
+def offboard():
+    """The server process: learns the bias profiles from the vehicles' lap logs."""
+
+
+@offboard.command("serve")
+@click.option("--bind", default="tcp://127.0.0.1:5555", show_default=True,
+              help="ZeroMQ endpoint to bind (ROUTER). Loopback by default; tcp://127.0.0.1:* picks a free port.")
+@click.option("--max-message", type=click.IntRange(min=1024), default=16 * 1024 * 1024, show_default=True,
+              help="Largest accepted frame, bytes; larger ones are answered with error too_large.")
+@click.option("--quiet", is_flag=True, help="Do not log each session event on stderr.")
+def offboard_serve(bind, max_message, quiet):
+    """Serve vehicles until interrupted (Ctrl-C or SIGTERM).
+
+    Prints `listening on ENDPOINT` on stderr once bound, then one line per session event.
+    """
+    import signal
+    import threading
+
+    import zmq
+
+    from offboard.server import OffboardServer
+    from protocol.transport import is_loopback_endpoint
+
+    try:
+        server = OffboardServer(bind, max_message=max_message,
+                                log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
+    except zmq.ZMQError as exc:
+        raise click.ClickException(f"cannot bind {bind}: {exc}") from None
+    if not is_loopback_endpoint(server.endpoint):
+        click.echo(f"warning: {server.endpoint} is not a loopback address and the link is not encrypted: "
+                   "any machine that reaches it can talk to this server", err=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    click.echo(f"listening on {server.endpoint}", err=True)
+    try:
+        server.serve(stop)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+        click.echo(f"stopped ({server.counters['frames']} frames, {server.counters['updates']} updates, "
+                   f"{server.counters['errors']} errors)", err=True)
+
+
 @main.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-out"), show_default=True,
-              help="Directory for the runs' metrics.json files.")
-@click.option("--iterations", type=click.IntRange(min=1), default=5, show_default=True, help="Laps per run.")
+              help="Directory for the runs' metrics.json files and the plot.")
+@click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True, help="Laps per run.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
-def demo(out, iterations, seed):
-    """Fly setup A with truth, base and oracle and print a per-lap comparison table.
+@click.option("--framework", type=click.Choice(["mc"]), default="mc", show_default=True,
+              help="The learning framework the vehicle flies with the server.")
+def demo(out, iterations, seed, framework):
+    """Start a server and a vehicle as two processes on loopback and fly setup A.
 
-    Writes OUT/<framework>/metrics.json for each run.
+    The vehicle flies FRAMEWORK against the server (`uwb-ibe offboard serve`); a third process
+    flies the base case for comparison. Prints a per-lap table and writes
+    OUT/<framework>/metrics.json, OUT/base/metrics.json and OUT/laps.png.
     """
-    docs = {}
-    for fw in FRAMEWORKS_LOCAL:
-        docs[fw] = _fly_to_dir("A", fw, iterations, seed, out / fw)
+    import json
+    import subprocess
+
+    out.mkdir(parents=True, exist_ok=True)
+    py = [sys.executable, "-m", "uwb_ibe"]
+    server = subprocess.Popen(py + ["offboard", "serve", "--bind", "tcp://127.0.0.1:*"],
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        endpoint = None
+        for line in server.stderr:
+            if line.startswith("listening on "):
+                endpoint = line.split("listening on ", 1)[1].strip()
+                break
+        if endpoint is None:
+            raise click.ClickException("the server did not start")
+        import threading
+
+        def drain():  # keep the server's stderr pipe flowing, echo its session events
+            for text in server.stderr:
+                click.echo("server: " + text.rstrip(), err=True)
+
+        threading.Thread(target=drain, daemon=True).start()
+        click.echo(f"server: {endpoint} (pid {server.pid})")
+        vehicle = subprocess.Popen(py + ["onboard", "fly", "--setup", "A", "--framework", framework,
+                                         "--iterations", str(iterations), "--seed", str(seed),
+                                         "--server", endpoint, "--out", str(out / framework)])
+        click.echo(f"vehicle: {framework} (pid {vehicle.pid}); base case alongside")
+        base = subprocess.Popen(py + ["onboard", "fly", "--setup", "A", "--framework", "base", "--quiet",
+                                      "--iterations", str(iterations), "--seed", str(seed), "--out", str(out / "base")],
+                                stdout=subprocess.DEVNULL)
+        rc_vehicle, rc_base = vehicle.wait(), base.wait()
+        if rc_vehicle or rc_base:
+            raise click.ClickException(f"a run failed (vehicle exit {rc_vehicle}, base exit {rc_base})")
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    docs = {fw: json.loads((out / fw / "metrics.json").read_text()) for fw in ("base", framework)}
     click.echo("")
-    click.echo("MAE ξ (m) per lap, setup A, seed %d" % seed)
-    click.echo("lap  " + "  ".join(f"{fw:>8s}" for fw in FRAMEWORKS_LOCAL))
-    for k in range(iterations):
-        click.echo(f"{k + 1:3d}  " + "  ".join(f"{docs[fw]['iterations'][k]['mae_xi']:8.3f}" for fw in FRAMEWORKS_LOCAL))
-    click.echo(f"\nmetrics in {out}/<framework>/metrics.json")
+    click.echo(f"setup A, seed {seed}: MAE ξ (m) and ξ̇ (m/s) per lap")
+    click.echo(f"lap   base ξ  {framework:>4s} ξ   base ξ̇  {framework:>4s} ξ̇   θ latency")
+    for b, m in zip(docs["base"]["iterations"], docs[framework]["iterations"]):
+        lat = f"{m['offboard_latency_s']:.3f} s" if "offboard_latency_s" in m else "-"
+        click.echo(f"{b['iteration']:3d}  {b['mae_xi']:7.3f}  {m['mae_xi']:7.3f}  {b['mae_xi_dot']:7.3f}  "
+                   f"{m['mae_xi_dot']:7.3f}   {lat}")
+    tail = max(1, iterations // 2)
+    mb = sum(r["mae_xi"] for r in docs["base"]["iterations"][-tail:]) / tail
+    mm = sum(r["mae_xi"] for r in docs[framework]["iterations"][-tail:]) / tail
+    click.echo(f"\nlast {tail} laps: MAE ξ {mb:.3f} m (base) → {mm:.3f} m ({framework}), "
+               f"{100 * (1 - mm / mb):.0f} % lower")
+    from uwb_ibe.plots import plot_laps
+
+    plot_laps({"base": [docs["base"]], framework: [docs[framework]]}, out / "laps.png",
+              title=f"setup A, seed {seed}")
+    click.echo(f"metrics: {out}/base/metrics.json, {out}/{framework}/metrics.json; plot: {out}/laps.png")
 
 
 if __name__ == "__main__":  # pragma: no cover

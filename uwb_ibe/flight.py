@@ -1,13 +1,14 @@
 """Closed-loop flight: the simulator (``sim``) wired to the vehicle's flight stack (``onboard``).
 
-``fly(...)`` flies N laps of a scenario with one framework and returns per-lap metrics. Between
-laps a ``bias_update`` callback (the link to the offboard server, in later frameworks) may hand
-the vehicle new bias profiles θ; here the frameworks are:
+``fly(...)`` flies N laps of a scenario with one framework and returns per-lap metrics. For the
+frameworks that learn offboard, a ``LinkClient`` sends each lap's log to the server and hands the
+vehicle the new bias profiles θ. Frameworks:
 
 * ``truth``  — the controller is fed the true state (appendix D's flight on motion-capture data);
 * ``base``   — no bias estimation (the thesis's base case);
 * ``oracle`` — the estimator uses the true along-path bias profile (mean and variance,
-  piece-wise linear, N_b = 50): the upper bound learning can approach.
+  piece-wise linear, N_b = 50): the upper bound learning can approach;
+* ``mc``     — the server learns θ from the true range errors (the thesis's best case).
 """
 from __future__ import annotations
 
@@ -19,15 +20,17 @@ import numpy as np
 
 from onboard.estimator import EstimatorConfig
 from onboard.flight_stack import FlightStack
+from onboard.link import profiles_from_update
 from protocol.path import ReferencePath
 from protocol.rotation import quat_from_matrix
 from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
 from sim.world import CONTROL_RATE, World
 
-__all__ = ["LOCAL_FRAMEWORKS", "FlightResult", "fly", "FlightDiverged"]
+__all__ = ["LOCAL_FRAMEWORKS", "SERVER_FRAMEWORKS", "FlightResult", "fly", "hello_body", "FlightDiverged"]
 
 LOCAL_FRAMEWORKS = ("truth", "base", "oracle")
+SERVER_FRAMEWORKS = ("mc",)
 
 
 class FlightDiverged(RuntimeError):
@@ -55,36 +58,76 @@ def estimator_config_for(scenario) -> EstimatorConfig:
         baro_noise=s.baro_noise, uwb_noise=s.uwb_noise)
 
 
-def fly(scenario, framework: str, iterations: int, seed: int, *, bias_update=None, on_lap=None,
+def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str = "piecewise_linear") -> dict:
+    """The ``hello`` body for a scenario: geometry, parametrization (piece-wise linear, N_b = 50,
+    thesis 5-1-1) and tuning with N_sub = expected ranges per anchor per lap."""
+    path_length = ReferencePath(scenario.waypoints).length
+    lap_time = path_length / scenario.reference_speed
+    n_sub = max(1, int(round(lap_time * scenario.sensors.uwb_rate / scenario.n_anchors)))
+    return {"framework": framework, "setup": scenario.name,
+            "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),
+            "parametrization": parametrization, "n_basis": int(n_basis),
+            "tuning": {"n_prior_samples": n_sub}}
+
+
+def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_lap=None,
         keep_logs: bool = False, max_lap_factor: float = 3.0) -> FlightResult:
     """Fly ``iterations`` laps of ``scenario`` with ``framework``.
 
-    bias_update: optional callable(lap_index, lap_log) → BiasProfiles | None, called at each
-        lap's end; a returned profile is used from the next lap on.
+    link: an ``onboard.link.LinkClient`` for the frameworks that learn offboard. In its
+        ``lockstep`` mode each lap's end waits for θ(j) (or its timeout); in ``realtime`` mode
+        the simulation is paced to the wall clock and θ is applied when it arrives.
     on_lap: optional callable(metrics_row) for progress.
     max_lap_factor: a lap that lasts longer than this × (L / η̇_ref) is ended (and marked
         ``"completed": false``) so a lost vehicle cannot hang the run.
     """
-    if framework not in LOCAL_FRAMEWORKS and bias_update is None:
+    if framework not in LOCAL_FRAMEWORKS and link is None:
         raise ValueError(f"framework {framework!r} needs an offboard link; local ones are {', '.join(LOCAL_FRAMEWORKS)}")
     path = ReferencePath(scenario.waypoints)
     world = World(scenario, path, seed)
     stack = FlightStack(path, scenario.anchor_positions, world.control_period,
                         estimator_config_for(scenario), _controller_config(scenario),
                         initial_position=world.position)
+    stack.estimator.use_bias_mean = framework != "ribe-var"
     if framework == "oracle":
         stack.bias = true_profiles(scenario, path)
     result = FlightResult()
+    realtime = link is not None and link.mode == "realtime"
+
+    def apply(body) -> bool:
+        if body is None or body.get("status") != "updated":
+            return False
+        stack.bias = profiles_from_update(body, path.length)
+        stack.estimator.baro_offset = float(body["baro_offset"])
+        return True
+
+    if link is not None:
+        welcome = link.connect()
+        if welcome is not None and "theta_mean" in welcome:
+            apply({**welcome, "status": "updated"})
     wall0 = _time.perf_counter()
     max_lap_time = max_lap_factor * path.length / scenario.reference_speed
     lap_start = 0.0
     vehicle = world.vehicle
     control_truth = framework == "truth"
-    cmd = None
     thrust, rate = 9.81, np.zeros(3)
     sim_wall = 0.0
     steps = 0
+    sent_at = None  # realtime: wall time the last log was sent
+    worst_step = 0.0
+    last_wall = _time.perf_counter()
     while len(result.iterations) < iterations:
+        if realtime:
+            # pace the loop to the wall clock; θ is applied whenever it arrives
+            ahead = wall0 + world.time - _time.perf_counter()
+            if ahead > 0:
+                _time.sleep(ahead)
+            now = _time.perf_counter()
+            worst_step = max(worst_step, now - last_wall)
+            last_wall = now
+            got = link.poll()
+            if apply(got) and result.iterations and sent_at is not None:
+                result.iterations[-1]["offboard_latency_s"] = _time.perf_counter() - sent_at
         t_sim = _time.perf_counter()
         meas = world.step(thrust, rate)
         sim_wall += _time.perf_counter() - t_sim
@@ -114,23 +157,28 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, bias_update=Non
             result.iterations.append(row)
             if keep_logs:
                 result.logs.append(log)
-            if bias_update is not None:
+            if link is not None:
+                if realtime and len(result.iterations) > 1 and "offboard_latency_s" not in result.iterations[-2]:
+                    result.iterations[-2]["degraded"] = True  # its θ never arrived during the next lap
                 t0 = _time.perf_counter()
-                new = bias_update(row["iteration"], log)
-                row["offboard_latency_s"] = _time.perf_counter() - t0
-                if new is not None:
-                    stack.bias = new
+                sent_at = t0
+                body = link.end_of_lap(row["iteration"], log, stack.estimator.baro_offset)
+                if not realtime:
+                    row["offboard_latency_s"] = round(_time.perf_counter() - t0, 6)
+                    if not apply(body):
+                        row["degraded"] = True
+                    last_wall = _time.perf_counter()
             if on_lap is not None:
                 on_lap(row)
             lap_start = world.time
     result.sim_time_s = world.time
     result.wall_time_s = _time.perf_counter() - wall0
     result.timing = {"dynamics_and_sensors": sim_wall, **stack.timing}
+    if realtime:
+        result.timing["worst_step_interval"] = worst_step
     return result
 
 
 def _controller_config(scenario):
     from onboard.controller import ControllerConfig
     return ControllerConfig(reference_speed=scenario.reference_speed)
-
-

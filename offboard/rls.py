@@ -1,0 +1,136 @@
+"""Regularised recursive least squares with exponential forgetting (5-10)–(5-18).
+
+Per anchor, two linear-in-parameters profiles of the path variable η share one parametrization
+h(η) (``protocol.bias``): the mean range error b̄(η) = hᵀθ_b̄ and its variance σ²(η) = hᵀθ_σ².
+Each lap j brings a set B(j) of (η_k, e_k) pairs. For the mean (5-14)–(5-16):
+
+    Φ(j) = λ̄ Φ(j−1) + H(j) H(j)ᵀ,     S(j) = λ̄ S(j−1) + H(j) (e(j) − H(j)ᵀ θ̄),
+    θ(j) = Φ(j)⁻¹ S(j) + θ̄,           Φ(0) = Π₀⁻¹ = U Uᵀ,  S(0) = 0,
+
+which without forgetting (λ̄ = 1) is exactly the batch solution of
+min (θ − θ̄)ᵀ Π₀⁻¹ (θ − θ̄) + ‖e − Hᵀθ‖² over all laps. U holds the regressors of N_sub uniformly
+spaced η (the thesis's "expected number of ranges per anchor per lap"). The variance is the same
+filter on the squared residuals r = (e − Hᵀθ_b̄(j))² (5-18) with prior θ̄_σ² (large: 0.15²),
+kept above ``variance_floor`` when evaluated.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.bias import BiasProfiles
+
+__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight"]
+
+
+def uniform_prior_weight(parametrization, n_samples: int) -> np.ndarray:
+    """Π₀⁻¹ = U Uᵀ (N_b, N_b) with U the regressors of n_samples uniform η in [0, L) (5-1-1)."""
+    eta = (np.arange(n_samples) + 0.5) * (parametrization.path_length / n_samples)
+    U = parametrization.regressors(eta)
+    return U.T @ U
+
+
+class RecursiveLeastSquares:
+    """One profile θ (N_b,) of one anchor: (5-15)/(5-16).
+
+    State: ``phi`` Φ (N_b, N_b), ``s`` S (N_b,), ``theta`` θ (N_b,); ``prior_mean`` θ̄ and
+    ``forgetting`` λ̄ are fixed. ``update(H, y)`` with H (M, N_b) regressor rows and targets y (M,).
+    """
+
+    def __init__(self, prior_weight, prior_mean, forgetting: float = 0.9):
+        self.prior_weight = np.array(prior_weight, dtype=np.float64)
+        n = self.prior_weight.shape[0]
+        self.prior_mean = np.broadcast_to(np.asarray(prior_mean, dtype=np.float64), (n,)).copy()
+        if not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting factor must be in (0, 1], got {forgetting}")
+        self.forgetting = float(forgetting)
+        self.phi = self.prior_weight.copy()
+        self.s = np.zeros(n)
+        self.theta = self.prior_mean.copy()
+
+    def update(self, H, y) -> np.ndarray:
+        """One lap: H (M, N_b), y (M,); returns the new θ (5-16)."""
+        H = np.asarray(H, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        lam = self.forgetting
+        self.phi = lam * self.phi + H.T @ H
+        self.s = lam * self.s + H.T @ (y - H @ self.prior_mean)
+        self.theta = np.linalg.solve(self.phi, self.s) + self.prior_mean
+        return self.theta
+
+    def state(self) -> dict:
+        return {"phi": self.phi.copy(), "s": self.s.copy(), "theta": self.theta.copy()}
+
+    def load_state(self, state: dict) -> None:
+        phi, s, theta = (np.asarray(state[k], dtype=np.float64) for k in ("phi", "s", "theta"))
+        n = self.prior_weight.shape[0]
+        if phi.shape != (n, n) or s.shape != (n,) or theta.shape != (n,):
+            raise ValueError(f"RLS state shapes {phi.shape}, {s.shape}, {theta.shape} do not fit N_b = {n}")
+        self.phi, self.s, self.theta = phi, s, theta
+
+
+class BiasProfileFilter:
+    """Mean and variance RLS filters for every anchor: the server's learned θ.
+
+    parametrization: protocol.bias parametrization; n_anchors A; forgetting λ̄ (0.9);
+    prior_variance θ̄_σ² (0.15² m²); n_prior_samples N_sub for Π₀⁻¹; variance_floor (m²).
+    ``update(anchor, eta, error)`` takes one lap's range errors (arrays of equal length M) with
+    their anchors and path variables and returns the new BiasProfiles.
+    """
+
+    def __init__(self, parametrization, n_anchors: int, forgetting: float = 0.9,
+                 prior_variance: float = 0.15 ** 2, n_prior_samples: int = 429,
+                 variance_floor: float = 1e-4):
+        self.parametrization = parametrization
+        self.n_anchors = int(n_anchors)
+        self.variance_floor = float(variance_floor)
+        W = uniform_prior_weight(parametrization, n_prior_samples)
+        nb = parametrization.n_basis
+        self.mean = [RecursiveLeastSquares(W, 0.0, forgetting) for _ in range(self.n_anchors)]
+        self.var = [RecursiveLeastSquares(W, prior_variance * self._unit_coefficients(), forgetting)
+                    for _ in range(self.n_anchors)]
+        self.iterations = 0
+        assert self.mean[0].theta.shape == (nb,)
+
+    def _unit_coefficients(self) -> np.ndarray:
+        """θ of the constant profile 1 (all ones for piece-wise linear, e₁ for Fourier)."""
+        p = self.parametrization
+        eta = np.linspace(0.0, p.path_length, 4 * p.n_basis, endpoint=False)
+        H = p.regressors(eta)
+        return np.linalg.lstsq(H, np.ones(eta.size), rcond=None)[0]
+
+    def update(self, anchor, eta, error) -> BiasProfiles:
+        """One lap's range-error set B(j): anchor (M,) int, eta (M,) m, error (M,) m."""
+        anchor = np.asarray(anchor)
+        eta = np.asarray(eta, dtype=np.float64)
+        error = np.asarray(error, dtype=np.float64)
+        p = self.parametrization
+        for a in range(self.n_anchors):
+            sel = anchor == a
+            H = p.regressors(eta[sel])
+            e = error[sel]
+            theta_mean = self.mean[a].update(H, e)
+            residual = e - H @ theta_mean
+            self.var[a].update(H, residual * residual)  # (5-17), (5-18)
+        self.iterations += 1
+        return self.profiles()
+
+    def profiles(self) -> BiasProfiles:
+        """The current θ as BiasProfiles (the variance floored when evaluated)."""
+        return BiasProfiles(self.parametrization,
+                            np.stack([f.theta for f in self.mean]),
+                            np.stack([f.theta for f in self.var]),
+                            variance_floor=self.variance_floor)
+
+    def state(self) -> dict:
+        return {"iterations": self.iterations,
+                "mean": [f.state() for f in self.mean],
+                "var": [f.state() for f in self.var]}
+
+    def load_state(self, state: dict) -> None:
+        if len(state["mean"]) != self.n_anchors or len(state["var"]) != self.n_anchors:
+            raise ValueError(f"RLS state has {len(state['mean'])} anchors, the session has {self.n_anchors}")
+        for f, s in zip(self.mean, state["mean"]):
+            f.load_state(s)
+        for f, s in zip(self.var, state["var"]):
+            f.load_state(s)
+        self.iterations = int(state["iterations"])

@@ -1,0 +1,119 @@
+"""The offboard server: one ROUTER socket, one session per vehicle (protocol/README.md).
+
+Every frame gets exactly one reply (or none if the peer is gone): ``welcome`` for ``hello``,
+``bias_update`` for ``iteration_log``, ``heartbeat`` for ``heartbeat``, and ``error`` (a code and a
+reason) for anything that does not fit. Nothing a peer sends can stop the server: a bad frame is
+answered and forgotten, a failing pipeline is an ``internal`` error for that message only.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+from offboard.session import Session
+from protocol.codec import CodecError, decode, encode
+from protocol.messages import ProtocolError, make_message, validate
+from protocol.transport import DEFAULT_MAX_MESSAGE, ServerTransport
+
+__all__ = ["OffboardServer"]
+
+SERVER_ID = "server"
+
+
+class OffboardServer:
+    """Serves vehicles on ``endpoint`` (tcp://127.0.0.1:5555 by default in the CLI).
+
+    ``handle(frames)`` → reply bytes (the whole protocol logic, testable without sockets);
+    ``serve(stop)`` runs the socket loop until ``stop`` (a threading.Event) is set.
+    """
+
+    def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
+                 log=None, transport=None):
+        self.max_message = int(max_message)
+        self.transport = transport or ServerTransport(endpoint, max_message=self.max_message)
+        self.endpoint = self.transport.endpoint
+        self.sessions: dict[str, Session] = {}
+        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self.counters = {"frames": 0, "errors": 0, "updates": 0}
+        self._seq = 0
+
+    # ------------------------------------------------------------------ protocol logic
+    def _error(self, code: str, reason: str, vehicle: str = "?", re: int | None = None) -> bytes:
+        self.counters["errors"] += 1
+        self._seq += 1
+        return encode(make_message("error", vehicle, self._seq, {"code": code, "reason": reason}, re=re))
+
+    def handle(self, frames: list) -> bytes:
+        """One request (the frames after the routing identity) → the encoded reply."""
+        self.counters["frames"] += 1
+        if len(frames) != 1:
+            return self._error("bad_encoding", f"a message is exactly one frame, got {len(frames)}")
+        frame = frames[0]
+        if len(frame) > self.max_message:
+            return self._error("too_large", f"frame of {len(frame)} bytes exceeds the limit of {self.max_message}")
+        try:
+            msg = decode(frame)
+        except CodecError as exc:
+            return self._error("bad_encoding", str(exc))
+        vehicle = msg.get("vehicle") if isinstance(msg, dict) and isinstance(msg.get("vehicle"), str) else "?"
+        seq = msg.get("seq") if isinstance(msg, dict) and isinstance(msg.get("seq"), int) else None
+        try:
+            validate(msg)
+            return self._dispatch(msg)
+        except ProtocolError as exc:
+            return self._error(exc.code, exc.reason, vehicle, seq)
+        except Exception as exc:  # noqa: BLE001 - the server must survive any handler failure
+            self.log(f"internal error handling {msg.get('type')!r} from {vehicle!r}: {exc!r}")
+            return self._error("internal", f"{type(exc).__name__}: {exc}", vehicle, seq)
+
+    def _dispatch(self, msg: dict) -> bytes:
+        mtype, vehicle, seq, body = msg["type"], msg["vehicle"], msg["seq"], msg["body"]
+        if mtype == "hello":
+            session = self.sessions.get(vehicle)
+            if session is None or session.framework != body["framework"] or not _same_geometry(session, body):
+                session = Session(vehicle, body)
+                self.sessions[vehicle] = session
+                self.log(f"session {vehicle!r}: new, framework {session.framework}, {session.n_anchors} anchors")
+            else:
+                self.log(f"session {vehicle!r}: resumed at iteration {session.iteration}")
+            return encode(make_message("welcome", SERVER_ID, session.next_seq(), session.welcome_body(), re=seq))
+        if mtype == "heartbeat":
+            self._seq += 1
+            return encode(make_message("heartbeat", SERVER_ID, self._seq, {"time": time.time()}, re=seq))
+        if mtype == "iteration_log":
+            session = self.sessions.get(vehicle)
+            if session is None:
+                raise ProtocolError("no_session", f"vehicle {vehicle!r} sent an iteration_log before hello")
+            body_out = session.process(body)
+            self.counters["updates"] += 1
+            status = body_out["status"]
+            self.log(f"session {vehicle!r}: lap {body_out['iteration']} {status}"
+                     + (f" ({body_out['reason']})" if status == "kept" else
+                        f" in {body_out.get('timings', {}).get('total', 0.0):.3f} s"))
+            return encode(make_message("bias_update", SERVER_ID, session.next_seq(), body_out, re=seq))
+        raise ProtocolError("unexpected_type", f"the server does not accept {mtype!r} messages")
+
+    # ------------------------------------------------------------------ socket loop
+    def serve(self, stop: threading.Event | None = None, poll_ms: int = 100):
+        """Receive and answer until ``stop`` is set (forever if None)."""
+        stop = stop or threading.Event()
+        while not stop.is_set():
+            got = self.transport.recv(poll_ms)
+            if got is None:
+                continue
+            identity, frames = got
+            reply = self.handle(frames)
+            self.transport.send(identity, reply)
+
+    def close(self):
+        self.transport.close()
+
+
+def _same_geometry(session: Session, hello: dict) -> bool:
+    import numpy as np
+
+    return (session.anchors.shape == hello["anchors"].shape and np.array_equal(session.anchors, hello["anchors"])
+            and np.array_equal(session.path.waypoints, hello["waypoints"])
+            and session.parametrization.kind == hello["parametrization"]
+            and session.parametrization.n_basis == hello["n_basis"])

@@ -1,0 +1,152 @@
+"""Per-vehicle session: the scenario geometry from ``hello``, the framework's pipeline, the RLS
+filters and the last θ (DESIGN.md section 5; protocol/README.md "Server behaviour").
+
+``Session.process(log)`` turns one lap's ``iteration_log`` body into a ``bias_update`` body. It
+never raises for a bad lap: a lap that cannot be used (missing data, NaNs, anchors out of range,
+a pipeline that rejects it) gets ``status: "kept"`` with the previous θ and the reason; a θ that
+comes out non-finite is never pushed.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from offboard.frameworks import PIPELINES, LapRejected
+from offboard.rls import BiasProfileFilter
+from protocol.bias import make_parametrization
+from protocol.messages import ProtocolError
+from protocol.path import ReferencePath
+
+__all__ = ["Session", "TUNING_DEFAULTS"]
+
+#: tuning keys a ``hello`` may set, with their defaults (thesis 5-1-1)
+TUNING_DEFAULTS = {
+    "forgetting": 0.9,            # λ̄
+    "prior_variance": 0.15 ** 2,  # θ̄_σ², m²
+    "n_prior_samples": 429,       # N_sub for Π₀⁻¹ = UUᵀ
+    "variance_floor": 1e-4,       # m², lower bound of the evaluated σ²
+}
+
+
+class Session:
+    """State of one vehicle on the server."""
+
+    def __init__(self, vehicle: str, hello: dict):
+        self.vehicle = vehicle
+        self.framework = hello["framework"]
+        if self.framework not in PIPELINES:
+            raise ProtocolError("unsupported", f"framework {self.framework!r} is not served "
+                                               f"(this server runs: {', '.join(sorted(PIPELINES))})")
+        tuning = dict(TUNING_DEFAULTS)
+        for key, value in (hello.get("tuning") or {}).items():
+            if key not in TUNING_DEFAULTS:
+                raise ProtocolError("bad_field", f"hello.tuning.{key} is not a known tuning key "
+                                                 f"(known: {', '.join(TUNING_DEFAULTS)})")
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not np.isfinite(value):
+                raise ProtocolError("bad_field", f"hello.tuning.{key} must be a finite number")
+            tuning[key] = value
+        if not 0.0 < tuning["forgetting"] <= 1.0:
+            raise ProtocolError("bad_field", "hello.tuning.forgetting must be in (0, 1]")
+        if tuning["n_prior_samples"] < 1 or tuning["prior_variance"] < 0 or tuning["variance_floor"] < 0:
+            raise ProtocolError("bad_field", "hello.tuning: n_prior_samples >= 1, prior_variance >= 0, variance_floor >= 0")
+        self.tuning = tuning
+        self.anchors = np.asarray(hello["anchors"], dtype=np.float64)
+        try:
+            self.path = ReferencePath(hello["waypoints"])
+            self.parametrization = make_parametrization(hello["parametrization"], hello["n_basis"], self.path.length)
+        except ValueError as exc:
+            raise ProtocolError("bad_field", f"hello: {exc}") from None
+        self.filter = BiasProfileFilter(self.parametrization, self.anchors.shape[0],
+                                        forgetting=tuning["forgetting"], prior_variance=tuning["prior_variance"],
+                                        n_prior_samples=int(tuning["n_prior_samples"]),
+                                        variance_floor=tuning["variance_floor"])
+        self.iteration = 0
+        self.baro_offset = 0.0
+        self.profiles = None
+        self.last_update = None
+        self.seq = 0
+
+    @property
+    def n_anchors(self) -> int:
+        return int(self.anchors.shape[0])
+
+    def next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def welcome_body(self) -> dict:
+        body = {"session": self.vehicle, "framework": self.framework, "iteration": self.iteration,
+                "baro_offset": float(self.baro_offset)}
+        if self.profiles is not None:
+            body.update(self._theta_fields(self.profiles))
+        return body
+
+    def _theta_fields(self, profiles) -> dict:
+        return {"parametrization": self.parametrization.kind, "n_basis": self.parametrization.n_basis,
+                "theta_mean": profiles.theta_mean.copy(), "theta_var": profiles.theta_var.copy()}
+
+    def _current_theta(self) -> dict:
+        if self.profiles is not None:
+            return self._theta_fields(self.profiles)
+        zeros = np.zeros((self.n_anchors, self.parametrization.n_basis))
+        return {"parametrization": self.parametrization.kind, "n_basis": self.parametrization.n_basis,
+                "theta_mean": zeros, "theta_var": zeros.copy()}
+
+    def _kept(self, iteration: int, reason: str, timings=None) -> dict:
+        body = {"iteration": iteration, "status": "kept", "reason": reason, **self._current_theta(),
+                "baro_offset": float(self.baro_offset)}
+        if timings:
+            body["timings"] = timings
+        return body
+
+    def _check_log(self, log: dict) -> str | None:
+        """A reason why the lap cannot be used, or None."""
+        if log["range"].size == 0:
+            return "the lap has no range measurements"
+        if log["est_time"].size < 2:
+            return "the lap has fewer than 2 estimator samples"
+        for name, value in log.items():
+            if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+                return f"{name} contains non-finite values (NaN or inf)"
+        if log["range_anchor"].min() < 0 or log["range_anchor"].max() >= self.n_anchors:
+            return f"range_anchor holds indices outside 0..{self.n_anchors - 1}"
+        if np.any(np.diff(log["est_time"]) <= 0):
+            return "est_time is not strictly increasing"
+        return None
+
+    def process(self, log: dict) -> dict:
+        """One lap's iteration_log body → bias_update body (see module doc)."""
+        j = int(log["iteration"])
+        if self.last_update is not None and j <= self.iteration:
+            return self.last_update  # a re-sent lap: answer it again, do not learn it twice
+        t0 = time.perf_counter()
+        reason = self._check_log(log)
+        if reason is not None:
+            return self._kept(j, reason)
+        try:
+            errors = PIPELINES[self.framework](self, log)
+        except LapRejected as exc:
+            return self._kept(j, str(exc))
+        t1 = time.perf_counter()
+        if not (np.all(np.isfinite(errors.error)) and np.all(np.isfinite(errors.eta))):
+            return self._kept(j, "the pipeline produced non-finite range errors")
+        previous = self.filter.state()
+        profiles = self.filter.update(errors.anchor, errors.eta, errors.error)
+        t2 = time.perf_counter()
+        if not (np.all(np.isfinite(profiles.theta_mean)) and np.all(np.isfinite(profiles.theta_var))
+                and np.isfinite(errors.baro_offset)):
+            self.filter.load_state(previous)
+            return self._kept(j, "the RLS update produced a non-finite θ; the update was undone")
+        self.profiles = profiles
+        self.baro_offset = float(errors.baro_offset)
+        self.iteration = j
+        timings = {**errors.timings, "errors": t1 - t0, "rls": t2 - t1, "total": time.perf_counter() - t0}
+        body = {"iteration": j, "status": "updated", **self._theta_fields(profiles),
+                "baro_offset": self.baro_offset, "timings": timings}
+        diagnostics = {"n_range": int(errors.error.size),
+                       "mean_abs_range_error": float(np.mean(np.abs(errors.error)))}
+        diagnostics.update(errors.diagnostics)
+        body["diagnostics"] = diagnostics
+        self.last_update = body
+        return body

@@ -1,0 +1,175 @@
+"""The vehicle's link to the offboard server (protocol/README.md, "Vehicle behaviour").
+
+``LinkClient`` says ``hello``, sends each lap's ``iteration_log`` and turns ``bias_update``
+bodies into ``protocol.bias.BiasProfiles``. It never stops the vehicle: if the server is slow or
+gone it says so once, the vehicle flies on with the last θ, and the link keeps trying (a new
+``hello`` at the next lap's end until a ``welcome`` arrives).
+
+Timing modes (DESIGN.md section 5): in ``lockstep`` the caller waits at a lap's end in
+``end_of_lap`` for θ(j) or ``timeout_s``; in ``realtime`` ``end_of_lap`` only sends and the caller
+polls ``poll()`` every control step, applying θ when it arrives.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from protocol.bias import BiasProfiles, make_parametrization
+from protocol.codec import CodecError, decode, encode
+from protocol.messages import ProtocolError, make_message, validate
+from protocol.transport import ClientTransport
+
+__all__ = ["LinkClient", "profiles_from_update"]
+
+
+def profiles_from_update(body: dict, path_length: float, variance_floor: float = 0.0) -> BiasProfiles:
+    """BiasProfiles from a bias_update (or welcome) body's θ fields."""
+    param = make_parametrization(body["parametrization"], int(body["n_basis"]), path_length)
+    return BiasProfiles(param, np.asarray(body["theta_mean"]), np.asarray(body["theta_var"]),
+                        variance_floor=variance_floor)
+
+
+class LinkClient:
+    """DEALER link of one vehicle.
+
+    server: endpoint URL; vehicle: the vehicle/session id; hello_body: the ``hello`` body
+    (framework, anchors, waypoints, parametrization, n_basis, tuning); timeout_s: how long a
+    lockstep lap end waits for θ (and ``connect`` for the welcome); log: a callable for the
+    one-line notices (stderr by default).
+    """
+
+    def __init__(self, server: str, vehicle: str, hello_body: dict, timeout_s: float = 30.0,
+                 mode: str = "lockstep", log=None, transport=None):
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
+        self.server = server
+        self.vehicle = vehicle
+        self.hello_body = hello_body
+        self.timeout_s = float(timeout_s)
+        self.mode = mode
+        self.transport = transport or ClientTransport(server)
+        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self.seq = 0
+        self.welcome = None
+        self.degraded = False      # the last lap's update did not arrive in time
+        self._warned = False
+        self._pending = None       # (seq, iteration) of the log whose update we wait for
+        self.last_iteration = 0    # iteration of the last θ received
+        self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0}
+
+    # ------------------------------------------------------------------ low level
+    def _send(self, mtype: str, body: dict) -> int | None:
+        self.seq += 1
+        data = encode(make_message(mtype, self.vehicle, self.seq, body))
+        return self.seq if self.transport.send(data) else None
+
+    def _receive(self, timeout_ms: int):
+        """One valid message or None (a corrupt reply is reported and dropped)."""
+        data = self.transport.recv(timeout_ms)
+        if data is None:
+            return None
+        try:
+            return validate(decode(data))
+        except (CodecError, ProtocolError) as exc:
+            self.counters["errors"] += 1
+            self.log(f"link: dropped a reply from {self.server} that does not fit the protocol: {exc}")
+            return None
+
+    def _notice_down(self, what: str):
+        if not self._warned:
+            self.log(f"link: server {self.server} {what}; flying on with the last θ (will keep trying)")
+            self._warned = True
+
+    def _notice_up(self):
+        if self._warned:
+            self.log(f"link: server {self.server} answered again")
+            self._warned = False
+
+    # ------------------------------------------------------------------ session
+    def connect(self, timeout_s: float | None = None):
+        """Say hello and wait for the welcome; returns its body or None (server absent)."""
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
+        seq = None
+        while time.monotonic() < deadline:
+            if seq is None:
+                seq = self._send("hello", self.hello_body)
+                if seq is None:
+                    time.sleep(0.05)
+                    continue
+            msg = self._receive(int(max(1, min(200, 1000 * (deadline - time.monotonic())))))
+            if msg is None:
+                continue
+            if msg["type"] == "welcome" and msg.get("re") == seq:
+                self.welcome = msg["body"]
+                self.last_iteration = max(self.last_iteration, int(msg["body"]["iteration"]))
+                self._notice_up()
+                return self.welcome
+            if msg["type"] == "error" and msg.get("re") == seq:
+                self.counters["errors"] += 1
+                raise ConnectionRefusedError(f"server refused hello: {msg['body']['code']}: {msg['body']['reason']}")
+        self._notice_down(f"did not answer hello within {timeout:.1f} s")
+        return None
+
+    # ------------------------------------------------------------------ laps
+    def end_of_lap(self, iteration: int, log: dict, baro_offset: float):
+        """Send lap ``iteration``'s log. lockstep: wait for its bias_update and return its body
+        (None after timeout_s); realtime: return None at once (see ``poll``)."""
+        if self.welcome is None and self.connect(timeout_s=min(self.timeout_s, 1.0)) is None:
+            self.degraded = True
+            return None
+        body = {"iteration": int(iteration), "baro_offset": float(baro_offset), **log}
+        seq = self._send("iteration_log", body)
+        if seq is None:
+            self._notice_down("is not connected")
+            self.degraded = True
+            return None
+        self.counters["sent_logs"] += 1
+        self._pending = (seq, int(iteration))
+        if self.mode == "realtime":
+            return None
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            got = self.poll(timeout_ms=int(max(1, min(200, 1000 * (deadline - time.monotonic())))))
+            if got is not None:
+                return got
+            if self._pending is None:  # answered with an error
+                return None
+        self.counters["timeouts"] += 1
+        self._notice_down(f"sent no θ for lap {iteration} within {self.timeout_s:.1f} s")
+        self.degraded = True
+        self._pending = None
+        return None
+
+    def poll(self, timeout_ms: int = 0):
+        """A bias_update body newer than the last θ, if one has arrived; else None."""
+        while True:
+            msg = self._receive(timeout_ms)
+            if msg is None:
+                return None
+            timeout_ms = 0
+            mtype, body = msg["type"], msg["body"]
+            if mtype == "bias_update":
+                if int(body["iteration"]) <= self.last_iteration and body["status"] == "updated":
+                    continue  # stale: a θ we already have
+                if self._pending is not None and msg.get("re") == self._pending[0]:
+                    self._pending = None
+                self.last_iteration = max(self.last_iteration, int(body["iteration"]))
+                self.counters["updates"] += 1
+                self.degraded = False
+                self._notice_up()
+                if body["status"] == "kept":
+                    self.log(f"link: server kept θ for lap {body['iteration']}: {body.get('reason', '')}")
+                return body
+            if mtype == "error":
+                self.counters["errors"] += 1
+                self.log(f"link: server error {body['code']}: {body['reason']}")
+                if self._pending is not None and msg.get("re") == self._pending[0]:
+                    self._pending = None
+                    return None
+            # welcome / heartbeat replies: nothing to apply
+
+    def close(self):
+        self.transport.close()

@@ -1,0 +1,129 @@
+"""ZeroMQ transport: the server binds a ROUTER, each vehicle connects a DEALER.
+
+One application message is one ZeroMQ frame (the codec's bytes); the ROUTER sees it behind the
+peer's routing identity. Sockets never block the caller: sends use NOBLOCK and report failure,
+receives take a timeout. ZeroMQ's own heartbeats (ZMTP PING/PONG, ``HEARTBEAT_IVL``) detect a dead
+TCP peer; the protocol's ``heartbeat`` message tells the vehicle the *server application* is
+alive. Frames above ``max_message`` bytes are refused by the application (and above
+``4 × max_message`` by ZeroMQ itself, which then drops the connection).
+"""
+from __future__ import annotations
+
+import ipaddress
+from urllib.parse import urlparse
+
+import zmq
+
+__all__ = ["DEFAULT_MAX_MESSAGE", "ServerTransport", "ClientTransport", "is_loopback_endpoint"]
+
+DEFAULT_MAX_MESSAGE = 16 * 1024 * 1024  # bytes; a 15 s lap's log is ~1.5 MB
+HEARTBEAT_IVL_MS = 1000
+HEARTBEAT_TIMEOUT_MS = 5000
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a tcp:// endpoint binds/connects a loopback address only."""
+    u = urlparse(endpoint)
+    host = u.hostname or ""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _heartbeats(sock):
+    sock.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
+    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+    sock.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TIMEOUT_MS)
+
+
+class ServerTransport:
+    """ROUTER socket bound to ``endpoint`` (e.g. tcp://127.0.0.1:5555).
+
+    ``recv(timeout_ms)`` → (identity bytes, frames list[bytes]) or None; ``send(identity, data)``
+    → bool (False if the peer is gone or its queue is full: the message is dropped, never
+    blocks). ``curve`` optionally a (server_public, server_secret) pair enabling CURVE.
+    """
+
+    def __init__(self, endpoint: str, max_message: int = DEFAULT_MAX_MESSAGE, context=None, curve=None):
+        self.context = context or zmq.Context.instance()
+        self.max_message = int(max_message)
+        sock = self.context.socket(zmq.ROUTER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.MAXMSGSIZE, 4 * self.max_message)
+        sock.setsockopt(zmq.SNDHWM, 100)
+        sock.setsockopt(zmq.RCVHWM, 1000)
+        sock.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a reconnecting vehicle takes its identity back
+        _heartbeats(sock)
+        if curve is not None:
+            sock.curve_server = True
+            sock.curve_publickey, sock.curve_secretkey = curve
+        sock.bind(endpoint)
+        self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.socket = sock
+        self._poller = zmq.Poller()
+        self._poller.register(sock, zmq.POLLIN)
+
+    def recv(self, timeout_ms: int):
+        if not self._poller.poll(timeout_ms):
+            return None
+        frames = self.socket.recv_multipart(copy=True)
+        return frames[0], frames[1:]
+
+    def send(self, identity: bytes, data: bytes) -> bool:
+        try:
+            self.socket.send_multipart([identity, data], flags=zmq.NOBLOCK)
+            return True
+        except zmq.ZMQError:
+            return False
+
+    def close(self):
+        self.socket.close(0)
+
+
+class ClientTransport:
+    """DEALER socket connected to ``endpoint``; reconnects by itself after a server restart.
+
+    ``send(data)`` → bool (False: no connection to a server right now, nothing queued);
+    ``recv(timeout_ms)`` → bytes or None. ``curve`` optionally (client_public, client_secret,
+    server_public).
+    """
+
+    def __init__(self, endpoint: str, identity: bytes | None = None, max_message: int = DEFAULT_MAX_MESSAGE,
+                 context=None, curve=None):
+        self.context = context or zmq.Context.instance()
+        sock = self.context.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.IMMEDIATE, 1)  # queue only on a live connection: a down server is seen
+        sock.setsockopt(zmq.MAXMSGSIZE, 4 * int(max_message))
+        sock.setsockopt(zmq.RECONNECT_IVL, 100)
+        sock.setsockopt(zmq.RECONNECT_IVL_MAX, 2000)
+        sock.setsockopt(zmq.SNDHWM, 10)
+        _heartbeats(sock)
+        if identity is not None:
+            sock.setsockopt(zmq.IDENTITY, identity)
+        if curve is not None:
+            sock.curve_publickey, sock.curve_secretkey, sock.curve_serverkey = curve
+        sock.connect(endpoint)
+        self.endpoint = endpoint
+        self.socket = sock
+        self._poller = zmq.Poller()
+        self._poller.register(sock, zmq.POLLIN)
+
+    def send(self, data: bytes) -> bool:
+        try:
+            self.socket.send(data, flags=zmq.NOBLOCK)
+            return True
+        except zmq.ZMQError:
+            return False
+
+    def recv(self, timeout_ms: int):
+        if not self._poller.poll(timeout_ms):
+            return None
+        frames = self.socket.recv_multipart(copy=True)
+        return frames[0] if len(frames) == 1 else b"".join(frames)
+
+    def close(self):
+        self.socket.close(0)
