@@ -104,7 +104,8 @@ class OffboardServer:
                 continue
             identity, frames = got
             reply = self.handle(frames)
-            self.transport.send(identity, reply)
+            if reply is not None:
+                self.transport.send(identity, reply)
 
     def close(self):
         self.transport.close()

@@ -18,7 +18,7 @@ import numpy as np
 
 __all__ = [
     "PROTOCOL_VERSION", "MESSAGE_TYPES", "ERROR_CODES", "FRAMEWORKS", "ProtocolError", "Field",
-    "SCHEMAS", "make_message", "validate",
+    "SCHEMAS", "make_message", "validate", "schema_table",
 ]
 
 PROTOCOL_VERSION = 1
@@ -80,8 +80,8 @@ _LOG_FIELDS = {
     "imu_time": _a("float", ("Ni",), "s", "IMU sample times"),
     "accel": _a("float", ("Ni", 3), "m/s^2", "specific force, body frame"),
     "gyro": _a("float", ("Ni", 3), "rad/s", "body rates"),
-    "baro_time": _a("float", ("Nb",), "s", "barometer sample times"),
-    "baro_altitude": _a("float", ("Nb",), "m", "barometer altitude, uncorrected"),
+    "baro_time": _a("float", ("Nz",), "s", "barometer sample times"),
+    "baro_altitude": _a("float", ("Nz",), "m", "barometer altitude, uncorrected"),
     "range_time": _a("float", ("Nr",), "s", "UWB range times"),
     "range_anchor": _a("int", ("Nr",), "-", "anchor index (0-based, < A) of each range"),
     "range": _a("float", ("Nr",), "m", "measured ranges"),
@@ -146,6 +146,27 @@ SCHEMAS: dict[str, dict[str, Field]] = {
 MESSAGE_TYPES = tuple(SCHEMAS)
 
 _ENVELOPE = {"version": int, "type": str, "vehicle": str, "seq": int, "body": dict}
+
+
+def _type_text(f: Field) -> str:
+    if f.kind == "array":
+        dims = ", ".join(str(d) for d in f.shape) if f.shape else "any"
+        return f"array {f.dtype} ({dims})" + (", finite" if f.finite else "")
+    text = {"float": "number", "int": "integer", "str": "string", "bool": "boolean", "map": "map"}[f.kind]
+    if f.choices:
+        text += ": " + " \\| ".join(f.choices)
+    return text
+
+
+def schema_table(mtype: str) -> str:
+    """The markdown field table of a message type's body, as protocol/README.md shows it."""
+    rows = ["| field | type | unit | required | meaning |", "|---|---|---|---|---|"]
+    for name, f in SCHEMAS[mtype].items():
+        limit = ""
+        if f.min is not None:
+            limit = f" (≥ {f.min:g})" if f.kind != "array" else f" (≥ {f.min:g} rows)"
+        rows.append(f"| `{name}` | {_type_text(f)}{limit} | {f.unit} | {'yes' if f.required else 'no'} | {f.doc} |")
+    return "\n".join(rows)
 
 
 def make_message(mtype: str, vehicle: str, seq: int, body: dict, re: int | None = None) -> dict:
