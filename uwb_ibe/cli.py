@@ -238,5 +238,54 @@ def demo(out, iterations, seed, framework):
     click.echo(f"metrics: {out}/base/metrics.json, {out}/{framework}/metrics.json; plot: {out}/laps.png")
 
 
+@main.command()
+@click.option("--setup", default="A", show_default=True, help="Scenario name or TOML file.")
+@click.option("--frameworks", default="base,mc", show_default=True,
+              help=f"Comma-separated frameworks ({', '.join(FRAMEWORKS_ALL)}).")
+@click.option("--seeds", type=click.IntRange(min=1), default=3, show_default=True, help="Seeds 0..K-1 per framework.")
+@click.option("--iterations", type=click.IntRange(min=1), default=15, show_default=True, help="Laps per run.")
+@click.option("--window", default=None, metavar="FIRST:LAST",
+              help="Laps (from 1, inclusive) averaged in the summary [default: the last third of the laps].")
+@click.option("--workers", type=click.IntRange(min=1), default=None, help="Parallel runs [default: CPU cores].")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("compare-out"), show_default=True,
+              help="Directory for OUT/<framework>/seed<k>/metrics.json, summary.md, summary.csv and laps.png.")
+def compare(setup, frameworks, seeds, iterations, window, workers, out):
+    """Run every framework × seed, write each run's metrics, a summary table and plots.
+
+    Frameworks that learn offboard get their own loopback server per run. The plot shows MAE p,
+    v, ξ, ξ̇ over laps with base-case and mc mean ± 1 std bands and the other frameworks' runs
+    overlaid (Fig. 6-3).
+    """
+    from uwb_ibe.compare import run_many, summarise, write_summary
+    from uwb_ibe.plots import plot_compare
+
+    names = [f.strip() for f in frameworks.split(",") if f.strip()]
+    unknown = [f for f in names if f not in FRAMEWORKS_ALL]
+    if unknown:
+        raise click.ClickException(f"unknown framework(s) {', '.join(unknown)} (known: {', '.join(FRAMEWORKS_ALL)})")
+    scenario = _load_scenario(setup)
+    if window is None:
+        lo, hi = max(1, iterations - iterations // 3), iterations
+    else:
+        try:
+            lo, hi = (int(x) for x in window.split(":"))
+        except ValueError:
+            raise click.ClickException(f"--window must be FIRST:LAST, got {window!r}") from None
+        if not 1 <= lo <= hi <= iterations:
+            raise click.ClickException(f"--window {window}: need 1 <= FIRST <= LAST <= {iterations}")
+
+    def progress(k, n, fw, seed, doc):
+        last = doc["iterations"][-1]
+        click.echo(f"[{k}/{n}] {fw} seed {seed}: last lap MAE ξ {last['mae_xi']:.3f} m "
+                   f"({doc['sim_time_s']:.0f} s simulated in {doc['wall_time_s']:.0f} s)", err=True)
+
+    click.echo(f"{len(names) * seeds} runs of {iterations} laps on setup {scenario.name}...", err=True)
+    docs = run_many(setup, names, range(seeds), iterations, out=out, workers=workers, progress=progress)
+    rows = summarise(docs, (lo, hi))
+    click.echo(write_summary(rows, out))
+    plot_compare(docs, out / "laps.png", title=f"setup {scenario.name}, {seeds} seed(s)")
+    click.echo(f"wrote {out}/summary.md, {out}/summary.csv, {out}/laps.png")
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -7,7 +7,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_laps"]
+__all__ = ["plot_laps", "plot_compare"]
 
 _PANELS = (("mae_p", "MAE p (m)"), ("mae_v", "MAE v (m/s)"), ("mae_xi", "MAE ξ (m)"), ("mae_xi_dot", "MAE ξ̇ (m/s)"))
 
@@ -32,6 +32,45 @@ def plot_laps(runs: dict, path, title: str = "") -> None:
     for ax in axes[1]:
         ax.set_xlabel("iteration (lap)")
     axes[0, 0].legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_compare(docs: dict, path, title: str = "", bands=("base", "mc")) -> None:
+    """Fig. 6-3 style: docs {(framework, seed): metrics document}. The ``bands`` frameworks are
+    drawn as mean ± 1 std over seeds; every other framework's runs are overlaid (thin lines) with
+    their mean (thick)."""
+    frameworks = list(dict.fromkeys(fw for fw, _ in docs))
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    band_colours = {"base": "tab:red", "mc": "tab:blue"}
+    for ax, (key, label) in zip(axes.ravel(), _PANELS):
+        k = 0
+        for fw in frameworks:
+            runs = [d for (f, _), d in sorted(docs.items()) if f == fw]
+            n = min(len(d["iterations"]) for d in runs)
+            vals = np.array([[row[key] for row in d["iterations"][:n]] for d in runs])
+            laps = np.arange(1, n + 1)
+            if fw in bands:
+                c = band_colours.get(fw, "grey")
+                m, s = vals.mean(0), vals.std(0)
+                ax.plot(laps, m, color=c, label=f"{fw} (mean ± 1 std)")
+                ax.fill_between(laps, m - s, m + s, color=c, alpha=0.2)
+            else:
+                c = colours[(k + 2) % len(colours)]
+                k += 1
+                for v in vals:
+                    ax.plot(laps, v, color=c, lw=0.7, alpha=0.6)
+                ax.plot(laps, vals.mean(0), color=c, lw=2, label=f"{fw} ({vals.shape[0]} runs)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.set_ylim(bottom=0)
+    for ax in axes[1]:
+        ax.set_xlabel("iteration (lap)")
+    axes[0, 0].legend(fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -1,0 +1,118 @@
+"""Run frameworks × seeds and summarise them (``uwb-ibe compare``, the benchmarks).
+
+Each run is one process of a pool over the machine's cores; a framework that learns offboard
+gets its own server (an ``OffboardServer`` on a free loopback port, in a thread of that worker
+process), so runs never share a session and the results do not depend on the scheduling.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import threading
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from uwb_ibe.metrics import metrics_document, write_json_atomic
+
+__all__ = ["run_one", "run_many", "summarise", "write_summary", "METRIC_KEYS"]
+
+METRIC_KEYS = ("mae_p", "mae_v", "mae_xi", "mae_xi_dot")
+
+
+def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | None = None,
+            timeout_s: float = 60.0) -> dict:
+    """Fly one run and return its metrics document (also written to OUT/metrics.json)."""
+    from sim.scenario import load_scenario
+    from uwb_ibe.flight import SERVER_FRAMEWORKS, fly, hello_body
+
+    scenario = load_scenario(setup)
+    link = server = stop = thread = None
+    if framework in SERVER_FRAMEWORKS:
+        from offboard.server import OffboardServer
+        from onboard.link import LinkClient
+
+        server = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
+        stop = threading.Event()
+        thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+        thread.start()
+        link = LinkClient(server.endpoint, f"{setup}-{framework}-{seed}", hello_body(scenario, framework),
+                          timeout_s=timeout_s, log=lambda m: None)
+    try:
+        result = fly(scenario, framework, iterations, seed, link=link)
+    finally:
+        if link is not None:
+            link.close()
+            stop.set()
+            thread.join(5)
+            server.close()
+    doc = metrics_document(framework, scenario.name, seed, result)
+    if out is not None:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(out) / "metrics.json", doc)
+    return doc
+
+
+def _job(args):
+    return args, run_one(*args)
+
+
+def run_many(setup: str, frameworks, seeds, iterations: int, out=None, workers: int | None = None,
+             progress=None) -> dict:
+    """All (framework, seed) runs in parallel; returns {(framework, seed): metrics document}.
+    With ``out``, each run writes OUT/<framework>/seed<k>/metrics.json."""
+    jobs = [(setup, fw, int(seed), iterations, None if out is None else str(Path(out) / fw / f"seed{seed}"))
+            for fw in frameworks for seed in seeds]
+    docs = {}
+    workers = workers or os.cpu_count() or 1
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+        futures = [pool.submit(_job, j) for j in jobs]
+        for k, fut in enumerate(as_completed(futures), 1):
+            (s, fw, seed, _, _), doc = fut.result()
+            docs[(fw, seed)] = doc
+            if progress is not None:
+                progress(k, len(jobs), fw, seed, doc)
+    return docs
+
+
+def summarise(docs: dict, window: tuple[int, int]) -> list[dict]:
+    """Per framework: the mean over seeds of each metric averaged over laps window[0]..window[1]
+    (inclusive, counted from 1), its std over seeds, and the worst lap's MAE ξ of all laps."""
+    lo, hi = window
+    rows = []
+    for fw in dict.fromkeys(fw for fw, _ in docs):
+        runs = [d for (f, _), d in sorted(docs.items()) if f == fw]
+        row = {"framework": fw, "seeds": len(runs), "laps": f"{lo}-{hi}"}
+        for key in METRIC_KEYS:
+            per_seed = [np.mean([r[key] for r in d["iterations"][lo - 1:hi]]) for d in runs]
+            row[key] = float(np.mean(per_seed))
+            row[key + "_std"] = float(np.std(per_seed))
+        row["worst_lap_xi"] = float(max(r["mae_xi"] for d in runs for r in d["iterations"]))
+        rows.append(row)
+    base = next((r for r in rows if r["framework"] == "base"), None)
+    for r in rows:
+        for key in ("mae_xi", "mae_xi_dot", "mae_p"):
+            # percent below base (positive: better than base)
+            r[key + "_vs_base"] = (100.0 * (1.0 - r[key] / base[key])) if base and base[key] > 0 else float("nan")
+    return rows
+
+
+def write_summary(rows: list[dict], out: Path) -> str:
+    """Write OUT/summary.csv and OUT/summary.md; returns the markdown table."""
+    out.mkdir(parents=True, exist_ok=True)
+    keys = list(rows[0])
+    with open(out / "summary.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["| framework | seeds | laps | MAE p (m) | MAE v (m/s) | MAE ξ (m) | MAE ξ̇ (m/s) | ξ below base | ξ̇ below base | worst lap ξ (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['framework']} | {r['seeds']} | {r['laps']} | {r['mae_p']:.3f} ± {r['mae_p_std']:.3f} | "
+                     f"{r['mae_v']:.3f} | {r['mae_xi']:.3f} ± {r['mae_xi_std']:.3f} | "
+                     f"{r['mae_xi_dot']:.3f} ± {r['mae_xi_dot_std']:.3f} | {r['mae_xi_vs_base']:.0f} % | "
+                     f"{r['mae_xi_dot_vs_base']:.0f} % | {r['worst_lap_xi']:.3f} |")
+    text = "\n".join(lines) + "\n"
+    (out / "summary.md").write_text(text)
+    return text
