@@ -60,12 +60,21 @@ class RecursiveLeastSquares:
     def state(self) -> dict:
         return {"phi": self.phi.copy(), "s": self.s.copy(), "theta": self.theta.copy()}
 
-    def load_state(self, state: dict) -> None:
-        phi, s, theta = (np.asarray(state[k], dtype=np.float64) for k in ("phi", "s", "theta"))
+    def checked_state(self, state: dict):
+        """(Φ, S, θ) of a state dict after checking it fits this filter (ValueError if not)."""
+        try:
+            phi, s, theta = (np.asarray(state[k], dtype=np.float64) for k in ("phi", "s", "theta"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"RLS state is incomplete or not numeric: {exc!r}") from None
         n = self.prior_weight.shape[0]
         if phi.shape != (n, n) or s.shape != (n,) or theta.shape != (n,):
             raise ValueError(f"RLS state shapes {phi.shape}, {s.shape}, {theta.shape} do not fit N_b = {n}")
-        self.phi, self.s, self.theta = phi, s, theta
+        if not (np.all(np.isfinite(phi)) and np.all(np.isfinite(s)) and np.all(np.isfinite(theta))):
+            raise ValueError("RLS state holds non-finite values")
+        return phi, s, theta
+
+    def load_state(self, state: dict) -> None:
+        self.phi, self.s, self.theta = self.checked_state(state)
 
 
 class BiasProfileFilter:
@@ -127,10 +136,14 @@ class BiasProfileFilter:
                 "var": [f.state() for f in self.var]}
 
     def load_state(self, state: dict) -> None:
-        if len(state["mean"]) != self.n_anchors or len(state["var"]) != self.n_anchors:
-            raise ValueError(f"RLS state has {len(state['mean'])} anchors, the session has {self.n_anchors}")
-        for f, s in zip(self.mean, state["mean"]):
-            f.load_state(s)
-        for f, s in zip(self.var, state["var"]):
-            f.load_state(s)
-        self.iterations = int(state["iterations"])
+        """Restore a ``state()``; all or nothing (a bad state raises ValueError and changes nothing)."""
+        try:
+            means, variances, iterations = state["mean"], state["var"], int(state["iterations"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"bias filter state is incomplete: {exc!r}") from None
+        if len(means) != self.n_anchors or len(variances) != self.n_anchors:
+            raise ValueError(f"RLS state has {len(means)} anchors, the session has {self.n_anchors}")
+        checked = [(f, f.checked_state(s)) for f, s in zip(self.mean + self.var, list(means) + list(variances))]
+        for f, (phi, s, theta) in checked:
+            f.phi, f.s, f.theta = phi, s, theta
+        self.iterations = iterations

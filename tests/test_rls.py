@@ -428,7 +428,7 @@ def test_variance_floor_applied_when_evaluated(param):
     assert np.all(raw < floor)
     assert prof.variance_floor == floor
     np.testing.assert_array_equal(prof.variance(0, grid), floor)
-    mean, var = prof.mean_and_variance(0, grid)
+    _, var = prof.mean_and_variance(0, grid)
     np.testing.assert_array_equal(var, floor)
 
 

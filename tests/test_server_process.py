@@ -1,0 +1,65 @@
+"""The server as users run it: `uwb-ibe offboard serve` in its own process."""
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zmq
+
+from protocol.codec import decode
+from protocol.messages import validate
+
+EXE = str(Path(sys.executable).parent / "uwb-ibe")
+
+
+def _start_server():
+    proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*"], stderr=subprocess.PIPE, text=True)
+    line = proc.stderr.readline()
+    assert line.startswith("listening on "), line
+    return proc, line.split("listening on ", 1)[1].strip()
+
+
+def test_malformed_frames_then_a_full_flight(tmp_path):
+    proc, endpoint = _start_server()
+    try:
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(endpoint)
+        for frame in (b"\xc1 not msgpack", b"\x81\xa4type\xa5hello"):  # garbage; a map without an envelope
+            t0 = time.monotonic()
+            sock.send(frame)
+            assert sock.poll(3000), "no reply within 3 s"
+            reply = validate(decode(sock.recv()))
+            assert time.monotonic() - t0 < 3.0
+            assert reply["type"] == "error" and reply["body"]["code"] in ("bad_encoding", "bad_envelope")
+        sock.close()
+        out = tmp_path / "mc"
+        fly = subprocess.run([EXE, "onboard", "fly", "--setup", "A", "--framework", "mc", "--iterations", "2",
+                              "--seed", "0", "--server", endpoint, "--out", str(out), "--quiet"],
+                             capture_output=True, text=True, timeout=300)
+        assert fly.returncode == 0, fly.stderr
+        doc = json.loads((out / "metrics.json").read_text())
+        rows = doc["iterations"]
+        assert len(rows) == 2 and all("offboard_latency_s" in r and not r.get("degraded") for r in rows)
+        assert rows[1]["mae_p"] < rows[0]["mae_p"]  # θ(1) from the server was applied in lap 2
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0
+    assert "stopped (" in err and "2 updates" in err and "2 errors" in err
+
+
+def test_fly_mc_without_server_option_is_a_clear_error():
+    res = subprocess.run([EXE, "onboard", "fly", "--framework", "mc", "--iterations", "1"], capture_output=True, text=True)
+    assert res.returncode != 0 and "--server" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_bind_failure_is_a_clear_error():
+    proc, endpoint = _start_server()
+    try:
+        res = subprocess.run([EXE, "offboard", "serve", "--bind", endpoint], capture_output=True, text=True, timeout=30)
+        assert res.returncode != 0 and "cannot bind" in res.stderr and "Traceback" not in res.stderr
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
