@@ -5,6 +5,12 @@ Each pipeline maps (session, log) → ``RangeErrors``: for every range k its anc
 and diagnostics. The session feeds the errors to the RLS filter (``offboard.rls``).
 
 * ``mc`` — the thesis's motion-capture best case: p(t_k) is the log's ground truth.
+* ``ribe`` — chapter 6: the classifier (6-2)–(6-6) picks the reliable ranges, the spline MAP
+  estimator (6-7)–(6-9) fits the lap's trajectory to the IMU, the barometer and the reliable
+  ranges, and p(t_k) is that trajectory — for every range, reliable or not. No ground truth.
+* ``ribe-var`` — the same errors; the vehicle uses only the variance profile (F-3).
+* ``ribe-const`` — the errors replaced by their mean per anchor, so the RLS filter learns a
+  constant bias (F-4); the vehicle uses only the mean.
 """
 from __future__ import annotations
 
@@ -29,6 +35,8 @@ class RangeErrors:
     baro_offset: float
     diagnostics: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    trajectory: object = None          # the MAP result (RIBE, IBE), for replay outputs
+    reliable: np.ndarray | None = None  # (M,) the classifier's verdict (RIBE)
 
 
 def positions_at(times, sample_times, positions) -> np.ndarray:
@@ -59,4 +67,124 @@ def mc_pipeline(session, log) -> RangeErrors:
     return RangeErrors(log["range_anchor"], eta, e, baro_offset)
 
 
-PIPELINES = {"mc": mc_pipeline}
+def temporal_vote(reliable, range_anchor, window: int, threshold: float) -> np.ndarray:
+    """Temporal consistency of the classifier (an addition to the thesis's (6-3)): NLOS regions
+    are contiguous along the path, so a range stays reliable only if its anchor was excluded in
+    less than ``threshold`` of the ``window`` nearest subsequences (a centred moving average of
+    the anchor's exclusion flags, in time order). reliable (Nr,) bool, range_anchor (Nr,) →
+    (Nr,) bool, never more ranges than ``reliable``. window ≤ 1 disables it."""
+    from scipy.ndimage import uniform_filter1d
+
+    if window <= 1:
+        return reliable
+    out = reliable.copy()
+    for a in np.unique(range_anchor):
+        idx = np.flatnonzero(range_anchor == a)
+        excluded = uniform_filter1d((~reliable[idx]).astype(np.float64), size=int(window), mode="nearest")
+        out[idx] = reliable[idx] & (excluded < threshold)
+    return out
+
+
+def _truth_at(log, times):
+    if "true_position" not in log:
+        return None
+    return positions_at(times, log["est_time"], log["true_position"])
+
+
+def ribe_pipeline(session, log) -> RangeErrors:
+    """Classifier → spline MAP on the reliable ranges → range errors of all ranges (chapter 6)."""
+    import time
+
+    from offboard.classifier import classify_reliable, subsequence_mid_times
+    from offboard.spline_map import MapProblem, average_imu, solve_map
+
+    tun = session.tuning
+    A = session.n_anchors
+    n_rel = int(tun["n_reliable"]) if tun.get("n_reliable") else max(3, A - 2)
+    if n_rel >= A:
+        raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({A})")
+    t0 = time.perf_counter()
+    mid = subsequence_mid_times(log["range_time"], A)
+    if mid.size == 0:
+        raise LapRejected(f"the lap has fewer ranges ({log['range'].size}) than one subsequence of {A}")
+    p_mid = positions_at(mid, log["est_time"], log["est_position"])
+    v_mid = positions_at(mid, log["est_time"], log["est_velocity"])
+    cls = classify_reliable(log["range_time"], log["range_anchor"], log["range"], session.anchors, n_rel,
+                            baro_time=log["baro_time"], baro_altitude=log["baro_altitude"],
+                            baro_offset=session.baro_offset, uwb_std=tun["uwb_std"], baro_std=tun["baro_std"],
+                            initial_position=p_mid, velocity=v_mid, los=log.get("range_los"))
+    order = np.argsort(log["range_time"], kind="stable")
+    rel = np.empty_like(cls.reliable)
+    rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(tun["vote_window"]),
+                               float(tun["vote_threshold"]))
+    t1 = time.perf_counter()
+    if rel.sum() < 4:
+        raise LapRejected("the classifier found fewer than 4 reliable ranges")
+    period = float(tun["imu_period"]) if tun["imu_period"] > 0 else float(np.median(np.diff(log["est_time"])))
+    t_imu, acc, gyr, count = average_imu(log["imu_time"], log["accel"], log["gyro"], period)
+
+    def map_on(selected, start_time, start_position, start_quaternion, baro_offset):
+        problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
+                             log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
+                             accel_std=tun["accel_std"], gyro_std=tun["gyro_std"], uwb_std=tun["uwb_std"],
+                             baro_std=tun["baro_std"], attitude_prior_std=tun["attitude_prior_std"])
+        return solve_map(problem, start_position, start_quaternion, start_time, baro_offset=baro_offset,
+                         knot_spacing=tun["knot_spacing"])
+
+    result = map_on(rel, log["est_time"], log["est_position"], log["est_quaternion"], session.baro_offset)
+    dropped = 0
+    if tun["refine_threshold"] > 0 and result.converged:
+        # refinement (an addition to the thesis): reliable ranges that the MAP trajectory — which the
+        # IMU and the barometer also support — contradicts by more than refine_threshold × σ_uwb are
+        # moved to the unreliable set, and the MAP is solved again from its own solution
+        p_rel = result.position(log["range_time"])
+        resid = (range_errors(session.anchors, log["range_anchor"], log["range"], p_rel)
+                 - result.antenna_offset[log["range_anchor"]])
+        keep = rel & (np.abs(resid) <= tun["refine_threshold"] * tun["uwb_std"])
+        dropped = int(rel.sum() - keep.sum())
+        if dropped and keep.sum() >= 4:
+            rel = keep
+            result = map_on(rel, log["est_time"], result.position(log["est_time"]), result.quaternion(log["est_time"]),
+                            result.baro_offset)
+    t2 = time.perf_counter()
+    if not result.converged:
+        raise LapRejected(f"the spline MAP did not converge in {result.iterations} iterations "
+                          f"(cost {result.cost[0]:.0f} → {result.cost[-1]:.0f})")
+    p = result.position(log["range_time"])
+    e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
+    eta = session.path.closest(p).eta
+    t3 = time.perf_counter()
+    diag = {f"classifier_{k}": v for k, v in cls.diagnostics.items() if isinstance(v, (int, float))}
+    diag["refine_dropped"] = dropped
+    diag["vote_dropped"] = int(cls.reliable.sum() - (cls.reliable & rel).sum()) - dropped
+    los = log.get("range_los")
+    if los is not None and rel.any():
+        diag["reliable_precision"] = float(np.mean(los[rel]))  # after the refinement
+        diag["reliable_recall"] = float(np.mean(rel[los])) if los.any() else float("nan")
+    diag.update({"map_converged": bool(result.converged), "map_iterations": int(result.iterations),
+                 "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
+                 **{f"map_rms_{k}": v for k, v in result.rms.items()}})
+    for a, o in enumerate(result.antenna_offset):
+        diag[f"antenna_offset_{a}"] = float(o)
+    truth = _truth_at(log, log["range_time"])
+    if truth is not None:
+        err = np.linalg.norm(p - truth, axis=1)
+        diag["map_position_error_median"] = float(np.median(err))
+        diag["map_position_error_p95"] = float(np.percentile(err, 95))
+    return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
+                       {"classifier": t1 - t0, "map": t2 - t1, "errors": t3 - t2}, trajectory=result, reliable=rel)
+    # (the classifier's own verdict, before the refinement, is in diagnostics as classifier_*)
+
+
+def ribe_const_pipeline(session, log) -> RangeErrors:
+    """RIBE's errors replaced by their mean per anchor (a constant bias per anchor, F-4)."""
+    errors = ribe_pipeline(session, log)
+    e = errors.error.copy()
+    for a in np.unique(errors.anchor):
+        sel = errors.anchor == a
+        e[sel] = e[sel].mean()
+    errors.error = e
+    return errors
+
+
+PIPELINES = {"mc": mc_pipeline, "ribe": ribe_pipeline, "ribe-var": ribe_pipeline, "ribe-const": ribe_const_pipeline}

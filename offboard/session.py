@@ -26,6 +26,19 @@ TUNING_DEFAULTS = {
     "prior_variance": 0.15 ** 2,  # θ̄_σ², m²
     "n_prior_samples": 429,       # N_sub for Π₀⁻¹ = UUᵀ
     "variance_floor": 1e-4,       # m², lower bound of the evaluated σ²
+    # RIBE / IBE (chapter 6, 5): the vehicle's sensor noise, the classifier's N_rel (0: A − 2)
+    # and the MAP's knot spacing
+    "accel_std": 3.4,             # m/s² per IMU sample
+    "gyro_std": 0.14,             # rad/s per IMU sample
+    "uwb_std": 0.05,              # m, LOS
+    "baro_std": 0.44,             # m
+    "n_reliable": 0,              # N_rel; 0 means A − 2 (5 of 7, 6-1-1)
+    "knot_spacing": 0.5,          # s
+    "imu_period": 0.02,           # s, IMU averaging window for the MAP (0: the estimator period)
+    "attitude_prior_std": 0.01,   # weak prior of the quaternion control points on the onboard estimate
+    "refine_threshold": 3.0,      # drop reliable ranges the MAP contradicts by > this × uwb_std (0: off)
+    "vote_window": 9,             # subsequences in the classifier's temporal vote (≤ 1: off)
+    "vote_threshold": 0.3,        # an anchor excluded in ≥ this share of them is unreliable there
 }
 
 
@@ -141,7 +154,7 @@ class Session:
         self.profiles = profiles
         self.baro_offset = float(errors.baro_offset)
         self.iteration = j
-        timings = {**errors.timings, "errors": t1 - t0, "rls": t2 - t1, "total": time.perf_counter() - t0}
+        timings = {**errors.timings, "pipeline": t1 - t0, "rls": t2 - t1, "total": time.perf_counter() - t0}
         body = {"iteration": j, "status": "updated", **self._theta_fields(profiles),
                 "baro_offset": self.baro_offset, "timings": timings}
         diagnostics = {"n_range": int(errors.error.size),

@@ -115,7 +115,8 @@ class OnlineEstimator:
 
     Explicit state: ``p``, ``v``, ``R``, ``P``, ``eta`` (last path variable, m), ``bias``
     (a protocol.bias.BiasProfiles or None: no bias), ``use_bias_mean`` (False: only σ² enters the
-    range update, the thesis's variance-only experiment F-3), ``baro_offset`` (m).
+    range update, the thesis's variance-only experiment F-3), ``use_bias_variance`` (False: only
+    b̄ enters, the constant-bias experiment F-4), ``baro_offset`` (m).
     """
 
     def __init__(self, path, anchor_positions, config: EstimatorConfig | None = None,
@@ -132,6 +133,7 @@ class OnlineEstimator:
         self.eta = float(eta) if eta is not None else float(path.path_variable(self.p)[0])
         self.bias = None
         self.use_bias_mean = True
+        self.use_bias_variance = True
         self.baro_offset = 0.0
         self._acc_var = c.accel_noise ** 2 / c.imu_samples_per_step
         self._gyr_var = c.gyro_noise ** 2 / c.imu_samples_per_step
@@ -191,12 +193,12 @@ class OnlineEstimator:
         bias = self.bias
         bias_at = None
         if bias is not None:
-            use_mean = self.use_bias_mean
+            use_mean, use_var = self.use_bias_mean, self.use_bias_variance
 
             def bias_at(pts):
                 eta = self.path.closest(pts, eta_guess=self.eta, window=0.5).eta
                 mean, var = bias.mean_and_variance(anchor, eta)
-                return (mean if use_mean else np.zeros_like(mean)), var
+                return (mean if use_mean else np.zeros_like(mean)), (var if use_var else np.zeros_like(var))
 
         dx, self.P, innovation, _ = unscented_range_update(
             self.p, self.P, self.anchors[anchor], z, self._uwb_var, bias_at)

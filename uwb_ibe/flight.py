@@ -8,7 +8,10 @@ vehicle the new bias profiles θ. Frameworks:
 * ``base``   — no bias estimation (the thesis's base case);
 * ``oracle`` — the estimator uses the true along-path bias profile (mean and variance,
   piece-wise linear, N_b = 50): the upper bound learning can approach;
-* ``mc``     — the server learns θ from the true range errors (the thesis's best case).
+* ``mc``     — the server learns θ from the true range errors (the thesis's best case);
+* ``ribe``   — the server classifies the ranges, fits the lap's trajectory and learns θ from the
+  inferred errors (chapter 6); ``ribe-var`` uses only the variance onboard (F-3),
+  ``ribe-const`` a constant mean per anchor (F-4).
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ from sim.world import CONTROL_RATE, World
 __all__ = ["LOCAL_FRAMEWORKS", "SERVER_FRAMEWORKS", "FlightResult", "fly", "hello_body", "FlightDiverged"]
 
 LOCAL_FRAMEWORKS = ("truth", "base", "oracle")
-SERVER_FRAMEWORKS = ("mc",)
+SERVER_FRAMEWORKS = ("mc", "ribe", "ribe-var", "ribe-const")
 
 
 class FlightDiverged(RuntimeError):
@@ -67,7 +70,9 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     return {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),
             "parametrization": parametrization, "n_basis": int(n_basis),
-            "tuning": {"n_prior_samples": n_sub}}
+            "tuning": {"n_prior_samples": n_sub, "accel_std": scenario.sensors.accel_noise,
+                       "gyro_std": scenario.sensors.gyro_noise, "uwb_std": scenario.sensors.uwb_noise,
+                       "baro_std": scenario.sensors.baro_noise}}
 
 
 def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_lap=None,
@@ -88,7 +93,8 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     stack = FlightStack(path, scenario.anchor_positions, world.control_period,
                         estimator_config_for(scenario), _controller_config(scenario),
                         initial_position=world.position)
-    stack.estimator.use_bias_mean = framework != "ribe-var"
+    stack.estimator.use_bias_mean = framework != "ribe-var"        # F-3: variance only
+    stack.estimator.use_bias_variance = framework != "ribe-const"  # F-4: constant mean only
     if framework == "oracle":
         stack.bias = true_profiles(scenario, path)
     result = FlightResult()

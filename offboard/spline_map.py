@@ -1,0 +1,395 @@
+"""Non-causal continuous-time MAP estimator of one lap's trajectory (6-7)–(6-9), PyTorch autodiff.
+
+The trajectory is a uniform cubic B-spline in time for the position p(t) (3 component splines)
+and for the attitude quaternion q(t) (4 component splines, body → world, Hamilton, (w, x, y, z)),
+with knots ``knot_spacing`` ≈ 0.5 s apart (thesis 5-1-1/6-1-1). The unknowns are the control
+points of both, one antenna offset o_a per anchor and one barometer offset o_bar for the lap.
+The measurement models, each residual divided by its noise standard deviation:
+
+* accelerometer (5-7): f = R(q)ᵀ (p̈ − g), g = (0, 0, −9.81) m/s² (our R maps body to world, so
+  the thesis's "rotation from the inertial to the body frame" is Rᵀ);
+* gyro (5-8): ω = 2 vec(q* ⊗ q̇) / ‖q‖² (the body rate of the normalised q; the thesis's form with
+  + q̃ × q̃̇ is the same quantity in its quaternion convention);
+* barometer (5-6): z = p_z + o_bar;
+* reliable ranges (6-8): z = ‖p_a − p‖ + o_a (IBE adds bias trajectories, chapter 5);
+* and a weak prior ‖c_q‖² = 1 on every quaternion control point, because the scale of four free
+  quaternion component splines is not observable (DESIGN.md section 9).
+
+The IMU is averaged over windows of the estimator period (the thesis assumes it unbiased).
+
+Solver: Levenberg–Marquardt. Every residual touches the 4 consecutive control points of its
+spline segment (plus an offset), so its Jacobian is computed locally with
+``torch.func.vmap(torch.func.jacfwd(...))`` — forward mode, vectorised over residuals — and
+assembled into a dense J (residuals × parameters, mostly zeros) whose JᵀJ is banded. The damped
+normal equations (JᵀJ + μ diag JᵀJ) δ = −Jᵀr are solved densely (≈ 200 parameters). Convergence:
+an accepted step that lowers the cost by less than ``tolerance`` (relative, 1e-3 by default: on
+a 15 s lap the positions then move by well under a millimetre), or a step whose largest
+position change is below 1e-6 m, or no descending step left. A solve that hits
+``max_iterations`` first reports ``converged = False``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch.func import jacfwd, vmap
+
+__all__ = ["UniformCubicBSpline", "MapProblem", "MapResult", "solve_map", "average_imu"]
+
+GRAVITY = (0.0, 0.0, -9.81)
+
+_M = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
+
+
+class UniformCubicBSpline:
+    """Uniform cubic B-spline basis on [t0, t1] with ``n_segments`` segments.
+
+    ``basis(t, order)`` → (first control index i (M,), weights W (M, 4)): value (order 0), first
+    (1, 1/s) or second (2, 1/s²) time derivative of Σ_j W[:, j] c[i + j]. Control points:
+    ``n_control = n_segments + 3``.
+    """
+
+    def __init__(self, t0: float, t1: float, knot_spacing: float = 0.5):
+        if not t1 > t0:
+            raise ValueError(f"spline interval must have t1 > t0, got [{t0}, {t1}]")
+        self.t0 = float(t0)
+        self.n_segments = max(1, int(round((t1 - t0) / knot_spacing)))
+        self.dt = (float(t1) - self.t0) / self.n_segments
+        self.n_control = self.n_segments + 3
+
+    def basis(self, t, order: int = 0):
+        x = (np.asarray(t, dtype=np.float64) - self.t0) / self.dt
+        i = np.clip(np.floor(x).astype(np.int64), 0, self.n_segments - 1)
+        u = x - i
+        if order == 0:
+            U = np.stack([np.ones_like(u), u, u * u, u ** 3], axis=1)
+        elif order == 1:
+            U = np.stack([np.zeros_like(u), np.ones_like(u), 2 * u, 3 * u * u], axis=1) / self.dt
+        elif order == 2:
+            U = np.stack([np.zeros_like(u), np.zeros_like(u), 2 * np.ones_like(u), 6 * u], axis=1) / self.dt ** 2
+        else:
+            raise ValueError("order must be 0, 1 or 2")
+        return i, U @ _M
+
+    def fit(self, t, values, ridge: float = 1e-6) -> np.ndarray:
+        """Least-squares control points (n_control, D) of samples values (M, D) at times t (M,)."""
+        i, W = self.basis(t)
+        B = np.zeros((len(t), self.n_control))
+        rows = np.arange(len(t))[:, None]
+        B[rows, i[:, None] + np.arange(4)] = W
+        A = B.T @ B + ridge * np.eye(self.n_control)
+        return np.linalg.solve(A, B.T @ values)
+
+    def evaluate(self, control, t, order: int = 0) -> np.ndarray:
+        i, W = self.basis(t, order)
+        return np.einsum("mj,mjd->md", W, control[i[:, None] + np.arange(4)])
+
+
+def average_imu(imu_time, accel, gyro, period: float):
+    """IMU samples averaged over consecutive windows of ``period`` s: (time (N,), accel (N, 3),
+    gyro (N, 3), samples per window (N,)). Windows with no sample are dropped."""
+    t0 = imu_time[0]
+    k = np.floor((imu_time - t0) / period + 1e-9).astype(np.int64)
+    n = k[-1] + 1
+    count = np.bincount(k, minlength=n)
+    keep = count > 0
+    mean = lambda x: np.stack([np.bincount(k, weights=x[:, d], minlength=n) for d in range(3)], axis=1)[keep] / count[keep][:, None]
+    t = np.bincount(k, weights=imu_time, minlength=n)[keep] / count[keep]
+    return t, mean(accel), mean(gyro), count[keep]
+
+
+# ---------------------------------------------------------------------- residual functions (torch)
+def _quat_rotate_transpose(q, v):
+    """Rᵀ(q) v for a unit quaternion q (4,) (body → world), v (3,)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    R = torch.stack([
+        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+    ])
+    return R.T @ v
+
+
+def _imu_residual(cp, cq, w0, w1, w2, acc, gyr, inv_acc, inv_gyr):
+    """(5-7), (5-8) for one averaged IMU sample: cp (4, 3), cq (4, 4) local control points."""
+    g = torch.tensor(GRAVITY, dtype=cp.dtype)
+    p_dd = w2 @ cp
+    q = w0 @ cq
+    q_d = w1 @ cq
+    n2 = q @ q
+    f = _quat_rotate_transpose(q / torch.sqrt(n2), p_dd - g)
+    qw, qv = q[0], q[1:]
+    qw_d, qv_d = q_d[0], q_d[1:]
+    omega = 2.0 * (qw * qv_d - qw_d * qv - torch.linalg.cross(qv, qv_d)) / n2
+    return torch.cat([(acc - f) * inv_acc, (gyr - omega) * inv_gyr])
+
+
+def _range_residual(cp, offset, w0, anchor, z, inv_std):
+    """(6-8): cp (4, 3) local control points, offset o_a (scalar tensor)."""
+    d = anchor - w0 @ cp
+    return ((z - torch.sqrt(d @ d) - offset) * inv_std).reshape(1)
+
+
+def _baro_residual(cpz, offset, w0, z, inv_std):
+    """(5-6): cpz (4,) local z control points, offset o_bar."""
+    return ((z - w0 @ cpz - offset) * inv_std).reshape(1)
+
+
+def _norm_residual(c, c0, weight, prior):
+    """‖c‖² = 1 (weight) and, if prior > 0, c ≈ c0 (the start) with std 1/prior, per control point."""
+    return torch.cat([((c @ c - 1.0) * weight).reshape(1), (c - c0) * prior])
+
+
+def _with_value(f):
+    """f → g returning (f, f): jacfwd(g, has_aux=True) yields the Jacobian and the value at once."""
+    def g(*args):
+        r = f(*args)
+        return r, r
+    return g
+
+
+_J_IMU = vmap(jacfwd(_with_value(_imu_residual), argnums=(0, 1), has_aux=True), in_dims=(0, 0, 0, 0, 0, 0, 0, None, None))
+_F_IMU = vmap(_imu_residual, in_dims=(0, 0, 0, 0, 0, 0, 0, None, None))
+_J_RANGE = vmap(jacfwd(_with_value(_range_residual), argnums=(0, 1), has_aux=True), in_dims=(0, 0, 0, 0, 0, None))
+_F_RANGE = vmap(_range_residual, in_dims=(0, 0, 0, 0, 0, None))
+_J_BARO = vmap(jacfwd(_with_value(_baro_residual), argnums=(0, 1), has_aux=True), in_dims=(0, None, 0, 0, None))
+_F_BARO = vmap(_baro_residual, in_dims=(0, None, 0, 0, None))
+_J_NORM = vmap(jacfwd(_with_value(_norm_residual), has_aux=True), in_dims=(0, 0, None, None))
+_F_NORM = vmap(_norm_residual, in_dims=(0, 0, None, None))
+
+
+# ---------------------------------------------------------------------- the problem
+@dataclass
+class MapProblem:
+    """One lap's data for the MAP estimator. Times s, positions m, see module doc.
+
+    imu_time (Ni,), accel (Ni, 3), gyro (Ni, 3): averaged IMU; imu_count (Ni,) raw samples per
+    average (the noise of an average is σ/√count). range_time/anchor/range (Nr,): the ranges used
+    (RIBE: the reliable ones). baro_time/altitude (Nz,). anchors (A, 3).
+    """
+
+    imu_time: np.ndarray
+    accel: np.ndarray
+    gyro: np.ndarray
+    imu_count: np.ndarray
+    range_time: np.ndarray
+    range_anchor: np.ndarray
+    range: np.ndarray
+    baro_time: np.ndarray
+    baro_altitude: np.ndarray
+    anchors: np.ndarray
+    accel_std: float = 3.4
+    gyro_std: float = 0.14
+    uwb_std: float = 0.05
+    baro_std: float = 0.44
+    quaternion_norm_weight: float = 10.0
+    attitude_prior_std: float = 0.0
+    antenna_offset_prior_std: float = 0.0
+
+
+@dataclass
+class MapResult:
+    """position_control (K, 3), quaternion_control (K, 4), antenna_offset (A,) m, baro_offset m,
+    the spline, converged, iterations, cost history (½‖r‖²), residual rms per measurement type,
+    and the wall time s."""
+
+    spline: UniformCubicBSpline
+    position_control: np.ndarray
+    quaternion_control: np.ndarray
+    antenna_offset: np.ndarray
+    baro_offset: float
+    converged: bool
+    iterations: int
+    cost: list = field(default_factory=list)
+    rms: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def position(self, t) -> np.ndarray:
+        return self.spline.evaluate(self.position_control, t)
+
+    def velocity(self, t) -> np.ndarray:
+        return self.spline.evaluate(self.position_control, t, order=1)
+
+    def quaternion(self, t) -> np.ndarray:
+        q = self.spline.evaluate(self.quaternion_control, t)
+        return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+class _Assembler:
+    """Index bookkeeping: x = [c_p (K·3), c_q (K·4), o_uwb (A), o_bar (1)]."""
+
+    def __init__(self, spline, problem: MapProblem):
+        self.K = spline.n_control
+        self.A = problem.anchors.shape[0]
+        self.n = 7 * self.K + self.A + 1
+        self.o_uwb = 7 * self.K
+        self.o_bar = 7 * self.K + self.A
+        P = problem
+        tt = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))
+        # IMU
+        i, w0 = spline.basis(P.imu_time, 0)
+        _, w1 = spline.basis(P.imu_time, 1)
+        _, w2 = spline.basis(P.imu_time, 2)
+        self.imu_i = i
+        self.imu = (tt(w0), tt(w1), tt(w2), tt(P.accel), tt(P.gyro))
+        sq = np.sqrt(P.imu_count)[:, None]
+        self.imu_scale = tt(np.hstack([np.repeat(sq, 3, 1) / P.accel_std, np.repeat(sq, 3, 1) / P.gyro_std]))
+        # ranges
+        i, w0 = spline.basis(P.range_time, 0)
+        self.rng_i = i
+        self.rng_anchor = np.asarray(P.range_anchor, dtype=np.int64)
+        self.rng = (tt(w0), tt(P.anchors[self.rng_anchor]), tt(P.range))
+        self.inv_uwb = 1.0 / P.uwb_std
+        # barometer
+        i, w0 = spline.basis(P.baro_time, 0)
+        self.bar_i = i
+        self.bar = (tt(w0), tt(P.baro_altitude))
+        self.inv_bar = 1.0 / P.baro_std
+        self.norm_w = float(P.quaternion_norm_weight)
+        self.prior_w = 1.0 / P.attitude_prior_std if P.attitude_prior_std > 0 else 0.0
+        self.cq0 = None  # set by solve_map: the starting quaternion control points
+        self.offset_prior_w = 1.0 / P.antenna_offset_prior_std if P.antenna_offset_prior_std > 0 else 0.0
+        # column index tables
+        j4 = np.arange(4)
+        self.imu_cols = np.concatenate([
+            (3 * (self.imu_i[:, None] + j4)[:, :, None] + np.arange(3)).reshape(-1, 12),
+            (3 * self.K + 4 * (self.imu_i[:, None] + j4)[:, :, None] + np.arange(4)).reshape(-1, 16)], axis=1)
+        self.rng_cols = np.concatenate([
+            (3 * (self.rng_i[:, None] + j4)[:, :, None] + np.arange(3)).reshape(-1, 12),
+            (self.o_uwb + self.rng_anchor)[:, None]], axis=1)
+        self.bar_cols = np.concatenate([3 * (self.bar_i[:, None] + j4) + 2,
+                                        np.full((len(self.bar_i), 1), self.o_bar)], axis=1)
+        self.norm_cols = 3 * self.K + 4 * np.arange(self.K)[:, None] + np.arange(4)
+
+    def _split(self, x):
+        x = torch.as_tensor(x)
+        cp = x[: 3 * self.K].reshape(self.K, 3)
+        cq = x[3 * self.K: 7 * self.K].reshape(self.K, 4)
+        return cp, cq, x[self.o_uwb: self.o_bar], x[self.o_bar]
+
+    def _local(self, x):
+        cp, cq, o_uwb, o_bar = self._split(x)
+        if not hasattr(self, "_idx"):
+            j4 = torch.arange(4)
+            self._idx = (torch.as_tensor(self.imu_i)[:, None] + j4, torch.as_tensor(self.rng_i)[:, None] + j4,
+                         torch.as_tensor(self.bar_i)[:, None] + j4, torch.as_tensor(self.rng_anchor))
+        imu_idx, rng_idx, bar_idx, anchor = self._idx
+        return (cp[imu_idx], cq[imu_idx], cp[rng_idx], o_uwb[anchor], cp[:, 2][bar_idx], o_bar, cq)
+
+    def residuals(self, x):
+        """Whitened residual blocks (imu (Ni, 6), range (Nr,), baro (Nz,), norm (K,))."""
+        cpi, cqi, cpr, o_r, cpb, o_b, cq = self._local(x)
+        w0, w1, w2, acc, gyr = self.imu
+        r_imu = _F_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0) * self.imu_scale
+        r_rng = _F_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.inv_uwb)[:, 0]
+        r_bar = _F_BARO(cpb, o_b, self.bar[0], self.bar[1], self.inv_bar)[:, 0]
+        r_norm = _F_NORM(cq, self.cq0, self.norm_w, self.prior_w).reshape(-1)
+        r_norm = torch.cat([r_norm, torch.as_tensor(x)[self.o_uwb: self.o_bar] * self.offset_prior_w])
+        return r_imu, r_rng, r_bar, r_norm
+
+    def cost(self, x) -> float:
+        return 0.5 * float(sum((r * r).sum() for r in self.residuals(x)))
+
+    def linearize(self, x):
+        """r (m,) and the dense Jacobian J (m, n) assembled from the local Jacobians."""
+        cpi, cqi, cpr, o_r, cpb, o_b, cq = self._local(x)
+        w0, w1, w2, acc, gyr = self.imu
+        (J_imu_p, J_imu_q), r_imu = _J_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0)
+        r_imu = r_imu * self.imu_scale
+        J_imu = torch.cat([J_imu_p.reshape(-1, 6, 12), J_imu_q.reshape(-1, 6, 16)], dim=2) * self.imu_scale[:, :, None]
+        (J_rp, J_ro), r_rng = _J_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.inv_uwb)
+        r_rng = r_rng[:, 0]
+        J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, 1)], dim=1)
+        (J_bp, J_bo), r_bar = _J_BARO(cpb, o_b, self.bar[0], self.bar[1], self.inv_bar)
+        r_bar = r_bar[:, 0]
+        J_bar = torch.cat([J_bp.reshape(-1, 4), J_bo.reshape(-1, 1)], dim=1)
+        J_norm, r_norm = _J_NORM(cq, self.cq0, self.norm_w, self.prior_w)  # (K, 5, 4), (K, 5)
+        J_norm = J_norm.reshape(-1, 4)
+        r_norm = r_norm.reshape(-1)
+        n_imu, n_rng, n_bar = r_imu.numel(), r_rng.numel(), r_bar.numel()
+        m = n_imu + n_rng + n_bar + 5 * self.K + self.A
+        J = np.zeros((m, self.n))
+        rows = np.arange(n_imu).reshape(-1, 6)
+        J[rows[:, :, None], self.imu_cols[:, None, :]] = J_imu.numpy()
+        o = n_imu
+        J[(o + np.arange(n_rng))[:, None], self.rng_cols] = J_rng.numpy()
+        o += n_rng
+        J[(o + np.arange(n_bar))[:, None], self.bar_cols] = J_bar.numpy()
+        o += n_bar
+        J[(o + np.arange(5 * self.K))[:, None], np.repeat(self.norm_cols, 5, axis=0)] = J_norm.numpy()
+        o += 5 * self.K
+        # prior o_a ~ N(0, antenna_offset_prior_std²): linear
+        J[o + np.arange(self.A), self.o_uwb + np.arange(self.A)] = self.offset_prior_w
+        r_off = torch.as_tensor(x)[self.o_uwb: self.o_bar].numpy() * self.offset_prior_w
+        r = np.concatenate([r_imu.reshape(-1).numpy(), r_rng.numpy(), r_bar.numpy(), r_norm.numpy(), r_off])
+        return r, J
+
+
+def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial_time, *,
+              baro_offset: float = 0.0, knot_spacing: float = 0.5, max_iterations: int = 10,
+              tolerance: float = 1e-3, position_tolerance: float = 1e-6, trace: list | None = None) -> MapResult:
+    """MAP trajectory of one lap (6-9) by Levenberg–Marquardt from the onboard estimates.
+
+    initial_time (Ne,), initial_position (Ne, 3), initial_quaternion (Ne, 4): the onboard
+    estimates, fitted by the splines to start from; baro_offset: the previous lap's o_bar.
+    """
+    wall0 = time.perf_counter()
+    t_all = np.concatenate([problem.imu_time, problem.range_time, problem.baro_time, initial_time])
+    spline = UniformCubicBSpline(float(t_all.min()), float(t_all.max()), knot_spacing)
+    q0 = np.array(initial_quaternion, dtype=np.float64)
+    # consistent quaternion signs along the lap (q and −q are the same attitude)
+    flips = np.cumprod(np.where(np.sum(q0[1:] * q0[:-1], axis=1) < 0, -1.0, 1.0))
+    q0[1:] *= flips[:, None]
+    cp = spline.fit(initial_time, initial_position)
+    cq = spline.fit(initial_time, q0)
+    cq /= np.linalg.norm(cq, axis=1, keepdims=True)
+    asm = _Assembler(spline, problem)
+    asm.cq0 = torch.as_tensor(cq.copy())
+    x = np.concatenate([cp.ravel(), cq.ravel(), np.zeros(asm.A), [baro_offset]])
+    cost = asm.cost(torch.as_tensor(x))
+    history = [cost]
+    mu = 1e-2
+    converged = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        r, J = asm.linearize(torch.as_tensor(x))
+        H = J.T @ J
+        g = J.T @ r
+        d = np.diag(H).copy()
+        d[d <= 0] = 1.0
+        accepted = False
+        for _ in range(10):
+            step = -np.linalg.solve(H + mu * np.diag(d), g)
+            x_new = x + step
+            cost_new = asm.cost(torch.as_tensor(x_new))
+            if np.isfinite(cost_new) and cost_new < cost:
+                accepted = True
+                break
+            mu *= 4.0
+        if not accepted:
+            converged = True  # no descent direction left: at a minimum (to machine precision)
+            break
+        decrease = (cost - cost_new) / max(cost, 1e-300)
+        if trace is not None:
+            trace.append({"cost": cost_new, "decrease": decrease, "mu": mu,
+                          "max_position_step": float(np.max(np.abs(step[: 3 * asm.K]))),
+                          "max_quaternion_step": float(np.max(np.abs(step[3 * asm.K: 7 * asm.K])))})
+        x, cost = x_new, cost_new
+        history.append(cost)
+        mu = max(mu / 3.0, 1e-9)
+        if decrease < tolerance or np.max(np.abs(step[: 3 * asm.K])) < position_tolerance:
+            converged = True
+            break
+    r_imu, r_rng, r_bar, r_norm = (t.numpy() for t in asm.residuals(torch.as_tensor(x)))
+    rms = {"accel": float(np.sqrt(np.mean(r_imu[:, :3] ** 2))) if r_imu.size else 0.0,
+           "gyro": float(np.sqrt(np.mean(r_imu[:, 3:] ** 2))) if r_imu.size else 0.0,
+           "range": float(np.sqrt(np.mean(r_rng ** 2))) if r_rng.size else 0.0,
+           "baro": float(np.sqrt(np.mean(r_bar ** 2))) if r_bar.size else 0.0}
+    K, A = asm.K, asm.A
+    return MapResult(spline=spline, position_control=x[: 3 * K].reshape(K, 3),
+                     quaternion_control=x[3 * K: 7 * K].reshape(K, 4),
+                     antenna_offset=x[7 * K: 7 * K + A].copy(), baro_offset=float(x[-1]),
+                     converged=converged, iterations=it, cost=history, rms=rms,
+                     seconds=time.perf_counter() - wall0)
