@@ -100,6 +100,14 @@ def ribe_pipeline(session, log) -> RangeErrors:
 
     tun = session.tuning
     A = session.n_anchors
+    heard = np.bincount(log["range_anchor"], minlength=A)
+    if np.any(heard == 0):
+        raise LapRejected(f"anchor(s) {np.flatnonzero(heard == 0).tolist()} sent no range this lap: "
+                          "the classifier's subsequences need every anchor")
+    t_sorted = np.sort(log["range_time"])
+    gap = float(np.max(np.diff(t_sorted))) if t_sorted.size > 1 else 0.0
+    if gap > tun["max_range_gap"]:
+        raise LapRejected(f"a gap of {gap:.2f} s without ranges (more than max_range_gap = {tun['max_range_gap']:g} s)")
     n_rel = int(tun["n_reliable"]) if tun.get("n_reliable") else max(3, A - 2)
     if n_rel >= A:
         raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({A})")

@@ -39,6 +39,7 @@ TUNING_DEFAULTS = {
     "refine_threshold": 3.0,      # drop reliable ranges the MAP contradicts by > this × uwb_std (0: off)
     "vote_window": 9,             # subsequences in the classifier's temporal vote (≤ 1: off)
     "vote_threshold": 0.3,        # an anchor excluded in ≥ this share of them is unreliable there
+    "max_range_gap": 1.0,         # s, a longer gap between ranges makes the lap unusable for RIBE
 }
 
 
@@ -78,6 +79,7 @@ class Session:
         self.baro_offset = 0.0
         self.profiles = None
         self.last_update = None
+        self.last_errors = None  # the RangeErrors of the last processed lap (replay writes them)
         self.seq = 0
 
     @property
@@ -131,6 +133,7 @@ class Session:
     def process(self, log: dict) -> dict:
         """One lap's iteration_log body → bias_update body (see module doc)."""
         j = int(log["iteration"])
+        self.last_errors = None
         if self.last_update is not None and j <= self.iteration:
             return self.last_update  # a re-sent lap: answer it again, do not learn it twice
         t0 = time.perf_counter()
@@ -142,6 +145,7 @@ class Session:
         except LapRejected as exc:
             return self._kept(j, str(exc))
         t1 = time.perf_counter()
+        self.last_errors = errors
         if not (np.all(np.isfinite(errors.error)) and np.all(np.isfinite(errors.eta))):
             return self._kept(j, "the pipeline produced non-finite range errors")
         previous = self.filter.state()

@@ -32,7 +32,8 @@ def _lap_line(row: dict) -> str:
 
 
 def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Path | None, quiet: bool = False,
-                server: str | None = None, mode: str = "lockstep", timeout: float = 30.0, vehicle_id: str | None = None):
+                server: str | None = None, mode: str = "lockstep", timeout: float = 30.0, vehicle_id: str | None = None,
+                save_logs: Path | None = None):
     from uwb_ibe.flight import SERVER_FRAMEWORKS, FlightDiverged, fly, hello_body
 
     scenario = _load_scenario(setup)
@@ -55,7 +56,7 @@ def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Pat
             click.echo(f"[{framework} seed {seed}] {row['iteration']}/{total}  " + _lap_line(row)[8:] + extra, err=True)
 
     try:
-        result = fly(scenario, framework, iterations, seed, on_lap=progress, link=link)
+        result = fly(scenario, framework, iterations, seed, on_lap=progress, link=link, save_logs=save_logs)
     except FlightDiverged as exc:
         raise click.ClickException(f"flight diverged: {exc}") from None
     except ConnectionRefusedError as exc:
@@ -108,14 +109,17 @@ def onboard():
 @click.option("--vehicle-id", default=None, help="Session id on the server [default: SETUP-FRAMEWORK-seedSEED].")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("out"), show_default=True,
               help="Directory for metrics.json (created if missing).")
+@click.option("--save-logs", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also write each lap's iteration_log (and the hello) into this directory, in the "
+                   "on-disk format that `uwb-ibe offboard replay` reads.")
 @click.option("--quiet", is_flag=True, help="No per-lap progress lines on stderr.")
-def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehicle_id, out, quiet):
+def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehicle_id, out, save_logs, quiet):
     """Fly ITERATIONS laps of a scenario and write OUT/metrics.json.
 
     Progress: one line per lap on stderr (duration s, MAE of position m, velocity m/s, tracking
     error ξ m and its rate ξ̇ m/s against the simulator's truth).
     """
-    doc = _fly_to_dir(setup, framework, iterations, seed, out, quiet, server, mode, timeout, vehicle_id)
+    doc = _fly_to_dir(setup, framework, iterations, seed, out, quiet, server, mode, timeout, vehicle_id, save_logs)
     click.echo(f"wrote {out / 'metrics.json'}  ({len(doc['iterations'])} laps, "
                f"{doc['sim_time_s']:.1f} s simulated in {doc['wall_time_s']:.1f} s)")
 
@@ -163,6 +167,55 @@ def offboard_serve(bind, max_message, quiet):
         server.close()
         click.echo(f"stopped ({server.counters['frames']} frames, {server.counters['updates']} updates, "
                    f"{server.counters['errors']} errors)", err=True)
+
+
+@offboard.command("replay")
+@click.argument("laps", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--framework", type=click.Choice(["ribe", "ribe-var", "ribe-const", "mc"]), default="ribe", show_default=True,
+              help="Pipeline to run (mc needs ground truth in the logs).")
+@click.option("--hello", "hello_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="The hello.msgpack with the geometry [default: hello.msgpack beside the first lap file].")
+@click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Instead of --hello: a CSV of anchor positions x,y,z (m), one per row, in the logs' anchor order.")
+@click.option("--waypoints", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="With --anchors: a CSV of the closed path's waypoints x,y,z (m).")
+@click.option("--n-basis", type=click.IntRange(min=2), default=50, show_default=True,
+              help="N_b of the piece-wise linear profiles (with --anchors).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
+              help="Directory for theta_j.npz, range_errors_j.npz, trajectory_j.npz and diagnostics.json.")
+def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, out):
+    """Run the server's pipeline over recorded lap logs (LAPS: lap_NNNN.msgpack files, in order).
+
+    The lap-log format is one UWB-IBE/1 iteration_log message per file (protocol/README.md);
+    `uwb-ibe onboard fly --save-logs DIR` writes it. Nothing here assumes the simulator: any
+    rates, 4 to 16 anchors, ranges in any order, no ground truth.
+    """
+    from offboard.replay import hello_from_files, read_message, replay
+    from protocol.messages import ProtocolError
+
+    try:
+        if anchors is not None or waypoints is not None:
+            if anchors is None or waypoints is None:
+                raise click.ClickException("--anchors and --waypoints go together")
+            hello = hello_from_files(anchors, waypoints, framework, n_basis)
+        else:
+            hello_path = hello_file or laps[0].parent / "hello.msgpack"
+            if not hello_path.exists():
+                raise click.ClickException(f"no {hello_path}: give --hello FILE or --anchors/--waypoints CSV files")
+            hello = read_message(hello_path, "hello")["body"]
+
+        def progress(s):
+            d = s["diagnostics"]
+            extra = (f"  reliable precision {d['reliable_precision']:.3f}" if "reliable_precision" in d else "")
+            extra += (f"  MAP error median {d['map_position_error_median']:.3f} m" if "map_position_error_median" in d else "")
+            click.echo(f"lap {s['iteration']:3d} {s['status']:8s} {s['timings'].get('total', 0.0):6.3f} s"
+                       + (f"  ({s['reason']})" if s["reason"] else "") + extra, err=True)
+
+        summaries = replay(hello, sorted(laps), out, framework=framework, progress=progress)
+    except (ValueError, ProtocolError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"wrote {out}: {len(summaries)} laps "
+               f"({sum(s['status'] == 'updated' for s in summaries)} updated)")
 
 
 @main.command()

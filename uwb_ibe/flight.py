@@ -75,14 +75,30 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
                        "baro_std": scenario.sensors.baro_noise}}
 
 
+def _write_message(path, mtype: str, body: dict, seq: int) -> None:
+    """One UWB-IBE/1 message in a file (the on-disk lap-log format), written atomically."""
+    import os
+
+    from protocol.codec import encode
+    from protocol.messages import make_message, validate
+
+    msg = validate(make_message(mtype, "vehicle", seq, body))
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as fh:
+        fh.write(encode(msg))
+    os.replace(tmp, path)
+
+
 def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_lap=None,
-        keep_logs: bool = False, max_lap_factor: float = 3.0) -> FlightResult:
+        keep_logs: bool = False, save_logs=None, max_lap_factor: float = 3.0) -> FlightResult:
     """Fly ``iterations`` laps of ``scenario`` with ``framework``.
 
     link: an ``onboard.link.LinkClient`` for the frameworks that learn offboard. In its
         ``lockstep`` mode each lap's end waits for θ(j) (or its timeout); in ``realtime`` mode
         the simulation is paced to the wall clock and θ is applied when it arrives.
     on_lap: optional callable(metrics_row) for progress.
+    save_logs: a directory to write hello.msgpack and lap_NNNN.msgpack into (the on-disk
+        lap-log format that ``uwb-ibe offboard replay`` reads).
     max_lap_factor: a lap that lasts longer than this × (L / η̇_ref) is ended (and marked
         ``"completed": false``) so a lost vehicle cannot hang the run.
     """
@@ -107,6 +123,12 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         stack.estimator.baro_offset = float(body["baro_offset"])
         return True
 
+    if save_logs is not None:
+        from pathlib import Path
+
+        save_logs = Path(save_logs)
+        save_logs.mkdir(parents=True, exist_ok=True)
+        _write_message(save_logs / "hello.msgpack", "hello", hello_body(scenario, framework), 0)
     if link is not None:
         welcome = link.connect()
         if welcome is not None and "theta_mean" in welcome:
@@ -163,6 +185,10 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
             result.iterations.append(row)
             if keep_logs:
                 result.logs.append(log)
+            if save_logs is not None:
+                _write_message(save_logs / f"lap_{row['iteration']:04d}.msgpack", "iteration_log",
+                               {"iteration": row["iteration"], "baro_offset": float(stack.estimator.baro_offset), **log},
+                               row["iteration"])
             if link is not None:
                 if realtime and len(result.iterations) > 1 and "offboard_latency_s" not in result.iterations[-2]:
                     result.iterations[-2]["degraded"] = True  # its θ never arrived during the next lap
@@ -173,6 +199,11 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
                     row["offboard_latency_s"] = round(_time.perf_counter() - t0, 6)
                     if not apply(body):
                         row["degraded"] = True
+                    if body is not None:
+                        row["offboard"] = {"status": body["status"], **({"reason": body["reason"]} if "reason" in body else {}),
+                                           **{k: v for k, v in body.get("diagnostics", {}).items()
+                                              if isinstance(v, (int, float, str, bool))},
+                                           **{f"time_{k}": v for k, v in body.get("timings", {}).items()}}
                     last_wall = _time.perf_counter()
             if on_lap is not None:
                 on_lap(row)

@@ -1,0 +1,92 @@
+"""Offline replay of recorded laps: the server's pipeline over lap-log files (no socket).
+
+On-disk lap logs (protocol/README.md, section 9): a directory with ``hello.msgpack`` (one encoded
+``hello`` message: anchors, waypoints, parametrization, framework, tuning) and one file per lap,
+``lap_0001.msgpack``, … each holding one encoded ``iteration_log`` message — the same bytes the
+vehicle sends. ``uwb-ibe onboard fly --save-logs DIR`` writes them; a real vehicle's logger can
+write them with ``protocol.codec.encode`` and ``protocol.messages.make_message``.
+
+``replay(hello, lap_files, out_dir)`` runs one session over the laps in order and writes, per lap
+j: ``theta_j.npz`` (θ mean/variance, barometer offset, status), ``range_errors_j.npz`` (time,
+anchor, η, error, reliable), ``trajectory_j.npz`` (the MAP trajectory at the estimator times, for
+the frameworks that have one), and ``diagnostics.json`` for all laps.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from offboard.session import Session
+from protocol.codec import CodecError, decode
+from protocol.messages import ProtocolError, validate
+
+__all__ = ["read_message", "replay", "hello_from_files"]
+
+
+def read_message(path, expected_type: str) -> dict:
+    """Decode and validate one message file; ValueError naming the file on any problem."""
+    path = Path(path)
+    try:
+        msg = validate(decode(path.read_bytes()))
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except (CodecError, ProtocolError) as exc:
+        raise ValueError(f"{path}: not a valid UWB-IBE/1 message: {exc}") from None
+    if msg["type"] != expected_type:
+        raise ValueError(f"{path}: holds a {msg['type']!r} message, expected {expected_type!r}")
+    return msg
+
+
+def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 50,
+                     parametrization: str = "piecewise_linear") -> dict:
+    """A hello body from two CSV files of x, y, z rows (metres): anchors and path waypoints."""
+    body = {"framework": framework, "parametrization": parametrization, "n_basis": int(n_basis)}
+    for key, path in (("anchors", anchors_csv), ("waypoints", waypoints_csv)):
+        try:
+            arr = np.loadtxt(path, delimiter=",", ndmin=2, comments="#")
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: cannot read {key} as CSV rows x, y, z: {exc}") from None
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            raise ValueError(f"{path}: {key} must have 3 columns (x, y, z), got shape {arr.shape}")
+        body[key] = arr.astype(np.float64)
+    return body
+
+
+def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progress=None) -> list:
+    """Run the pipeline over the laps; returns the list of per-lap summaries (also written)."""
+    hello = dict(hello)
+    if framework is not None:
+        hello["framework"] = framework
+    session = Session("replay", hello)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = []
+    for path in lap_files:
+        msg = read_message(path, "iteration_log")
+        body = msg["body"]
+        update = session.process(body)
+        j = int(update["iteration"])
+        np.savez(out / f"theta_{j:04d}.npz", theta_mean=update["theta_mean"], theta_var=update["theta_var"],
+                 baro_offset=update["baro_offset"], status=update["status"],
+                 parametrization=update["parametrization"], n_basis=update["n_basis"])
+        errors = session.last_errors
+        if errors is not None:
+            np.savez(out / f"range_errors_{j:04d}.npz", time=body["range_time"], anchor=errors.anchor,
+                     eta=errors.eta, error=errors.error,
+                     reliable=errors.reliable if errors.reliable is not None else np.ones(errors.error.size, bool))
+            traj = errors.trajectory
+            if traj is not None:
+                t = body["est_time"]
+                np.savez(out / f"trajectory_{j:04d}.npz", time=t, position=traj.position(t),
+                         velocity=traj.velocity(t), quaternion=traj.quaternion(t),
+                         antenna_offset=traj.antenna_offset, baro_offset=traj.baro_offset)
+        summary = {"file": str(path), "iteration": j, "status": update["status"],
+                   "reason": update.get("reason"), "diagnostics": update.get("diagnostics", {}),
+                   "timings": update.get("timings", {}), "baro_offset": update["baro_offset"]}
+        summaries.append(summary)
+        if progress is not None:
+            progress(summary)
+    (out / "diagnostics.json").write_text(json.dumps(summaries, indent=1, default=float) + "\n")
+    return summaries
