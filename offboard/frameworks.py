@@ -11,6 +11,8 @@ and diagnostics. The session feeds the errors to the RLS filter (``offboard.rls`
 * ``ribe-var`` — the same errors; the vehicle uses only the variance profile (F-3).
 * ``ribe-const`` — the errors replaced by their mean per anchor, so the RLS filter learns a
   constant bias (F-4); the vehicle uses only the mean.
+* ``ibe`` — chapter 5: the MAP over all ranges with a bias trajectory per anchor (N_c = 6 or 8
+  control points, tuning ``bias_control_points``), errors of all ranges from its trajectory.
 """
 from __future__ import annotations
 
@@ -184,6 +186,47 @@ def ribe_pipeline(session, log) -> RangeErrors:
     # (the classifier's own verdict, before the refinement, is in diagnostics as classifier_*)
 
 
+def ibe_pipeline(session, log) -> RangeErrors:
+    """Chapter 5: the spline MAP over ALL ranges with a bias trajectory b_a(t) per anchor (a cubic
+    B-spline in time with N_c = ``bias_control_points`` control points over the lap, started at
+    zero), and the range errors (2-2) of every range from the MAP trajectory (not the smoother
+    bias trajectories, which would hide the bias variance)."""
+    import time
+
+    from offboard.spline_map import MapProblem, average_imu, solve_map
+
+    tun = session.tuning
+    t0 = time.perf_counter()
+    period = float(tun["imu_period"]) if tun["imu_period"] > 0 else float(np.median(np.diff(log["est_time"])))
+    t_imu, acc, gyr, count = average_imu(log["imu_time"], log["accel"], log["gyro"], period)
+    problem = MapProblem(t_imu, acc, gyr, count, log["range_time"], log["range_anchor"], log["range"],
+                         log["baro_time"], log["baro_altitude"], session.anchors,
+                         accel_std=tun["accel_std"], gyro_std=tun["gyro_std"], uwb_std=tun["uwb_std"],
+                         baro_std=tun["baro_std"], attitude_prior_std=tun["attitude_prior_std"],
+                         bias_control_points=int(tun["bias_control_points"]),
+                         range_bias_prior_std=float(tun["bias_prior_std"]))
+    result = solve_map(problem, log["est_position"], log["est_quaternion"], log["est_time"],
+                       baro_offset=session.baro_offset, knot_spacing=tun["knot_spacing"])
+    t1 = time.perf_counter()
+    if not result.converged:
+        raise LapRejected(f"the spline MAP did not converge in {result.iterations} iterations "
+                          f"(cost {result.cost[0]:.0f} → {result.cost[-1]:.0f})")
+    p = result.position(log["range_time"])
+    e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
+    eta = session.path.closest(p).eta
+    t2 = time.perf_counter()
+    diag = {"map_converged": True, "map_iterations": int(result.iterations),
+            "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
+            **{f"map_rms_{k}": v for k, v in result.rms.items()}}
+    truth = _truth_at(log, log["range_time"])
+    if truth is not None:
+        err = np.linalg.norm(p - truth, axis=1)
+        diag["map_position_error_median"] = float(np.median(err))
+        diag["map_position_error_p95"] = float(np.percentile(err, 95))
+    return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
+                       {"map": t1 - t0, "errors": t2 - t1}, trajectory=result)
+
+
 def ribe_const_pipeline(session, log) -> RangeErrors:
     """RIBE's errors replaced by their mean per anchor (a constant bias per anchor, F-4)."""
     errors = ribe_pipeline(session, log)
@@ -195,4 +238,5 @@ def ribe_const_pipeline(session, log) -> RangeErrors:
     return errors
 
 
-PIPELINES = {"mc": mc_pipeline, "ribe": ribe_pipeline, "ribe-var": ribe_pipeline, "ribe-const": ribe_const_pipeline}
+PIPELINES = {"mc": mc_pipeline, "ribe": ribe_pipeline, "ribe-var": ribe_pipeline, "ribe-const": ribe_const_pipeline,
+             "ibe": ibe_pipeline}

@@ -40,6 +40,8 @@ TUNING_DEFAULTS = {
     "vote_window": 9,             # subsequences in the classifier's temporal vote (≤ 1: off)
     "vote_threshold": 0.3,        # an anchor excluded in ≥ this share of them is unreliable there
     "max_range_gap": 1.0,         # s, a longer gap between ranges makes the lap unusable for RIBE
+    "bias_control_points": 6,     # IBE: N_c control points of each anchor's bias trajectory (5-1)
+    "bias_prior_std": 0.0,        # IBE: zero-mean prior std of those control points, m (0: none, as the thesis)
 }
 
 

@@ -126,10 +126,12 @@ def _imu_residual(cp, cq, w0, w1, w2, acc, gyr, inv_acc, inv_gyr):
     return torch.cat([(acc - f) * inv_acc, (gyr - omega) * inv_gyr])
 
 
-def _range_residual(cp, offset, w0, anchor, z, inv_std):
-    """(6-8): cp (4, 3) local control points, offset o_a (scalar tensor)."""
+def _range_residual(cp, bias, w0, wb, anchor, z, inv_std):
+    """(6-8) / (5-5): cp (4, 3) local control points; bias (L,) the range-bias parameters this
+    range touches with weights wb (L,): RIBE's antenna offset o_a (L = 1, wb = 1) or IBE's 4
+    local control points of the anchor's bias trajectory b_a(t)."""
     d = anchor - w0 @ cp
-    return ((z - torch.sqrt(d @ d) - offset) * inv_std).reshape(1)
+    return ((z - torch.sqrt(d @ d) - wb @ bias) * inv_std).reshape(1)
 
 
 def _baro_residual(cpz, offset, w0, z, inv_std):
@@ -152,8 +154,8 @@ def _with_value(f):
 
 _J_IMU = vmap(jacfwd(_with_value(_imu_residual), argnums=(0, 1), has_aux=True), in_dims=(0, 0, 0, 0, 0, 0, 0, None, None))
 _F_IMU = vmap(_imu_residual, in_dims=(0, 0, 0, 0, 0, 0, 0, None, None))
-_J_RANGE = vmap(jacfwd(_with_value(_range_residual), argnums=(0, 1), has_aux=True), in_dims=(0, 0, 0, 0, 0, None))
-_F_RANGE = vmap(_range_residual, in_dims=(0, 0, 0, 0, 0, None))
+_J_RANGE = vmap(jacfwd(_with_value(_range_residual), argnums=(0, 1), has_aux=True), in_dims=(0, 0, 0, 0, 0, 0, None))
+_F_RANGE = vmap(_range_residual, in_dims=(0, 0, 0, 0, 0, 0, None))
 _J_BARO = vmap(jacfwd(_with_value(_baro_residual), argnums=(0, 1), has_aux=True), in_dims=(0, None, 0, 0, None))
 _F_BARO = vmap(_baro_residual, in_dims=(0, None, 0, 0, None))
 _J_NORM = vmap(jacfwd(_with_value(_norm_residual), has_aux=True), in_dims=(0, 0, None, None))
@@ -168,6 +170,9 @@ class MapProblem:
     imu_time (Ni,), accel (Ni, 3), gyro (Ni, 3): averaged IMU; imu_count (Ni,) raw samples per
     average (the noise of an average is σ/√count). range_time/anchor/range (Nr,): the ranges used
     (RIBE: the reliable ones). baro_time/altitude (Nz,). anchors (A, 3).
+    bias_control_points: 0 — one constant antenna offset o_a per anchor (RIBE, (6-8)); N_c ≥ 4 —
+    a bias trajectory b_a(t) per anchor, a uniform cubic B-spline in time with N_c control points
+    over the lap (IBE, (5-5)). range_bias_prior_std: optional zero-mean prior on those parameters.
     """
 
     imu_time: np.ndarray
@@ -186,12 +191,14 @@ class MapProblem:
     baro_std: float = 0.44
     quaternion_norm_weight: float = 10.0
     attitude_prior_std: float = 0.0
-    antenna_offset_prior_std: float = 0.0
+    range_bias_prior_std: float = 0.0
+    bias_control_points: int = 0
 
 
 @dataclass
 class MapResult:
-    """position_control (K, 3), quaternion_control (K, 4), antenna_offset (A,) m, baro_offset m,
+    """position_control (K, 3), quaternion_control (K, 4), antenna_offset (A,) m (RIBE) or
+    bias_control (A, N_c) m (IBE), baro_offset m,
     the spline, converged, iterations, cost history (½‖r‖²), residual rms per measurement type,
     and the wall time s."""
 
@@ -200,6 +207,7 @@ class MapResult:
     quaternion_control: np.ndarray
     antenna_offset: np.ndarray
     baro_offset: float
+    bias_control: np.ndarray | None
     converged: bool
     iterations: int
     cost: list = field(default_factory=list)
@@ -218,14 +226,18 @@ class MapResult:
 
 
 class _Assembler:
-    """Index bookkeeping: x = [c_p (K·3), c_q (K·4), o_uwb (A), o_bar (1)]."""
+    """Index bookkeeping: x = [c_p (K·3), c_q (K·4), range bias (A·L), o_bar (1)], L = 1 (antenna
+    offsets) or N_c (bias trajectories)."""
 
     def __init__(self, spline, problem: MapProblem):
         self.K = spline.n_control
         self.A = problem.anchors.shape[0]
-        self.n = 7 * self.K + self.A + 1
+        self.L = problem.bias_control_points if problem.bias_control_points else 1
+        if problem.bias_control_points and problem.bias_control_points < 4:
+            raise ValueError("bias_control_points must be 0 (offsets) or at least 4 (a cubic B-spline)")
+        self.n = 7 * self.K + self.A * self.L + 1
         self.o_uwb = 7 * self.K
-        self.o_bar = 7 * self.K + self.A
+        self.o_bar = 7 * self.K + self.A * self.L
         P = problem
         tt = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))
         # IMU
@@ -240,7 +252,15 @@ class _Assembler:
         i, w0 = spline.basis(P.range_time, 0)
         self.rng_i = i
         self.rng_anchor = np.asarray(P.range_anchor, dtype=np.int64)
-        self.rng = (tt(w0), tt(P.anchors[self.rng_anchor]), tt(P.range))
+        if self.L == 1:
+            wb = np.ones((len(i), 1))
+            self.rng_bias_idx = self.rng_anchor[:, None]
+        else:
+            self.bias_spline = UniformCubicBSpline(spline.t0, spline.t0 + spline.n_segments * spline.dt,
+                                                   spline.n_segments * spline.dt / (self.L - 3))
+            ib, wb = self.bias_spline.basis(P.range_time, 0)
+            self.rng_bias_idx = self.rng_anchor[:, None] * self.L + ib[:, None] + np.arange(4)
+        self.rng = (tt(w0), tt(wb), tt(P.anchors[self.rng_anchor]), tt(P.range))
         self.inv_uwb = 1.0 / P.uwb_std
         # barometer
         i, w0 = spline.basis(P.baro_time, 0)
@@ -250,7 +270,7 @@ class _Assembler:
         self.norm_w = float(P.quaternion_norm_weight)
         self.prior_w = 1.0 / P.attitude_prior_std if P.attitude_prior_std > 0 else 0.0
         self.cq0 = None  # set by solve_map: the starting quaternion control points
-        self.offset_prior_w = 1.0 / P.antenna_offset_prior_std if P.antenna_offset_prior_std > 0 else 0.0
+        self.offset_prior_w = 1.0 / P.range_bias_prior_std if P.range_bias_prior_std > 0 else 0.0
         # column index tables
         j4 = np.arange(4)
         self.imu_cols = np.concatenate([
@@ -258,7 +278,7 @@ class _Assembler:
             (3 * self.K + 4 * (self.imu_i[:, None] + j4)[:, :, None] + np.arange(4)).reshape(-1, 16)], axis=1)
         self.rng_cols = np.concatenate([
             (3 * (self.rng_i[:, None] + j4)[:, :, None] + np.arange(3)).reshape(-1, 12),
-            (self.o_uwb + self.rng_anchor)[:, None]], axis=1)
+            self.o_uwb + self.rng_bias_idx], axis=1)
         self.bar_cols = np.concatenate([3 * (self.bar_i[:, None] + j4) + 2,
                                         np.full((len(self.bar_i), 1), self.o_bar)], axis=1)
         self.norm_cols = 3 * self.K + 4 * np.arange(self.K)[:, None] + np.arange(4)
@@ -274,16 +294,16 @@ class _Assembler:
         if not hasattr(self, "_idx"):
             j4 = torch.arange(4)
             self._idx = (torch.as_tensor(self.imu_i)[:, None] + j4, torch.as_tensor(self.rng_i)[:, None] + j4,
-                         torch.as_tensor(self.bar_i)[:, None] + j4, torch.as_tensor(self.rng_anchor))
-        imu_idx, rng_idx, bar_idx, anchor = self._idx
-        return (cp[imu_idx], cq[imu_idx], cp[rng_idx], o_uwb[anchor], cp[:, 2][bar_idx], o_bar, cq)
+                         torch.as_tensor(self.bar_i)[:, None] + j4, torch.as_tensor(self.rng_bias_idx))
+        imu_idx, rng_idx, bar_idx, bias_idx = self._idx
+        return (cp[imu_idx], cq[imu_idx], cp[rng_idx], o_uwb[bias_idx], cp[:, 2][bar_idx], o_bar, cq)
 
     def residuals(self, x):
         """Whitened residual blocks (imu (Ni, 6), range (Nr,), baro (Nz,), norm (K,))."""
         cpi, cqi, cpr, o_r, cpb, o_b, cq = self._local(x)
         w0, w1, w2, acc, gyr = self.imu
         r_imu = _F_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0) * self.imu_scale
-        r_rng = _F_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.inv_uwb)[:, 0]
+        r_rng = _F_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.rng[3], self.inv_uwb)[:, 0]
         r_bar = _F_BARO(cpb, o_b, self.bar[0], self.bar[1], self.inv_bar)[:, 0]
         r_norm = _F_NORM(cq, self.cq0, self.norm_w, self.prior_w).reshape(-1)
         r_norm = torch.cat([r_norm, torch.as_tensor(x)[self.o_uwb: self.o_bar] * self.offset_prior_w])
@@ -299,9 +319,9 @@ class _Assembler:
         (J_imu_p, J_imu_q), r_imu = _J_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0)
         r_imu = r_imu * self.imu_scale
         J_imu = torch.cat([J_imu_p.reshape(-1, 6, 12), J_imu_q.reshape(-1, 6, 16)], dim=2) * self.imu_scale[:, :, None]
-        (J_rp, J_ro), r_rng = _J_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.inv_uwb)
+        (J_rp, J_ro), r_rng = _J_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.rng[3], self.inv_uwb)
         r_rng = r_rng[:, 0]
-        J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, 1)], dim=1)
+        J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, 4 if self.L > 1 else 1)], dim=1)
         (J_bp, J_bo), r_bar = _J_BARO(cpb, o_b, self.bar[0], self.bar[1], self.inv_bar)
         r_bar = r_bar[:, 0]
         J_bar = torch.cat([J_bp.reshape(-1, 4), J_bo.reshape(-1, 1)], dim=1)
@@ -309,7 +329,7 @@ class _Assembler:
         J_norm = J_norm.reshape(-1, 4)
         r_norm = r_norm.reshape(-1)
         n_imu, n_rng, n_bar = r_imu.numel(), r_rng.numel(), r_bar.numel()
-        m = n_imu + n_rng + n_bar + 5 * self.K + self.A
+        m = n_imu + n_rng + n_bar + 5 * self.K + self.A * self.L
         J = np.zeros((m, self.n))
         rows = np.arange(n_imu).reshape(-1, 6)
         J[rows[:, :, None], self.imu_cols[:, None, :]] = J_imu.numpy()
@@ -320,8 +340,8 @@ class _Assembler:
         o += n_bar
         J[(o + np.arange(5 * self.K))[:, None], np.repeat(self.norm_cols, 5, axis=0)] = J_norm.numpy()
         o += 5 * self.K
-        # prior o_a ~ N(0, antenna_offset_prior_std²): linear
-        J[o + np.arange(self.A), self.o_uwb + np.arange(self.A)] = self.offset_prior_w
+        # zero-mean prior on the range-bias parameters (range_bias_prior_std): linear
+        J[o + np.arange(self.A * self.L), self.o_uwb + np.arange(self.A * self.L)] = self.offset_prior_w
         r_off = torch.as_tensor(x)[self.o_uwb: self.o_bar].numpy() * self.offset_prior_w
         r = np.concatenate([r_imu.reshape(-1).numpy(), r_rng.numpy(), r_bar.numpy(), r_norm.numpy(), r_off])
         return r, J
@@ -347,7 +367,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     cq /= np.linalg.norm(cq, axis=1, keepdims=True)
     asm = _Assembler(spline, problem)
     asm.cq0 = torch.as_tensor(cq.copy())
-    x = np.concatenate([cp.ravel(), cq.ravel(), np.zeros(asm.A), [baro_offset]])
+    x = np.concatenate([cp.ravel(), cq.ravel(), np.zeros(asm.A * asm.L), [baro_offset]])
     cost = asm.cost(torch.as_tensor(x))
     history = [cost]
     mu = 1e-2
@@ -390,6 +410,8 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     K, A = asm.K, asm.A
     return MapResult(spline=spline, position_control=x[: 3 * K].reshape(K, 3),
                      quaternion_control=x[3 * K: 7 * K].reshape(K, 4),
-                     antenna_offset=x[7 * K: 7 * K + A].copy(), baro_offset=float(x[-1]),
+                     antenna_offset=x[7 * K: 7 * K + A].copy() if asm.L == 1 else np.zeros(A),
+                     bias_control=x[7 * K: 7 * K + A * asm.L].reshape(A, asm.L).copy() if asm.L > 1 else None,
+                     baro_offset=float(x[-1]),
                      converged=converged, iterations=it, cost=history, rms=rms,
                      seconds=time.perf_counter() - wall0)

@@ -30,7 +30,7 @@ G = np.array([0.0, 0.0, -9.81])
 
 # ---------------------------------------------------------------------- synthetic lap
 # A figure-eight (lissajous) loop of ≈ 18 m flown in T = 17 m / 1.5 m/s ≈ 11.3 s (thesis: a ≈ 17 m
-# loop at 1.5 m/s); speeds 0.3–2.4 m/s, accelerations up to ≈ 1.9 m/s².
+# loop at 1.5 m/s); speeds 1.1–2.4 m/s, accelerations up to ≈ 2 m/s².
 T_LAP = 17.0 / 1.5
 OMEGA = 2 * np.pi / T_LAP
 
@@ -126,8 +126,8 @@ def make_problem(t_end=T_LAP, rng=None, imu_period=IMU_PERIOD):
 
 
 def onboard_guess(t_end=T_LAP):
-    """An onboard-like start at 100 Hz: position off by a smooth ≈ 7 cm error, attitude by a
-    smooth rotation of up to 3.4°."""
+    """An onboard-like start at 100 Hz: position off by a smooth error of 1–10 cm (≈ 7 cm typical),
+    attitude by a smooth rotation of up to 4°."""
     te = np.arange(int(round(t_end * 100)) + 1) / 100.0
     pe = true_position(te) + 0.07 * np.stack([np.sin(0.9 * te + 1.0), np.cos(1.3 * te),
                                               0.5 * np.sin(0.7 * te + 2.0)], axis=1)
@@ -216,13 +216,18 @@ def test_fit_reproduces_a_cubic_polynomial():
     poly = lambda tt: np.stack([tt ** k for k in range(4)], axis=1) @ coef
     t_fit = np.sort(rng.uniform(0.5, 9.5, 2000))
     t_chk = rng.uniform(0.5, 9.5, 500)
-    for ridge, tol in ((0.0, 1e-9), (1e-6, 1e-6)):  # the default ridge biases by ~1e-8 relative
-        c = s.fit(t_fit, poly(t_fit), ridge=ridge)
-        scale = np.abs(poly(t_chk)).max()
-        np.testing.assert_allclose(s.evaluate(c, t_chk), poly(t_chk), atol=tol * scale)
-    c = s.fit(t_fit, poly(t_fit))
     dpoly = np.stack([np.zeros_like(t_chk), np.ones_like(t_chk), 2 * t_chk, 3 * t_chk ** 2], axis=1) @ coef
-    np.testing.assert_allclose(s.evaluate(c, t_chk, 1), dpoly, atol=1e-5 * np.abs(dpoly).max())
+    scale, dscale = np.abs(poly(t_chk)).max(), np.abs(dpoly).max()
+    c = s.fit(t_fit, poly(t_fit), ridge=0.0)  # plain least squares: exact
+    np.testing.assert_allclose(s.evaluate(c, t_chk), poly(t_chk), atol=1e-11 * scale)
+    np.testing.assert_allclose(s.evaluate(c, t_chk, 1), dpoly, atol=1e-10 * dscale)
+    ddpoly = np.stack([np.zeros_like(t_chk), np.zeros_like(t_chk), np.full_like(t_chk, 2.0), 6 * t_chk], axis=1) @ coef
+    np.testing.assert_allclose(s.evaluate(c, t_chk, 2), ddpoly, atol=1e-9 * np.abs(ddpoly).max())
+    # the default ridge (1e-6, absolute) shrinks the weakly supported end control points a little:
+    # observed 8e-7 relative in value, 4e-5 in the first derivative
+    c = s.fit(t_fit, poly(t_fit))
+    np.testing.assert_allclose(s.evaluate(c, t_chk), poly(t_chk), atol=1e-5 * scale)
+    np.testing.assert_allclose(s.evaluate(c, t_chk, 1), dpoly, atol=3e-4 * dscale)
 
 
 # ---------------------------------------------------------------------- 2. measurement models
@@ -304,13 +309,18 @@ def test_range_baro_and_norm_residuals():
     for k in range(t.size):
         idx = i[k] + np.arange(4)
         a, z, o = ANCHORS[k], 4.2 + k, 0.037 * (k - 1)
-        r = sm._range_residual(torch.as_tensor(cp[idx]), torch.tensor(o, dtype=torch.float64),
-                               torch.as_tensor(w0[k]), torch.as_tensor(a), torch.tensor(z, dtype=torch.float64),
-                               1 / 0.05).numpy()
+        tz = lambda v: torch.tensor(v, dtype=torch.float64)
+        # RIBE: one antenna offset (L = 1, weight 1)
+        r = sm._range_residual(torch.as_tensor(cp[idx]), tz([o]), torch.as_tensor(w0[k]), tz([1.0]),
+                               torch.as_tensor(a), tz(z), 1 / 0.05).numpy()
         assert r.shape == (1,)
         np.testing.assert_allclose(r[0], (z - np.linalg.norm(a - p[k]) - o) / 0.05, rtol=1e-12)
-        rb = sm._baro_residual(torch.as_tensor(cp[idx, 2]), torch.tensor(o, dtype=torch.float64),
-                               torch.as_tensor(w0[k]), torch.tensor(z, dtype=torch.float64), 1 / 0.44).numpy()
+        # IBE: 4 local bias control points with their basis weights
+        b, wb = rng.normal(0, 0.1, 4), rng.uniform(0, 1, 4)
+        r = sm._range_residual(torch.as_tensor(cp[idx]), torch.as_tensor(b), torch.as_tensor(w0[k]),
+                               torch.as_tensor(wb), torch.as_tensor(a), tz(z), 1 / 0.05).numpy()
+        np.testing.assert_allclose(r[0], (z - np.linalg.norm(a - p[k]) - wb @ b) / 0.05, rtol=1e-12)
+        rb = sm._baro_residual(torch.as_tensor(cp[idx, 2]), tz(o), torch.as_tensor(w0[k]), tz(z), 1 / 0.44).numpy()
         np.testing.assert_allclose(rb[0], (z - p[k, 2] - o) / 0.44, rtol=1e-12)
     c, c0 = rng.standard_normal(4), rng.standard_normal(4)
     rn = sm._norm_residual(torch.as_tensor(c), torch.as_tensor(c0), 10.0, 3.0).numpy()
@@ -318,14 +328,16 @@ def test_range_baro_and_norm_residuals():
 
 
 # ---------------------------------------------------------------------- 3. Jacobian
-@pytest.fixture(scope="module")
-def assembler_near_solution():
-    """A 3 s problem with noisy data, both priors active, at x = truth fit + perturbation."""
+@pytest.fixture(scope="module", params=[0, 6], ids=["antenna_offsets", "bias_trajectories"])
+def assembler_near_solution(request):
+    """A 3 s problem with noisy data, both priors active, at x = truth fit + perturbation; range
+    biases as one offset per anchor (RIBE) or as 6-control-point bias trajectories (IBE)."""
     rng = np.random.default_rng(7)
     t_end = 3.0
     P = make_problem(t_end, rng=rng)
     P.attitude_prior_std = 0.02
-    P.antenna_offset_prior_std = 0.05
+    P.range_bias_prior_std = 0.05
+    P.bias_control_points = request.param
     s = UniformCubicBSpline(0.0, t_end, 0.5)
     t = np.arange(3001) / 1000.0
     cp = s.fit(t, true_position(t)) + 0.01 * rng.standard_normal((s.n_control, 3))
@@ -333,8 +345,9 @@ def assembler_near_solution():
     asm = sm._Assembler(s, P)
     cq0 = s.fit(t, true_quaternion(t)) + 0.02 * rng.standard_normal((s.n_control, 4))
     asm.cq0 = torch.as_tensor(cq0 / np.linalg.norm(cq0, axis=1, keepdims=True))
-    x = np.concatenate([cp.ravel(), cq.ravel(), ANTENNA_OFFSET + 0.005 * rng.standard_normal(len(ANCHORS)),
-                        [BARO_OFFSET + 0.02]])
+    L = max(1, request.param)
+    bias = np.repeat(ANTENNA_OFFSET, L) + 0.005 * rng.standard_normal(len(ANCHORS) * L)
+    x = np.concatenate([cp.ravel(), cq.ravel(), bias, [BARO_OFFSET + 0.02]])
     assert x.size == asm.n
     return asm, x
 
@@ -353,6 +366,28 @@ def test_linearize_residual_matches_residuals(assembler_near_solution):
     np.testing.assert_allclose(asm.cost(torch.as_tensor(x)), 0.5 * ref @ ref, rtol=1e-12)
 
 
+def test_assembled_range_and_baro_residuals_match_formulas(assembler_near_solution):
+    """Each range uses its own anchor's offset (or its anchor's bias trajectory b_a(t), evaluated
+    here with scipy's BSpline on the lap-long uniform knot vector of L − 3 segments)."""
+    asm, x = assembler_near_solution
+    _, r_rng, r_bar, _ = (v.numpy() for v in asm.residuals(torch.as_tensor(x)))
+    P = make_problem(3.0, rng=np.random.default_rng(7))  # the same data as the fixture
+    s = UniformCubicBSpline(0.0, 3.0, 0.5)
+    K, A, L = asm.K, asm.A, asm.L
+    p = s.evaluate(x[:3 * K].reshape(K, 3), P.range_time)
+    bias = x[7 * K:7 * K + A * L].reshape(A, L)
+    if L == 1:
+        b = bias[P.range_anchor, 0]
+    else:
+        dt_b = 3.0 / (L - 3)
+        knots = dt_b * np.arange(-3, L + 1)
+        b = np.array([BSpline(knots, bias[a], 3)(t) for t, a in zip(P.range_time, P.range_anchor)])
+    ref = (P.range - np.linalg.norm(ANCHORS[P.range_anchor] - p, axis=1) - b) / NOISE["uwb"]
+    np.testing.assert_allclose(r_rng, ref, rtol=1e-10, atol=1e-10)
+    z = s.evaluate(x[:3 * K].reshape(K, 3), P.baro_time)[:, 2]
+    np.testing.assert_allclose(r_bar, (P.baro_altitude - z - x[-1]) / NOISE["baro"], rtol=1e-10, atol=1e-10)
+
+
 def test_jacobian_matches_central_differences(assembler_near_solution):
     asm, x = assembler_near_solution
     _, J = asm.linearize(torch.as_tensor(x))
@@ -369,7 +404,8 @@ def test_jacobian_matches_central_differences(assembler_near_solution):
     # the structure: every block is non-trivial and the column layout is the documented one
     K, A = asm.K, asm.A
     assert np.abs(J[:, :3 * K]).max() > 0 and np.abs(J[:, 3 * K:7 * K]).max() > 0
-    assert np.abs(J[:, 7 * K:7 * K + A]).max() > 0 and np.abs(J[:, -1]).max() > 0
+    assert np.abs(J[:, 7 * K:asm.o_bar]).max() > 0 and np.abs(J[:, -1]).max() > 0
+    assert asm.o_bar == 7 * K + A * asm.L
 
 
 def test_gradient_matches_cost_differences(assembler_near_solution):

@@ -13,7 +13,7 @@ import click
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
 FRAMEWORKS_LOCAL = ("truth", "base", "oracle")
-FRAMEWORKS_ALL = FRAMEWORKS_LOCAL + ("mc", "ribe", "ribe-var", "ribe-const")
+FRAMEWORKS_ALL = FRAMEWORKS_LOCAL + ("mc", "ribe", "ribe-var", "ribe-const", "ibe")
 
 
 def _load_scenario(setup: str):

@@ -33,7 +33,7 @@ from sim.world import CONTROL_RATE, World
 __all__ = ["LOCAL_FRAMEWORKS", "SERVER_FRAMEWORKS", "FlightResult", "fly", "hello_body", "FlightDiverged"]
 
 LOCAL_FRAMEWORKS = ("truth", "base", "oracle")
-SERVER_FRAMEWORKS = ("mc", "ribe", "ribe-var", "ribe-const")
+SERVER_FRAMEWORKS = ("mc", "ribe", "ribe-var", "ribe-const", "ibe")
 
 
 class FlightDiverged(RuntimeError):
