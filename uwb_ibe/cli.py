@@ -171,7 +171,7 @@ def offboard_serve(bind, max_message, quiet):
 
 @offboard.command("replay")
 @click.argument("laps", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--framework", type=click.Choice(["ribe", "ribe-var", "ribe-const", "mc"]), default="ribe", show_default=True,
+@click.option("--framework", type=click.Choice(["ribe", "ribe-var", "ribe-const", "ibe", "mc"]), default="ribe", show_default=True,
               help="Pipeline to run (mc needs ground truth in the logs).")
 @click.option("--hello", "hello_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="The hello.msgpack with the geometry [default: hello.msgpack beside the first lap file].")
@@ -223,8 +223,8 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
               help="Directory for the runs' metrics.json files and the plot.")
 @click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True, help="Laps per run.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
-@click.option("--framework", type=click.Choice(["mc"]), default="mc", show_default=True,
-              help="The learning framework the vehicle flies with the server.")
+@click.option("--framework", type=click.Choice(["ribe", "mc", "ibe", "ribe-var", "ribe-const"]), default="ribe",
+              show_default=True, help="The learning framework the vehicle flies with the server.")
 def demo(out, iterations, seed, framework):
     """Start a server and a vehicle as two processes on loopback and fly setup A.
 
