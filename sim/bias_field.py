@@ -19,7 +19,7 @@ import numpy as np
 from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares
 from sim.nlos import line_of_sight, nlos_bias_and_std
 
-__all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "true_profiles"]
+__all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "true_profiles", "true_range_error_profile"]
 
 
 class AlongPathProfile:
@@ -98,3 +98,12 @@ def true_profiles(scenario, path, n_basis: int = 50) -> BiasProfiles:
     mean = np.stack([fit_least_squares(param, prof.eta, prof.bias[a] + scenario.antenna_offsets[a]) for a in range(A)])
     var = np.stack([fit_least_squares(param, prof.eta, prof.std[a] ** 2) for a in range(A)])
     return BiasProfiles(param, mean, np.maximum(var, 0.0), variance_floor=0.0)
+
+
+def true_range_error_profile(scenario, path, n_samples: int = 1000):
+    """(eta (S,), mean (A, S), std (A, S)) of the range error on the path: bias + antenna offset,
+    and the total noise std √(σ_uwb² + σ_nlos²) (for plots against learned profiles)."""
+    prof = along_path_profile(scenario, path, n_samples)
+    mean = prof.bias + scenario.antenna_offsets[:, None]
+    std = np.sqrt(scenario.sensors.uwb_noise ** 2 + prof.std ** 2)
+    return prof.eta, mean, std

@@ -6,6 +6,8 @@ together; neither imports the other.
 from __future__ import annotations
 
 import sys
+
+import numpy as np
 from pathlib import Path
 
 import click
@@ -337,7 +339,26 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
     rows = summarise(docs, (lo, hi))
     click.echo(write_summary(rows, out))
     plot_compare(docs, out / "laps.png", title=f"setup {scenario.name}, {seeds} seed(s)")
-    click.echo(f"wrote {out}/summary.md, {out}/summary.csv, {out}/laps.png")
+    written = [f"{out}/summary.md", f"{out}/summary.csv", f"{out}/laps.png"]
+    learned = {}
+    for fw in names:
+        f = out / fw / "seed0" / "theta.npz"
+        if f.exists():
+            from protocol.bias import BiasProfiles, make_parametrization
+
+            z = np.load(f)
+            param = make_parametrization(str(z["kind"]), int(z["n_basis"]), float(z["path_length"]))
+            learned[fw] = BiasProfiles(param, z["theta_mean"], z["theta_var"], float(z["variance_floor"]))
+    if learned:
+        from protocol.path import ReferencePath
+        from sim.bias_field import true_range_error_profile
+        from uwb_ibe.plots import plot_profiles
+
+        truth = true_range_error_profile(scenario, ReferencePath(scenario.waypoints))
+        plot_profiles(truth, learned, out / "profiles.png",
+                      title=f"setup {scenario.name}: learned bias profiles after {iterations} laps (seed 0)")
+        written.append(f"{out}/profiles.png")
+    click.echo("wrote " + ", ".join(written))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -51,6 +51,11 @@ def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | N
     if out is not None:
         Path(out).mkdir(parents=True, exist_ok=True)
         write_json_atomic(Path(out) / "metrics.json", doc)
+        if result.bias is not None:
+            b = result.bias
+            np.savez(Path(out) / "theta.npz", theta_mean=b.theta_mean, theta_var=b.theta_var,
+                     kind=b.parametrization.kind, n_basis=b.parametrization.n_basis,
+                     path_length=b.parametrization.path_length, variance_floor=b.variance_floor)
     return doc
 
 

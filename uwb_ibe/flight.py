@@ -50,6 +50,7 @@ class FlightResult:
     wall_time_s: float = 0.0
     logs: list = field(default_factory=list)
     timing: dict = field(default_factory=dict)
+    bias: object = None  # the BiasProfiles the vehicle flew the last lap with (None: none)
 
 
 def estimator_config_for(scenario) -> EstimatorConfig:
@@ -210,6 +211,7 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
             lap_start = world.time
     result.sim_time_s = world.time
     result.wall_time_s = _time.perf_counter() - wall0
+    result.bias = stack.bias
     result.timing = {"dynamics_and_sensors": sim_wall, **stack.timing}
     if realtime:
         result.timing["worst_step_interval"] = worst_step

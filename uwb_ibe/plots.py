@@ -7,7 +7,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_laps", "plot_compare"]
+__all__ = ["plot_laps", "plot_compare", "plot_profiles"]
 
 _PANELS = (("mae_p", "MAE p (m)"), ("mae_v", "MAE v (m/s)"), ("mae_xi", "MAE ξ (m)"), ("mae_xi_dot", "MAE ξ̇ (m/s)"))
 
@@ -71,6 +71,43 @@ def plot_compare(docs: dict, path, title: str = "", bands=("base", "mc")) -> Non
     for ax in axes[1]:
         ax.set_xlabel("iteration (lap)")
     axes[0, 0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_profiles(truth, learned: dict, path, title: str = "") -> None:
+    """Fig. 2-2 / A-2 style, one panel per anchor: the true along-path range error (mean ± std:
+    bias + antenna offset, and the NLOS and LOS noise) against each learned profile's
+    b̄(η) ± σ(η). truth: (eta (S,), mean (A, S), std (A, S)); learned: label → BiasProfiles."""
+    eta, mean, std = truth
+    A = mean.shape[0]
+    cols = min(4, A)
+    rows = int(np.ceil(A / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), sharex=True, squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for a in range(A):
+        ax = axes.ravel()[a]
+        ax.fill_between(eta, mean[a] - std[a], mean[a] + std[a], color="k", alpha=0.15, label="truth ± std")
+        ax.plot(eta, mean[a], color="k", lw=1.2)
+        for k, (name, prof) in enumerate(learned.items()):
+            m, v = prof.mean_and_variance(a, eta)
+            s = np.sqrt(np.maximum(v, 0.0))
+            c = colours[k % len(colours)]
+            ax.plot(eta, m, color=c, lw=1.2, label=f"{name} b̄ ± σ")
+            ax.plot(eta, m + s, color=c, lw=0.6, ls="--")
+            ax.plot(eta, m - s, color=c, lw=0.6, ls="--")
+        ax.set_title(f"anchor {a}", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[A:]:
+        ax.axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("η (m)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("range error (m)")
+    axes.ravel()[0].legend(fontsize=7)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
