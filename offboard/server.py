@@ -12,6 +12,7 @@ import threading
 import time
 
 from offboard.session import Session
+from offboard.state import StateError, load_states, save_state
 from protocol.codec import CodecError, decode, encode
 from protocol.messages import ProtocolError, make_message, validate
 from protocol.transport import DEFAULT_MAX_MESSAGE, ServerTransport
@@ -29,12 +30,21 @@ class OffboardServer:
     """
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
-                 log=None, transport=None):
+                 log=None, transport=None, state_dir=None):
         self.max_message = int(max_message)
+        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self.state_dir = state_dir
+        self.sessions: dict[str, Session] = {}
+        if state_dir is not None:
+            # refuse to start on a corrupt or foreign state file (StateError) before binding
+            for vehicle, state in load_states(state_dir).items():
+                try:
+                    self.sessions[vehicle] = Session.from_state(state)
+                except (ValueError, KeyError, ProtocolError) as exc:
+                    raise StateError(f"state of vehicle {vehicle!r} in {state_dir} does not fit its hello: {exc}") from None
+                self.log(f"session {vehicle!r}: loaded from {state_dir} at iteration {self.sessions[vehicle].iteration}")
         self.transport = transport or ServerTransport(endpoint, max_message=self.max_message)
         self.endpoint = self.transport.endpoint
-        self.sessions: dict[str, Session] = {}
-        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.counters = {"frames": 0, "errors": 0, "updates": 0}
         self._seq = 0
 
@@ -86,6 +96,8 @@ class OffboardServer:
             if session is None:
                 raise ProtocolError("no_session", f"vehicle {vehicle!r} sent an iteration_log before hello")
             body_out = session.process(body)
+            if self.state_dir is not None:
+                save_state(self.state_dir, session.to_state())  # before the reply: a lost reply loses nothing
             self.counters["updates"] += 1
             status = body_out["status"]
             self.log(f"session {vehicle!r}: lap {body_out['iteration']} {status}"

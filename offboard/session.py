@@ -50,6 +50,7 @@ class Session:
 
     def __init__(self, vehicle: str, hello: dict):
         self.vehicle = vehicle
+        self.hello = hello
         self.framework = hello["framework"]
         if self.framework not in PIPELINES:
             raise ProtocolError("unsupported", f"framework {self.framework!r} is not served "
@@ -83,6 +84,25 @@ class Session:
         self.last_update = None
         self.last_errors = None  # the RangeErrors of the last processed lap (replay writes them)
         self.seq = 0
+
+    def to_state(self) -> dict:
+        """What ``offboard.state`` writes: enough to resume exactly where the session was."""
+        return {"vehicle": self.vehicle, "hello": self.hello, "iteration": self.iteration,
+                "baro_offset": float(self.baro_offset), "filter": self.filter.state(),
+                "last_update": self.last_update, "seq": self.seq}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "Session":
+        """A session resumed from ``to_state()``; ValueError if the state does not fit its hello."""
+        session = cls(state["vehicle"], state["hello"])
+        session.filter.load_state(state["filter"])
+        session.iteration = int(state["iteration"])
+        session.baro_offset = float(state["baro_offset"])
+        session.last_update = state["last_update"]
+        session.seq = int(state.get("seq", 0))
+        if session.filter.iterations:
+            session.profiles = session.filter.profiles()
+        return session
 
     @property
     def n_anchors(self) -> int:

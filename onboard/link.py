@@ -41,7 +41,7 @@ class LinkClient:
     """
 
     def __init__(self, server: str, vehicle: str, hello_body: dict, timeout_s: float = 30.0,
-                 mode: str = "lockstep", log=None, transport=None):
+                 mode: str = "lockstep", log=None, transport=None, resend_s: float = 2.0):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.server = server
@@ -57,6 +57,8 @@ class LinkClient:
         self._warned = False
         self._pending = None       # (seq, iteration) of the log whose update we wait for
         self.last_iteration = 0    # iteration of the last θ received
+        self.resend_s = float(resend_s)  # lockstep: re-send an unanswered log this often
+        self._lost_session = False
         self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0}
 
     # ------------------------------------------------------------------ low level
@@ -116,27 +118,43 @@ class LinkClient:
     # ------------------------------------------------------------------ laps
     def end_of_lap(self, iteration: int, log: dict, baro_offset: float):
         """Send lap ``iteration``'s log. lockstep: wait for its bias_update and return its body
-        (None after timeout_s); realtime: return None at once (see ``poll``)."""
-        if self.welcome is None and self.connect(timeout_s=min(self.timeout_s, 1.0)) is None:
-            self.degraded = True
-            return None
+        (None after timeout_s); realtime: return None at once (see ``poll``).
+
+        In lockstep the log is re-sent every ``resend_s`` until the update arrives (a server that
+        was restarted answers a re-sent lap from its saved state, or learns it then), and after a
+        ``no_session`` error (a server that lost the session) the link says hello again first."""
         body = {"iteration": int(iteration), "baro_offset": float(baro_offset), **log}
-        seq = self._send("iteration_log", body)
-        if seq is None:
-            self._notice_down("is not connected")
-            self.degraded = True
-            return None
-        self.counters["sent_logs"] += 1
-        self._pending = (seq, int(iteration))
-        if self.mode == "realtime":
-            return None
-        deadline = time.monotonic() + self.timeout_s
-        while time.monotonic() < deadline:
-            got = self.poll(timeout_ms=int(max(1, min(200, 1000 * (deadline - time.monotonic())))))
-            if got is not None:
-                return got
-            if self._pending is None:  # answered with an error
+        if self.welcome is None and self.connect(timeout_s=min(self.timeout_s, 1.0)) is None:
+            if self.mode == "realtime":
+                self.degraded = True
                 return None
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            seq = self._send("iteration_log", body) if self.welcome is not None else None
+            if seq is not None:
+                self.counters["sent_logs"] += 1
+                self._pending = (seq, int(iteration))
+                if self.mode == "realtime":
+                    return None
+                resend_at = min(deadline, time.monotonic() + self.resend_s)
+                while time.monotonic() < resend_at:
+                    got = self.poll(timeout_ms=int(max(1, min(200, 1000 * (resend_at - time.monotonic())))))
+                    if got is not None and int(got["iteration"]) >= int(iteration):
+                        return got
+                    if self._pending is None:  # answered with an error
+                        break
+            elif self.mode == "realtime":
+                self._notice_down("is not connected")
+                self.degraded = True
+                return None
+            if time.monotonic() >= deadline:
+                break
+            if self._lost_session or self.welcome is None:
+                self._lost_session = False
+                self.welcome = None
+                self.connect(timeout_s=max(0.1, min(self.resend_s, deadline - time.monotonic())))
+            else:
+                time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
         self.counters["timeouts"] += 1
         self._notice_down(f"sent no θ for lap {iteration} within {self.timeout_s:.1f} s")
         self.degraded = True
@@ -165,7 +183,10 @@ class LinkClient:
                 return body
             if mtype == "error":
                 self.counters["errors"] += 1
-                self.log(f"link: server error {body['code']}: {body['reason']}")
+                if body["code"] == "no_session":
+                    self._lost_session = True  # the server forgot us: hello again, then re-send
+                else:
+                    self.log(f"link: server error {body['code']}: {body['reason']}")
                 if self._pending is not None and msg.get("re") == self._pending[0]:
                     self._pending = None
                     return None

@@ -136,8 +136,11 @@ def offboard():
               help="ZeroMQ endpoint to bind (ROUTER). Loopback by default; tcp://127.0.0.1:* picks a free port.")
 @click.option("--max-message", type=click.IntRange(min=1024), default=16 * 1024 * 1024, show_default=True,
               help="Largest accepted frame, bytes; larger ones are answered with error too_large.")
+@click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Write each session's state here after every update (atomically) and resume it on "
+                   "restart; a corrupt or foreign state file stops the server with a message.")
 @click.option("--quiet", is_flag=True, help="Do not log each session event on stderr.")
-def offboard_serve(bind, max_message, quiet):
+def offboard_serve(bind, max_message, state_dir, quiet):
     """Serve vehicles until interrupted (Ctrl-C or SIGTERM).
 
     Prints `listening on ENDPOINT` on stderr once bound, then one line per session event.
@@ -148,13 +151,16 @@ def offboard_serve(bind, max_message, quiet):
     import zmq
 
     from offboard.server import OffboardServer
+    from offboard.state import StateError
     from protocol.transport import is_loopback_endpoint
 
     try:
-        server = OffboardServer(bind, max_message=max_message,
+        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir,
                                 log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
     except zmq.ZMQError as exc:
         raise click.ClickException(f"cannot bind {bind}: {exc}") from None
+    except StateError as exc:
+        raise click.ClickException(str(exc)) from None
     if not is_loopback_endpoint(server.endpoint):
         click.echo(f"warning: {server.endpoint} is not a loopback address and the link is not encrypted: "
                    "any machine that reaches it can talk to this server", err=True)
