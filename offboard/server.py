@@ -30,7 +30,7 @@ class OffboardServer:
     """
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
-                 log=None, transport=None, state_dir=None):
+                 log=None, transport=None, state_dir=None, curve=None):
         self.max_message = int(max_message)
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.state_dir = state_dir
@@ -43,7 +43,7 @@ class OffboardServer:
                 except (ValueError, KeyError, ProtocolError) as exc:
                     raise StateError(f"state of vehicle {vehicle!r} in {state_dir} does not fit its hello: {exc}") from None
                 self.log(f"session {vehicle!r}: loaded from {state_dir} at iteration {self.sessions[vehicle].iteration}")
-        self.transport = transport or ServerTransport(endpoint, max_message=self.max_message)
+        self.transport = transport or ServerTransport(endpoint, max_message=self.max_message, curve=curve)
         self.endpoint = self.transport.endpoint
         self.counters = {"frames": 0, "errors": 0, "updates": 0}
         self._seq = 0

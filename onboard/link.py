@@ -41,7 +41,7 @@ class LinkClient:
     """
 
     def __init__(self, server: str, vehicle: str, hello_body: dict, timeout_s: float = 30.0,
-                 mode: str = "lockstep", log=None, transport=None, resend_s: float = 2.0):
+                 mode: str = "lockstep", log=None, transport=None, resend_s: float = 2.0, curve=None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.server = server
@@ -49,7 +49,7 @@ class LinkClient:
         self.hello_body = hello_body
         self.timeout_s = float(timeout_s)
         self.mode = mode
-        self.transport = transport or ClientTransport(server)
+        self.transport = transport or ClientTransport(server, curve=curve)
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.seq = 0
         self.welcome = None

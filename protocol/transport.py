@@ -14,7 +14,8 @@ from urllib.parse import urlparse
 
 import zmq
 
-__all__ = ["DEFAULT_MAX_MESSAGE", "ServerTransport", "ClientTransport", "is_loopback_endpoint"]
+__all__ = ["DEFAULT_MAX_MESSAGE", "ServerTransport", "ClientTransport", "is_loopback_endpoint",
+           "generate_keys", "server_curve", "client_curve", "CurveKeyError"]
 
 DEFAULT_MAX_MESSAGE = 16 * 1024 * 1024  # bytes; a 15 s lap's log is ~1.5 MB
 HEARTBEAT_IVL_MS = 1000
@@ -31,6 +32,69 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+class CurveKeyError(ValueError):
+    """A CURVE key directory that lacks a file or holds an unreadable one."""
+
+
+def generate_keys(directory) -> dict:
+    """ZeroMQ CURVE keys for both sides in one directory (pyzmq's certificate files):
+    server.key / server.key_secret, vehicle.key / vehicle.key_secret, and authorized/vehicle.key —
+    the vehicle public keys the server accepts (add more vehicles' ``.key`` files there)."""
+    import shutil
+    from pathlib import Path
+
+    import zmq.auth
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    server_public, server_secret = zmq.auth.create_certificates(d, "server")
+    vehicle_public, vehicle_secret = zmq.auth.create_certificates(d, "vehicle")
+    (d / "authorized").mkdir(exist_ok=True)
+    shutil.copy(vehicle_public, d / "authorized" / "vehicle.key")
+    for secret in (server_secret, vehicle_secret):
+        Path(secret).chmod(0o600)
+    return {"server": server_secret, "vehicle": vehicle_secret, "authorized": d / "authorized"}
+
+
+def _load(path, secret: bool):
+    import zmq.auth
+
+    try:
+        public, private = zmq.auth.load_certificate(path)
+    except (OSError, ValueError) as exc:
+        raise CurveKeyError(f"cannot read CURVE key file {path}: {exc}") from None
+    if secret and private is None:
+        raise CurveKeyError(f"{path} holds no secret key")
+    return public, private
+
+
+def server_curve(directory, context=None):
+    """Start pyzmq's ZAP authenticator accepting the public keys in DIR/authorized and return
+    (authenticator, (server_public, server_secret)) for ``ServerTransport(curve=...)``."""
+    from pathlib import Path
+
+    from zmq.auth.thread import ThreadAuthenticator
+
+    d = Path(directory)
+    public, secret = _load(d / "server.key_secret", secret=True)
+    if not (d / "authorized").is_dir():
+        raise CurveKeyError(f"{d / 'authorized'} (the accepted vehicle public keys) does not exist")
+    auth = ThreadAuthenticator(context or zmq.Context.instance())
+    auth.start()
+    auth.configure_curve(domain="*", location=str(d / "authorized"))
+    return auth, (public, secret)
+
+
+def client_curve(directory):
+    """(vehicle_public, vehicle_secret, server_public) from DIR for ``ClientTransport(curve=...)``."""
+    from pathlib import Path
+
+    d = Path(directory)
+    public, secret = _load(d / "vehicle.key_secret", secret=True)
+    server_public, _ = _load(d / "server.key", secret=False)
+    return public, secret, server_public
 
 
 def _heartbeats(sock):

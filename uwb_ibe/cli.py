@@ -35,7 +35,7 @@ def _lap_line(row: dict) -> str:
 
 def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Path | None, quiet: bool = False,
                 server: str | None = None, mode: str = "lockstep", timeout: float = 30.0, vehicle_id: str | None = None,
-                save_logs: Path | None = None):
+                save_logs: Path | None = None, curve_keys: Path | None = None):
     from uwb_ibe.flight import SERVER_FRAMEWORKS, FlightDiverged, fly, hello_body
 
     scenario = _load_scenario(setup)
@@ -46,10 +46,15 @@ def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Pat
             raise click.ClickException(f"framework {framework} learns offboard: give --server URL "
                                        "(start a server with `uwb-ibe offboard serve`)")
         from onboard.link import LinkClient
+        from protocol.transport import CurveKeyError, client_curve
 
+        try:
+            curve = client_curve(curve_keys) if curve_keys is not None else None
+        except CurveKeyError as exc:
+            raise click.ClickException(str(exc)) from None
         vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
         link = LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout, mode=mode,
-                          log=lambda msg: click.echo(msg, err=True))
+                          log=lambda msg: click.echo(msg, err=True), curve=curve)
 
     def progress(row):
         if not quiet:
@@ -114,14 +119,18 @@ def onboard():
 @click.option("--save-logs", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Also write each lap's iteration_log (and the hello) into this directory, in the "
                    "on-disk format that `uwb-ibe offboard replay` reads.")
+@click.option("--curve-keys", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Talk to the server over ZeroMQ CURVE with the vehicle key pair and the server public key "
+                   "from `uwb-ibe keys generate DIR`.")
 @click.option("--quiet", is_flag=True, help="No per-lap progress lines on stderr.")
-def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehicle_id, out, save_logs, quiet):
+def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehicle_id, out, save_logs, curve_keys, quiet):
     """Fly ITERATIONS laps of a scenario and write OUT/metrics.json.
 
     Progress: one line per lap on stderr (duration s, MAE of position m, velocity m/s, tracking
     error ξ m and its rate ξ̇ m/s against the simulator's truth).
     """
-    doc = _fly_to_dir(setup, framework, iterations, seed, out, quiet, server, mode, timeout, vehicle_id, save_logs)
+    doc = _fly_to_dir(setup, framework, iterations, seed, out, quiet, server, mode, timeout, vehicle_id, save_logs,
+                      curve_keys)
     click.echo(f"wrote {out / 'metrics.json'}  ({len(doc['iterations'])} laps, "
                f"{doc['sim_time_s']:.1f} s simulated in {doc['wall_time_s']:.1f} s)")
 
@@ -139,8 +148,11 @@ def offboard():
 @click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write each session's state here after every update (atomically) and resume it on "
                    "restart; a corrupt or foreign state file stops the server with a message.")
+@click.option("--curve-keys", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Encrypt and authenticate with ZeroMQ CURVE: the server key pair and the accepted "
+                   "vehicle public keys (DIR/authorized/*.key) from `uwb-ibe keys generate DIR`.")
 @click.option("--quiet", is_flag=True, help="Do not log each session event on stderr.")
-def offboard_serve(bind, max_message, state_dir, quiet):
+def offboard_serve(bind, max_message, state_dir, curve_keys, quiet):
     """Serve vehicles until interrupted (Ctrl-C or SIGTERM).
 
     Prints `listening on ENDPOINT` on stderr once bound, then one line per session event.
@@ -152,18 +164,23 @@ def offboard_serve(bind, max_message, state_dir, quiet):
 
     from offboard.server import OffboardServer
     from offboard.state import StateError
-    from protocol.transport import is_loopback_endpoint
+    from protocol.transport import CurveKeyError, is_loopback_endpoint, server_curve
 
+    auth = curve = None
     try:
-        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir,
+        if curve_keys is not None:
+            auth, curve = server_curve(curve_keys)
+        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve,
                                 log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
+    except CurveKeyError as exc:
+        raise click.ClickException(str(exc)) from None
     except zmq.ZMQError as exc:
         raise click.ClickException(f"cannot bind {bind}: {exc}") from None
     except StateError as exc:
         raise click.ClickException(str(exc)) from None
-    if not is_loopback_endpoint(server.endpoint):
+    if not is_loopback_endpoint(server.endpoint) and curve is None:
         click.echo(f"warning: {server.endpoint} is not a loopback address and the link is not encrypted: "
-                   "any machine that reaches it can talk to this server", err=True)
+                   "any machine that reaches it can talk to this server (use --curve-keys)", err=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     click.echo(f"listening on {server.endpoint}", err=True)
@@ -173,8 +190,28 @@ def offboard_serve(bind, max_message, state_dir, quiet):
         pass
     finally:
         server.close()
+        if auth is not None:
+            auth.stop()
         click.echo(f"stopped ({server.counters['frames']} frames, {server.counters['updates']} updates, "
                    f"{server.counters['errors']} errors)", err=True)
+
+
+@main.group()
+def keys():
+    """ZeroMQ CURVE keys for the link."""
+
+
+@keys.command("generate")
+@click.argument("directory", type=click.Path(file_okay=False, path_type=Path))
+def keys_generate(directory):
+    """Write a server key pair and a vehicle key pair into DIRECTORY (one directory serves both
+    sides: `offboard serve --curve-keys DIR` and `onboard fly --curve-keys DIR`). The server accepts
+    the vehicle public keys in DIRECTORY/authorized/; secret files are mode 0600."""
+    from protocol.transport import generate_keys
+
+    files = generate_keys(directory)
+    click.echo(f"wrote {files['server']} (server), {files['vehicle']} (vehicle), "
+               f"{files['authorized']}/vehicle.key (accepted by the server)")
 
 
 @offboard.command("replay")
