@@ -16,7 +16,7 @@ services:
         - PIP_EXTRA_INDEX_URL  # passed through from your shell when set (docker/README.md)
     # Listens on every interface of its container, and the only network it is on is the private
     # one below; no `ports:`, so nothing outside the compose network reaches it. The link is not
-    # encrypted yet (CURVE comes later), and the server says so in a warning at start-up.
+    # encrypted (CURVE, --curve-keys, is not wired in here yet): the server warns so at start-up.
     command: offboard serve --bind tcp://0.0.0.0:5555
     init: true  # forwards `docker compose stop` (SIGTERM) to the server, which then shuts down cleanly
     networks:

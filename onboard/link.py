@@ -41,7 +41,7 @@ class LinkClient:
     """
 
     def __init__(self, server: str, vehicle: str, hello_body: dict, timeout_s: float = 30.0,
-                 mode: str = "lockstep", log=None, transport=None, resend_s: float = 2.0, curve=None):
+                 mode: str = "lockstep", log=None, transport=None, resend_s: float = 5.0, curve=None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.server = server
@@ -57,8 +57,14 @@ class LinkClient:
         self._warned = False
         self._pending = None       # (seq, iteration) of the log whose update we wait for
         self.last_iteration = 0    # iteration of the last θ received
-        self.resend_s = float(resend_s)  # lockstep: re-send an unanswered log this often
+        self.resend_s = float(resend_s)  # re-send an unanswered log this often (realtime: backoff from it)
         self._lost_session = False
+        self.max_queued = 2           # realtime: laps kept for a server that is away
+        self._queue = []
+        self._hello_seq = None
+        self._next_try = 0.0
+        self._backoff = self.resend_s
+        self._asked_at = None
         self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0}
 
     # ------------------------------------------------------------------ low level
@@ -124,10 +130,13 @@ class LinkClient:
         was restarted answers a re-sent lap from its saved state, or learns it then), and after a
         ``no_session`` error (a server that lost the session) the link says hello again first."""
         body = {"iteration": int(iteration), "baro_offset": float(baro_offset), **log}
-        if self.welcome is None and self.connect(timeout_s=min(self.timeout_s, 1.0)) is None:
-            if self.mode == "realtime":
-                self.degraded = True
-                return None
+        if self.mode == "realtime":
+            self._queue.append(body)
+            del self._queue[:-self.max_queued]  # bounded: only the newest laps wait for a server
+            self._pump(force=True)
+            return None
+        if self.welcome is None:
+            self.connect(timeout_s=min(self.timeout_s, 1.0))
         deadline = time.monotonic() + self.timeout_s
         while True:
             seq = self._send("iteration_log", body) if self.welcome is not None else None
@@ -161,14 +170,66 @@ class LinkClient:
         self._pending = None
         return None
 
+    # ------------------------------------------------------------------ realtime
+    def start(self):
+        """Realtime: say hello without waiting (the welcome is taken in ``poll``)."""
+        self._pump(force=True)
+
+    def _pump(self, force: bool = False):
+        """Realtime, non-blocking: (re)send hello or the oldest queued log when due, with
+        exponential backoff (``resend_s`` doubling up to 8 s) while nothing answers."""
+        now = time.monotonic()
+        if not force and now < self._next_try:
+            return
+        if self._asked_at is not None and now - self._asked_at > self.timeout_s:
+            self._notice_down(f"has not answered for {self.timeout_s:.1f} s")
+        if self.welcome is None:
+            seq = self._send("hello", self.hello_body)
+            if seq is not None:
+                self._hello_seq = seq
+        elif self._queue:
+            seq = self._send("iteration_log", self._queue[0])
+            if seq is not None:
+                self.counters["sent_logs"] += 1
+                self._pending = (seq, int(self._queue[0]["iteration"]))
+        else:
+            self._backoff = self.resend_s
+            self._asked_at = None
+            return
+        if self._asked_at is None:
+            self._asked_at = now
+        self._next_try = now + self._backoff
+        self._backoff = min(2.0 * self._backoff, 8.0)
+
+    def _answered(self):
+        self._asked_at = None
+        self._backoff = self.resend_s
+        self._next_try = 0.0
+        self._notice_up()
+
     def poll(self, timeout_ms: int = 0):
-        """A bias_update body newer than the last θ, if one has arrived; else None."""
+        """A bias_update body newer than the last θ, if one has arrived; else None. In realtime
+        mode this also drives the link (hello, queued logs, backoff); it never blocks."""
+        if self.mode == "realtime":
+            self._pump()
         while True:
             msg = self._receive(timeout_ms)
             if msg is None:
                 return None
             timeout_ms = 0
             mtype, body = msg["type"], msg["body"]
+            if mtype == "welcome":
+                self.welcome = body
+                self.last_iteration = max(self.last_iteration, int(body["iteration"]))
+                if self.mode == "realtime":
+                    self._answered()
+                    self._pump(force=True)
+                continue
+            if mtype == "bias_update" and self.mode == "realtime":
+                self._queue = [b for b in self._queue if int(b["iteration"]) > int(body["iteration"])]
+                self._answered()
+                if self._queue:
+                    self._pump(force=True)
             if mtype == "bias_update":
                 if int(body["iteration"]) <= self.last_iteration and body["status"] == "updated":
                     continue  # stale: a θ we already have
@@ -185,6 +246,9 @@ class LinkClient:
                 self.counters["errors"] += 1
                 if body["code"] == "no_session":
                     self._lost_session = True  # the server forgot us: hello again, then re-send
+                    if self.mode == "realtime":
+                        self.welcome = None
+                        self._pump(force=True)
                 else:
                     self.log(f"link: server error {body['code']}: {body['reason']}")
                 if self._pending is not None and msg.get("re") == self._pending[0]:

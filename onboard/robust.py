@@ -37,8 +37,11 @@ Defaults: ``scale`` c = 3.0 (in units of σ_uwb, so 0.15 m for σ_uwb = 0.05 m):
 LOS noise the M-estimator keeps ≈ 91 % asymptotic efficiency (c = 2: 78 %, c = 3.79: 95 %;
 (E ψ')²/E ψ² under N(0, 1)), while a range biased by 0.3 m (6σ, a typical NLOS error in the
 thesis's appendix A) gets w = 1/(1 + 4)² = 0.04 and by 0.5 m w ≈ 0.007; a 0.1 m residual keeps
-w ≈ 0.52. ``iterations`` = 3 (the firmware uses 2; the third changes the state by ≲1 % of the
-update in the tests' cases).
+w ≈ 0.52. ``iterations`` = 3 (the firmware uses 2). Started from the prior, the iterates
+approach the IRLS fixed point from the down-weighted side (w_j grows): for a 1σ residual the
+final w ≈ 0.94–0.97 and the correction is within 3.5 % of the plain UKF's (0.5σ: 0.8 %); for a
+3σ residual w goes 0.25, 0.37, 0.43 (fixed point ≈ 0.47), so 3 iterations stay conservative;
+a gross outlier (20σ) keeps w < 1e-3 from the first iteration.
 """
 from __future__ import annotations
 

@@ -52,9 +52,11 @@ sets are offered (``sigma_points``):
   is the marginal simplex (also checked by brute force in the tests). Its points lie at ≈ √k σ
   instead of up to √n σ.
 
-Performance (this machine, A = 7, N_b = 11, n = 86): predict ≈ 30 µs, range update ≈ 90 µs
-(with η of the 15 sigma points by ``ReferencePath.closest``); see the module's final report in
-the commit / tests for the measured numbers.
+Performance (measured on this machine, one core, timeit loops of predict + one range update,
+A = 7): N_b = 11 (n = 86) predict ≈ 21 µs, predict + range update ≈ 105–115 µs, of which
+≈ 45 µs is ``ReferencePath.closest`` for the 15 sigma points' η; N_b = 3 ≈ 95 µs; N_b = 1
+≈ 47 µs (no path lookup: h(η) = 1). OnlineEstimator on the same loop: ≈ 52 µs. The barometer
+update on the full 86×86 P̃ costs ≈ 20 µs (50 Hz).
 """
 from __future__ import annotations
 
@@ -166,8 +168,6 @@ class SequentialBiasEstimator(OnlineEstimator):
         self.mahalanobis_gate = None if mahalanobis_gate is None else float(mahalanobis_gate)
         self.sigma_points = sigma_points
         self.eta_window = float(eta_window)
-        self._uwb_var = self.uwb_noise ** 2
-        self._q_bias = self.bias_process_std ** 2
         self.theta = np.zeros(A * nb)
         P = np.zeros((n, n))
         P[:9, :9] = self.P
@@ -221,8 +221,9 @@ class SequentialBiasEstimator(OnlineEstimator):
         C = self._F @ Pt[:9, 9:]
         Pt[:9, 9:] = C
         Pt[9:, :9] = C.T
-        if self._q_bias:
-            Pt[self._ti, self._ti] += self._q_bias
+        q = self.bias_process_std ** 2
+        if q:
+            Pt[self._ti, self._ti] += q
 
     # -------------------------------------------------------------- state correction
     def _apply(self, dx):
@@ -272,7 +273,7 @@ class SequentialBiasEstimator(OnlineEstimator):
         y_bar = float(w @ y)  # (4-3)
         dy = y - y_bar
         wdy = w * dy
-        P_y = float(wdy @ dy) + self._uwb_var  # (4-4)
+        P_y = float(wdy @ dy) + self.uwb_noise ** 2  # (4-4)
         innovation = float(z) - y_bar
         self.last_innovation = innovation
         self.last_innovation_var = P_y

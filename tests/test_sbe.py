@@ -217,7 +217,6 @@ def test_prediction_augmented_block_structure(path):
     est = random_sbe(path, rng, 11)
     est.R = expm(hat([0.2, -0.1, 0.6]))
     est.bias_process_std = 3e-4
-    est._q_bias = est.bias_process_std ** 2
     base = OnlineEstimator(path, ANCHORS, est.config, position=est.p, velocity=est.v, attitude=est.R)
     base.P = est.P[:9, :9].copy()
     P0, th0, R0 = est.P.copy(), est.theta.copy(), est.R.copy()
@@ -272,7 +271,7 @@ def test_barometer_update_on_augmented_state(path):
 # ------------------------------------------------------------------ 3. static hover
 
 
-def _hover(path, est, p_true, bias, steps, rng, gate_outlier_every=None):
+def _hover(path, est, p_true, bias, steps, rng):
     acc, gyro = np.array([0.0, 0.0, 9.81]), np.zeros(3)
     A = est.anchors.shape[0]
     for i in range(steps):

@@ -14,7 +14,7 @@ import click
 
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
-FRAMEWORKS_LOCAL = ("truth", "base", "oracle")
+FRAMEWORKS_LOCAL = ("truth", "base", "oracle", "sbe", "sbe-3", "sbe-const", "sbe-const-md", "robust")
 FRAMEWORKS_ALL = FRAMEWORKS_LOCAL + ("mc", "ribe", "ribe-var", "ribe-const", "ibe")
 
 
@@ -57,10 +57,16 @@ def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Pat
                           log=lambda msg: click.echo(msg, err=True), curve=curve)
 
     def progress(row):
-        if not quiet:
-            extra = f"  θ after {row['offboard_latency_s']:.2f} s" if "offboard_latency_s" in row else ""
-            extra += "  (degraded: no θ)" if row.get("degraded") else ""
+        if quiet:
+            return
+        extra = f"  θ after {row['offboard_latency_s']:.2f} s" if "offboard_latency_s" in row else ""
+        extra += "  (degraded: no θ)" if row.get("degraded") else ""
+        if "mae_xi" in row:
             click.echo(f"[{framework} seed {seed}] {row['iteration']}/{total}  " + _lap_line(row)[8:] + extra, err=True)
+        else:  # realtime: the MAE is computed after the flight
+            click.echo(f"[{framework} seed {seed}] {row['iteration']}/{total}  {row['duration_s']:6.2f} s  "
+                       f"θ from lap {row.get('theta_from_lap', 0)}  worst step "
+                       f"{1e3 * row.get('worst_step_interval_s', 0):.1f} ms" + extra, err=True)
 
     try:
         result = fly(scenario, framework, iterations, seed, on_lap=progress, link=link, save_logs=save_logs)
@@ -99,8 +105,11 @@ def onboard():
               help="Scenario: a shipped name (A, B) or the path of a scenario TOML file.")
 @click.option("--framework", type=click.Choice(FRAMEWORKS_ALL), default="base", show_default=True,
               help="truth: controller fed the true state; base: no bias estimation; oracle: the "
-                   "estimator uses the true along-path bias profile (N_b = 50); mc: the server learns "
-                   "θ from the true range errors (needs --server).")
+                   "estimator uses the true along-path bias profile (N_b = 50); sbe/sbe-3/sbe-const/"
+                   "sbe-const-md: sequential bias estimation onboard (chapter 4); robust: M-estimation "
+                   "range update; mc: the server learns θ from the true range errors; ribe, ribe-var, "
+                   "ribe-const, ibe: learned offboard without ground truth (chapters 5, 6). The last "
+                   "five need --server.")
 @click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True,
               help="Number of laps (iterations) to fly.")
 @click.option("--seed", type=int, default=0, show_default=True,

@@ -8,6 +8,10 @@ vehicle the new bias profiles θ. Frameworks:
 * ``base``   — no bias estimation (the thesis's base case);
 * ``oracle`` — the estimator uses the true along-path bias profile (mean and variance,
   piece-wise linear, N_b = 50): the upper bound learning can approach;
+* ``sbe``, ``sbe-3``, ``sbe-const``, ``sbe-const-md`` — chapter 4's sequential bias estimator
+  (Fourier N_b = 11, 3, 1, and 1 with Mahalanobis gating), onboard, no server;
+* ``robust`` — the online estimator with a Geman–McClure M-estimation range update (common
+  practice instead of learning);
 * ``mc``     — the server learns θ from the true range errors (the thesis's best case);
 * ``ribe``   — the server classifies the ranges, fits the lap's trajectory and learns θ from the
   inferred errors (chapter 6); ``ribe-var`` uses only the variance onboard (F-3),
@@ -24,6 +28,8 @@ import numpy as np
 from onboard.estimator import EstimatorConfig
 from onboard.flight_stack import FlightStack
 from onboard.link import profiles_from_update
+from onboard.robust import make_robust
+from onboard.sbe import SBE_FRAMEWORKS, make_sbe
 from protocol.path import ReferencePath
 from protocol.rotation import quat_from_matrix
 from sim.bias_field import true_profiles
@@ -32,7 +38,7 @@ from sim.world import CONTROL_RATE, World
 
 __all__ = ["LOCAL_FRAMEWORKS", "SERVER_FRAMEWORKS", "FlightResult", "fly", "hello_body", "FlightDiverged"]
 
-LOCAL_FRAMEWORKS = ("truth", "base", "oracle")
+LOCAL_FRAMEWORKS = ("truth", "base", "oracle", "sbe", "sbe-3", "sbe-const", "sbe-const-md", "robust")
 SERVER_FRAMEWORKS = ("mc", "ribe", "ribe-var", "ribe-const", "ibe")
 
 
@@ -97,7 +103,8 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     link: an ``onboard.link.LinkClient`` for the frameworks that learn offboard. In its
         ``lockstep`` mode each lap's end waits for θ(j) (or its timeout); in ``realtime`` mode
         the simulation is paced to the wall clock and θ is applied when it arrives.
-    on_lap: optional callable(metrics_row) for progress.
+    on_lap: optional callable(metrics_row) for progress (in realtime mode the MAE fields are
+        filled in after the flight: evaluating against the truth is not the vehicle's job).
     save_logs: a directory to write hello.msgpack and lap_NNNN.msgpack into (the on-disk
         lap-log format that ``uwb-ibe offboard replay`` reads).
     max_lap_factor: a lap that lasts longer than this × (L / η̇_ref) is ended (and marked
@@ -110,6 +117,11 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     stack = FlightStack(path, scenario.anchor_positions, world.control_period,
                         estimator_config_for(scenario), _controller_config(scenario),
                         initial_position=world.position)
+    if framework in SBE_FRAMEWORKS:  # chapter 4: the bias in the state, learned onboard
+        stack.estimator = make_sbe(framework, path, scenario.anchor_positions, estimator_config_for(scenario),
+                                   world.position)
+    elif framework == "robust":  # the common practice: M-estimation of the range update
+        stack.estimator = make_robust(path, scenario.anchor_positions, estimator_config_for(scenario), world.position)
     stack.estimator.use_bias_mean = framework != "ribe-var"        # F-3: variance only
     stack.estimator.use_bias_variance = framework != "ribe-const"  # F-4: constant mean only
     if framework == "oracle":
@@ -117,12 +129,20 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     result = FlightResult()
     realtime = link is not None and link.mode == "realtime"
 
+    applied = [0]  # iteration of the θ the vehicle flies with (0: none)
+
     def apply(body) -> bool:
         if body is None or body.get("status") != "updated":
             return False
         stack.bias = profiles_from_update(body, path.length)
         stack.estimator.baro_offset = float(body["baro_offset"])
+        applied[0] = int(body["iteration"])
         return True
+
+    def offboard_summary(body) -> dict:
+        return {"status": body["status"], **({"reason": body["reason"]} if "reason" in body else {}),
+                **{k: v for k, v in body.get("diagnostics", {}).items() if isinstance(v, (int, float, str, bool))},
+                **{f"time_{k}": v for k, v in body.get("timings", {}).items()}}
 
     if save_logs is not None:
         from pathlib import Path
@@ -130,10 +150,12 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         save_logs = Path(save_logs)
         save_logs.mkdir(parents=True, exist_ok=True)
         _write_message(save_logs / "hello.msgpack", "hello", hello_body(scenario, framework), 0)
-    if link is not None:
+    if link is not None and not realtime:
         welcome = link.connect()
         if welcome is not None and "theta_mean" in welcome:
             apply({**welcome, "status": "updated"})
+    elif link is not None:
+        link.start()  # never wait for the network in realtime
     wall0 = _time.perf_counter()
     max_lap_time = max_lap_factor * path.length / scenario.reference_speed
     lap_start = 0.0
@@ -142,8 +164,9 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     thrust, rate = 9.81, np.zeros(3)
     sim_wall = 0.0
     steps = 0
-    sent_at = None  # realtime: wall time the last log was sent
-    worst_step = 0.0
+    sent_at = {}  # realtime: wall time each lap's log was handed to the link
+    deferred = []  # realtime: (row, states) whose MAE is computed after the flight
+    worst_step = lap_worst = 0.0
     last_wall = _time.perf_counter()
     while len(result.iterations) < iterations:
         if realtime:
@@ -152,11 +175,15 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
             if ahead > 0:
                 _time.sleep(ahead)
             now = _time.perf_counter()
-            worst_step = max(worst_step, now - last_wall)
+            lap_worst = max(lap_worst, now - last_wall)
             last_wall = now
             got = link.poll()
-            if apply(got) and result.iterations and sent_at is not None:
-                result.iterations[-1]["offboard_latency_s"] = _time.perf_counter() - sent_at
+            if got is not None:
+                j = int(got["iteration"])
+                if 1 <= j <= len(result.iterations):
+                    result.iterations[j - 1]["offboard_latency_s"] = round(_time.perf_counter() - sent_at.get(j, now), 6)
+                    result.iterations[j - 1]["offboard"] = offboard_summary(got)
+                apply(got)
         t_sim = _time.perf_counter()
         meas = world.step(thrust, rate)
         sim_wall += _time.perf_counter() - t_sim
@@ -179,8 +206,11 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
             row = {"iteration": len(result.iterations) + 1,
                    "duration_s": round(world.time - lap_start, 6),
                    "n_range": int(log["range"].size)}
-            row.update(lap_metrics(path, log["est_position"], log["est_velocity"],
-                                   log["true_position"], log["true_velocity"]))
+            states = (log["est_position"], log["est_velocity"], log["true_position"], log["true_velocity"])
+            if realtime:
+                deferred.append((row, states))  # evaluation is not the vehicle's job: after the flight
+            else:
+                row.update(lap_metrics(path, *states))
             if timed_out and not finished:
                 row["completed"] = False
             result.iterations.append(row)
@@ -190,31 +220,35 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
                 _write_message(save_logs / f"lap_{row['iteration']:04d}.msgpack", "iteration_log",
                                {"iteration": row["iteration"], "baro_offset": float(stack.estimator.baro_offset), **log},
                                row["iteration"])
-            if link is not None:
-                if realtime and len(result.iterations) > 1 and "offboard_latency_s" not in result.iterations[-2]:
-                    result.iterations[-2]["degraded"] = True  # its θ never arrived during the next lap
+            if link is not None and realtime:
+                # a lap is degraded if it was flown without the θ of the lap before it
+                row["theta_from_lap"] = applied[0]
+                row["worst_step_interval_s"] = round(lap_worst, 6)
+                worst_step = max(worst_step, lap_worst)
+                lap_worst = 0.0
+                if row["iteration"] > 1 and applied[0] < row["iteration"] - 1:
+                    row["degraded"] = True
+                sent_at[row["iteration"]] = _time.perf_counter()
+                link.end_of_lap(row["iteration"], log, stack.estimator.baro_offset)
+            elif link is not None:
                 t0 = _time.perf_counter()
-                sent_at = t0
                 body = link.end_of_lap(row["iteration"], log, stack.estimator.baro_offset)
-                if not realtime:
-                    row["offboard_latency_s"] = round(_time.perf_counter() - t0, 6)
-                    if not apply(body):
-                        row["degraded"] = True
-                    if body is not None:
-                        row["offboard"] = {"status": body["status"], **({"reason": body["reason"]} if "reason" in body else {}),
-                                           **{k: v for k, v in body.get("diagnostics", {}).items()
-                                              if isinstance(v, (int, float, str, bool))},
-                                           **{f"time_{k}": v for k, v in body.get("timings", {}).items()}}
-                    last_wall = _time.perf_counter()
+                row["offboard_latency_s"] = round(_time.perf_counter() - t0, 6)
+                if not apply(body):
+                    row["degraded"] = True
+                if body is not None:
+                    row["offboard"] = offboard_summary(body)
             if on_lap is not None:
                 on_lap(row)
             lap_start = world.time
     result.sim_time_s = world.time
     result.wall_time_s = _time.perf_counter() - wall0
+    for row, states in deferred:
+        row.update(lap_metrics(path, *states))
     result.bias = stack.bias
     result.timing = {"dynamics_and_sensors": sim_wall, **stack.timing}
     if realtime:
-        result.timing["worst_step_interval"] = worst_step
+        result.timing["worst_step_interval"] = max(worst_step, lap_worst)
     return result
 
 

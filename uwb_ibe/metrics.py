@@ -14,7 +14,7 @@ __all__ = ["SCHEMA", "metrics_document", "write_json_atomic"]
 def metrics_document(framework: str, setup: str, seed: int, result) -> dict:
     """The metrics document of a FlightResult: schema, framework, setup, seed, iterations
     (one row per lap, counted from 1), sim_time_s and wall_time_s."""
-    return {
+    doc = {
         "schema": SCHEMA,
         "framework": framework,
         "setup": setup,
@@ -23,6 +23,10 @@ def metrics_document(framework: str, setup: str, seed: int, result) -> dict:
         "sim_time_s": round(float(result.sim_time_s), 6),
         "wall_time_s": round(float(result.wall_time_s), 3),
     }
+    worst = getattr(result, "timing", {}).get("worst_step_interval")
+    if worst is not None:  # realtime runs: the largest wall-clock gap between control steps
+        doc["worst_step_interval_s"] = round(float(worst), 6)
+    return doc
 
 
 def write_json_atomic(path, doc: dict) -> None:
