@@ -39,6 +39,8 @@ from sim.world import CONTROL_RATE, World
 __all__ = ["LOCAL_FRAMEWORKS", "SERVER_FRAMEWORKS", "FlightResult", "fly", "hello_body", "FlightDiverged"]
 
 LOCAL_FRAMEWORKS = ("truth", "base", "oracle", "sbe", "sbe-3", "sbe-const", "sbe-const-md", "robust")
+SBE_SIM_INITIAL_BIAS_STD = 0.05   # m, P̃0 of the bias parameters in simulation
+SBE_SIM_BIAS_PROCESS_STD = 1e-5   # m per step, Σbias in simulation
 SERVER_FRAMEWORKS = ("mc", "ribe", "ribe-var", "ribe-const", "ibe")
 
 
@@ -118,8 +120,11 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
                         estimator_config_for(scenario), _controller_config(scenario),
                         initial_position=world.position)
     if framework in SBE_FRAMEWORKS:  # chapter 4: the bias in the state, learned onboard
+        # the thesis's Σbias = (4e-6)², P̃0 = 0.001² are its real-flight values; "in simulation Σbias
+        # and P̃0 are tuned accordingly" (4-1-1): here P̃0 = 0.05², Σbias = (1e-5)² per step
         stack.estimator = make_sbe(framework, path, scenario.anchor_positions, estimator_config_for(scenario),
-                                   world.position)
+                                   world.position, initial_bias_std=SBE_SIM_INITIAL_BIAS_STD,
+                                   bias_process_std=SBE_SIM_BIAS_PROCESS_STD)
     elif framework == "robust":  # the common practice: M-estimation of the range update
         stack.estimator = make_robust(path, scenario.anchor_positions, estimator_config_for(scenario), world.position)
     stack.estimator.use_bias_mean = framework != "ribe-var"        # F-3: variance only

@@ -55,7 +55,7 @@ def plot_compare(docs: dict, path, title: str = "", bands=("base", "mc")) -> Non
             vals = np.array([[row[key] for row in d["iterations"][:n]] for d in runs])
             laps = np.arange(1, n + 1)
             if fw in bands:
-                c = band_colours.get(fw, "grey")
+                c = band_colours.get(fw.split()[0], "grey")
                 m, s = vals.mean(0), vals.std(0)
                 ax.plot(laps, m, color=c, label=f"{fw} (mean ± 1 std)")
                 ax.fill_between(laps, m - s, m + s, color=c, alpha=0.2)

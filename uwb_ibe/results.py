@@ -1,0 +1,290 @@
+"""The thesis's experiments, reproduced: ``uwb-ibe results`` regenerates docs/results.md.
+
+Every experiment is a set of compare runs (framework × seeds, optionally a scenario variant and
+server tuning); the page gives, per thesis figure, the thesis's finding in one line, ours with
+numbers, and whether it holds, with the figures as PNGs beside it. The qualitative claims are
+computed from the runs with the criteria stated on the page, not assumed.
+"""
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Experiment", "experiments", "run_experiments", "write_results"]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One run configuration: a label, setup, framework, laps, scenario variant (field →
+    value replacements of the Scenario) and server tuning overrides."""
+
+    label: str
+    setup: str
+    framework: str
+    laps: int
+    variant: tuple = ()
+    tuning: tuple = ()
+
+
+def experiments(scale: float = 1.0) -> list[Experiment]:
+    """The experiment list; ``scale`` multiplies the lap counts (a quick check uses ~0.02)."""
+    def n(laps):
+        return max(2, int(round(laps * scale)))
+
+    match = (("bias_mode", "match"), ("bias_noise", False))
+    mismatch = (("bias_mode", "mismatch"), ("bias_noise", False))
+    E = Experiment
+    out = [
+        # Fig. 4-2: SBE in three simulations on A, the real one on B; N_b 11 and 3
+        E("sbe match A", "A", "sbe", n(150), match), E("sbe mismatch A", "A", "sbe", n(150), mismatch),
+        E("base match A", "A", "base", n(150), match), E("base mismatch A", "A", "base", n(150), mismatch),
+        E("sbe real A", "A", "sbe", n(60)), E("sbe-3 real A", "A", "sbe-3", n(60)),
+        E("sbe real B", "B", "sbe", n(60)), E("sbe-3 real B", "B", "sbe-3", n(60)),
+        # Fig. 5-2: IBE with N_c 6 and 8 on A and B
+        E("ibe Nc=6 A", "A", "ibe", n(30), (), (("bias_control_points", 6),)),
+        E("ibe Nc=8 A", "A", "ibe", n(30), (), (("bias_control_points", 8),)),
+        E("ibe Nc=6 B", "B", "ibe", n(30), (), (("bias_control_points", 6),)),
+        E("ibe Nc=8 B", "B", "ibe", n(30), (), (("bias_control_points", 8),)),
+    ]
+    # Fig. 6-2/6-3 with the comparison experiments, F-3, F-4, and the baselines, on A and B
+    for s in ("A", "B"):
+        for fw in ("base", "mc", "ribe", "oracle", "robust", "truth"):
+            out.append(E(f"{fw} {s}", s, fw, n(60 if s == "A" and fw in ("base", "ribe") else 30)))
+    for fw in ("ribe-var", "ribe-const", "sbe-const", "sbe-const-md"):
+        out.append(E(f"{fw} A", "A", fw, n(30)))
+    return out
+
+
+def _run(job):
+    exp, seed, out_dir = job
+    import dataclasses
+
+    from onboard.link import LinkClient
+    from sim.scenario import load_scenario
+    from uwb_ibe.compare import run_one
+
+    if not exp.variant and not exp.tuning:
+        return job, run_one(exp.setup, exp.framework, seed, exp.laps, out_dir)
+    # a scenario variant or tuning: the same as run_one, with the scenario/hello changed
+    import threading
+
+    from offboard.server import OffboardServer
+    from uwb_ibe.flight import SERVER_FRAMEWORKS, fly, hello_body
+    from uwb_ibe.metrics import metrics_document, write_json_atomic
+
+    sc = dataclasses.replace(load_scenario(exp.setup), **dict(exp.variant))
+    link = server = stop = th = None
+    if exp.framework in SERVER_FRAMEWORKS:
+        server = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
+        stop = threading.Event()
+        th = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+        th.start()
+        hello = hello_body(sc, exp.framework)
+        hello["tuning"].update(dict(exp.tuning))
+        link = LinkClient(server.endpoint, f"{exp.label}-{seed}", hello, timeout_s=120, log=lambda m: None)
+    try:
+        res = fly(sc, exp.framework, exp.laps, seed, link=link)
+    finally:
+        if link is not None:
+            link.close()
+            stop.set()
+            th.join(5)
+            server.close()
+    doc = metrics_document(exp.framework, sc.name, seed, res)
+    doc["label"] = exp.label
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    write_json_atomic(Path(out_dir) / "metrics.json", doc)
+    return job, doc
+
+
+def run_experiments(out: Path, seeds: int, scale: float = 1.0, workers: int | None = None, progress=None) -> dict:
+    """Run every experiment × seed (skipping runs whose metrics.json exists: a rerun resumes);
+    returns {label: [metrics documents]}."""
+    jobs, docs = [], {}
+    for exp in experiments(scale):
+        for seed in range(seeds):
+            d = out / "runs" / exp.label.replace(" ", "_").replace("=", "") / f"seed{seed}"
+            f = d / "metrics.json"
+            if f.exists():
+                docs.setdefault(exp.label, []).append(json.loads(f.read_text()))
+            else:
+                jobs.append((exp, seed, str(d)))
+    # the longest runs first, so the pool does not end on one long job
+    jobs.sort(key=lambda j: -j[0].laps * (3 if j[0].framework.startswith(("ibe", "ribe")) else 1))
+    with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+        futures = [pool.submit(_run, j) for j in jobs]
+        for k, fut in enumerate(as_completed(futures), 1):
+            (exp, seed, _), doc = fut.result()
+            docs.setdefault(exp.label, []).append(doc)
+            if progress:
+                progress(k, len(jobs), exp.label, seed, doc)
+    for label in docs:
+        docs[label].sort(key=lambda d: d["seed"])
+    return docs
+
+
+# ------------------------------------------------------------------------------- the page
+def _m(docs, label, key, lo=None, hi=None):
+    """Mean over seeds of the mean of ``key`` over laps lo..hi (1-based, inclusive; default: the
+    last third)."""
+    runs = docs[label]
+    n = min(len(d["iterations"]) for d in runs)
+    if lo is None:
+        lo, hi = max(1, n - n // 3), n
+    return float(np.mean([np.mean([r[key] for r in d["iterations"][lo - 1:hi]]) for d in runs]))
+
+
+def _curve(docs, label, key):
+    runs = docs[label]
+    n = min(len(d["iterations"]) for d in runs)
+    return np.mean([[r[key] for r in d["iterations"][:n]] for d in runs], axis=0)
+
+
+def _diverges(curve) -> bool:
+    """Diverges: the mean of the last 20 % of laps exceeds 1.2 × the best 10-lap moving average."""
+    w = max(1, min(10, len(curve) // 5))
+    ma = np.convolve(curve, np.ones(w) / w, mode="valid")
+    tail = curve[-max(1, len(curve) // 5):].mean()
+    return bool(tail > 1.2 * ma.min())
+
+
+def _gain(docs, label, base, key="mae_xi"):
+    return 100.0 * (1.0 - _m(docs, label, key) / _m(docs, base, key))
+
+
+def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
+    """Figures in OUT/figures and the page OUT/results.md; returns the page's path."""
+    from uwb_ibe.plots import plot_compare
+
+    fig = out / "figures"
+    fig.mkdir(parents=True, exist_ok=True)
+
+    def figure(name, labels, bands=None, title=""):
+        sel = {(lab, d["seed"]): d for lab in labels if lab in docs for d in docs[lab]}
+        if bands is None:
+            bands = tuple(lab for lab in labels if lab.split()[0] in ("base", "mc"))
+        plot_compare(sel, fig / f"{name}.png", title=title, bands=bands)
+        return f"figures/{name}.png"
+
+    lines = ["# Results", "",
+             f"Generated by `{command}` from {seeds} seeds per experiment (fixed seeds 0..{seeds - 1}).",
+             "Each number is the mean over seeds of the mean over the last third of the laps unless a "
+             "window is named. ‘ξ below base’ is the relative reduction of MAE ξ against the base case "
+             "of the same setup. Claims are computed from the runs by the criterion given.", ""]
+    claims = []
+
+    def claim(text, holds, numbers, reason=""):
+        claims.append((text, holds, numbers, reason))
+
+    # Fig. 4-2
+    if {"sbe match A", "sbe mismatch A"} <= docs.keys():
+        cm, cx = _curve(docs, "sbe match A", "mae_p"), _curve(docs, "sbe mismatch A", "mae_p")
+        k = max(1, len(cm) // 15)
+        lines += ["## Fig. 4-2 — SBE (chapter 4)", "",
+                  "Thesis: in `match` the SBE's position error falls and stays stable over 150 laps; in "
+                  "`mismatch` it improves for ~40 laps, then diverges; in the real simulation it diverges "
+                  "on A (N_b 11 and 3) and on B with N_b 11, and only N_b 3 on B holds.", "",
+                  "| run | MAE p first laps (m) | MAE p last laps (m) | MAE ξ last (m) | diverges |", "|---|---|---|---|---|"]
+        for lab in ("sbe match A", "base match A", "sbe mismatch A", "base mismatch A", "sbe real A",
+                    "sbe-3 real A", "sbe real B", "sbe-3 real B"):
+            if lab in docs:
+                c = _curve(docs, lab, "mae_p")
+                lines.append(f"| {lab} | {c[:k].mean():.3f} | {c[-k:].mean():.3f} | {_m(docs, lab, 'mae_xi'):.3f} | "
+                             f"{'yes' if _diverges(c) else 'no'} |")
+        lines += ["", f"![SBE]({figure('fig4-2_sbe', ['sbe match A', 'sbe mismatch A', 'base match A'], bands=('base match A',), title='SBE, setup A, match and mismatch')})", ""]
+        claim("SBE in `match` converges over the run on A (no divergence, last laps below the first)",
+              (not _diverges(cm)) and cm[-k:].mean() < cm[:k].mean(),
+              f"MAE p {cm[:k].mean():.3f} → {cm[-k:].mean():.3f} m over {len(cm)} laps")
+        claim("SBE in `mismatch` diverges on A (criterion: last 20 % of laps > 1.2 × best 10-lap average)",
+              _diverges(cx), f"MAE p best {np.convolve(cx, np.ones(10) / 10, 'valid').min() if len(cx) >= 10 else cx.min():.3f}, "
+                             f"last {cx[-max(1, len(cx) // 5):].mean():.3f} m")
+    # Fig. 5-2
+    if all(f"ibe Nc={c} {s}" in docs for c in (6, 8) for s in "AB"):
+        lines += ["## Fig. 5-2 — IBE (chapter 5)", "",
+                  "Thesis: on A no significant improvement of the position error with N_c 6 or 8; on B "
+                  "a clear improvement.", "",
+                  "| run | MAE p (m) | base MAE p (m) | p below base | MAE ξ (m) | ξ below base |", "|---|---|---|---|---|---|"]
+        gains = {}
+        for s in "AB":
+            for c in (6, 8):
+                lab = f"ibe Nc={c} {s}"
+                gp = _gain(docs, lab, f"base {s}", "mae_p")
+                gains[(s, c)] = gp
+                lines.append(f"| {lab} | {_m(docs, lab, 'mae_p'):.3f} | {_m(docs, f'base {s}', 'mae_p'):.3f} | {gp:.0f} % | "
+                             f"{_m(docs, lab, 'mae_xi'):.3f} | {_gain(docs, lab, f'base {s}'):.0f} % |")
+        lines += ["", f"![IBE A]({figure('fig5-2_ibe_A', ['ibe Nc=6 A', 'ibe Nc=8 A', 'base A', 'mc A'], title='IBE, setup A')})",
+                  f"![IBE B]({figure('fig5-2_ibe_B', ['ibe Nc=6 B', 'ibe Nc=8 B', 'base B', 'mc B'], title='IBE, setup B')})", ""]
+        claim("IBE improves the position error on B more than on A (both N_c)",
+              all(gains[("B", c)] > gains[("A", c)] for c in (6, 8)),
+              ", ".join(f"N_c {c}: A {gains[('A', c)]:.0f} %, B {gains[('B', c)]:.0f} %" for c in (6, 8)))
+    # Fig. 6-2 / 6-3
+    if all(f"{fw} {s}" in docs for fw in ("base", "mc", "ribe") for s in "AB"):
+        lines += ["## Fig. 6-2 and 6-3 — RIBE (chapter 6, the IFAC paper)", "",
+                  "Thesis: RIBE lowers the position error on A and B without diverging; in the experiments "
+                  "MAE ξ 26 % below the base case (best case, mc: 56 %), ξ̇ at the mc level.", "",
+                  "| setup | framework | MAE p (m) | MAE ξ (m) | MAE ξ̇ (m/s) | ξ below base | ξ̇ below base |", "|---|---|---|---|---|---|---|"]
+        for s in "AB":
+            for fw in ("truth", "base", "mc", "ribe", "oracle", "robust"):
+                lab = f"{fw} {s}"
+                if lab in docs:
+                    lines.append(f"| {s} | {fw} | {_m(docs, lab, 'mae_p'):.3f} | {_m(docs, lab, 'mae_xi'):.3f} | "
+                                 f"{_m(docs, lab, 'mae_xi_dot'):.3f} | {_gain(docs, lab, f'base {s}'):.0f} % | "
+                                 f"{_gain(docs, lab, f'base {s}', 'mae_xi_dot'):.0f} % |")
+        lines += ["", f"![RIBE A]({figure('fig6-3_ribe_A', ['ribe A', 'robust A', 'oracle A', 'base A', 'mc A'], title='RIBE, setup A')})",
+                  f"![RIBE B]({figure('fig6-2_ribe_B', ['ribe B', 'robust B', 'oracle B', 'base B', 'mc B'], title='RIBE, setup B')})", ""]
+        ga, gb = _gain(docs, "ribe A", "base A"), _gain(docs, "ribe B", "base B")
+        claim("RIBE improves on both setups (MAE ξ below base on A and B)", ga > 0 and gb > 0,
+              f"A {ga:.0f} %, B {gb:.0f} %")
+        claim("RIBE reaches the paper's 26 % on A", ga >= 26, f"{ga:.0f} % (mc {_gain(docs, 'mc A', 'base A'):.0f} %)")
+        xr, xm = _m(docs, "ribe A", "mae_xi_dot"), _m(docs, "mc A", "mae_xi_dot")
+        claim("RIBE's ξ̇ is at the mc level on A (within 10 %)", abs(xr / xm - 1) <= 0.1, f"{xr:.3f} vs {xm:.3f} m/s")
+        if "ribe A" in docs and len(docs["ribe A"][0]["iterations"]) >= 50:
+            early = _m(docs, "ribe A", "mae_xi", 10, 15)
+            late = _m(docs, "ribe A", "mae_xi", 40, 50)
+            claim("RIBE does not diverge on A (laps 40–50 within 10 % of laps 10–15)", late <= 1.1 * early,
+                  f"MAE ξ {early:.3f} → {late:.3f} m")
+    # F-3, F-4
+    if {"ribe-var A", "ribe A", "base A"} <= docs.keys():
+        lines += ["## F-3 — variance only", "",
+                  "Thesis: with only the variance profile in the online estimator, the flight is smoother "
+                  "(ξ̇ improves) while the mean bias is left uncorrected.", "",
+                  f"ribe-var on A: MAE ξ {_m(docs, 'ribe-var A', 'mae_xi'):.3f} m ({_gain(docs, 'ribe-var A', 'base A'):.0f} % below base), "
+                  f"MAE ξ̇ {_m(docs, 'ribe-var A', 'mae_xi_dot'):.3f} m/s ({_gain(docs, 'ribe-var A', 'base A', 'mae_xi_dot'):.0f} % below base); "
+                  f"full RIBE {_gain(docs, 'ribe A', 'base A'):.0f} % / {_gain(docs, 'ribe A', 'base A', 'mae_xi_dot'):.0f} %.", "",
+                  f"![F-3]({figure('figF-3_variance_only', ['ribe-var A', 'ribe A', 'base A', 'mc A'], title='variance only, setup A')})", ""]
+        claim("Variance only improves ξ̇ against base on A", _gain(docs, "ribe-var A", "base A", "mae_xi_dot") > 0,
+              f"{_gain(docs, 'ribe-var A', 'base A', 'mae_xi_dot'):.0f} % below base")
+    const = [lab for lab in ("sbe-const A", "sbe-const-md A", "ribe-const A") if lab in docs]
+    if const and "ribe A" in docs:
+        lines += ["## F-4 — constant bias", "",
+                  "Thesis: constant-bias estimation (SBE N_b 1 with and without Mahalanobis gating, RIBE with "
+                  "the mean error per anchor) improves less than RIBE.", "",
+                  "| framework | MAE ξ (m) | MAE ξ̇ (m/s) | ξ below base |", "|---|---|---|---|"]
+        for lab in const + ["ribe A", "robust A"]:
+            if lab in docs:
+                lines.append(f"| {lab} | {_m(docs, lab, 'mae_xi'):.3f} | {_m(docs, lab, 'mae_xi_dot'):.3f} | "
+                             f"{_gain(docs, lab, 'base A'):.0f} % |")
+        lines += ["", f"![F-4]({figure('figF-4_constant_bias', const + ['ribe A', 'base A', 'mc A'], title='constant bias, setup A')})", ""]
+        gr = _gain(docs, "ribe A", "base A")
+        claim("Constant-bias variants improve less than RIBE on A", all(_gain(docs, lab, "base A") < gr for lab in const),
+              ", ".join(f"{lab.rsplit(' ', 1)[0]} {_gain(docs, lab, 'base A'):.0f} %" for lab in const) + f"; ribe {gr:.0f} %")
+    if "robust A" in docs and "ribe A" in docs:
+        claim("RIBE beats the robust M-estimation baseline on A (MAE ξ)",
+              _m(docs, "ribe A", "mae_xi") < _m(docs, "robust A", "mae_xi"),
+              f"ribe {_m(docs, 'ribe A', 'mae_xi'):.3f} m, robust {_m(docs, 'robust A', 'mae_xi'):.3f} m")
+    lines += ["## Claims", "", "| claim | holds | numbers |", "|---|---|---|"]
+    for text, holds, numbers, _ in claims:
+        lines.append(f"| {text} | {'**holds**' if holds else '**does not hold**'} | {numbers} |")
+    lines.append("")
+    notes = out / "results_notes.md"
+    if notes.exists():  # hand-written reasons for the findings, kept across regenerations
+        lines += ["## Notes on the findings", "", notes.read_text().strip(), ""]
+    page = out / "results.md"
+    page.write_text("\n".join(lines) + "\n")
+    (out / "claims.json").write_text(json.dumps([{"claim": c, "holds": bool(h), "numbers": n} for c, h, n, _ in claims], indent=1))
+    return page
