@@ -30,8 +30,9 @@ class OffboardServer:
     """
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
-                 log=None, transport=None, state_dir=None, curve=None):
+                 log=None, transport=None, state_dir=None, curve=None, max_sessions: int = 256):
         self.max_message = int(max_message)
+        self.max_sessions = int(max_sessions)
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.state_dir = state_dir
         self.sessions: dict[str, Session] = {}
@@ -82,6 +83,8 @@ class OffboardServer:
         if mtype == "hello":
             session = self.sessions.get(vehicle)
             if session is None or session.framework != body["framework"] or not _same_geometry(session, body):
+                if session is None and len(self.sessions) >= self.max_sessions:
+                    raise ProtocolError("busy", f"the server already serves its maximum of {self.max_sessions} sessions")
                 session = Session(vehicle, body)
                 self.sessions[vehicle] = session
                 self.log(f"session {vehicle!r}: new, framework {session.framework}, {session.n_anchors} anchors")

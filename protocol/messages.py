@@ -37,6 +37,7 @@ ERROR_CODES = {
     "too_large": "the frame exceeds the receiver's size limit",
     "no_session": "an iteration_log from a vehicle that has not said hello",
     "unsupported": "the framework or parametrization asked for is not served",
+    "busy": "the server already serves its maximum number of sessions (a new vehicle id is refused)",
     "internal": "the receiver failed while handling a valid message",
 }
 

@@ -160,8 +160,10 @@ def offboard():
 @click.option("--curve-keys", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="Encrypt and authenticate with ZeroMQ CURVE: the server key pair and the accepted "
                    "vehicle public keys (DIR/authorized/*.key) from `uwb-ibe keys generate DIR`.")
+@click.option("--max-sessions", type=click.IntRange(min=1), default=256, show_default=True,
+              help="Most vehicles served at once; a hello from one more is answered with error busy.")
 @click.option("--quiet", is_flag=True, help="Do not log each session event on stderr.")
-def offboard_serve(bind, max_message, state_dir, curve_keys, quiet):
+def offboard_serve(bind, max_message, state_dir, curve_keys, max_sessions, quiet):
     """Serve vehicles until interrupted (Ctrl-C or SIGTERM).
 
     Prints `listening on ENDPOINT` on stderr once bound, then one line per session event.
@@ -179,7 +181,7 @@ def offboard_serve(bind, max_message, state_dir, curve_keys, quiet):
     try:
         if curve_keys is not None:
             auth, curve = server_curve(curve_keys)
-        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve,
+        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve, max_sessions=max_sessions,
                                 log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
     except CurveKeyError as exc:
         raise click.ClickException(str(exc)) from None
