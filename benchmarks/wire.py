@@ -15,7 +15,6 @@ import sys
 import threading
 import time
 
-import zmq
 
 from benchmarks.closed_loop import machine
 from offboard.server import OffboardServer

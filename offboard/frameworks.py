@@ -93,12 +93,57 @@ def _truth_at(log, times):
     return positions_at(times, log["est_time"], log["true_position"])
 
 
+def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
+    """The spline MAP (6-9)/(5-9) of one lap on the ranges ``selected`` (bool (Nr,)), from the
+    onboard estimates (or ``start`` = (time, position, quaternion)); imu = average_imu(...)."""
+    from offboard.spline_map import MapProblem, solve_map
+
+    tun = session.tuning
+    t_imu, acc, gyr, count = imu
+    problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
+                         log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
+                         accel_std=tun["accel_std"], gyro_std=tun["gyro_std"], uwb_std=tun["uwb_std"],
+                         baro_std=tun["baro_std"], attitude_prior_std=tun["attitude_prior_std"],
+                         bias_control_points=bias_control_points,
+                         range_bias_prior_std=float(tun["bias_prior_std"]) if bias_control_points else 0.0)
+    t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
+    return solve_map(problem, p, q, t, baro_offset=session.baro_offset if baro_offset is None else baro_offset,
+                     knot_spacing=tun["knot_spacing"])
+
+
+def _lap_imu(session, log):
+    from offboard.spline_map import average_imu
+
+    period = float(session.tuning["imu_period"])
+    if period <= 0:
+        period = float(np.median(np.diff(log["est_time"])))
+    return average_imu(log["imu_time"], log["accel"], log["gyro"], period)
+
+
+def _errors_from_map(session, log, result):
+    """(2-2)–(2-5) for every range from the MAP trajectory, and the MAP's diagnostics."""
+    if not result.converged:
+        raise LapRejected(f"the spline MAP did not converge in {result.iterations} iterations "
+                          f"(cost {result.cost[0]:.0f} → {result.cost[-1]:.0f})")
+    p = result.position(log["range_time"])
+    e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
+    eta = session.path.closest(p).eta
+    diag = {"map_converged": True, "map_iterations": int(result.iterations),
+            "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
+            **{f"map_rms_{k}": v for k, v in result.rms.items()}}
+    truth = _truth_at(log, log["range_time"])
+    if truth is not None:
+        err = np.linalg.norm(p - truth, axis=1)
+        diag["map_position_error_median"] = float(np.median(err))
+        diag["map_position_error_p95"] = float(np.percentile(err, 95))
+    return eta, e, diag
+
+
 def ribe_pipeline(session, log) -> RangeErrors:
     """Classifier → spline MAP on the reliable ranges → range errors of all ranges (chapter 6)."""
     import time
 
     from offboard.classifier import classify_reliable, subsequence_mid_times
-    from offboard.spline_map import MapProblem, average_imu, solve_map
 
     tun = session.tuning
     A = session.n_anchors
@@ -130,18 +175,8 @@ def ribe_pipeline(session, log) -> RangeErrors:
     t1 = time.perf_counter()
     if rel.sum() < 4:
         raise LapRejected("the classifier found fewer than 4 reliable ranges")
-    period = float(tun["imu_period"]) if tun["imu_period"] > 0 else float(np.median(np.diff(log["est_time"])))
-    t_imu, acc, gyr, count = average_imu(log["imu_time"], log["accel"], log["gyro"], period)
-
-    def map_on(selected, start_time, start_position, start_quaternion, baro_offset):
-        problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
-                             log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
-                             accel_std=tun["accel_std"], gyro_std=tun["gyro_std"], uwb_std=tun["uwb_std"],
-                             baro_std=tun["baro_std"], attitude_prior_std=tun["attitude_prior_std"])
-        return solve_map(problem, start_position, start_quaternion, start_time, baro_offset=baro_offset,
-                         knot_spacing=tun["knot_spacing"])
-
-    result = map_on(rel, log["est_time"], log["est_position"], log["est_quaternion"], session.baro_offset)
+    imu = _lap_imu(session, log)
+    result = _solve_lap_map(session, log, rel, imu)
     dropped = 0
     if tun["refine_threshold"] > 0 and result.converged:
         # refinement (an addition to the thesis): reliable ranges that the MAP trajectory — which the
@@ -154,15 +189,11 @@ def ribe_pipeline(session, log) -> RangeErrors:
         dropped = int(rel.sum() - keep.sum())
         if dropped and keep.sum() >= 4:
             rel = keep
-            result = map_on(rel, log["est_time"], result.position(log["est_time"]), result.quaternion(log["est_time"]),
-                            result.baro_offset)
+            t_est = log["est_time"]
+            result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
+                                    baro_offset=result.baro_offset)
     t2 = time.perf_counter()
-    if not result.converged:
-        raise LapRejected(f"the spline MAP did not converge in {result.iterations} iterations "
-                          f"(cost {result.cost[0]:.0f} → {result.cost[-1]:.0f})")
-    p = result.position(log["range_time"])
-    e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
-    eta = session.path.closest(p).eta
+    eta, e, map_diag = _errors_from_map(session, log, result)
     t3 = time.perf_counter()
     diag = {f"classifier_{k}": v for k, v in cls.diagnostics.items() if isinstance(v, (int, float))}
     diag["refine_dropped"] = dropped
@@ -171,19 +202,12 @@ def ribe_pipeline(session, log) -> RangeErrors:
     if los is not None and rel.any():
         diag["reliable_precision"] = float(np.mean(los[rel]))  # after the refinement
         diag["reliable_recall"] = float(np.mean(rel[los])) if los.any() else float("nan")
-    diag.update({"map_converged": bool(result.converged), "map_iterations": int(result.iterations),
-                 "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
-                 **{f"map_rms_{k}": v for k, v in result.rms.items()}})
+    diag.update(map_diag)
     for a, o in enumerate(result.antenna_offset):
         diag[f"antenna_offset_{a}"] = float(o)
-    truth = _truth_at(log, log["range_time"])
-    if truth is not None:
-        err = np.linalg.norm(p - truth, axis=1)
-        diag["map_position_error_median"] = float(np.median(err))
-        diag["map_position_error_p95"] = float(np.percentile(err, 95))
+    # (the classifier's own verdict, before the vote and the refinement, is in diagnostics as classifier_*)
     return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
                        {"classifier": t1 - t0, "map": t2 - t1, "errors": t3 - t2}, trajectory=result, reliable=rel)
-    # (the classifier's own verdict, before the refinement, is in diagnostics as classifier_*)
 
 
 def ibe_pipeline(session, log) -> RangeErrors:
@@ -193,36 +217,12 @@ def ibe_pipeline(session, log) -> RangeErrors:
     bias trajectories, which would hide the bias variance)."""
     import time
 
-    from offboard.spline_map import MapProblem, average_imu, solve_map
-
-    tun = session.tuning
     t0 = time.perf_counter()
-    period = float(tun["imu_period"]) if tun["imu_period"] > 0 else float(np.median(np.diff(log["est_time"])))
-    t_imu, acc, gyr, count = average_imu(log["imu_time"], log["accel"], log["gyro"], period)
-    problem = MapProblem(t_imu, acc, gyr, count, log["range_time"], log["range_anchor"], log["range"],
-                         log["baro_time"], log["baro_altitude"], session.anchors,
-                         accel_std=tun["accel_std"], gyro_std=tun["gyro_std"], uwb_std=tun["uwb_std"],
-                         baro_std=tun["baro_std"], attitude_prior_std=tun["attitude_prior_std"],
-                         bias_control_points=int(tun["bias_control_points"]),
-                         range_bias_prior_std=float(tun["bias_prior_std"]))
-    result = solve_map(problem, log["est_position"], log["est_quaternion"], log["est_time"],
-                       baro_offset=session.baro_offset, knot_spacing=tun["knot_spacing"])
+    result = _solve_lap_map(session, log, np.ones(log["range"].size, bool), _lap_imu(session, log),
+                            bias_control_points=int(session.tuning["bias_control_points"]))
     t1 = time.perf_counter()
-    if not result.converged:
-        raise LapRejected(f"the spline MAP did not converge in {result.iterations} iterations "
-                          f"(cost {result.cost[0]:.0f} → {result.cost[-1]:.0f})")
-    p = result.position(log["range_time"])
-    e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
-    eta = session.path.closest(p).eta
+    eta, e, diag = _errors_from_map(session, log, result)
     t2 = time.perf_counter()
-    diag = {"map_converged": True, "map_iterations": int(result.iterations),
-            "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
-            **{f"map_rms_{k}": v for k, v in result.rms.items()}}
-    truth = _truth_at(log, log["range_time"])
-    if truth is not None:
-        err = np.linalg.norm(p - truth, axis=1)
-        diag["map_position_error_median"] = float(np.median(err))
-        diag["map_position_error_p95"] = float(np.percentile(err, 95))
     return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
                        {"map": t1 - t0, "errors": t2 - t1}, trajectory=result)
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 from time import perf_counter
 
-import numpy as np
 
 from onboard.controller import ControllerConfig, PathFollowingController
 from onboard.estimator import EstimatorConfig, OnlineEstimator

@@ -1,9 +1,6 @@
 """Strangers are kept out: ZeroMQ CURVE through pyzmq's authenticator."""
 import json
 import subprocess
-import sys
-import threading
-from pathlib import Path
 
 import zmq
 import zmq.auth
@@ -12,18 +9,12 @@ from protocol.codec import decode, encode
 from protocol.transport import ClientTransport, client_curve, generate_keys
 from tests.protocol_examples import examples
 
-EXE = str(Path(sys.executable).parent / "uwb-ibe")
+from tests.util import EXE, start_server
 
 
 def _serve(keys):
-    proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--curve-keys", str(keys)],
-                            stderr=subprocess.PIPE, text=True)
-    for line in proc.stderr:
-        if line.startswith("listening on "):
-            endpoint = line.split("listening on ", 1)[1].strip()
-            break
-    threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
-    return proc, endpoint
+    proc = start_server("--bind", "tcp://127.0.0.1:*", "--curve-keys", keys)
+    return proc, proc.endpoint
 
 
 def _heartbeat_reply(transport, timeout_ms=3000):

@@ -1,9 +1,5 @@
 """Bad input at volume: ≥ 10,000 random and mutated messages while a vehicle flies."""
-import socket
-import subprocess
-import sys
 import threading
-import time
 from pathlib import Path
 
 import msgpack
@@ -16,16 +12,9 @@ from sim.scenario import load_scenario
 from tests.protocol_examples import examples
 from uwb_ibe.flight import fly, hello_body
 
-EXE = str(Path(sys.executable).parent / "uwb-ibe")
+from tests.util import free_port as _free_port, start_server
+
 N_MESSAGES = 10_000
-
-
-def _free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _rss_kb(pid, field="VmRSS"):
@@ -73,9 +62,8 @@ def _mutations(rng):
 def test_fuzzing_while_a_vehicle_flies():
     sc = load_scenario("A")
     endpoint = f"tcp://127.0.0.1:{_free_port()}"
-    server = subprocess.Popen([EXE, "offboard", "serve", "--bind", endpoint, "--quiet", "--max-sessions", "64"],
-                              stderr=subprocess.PIPE, text=True)
-    assert server.stderr.readline().startswith("listening on ")
+    server = start_server("--bind", endpoint, "--quiet", "--max-sessions", 64)
+    assert server.endpoint == endpoint
     counts = {"sent": 0, "replies": 0}
     stop = threading.Event()
 
@@ -119,8 +107,8 @@ def test_fuzzing_while_a_vehicle_flies():
     assert peak_kb < 1024 * 1024 and rss_end - rss_start < 200 * 1024
     # the same flight without fuzzing
     endpoint2 = f"tcp://127.0.0.1:{_free_port()}"
-    server2 = subprocess.Popen([EXE, "offboard", "serve", "--bind", endpoint2, "--quiet"], stderr=subprocess.PIPE, text=True)
-    assert server2.stderr.readline().startswith("listening on ")
+    server2 = start_server("--bind", endpoint2, "--quiet")
+    assert server2.endpoint == endpoint2
     try:
         link = LinkClient(endpoint2, "A-mc-fuzzed", hello_body(sc, "mc"), timeout_s=60)
         quiet = fly(sc, "mc", 3, seed=5, link=link)

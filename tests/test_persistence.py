@@ -1,13 +1,9 @@
 """Nothing learned is lost: session state on disk, a server killed mid-flight, corrupt state."""
 import json
-import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,27 +15,11 @@ from protocol.codec import encode
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
-EXE = str(Path(sys.executable).parent / "uwb-ibe")
-
-
-def _free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+from tests.util import EXE, free_port as _free_port, start_server
 
 
 def _serve(endpoint, state_dir):
-    proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", endpoint, "--state-dir", str(state_dir)],
-                            stderr=subprocess.PIPE, text=True)
-    proc.lines = []
-    for line in proc.stderr:
-        proc.lines.append(line)
-        if line.startswith("listening on "):
-            break
-    threading.Thread(target=lambda: [proc.lines.append(x) for x in proc.stderr], daemon=True).start()
-    return proc
+    return start_server("--bind", endpoint, "--state-dir", state_dir)
 
 
 def _strip(rows):
@@ -94,7 +74,7 @@ def test_two_kills_during_a_ribe_flight_change_nothing(tmp_path):
     try:
         for kill_after in (3, 6):
             t0 = time.monotonic()
-            while sum(" lap " in p or f"/10" in p for p in progress) < kill_after and time.monotonic() - t0 < 300:
+            while sum(" lap " in p or "/10" in p for p in progress) < kill_after and time.monotonic() - t0 < 300:
                 time.sleep(0.05)
             server.send_signal(signal.SIGKILL)
             server.wait()

@@ -13,7 +13,7 @@ from offboard.server import OffboardServer
 from onboard.link import LinkClient
 from protocol.codec import CodecError, decode, encode
 from protocol.messages import ERROR_CODES, PROTOCOL_VERSION, SCHEMAS, ProtocolError, make_message, schema_table, validate
-from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body, examples
+from tests.protocol_examples import ANCHORS, _log_body, examples
 
 GOLDEN = Path(__file__).parent / "golden"
 README = Path(__file__).parent.parent / "protocol" / "README.md"
@@ -33,7 +33,7 @@ def _equal(a, b):
 def test_readme_tables_match_the_schemas():
     text = README.read_text()
     for mtype in SCHEMAS:
-        assert f"### " in text and schema_table(mtype) in text, f"protocol/README.md table of {mtype} is stale"
+        assert schema_table(mtype) in text, f"protocol/README.md table of {mtype} is stale"
     for code in ERROR_CODES:
         assert f"| `{code}` |" in text
     assert f'"version": {PROTOCOL_VERSION}' in text

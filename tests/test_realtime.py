@@ -1,29 +1,17 @@
 """Realtime mode: the control loop never waits on the network."""
-import socket
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 from onboard.link import LinkClient
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
-EXE = str(Path(sys.executable).parent / "uwb-ibe")
-
-
-def _free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+from tests.util import free_port as _free_port, start_server
 
 
 def _serve(endpoint):
-    proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", endpoint, "--quiet"], stderr=subprocess.PIPE, text=True)
-    assert proc.stderr.readline().startswith("listening on ")
+    proc = start_server("--bind", endpoint, "--quiet")
+    assert proc.endpoint == endpoint
     return proc
 
 

@@ -31,7 +31,6 @@ from onboard.link import profiles_from_update
 from onboard.robust import make_robust
 from onboard.sbe import SBE_FRAMEWORKS, make_sbe
 from protocol.path import ReferencePath
-from protocol.rotation import quat_from_matrix
 from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
 from sim.world import CONTROL_RATE, World

@@ -1,0 +1,32 @@
+"""Helpers shared by the tests that run `uwb-ibe offboard serve` as a separate process."""
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+EXE = str(Path(sys.executable).parent / "uwb-ibe")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def start_server(*args):
+    """Start `uwb-ibe offboard serve ARGS`, wait for its `listening on` line; returns the process
+    with ``.endpoint`` and ``.lines`` (its stderr, collected by a thread from then on)."""
+    proc = subprocess.Popen([EXE, "offboard", "serve", *map(str, args)], stderr=subprocess.PIPE, text=True)
+    proc.lines = []
+    proc.endpoint = None
+    for line in proc.stderr:
+        proc.lines.append(line)
+        if line.startswith("listening on "):
+            proc.endpoint = line.split("listening on ", 1)[1].strip()
+            break
+    threading.Thread(target=lambda: [proc.lines.append(x) for x in proc.stderr], daemon=True).start()
+    return proc
