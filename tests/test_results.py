@@ -1,0 +1,52 @@
+"""The results page's claim criteria, on synthetic runs with known answers (no flights)."""
+import json
+
+import numpy as np
+
+from uwb_ibe.results import _diverges, experiments, write_results
+
+
+def _doc(label, curve_p, curve_xi=None, seed=0):
+    curve_xi = curve_p if curve_xi is None else curve_xi
+    return {"label": label, "seed": seed, "framework": label.split()[0],
+            "iterations": [{"iteration": k + 1, "mae_p": float(p), "mae_v": 0.1, "mae_xi": float(x), "mae_xi_dot": float(x)}
+                           for k, (p, x) in enumerate(zip(curve_p, curve_xi))]}
+
+
+def test_divergence_criterion():
+    laps = np.arange(150)
+    assert not _diverges(0.1 + 0.05 * np.exp(-laps / 10))          # converges
+    assert _diverges(np.r_[np.linspace(0.12, 0.08, 40), np.linspace(0.08, 0.3, 110)])  # improves, then diverges
+    assert not _diverges(np.full(150, 0.2) + 0.01 * np.sin(laps))   # flat with wiggles
+
+
+def test_claims_follow_the_numbers(tmp_path):
+    laps = np.arange(60)
+    flat = lambda v: np.full(60, v)
+    docs = {
+        "sbe match A": [_doc("sbe match A", 0.1 + 0.05 * np.exp(-laps / 10))],
+        "sbe mismatch A": [_doc("sbe mismatch A", np.r_[np.linspace(0.12, 0.08, 20), np.linspace(0.08, 0.3, 40)])],
+        "base A": [_doc("base A", flat(0.2))], "mc A": [_doc("mc A", flat(0.06))],
+        "ribe A": [_doc("ribe A", flat(0.07))], "base B": [_doc("base B", flat(0.2))],
+        "mc B": [_doc("mc B", flat(0.06))], "ribe B": [_doc("ribe B", flat(0.25))],   # ribe worse than base on B
+        "ribe-const A": [_doc("ribe-const A", flat(0.18))], "sbe-const A": [_doc("sbe-const A", flat(0.05))],
+    }
+    page = write_results(docs, tmp_path, 1, "test")
+    claims = {c["claim"]: c["holds"] for c in json.loads((tmp_path / "claims.json").read_text())}
+    assert claims["SBE in `match` converges over the run on A (no divergence, last laps below the first)"] is True
+    assert claims["SBE in `mismatch` diverges on A (criterion: last 20 % of laps > 1.2 × best 10-lap average)"] is True
+    assert claims["RIBE improves on both setups (MAE ξ below base on A and B)"] is False
+    assert claims["RIBE reaches the paper's 26 % on A"] is True
+    assert claims["Constant-bias variants improve less than RIBE on A"] is False  # sbe-const beats ribe here
+    text = page.read_text()
+    assert "## Fig. 4-2" in text and "## Fig. 6-2 and 6-3" in text and "## Claims" in text
+    assert (tmp_path / "figures" / "fig6-3_ribe_A.png").stat().st_size > 10_000
+
+
+def test_every_thesis_figure_has_experiments():
+    labels = {e.label for e in experiments()}
+    for needed in ("sbe match A", "sbe mismatch A", "sbe real A", "sbe-3 real A", "sbe real B", "sbe-3 real B",
+                   "ibe Nc=6 A", "ibe Nc=8 B", "ribe A", "ribe B", "mc A", "base B", "ribe-var A", "ribe-const A",
+                   "sbe-const A", "sbe-const-md A", "robust A", "oracle B"):
+        assert needed in labels
+    assert all(e.laps >= 30 for e in experiments())
