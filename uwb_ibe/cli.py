@@ -422,7 +422,8 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
 @click.option("--scale", type=click.FloatRange(min=0.001), default=1.0, show_default=True,
               help="Multiplies every experiment's lap count (0.02: a quick smoke run).")
 @click.option("--workers", type=click.IntRange(min=1), default=None, help="Parallel runs [default: CPU cores].")
-def results(out, seeds, scale, workers):
+@click.option("--page-only", is_flag=True, help="Fly nothing: write the page from the runs already in OUT/runs.")
+def results(out, seeds, scale, workers, page_only):
     """Reproduce the thesis's experiments and write OUT/results.md with its figures.
 
     Fig. 4-2 (SBE match/mismatch/real, N_b 11 and 3, A and B), Fig. 5-2 (IBE N_c 6 and 8, A and
@@ -430,13 +431,13 @@ def results(out, seeds, scale, workers):
     plus the oracle and robust baselines; each claim is computed from the runs. About 30 minutes
     on 2 cores at --scale 1 --seeds 3; an interrupted run resumes from the runs it finished.
     """
-    from uwb_ibe.results import run_experiments, write_results
+    from uwb_ibe.results import load_runs, run_experiments, write_results
 
     def progress(k, n, label, seed, doc):
         click.echo(f"[{k}/{n}] {label} seed {seed}: {len(doc['iterations'])} laps, last MAE ξ "
                    f"{doc['iterations'][-1]['mae_xi']:.3f} m ({doc['wall_time_s']:.0f} s)", err=True)
 
-    docs = run_experiments(out, seeds, scale, workers, progress)
+    docs = load_runs(out) if page_only else run_experiments(out, seeds, scale, workers, progress)
     command = f"uwb-ibe results --out {out} --seeds {seeds}" + (f" --scale {scale:g}" if scale != 1.0 else "")
     page = write_results(docs, out, seeds, command)
     click.echo(f"wrote {page}")

@@ -102,6 +102,18 @@ def _run(job):
     return job, doc
 
 
+def load_runs(out: Path) -> dict:
+    """{label: [metrics documents]} of the runs already in OUT/runs (to write the page from
+    them without flying anything)."""
+    docs = {}
+    for exp in experiments():
+        d = out / "runs" / exp.label.replace(" ", "_").replace("=", "")
+        runs = [json.loads(f.read_text()) for f in sorted(d.glob("seed*/metrics.json"))]
+        if runs:
+            docs[exp.label] = sorted(runs, key=lambda doc: doc["seed"])
+    return docs
+
+
 def run_experiments(out: Path, seeds: int, scale: float = 1.0, workers: int | None = None, progress=None) -> dict:
     """Run every experiment × seed (skipping runs whose metrics.json exists: a rerun resumes);
     returns {label: [metrics documents]}."""
