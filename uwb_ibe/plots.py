@@ -45,8 +45,9 @@ def plot_compare(docs: dict, path, title: str = "", bands=("base", "mc")) -> Non
     their mean (thick)."""
     frameworks = list(dict.fromkeys(fw for fw, _ in docs))
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     band_colours = {"base": "tab:red", "mc": "tab:blue"}
+    colours = [c for c in ("tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
+                           "tab:cyan", "tab:gray")]
     for ax, (key, label) in zip(axes.ravel(), _PANELS):
         k = 0
         for fw in frameworks:
@@ -60,7 +61,7 @@ def plot_compare(docs: dict, path, title: str = "", bands=("base", "mc")) -> Non
                 ax.plot(laps, m, color=c, label=f"{fw} (mean ± 1 std)")
                 ax.fill_between(laps, m - s, m + s, color=c, alpha=0.2)
             else:
-                c = colours[(k + 2) % len(colours)]
+                c = colours[k % len(colours)]
                 k += 1
                 for v in vals:
                     ax.plot(laps, v, color=c, lw=0.7, alpha=0.6)
