@@ -428,7 +428,7 @@ def results(out, seeds, scale, workers, page_only):
 
     Fig. 4-2 (SBE match/mismatch/real, N_b 11 and 3, A and B), Fig. 5-2 (IBE N_c 6 and 8, A and
     B), Fig. 6-2/6-3 (RIBE with base and mc, A and B), F-3 (variance only), F-4 (constant bias),
-    plus the oracle and robust baselines; each claim is computed from the runs. About 30 minutes
+    plus the oracle and robust baselines; each claim is computed from the runs. 30–60 minutes
     on 2 cores at --scale 1 --seeds 3; an interrupted run resumes from the runs it finished.
     """
     from uwb_ibe.results import load_runs, run_experiments, write_results
