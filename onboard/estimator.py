@@ -209,8 +209,3 @@ class OnlineEstimator:
         self.p = self.p + dx[0:3]
         self.v = self.v + dx[3:6]
         self.R = self.R @ so3_exp(dx[6:9])
-
-    def track_path_variable(self) -> float:
-        """Update and return ``eta``, the path variable of the current position estimate."""
-        self.eta = self.path.track(self.p, self.eta)[0]
-        return self.eta

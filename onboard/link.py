@@ -61,7 +61,6 @@ class LinkClient:
         self._lost_session = False
         self.max_queued = 2           # realtime: laps kept for a server that is away
         self._queue = []
-        self._hello_seq = None
         self._next_try = 0.0
         self._backoff = self.resend_s
         self._asked_at = None
@@ -184,9 +183,7 @@ class LinkClient:
         if self._asked_at is not None and now - self._asked_at > self.timeout_s:
             self._notice_down(f"has not answered for {self.timeout_s:.1f} s")
         if self.welcome is None:
-            seq = self._send("hello", self.hello_body)
-            if seq is not None:
-                self._hello_seq = seq
+            self._send("hello", self.hello_body)
         elif self._queue:
             seq = self._send("iteration_log", self._queue[0])
             if seq is not None:
