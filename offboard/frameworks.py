@@ -102,19 +102,19 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
     t_imu, acc, gyr, count = imu
     problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
                          log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
-                         accel_std=tun["accel_std"], gyro_std=tun["gyro_std"], uwb_std=tun["uwb_std"],
-                         baro_std=tun["baro_std"], attitude_prior_std=tun["attitude_prior_std"],
+                         accel_std=tun.accel_std, gyro_std=tun.gyro_std, uwb_std=tun.uwb_std,
+                         baro_std=tun.baro_std, attitude_prior_std=tun.attitude_prior_std,
                          bias_control_points=bias_control_points,
-                         range_bias_prior_std=float(tun["bias_prior_std"]) if bias_control_points else 0.0)
+                         range_bias_prior_std=float(tun.bias_prior_std) if bias_control_points else 0.0)
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     return solve_map(problem, p, q, t, baro_offset=session.baro_offset if baro_offset is None else baro_offset,
-                     knot_spacing=tun["knot_spacing"])
+                     knot_spacing=tun.knot_spacing)
 
 
 def _lap_imu(session, log):
     from offboard.spline_map import average_imu
 
-    period = float(session.tuning["imu_period"])
+    period = float(session.tuning.imu_period)
     if period <= 0:
         period = float(np.median(np.diff(log["est_time"])))
     return average_imu(log["imu_time"], log["accel"], log["gyro"], period)
@@ -153,9 +153,9 @@ def ribe_pipeline(session, log) -> RangeErrors:
                           "the classifier's subsequences need every anchor")
     t_sorted = np.sort(log["range_time"])
     gap = float(np.max(np.diff(t_sorted))) if t_sorted.size > 1 else 0.0
-    if gap > tun["max_range_gap"]:
-        raise LapRejected(f"a gap of {gap:.2f} s without ranges (more than max_range_gap = {tun['max_range_gap']:g} s)")
-    n_rel = int(tun["n_reliable"]) if tun.get("n_reliable") else max(3, A - 2)
+    if gap > tun.max_range_gap:
+        raise LapRejected(f"a gap of {gap:.2f} s without ranges (more than max_range_gap = {tun.max_range_gap:g} s)")
+    n_rel = tun.n_reliable if tun.n_reliable else max(3, A - 2)
     if n_rel >= A:
         raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({A})")
     t0 = time.perf_counter()
@@ -166,26 +166,26 @@ def ribe_pipeline(session, log) -> RangeErrors:
     v_mid = positions_at(mid, log["est_time"], log["est_velocity"])
     cls = classify_reliable(log["range_time"], log["range_anchor"], log["range"], session.anchors, n_rel,
                             baro_time=log["baro_time"], baro_altitude=log["baro_altitude"],
-                            baro_offset=session.baro_offset, uwb_std=tun["uwb_std"], baro_std=tun["baro_std"],
+                            baro_offset=session.baro_offset, uwb_std=tun.uwb_std, baro_std=tun.baro_std,
                             initial_position=p_mid, velocity=v_mid, los=log.get("range_los"))
     order = np.argsort(log["range_time"], kind="stable")
     rel = np.empty_like(cls.reliable)
-    rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(tun["vote_window"]),
-                               float(tun["vote_threshold"]))
+    rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(tun.vote_window),
+                               float(tun.vote_threshold))
     t1 = time.perf_counter()
     if rel.sum() < 4:
         raise LapRejected("the classifier found fewer than 4 reliable ranges")
     imu = _lap_imu(session, log)
     result = _solve_lap_map(session, log, rel, imu)
     dropped = 0
-    if tun["refine_threshold"] > 0 and result.converged:
+    if tun.refine_threshold > 0 and result.converged:
         # refinement (an addition to the thesis): reliable ranges that the MAP trajectory — which the
         # IMU and the barometer also support — contradicts by more than refine_threshold × σ_uwb are
         # moved to the unreliable set, and the MAP is solved again from its own solution
         p_rel = result.position(log["range_time"])
         resid = (range_errors(session.anchors, log["range_anchor"], log["range"], p_rel)
                  - result.antenna_offset[log["range_anchor"]])
-        keep = rel & (np.abs(resid) <= tun["refine_threshold"] * tun["uwb_std"])
+        keep = rel & (np.abs(resid) <= tun.refine_threshold * tun.uwb_std)
         dropped = int(rel.sum() - keep.sum())
         if dropped and keep.sum() >= 4:
             rel = keep
@@ -219,7 +219,7 @@ def ibe_pipeline(session, log) -> RangeErrors:
 
     t0 = time.perf_counter()
     result = _solve_lap_map(session, log, np.ones(log["range"].size, bool), _lap_imu(session, log),
-                            bias_control_points=int(session.tuning["bias_control_points"]))
+                            bias_control_points=int(session.tuning.bias_control_points))
     t1 = time.perf_counter()
     eta, e, diag = _errors_from_map(session, log, result)
     t2 = time.perf_counter()

@@ -1,10 +1,10 @@
 """Offline replay of recorded laps: the server's pipeline over lap-log files (no socket).
 
-On-disk lap logs (protocol/README.md, section 9): a directory with ``hello.msgpack`` (one encoded
+On-disk lap logs (protocol/README.md, section 8; ``protocol.logfiles``): a directory with ``hello.msgpack`` (one encoded
 ``hello`` message: anchors, waypoints, parametrization, framework, tuning) and one file per lap,
 ``lap_0001.msgpack``, … each holding one encoded ``iteration_log`` message — the same bytes the
 vehicle sends. ``uwb-ibe onboard fly --save-logs DIR`` writes them; a real vehicle's logger can
-write them with ``protocol.codec.encode`` and ``protocol.messages.make_message``.
+write them with ``protocol.logfiles.LapLogWriter``.
 
 ``replay(hello, lap_files, out_dir)`` runs one session over the laps in order and writes, per lap
 j: ``theta_j.npz`` (θ mean/variance, barometer offset, status), ``range_errors_j.npz`` (time,
@@ -19,24 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from offboard.session import Session
-from protocol.codec import CodecError, decode
-from protocol.messages import ProtocolError, validate
+from protocol.frameworks import get_framework
+from protocol.logfiles import read_message
+from protocol.tuning import tuning_keys
 
-__all__ = ["read_message", "replay", "hello_from_files"]
-
-
-def read_message(path, expected_type: str) -> dict:
-    """Decode and validate one message file; ValueError naming the file on any problem."""
-    path = Path(path)
-    try:
-        msg = validate(decode(path.read_bytes()))
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except (CodecError, ProtocolError) as exc:
-        raise ValueError(f"{path}: not a valid UWB-IBE/1 message: {exc}") from None
-    if msg["type"] != expected_type:
-        raise ValueError(f"{path}: holds a {msg['type']!r} message, expected {expected_type!r}")
-    return msg
+__all__ = ["replay", "hello_from_files"]
 
 
 def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 50,
@@ -57,7 +44,11 @@ def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 
 def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progress=None) -> list:
     """Run the pipeline over the laps; returns the list of per-lap summaries (also written)."""
     hello = dict(hello)
-    if framework is not None:
+    if framework is not None and framework != hello.get("framework"):
+        # the recorded tuning describes the vehicle (sensor noise, N_sub); keep the keys the
+        # framework replayed takes and drop the others
+        keys = tuning_keys(get_framework(framework).tuning)
+        hello["tuning"] = {k: v for k, v in (hello.get("tuning") or {}).items() if k in keys}
         hello["framework"] = framework
     session = Session("replay", hello)
     out = Path(out_dir)

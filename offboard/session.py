@@ -1,5 +1,5 @@
 """Per-vehicle session: the scenario geometry from ``hello``, the framework's pipeline, the RLS
-filters and the last θ (DESIGN.md section 5; protocol/README.md "Server behaviour").
+filters and the last θ (protocol/README.md, section 6 "State machines").
 
 ``Session.process(log)`` turns one lap's ``iteration_log`` body into a ``bias_update`` body. It
 never raises for a bad lap: a lap that cannot be used (missing data, NaNs, anchors out of range,
@@ -15,35 +15,12 @@ import numpy as np
 from offboard.frameworks import PIPELINES, LapRejected
 from offboard.rls import BiasProfileFilter
 from protocol.bias import make_parametrization
+from protocol.frameworks import FRAMEWORKS
+from protocol.tuning import TuningError, parse_tuning
 from protocol.messages import ProtocolError
 from protocol.path import ReferencePath
 
-__all__ = ["Session", "TUNING_DEFAULTS"]
-
-#: tuning keys a ``hello`` may set, with their defaults (thesis 5-1-1)
-TUNING_DEFAULTS = {
-    "forgetting": 0.9,            # λ̄
-    "prior_variance": 0.15 ** 2,  # θ̄_σ², m²
-    "n_prior_samples": 429,       # N_sub for Π₀⁻¹ = UUᵀ
-    "variance_floor": 1e-4,       # m², lower bound of the evaluated σ²
-    # RIBE / IBE (chapter 6, 5): the vehicle's sensor noise, the classifier's N_rel (0: A − 2)
-    # and the MAP's knot spacing
-    "accel_std": 3.4,             # m/s² per IMU sample
-    "gyro_std": 0.14,             # rad/s per IMU sample
-    "uwb_std": 0.05,              # m, LOS
-    "baro_std": 0.44,             # m
-    "n_reliable": 0,              # N_rel; 0 means A − 2 (5 of 7, 6-1-1)
-    "knot_spacing": 0.5,          # s
-    "imu_period": 0.02,           # s, IMU averaging window for the MAP (0: the estimator period)
-    "attitude_prior_std": 0.01,   # weak prior of the quaternion control points on the onboard estimate
-    "refine_threshold": 3.0,      # drop reliable ranges the MAP contradicts by > this × uwb_std (0: off)
-    "vote_window": 9,             # subsequences in the classifier's temporal vote (≤ 1: off)
-    "vote_threshold": 0.3,        # an anchor excluded in ≥ this share of them is unreliable there
-    "max_range_gap": 1.0,         # s, a longer gap between ranges makes the lap unusable for RIBE
-    "bias_control_points": 6,     # IBE: N_c control points of each anchor's bias trajectory (5-1)
-    "bias_prior_std": 0.0,        # IBE: zero-mean prior std of those control points, m (0: none, as the thesis)
-}
-
+__all__ = ["Session"]
 
 class Session:
     """State of one vehicle on the server."""
@@ -55,18 +32,10 @@ class Session:
         if self.framework not in PIPELINES:
             raise ProtocolError("unsupported", f"framework {self.framework!r} is not served "
                                                f"(this server runs: {', '.join(sorted(PIPELINES))})")
-        tuning = dict(TUNING_DEFAULTS)
-        for key, value in (hello.get("tuning") or {}).items():
-            if key not in TUNING_DEFAULTS:
-                raise ProtocolError("bad_field", f"hello.tuning.{key} is not a known tuning key "
-                                                 f"(known: {', '.join(TUNING_DEFAULTS)})")
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not np.isfinite(value):
-                raise ProtocolError("bad_field", f"hello.tuning.{key} must be a finite number")
-            tuning[key] = value
-        if not 0.0 < tuning["forgetting"] <= 1.0:
-            raise ProtocolError("bad_field", "hello.tuning.forgetting must be in (0, 1]")
-        if tuning["n_prior_samples"] < 1 or tuning["prior_variance"] < 0 or tuning["variance_floor"] < 0:
-            raise ProtocolError("bad_field", "hello.tuning: n_prior_samples >= 1, prior_variance >= 0, variance_floor >= 0")
+        try:  # the framework's typed tuning (protocol.tuning), validated in one place
+            tuning = parse_tuning(FRAMEWORKS[self.framework].tuning, hello.get("tuning"))
+        except TuningError as exc:
+            raise ProtocolError("bad_field", f"hello.{exc} (framework {self.framework})") from None
         self.tuning = tuning
         self.anchors = np.asarray(hello["anchors"], dtype=np.float64)
         try:
@@ -75,9 +44,9 @@ class Session:
         except ValueError as exc:
             raise ProtocolError("bad_field", f"hello: {exc}") from None
         self.filter = BiasProfileFilter(self.parametrization, self.anchors.shape[0],
-                                        forgetting=tuning["forgetting"], prior_variance=tuning["prior_variance"],
-                                        n_prior_samples=int(tuning["n_prior_samples"]),
-                                        variance_floor=tuning["variance_floor"])
+                                        forgetting=tuning.forgetting, prior_variance=tuning.prior_variance,
+                                        n_prior_samples=tuning.n_prior_samples,
+                                        variance_floor=tuning.variance_floor)
         self.iteration = 0
         self.baro_offset = 0.0
         self.profiles = None

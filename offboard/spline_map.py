@@ -13,7 +13,7 @@ The measurement models, each residual divided by its noise standard deviation:
 * barometer (5-6): z = p_z + o_bar;
 * reliable ranges (6-8): z = ‖p_a − p‖ + o_a (IBE adds bias trajectories, chapter 5);
 * and a weak prior ‖c_q‖² = 1 on every quaternion control point, because the scale of four free
-  quaternion component splines is not observable (DESIGN.md section 9).
+  quaternion component splines is not observable.
 
 The IMU is averaged over windows of the estimator period (the thesis assumes it unbiased).
 

@@ -114,9 +114,9 @@ class OnlineEstimator:
     position, velocity : (3,) initial estimate; attitude : (3, 3) initial R.
 
     Explicit state: ``p``, ``v``, ``R``, ``P``, ``eta`` (last path variable, m), ``bias``
-    (a protocol.bias.BiasProfiles or None: no bias), ``use_bias_mean`` (False: only σ² enters the
-    range update, the thesis's variance-only experiment F-3), ``use_bias_variance`` (False: only
-    b̄ enters, the constant-bias experiment F-4), ``baro_offset`` (m).
+    (a protocol.bias.BiasProfiles or None: no bias; a framework that applies only the variance
+    or only the mean gets the other profile zeroed, ``onboard.link.profiles_from_update``),
+    ``baro_offset`` (m).
     """
 
     def __init__(self, path, anchor_positions, config: EstimatorConfig | None = None,
@@ -132,8 +132,6 @@ class OnlineEstimator:
                          + [c.initial_attitude_std ** 2] * 3)
         self.eta = float(eta) if eta is not None else float(path.path_variable(self.p)[0])
         self.bias = None
-        self.use_bias_mean = True
-        self.use_bias_variance = True
         self.baro_offset = 0.0
         self._acc_var = c.accel_noise ** 2 / c.imu_samples_per_step
         self._gyr_var = c.gyro_noise ** 2 / c.imu_samples_per_step
@@ -193,12 +191,9 @@ class OnlineEstimator:
         bias = self.bias
         bias_at = None
         if bias is not None:
-            use_mean, use_var = self.use_bias_mean, self.use_bias_variance
-
             def bias_at(pts):
                 eta = self.path.closest(pts, eta_guess=self.eta, window=0.5).eta
-                mean, var = bias.mean_and_variance(anchor, eta)
-                return (mean if use_mean else np.zeros_like(mean)), (var if use_var else np.zeros_like(var))
+                return bias.mean_and_variance(anchor, eta)
 
         dx, self.P, innovation, _ = unscented_range_update(
             self.p, self.P, self.anchors[anchor], z, self._uwb_var, bias_at)

@@ -5,7 +5,7 @@ bodies into ``protocol.bias.BiasProfiles``. It never stops the vehicle: if the s
 gone it says so once, the vehicle flies on with the last θ, and the link keeps trying (a new
 ``hello`` at the next lap's end until a ``welcome`` arrives).
 
-Timing modes (DESIGN.md section 5): in ``lockstep`` the caller waits at a lap's end in
+Timing modes (docs/architecture.md): in ``lockstep`` the caller waits at a lap's end in
 ``end_of_lap`` for θ(j) or ``timeout_s``; in ``realtime`` ``end_of_lap`` only sends and the caller
 polls ``poll()`` every control step, applying θ when it arrives.
 """
@@ -18,17 +18,29 @@ import numpy as np
 
 from protocol.bias import BiasProfiles, make_parametrization
 from protocol.codec import CodecError, decode, encode
+from protocol.frameworks import PROFILE_KINDS
 from protocol.messages import ProtocolError, make_message, validate
 from protocol.transport import ClientTransport
 
 __all__ = ["LinkClient", "profiles_from_update"]
 
 
-def profiles_from_update(body: dict, path_length: float, variance_floor: float = 0.0) -> BiasProfiles:
-    """BiasProfiles from a bias_update (or welcome) body's θ fields."""
+def profiles_from_update(body: dict, path_length: float, applies=PROFILE_KINDS) -> BiasProfiles:
+    """BiasProfiles from a bias_update (or welcome) body's θ fields, as the vehicle applies them.
+
+    applies: the profiles the framework applies (``protocol.frameworks.Framework.applies``): a
+    profile not applied is zeroed (its variance floor with it), so the estimator sees b̄ = 0
+    (variance only, F-3) or σ² = 0 (mean only, F-4). The variance floor is the body's
+    ``variance_floor`` (m², 0 if absent)."""
     param = make_parametrization(body["parametrization"], int(body["n_basis"]), path_length)
-    return BiasProfiles(param, np.asarray(body["theta_mean"]), np.asarray(body["theta_var"]),
-                        variance_floor=variance_floor)
+    mean = np.asarray(body["theta_mean"], dtype=np.float64)
+    var = np.asarray(body["theta_var"], dtype=np.float64)
+    floor = float(body.get("variance_floor", 0.0))
+    if "mean" not in applies:
+        mean = np.zeros_like(mean)
+    if "variance" not in applies:
+        var, floor = np.zeros_like(var), 0.0
+    return BiasProfiles(param, mean, var, variance_floor=floor)
 
 
 class LinkClient:

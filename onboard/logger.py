@@ -1,5 +1,5 @@
 """Per-lap (iteration) log: every measurement with its timestamp and anchor id, the onboard
-estimates and, in simulation, the truth — what the offboard side needs (DESIGN.md section 5).
+estimates and, in simulation, the truth — what the offboard side needs (the iteration_log of protocol/README.md, 5.3).
 
 ``IterationLogger`` appends in the 200 Hz loop (plain list appends) and turns the lap into
 arrays once, at the lap's end (``finish``).
@@ -10,30 +10,7 @@ import numpy as np
 
 from protocol.rotation import quat_from_matrix
 
-__all__ = ["IterationLogger", "LAP_LOG_FIELDS"]
-
-#: name → (shape after the first axis, dtype, unit, meaning) of a finished lap's arrays.
-LAP_LOG_FIELDS = {
-    "imu_time": ((), "f8", "s", "IMU sample times"),
-    "accel": ((3,), "f8", "m/s^2", "specific force, body frame"),
-    "gyro": ((3,), "f8", "rad/s", "body rates"),
-    "baro_time": ((), "f8", "s", "barometer sample times"),
-    "baro_altitude": ((), "f8", "m", "barometer altitude (uncorrected)"),
-    "range_time": ((), "f8", "s", "UWB range times"),
-    "range_anchor": ((), "i4", "-", "anchor index of each range"),
-    "range": ((), "f8", "m", "measured range"),
-    "est_time": ((), "f8", "s", "estimator step times"),
-    "est_position": ((3,), "f8", "m", "onboard position estimate, world"),
-    "est_velocity": ((3,), "f8", "m/s", "onboard velocity estimate, world"),
-    "est_quaternion": ((4,), "f8", "-", "onboard attitude (w, x, y, z), body to world"),
-    "est_eta": ((), "f8", "m", "path variable used by the controller"),
-    # optional, simulation only:
-    "true_position": ((3,), "f8", "m", "true position at est_time"),
-    "true_velocity": ((3,), "f8", "m/s", "true velocity at est_time"),
-    "true_quaternion": ((4,), "f8", "-", "true attitude at est_time"),
-    "range_los": ((), "?", "-", "simulator's line-of-sight truth of each range"),
-}
-
+__all__ = ["IterationLogger"]
 
 class IterationLogger:
     """Collects one lap. ``add_*`` in the loop, ``finish()`` → dict of arrays, then it is empty."""
@@ -82,7 +59,8 @@ class IterationLogger:
         return len(self._et)
 
     def finish(self) -> dict:
-        """The lap's arrays (see LAP_LOG_FIELDS); the truth fields only if truth was added."""
+        """The lap's arrays, named and shaped as the iteration_log fields of protocol/README.md
+        (5.3; the schema in protocol.messages); the truth fields only if truth was added."""
         d = {
             "imu_time": np.concatenate(self._imu_t) if self._imu_t else np.zeros(0),
             "accel": np.concatenate(self._acc) if self._acc else np.zeros((0, 3)),

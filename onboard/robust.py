@@ -101,20 +101,17 @@ class RobustEstimator(OnlineEstimator):
         bias = self.bias
         if bias is None:
             return None
-        use_mean, use_var = self.use_bias_mean, self.use_bias_variance
-
         def bias_at(pts):
             eta = self.path.closest(pts, eta_guess=self.eta, window=0.5).eta
-            mean, var = bias.mean_and_variance(anchor, eta)
-            return (mean if use_mean else np.zeros_like(mean)), (var if use_var else np.zeros_like(var))
+            return bias.mean_and_variance(anchor, eta)
 
         return bias_at
 
     def _predicted_range(self, anchor: int, p) -> float:
-        """h at one position p (3,): ‖p_a − p‖ + b̄(η(p)) (b̄ only with ``bias`` and use_bias_mean)."""
+        """h at one position p (3,): ‖p_a − p‖ + b̄(η(p)) (b̄ only with ``bias``)."""
         d = self.anchors[anchor] - p
         y = math.sqrt(float(d @ d))
-        if self.bias is not None and self.use_bias_mean:
+        if self.bias is not None:
             eta = self.path.track(p, self.eta)[0]
             y += float(self.bias.mean(anchor, eta)[0])
         return y

@@ -71,7 +71,7 @@ from protocol.bias import BiasProfiles, Fourier
 
 __all__ = ["SequentialBiasEstimator", "SBE_FRAMEWORKS", "make_sbe", "simplex_marginal_set"]
 
-#: framework name → SequentialBiasEstimator keyword arguments (DESIGN.md section 3; 4-1-1, F-4)
+#: framework name → SequentialBiasEstimator keyword arguments (4-1-1, F-4; the registry entries are in protocol/frameworks.py)
 SBE_FRAMEWORKS = {
     "sbe": {"n_basis": 11},
     "sbe-3": {"n_basis": 3},
@@ -298,7 +298,7 @@ class SequentialBiasEstimator(OnlineEstimator):
 
 def make_sbe(framework: str, path, anchors, config: EstimatorConfig | None = None, position=None,
              **overrides) -> SequentialBiasEstimator:
-    """The estimator of an SBE framework by name (DESIGN.md section 3):
+    """The estimator of an SBE framework by name:
 
     ``sbe`` N_b = 11 (4-1-1), ``sbe-3`` N_b = 3, ``sbe-const`` N_b = 1 (F-4), ``sbe-const-md``
     N_b = 1 with the Mahalanobis gate 3.0 (F-4, [18]); all with the thesis's tuning Σuwb = 0.08²,

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.frameworks import FRAMEWORK_NAMES
+
 __all__ = [
     "PROTOCOL_VERSION", "MESSAGE_TYPES", "ERROR_CODES", "FRAMEWORKS", "ProtocolError", "Field",
     "SCHEMAS", "make_message", "validate", "schema_table",
@@ -23,8 +25,9 @@ __all__ = [
 
 PROTOCOL_VERSION = 1
 
-FRAMEWORKS = ("truth", "base", "oracle", "mc", "ribe", "ibe", "sbe", "sbe-const", "sbe-const-md",
-              "ribe-const", "ribe-var", "robust")
+#: every framework name a hello may carry (the registry, protocol.frameworks); a server answers
+#: ``unsupported`` for those it does not run
+FRAMEWORKS = FRAMEWORK_NAMES
 
 #: error codes and their meaning (the ``code`` of an ``error`` body)
 ERROR_CODES = {
@@ -113,7 +116,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "waypoints": _a("float", ("W", 3), "m", "closed reference path waypoints", finite=True, min=4),
         "parametrization": Field("str", "-", "bias parametrization", choices=("piecewise_linear", "fourier")),
         "n_basis": Field("int", "-", "N_b per anchor", min=1),
-        "tuning": Field("map", "-", "framework tuning: name → number/str/bool (see the framework's doc)", required=False),
+        "tuning": Field("map", "-", "framework tuning: key → number (the tuning table below)", required=False),
     },
     "welcome": {
         "session": Field("str", "-", "session id the server keeps for this vehicle"),

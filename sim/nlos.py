@@ -4,7 +4,7 @@ Obstacles are axis-aligned boxes ``lower[b] <= x <= upper[b]`` (metres, world fr
 bias of a UWB measurement is modelled as proportional to the length of the straight anchor-tag
 segment inside each box (``bias_per_m[b]`` metres of bias per metre crossed), and so is the extra
 NLOS noise standard deviation (``noise_per_m[b]``). This is the ``field`` bias mode of a scenario
-(DESIGN.md section 6): the bias varies along and across the path.
+(sim/README.md): the bias varies along and across the path.
 
 Everything here is vectorised over segments (M) and boxes (B) with no Python loops, so a single
 measurement (M = 1) costs a handful of numpy calls: it runs at 200 Hz inside the simulation loop.

@@ -1,6 +1,6 @@
 """Scenario files: anchors, reference path, obstacles, bias mode, sensor and vehicle settings.
 
-A scenario is a TOML file (format in ``sim/README.md``, DESIGN.md section 6). The shipped ones
+A scenario is a TOML file (format in ``sim/README.md``). The shipped ones
 live in ``sim/scenarios/<name>.toml`` and are loaded by name (``load_scenario("A")``); any other
 file is loaded by path. Parsing validates every field and raises :class:`ScenarioError` with a
 one-line message naming the file and the offending field; unknown keys are errors too, so a

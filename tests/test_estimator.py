@@ -16,6 +16,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
+from onboard.link import profiles_from_update
 from onboard.estimator import GRAVITY, EstimatorConfig, OnlineEstimator, unscented_range_update
 from protocol.bias import BiasProfiles, PiecewiseLinear
 from protocol.path import ReferencePath
@@ -152,8 +153,10 @@ def _estimator_with_bias(path, rng, use_mean=True):
     nb = 10
     theta_mean = rng.uniform(-0.2, 0.3, (len(ANCHORS), nb))
     theta_var = rng.uniform(0.002, 0.03, (len(ANCHORS), nb))
-    est.bias = BiasProfiles(PiecewiseLinear(nb, path.length), theta_mean, theta_var)
-    est.use_bias_mean = use_mean
+    # the vehicle applies a variance-only θ (F-3) as the runner does: profiles_from_update zeroes
+    # the mean profile of a framework that does not apply it
+    body = {"parametrization": "piecewise_linear", "n_basis": nb, "theta_mean": theta_mean, "theta_var": theta_var}
+    est.bias = profiles_from_update(body, path.length, ("mean", "variance") if use_mean else ("variance",))
     return est, theta_mean, theta_var
 
 

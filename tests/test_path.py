@@ -164,7 +164,7 @@ def polyline(path):
 def test_length_equals_polyline_arc_length(path, polyline):
     _, cum = polyline
     assert abs(cum[-1] / path.length - 1.0) < 1e-6
-    # setup A's path is "roughly 15-20 m" (DESIGN.md section 6)
+    # setup A's path is "roughly 15-20 m" (sim/README.md)
     assert 15.0 < path.length < 20.0
 
 

@@ -1,4 +1,4 @@
-"""The ``uwb-ibe`` command line (click). DESIGN.md section 3.
+"""The ``uwb-ibe`` command line (click); docs/architecture.md shows where each command sits.
 
 The CLI is where the simulator (``sim``) and the vehicle's flight stack (``onboard``) are wired
 together; neither imports the other.
@@ -14,8 +14,14 @@ import click
 
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
-FRAMEWORKS_LOCAL = ("truth", "base", "oracle", "sbe", "sbe-3", "sbe-const", "sbe-const-md", "robust")
-FRAMEWORKS_ALL = FRAMEWORKS_LOCAL + ("mc", "ribe", "ribe-var", "ribe-const", "ibe")
+from protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS, OFFBOARD, framework_names
+
+FRAMEWORKS_OFFBOARD = framework_names(OFFBOARD)
+
+
+def _frameworks_help(names) -> str:
+    """One clause per framework, from the registry (protocol.frameworks)."""
+    return "; ".join(f"{n}: {FRAMEWORKS[n].description}" for n in names)
 
 
 def _load_scenario(setup: str):
@@ -36,12 +42,12 @@ def _lap_line(row: dict) -> str:
 def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Path | None, quiet: bool = False,
                 server: str | None = None, mode: str = "lockstep", timeout: float = 30.0, vehicle_id: str | None = None,
                 save_logs: Path | None = None, curve_keys: Path | None = None):
-    from uwb_ibe.flight import SERVER_FRAMEWORKS, FlightDiverged, fly, hello_body
+    from uwb_ibe.flight import FlightDiverged, fly, hello_body
 
     scenario = _load_scenario(setup)
     total = iterations
     link = None
-    if framework in SERVER_FRAMEWORKS:
+    if FRAMEWORKS[framework].needs_server:
         if server is None:
             raise click.ClickException(f"framework {framework} learns offboard: give --server URL "
                                        "(start a server with `uwb-ibe offboard serve`)")
@@ -103,13 +109,9 @@ def onboard():
 @onboard.command("fly")
 @click.option("--setup", default="A", show_default=True,
               help="Scenario: a shipped name (A, B) or the path of a scenario TOML file.")
-@click.option("--framework", type=click.Choice(FRAMEWORKS_ALL), default="base", show_default=True,
-              help="truth: controller fed the true state; base: no bias estimation; oracle: the "
-                   "estimator uses the true along-path bias profile (N_b = 50); sbe/sbe-3/sbe-const/"
-                   "sbe-const-md: sequential bias estimation onboard (chapter 4); robust: M-estimation "
-                   "range update; mc: the server learns θ from the true range errors; ribe, ribe-var, "
-                   "ribe-const, ibe: learned offboard without ground truth (chapters 5, 6). The last "
-                   "five need --server.")
+@click.option("--framework", type=click.Choice(FRAMEWORK_NAMES), default="base", show_default=True,
+              help=_frameworks_help(FRAMEWORK_NAMES) + ". Those that learn offboard ("
+                   + ", ".join(FRAMEWORKS_OFFBOARD) + ") need --server.")
 @click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True,
               help="Number of laps (iterations) to fly.")
 @click.option("--seed", type=int, default=0, show_default=True,
@@ -227,8 +229,10 @@ def keys_generate(directory):
 
 @offboard.command("replay")
 @click.argument("laps", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--framework", type=click.Choice(["ribe", "ribe-var", "ribe-const", "ibe", "mc"]), default="ribe", show_default=True,
-              help="Pipeline to run (mc needs ground truth in the logs).")
+@click.option("--framework", type=click.Choice(FRAMEWORKS_OFFBOARD), default="ribe", show_default=True,
+              help="Pipeline to run: " + _frameworks_help(FRAMEWORKS_OFFBOARD)
+                   + ". Those with ground truth (" + ", ".join(n for n in FRAMEWORKS_OFFBOARD if FRAMEWORKS[n].ground_truth)
+                   + ") need it in the logs.")
 @click.option("--hello", "hello_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="The hello.msgpack with the geometry [default: hello.msgpack beside the first lap file].")
 @click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
@@ -246,7 +250,8 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
     `uwb-ibe onboard fly --save-logs DIR` writes it. Nothing here assumes the simulator: any
     rates, 4 to 16 anchors, ranges in any order, no ground truth.
     """
-    from offboard.replay import hello_from_files, read_message, replay
+    from offboard.replay import hello_from_files, replay
+    from protocol.logfiles import read_message
     from protocol.messages import ProtocolError
 
     try:
@@ -279,8 +284,9 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
               help="Directory for the runs' metrics.json files and the plot.")
 @click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True, help="Laps per run.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
-@click.option("--framework", type=click.Choice(["ribe", "mc", "ibe", "ribe-var", "ribe-const"]), default="ribe",
-              show_default=True, help="The learning framework the vehicle flies with the server.")
+@click.option("--framework", type=click.Choice(FRAMEWORKS_OFFBOARD), default="ribe",
+              show_default=True, help="The learning framework the vehicle flies with the server: "
+                                      + _frameworks_help(FRAMEWORKS_OFFBOARD) + ".")
 def demo(out, iterations, seed, framework):
     """Start a server and a vehicle as two processes on loopback and fly setup A.
 
@@ -350,7 +356,7 @@ def demo(out, iterations, seed, framework):
 @main.command()
 @click.option("--setup", default="A", show_default=True, help="Scenario name or TOML file.")
 @click.option("--frameworks", default="base,mc", show_default=True,
-              help=f"Comma-separated frameworks ({', '.join(FRAMEWORKS_ALL)}).")
+              help=f"Comma-separated frameworks ({', '.join(FRAMEWORK_NAMES)}).")
 @click.option("--seeds", type=click.IntRange(min=1), default=3, show_default=True, help="Seeds 0..K-1 per framework.")
 @click.option("--iterations", type=click.IntRange(min=1), default=15, show_default=True, help="Laps per run.")
 @click.option("--window", default=None, metavar="FIRST:LAST",
@@ -369,9 +375,9 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
     from uwb_ibe.plots import plot_compare
 
     names = [f.strip() for f in frameworks.split(",") if f.strip()]
-    unknown = [f for f in names if f not in FRAMEWORKS_ALL]
+    unknown = [f for f in names if f not in FRAMEWORKS]
     if unknown:
-        raise click.ClickException(f"unknown framework(s) {', '.join(unknown)} (known: {', '.join(FRAMEWORKS_ALL)})")
+        raise click.ClickException(f"unknown framework(s) {', '.join(unknown)} (known: {', '.join(FRAMEWORK_NAMES)})")
     scenario = _load_scenario(setup)
     if window is None:
         lo, hi = max(1, iterations - iterations // 3), iterations

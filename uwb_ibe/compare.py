@@ -9,45 +9,65 @@ from __future__ import annotations
 import csv
 import os
 import threading
+from contextlib import ExitStack, contextmanager
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 
+from protocol.frameworks import FRAMEWORKS
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
-__all__ = ["run_one", "run_many", "summarise", "write_summary", "METRIC_KEYS"]
+__all__ = ["local_server", "run_one", "run_many", "summarise", "write_summary", "METRIC_KEYS"]
 
 METRIC_KEYS = ("mae_p", "mae_v", "mae_xi", "mae_xi_dot")
 
 
+@contextmanager
+def local_server():
+    """A loopback ``OffboardServer`` in a thread of this process for one run; yields its endpoint."""
+    from offboard.server import OffboardServer
+
+    server = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield server.endpoint
+    finally:
+        stop.set()
+        thread.join(5)
+        server.close()
+
+
 def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | None = None,
-            timeout_s: float = 60.0) -> dict:
-    """Fly one run and return its metrics document (also written to OUT/metrics.json)."""
+            timeout_s: float = 60.0, variant: tuple = (), tuning: tuple = (), label: str | None = None) -> dict:
+    """Fly one run and return its metrics document (also written to OUT/metrics.json, with the
+    learned θ in OUT/theta.npz). variant: (field, value) replacements of the Scenario; tuning:
+    (key, value) server tuning overrides; label: stored in the document."""
+    import dataclasses
+
     from sim.scenario import load_scenario
-    from uwb_ibe.flight import SERVER_FRAMEWORKS, fly, hello_body
+    from uwb_ibe.flight import fly, hello_body
 
     scenario = load_scenario(setup)
-    link = server = stop = thread = None
-    if framework in SERVER_FRAMEWORKS:
-        from offboard.server import OffboardServer
-        from onboard.link import LinkClient
+    if variant:
+        scenario = dataclasses.replace(scenario, **dict(variant))
+    with ExitStack() as stack:
+        link = None
+        if FRAMEWORKS[framework].needs_server:
+            from onboard.link import LinkClient
 
-        server = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
-        stop = threading.Event()
-        thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
-        thread.start()
-        link = LinkClient(server.endpoint, f"{setup}-{framework}-{seed}", hello_body(scenario, framework),
-                          timeout_s=timeout_s, log=lambda m: None)
-    try:
+            endpoint = stack.enter_context(local_server())
+            hello = hello_body(scenario, framework)
+            hello["tuning"].update(dict(tuning))
+            link = LinkClient(endpoint, f"{label or setup + '-' + framework}-{seed}", hello, timeout_s=timeout_s,
+                              log=lambda m: None)
+            stack.callback(link.close)
         result = fly(scenario, framework, iterations, seed, link=link)
-    finally:
-        if link is not None:
-            link.close()
-            stop.set()
-            thread.join(5)
-            server.close()
     doc = metrics_document(framework, scenario.name, seed, result)
+    if label is not None:
+        doc["label"] = label
     if out is not None:
         Path(out).mkdir(parents=True, exist_ok=True)
         write_json_atomic(Path(out) / "metrics.json", doc)

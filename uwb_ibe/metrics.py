@@ -1,4 +1,4 @@
-"""``metrics.json`` (DESIGN.md section 4): the per-lap evaluation of one run."""
+"""``metrics.json`` (the README, "Each run writes metrics.json"): the per-lap evaluation of one run."""
 from __future__ import annotations
 
 import json

@@ -60,46 +60,36 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
     return out
 
 
+def experiment_key(exp: Experiment) -> dict:
+    """Everything that defines a run of ``exp`` (stored in its metrics.json as ``experiment``):
+    a run on disk is reused only if its key is the same."""
+    return {"label": exp.label, "setup": exp.setup, "framework": exp.framework, "laps": exp.laps,
+            "variant": [list(v) for v in exp.variant], "tuning": [list(t) for t in exp.tuning]}
+
+
 def _run(job):
     exp, seed, out_dir = job
-    import dataclasses
-
-    from onboard.link import LinkClient
-    from sim.scenario import load_scenario
     from uwb_ibe.compare import run_one
+    from uwb_ibe.metrics import write_json_atomic
 
-    if not exp.variant and not exp.tuning:
-        return job, run_one(exp.setup, exp.framework, seed, exp.laps, out_dir)
-    # a scenario variant or tuning: the same as run_one, with the scenario/hello changed
-    import threading
-
-    from offboard.server import OffboardServer
-    from uwb_ibe.flight import SERVER_FRAMEWORKS, fly, hello_body
-    from uwb_ibe.metrics import metrics_document, write_json_atomic
-
-    sc = dataclasses.replace(load_scenario(exp.setup), **dict(exp.variant))
-    link = server = stop = th = None
-    if exp.framework in SERVER_FRAMEWORKS:
-        server = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
-        stop = threading.Event()
-        th = threading.Thread(target=server.serve, args=(stop,), daemon=True)
-        th.start()
-        hello = hello_body(sc, exp.framework)
-        hello["tuning"].update(dict(exp.tuning))
-        link = LinkClient(server.endpoint, f"{exp.label}-{seed}", hello, timeout_s=120, log=lambda m: None)
-    try:
-        res = fly(sc, exp.framework, exp.laps, seed, link=link)
-    finally:
-        if link is not None:
-            link.close()
-            stop.set()
-            th.join(5)
-            server.close()
-    doc = metrics_document(exp.framework, sc.name, seed, res)
-    doc["label"] = exp.label
+    doc = run_one(exp.setup, exp.framework, seed, exp.laps, None, timeout_s=120.0, variant=exp.variant,
+                  tuning=exp.tuning, label=exp.label)
+    doc["experiment"] = experiment_key(exp)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     write_json_atomic(Path(out_dir) / "metrics.json", doc)
     return job, doc
+
+
+def _run_dir(out: Path, exp: Experiment, seed: int) -> Path:
+    return out / "runs" / exp.label.replace(" ", "_").replace("=", "") / f"seed{seed}"
+
+
+def _read_json(path: Path):
+    """The JSON document in ``path``, or None if it is missing or unreadable."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def load_runs(out: Path) -> dict:
@@ -107,7 +97,7 @@ def load_runs(out: Path) -> dict:
     them without flying anything)."""
     docs = {}
     for exp in experiments():
-        d = out / "runs" / exp.label.replace(" ", "_").replace("=", "")
+        d = _run_dir(out, exp, 0).parent
         runs = [json.loads(f.read_text()) for f in sorted(d.glob("seed*/metrics.json"))]
         if runs:
             docs[exp.label] = sorted(runs, key=lambda doc: doc["seed"])
@@ -115,15 +105,18 @@ def load_runs(out: Path) -> dict:
 
 
 def run_experiments(out: Path, seeds: int, scale: float = 1.0, workers: int | None = None, progress=None) -> dict:
-    """Run every experiment × seed (skipping runs whose metrics.json exists: a rerun resumes);
-    returns {label: [metrics documents]}."""
+    """Run every experiment × seed and return {label: [metrics documents]}. A run whose
+    metrics.json exists with the same experiment key (label, setup, framework, laps, variant,
+    tuning) is reused, so an interrupted rerun resumes; one with another key (e.g. from a run at
+    another ``scale``) is flown again and replaced."""
     jobs, docs = [], {}
     for exp in experiments(scale):
         for seed in range(seeds):
-            d = out / "runs" / exp.label.replace(" ", "_").replace("=", "") / f"seed{seed}"
+            d = _run_dir(out, exp, seed)
             f = d / "metrics.json"
-            if f.exists():
-                docs.setdefault(exp.label, []).append(json.loads(f.read_text()))
+            doc = _read_json(f)
+            if doc is not None and doc.get("experiment") == experiment_key(exp) and doc.get("seed") == seed:
+                docs.setdefault(exp.label, []).append(doc)
             else:
                 jobs.append((exp, seed, str(d)))
     # the longest runs first, so the pool does not end on one long job

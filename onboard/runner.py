@@ -1,0 +1,324 @@
+"""The vehicle runner: the onboard program, whatever feeds it sensors.
+
+``VehicleRunner`` is everything the vehicle does at the estimator rate and at each lap's end:
+
+* per period (``step``): the estimator it was given (EKF prediction with the period's IMU
+  samples, barometer and UWB range updates), the path-following controller (on the estimate, or
+  on the true state for a framework whose ``ground_truth`` is ``"state"``), the lap log and lap
+  detection on the controller's unwrapped path variable η;
+* per lap (``run``): the lap's ``iteration_log``, written to disk (``writer``) and sent over the
+  link; the θ and barometer offset of the reply applied to the estimator — only the profiles the
+  framework applies (``protocol.frameworks``). ``lockstep`` waits for θ(j) at lap j's end;
+  ``realtime`` polls the link every period and never waits.
+
+It takes its parts instead of building them: ``run(source, laps)`` with any sensor source
+(``onboard.sources``: the simulator through the CLI's wiring, a recorded flight, a real vehicle's
+drivers). Evaluation against ground truth is not the vehicle's job: ``on_lap_log`` hands each
+finished lap's log to whoever evaluates it.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.controller import PathFollowingController
+from onboard.link import profiles_from_update
+from onboard.logger import IterationLogger
+from protocol.frameworks import get_framework
+
+__all__ = ["VehicleRunner", "RunResult", "FlightDiverged", "DEFAULT_CONTROL_PERIOD"]
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_CONTROL_PERIOD = 1.0 / 200.0   # s, the thesis's 200 Hz estimator and controller
+DIVERGENCE_CHECK_STEPS = 20            # periods between checks that the flight is still sane
+MAX_DISTANCE_M = 100.0                 # m from the origin: a vehicle (or estimate) further out has left the arena
+LAP_TIMEOUT_FACTOR = 3.0               # a lap longer than this × L / η̇_ref is ended as not completed
+
+
+class FlightDiverged(RuntimeError):
+    """The estimate became non-finite or the vehicle (or its estimate) left the arena."""
+
+
+@dataclass
+class RunResult:
+    """Per-lap rows (dicts, as in metrics.json), simulated/flown time s (the source's clock from
+    the first period's start), wall time s, wall seconds per part (``timing``), and the bias
+    profiles the last lap was flown with (None: none)."""
+
+    iterations: list = field(default_factory=list)
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    timing: dict = field(default_factory=dict)
+    bias: object = None
+
+
+def offboard_summary(body: dict) -> dict:
+    """The scalar part of a bias_update for a metrics row: status, reason, diagnostics, timings."""
+    return {"status": body["status"], **({"reason": body["reason"]} if "reason" in body else {}),
+            **{k: v for k, v in body.get("diagnostics", {}).items() if isinstance(v, (int, float, str, bool))},
+            **{f"time_{k}": v for k, v in body.get("timings", {}).items()}}
+
+
+class VehicleRunner:
+    """The onboard program of one vehicle (see the module doc).
+
+    path: protocol.path.ReferencePath. estimator: an OnlineEstimator-like object (``predict``,
+    ``update_baro``, ``update_range``, ``p``, ``v``, ``R``, ``eta``, ``bias``, ``baro_offset``),
+    constructed once by the caller (``onboard.estimators.make_estimator``). controller: a
+    PathFollowingController or None (one on the estimator's η with default gains). framework: the
+    registry name. link: None, an ``onboard.link.LinkClient`` or a stand-in with its interface
+    (``connect``/``end_of_lap``, and ``start``/``poll`` for ``mode == "realtime"``). writer: None
+    or a ``protocol.logfiles.LapLogWriter`` (``--save-logs``; the caller writes the hello).
+    control_period: nominal estimator period, s. initial_bias: BiasProfiles the vehicle starts
+    with (the oracle's true profile), applied as the framework applies profiles.
+    """
+
+    def __init__(self, path, estimator, controller=None, *, framework: str = "base", link=None, writer=None,
+                 control_period: float = DEFAULT_CONTROL_PERIOD, initial_bias=None,
+                 lap_timeout_factor: float = LAP_TIMEOUT_FACTOR):
+        self.path = path
+        self.estimator = estimator
+        self.controller = controller or PathFollowingController(path, eta=estimator.eta)
+        self.framework = get_framework(framework)
+        if self.framework.needs_server and link is None:
+            raise ValueError(f"framework {framework!r} learns offboard: it needs a link to a server")
+        self.link = link
+        self.realtime = link is not None and getattr(link, "mode", "lockstep") == "realtime"
+        self.writer = writer
+        self.dt = float(control_period)
+        self.control_on_truth = self.framework.ground_truth == "state"
+        self.lap_timeout_s = lap_timeout_factor * path.length / self.controller.config.reference_speed
+        self.logger = IterationLogger()
+        if initial_bias is not None:
+            estimator.bias = _masked(initial_bias, self.framework.applies)
+        eta = estimator.eta
+        L = path.length
+        self._eta_unwrapped = eta if eta < 0.5 * L else eta - L
+        self._eta_prev = eta
+        self.laps_completed = 0
+        self.theta_iteration = 0          # lap whose θ the vehicle flies with (0: none)
+        self._last_imu = (np.zeros(3), np.zeros(3))
+        self._n_anchors = int(np.asarray(estimator.anchors).shape[0])
+        #: samples not used because they were non-finite (or a range of an unknown anchor); each
+        #: lap's row counts its own as ``skipped_samples``
+        self.skipped_samples = 0
+        self._skipped_before = 0
+        #: wall seconds in the source (sensors, and in simulation the dynamics), the estimator,
+        #: the controller and the lap log
+        self.timing = {"source": 0.0, "estimator": 0.0, "controller": 0.0, "logger": 0.0}
+
+    # ------------------------------------------------------------------ one period
+    def step(self, s):
+        """One estimator period with the samples of ``s`` (onboard.sources.SensorStep).
+        Returns (ControlCommand, lap_finished: bool)."""
+        est = self.estimator
+        log = self.logger
+        t0 = _time.perf_counter()
+        acc = gyr = None
+        if s.accel.shape[0]:
+            acc, gyr = s.accel.mean(axis=0), s.gyro.mean(axis=0)
+            if math.isfinite(acc[0] + acc[1] + acc[2] + gyr[0] + gyr[1] + gyr[2]):
+                self._last_imu = (acc, gyr)
+            else:  # a non-finite IMU sample: the period is flown on the last good reading
+                self.skipped_samples += 1
+                acc = None
+        if acc is None:  # no (usable) IMU sample this period: hold the last reading
+            acc, gyr = self._last_imu
+        est.predict(acc, gyr, self.dt if s.dt is None else s.dt)
+        for _, altitude in s.baro:
+            if math.isfinite(altitude):
+                est.update_baro(altitude)
+            else:
+                self.skipped_samples += 1
+        for r in s.ranges:
+            if math.isfinite(r[2]) and 0 <= r[1] < self._n_anchors:
+                est.update_range(r[1], r[2])
+            else:
+                self.skipped_samples += 1
+        track = self.path.track(est.p, est.eta)
+        est.eta = track[0]
+        t1 = _time.perf_counter()
+        truth = s.truth
+        if self.control_on_truth:
+            if truth is None:
+                raise ValueError(f"framework {self.framework.name} controls on the true state: the source gives none")
+            R = truth[3] if truth[3] is not None else _matrix(truth[2])
+            cmd = self.controller.command(truth[0], truth[1], R, self.dt)
+        else:
+            cmd = self.controller.command(est.p, est.v, est.R, self.dt, track=track)
+        t2 = _time.perf_counter()
+        log.add_imu(s.imu_time, s.accel, s.gyro)
+        for b in s.baro:
+            log.add_baro(b[0], b[1])
+        for r in s.ranges:
+            log.add_range(r[0], r[1], r[2], r[3])
+        log.add_estimate(s.time, est.p, est.v, est.R, cmd.eta)
+        if truth is not None:
+            log.add_truth(truth[0], truth[1], truth[2])
+        timing = self.timing
+        timing["estimator"] += t1 - t0
+        timing["controller"] += t2 - t1
+        timing["logger"] += _time.perf_counter() - t2
+        # lap detection on the unwrapped controller η
+        L = self.path.length
+        d = (cmd.eta - self._eta_prev + 0.5 * L) % L - 0.5 * L
+        self._eta_prev = cmd.eta
+        self._eta_unwrapped += d
+        finished = math.floor(self._eta_unwrapped / L) > self.laps_completed
+        if finished:
+            self.laps_completed += 1
+        return cmd, finished
+
+    # ------------------------------------------------------------------ θ
+    def apply_update(self, body) -> bool:
+        """Apply a bias_update (or welcome) body with θ: the framework's profiles and the barometer
+        offset. Returns False (nothing applied) for None or a body whose status is not updated."""
+        if body is None or body.get("status") != "updated":
+            return False
+        self.estimator.bias = profiles_from_update(body, self.path.length, self.framework.applies)
+        self.estimator.baro_offset = float(body["baro_offset"])
+        self.theta_iteration = int(body["iteration"])
+        return True
+
+    def _take_update(self, body) -> bool:
+        """A bias_update from the link: recorded (``writer``) if it is applied, then applied."""
+        if body is not None and body.get("status") == "updated" and self.writer is not None:
+            self.writer.update(body)
+        return self.apply_update(body)
+
+    # ------------------------------------------------------------------ the flight
+    def run(self, source, laps: int, on_lap=None, on_lap_log=None) -> RunResult:
+        """Fly ``laps`` laps (or until the source ends) and return the RunResult.
+
+        on_lap_log(row, log): called at each lap's end with the row ({iteration, duration_s,
+        n_range}) and the lap's log (dict of arrays), before the link; whatever it adds to the
+        row goes into the result (the wiring adds the evaluation against truth there).
+        on_lap(row): called once the lap's row is complete (progress)."""
+        result = RunResult()
+        link = self.link
+        if link is not None and not self.realtime:
+            welcome = link.connect()
+            if welcome is not None and "theta_mean" in welcome:
+                if self.writer is not None:
+                    self.writer.welcome(welcome)
+                self.apply_update({**welcome, "status": "updated"})
+        elif link is not None:
+            link.start()  # never wait for the network in realtime
+        wall0 = _time.perf_counter()
+        cmd = None
+        lap_start = t_first = None
+        steps = 0
+        sent_at = {}
+        worst_step = lap_worst = 0.0
+        last_wall = wall0
+        t = 0.0
+        rows = result.iterations
+        while len(rows) < laps:
+            if self.realtime:
+                now = _time.perf_counter()
+                lap_worst = max(lap_worst, now - last_wall)
+                last_wall = now
+                got = link.poll()
+                if got is not None:
+                    self._realtime_reply(got, rows, sent_at)
+            t_src = _time.perf_counter()
+            s = source.next_step(cmd)
+            self.timing["source"] += _time.perf_counter() - t_src
+            if s is None:  # the source has ended: a partial lap is kept, marked not completed
+                if len(self.logger):
+                    self._end_lap(rows, t - lap_start, False, on_lap_log, on_lap, sent_at, lap_worst)
+                break
+            t = s.time
+            if lap_start is None:
+                lap_start = t_first = t - (self.dt if s.dt is None else s.dt)
+            cmd, finished = self.step(s)
+            steps += 1
+            if steps % DIVERGENCE_CHECK_STEPS == 0:
+                self._check_sane(len(rows) + 1, t, s.truth)
+            timed_out = t - lap_start > self.lap_timeout_s
+            if finished or timed_out:
+                worst_step = max(worst_step, lap_worst)
+                self._end_lap(rows, t - lap_start, finished, on_lap_log, on_lap, sent_at, lap_worst)
+                lap_worst = 0.0
+                lap_start = t
+        result.sim_time_s = 0.0 if t_first is None else t - t_first
+        result.wall_time_s = _time.perf_counter() - wall0
+        result.bias = self.estimator.bias
+        result.timing = dict(self.timing)
+        if self.realtime:
+            result.timing["worst_step_interval"] = max(worst_step, lap_worst)
+        return result
+
+    def _end_lap(self, rows, duration, completed, on_lap_log, on_lap, sent_at, lap_worst):
+        log = self.logger.finish()
+        est = self.estimator
+        j = len(rows) + 1
+        row = {"iteration": j, "duration_s": round(duration, 6), "n_range": int(log["range"].size)}
+        if on_lap_log is not None:
+            on_lap_log(row, log)
+        if not completed:
+            row["completed"] = False
+        if self.skipped_samples > self._skipped_before:
+            row["skipped_samples"] = self.skipped_samples - self._skipped_before
+            logger.warning("lap %d: %d non-finite or unusable sensor samples skipped", j, row["skipped_samples"])
+            self._skipped_before = self.skipped_samples
+        rows.append(row)
+        body = {"iteration": j, "baro_offset": float(est.baro_offset), **log}
+        if self.writer is not None:
+            self.writer.lap(body)
+        link = self.link
+        if link is not None and self.realtime:
+            # a lap is degraded if it was flown without the θ of the lap before it
+            row["theta_from_lap"] = self.theta_iteration
+            row["worst_step_interval_s"] = round(lap_worst, 6)
+            if j > 1 and self.theta_iteration < j - 1:
+                row["degraded"] = True
+            sent_at[j] = _time.perf_counter()
+            link.end_of_lap(j, log, est.baro_offset)
+        elif link is not None:
+            t0 = _time.perf_counter()
+            reply = link.end_of_lap(j, log, est.baro_offset)
+            row["offboard_latency_s"] = round(_time.perf_counter() - t0, 6)
+            if not self._take_update(reply):
+                row["degraded"] = True
+            if reply is not None:
+                row["offboard"] = offboard_summary(reply)
+        if on_lap is not None:
+            on_lap(row)
+
+    def _realtime_reply(self, body, rows, sent_at):
+        j = int(body["iteration"])
+        if 1 <= j <= len(rows):
+            now = _time.perf_counter()
+            rows[j - 1]["offboard_latency_s"] = round(now - sent_at.get(j, now), 6)
+            rows[j - 1]["offboard"] = offboard_summary(body)
+        self._take_update(body)
+
+    def _check_sane(self, lap: int, t: float, truth) -> None:
+        p = self.estimator.p
+        bad_estimate = not math.isfinite(float(p.sum())) or float(np.abs(p).max()) > MAX_DISTANCE_M
+        bad_truth = truth is not None and float(np.abs(truth[0]).max()) > MAX_DISTANCE_M
+        if bad_estimate or bad_truth:
+            where = f", true position {np.round(truth[0], 2).tolist()}" if truth is not None else ""
+            raise FlightDiverged(f"lap {lap} at t = {t:.2f} s{where}, estimate {np.round(p, 2).tolist()}")
+
+
+def _masked(profiles, applies):
+    """BiasProfiles with the profiles the framework does not apply zeroed."""
+    from protocol.bias import BiasProfiles
+
+    mean = profiles.theta_mean if "mean" in applies else np.zeros_like(profiles.theta_mean)
+    if "variance" in applies:
+        return BiasProfiles(profiles.parametrization, mean, profiles.theta_var, profiles.variance_floor)
+    return BiasProfiles(profiles.parametrization, mean, np.zeros_like(profiles.theta_var), 0.0)
+
+
+def _matrix(q):
+    from protocol.rotation import matrix_from_quat
+
+    return matrix_from_quat(np.asarray(q))

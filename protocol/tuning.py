@@ -1,0 +1,146 @@
+"""Typed tuning of the offboard frameworks: the keys a ``hello`` may set in ``tuning``.
+
+One dataclass per family of frameworks, each key with its type, unit, default, bounds and a doc
+line (dataclass field metadata). The registry (``protocol.frameworks``) names each offboard
+framework's class; ``parse_tuning`` is the one place a ``hello.tuning`` map is validated, and
+protocol/README.md's tuning table is generated from these classes (``tuning_table``).
+
+* ``RlsTuning`` — the RLS filters of every offboard framework (5-10)–(5-18), 5-1-1;
+* ``MapTuning`` — adds the vehicle's sensor noise and the spline MAP's settings (6-7)–(6-9);
+* ``RibeTuning`` — adds the reliable-range classifier (6-2)–(6-6) and this project's additions
+  (temporal vote, MAP refinement);
+* ``IbeTuning`` — adds chapter 5's per-anchor bias trajectories.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+__all__ = ["TuningError", "RlsTuning", "MapTuning", "RibeTuning", "IbeTuning", "parse_tuning",
+           "tuning_keys", "tuning_table"]
+
+
+class TuningError(ValueError):
+    """A tuning map that does not fit its class; the message names the key."""
+
+
+def _key(default, unit: str, doc: str, *, low=None, high=None, low_open=False):
+    """A tuning key: default, unit, doc line, bounds low ≤ value ≤ high (low < value if low_open)."""
+    return field(default=default, metadata={"unit": unit, "doc": doc, "low": low, "high": high, "low_open": low_open})
+
+
+@dataclass(frozen=True)
+class RlsTuning:
+    """The RLS filters of the mean and variance profiles (5-10)–(5-18); defaults of 5-1-1."""
+
+    forgetting: float = _key(0.9, "-", "λ̄, forgetting factor of both RLS filters (5-14)", low=0.0, high=1.0,
+                             low_open=True)
+    prior_variance: float = _key(0.15 ** 2, "m^2", "θ̄_σ², prior of the variance profile", low=0.0)
+    n_prior_samples: int = _key(429, "-", "N_sub: expected ranges per anchor per lap, weight of the prior Π₀⁻¹ = UUᵀ",
+                                low=1)
+    variance_floor: float = _key(1e-4, "m^2", "lower bound of the variance σ²(η) the vehicle evaluates", low=0.0)
+
+
+@dataclass(frozen=True)
+class MapTuning(RlsTuning):
+    """The vehicle's sensor noise and the continuous-time spline MAP (6-7)–(6-9)."""
+
+    accel_std: float = _key(3.4, "m/s^2", "accelerometer noise per IMU sample (appendix C)", low=0.0, low_open=True)
+    gyro_std: float = _key(0.14, "rad/s", "gyroscope noise per IMU sample (appendix C)", low=0.0, low_open=True)
+    uwb_std: float = _key(0.05, "m", "σ_uwb of a line-of-sight range", low=0.0, low_open=True)
+    baro_std: float = _key(0.44, "m", "barometer noise", low=0.0, low_open=True)
+    knot_spacing: float = _key(0.5, "s", "spacing of the MAP's B-spline knots", low=0.0, low_open=True)
+    imu_period: float = _key(0.02, "s", "IMU averaging window of the MAP (0: the estimator period)", low=0.0)
+    attitude_prior_std: float = _key(0.01, "rad", "weak prior of the MAP's attitude on the onboard estimate",
+                                     low=0.0)
+
+
+@dataclass(frozen=True)
+class RibeTuning(MapTuning):
+    """The reliable-range classifier (6-2)–(6-6) and the additions of ``ribe``."""
+
+    n_reliable: int = _key(0, "-", "N_rel, ranges kept per subsequence (0: A − 2, 5 of 7 as in 6-1-1)", low=0)
+    refine_threshold: float = _key(3.0, "σ_uwb", "drop reliable ranges the MAP contradicts by more than this (0: off)",
+                                   low=0.0)
+    vote_window: int = _key(9, "-", "subsequences in the classifier's temporal vote (≤ 1: off)", low=0)
+    vote_threshold: float = _key(0.3, "-", "an anchor excluded in at least this share of them is unreliable there",
+                                 low=0.0, high=1.0)
+    max_range_gap: float = _key(1.0, "s", "a longer gap between ranges makes the lap unusable", low=0.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class IbeTuning(MapTuning):
+    """Chapter 5: a bias trajectory b_a(t) per anchor in the MAP."""
+
+    bias_control_points: int = _key(6, "-", "N_c, control points of each anchor's bias trajectory (5-1)", low=4)
+    bias_prior_std: float = _key(0.0, "m", "zero-mean prior of those control points (0: none, as the thesis)", low=0.0)
+
+
+def tuning_keys(cls) -> tuple:
+    """The key names of a tuning class, in declaration order."""
+    return tuple(f.name for f in fields(cls))
+
+
+def _coerce(cls_name: str, f, value):
+    where = f"tuning.{f.name}"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TuningError(f"{where} must be a number ({f.type}), got {type(value).__name__} {value!r}")
+    if not math.isfinite(value):
+        raise TuningError(f"{where} must be finite, got {value!r}")
+    if f.type == "int":
+        if value != int(value):
+            raise TuningError(f"{where} must be a whole number, got {value!r}")
+        value = int(value)
+    else:
+        value = float(value)
+    m = f.metadata
+    low, high = m["low"], m["high"]
+    if low is not None and (value <= low if m["low_open"] else value < low):
+        raise TuningError(f"{where} must be {'>' if m['low_open'] else '>='} {low:g} {m['unit']}, got {value!r}")
+    if high is not None and value > high:
+        raise TuningError(f"{where} must be <= {high:g} {m['unit']}, got {value!r}")
+    return value
+
+
+def parse_tuning(cls, mapping: dict | None):
+    """A ``cls`` instance from a ``hello.tuning`` map (absent keys take their defaults).
+
+    Raises TuningError naming the key for an unknown key, a value of the wrong type (a boolean or
+    a string for a number, a fraction for a whole number), a non-finite value or one out of bounds.
+    """
+    mapping = mapping or {}
+    if not isinstance(mapping, dict):
+        raise TuningError(f"tuning must be a map, got {type(mapping).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    unknown = [str(k) for k in mapping if k not in known]
+    if unknown:
+        raise TuningError(f"tuning key(s) {', '.join(sorted(unknown))} are not taken by this framework "
+                          f"(it takes: {', '.join(known)})")
+    return cls(**{k: _coerce(cls.__name__, known[k], v) for k, v in mapping.items()})
+
+
+def _bounds(f) -> str:
+    m = f.metadata
+    parts = []
+    if m["low"] is not None:
+        parts.append(f"{'>' if m['low_open'] else '≥'} {m['low']:g}")
+    if m["high"] is not None:
+        parts.append(f"≤ {m['high']:g}")
+    return ", ".join(parts) or "-"
+
+
+def tuning_table(framework_tuning: dict) -> str:
+    """The markdown table of every tuning key, given {framework name: tuning class}: key, type,
+    unit, default, bounds, the frameworks that take it, meaning."""
+    takers: dict[str, list] = {}
+    order: dict[str, object] = {}
+    for name, cls in framework_tuning.items():
+        for f in fields(cls):
+            takers.setdefault(f.name, []).append(name)
+            order.setdefault(f.name, f)
+    rows = ["| key | type | unit | default | bounds | frameworks | meaning |", "|---|---|---|---|---|---|---|"]
+    for key, f in order.items():
+        kind = "integer" if f.type == "int" else "number"
+        rows.append(f"| `{key}` | {kind} | {f.metadata['unit']} | {f.default:g} | {_bounds(f)} | "
+                    f"{', '.join(takers[key])} | {f.metadata['doc']} |")
+    return "\n".join(rows)

@@ -1,0 +1,228 @@
+"""The vehicle runner (onboard.runner) on its sensor sources (onboard.sources).
+
+The reference is the simulated flight itself: replaying its recorded sensors (the on-disk lap
+logs) through a new runner with a new estimator of the same framework must reproduce its onboard
+estimates, lap boundaries and — with the recorded θ — a learning flight's estimates too.
+"""
+import numpy as np
+import pytest
+
+from onboard.controller import ControllerConfig, PathFollowingController
+from onboard.estimators import make_estimator
+from onboard.link import profiles_from_update
+from onboard.runner import FlightDiverged, VehicleRunner
+from onboard.sources import RecordedLink, RecordedSource, SensorStep, read_recorded_flight
+from protocol.bias import BiasProfiles, PiecewiseLinear
+from protocol.logfiles import LapLogWriter, lap_files, read_message
+from protocol.path import ReferencePath
+from sim.scenario import load_scenario
+from uwb_ibe.flight import estimator_config_for, fly
+
+
+def _replay(sc, framework, directory, link=None, laps=99):
+    """A fresh estimator + runner over the recorded flight in ``directory``."""
+    path = ReferencePath(sc.waypoints)
+    hello, recorded = read_recorded_flight(directory)
+    assert hello["framework"] == framework
+    start = sc.waypoints[0] + sc.vehicle.start_offset  # where the simulated vehicle started
+    est = make_estimator(framework, path, sc.anchor_positions, estimator_config_for(sc), start)
+    ctl = PathFollowingController(path, ControllerConfig(reference_speed=sc.reference_speed), eta=est.eta)
+    runner = VehicleRunner(path, est, ctl, framework=framework, link=link)
+    logs = []
+    result = runner.run(RecordedSource(recorded), laps, on_lap_log=lambda row, log: logs.append(log))
+    return result, logs, recorded
+
+
+def _same_estimates(original_logs, replayed_logs, atol):
+    assert len(replayed_logs) == len(original_logs)
+    for a, b in zip(original_logs, replayed_logs):
+        np.testing.assert_array_equal(a["est_time"], b["est_time"])
+        for key in ("est_position", "est_velocity", "est_eta"):
+            np.testing.assert_allclose(b[key], a[key], rtol=0, atol=atol, err_msg=key)
+        # the logged quaternion comes from protocol.rotation.quat_from_matrix, whose small
+        # components are square roots of small differences: a 1e-13 difference of R shows as up
+        # to ~√1e-16 = 1e-8 in q, hence the looser tolerance there
+        np.testing.assert_allclose(b["est_quaternion"], a["est_quaternion"], rtol=0, atol=1e-8)
+        for key in ("imu_time", "accel", "range", "range_anchor", "baro_altitude"):
+            np.testing.assert_array_equal(b[key], a[key])
+
+
+def test_replaying_recorded_sensors_reproduces_the_onboard_estimates(tmp_path):
+    sc = load_scenario("A")
+    flown = fly(sc, "base", 2, seed=3, keep_logs=True, save_logs=tmp_path)
+    result, logs, _ = _replay(sc, "base", tmp_path)
+    # the replayed periods' dt is est_time's difference (5 ms ± 1 ulp): equal to ~1e-12 m
+    _same_estimates(flown.logs, logs, atol=1e-9)
+    assert [r["duration_s"] for r in result.iterations] == [r["duration_s"] for r in flown.iterations]
+    assert [r["n_range"] for r in result.iterations] == [r["n_range"] for r in flown.iterations]
+    # sensitivity: a replay that drops one range per lap does not reproduce them
+    hello, recorded = read_recorded_flight(tmp_path)
+    for lap in recorded:
+        lap["range"][100] += 0.5
+    path = ReferencePath(sc.waypoints)
+    est = make_estimator("base", path, sc.anchor_positions, estimator_config_for(sc),
+                         sc.waypoints[0] + sc.vehicle.start_offset)
+    other = []
+    VehicleRunner(path, est, PathFollowingController(path, ControllerConfig(reference_speed=sc.reference_speed),
+                                                     eta=est.eta)).run(
+        RecordedSource(recorded), 2, on_lap_log=lambda row, log: other.append(log))
+    assert np.abs(other[0]["est_position"] - flown.logs[0]["est_position"]).max() > 1e-4
+
+
+def test_replay_of_a_learning_flight_with_its_recorded_theta(tmp_path):
+    from onboard.link import LinkClient
+    from uwb_ibe.compare import local_server
+    from uwb_ibe.flight import hello_body
+
+    sc = load_scenario("A")
+    with local_server() as endpoint:
+        link = LinkClient(endpoint, "replay-mc", hello_body(sc, "mc"), timeout_s=30, log=lambda m: None)
+        try:
+            flown = fly(sc, "mc", 3, seed=2, link=link, keep_logs=True, save_logs=tmp_path)
+        finally:
+            link.close()
+    updates = sorted(p.name for p in tmp_path.glob("update_*.msgpack"))
+    assert updates == ["update_0001.msgpack", "update_0002.msgpack", "update_0003.msgpack"]
+    result, logs, _ = _replay(sc, "mc", tmp_path, link=RecordedLink(tmp_path))
+    _same_estimates(flown.logs, logs, atol=1e-9)
+    assert all(not r.get("degraded") for r in result.iterations)
+    # without θ the later laps' estimates differ: the recorded θ is what reproduces them
+    _, plain, _ = _replay_without_link(sc, tmp_path)
+    assert np.abs(plain[2]["est_position"] - flown.logs[2]["est_position"]).max() > 1e-3
+
+
+def _replay_without_link(sc, directory):
+    path = ReferencePath(sc.waypoints)
+    _, recorded = read_recorded_flight(directory)
+    est = make_estimator("base", path, sc.anchor_positions, estimator_config_for(sc),
+                         sc.waypoints[0] + sc.vehicle.start_offset)
+    logs = []
+    res = VehicleRunner(path, est, PathFollowingController(
+        path, ControllerConfig(reference_speed=sc.reference_speed), eta=est.eta)).run(
+        RecordedSource(recorded), 99, on_lap_log=lambda row, log: logs.append(log))
+    return res, logs, recorded
+
+
+def test_save_logs_writer_holds_every_sample_of_the_flight(tmp_path):
+    sc = load_scenario("A")
+    flown = fly(sc, "base", 2, seed=1, keep_logs=True, save_logs=tmp_path)
+    files = lap_files(tmp_path)
+    assert [f.name for f in files] == ["lap_0001.msgpack", "lap_0002.msgpack"]
+    assert not list(tmp_path.glob("*.tmp"))
+    for f, log in zip(files, flown.logs):
+        body = read_message(f, "iteration_log")["body"]
+        for key, value in log.items():
+            np.testing.assert_array_equal(body[key], value, err_msg=key)
+    first, second = (read_message(f, "iteration_log")["body"] for f in files)
+    # consecutive laps: no sample lost or repeated at the boundary
+    assert first["imu_time"][-1] < second["imu_time"][0]
+    assert np.isclose(second["imu_time"][0] - first["imu_time"][-1], 1.0 / sc.sensors.imu_rate)
+    assert first["est_time"][-1] + 0.005 == pytest.approx(second["est_time"][0])
+
+
+def test_recorded_source_cuts_samples_into_periods():
+    lap = {"est_time": np.array([0.01, 0.02, 0.03]),
+           "imu_time": np.array([0.004, 0.008, 0.01, 0.013, 0.021, 0.029]),
+           "accel": np.arange(18.0).reshape(6, 3), "gyro": np.zeros((6, 3)),
+           "baro_time": np.array([0.02]), "baro_altitude": np.array([1.5]),
+           "range_time": np.array([0.025, 0.015]), "range_anchor": np.array([1, 0]), "range": np.array([2.0, 3.0])}
+    src = RecordedSource([lap])
+    steps = [src.next_step(None) for _ in range(3)]
+    assert src.next_step(None) is None
+    assert [s.imu_time.tolist() for s in steps] == [[0.004, 0.008, 0.01], [0.013], [0.021, 0.029]]
+    assert [s.baro for s in steps] == [[], [(0.02, 1.5)], []]
+    # out-of-order ranges are sorted with their anchors
+    assert [s.ranges for s in steps] == [[], [(0.015, 0, 3.0, None)], [(0.025, 1, 2.0, None)]]
+    assert steps[1].dt == pytest.approx(0.01) and steps[0].dt == pytest.approx(0.01)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        RecordedSource([{**lap, "est_time": np.array([0.01, 0.01, 0.03])}])
+
+
+class _Scripted:
+    """A source of still-standing steps (hover) for the runner's own logic."""
+
+    def __init__(self, n, dt=0.005, position=None, nan_at=None, thrust=9.81, aiding=True):
+        self.k, self.n, self.dt, self.position, self.nan_at, self.thrust = 0, n, dt, position, nan_at, thrust
+        self.aiding = aiding
+
+    def next_step(self, command):
+        if self.k >= self.n:
+            return None
+        self.k += 1
+        t = self.k * self.dt
+        acc = np.array([[0.0, 0.0, self.thrust]])
+        baro = [(t, 1.0)] if self.aiding else []
+        ranges = [(t, self.k % 7, 3.0, None)] if self.aiding else []
+        if self.nan_at is not None and self.k == self.nan_at:
+            acc, baro, ranges = acc * np.nan, [(t, np.nan)], [(t, 0, np.inf, None), (t, 99, 3.0, None)]
+        truth = None if self.position is None else (self.position, np.zeros(3), np.array([1.0, 0, 0, 0]), None)
+        return SensorStep(t, np.array([t]), acc, np.zeros((1, 3)), baro, ranges, None, truth)
+
+
+def _hover_runner(framework="base", **kw):
+    sc = load_scenario("A")
+    path = ReferencePath(sc.waypoints)
+    est = make_estimator(framework, path, sc.anchor_positions, position=path.position(0.0)[0])
+    return VehicleRunner(path, est, framework=framework, **kw), path
+
+
+def test_source_ending_mid_lap_keeps_the_partial_lap():
+    runner, _ = _hover_runner()
+    res = runner.run(_Scripted(300), 5)
+    assert len(res.iterations) == 1 and res.iterations[0]["completed"] is False
+    assert res.iterations[0]["duration_s"] == pytest.approx(1.5)
+    assert res.sim_time_s == pytest.approx(1.5)
+
+
+def test_non_finite_samples_are_skipped_and_counted():
+    runner, _ = _hover_runner()
+    clean = _hover_runner()[0].run(_Scripted(100), 1).iterations[0]
+    res = runner.run(_Scripted(100, nan_at=50), 1).iterations[0]
+    assert res["skipped_samples"] == 4 and "skipped_samples" not in clean
+    assert np.all(np.isfinite(runner.estimator.p))
+
+
+def test_a_runaway_estimate_aborts_with_a_clear_error():
+    runner, _ = _hover_runner()
+    with pytest.raises(FlightDiverged, match="lap 1 at t = .*estimate"):
+        runner.run(_Scripted(4000, thrust=500.0, aiding=False), 5)
+
+
+def test_truth_framework_needs_truth_and_offboard_needs_a_link():
+    runner, path = _hover_runner("truth")
+    with pytest.raises(ValueError, match="controls on the true state"):
+        runner.run(_Scripted(10), 1)
+    runner, _ = _hover_runner("truth")
+    runner.run(_Scripted(10, position=path.position(0.0)[0]), 1)
+    with pytest.raises(ValueError, match="needs a link"):
+        _hover_runner("ribe")
+
+
+@pytest.mark.parametrize("framework, mean_applied, var_applied", [
+    ("ribe", True, True), ("ribe-var", False, True), ("ribe-const", True, False), ("mc", True, True)])
+def test_runner_applies_the_profiles_its_framework_applies(framework, mean_applied, var_applied):
+    runner, path = _hover_runner(framework, link=RecordedLink("/nonexistent"))
+    rng = np.random.default_rng(0)
+    tm, tv = rng.uniform(-0.2, 0.3, (7, 10)), rng.uniform(0.002, 0.03, (7, 10))
+    body = {"iteration": 4, "status": "updated", "parametrization": "piecewise_linear", "n_basis": 10,
+            "theta_mean": tm, "theta_var": tv, "baro_offset": 0.25, "variance_floor": 0.01}
+    assert runner.apply_update(body)
+    est = runner.estimator
+    eta = np.linspace(0, path.length, 37, endpoint=False)
+    full = BiasProfiles(PiecewiseLinear(10, path.length), tm, tv, 0.01)
+    for a in range(7):
+        mean, var = est.bias.mean_and_variance(a, eta)
+        ref_mean, ref_var = full.mean_and_variance(a, eta)
+        np.testing.assert_allclose(mean, ref_mean if mean_applied else 0.0, atol=1e-15)
+        np.testing.assert_allclose(var, ref_var if var_applied else 0.0, atol=1e-15)
+    assert est.baro_offset == 0.25 and runner.theta_iteration == 4
+    assert not runner.apply_update({**body, "status": "kept"}) and runner.theta_iteration == 4
+    assert not runner.apply_update(None)
+
+
+def test_variance_floor_reaches_the_estimator():
+    body = {"parametrization": "piecewise_linear", "n_basis": 4, "theta_mean": np.zeros((2, 4)),
+            "theta_var": np.full((2, 4), -1.0), "variance_floor": 0.003}
+    prof = profiles_from_update(body, 10.0)
+    np.testing.assert_allclose(prof.variance(1, np.array([0.0, 3.3])), 0.003)
+    np.testing.assert_allclose(profiles_from_update({**body, "variance_floor": 0.0}, 10.0).variance(1, np.array([1.0])), 0.0)
