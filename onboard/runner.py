@@ -33,6 +33,7 @@ from protocol.frameworks import get_framework
 __all__ = ["VehicleRunner", "RunResult", "FlightDiverged", "DEFAULT_CONTROL_PERIOD"]
 
 logger = logging.getLogger(__name__)
+_add_reduce = np.add.reduce
 
 DEFAULT_CONTROL_PERIOD = 1.0 / 200.0   # s, the thesis's 200 Hz estimator and controller
 DIVERGENCE_CHECK_STEPS = 20            # periods between checks that the flight is still sane
@@ -120,9 +121,13 @@ class VehicleRunner:
         log = self.logger
         t0 = _time.perf_counter()
         acc = gyr = None
-        if s.accel.shape[0]:
-            acc, gyr = s.accel.mean(axis=0), s.gyro.mean(axis=0)
-            if math.isfinite(acc[0] + acc[1] + acc[2] + gyr[0] + gyr[1] + gyr[2]):
+        n = s.accel.shape[0]
+        if n:
+            # the period's mean IMU reading; add.reduce / n is numpy's mean, bit for bit, without
+            # its Python-level overhead (~4 µs a period)
+            acc, gyr = _add_reduce(s.accel, 0) / n, _add_reduce(s.gyro, 0) / n
+            a, g = acc.tolist(), gyr.tolist()
+            if math.isfinite(a[0] + a[1] + a[2] + g[0] + g[1] + g[2]):
                 self._last_imu = (acc, gyr)
             else:  # a non-finite IMU sample: the period is flown on the last good reading
                 self.skipped_samples += 1

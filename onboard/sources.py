@@ -33,7 +33,7 @@ from protocol.logfiles import HELLO_FILE, WELCOME_FILE, lap_files, read_message,
 __all__ = ["SensorStep", "RecordedSource", "RecordedLink", "read_recorded_flight"]
 
 
-@dataclass
+@dataclass(slots=True)
 class SensorStep:
     """The samples of one estimator period ending at ``time`` (s).
 
