@@ -71,7 +71,7 @@ def main(argv=None):
           f"max {1e3 * max(times):.1f} ms ({args.repeats} repeats)")
 
     # the whole exchange with the mc pipeline (decode, validate, errors, RLS, encode)
-    srv = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
+    srv = OffboardServer("tcp://127.0.0.1:*")
     stop = threading.Event()
     th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
     th.start()

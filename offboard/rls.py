@@ -93,12 +93,10 @@ class BiasProfileFilter:
         self.n_anchors = int(n_anchors)
         self.variance_floor = float(variance_floor)
         W = uniform_prior_weight(parametrization, n_prior_samples)
-        nb = parametrization.n_basis
         self.mean = [RecursiveLeastSquares(W, 0.0, forgetting) for _ in range(self.n_anchors)]
         self.var = [RecursiveLeastSquares(W, prior_variance * self._unit_coefficients(), forgetting)
                     for _ in range(self.n_anchors)]
         self.iterations = 0
-        assert self.mean[0].theta.shape == (nb,)
 
     def _unit_coefficients(self) -> np.ndarray:
         """θ of the constant profile 1 (all ones for piece-wise linear, e₁ for Fourier)."""

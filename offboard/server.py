@@ -7,7 +7,7 @@ answered and forgotten, a failing pipeline is an ``internal`` error for that mes
 """
 from __future__ import annotations
 
-import sys
+import logging
 import threading
 import time
 
@@ -21,6 +21,8 @@ __all__ = ["OffboardServer"]
 
 SERVER_ID = "server"
 
+logger = logging.getLogger(__name__)
+
 
 class OffboardServer:
     """Serves vehicles on ``endpoint`` (tcp://127.0.0.1:5555 by default in the CLI).
@@ -30,10 +32,9 @@ class OffboardServer:
     """
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
-                 log=None, transport=None, state_dir=None, curve=None, max_sessions: int = 256):
+                 transport=None, state_dir=None, curve=None, max_sessions: int = 256):
         self.max_message = int(max_message)
         self.max_sessions = int(max_sessions)
-        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.state_dir = state_dir
         self.sessions: dict[str, Session] = {}
         if state_dir is not None:
@@ -43,7 +44,7 @@ class OffboardServer:
                     self.sessions[vehicle] = Session.from_state(state)
                 except (ValueError, KeyError, ProtocolError) as exc:
                     raise StateError(f"state of vehicle {vehicle!r} in {state_dir} does not fit its hello: {exc}") from None
-                self.log(f"session {vehicle!r}: loaded from {state_dir} at iteration {self.sessions[vehicle].iteration}")
+                logger.info("session %r: loaded from %s at iteration %d", vehicle, state_dir, self.sessions[vehicle].iteration)
         self.transport = transport or ServerTransport(endpoint, max_message=self.max_message, curve=curve)
         self.endpoint = self.transport.endpoint
         self.counters = {"frames": 0, "errors": 0, "updates": 0}
@@ -75,7 +76,7 @@ class OffboardServer:
         except ProtocolError as exc:
             return self._error(exc.code, exc.reason, vehicle, seq)
         except Exception as exc:  # noqa: BLE001 - the server must survive any handler failure
-            self.log(f"internal error handling {msg.get('type')!r} from {vehicle!r}: {exc!r}")
+            logger.error("internal error handling %r from %r: %r", msg.get("type"), vehicle, exc)
             return self._error("internal", f"{type(exc).__name__}: {exc}", vehicle, seq)
 
     def _dispatch(self, msg: dict) -> bytes:
@@ -87,9 +88,9 @@ class OffboardServer:
                     raise ProtocolError("busy", f"the server already serves its maximum of {self.max_sessions} sessions")
                 session = Session(vehicle, body)
                 self.sessions[vehicle] = session
-                self.log(f"session {vehicle!r}: new, framework {session.framework}, {session.n_anchors} anchors")
+                logger.info("session %r: new, framework %s, %d anchors", vehicle, session.framework, session.n_anchors)
             else:
-                self.log(f"session {vehicle!r}: resumed at iteration {session.iteration}")
+                logger.info("session %r: resumed at iteration %d", vehicle, session.iteration)
             return encode(make_message("welcome", SERVER_ID, session.next_seq(), session.welcome_body(), re=seq))
         if mtype == "heartbeat":
             self._seq += 1
@@ -103,9 +104,9 @@ class OffboardServer:
                 save_state(self.state_dir, session.to_state())  # before the reply: a lost reply loses nothing
             self.counters["updates"] += 1
             status = body_out["status"]
-            self.log(f"session {vehicle!r}: lap {body_out['iteration']} {status}"
-                     + (f" ({body_out['reason']})" if status == "kept" else
-                        f" in {body_out.get('timings', {}).get('total', 0.0):.3f} s"))
+            logger.info("session %r: lap %d %s", vehicle, body_out["iteration"], status
+                        + (f" ({body_out['reason']})" if status == "kept" else
+                           f" in {body_out.get('timings', {}).get('total', 0.0):.3f} s"))
             return encode(make_message("bias_update", SERVER_ID, session.next_seq(), body_out, re=seq))
         raise ProtocolError("unexpected_type", f"the server does not accept {mtype!r} messages")
 

@@ -90,14 +90,15 @@ class Session:
 
     def _theta_fields(self, profiles) -> dict:
         return {"parametrization": self.parametrization.kind, "n_basis": self.parametrization.n_basis,
-                "theta_mean": profiles.theta_mean.copy(), "theta_var": profiles.theta_var.copy()}
+                "theta_mean": profiles.theta_mean.copy(), "theta_var": profiles.theta_var.copy(),
+                "variance_floor": float(self.tuning.variance_floor)}
 
     def _current_theta(self) -> dict:
         if self.profiles is not None:
             return self._theta_fields(self.profiles)
         zeros = np.zeros((self.n_anchors, self.parametrization.n_basis))
         return {"parametrization": self.parametrization.kind, "n_basis": self.parametrization.n_basis,
-                "theta_mean": zeros, "theta_var": zeros.copy()}
+                "theta_mean": zeros, "theta_var": zeros.copy(), "variance_floor": float(self.tuning.variance_floor)}
 
     def _kept(self, iteration: int, reason: str, timings=None) -> dict:
         body = {"iteration": iteration, "status": "kept", "reason": reason, **self._current_theta(),

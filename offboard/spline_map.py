@@ -36,9 +36,10 @@ import numpy as np
 import torch
 from torch.func import jacfwd, vmap
 
+from protocol.rotation import GRAVITY, quaternion_matrix_rows
+
 __all__ = ["UniformCubicBSpline", "MapProblem", "MapResult", "solve_map", "average_imu"]
 
-GRAVITY = (0.0, 0.0, -9.81)
 
 _M = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
 
@@ -103,12 +104,7 @@ def average_imu(imu_time, accel, gyro, period: float):
 # ---------------------------------------------------------------------- residual functions (torch)
 def _quat_rotate_transpose(q, v):
     """Rᵀ(q) v for a unit quaternion q (4,) (body → world), v (3,)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    R = torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-    ])
+    R = torch.stack([torch.stack(row) for row in quaternion_matrix_rows(q[0], q[1], q[2], q[3])])
     return R.T @ v
 
 

@@ -24,7 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-G = 9.81
+from protocol.rotation import STANDARD_GRAVITY
+
+G = STANDARD_GRAVITY  # m/s²
 
 __all__ = ["ControllerConfig", "PathFollowingController", "ControlCommand"]
 

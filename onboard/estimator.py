@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.rotation import skew, so3_exp
+from protocol.rotation import GRAVITY as _G, skew, so3_exp
 
-GRAVITY = np.array([0.0, 0.0, -9.81])
+GRAVITY = np.array(_G)  # m/s², world frame (z up)
 _I3 = np.eye(3)
 
 __all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update"]
@@ -66,11 +66,20 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
     # 3×3 Cholesky of n·P_pp on floats (numpy's per-call cost exceeds the arithmetic here)
     a00, a01, a02 = n * P[0, 0], n * P[0, 1], n * P[0, 2]
     a11, a12, a22 = n * P[1, 1], n * P[1, 2], n * P[2, 2]
-    l00 = a00 ** 0.5
+    d0 = a00
+    if not d0 > 0.0:  # also NaN; a negative pivot would make ** 0.5 complex
+        raise _not_positive_definite(P)
+    l00 = d0 ** 0.5
     l10, l20 = a01 / l00, a02 / l00
-    l11 = (a11 - l10 * l10) ** 0.5
+    d1 = a11 - l10 * l10
+    if not d1 > 0.0:
+        raise _not_positive_definite(P)
+    l11 = d1 ** 0.5
     l21 = (a12 - l20 * l10) / l11
-    l22 = (a22 - l20 * l20 - l21 * l21) ** 0.5
+    d2 = a22 - l20 * l20 - l21 * l21
+    if not d2 > 0.0:
+        raise _not_positive_definite(P)
+    l22 = d2 ** 0.5
     Lp = np.array([[l00, l10, l20], [0.0, l11, l21], [0.0, 0.0, l22]])  # row j: column j of L₁₁
     pts = np.empty((7, 3))
     pts[0] = x_p
@@ -101,6 +110,12 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
     dx = K * innovation
     P_post = P - np.outer(K, K) * P_y
     return dx, P_post, innovation, P_y
+
+
+def _not_positive_definite(P) -> np.linalg.LinAlgError:
+    return np.linalg.LinAlgError(
+        "the position covariance P[:3, :3] is not positive definite "
+        f"(diagonal {np.diag(P)[:3].tolist()} m²): the estimator has lost its uncertainty model")
 
 
 class OnlineEstimator:

@@ -11,7 +11,7 @@ polls ``poll()`` every control step, applying θ when it arrives.
 """
 from __future__ import annotations
 
-import sys
+import logging
 import time
 
 import numpy as np
@@ -23,6 +23,14 @@ from protocol.messages import ProtocolError, make_message, validate
 from protocol.transport import ClientTransport
 
 __all__ = ["LinkClient", "profiles_from_update"]
+
+logger = logging.getLogger(__name__)
+
+POLL_SLICE_MS = 200          # ms, longest single wait on the socket while a deadline runs
+RETRY_PAUSE_S = 0.05         # s, pause before retrying a send that found no connection
+LAP_END_CONNECT_S = 1.0      # s, longest hello at a lockstep lap end without a session
+MAX_BACKOFF_S = 8.0          # s, realtime: the longest interval between re-sends
+MAX_QUEUED_LAPS = 2          # realtime: the newest laps kept for a server that is away
 
 
 def profiles_from_update(body: dict, path_length: float, applies=PROFILE_KINDS) -> BiasProfiles:
@@ -48,12 +56,13 @@ class LinkClient:
 
     server: endpoint URL; vehicle: the vehicle/session id; hello_body: the ``hello`` body
     (framework, anchors, waypoints, parametrization, n_basis, tuning); timeout_s: how long a
-    lockstep lap end waits for θ (and ``connect`` for the welcome); log: a callable for the
-    one-line notices (stderr by default).
+    lockstep lap end waits for θ (and ``connect`` for the welcome). Notices go to the
+    ``onboard.link`` logger: warnings when the server is away or answers with an error (each
+    outage said once), info when it answers again or keeps θ.
     """
 
     def __init__(self, server: str, vehicle: str, hello_body: dict, timeout_s: float = 30.0,
-                 mode: str = "lockstep", log=None, transport=None, resend_s: float = 5.0, curve=None):
+                 mode: str = "lockstep", transport=None, resend_s: float = 5.0, curve=None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.server = server
@@ -62,7 +71,6 @@ class LinkClient:
         self.timeout_s = float(timeout_s)
         self.mode = mode
         self.transport = transport or ClientTransport(server, curve=curve)
-        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.seq = 0
         self.welcome = None
         self.degraded = False      # the last lap's update did not arrive in time
@@ -71,7 +79,7 @@ class LinkClient:
         self.last_iteration = 0    # iteration of the last θ received
         self.resend_s = float(resend_s)  # re-send an unanswered log this often (realtime: backoff from it)
         self._lost_session = False
-        self.max_queued = 2           # realtime: laps kept for a server that is away
+        self.max_queued = MAX_QUEUED_LAPS
         self._queue = []
         self._next_try = 0.0
         self._backoff = self.resend_s
@@ -93,17 +101,17 @@ class LinkClient:
             return validate(decode(data))
         except (CodecError, ProtocolError) as exc:
             self.counters["errors"] += 1
-            self.log(f"link: dropped a reply from {self.server} that does not fit the protocol: {exc}")
+            logger.warning("link: dropped a reply from %s that does not fit the protocol: %s", self.server, exc)
             return None
 
     def _notice_down(self, what: str):
         if not self._warned:
-            self.log(f"link: server {self.server} {what}; flying on with the last θ (will keep trying)")
+            logger.warning("link: server %s %s; flying on with the last θ (will keep trying)", self.server, what)
             self._warned = True
 
     def _notice_up(self):
         if self._warned:
-            self.log(f"link: server {self.server} answered again")
+            logger.info("link: server %s answered again", self.server)
             self._warned = False
 
     # ------------------------------------------------------------------ session
@@ -116,9 +124,9 @@ class LinkClient:
             if seq is None:
                 seq = self._send("hello", self.hello_body)
                 if seq is None:
-                    time.sleep(0.05)
+                    time.sleep(RETRY_PAUSE_S)
                     continue
-            msg = self._receive(int(max(1, min(200, 1000 * (deadline - time.monotonic())))))
+            msg = self._receive(int(max(1, min(POLL_SLICE_MS, 1000 * (deadline - time.monotonic())))))
             if msg is None:
                 continue
             if msg["type"] == "welcome" and msg.get("re") == seq:
@@ -147,26 +155,20 @@ class LinkClient:
             self._pump(force=True)
             return None
         if self.welcome is None:
-            self.connect(timeout_s=min(self.timeout_s, 1.0))
+            self.connect(timeout_s=min(self.timeout_s, LAP_END_CONNECT_S))
         deadline = time.monotonic() + self.timeout_s
         while True:
             seq = self._send("iteration_log", body) if self.welcome is not None else None
             if seq is not None:
                 self.counters["sent_logs"] += 1
                 self._pending = (seq, int(iteration))
-                if self.mode == "realtime":
-                    return None
                 resend_at = min(deadline, time.monotonic() + self.resend_s)
                 while time.monotonic() < resend_at:
-                    got = self.poll(timeout_ms=int(max(1, min(200, 1000 * (resend_at - time.monotonic())))))
+                    got = self.poll(timeout_ms=int(max(1, min(POLL_SLICE_MS, 1000 * (resend_at - time.monotonic())))))
                     if got is not None and int(got["iteration"]) >= int(iteration):
                         return got
                     if self._pending is None:  # answered with an error
                         break
-            elif self.mode == "realtime":
-                self._notice_down("is not connected")
-                self.degraded = True
-                return None
             if time.monotonic() >= deadline:
                 break
             if self._lost_session or self.welcome is None:
@@ -174,7 +176,7 @@ class LinkClient:
                 self.welcome = None
                 self.connect(timeout_s=max(0.1, min(self.resend_s, deadline - time.monotonic())))
             else:
-                time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+                time.sleep(min(RETRY_PAUSE_S, max(0.0, deadline - time.monotonic())))
         self.counters["timeouts"] += 1
         self._notice_down(f"sent no θ for lap {iteration} within {self.timeout_s:.1f} s")
         self.degraded = True
@@ -188,7 +190,7 @@ class LinkClient:
 
     def _pump(self, force: bool = False):
         """Realtime, non-blocking: (re)send hello or the oldest queued log when due, with
-        exponential backoff (``resend_s`` doubling up to 8 s) while nothing answers."""
+        exponential backoff (``resend_s`` doubling up to MAX_BACKOFF_S) while nothing answers."""
         now = time.monotonic()
         if not force and now < self._next_try:
             return
@@ -208,7 +210,7 @@ class LinkClient:
         if self._asked_at is None:
             self._asked_at = now
         self._next_try = now + self._backoff
-        self._backoff = min(2.0 * self._backoff, 8.0)
+        self._backoff = min(2.0 * self._backoff, MAX_BACKOFF_S)
 
     def _answered(self):
         self._asked_at = None
@@ -249,7 +251,7 @@ class LinkClient:
                 self.degraded = False
                 self._notice_up()
                 if body["status"] == "kept":
-                    self.log(f"link: server kept θ for lap {body['iteration']}: {body.get('reason', '')}")
+                    logger.info("link: server kept θ for lap %s: %s", body["iteration"], body.get("reason", ""))
                 return body
             if mtype == "error":
                 self.counters["errors"] += 1
@@ -259,7 +261,7 @@ class LinkClient:
                         self.welcome = None
                         self._pump(force=True)
                 else:
-                    self.log(f"link: server error {body['code']}: {body['reason']}")
+                    logger.warning("link: server error %s: %s", body["code"], body["reason"])
                 if self._pending is not None and msg.get("re") == self._pending[0]:
                     self._pending = None
                     return None

@@ -193,11 +193,6 @@ class SequentialBiasEstimator(OnlineEstimator):
         """θ_b̄ as (A, N_b), m — a view of the state (writing into it changes the estimate)."""
         return self.theta.reshape(self.anchors.shape[0], self.n_basis)
 
-    @property
-    def theta_covariance(self) -> np.ndarray:
-        """P̃_θθ (A·N_b, A·N_b), m² (a view)."""
-        return self.P[9:, 9:]
-
     def profiles(self) -> BiasProfiles:
         """The current estimate as protocol.bias.BiasProfiles: mean θ_b̄ (A, N_b) copy, variance
         parameters zero (the SBE assumes a constant range variance, chapter 4)."""

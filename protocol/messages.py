@@ -16,7 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.bias import KINDS
 from protocol.frameworks import FRAMEWORK_NAMES
+
+#: the bias parametrizations a θ may use (protocol.bias.KINDS)
+PARAMETRIZATIONS = tuple(KINDS)
 
 __all__ = [
     "PROTOCOL_VERSION", "MESSAGE_TYPES", "ERROR_CODES", "FRAMEWORKS", "ProtocolError", "Field",
@@ -101,7 +105,7 @@ _LOG_FIELDS = {
 }
 
 _THETA_FIELDS = {
-    "parametrization": Field("str", "-", "bias parametrization", choices=("piecewise_linear", "fourier")),
+    "parametrization": Field("str", "-", "bias parametrization", choices=PARAMETRIZATIONS),
     "n_basis": Field("int", "-", "N_b, parameters per anchor and profile", min=1),
     "theta_mean": _a("float", ("A", "Nb"), "m", "θ_b̄ per anchor (5-16)", finite=True),
     "theta_var": _a("float", ("A", "Nb"), "m^2", "θ_σ² per anchor", finite=True),
@@ -114,7 +118,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "setup": Field("str", "-", "scenario name (informational)", required=False),
         "anchors": _a("float", ("A", 3), "m", "anchor positions, world frame", finite=True, min=4),
         "waypoints": _a("float", ("W", 3), "m", "closed reference path waypoints", finite=True, min=4),
-        "parametrization": Field("str", "-", "bias parametrization", choices=("piecewise_linear", "fourier")),
+        "parametrization": Field("str", "-", "bias parametrization", choices=PARAMETRIZATIONS),
         "n_basis": Field("int", "-", "N_b per anchor", min=1),
         "tuning": Field("map", "-", "framework tuning: key → number (the tuning table below)", required=False),
     },
@@ -123,10 +127,12 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "framework": Field("str", "-", "framework served", choices=FRAMEWORKS),
         "iteration": Field("int", "-", "last lap index the session has processed (0: new)", min=0),
         "baro_offset": Field("float", "m", "barometer offset to apply"),
-        "parametrization": Field("str", "-", "bias parametrization", required=False, choices=("piecewise_linear", "fourier")),
+        "parametrization": Field("str", "-", "bias parametrization", required=False, choices=PARAMETRIZATIONS),
         "n_basis": Field("int", "-", "N_b", required=False, min=1),
         "theta_mean": _a("float", ("A", "Nb"), "m", "resumed θ_b̄, if any", required=False, finite=True),
         "theta_var": _a("float", ("A", "Nb"), "m^2", "resumed θ_σ², if any", required=False, finite=True),
+        "variance_floor": Field("float", "m^2", "lower bound of the variance σ²(η) the vehicle evaluates (0 if absent)",
+                                required=False, min=0),
     },
     "iteration_log": _LOG_FIELDS,
     "bias_update": {
@@ -135,6 +141,8 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "reason": Field("str", "-", "why θ was kept (status kept)", required=False),
         **_THETA_FIELDS,
         "baro_offset": Field("float", "m", "estimated barometer offset o_bar to apply"),
+        "variance_floor": Field("float", "m^2", "lower bound of the variance σ²(η) the vehicle evaluates (0 if absent)",
+                                required=False, min=0),
         "diagnostics": Field("map", "-", "per-stage diagnostics (numbers, strings)", required=False),
         "timings": Field("map", "s", "wall time of each offboard stage", required=False),
     },
@@ -243,6 +251,8 @@ def _validate_body(mtype: str, body: dict) -> None:
                 raise ProtocolError("bad_field", f"{where} must be a number, got {type(v).__name__}")
             if not math.isfinite(v):
                 raise ProtocolError("bad_field", f"{where} must be finite, got {v}")
+            if f.min is not None and v < f.min:
+                raise ProtocolError("bad_field", f"{where} must be >= {f.min:g}, got {v}")
         elif f.kind == "bool":
             if not isinstance(v, bool):
                 raise ProtocolError("bad_field", f"{where} must be a boolean, got {type(v).__name__}")

@@ -106,9 +106,6 @@ class ReferencePath:
         _, d1, d2 = self._eval_all(self._grid_u)
         self._grid_points = self._eval(self._grid_u, 0)
         t_grid, n_grid_, b_grid, kn_grid = self._frames_from_derivatives(d1, d2)
-        self._grid_tangent = t_grid
-        self._grid_normal = n_grid_
-        self._grid_binormal = b_grid
         # (S, 12) rows [t, n, b, κn] for the controller's one-point frame lookup
         self._grid_frames = np.hstack([t_grid, n_grid_, b_grid, kn_grid])
         self._grid_sq = (self._grid_points * self._grid_points).sum(1)
@@ -118,7 +115,6 @@ class ReferencePath:
         pad_idx = np.arange(-self._pad, n_grid + self._pad) % n_grid
         self._padded_points = self._grid_points[pad_idx]
         self._padded_sq = self._grid_sq[pad_idx]
-        self._grid_curvature = kn_grid
 
     # ------------------------------------------------------------------ low-level evaluation
     def _eval(self, u, nu: int = 0) -> np.ndarray:
@@ -173,28 +169,6 @@ class ReferencePath:
         eta = np.atleast_1d(np.asarray(eta, dtype=np.float64))
         return self._eval(self._u_from_eta(eta), 0)
 
-    def frames(self, eta):
-        """Frenet–Serret frames along the path (appendix D), from the precomputed samples.
-
-        eta: (M,) m. Returns (tangent, normal, binormal, curvature_vector), each (M, 3):
-        t = dσ/dη, κn = dt/dη (1/m, well defined also where κ → 0), n = κn/κ, b = t × n.
-        Where κ < 1e-9 the normal is taken orthogonal to t in the plane of t and e_z.
-        Linear interpolation between samples ~1 cm apart (then renormalised); use
-        :meth:`frames_exact` for the spline's own derivatives.
-        """
-        eta = np.mod(np.atleast_1d(np.asarray(eta, dtype=np.float64)), self.length)
-        x = eta * (1.0 / self._grid_step_eta)
-        i0 = x.astype(np.int64)
-        w = (x - i0)[:, None]
-        i1 = (i0 + 1) % self._grid_eta.shape[0]
-        i0 = i0 % self._grid_eta.shape[0]
-        out = []
-        for table in (self._grid_tangent, self._grid_normal, self._grid_binormal):
-            v = table[i0] * (1.0 - w) + table[i1] * w
-            out.append(v / np.sqrt((v * v).sum(1))[:, None])
-        kn = self._grid_curvature[i0] * (1.0 - w) + self._grid_curvature[i1] * w
-        return out[0], out[1], out[2], kn
-
     def frame_at(self, eta: float) -> np.ndarray:
         """Frenet–Serret frame at one path variable, fast: (12,) = [t, n, b, κn] linearly
         interpolated between the two neighbouring samples (not renormalised: the samples are
@@ -206,7 +180,12 @@ class ReferencePath:
         return self._grid_frames[i0 % n] * (1.0 - w) + self._grid_frames[(i0 + 1) % n] * w
 
     def frames_exact(self, eta):
-        """As :meth:`frames`, from the spline's derivatives at eta (M,)."""
+        """Frenet–Serret frames along the path (appendix D) from the spline's derivatives.
+
+        eta: (M,) m. Returns (tangent, normal, binormal, curvature_vector), each (M, 3):
+        t = dσ/dη, κn = dt/dη (1/m, well defined also where κ → 0), n = κn/κ, b = t × n.
+        Where κ < 1e-9 the normal is taken orthogonal to t in the plane of t and e_z.
+        """
         eta = np.atleast_1d(np.asarray(eta, dtype=np.float64))
         _, d1, d2 = self._eval_all(self._u_from_eta(eta))
         return self._frames_from_derivatives(d1, d2)

@@ -1,7 +1,10 @@
-"""Small rotation helpers shared by both processes (SO(3) exponential, quaternions).
+"""Small rotation helpers and the frame conventions shared by every part (SO(3) exponential,
+quaternions, gravity).
 
-Conventions: R maps body to world coordinates; quaternions are (w, x, y, z), Hamilton, unit norm,
-q ≅ R. All functions take float64 numpy arrays.
+Conventions: the world frame has z up, gravity is g = (0, 0, −STANDARD_GRAVITY) m/s²; R maps
+body to world coordinates; quaternions are (w, x, y, z), Hamilton, unit norm, q ≅ R. The
+functions take float64 numpy arrays, ``quaternion_matrix_rows`` anything with arithmetic (floats,
+numpy arrays, torch tensors).
 """
 from __future__ import annotations
 
@@ -9,7 +12,11 @@ import math
 
 import numpy as np
 
-__all__ = ["cross", "skew", "so3_exp", "quat_from_matrix", "matrix_from_quat"]
+__all__ = ["STANDARD_GRAVITY", "GRAVITY", "cross", "skew", "so3_exp", "quat_from_matrix", "matrix_from_quat",
+           "quaternion_matrix_rows"]
+
+STANDARD_GRAVITY = 9.81                        # m/s², |g|: every part of the system uses this value
+GRAVITY = (0.0, 0.0, -STANDARD_GRAVITY)        # g in the world frame (z up), m/s²
 
 
 def cross(a, b) -> np.ndarray:
@@ -60,19 +67,18 @@ def quat_from_matrix(R) -> np.ndarray:
     return q.reshape(R.shape[:-2] + (4,))
 
 
+def quaternion_matrix_rows(w, x, y, z):
+    """The rotation matrix of a unit quaternion (w, x, y, z) as three rows of three entries — the
+    one definition of q → R, written on plain arithmetic so floats, numpy arrays (elementwise)
+    and torch tensors (autodiff) all use it."""
+    return ((1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)),
+            (2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)),
+            (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)))
+
+
 def matrix_from_quat(q) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of quaternions q (..., 4) (w, x, y, z); q is normalised first."""
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    rows = quaternion_matrix_rows(q[..., 0], q[..., 1], q[..., 2], q[..., 3])
+    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)

@@ -18,8 +18,9 @@ import math
 
 import numpy as np
 
+from protocol.rotation import GRAVITY as _G, STANDARD_GRAVITY, quaternion_matrix_rows
 
-GRAVITY = np.array([0.0, 0.0, -9.81])
+GRAVITY = np.array(_G)
 
 __all__ = ["Quadcopter", "GRAVITY"]
 
@@ -43,7 +44,7 @@ class Quadcopter:
         self._v = [0.0, 0.0, 0.0]
         self._q = [1.0, 0.0, 0.0, 0.0]
         self._w = [0.0, 0.0, 0.0]
-        self.thrust = 9.81
+        self.thrust = STANDARD_GRAVITY
         self.time = 0.0
 
     @property
@@ -64,12 +65,7 @@ class Quadcopter:
     @property
     def R(self) -> np.ndarray:
         """Attitude (3, 3), body → world."""
-        w, x, y, z = self._q
-        return np.array([
-            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
-            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
-        ])
+        return np.array(quaternion_matrix_rows(*self._q))
 
     @property
     def w(self) -> np.ndarray:
@@ -94,7 +90,7 @@ class Quadcopter:
         Returns (specific_force, body_rate), each a list of n (x, y, z) tuples: the true
         accelerometer (m/s², body) and gyro (rad/s) values at the end of each period.
         """
-        dt, drag, g = self.dt, self.drag, -9.81
+        dt, drag, g = self.dt, self.drag, -STANDARD_GRAVITY
         a_w, a_t = self._a_w, self._a_t
         px, py, pz = self._p
         vx, vy, vz = self._v

@@ -329,3 +329,24 @@ def test_offboard_classifier_imports_neither_sim_nor_onboard():
             "bad = [m for m in sys.modules if m.split('.')[0] in ('sim', 'onboard')]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_linear_start_weighs_the_barometer_by_count_over_variance():
+    """The closed-form start weighs the barometer mean by nb/σ_bar² (nb samples of variance σ² are
+    one of variance σ²/nb): 4 samples at σ equal 1 at σ/2, and the start moves from the range
+    solution towards the barometer as that weight grows."""
+    from offboard.classifier import _linear_start
+
+    rng = np.random.default_rng(5)
+    tags = rng.uniform([-2, -2, 0.8], [2, 2, 2.0], (20, 3))
+    a = np.broadcast_to(ANCHORS, (20,) + ANCHORS.shape).copy()
+    z = np.linalg.norm(a - tags[:, None, :], axis=2) + rng.normal(0, 0.05, (20, len(ANCHORS)))
+    ybar = tags[:, 2] + 0.4  # a barometer that disagrees with the ranges by 0.4 m
+    four = _linear_start(a, z, np.full(20, 4.0), ybar, 0.05, 0.4)
+    one = _linear_start(a, z, np.full(20, 1.0), ybar, 0.05, 0.2)
+    np.testing.assert_allclose(four, one, rtol=0, atol=1e-12)
+    none = _linear_start(a, z, np.zeros(20), ybar, 0.05, 0.4)
+    heavy = _linear_start(a, z, np.full(20, 1e6), ybar, 0.05, 0.4)
+    assert np.all(np.abs(heavy[:, 2] - ybar) < 0.01)
+    dz_four, dz_none = np.abs(four[:, 2] - ybar), np.abs(none[:, 2] - ybar)
+    assert np.all(dz_four < dz_none) and np.all(np.abs(four[:, 2] - none[:, 2]) > 1e-4)

@@ -63,8 +63,73 @@ def test_fly_writes_metrics(tmp_path):
     assert doc["wall_time_s"] > 0
 
 
-def test_every_command_has_help():
-    for args in (["--help"], ["onboard", "--help"], ["onboard", "fly", "--help"], ["demo", "--help"],
-                 ["offboard", "--help"], ["offboard", "serve", "--help"]):
-        res = CliRunner().invoke(main, args)
-        assert res.exit_code == 0 and "Usage" in res.output
+def _commands(group, prefix=()):
+    """Every (path, command) of the click tree below ``group``."""
+    import click
+
+    for name, cmd in group.commands.items():
+        yield prefix + (name,), cmd
+        if isinstance(cmd, click.Group):
+            yield from _commands(cmd, prefix + (name,))
+
+
+def test_every_command_and_option_has_help():
+    """Walks the whole command tree: each command's --help works and says what it does, and
+    every option of every command has a help text (a new option without one fails here)."""
+    import click
+
+    paths = [p for p, _ in _commands(main)]
+    assert ("onboard", "fly") in paths and ("offboard", "replay") in paths and ("keys", "generate") in paths
+    assert len(paths) >= 10  # with the group itself, the 11 the help must cover
+    for path, cmd in [((), main), *_commands(main)]:
+        res = CliRunner().invoke(main, [*path, "--help"])
+        assert res.exit_code == 0 and "Usage" in res.output, path
+        assert (cmd.help or "").strip(), f"{' '.join(path)} has no help text"
+        for param in cmd.params:
+            if isinstance(param, click.Option) and not param.hidden and param.name != "help":
+                assert (param.help or "").strip(), f"{' '.join(path)} {param.opts[0]} has no help text"
+
+
+@pytest.mark.parametrize("flag, level", [("-q", "WARNING"), ("-v", "DEBUG"), (None, "INFO")])
+def test_verbosity_flags_set_the_log_level(flag, level):
+    import logging
+
+    res = CliRunner().invoke(main, ([flag] if flag else []) + ["keys", "--help"])
+    assert res.exit_code == 0
+    for name in ("onboard", "offboard", "uwb_ibe"):
+        assert logging.getLevelName(logging.getLogger(name).level) == level
+
+
+def test_offboard_replay_with_csv_anchors_and_waypoints(tmp_path):
+    """The replay route for a real vehicle's logs: geometry from two CSV files, no hello."""
+    import numpy as np
+
+    from sim.scenario import load_scenario
+    from uwb_ibe.flight import fly
+
+    sc = load_scenario("A")
+    logs = tmp_path / "logs"
+    fly(sc, "base", 1, seed=0, save_logs=logs)
+    (logs / "hello.msgpack").unlink()  # a real vehicle's logs may come without one
+    np.savetxt(tmp_path / "anchors.csv", sc.anchor_positions, delimiter=",", header="x,y,z")
+    np.savetxt(tmp_path / "waypoints.csv", sc.waypoints, delimiter=",")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--framework", "mc",
+                                    "--anchors", str(tmp_path / "anchors.csv"),
+                                    "--waypoints", str(tmp_path / "waypoints.csv"), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "1 laps (1 updated)" in res.output
+    theta = np.load(out / "theta_0001.npz")
+    assert theta["theta_mean"].shape == (sc.n_anchors, 50) and str(theta["status"]) == "updated"
+    # mc learned the true errors: the mean of every anchor's profile is near its mean error
+    errors = np.load(out / "range_errors_0001.npz")
+    for a in range(sc.n_anchors):
+        assert abs(theta["theta_mean"][a].mean() - errors["error"][errors["anchor"] == a].mean()) < 0.05
+    # without a hello and without CSV files: one clear line
+    res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack")])
+    assert res.exit_code != 0 and "give --hello FILE or --anchors/--waypoints" in res.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("1,2\n3,4\n")
+    res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--anchors", str(bad),
+                                    "--waypoints", str(tmp_path / "waypoints.csv")])
+    assert res.exit_code != 0 and "3 columns" in res.output and "Traceback" not in res.output

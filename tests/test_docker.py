@@ -246,7 +246,7 @@ def test_dependency_layer_lists_the_project_dependencies():
     assert not re.search(r'[$`"]|\\[^n]', code), "the shell would rewrite this code"
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == PYPROJECT["project"]["dependencies"]
+    assert res.stdout.splitlines() == PYPROJECT["project"]["dependencies"]  # one requirement a line
 
 
 def test_exposes_the_server_port(services):

@@ -17,7 +17,7 @@ from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
 from onboard.link import profiles_from_update
-from onboard.estimator import GRAVITY, EstimatorConfig, OnlineEstimator, unscented_range_update
+from onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
 from protocol.bias import BiasProfiles, PiecewiseLinear
 from protocol.path import ReferencePath
 
@@ -271,8 +271,32 @@ def _run_predict(p0, v0, R0, f, w, dt, steps, path):
     return est
 
 
-def test_gravity_constant_matches_g():
-    np.testing.assert_array_equal(GRAVITY, G)
+def test_one_gravity_for_the_simulator_the_estimator_and_the_map():
+    """A hovering vehicle: the simulator's accelerometer reads +|g| up, the estimator fed that
+    reading stays still, and the offboard MAP's IMU model (5-7) explains it with zero residual
+    for a trajectory at rest. A different gravity in any one of the three breaks this."""
+    import torch
+
+    from offboard.spline_map import _imu_residual
+    from sim.quadcopter import Quadcopter
+
+    quad = Quadcopter(0.001, 0.05, 0.03, 0.0, np.zeros(3))
+    forces, rates = quad.step(quad.thrust, np.zeros(3), 5)
+    f = np.asarray(forces)[-1]
+    np.testing.assert_allclose(f, -G, atol=1e-12)
+    np.testing.assert_allclose(quad.v, 0.0, atol=1e-12)
+    est = OnlineEstimator(ReferencePath(np.array([[0, 0, 1], [4, 0, 1], [4, 3, 1], [0, 3, 1.0]])), ANCHORS,
+                          position=np.zeros(3))
+    for _ in range(200):
+        est.predict(f, np.zeros(3), 0.005)
+    np.testing.assert_allclose(est.v, 0.0, atol=1e-12)
+    np.testing.assert_allclose(est.p, 0.0, atol=1e-12)
+    w = torch.tensor([1 / 6, 4 / 6, 1 / 6, 0.0], dtype=torch.float64)
+    cq = torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 4, dtype=torch.float64)
+    res = _imu_residual(torch.zeros(4, 3, dtype=torch.float64), cq, w, torch.zeros(4, dtype=torch.float64),
+                        torch.zeros(4, dtype=torch.float64), torch.tensor(f), torch.zeros(3, dtype=torch.float64),
+                        1.0, 1.0)
+    np.testing.assert_allclose(res.numpy(), 0.0, atol=1e-12)
 
 
 def test_predict_exact_for_zero_rate(path):
@@ -477,3 +501,21 @@ def test_static_vehicle_converges_and_is_consistent(path):
     assert np.linalg.norm(est.p - p_true) < 0.03
     assert 0.9 <= nees[-1000:].mean() <= 9.0
     assert np.all(np.linalg.eigvalsh(est.P) > 0)
+
+
+@pytest.mark.parametrize("diag", [[-1e-4, 1e-2, 1e-2], [1e-2, 0.0, 1e-2], [1e-2, 1e-2, np.nan]])
+def test_range_update_refuses_a_covariance_that_is_not_positive_definite(diag):
+    """The hand-written 3×3 Cholesky raises a clear LinAlgError (a negative pivot would otherwise
+    turn the update complex), and agrees with numpy's Cholesky on when to refuse."""
+    P = np.diag(diag + [1e-2] * 6)
+    with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
+        unscented_range_update(np.zeros(3), P, np.array([3.0, 0.0, 1.0]), 3.2, 0.05 ** 2)
+    if np.all(np.isfinite(diag)):  # numpy's Cholesky refuses the same blocks (NaN it passes through)
+        with pytest.raises(np.linalg.LinAlgError):
+            np.linalg.cholesky(9 * P[:3, :3])
+    # a correlated but positive definite block is accepted
+    A = np.array([[1.0, 0.99, 0.0], [0.99, 1.0, 0.0], [0.0, 0.0, 1.0]]) * 1e-2
+    P_ok = np.eye(9) * 1e-2
+    P_ok[:3, :3] = A
+    dx, *_ = unscented_range_update(np.zeros(3), P_ok, np.array([3.0, 0.0, 1.0]), 3.2, 0.05 ** 2)
+    assert np.all(np.isfinite(dx))

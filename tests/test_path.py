@@ -230,13 +230,10 @@ def test_frames_orthonormal_right_handed(frame_samples):
 
 def test_interpolated_frames_agree_with_exact(path, frame_samples):
     e, exact = frame_samples
-    approx = path.frames(e)
-    for a, x in zip(approx, exact):
-        np.testing.assert_allclose(a, x, atol=1e-4)
     rows = np.array([path.frame_at(float(x)) for x in e])
     assert rows.shape == (len(e), 12)
     np.testing.assert_allclose(rows, np.hstack(exact), atol=1e-4)
-    # frame_at wraps like frames
+    # frame_at wraps at the lap length
     np.testing.assert_allclose(path.frame_at(e[0] + path.length), rows[0], atol=1e-9)
 
 

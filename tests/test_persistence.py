@@ -49,7 +49,7 @@ def test_session_state_round_trip(tmp_path):
 def test_bad_state_file_is_refused(tmp_path, content, needle):
     (tmp_path / "v.state").write_bytes(content)
     with pytest.raises(StateError, match=needle):
-        OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path, log=lambda m: None)
+        OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path)
     res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--state-dir", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode != 0 and needle in res.stderr and "Traceback" not in res.stderr

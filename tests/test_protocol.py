@@ -1,4 +1,5 @@
 """Contract tests: both sides held to protocol/README.md (UWB-IBE/1)."""
+import logging
 import os
 import threading
 import time
@@ -14,6 +15,7 @@ from onboard.link import LinkClient
 from protocol.codec import CodecError, decode, encode
 from protocol.messages import ERROR_CODES, PROTOCOL_VERSION, SCHEMAS, ProtocolError, make_message, schema_table, validate
 from tests.protocol_examples import ANCHORS, _log_body, examples
+from tests.util import link_notices
 
 GOLDEN = Path(__file__).parent / "golden"
 README = Path(__file__).parent.parent / "protocol" / "README.md"
@@ -135,7 +137,7 @@ def test_nan_in_a_log_is_structurally_valid():
 # ---------------------------------------------------------------- the server over sockets
 @pytest.fixture()
 def server():
-    srv = OffboardServer("tcp://127.0.0.1:*", max_message=1 << 20, log=lambda m: None)
+    srv = OffboardServer("tcp://127.0.0.1:*", max_message=1 << 20)
     stop = threading.Event()
     th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
     th.start()
@@ -257,7 +259,7 @@ def test_two_vehicles_get_independent_theta(server):
     assert np.all(sa > 0.5) and np.allclose(sa, sb, rtol=0.1)
     assert np.abs(ua["theta_mean"][1:]).max() < 0.02 and np.abs(ub["theta_mean"][[0, 1, 3]]).max() < 0.02
     # and exactly what a server serving only that vehicle computes
-    alone = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
+    alone = OffboardServer("tcp://127.0.0.1:*")
     try:
         alone.handle([_hello("veh-a")])
         for j in (1, 2):
@@ -303,18 +305,18 @@ class DroppingServer(OffboardServer):
         return reply
 
 
-def test_lost_reply_vehicle_flies_on():
+def test_lost_reply_vehicle_flies_on(caplog):
     from sim.scenario import load_scenario
     from uwb_ibe.flight import fly, hello_body
 
-    srv = DroppingServer("tcp://127.0.0.1:*", log=lambda m: None, drop=(1,))
+    srv = DroppingServer("tcp://127.0.0.1:*", drop=(1,))
     stop = threading.Event()
     th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
     th.start()
-    notices = []
+    caplog.set_level(logging.INFO, logger="onboard.link")
     try:
         sc = load_scenario("A")
-        link = LinkClient(srv.endpoint, "lossy", hello_body(sc, "mc"), timeout_s=1.0, log=notices.append)
+        link = LinkClient(srv.endpoint, "lossy", hello_body(sc, "mc"), timeout_s=1.0)
         t0 = time.monotonic()
         res = fly(sc, "mc", 3, seed=0, link=link)
         link.close()
@@ -323,6 +325,7 @@ def test_lost_reply_vehicle_flies_on():
         th.join(5)
         srv.close()
     rows = res.iterations
+    notices = link_notices(caplog)
     assert len(rows) == 3
     assert rows[0].get("degraded") is True and rows[0]["offboard_latency_s"] >= 1.0
     assert not rows[1].get("degraded") and not rows[2].get("degraded")
@@ -333,7 +336,7 @@ def test_lost_reply_vehicle_flies_on():
     assert rows[2]["mae_p"] < rows[0]["mae_p"]
 
 
-def test_vehicle_without_server_flies_on_and_says_so_once():
+def test_vehicle_without_server_flies_on_and_says_so_once(caplog):
     from sim.scenario import load_scenario
     from uwb_ibe.flight import fly, hello_body
 
@@ -342,10 +345,11 @@ def test_vehicle_without_server_flies_on_and_says_so_once():
     probe = ctx.socket(zmq.ROUTER)
     port = probe.bind_to_random_port("tcp://127.0.0.1")
     probe.close(0)  # a port nobody listens on
-    notices = []
-    link = LinkClient(f"tcp://127.0.0.1:{port}", "alone", hello_body(sc, "mc"), timeout_s=0.3, log=notices.append)
+    caplog.set_level(logging.INFO, logger="onboard.link")
+    link = LinkClient(f"tcp://127.0.0.1:{port}", "alone", hello_body(sc, "mc"), timeout_s=0.3)
     res = fly(sc, "mc", 2, seed=1, link=link)
     link.close()
+    notices = link_notices(caplog)
     assert [r.get("degraded") for r in res.iterations] == [True, True]
     assert len(notices) == 1 and "flying on with the last θ" in notices[0]
     base = fly(sc, "base", 2, seed=1)

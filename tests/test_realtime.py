@@ -1,12 +1,15 @@
 """Realtime mode: the control loop never waits on the network."""
+import logging
 import threading
 import time
+
+import pytest
 
 from onboard.link import LinkClient
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
-from tests.util import free_port as _free_port, start_server
+from tests.util import free_port as _free_port, link_notices, start_server
 
 
 def _serve(endpoint):
@@ -15,7 +18,8 @@ def _serve(endpoint):
     return proc
 
 
-def test_server_away_20_s_mid_flight():
+@pytest.mark.slow
+def test_server_away_20_s_mid_flight(caplog):
     """5 realtime laps (~57 s); the server is stopped 3 s into lap 2 for 20 s and started again.
     The loop keeps 200 Hz on average, the laps without θ are marked degraded, learning resumes."""
     sc = load_scenario("A")
@@ -35,8 +39,8 @@ def test_server_away_20_s_mid_flight():
                 events.append(("up", time.monotonic()))
             threading.Thread(target=outage, daemon=True).start()
 
-    notices = []
-    link = LinkClient(endpoint, "rt", hello_body(sc, "mc"), timeout_s=3.0, mode="realtime", log=notices.append)
+    caplog.set_level(logging.INFO, logger="onboard.link")
+    link = LinkClient(endpoint, "rt", hello_body(sc, "mc"), timeout_s=3.0, mode="realtime")
     t0 = time.monotonic()
     try:
         res = fly(sc, "mc", 5, seed=1, link=link, on_lap=on_lap)
@@ -49,12 +53,13 @@ def test_server_away_20_s_mid_flight():
     assert [e[0] for e in events] == ["down", "up"]
     # the control rate: simulated time kept pace with the wall clock, and no step waited long
     assert res.sim_time_s / res.wall_time_s > 0.98
-    assert res.timing["worst_step_interval"] < 0.1, res.timing["worst_step_interval"]
     print(f"worst step interval {1e3 * res.timing['worst_step_interval']:.1f} ms, "
           f"per lap {[round(1e3 * r['worst_step_interval_s'], 1) for r in rows]} ms, wall {wall:.1f} s")
+    assert res.timing["worst_step_interval"] < 0.1, res.timing["worst_step_interval"]
     # lap 2 flew with θ(1) (it arrived before the outage); laps flown during the outage are degraded
     assert rows[1]["theta_from_lap"] == 1 and not rows[1].get("degraded")
     assert any(r.get("degraded") for r in rows[2:4])
     # learning resumed: the last lap flew with the θ of the lap before it
     assert rows[4]["theta_from_lap"] == 4 and not rows[4].get("degraded")
+    notices = link_notices(caplog)
     assert any("answered again" in n for n in notices) and sum("has not answered" in n for n in notices) == 1

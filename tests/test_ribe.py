@@ -133,7 +133,7 @@ def test_map_that_does_not_converge_keeps_theta(laps):
 def test_ribe_over_the_link_learns():
     """Two laps of RIBE against a real server: lap 2 flies with θ(1) and beats the base case."""
     sc = load_scenario("A")
-    srv = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
+    srv = OffboardServer("tcp://127.0.0.1:*")
     stop = threading.Event()
     th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
     th.start()

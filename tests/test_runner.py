@@ -76,7 +76,7 @@ def test_replay_of_a_learning_flight_with_its_recorded_theta(tmp_path):
 
     sc = load_scenario("A")
     with local_server() as endpoint:
-        link = LinkClient(endpoint, "replay-mc", hello_body(sc, "mc"), timeout_s=30, log=lambda m: None)
+        link = LinkClient(endpoint, "replay-mc", hello_body(sc, "mc"), timeout_s=30)
         try:
             flown = fly(sc, "mc", 3, seed=2, link=link, keep_logs=True, save_logs=tmp_path)
         finally:
@@ -226,3 +226,24 @@ def test_variance_floor_reaches_the_estimator():
     prof = profiles_from_update(body, 10.0)
     np.testing.assert_allclose(prof.variance(1, np.array([0.0, 3.3])), 0.003)
     np.testing.assert_allclose(profiles_from_update({**body, "variance_floor": 0.0}, 10.0).variance(1, np.array([1.0])), 0.0)
+
+
+def test_server_variance_floor_tuning_reaches_the_vehicle():
+    """tuning.variance_floor set in the hello → every bias_update and welcome carry it → the
+    vehicle's profiles are floored there (before, the vehicle floored at 0 whatever the tuning)."""
+    from offboard.session import Session
+    from uwb_ibe.flight import hello_body
+
+    sc = load_scenario("A")
+    flown = fly(sc, "base", 1, seed=0, keep_logs=True)
+    hello = hello_body(sc, "mc")
+    hello["tuning"]["variance_floor"] = 0.02
+    session = Session("v", hello)
+    body = session.process({"iteration": 1, "baro_offset": 0.0, **flown.logs[0]})
+    assert body["status"] == "updated" and body["variance_floor"] == 0.02
+    assert session.welcome_body()["variance_floor"] == 0.02
+    runner, path = _hover_runner("mc", link=RecordedLink("/nonexistent"))
+    runner.apply_update(body)
+    eta = np.linspace(0.0, path.length, 200, endpoint=False)
+    var = np.concatenate([runner.estimator.bias.variance(a, eta) for a in range(sc.n_anchors)])
+    assert var.min() == pytest.approx(0.02) and runner.estimator.bias.variance_floor == 0.02

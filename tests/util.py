@@ -30,3 +30,8 @@ def start_server(*args):
             break
     threading.Thread(target=lambda: [proc.lines.append(x) for x in proc.stderr], daemon=True).start()
     return proc
+
+
+def link_notices(caplog) -> list:
+    """The messages the vehicle's link logged (logger ``onboard.link``) during a test."""
+    return [r.getMessage() for r in caplog.records if r.name == "onboard.link"]

@@ -5,6 +5,7 @@ together; neither imports the other.
 """
 from __future__ import annotations
 
+import logging
 import sys
 
 import numpy as np
@@ -59,8 +60,7 @@ def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Pat
         except CurveKeyError as exc:
             raise click.ClickException(str(exc)) from None
         vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
-        link = LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout, mode=mode,
-                          log=lambda msg: click.echo(msg, err=True), curve=curve)
+        link = LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout, mode=mode, curve=curve)
 
     def progress(row):
         if quiet:
@@ -92,13 +92,39 @@ def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Pat
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="uwb-ibe")
-def main():
+@click.option("-v", "--verbose", count=True, help="More log messages on stderr (-v: debug).")
+@click.option("-q", "--quiet", "quiet_logs", is_flag=True, help="Only warnings and errors on stderr.")
+def main(verbose, quiet_logs):
     """uwb-ibe: iterative bias estimation for a UWB-localized quadcopter.
 
     A simulated quadcopter flies a closed path lap after lap under its onboard estimator and
     path-following controller; ranges to UWB anchors are biased where obstacles block the line of
     sight. See the README for the frameworks and the quick start.
     """
+    level = logging.WARNING if quiet_logs else (logging.DEBUG if verbose else logging.INFO)
+    _configure_logging(level)
+
+
+def _configure_logging(level: int) -> None:
+    """Log records of our packages to stderr, one line each (message only at info, with the level
+    name above it); third-party libraries log at warning and above."""
+
+    class _Format(logging.Formatter):
+        def format(self, record):
+            text = record.getMessage()
+            return text if record.levelno == logging.INFO else f"{record.levelname.lower()}: {text}"
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Format())
+    root = logging.getLogger()
+    for old in list(root.handlers):
+        if getattr(old, "_uwb_ibe", False):
+            root.removeHandler(old)
+    handler._uwb_ibe = True
+    root.addHandler(handler)
+    root.setLevel(logging.WARNING)
+    for name in ("protocol", "onboard", "offboard", "sim", "uwb_ibe"):
+        logging.getLogger(name).setLevel(level)
 
 
 @main.group()
@@ -183,8 +209,9 @@ def offboard_serve(bind, max_message, state_dir, curve_keys, max_sessions, quiet
     try:
         if curve_keys is not None:
             auth, curve = server_curve(curve_keys)
-        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve, max_sessions=max_sessions,
-                                log=(lambda m: None) if quiet else (lambda m: click.echo(m, err=True)))
+        if quiet:  # session events are info; warnings and errors still show
+            logging.getLogger("offboard.server").setLevel(logging.WARNING)
+        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve, max_sessions=max_sessions)
     except CurveKeyError as exc:
         raise click.ClickException(str(exc)) from None
     except zmq.ZMQError as exc:

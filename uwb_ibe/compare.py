@@ -28,7 +28,7 @@ def local_server():
     """A loopback ``OffboardServer`` in a thread of this process for one run; yields its endpoint."""
     from offboard.server import OffboardServer
 
-    server = OffboardServer("tcp://127.0.0.1:*", log=lambda m: None)
+    server = OffboardServer("tcp://127.0.0.1:*")
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
@@ -61,8 +61,7 @@ def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | N
             endpoint = stack.enter_context(local_server())
             hello = hello_body(scenario, framework)
             hello["tuning"].update(dict(tuning))
-            link = LinkClient(endpoint, f"{label or setup + '-' + framework}-{seed}", hello, timeout_s=timeout_s,
-                              log=lambda m: None)
+            link = LinkClient(endpoint, f"{label or setup + '-' + framework}-{seed}", hello, timeout_s=timeout_s)
             stack.callback(link.close)
         result = fly(scenario, framework, iterations, seed, link=link)
     doc = metrics_document(framework, scenario.name, seed, result)

@@ -12,10 +12,11 @@ import time as _time
 import numpy as np
 
 from onboard.sources import SensorStep
+from protocol.rotation import STANDARD_GRAVITY
 
 __all__ = ["SimulatorSource", "HOVER_THRUST"]
 
-HOVER_THRUST = 9.81  # m/s², the mass-normalised thrust command before the controller's first one
+HOVER_THRUST = STANDARD_GRAVITY  # m/s², the mass-normalised thrust command before the controller's first one
 
 
 class SimulatorSource:

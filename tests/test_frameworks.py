@@ -1,0 +1,153 @@
+"""The offboard pipelines (offboard.frameworks) against independent references: exact range
+errors (2-2) from a known geometry, the temporal vote against a brute-force window count, and
+what the vote and the MAP refinement do to RIBE's reliable set on a simulated lap."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from offboard.frameworks import mc_pipeline, range_errors, ribe_pipeline, temporal_vote
+from offboard.session import Session
+from sim.scenario import load_scenario
+from uwb_ibe.flight import fly, hello_body
+
+
+def test_range_errors_are_measured_minus_true_distance_exactly():
+    rng = np.random.default_rng(3)
+    anchors = rng.uniform(-5, 5, (6, 3))
+    p = rng.uniform(-2, 2, (500, 3))
+    a = rng.integers(0, 6, 500)
+    e_true = rng.normal(0.0, 0.3, 500)
+    dist = np.array([np.sqrt(sum((anchors[a[k]][i] - p[k][i]) ** 2 for i in range(3))) for k in range(500)])
+    np.testing.assert_allclose(range_errors(anchors, a, dist + e_true, p), e_true, rtol=0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def simulated_lap():
+    sc = load_scenario("A")
+    log = fly(sc, "base", 1, seed=6, keep_logs=True).logs[0]
+    return sc, {"iteration": 1, "baro_offset": 0.0, **log}
+
+
+def test_mc_pipeline_errors_are_the_simulator_errors(simulated_lap):
+    """mc against the simulator's own range errors: the truth it logs is sampled at the 200 Hz
+    estimator times and each range is stamped at the end of its period, so interpolating the
+    logged truth at the range time gives the true position exactly; the only difference left is
+    the antenna-to-tag geometry, i.e. none."""
+    sc, log = simulated_lap
+    session = Session("v", hello_body(sc, "mc"))
+    errors = mc_pipeline(session, log)
+    p = log["true_position"][np.searchsorted(log["est_time"], log["range_time"] - 1e-9)]
+    ref = log["range"] - np.linalg.norm(sc.anchor_positions[log["range_anchor"]] - p, axis=1)
+    np.testing.assert_allclose(errors.error, ref, rtol=0, atol=1e-9)
+    # and the barometer offset from the truth (mean altitude − true height)
+    z = np.interp(log["baro_time"], log["est_time"], log["true_position"][:, 2])
+    assert errors.baro_offset == pytest.approx(np.mean(log["baro_altitude"] - z), abs=1e-12)
+
+
+def _vote_reference(reliable, anchor, window, threshold):
+    """Brute force: per anchor in time order, the share of excluded flags among the ``window``
+    nearest (centred, the ends repeated), then reliable & share < threshold."""
+    out = reliable.copy()
+    half = window // 2
+    for a in np.unique(anchor):
+        idx = np.flatnonzero(anchor == a)
+        flags = ~reliable[idx]
+        for j, k in enumerate(idx):
+            lo, hi = j - half, j - half + window
+            share = np.mean([flags[min(max(i, 0), idx.size - 1)] for i in range(lo, hi)])
+            out[k] = reliable[k] and share < threshold - 1e-12
+    return out
+
+
+@pytest.mark.parametrize("window, threshold", [(9, 0.3), (5, 0.5), (3, 0.34), (1, 0.3)])
+def test_temporal_vote_matches_a_brute_force_window_count(window, threshold):
+    rng = np.random.default_rng(window)
+    anchor = rng.integers(0, 4, 400)
+    # NLOS stretches: contiguous runs of exclusion, plus isolated flips
+    reliable = np.ones(400, bool)
+    for start in rng.integers(0, 380, 6):
+        reliable[start:start + rng.integers(5, 20)] = False
+    reliable ^= rng.random(400) < 0.05
+    got = temporal_vote(reliable, anchor, window, threshold)
+    np.testing.assert_array_equal(got, _vote_reference(reliable, anchor, window, threshold))
+    assert not np.any(got & ~reliable)  # the vote only removes
+    if window <= 1:
+        np.testing.assert_array_equal(got, reliable)
+
+
+def _ribe(sc, log, **tuning):
+    hello = hello_body(sc, "ribe")
+    session = Session("v", hello)
+    session.tuning = dataclasses.replace(session.tuning, **tuning)
+    return ribe_pipeline(session, log)
+
+
+def test_vote_and_refinement_each_narrow_the_reliable_set_towards_line_of_sight(simulated_lap):
+    """As offboard/README.md documents: the temporal vote removes reliable ranges of anchors that
+    are excluded around them (mostly NLOS ones), the refinement removes exactly those the first
+    MAP contradicts by more than refine_threshold × σ_uwb; each only removes."""
+    sc, log = simulated_lap
+    los = log["range_los"]
+    plain = _ribe(sc, log, vote_window=1, refine_threshold=0.0)
+    voted = _ribe(sc, log, vote_window=9, refine_threshold=0.0)
+    full = _ribe(sc, log)  # vote and refinement (the defaults)
+    assert plain.diagnostics["vote_dropped"] == 0 and plain.diagnostics["refine_dropped"] == 0
+    removed_by_vote = plain.reliable & ~voted.reliable
+    assert not np.any(voted.reliable & ~plain.reliable)
+    assert removed_by_vote.sum() == voted.diagnostics["vote_dropped"] > 0
+    assert np.mean(los[removed_by_vote]) < np.mean(los[plain.reliable])
+    assert np.mean(los[voted.reliable]) > np.mean(los[plain.reliable])
+    removed_by_refine = voted.reliable & ~full.reliable
+    assert not np.any(full.reliable & ~voted.reliable)
+    assert removed_by_refine.sum() == full.diagnostics["refine_dropped"] > 0
+    # the rule itself, from the first MAP (the refine-off run solves the same problem)
+    first = voted.trajectory
+    resid = (range_errors(sc.anchor_positions, log["range_anchor"], log["range"], first.position(log["range_time"]))
+             - first.antenna_offset[log["range_anchor"]])
+    np.testing.assert_array_equal(removed_by_refine, voted.reliable & (np.abs(resid) > 3.0 * 0.05))
+
+
+def test_ibe_pipeline_recovers_a_known_bias_trajectory_from_a_noise_free_lap():
+    """Chapter 5 end to end through ibe_pipeline: a synthetic lap (tests/test_spline_map's
+    analytic figure-eight, IMU 1 kHz, ranges 200 Hz, barometer 50 Hz, no noise) whose ranges carry
+    a smooth bias trajectory b_a(t) per anchor — a cubic B-spline with N_c = 6 control points over
+    the lap, i.e. exactly representable. From the onboard-like start the MAP recovers the
+    trajectory and the biases, so with noise-free data the problem is well posed and the solver
+    finds its solution (a bug in the bias model or the pipeline would show here; poor IBE flights
+    on noisy laps are then a matter of conditioning, not of the model)."""
+    from offboard.frameworks import ibe_pipeline
+    from offboard.spline_map import UniformCubicBSpline
+    from tests import test_spline_map as syn
+
+    n_c = 6
+    t_imu = np.arange(int(round(syn.T_LAP * 1000)) + 1) / 1000.0
+    t_rng = np.arange(int(round(syn.T_LAP * 200)) + 1) / 200.0
+    t_bar = np.arange(int(round(syn.T_LAP * 50)) + 1) / 50.0
+    anchor = np.arange(t_rng.size) % len(syn.ANCHORS)
+    bias_spline = UniformCubicBSpline(0.0, t_imu[-1], t_imu[-1] / (n_c - 3))
+    control = np.random.default_rng(1).uniform(-0.1, 0.3, (len(syn.ANCHORS), n_c))
+    i, w = bias_spline.basis(t_rng, 0)
+    bias = np.einsum("mj,mj->m", w, control[anchor[:, None], i[:, None] + np.arange(4)])
+    te, pe, qe = syn.onboard_guess()
+    log = {"iteration": 1, "baro_offset": 0.0,
+           "imu_time": t_imu, "accel": syn.true_specific_force(t_imu), "gyro": syn.true_body_rate(t_imu),
+           "baro_time": t_bar, "baro_altitude": syn.true_position(t_bar)[:, 2] + syn.BARO_OFFSET,
+           "range_time": t_rng, "range_anchor": anchor.astype(np.int32),
+           "range": np.linalg.norm(syn.ANCHORS[anchor] - syn.true_position(t_rng), axis=1) + bias,
+           "est_time": te, "est_position": pe, "est_velocity": np.gradient(pe, te, axis=0), "est_quaternion": qe,
+           "est_eta": np.zeros(te.size), "true_position": syn.true_position(te)}
+    hello = {"framework": "ibe", "anchors": syn.ANCHORS, "waypoints": syn.true_position(np.linspace(0, syn.T_LAP, 9)[:-1]),
+             "parametrization": "piecewise_linear", "n_basis": 20,
+             "tuning": {"bias_control_points": n_c, "accel_std": 3.4, "gyro_std": 0.14, "uwb_std": 0.05,
+                        "baro_std": 0.44, "imu_period": 0.02, "attitude_prior_std": 0.0}}
+    errors = ibe_pipeline(Session("v", hello), log)
+    result = errors.trajectory
+    assert result.converged and result.cost[-1] < 1e-3 * result.cost[0]
+    pos_err = np.linalg.norm(result.position(t_rng) - syn.true_position(t_rng), axis=1)
+    assert pos_err.max() < 2e-3            # observed 0.2 mm
+    assert abs(result.baro_offset - syn.BARO_OFFSET) < 2e-3
+    # the range errors (2-2) the RLS learns from are the injected bias trajectory
+    np.testing.assert_allclose(errors.error, bias, rtol=0, atol=2e-3)
+    np.testing.assert_allclose(result.bias_control, control, rtol=0, atol=1e-2)
+    assert errors.diagnostics["map_position_error_median"] < 1e-3
