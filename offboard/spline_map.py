@@ -40,6 +40,13 @@ from protocol.rotation import GRAVITY, quaternion_matrix_rows
 
 __all__ = ["UniformCubicBSpline", "MapProblem", "MapResult", "solve_map", "average_imu"]
 
+# Levenberg–Marquardt (solve_map): the damping μ scales diag(JᵀJ) (Marquardt's scaling)
+LM_INITIAL_DAMPING = 1e-2      # μ at the first iteration
+LM_DAMPING_UP = 4.0            # μ ×= this after a step that does not lower the cost
+LM_DAMPING_DOWN = 3.0          # μ /= this after an accepted step
+LM_MIN_DAMPING = 1e-9          # μ never falls below this
+LM_MAX_TRIES = 10              # rejected steps per iteration before the point is taken as a minimum
+
 
 _M = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
 
@@ -366,7 +373,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     x = np.concatenate([cp.ravel(), cq.ravel(), np.zeros(asm.A * asm.L), [baro_offset]])
     cost = asm.cost(torch.as_tensor(x))
     history = [cost]
-    mu = 1e-2
+    mu = LM_INITIAL_DAMPING
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
@@ -376,14 +383,14 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
         d = np.diag(H).copy()
         d[d <= 0] = 1.0
         accepted = False
-        for _ in range(10):
+        for _ in range(LM_MAX_TRIES):
             step = -np.linalg.solve(H + mu * np.diag(d), g)
             x_new = x + step
             cost_new = asm.cost(torch.as_tensor(x_new))
             if np.isfinite(cost_new) and cost_new < cost:
                 accepted = True
                 break
-            mu *= 4.0
+            mu *= LM_DAMPING_UP
         if not accepted:
             converged = True  # no descent direction left: at a minimum (to machine precision)
             break
@@ -394,7 +401,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
                           "max_quaternion_step": float(np.max(np.abs(step[3 * asm.K: 7 * asm.K])))})
         x, cost = x_new, cost_new
         history.append(cost)
-        mu = max(mu / 3.0, 1e-9)
+        mu = max(mu / LM_DAMPING_DOWN, LM_MIN_DAMPING)
         if decrease < tolerance or np.max(np.abs(step[: 3 * asm.K])) < position_tolerance:
             converged = True
             break

@@ -27,6 +27,8 @@ import numpy as np
 from protocol.rotation import STANDARD_GRAVITY
 
 G = STANDARD_GRAVITY  # m/s²
+MIN_PATH_SPEED_DIVISOR = 0.2   # lower bound of 1 − κn·ξ in η̇ = t·v / (1 − κn·ξ): at most 5× the tangential speed
+MIN_VERTICAL_ACCEL = 0.1       # m/s², the least upward thrust component the tilt limit is computed from
 
 __all__ = ["ControllerConfig", "PathFollowingController", "ControlCommand"]
 
@@ -95,7 +97,7 @@ class PathFollowingController:
         xi2 = ex * bx + ey * by + ez * bz
         xd1 = vx * nx + vy * ny + vz * nz
         xd2 = vx * bx + vy * by + vz * bz
-        eta_dot = (vx * tx + vy * ty + vz * tz) / max(1.0 - (kx * ex + ky * ey + kz * ez), 0.2)
+        eta_dot = (vx * tx + vy * ty + vz * tz) / max(1.0 - (kx * ex + ky * ey + kz * ez), MIN_PATH_SPEED_DIVISOR)
 
         # linear controllers on the transformed subsystems
         speed_err = c.reference_speed - eta_dot
@@ -118,7 +120,7 @@ class PathFollowingController:
             ax, ay, az = ax * s, ay * s, az * s
         fx, fy, fz = ax, ay, az + G
         horiz = math.hypot(fx, fy)
-        max_h = max(fz, 0.1) * math.tan(c.max_tilt)
+        max_h = max(fz, MIN_VERTICAL_ACCEL) * math.tan(c.max_tilt)
         if horiz > max_h:
             s = max_h / horiz
             fx, fy = fx * s, fy * s

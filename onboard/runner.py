@@ -18,6 +18,7 @@ finished lap's log to whoever evaluates it.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time as _time
@@ -214,6 +215,20 @@ class VehicleRunner:
                 self.apply_update({**welcome, "status": "updated"})
         elif link is not None:
             link.start()  # never wait for the network in realtime
+        if self.realtime:
+            # real-time hygiene: everything alive now (modules, the scenario, the server's test
+            # scaffolding...) moves to the collector's permanent generation, so a full collection
+            # during the flight traverses only the flight's own objects (measured: 35–40 ms pauses
+            # of the 200 Hz loop otherwise)
+            gc.freeze()
+        try:
+            return self._run(source, laps, on_lap, on_lap_log, result)
+        finally:
+            if self.realtime:
+                gc.unfreeze()
+
+    def _run(self, source, laps, on_lap, on_lap_log, result) -> RunResult:
+        link = self.link
         wall0 = _time.perf_counter()
         cmd = None
         lap_start = t_first = None
@@ -225,15 +240,16 @@ class VehicleRunner:
         rows = result.iterations
         while len(rows) < laps:
             if self.realtime:
-                now = _time.perf_counter()
-                lap_worst = max(lap_worst, now - last_wall)
-                last_wall = now
                 got = link.poll()
                 if got is not None:
                     self._realtime_reply(got, rows, sent_at)
             t_src = _time.perf_counter()
             s = source.next_step(cmd)
-            self.timing["source"] += _time.perf_counter() - t_src
+            now = _time.perf_counter()
+            self.timing["source"] += now - t_src
+            if self.realtime:  # the interval between consecutive periods' samples (a paced source sleeps before)
+                lap_worst = max(lap_worst, now - last_wall)
+                last_wall = now
             if s is None:  # the source has ended: a partial lap is kept, marked not completed
                 if len(self.logger):
                     self._end_lap(rows, t - lap_start, False, on_lap_log, on_lap, sent_at, lap_worst)

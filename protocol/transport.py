@@ -18,8 +18,14 @@ __all__ = ["DEFAULT_MAX_MESSAGE", "ServerTransport", "ClientTransport", "is_loop
            "generate_keys", "server_curve", "client_curve", "CurveKeyError"]
 
 DEFAULT_MAX_MESSAGE = 16 * 1024 * 1024  # bytes; a 15 s lap's log is ~1.5 MB
-HEARTBEAT_IVL_MS = 1000
-HEARTBEAT_TIMEOUT_MS = 5000
+HEARTBEAT_IVL_MS = 1000                 # ms between ZMTP heartbeats (pyzmq's ZMQ_HEARTBEAT_IVL)
+HEARTBEAT_TIMEOUT_MS = 5000             # ms without a heartbeat reply after which a peer is gone
+WIRE_LIMIT_FACTOR = 4                   # ZeroMQ drops a peer whose frame exceeds this × max_message
+SERVER_SEND_QUEUE = 100                 # frames queued per vehicle before the server drops replies
+SERVER_RECV_QUEUE = 1000                # frames queued from all vehicles before the server stops reading
+CLIENT_SEND_QUEUE = 10                  # frames a vehicle queues on a live connection
+RECONNECT_IVL_MS = 100                  # ms before a vehicle's first reconnect attempt
+RECONNECT_IVL_MAX_MS = 2000             # ms, the longest interval between reconnect attempts
 
 
 def is_loopback_endpoint(endpoint: str) -> bool:
@@ -116,9 +122,9 @@ class ServerTransport:
         self.max_message = int(max_message)
         sock = self.context.socket(zmq.ROUTER)
         sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.MAXMSGSIZE, 4 * self.max_message)
-        sock.setsockopt(zmq.SNDHWM, 100)
-        sock.setsockopt(zmq.RCVHWM, 1000)
+        sock.setsockopt(zmq.MAXMSGSIZE, WIRE_LIMIT_FACTOR * self.max_message)
+        sock.setsockopt(zmq.SNDHWM, SERVER_SEND_QUEUE)
+        sock.setsockopt(zmq.RCVHWM, SERVER_RECV_QUEUE)
         sock.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a reconnecting vehicle takes its identity back
         _heartbeats(sock)
         if curve is not None:
@@ -161,10 +167,10 @@ class ClientTransport:
         sock = self.context.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.IMMEDIATE, 1)  # queue only on a live connection: a down server is seen
-        sock.setsockopt(zmq.MAXMSGSIZE, 4 * int(max_message))
-        sock.setsockopt(zmq.RECONNECT_IVL, 100)
-        sock.setsockopt(zmq.RECONNECT_IVL_MAX, 2000)
-        sock.setsockopt(zmq.SNDHWM, 10)
+        sock.setsockopt(zmq.MAXMSGSIZE, WIRE_LIMIT_FACTOR * int(max_message))
+        sock.setsockopt(zmq.RECONNECT_IVL, RECONNECT_IVL_MS)
+        sock.setsockopt(zmq.RECONNECT_IVL_MAX, RECONNECT_IVL_MAX_MS)
+        sock.setsockopt(zmq.SNDHWM, CLIENT_SEND_QUEUE)
         _heartbeats(sock)
         if identity is not None:
             sock.setsockopt(zmq.IDENTITY, identity)

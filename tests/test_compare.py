@@ -1,3 +1,4 @@
+import pytest
 """`uwb-ibe compare`: runs, summary table, plot; the summary's arithmetic against the run files."""
 import csv
 import json
@@ -8,6 +9,7 @@ from click.testing import CliRunner
 from uwb_ibe.cli import main
 
 
+@pytest.mark.slow
 def test_compare_writes_runs_table_and_png(tmp_path):
     res = CliRunner().invoke(main, ["compare", "--setup", "A", "--frameworks", "base,mc", "--seeds", "2",
                                     "--iterations", "2", "--window", "2:2", "--out", str(tmp_path)])

@@ -1,3 +1,4 @@
+import pytest
 """Strangers are kept out: ZeroMQ CURVE through pyzmq's authenticator."""
 import json
 import subprocess
@@ -30,6 +31,7 @@ def _heartbeat_reply(transport, timeout_ms=3000):
     return transport.recv(int(max(1, 1000 * (deadline - time.monotonic()))))
 
 
+@pytest.mark.slow
 def test_only_accepted_keys_get_replies(tmp_path):
     keys = tmp_path / "keys"
     generate_keys(keys)

@@ -1,3 +1,4 @@
+import pytest
 """Bad input at volume: ≥ 10,000 random and mutated messages while a vehicle flies."""
 import threading
 from pathlib import Path
@@ -59,6 +60,7 @@ def _mutations(rng):
                 yield msgpack.packb(repr(msg))
 
 
+@pytest.mark.slow
 def test_fuzzing_while_a_vehicle_flies():
     sc = load_scenario("A")
     endpoint = f"tcp://127.0.0.1:{_free_port()}"

@@ -55,6 +55,7 @@ def test_bad_state_file_is_refused(tmp_path, content, needle):
     assert res.returncode != 0 and needle in res.stderr and "Traceback" not in res.stderr
 
 
+@pytest.mark.slow
 def test_two_kills_during_a_ribe_flight_change_nothing(tmp_path):
     """10 laps of RIBE in lockstep; the server is SIGKILLed twice and restarted on the same
     state dir: the metrics equal an uninterrupted flight with the same seed."""

@@ -145,6 +145,7 @@ def test_every_offboard_framework_session_takes_the_hello_the_vehicle_sends():
 
 
 # ---------------------------------------------------------------- every framework flies
+@pytest.mark.slow
 def test_every_framework_the_cli_accepts_flies_one_lap_and_saves_its_logs(tmp_path):
     from uwb_ibe.compare import local_server
 

@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from uwb_ibe.results import _diverges, experiments, write_results
 
@@ -50,3 +51,41 @@ def test_every_thesis_figure_has_experiments():
                    "sbe-const A", "sbe-const-md A", "robust A", "oracle B"):
         assert needed in labels
     assert all(e.laps >= 30 for e in experiments())
+
+
+def test_results_resume_reuses_only_runs_with_the_same_key(tmp_path, monkeypatch):
+    """run_experiments flies what is missing, reuses a finished run with the same experiment key
+    (label, setup, framework, laps, variant, tuning) and flies again one with another key (a
+    --scale 0.02 smoke run never feeds a full run) or an unreadable file; then --page-only writes
+    the page from the runs on disk without flying."""
+    from click.testing import CliRunner
+
+    import uwb_ibe.results as results
+    from uwb_ibe.cli import main
+    from uwb_ibe.results import Experiment, run_experiments
+
+    laps = {"n": 1}
+    monkeypatch.setattr(results, "experiments",
+                        lambda scale=1.0: [Experiment("base A", "A", "base", laps["n"]),
+                                           Experiment("truth A", "A", "truth", 1)])
+    flown = []
+
+    def progress(k, n, label, seed, doc):
+        flown.append((label, seed, len(doc["iterations"])))
+
+    docs = run_experiments(tmp_path, 1, workers=1, progress=progress)
+    assert sorted(flown) == [("base A", 0, 1), ("truth A", 0, 1)]
+    first = json.loads((tmp_path / "runs" / "base_A" / "seed0" / "metrics.json").read_text())
+    assert first["experiment"]["laps"] == 1 and first["label"] == "base A"
+    flown.clear()
+    again = run_experiments(tmp_path, 1, workers=1, progress=progress)
+    assert flown == [] and again["base A"][0] == docs["base A"][0]
+    laps["n"] = 2                                   # another lap count: that run is flown again
+    (tmp_path / "runs" / "truth_A" / "seed0" / "metrics.json").write_text("{not json")
+    run_experiments(tmp_path, 1, workers=1, progress=progress)
+    assert sorted(flown) == [("base A", 0, 2), ("truth A", 0, 1)]
+    # --page-only: nothing flown, the page written from what is on disk
+    monkeypatch.setattr(results, "run_experiments", lambda *a, **k: pytest.fail("--page-only flew runs"))
+    res = CliRunner().invoke(main, ["results", "--out", str(tmp_path), "--seeds", "1", "--page-only"])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "results.md").exists() and "wrote" in res.output
