@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from offboard.frameworks import mc_pipeline, range_errors, ribe_pipeline, temporal_vote
+from offboard.frameworks import LapRejected, mc_pipeline, range_errors, ribe_pipeline, temporal_vote
 from offboard.session import Session
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
@@ -40,9 +40,33 @@ def test_mc_pipeline_errors_are_the_simulator_errors(simulated_lap):
     p = log["true_position"][np.searchsorted(log["est_time"], log["range_time"] - 1e-9)]
     ref = log["range"] - np.linalg.norm(sc.anchor_positions[log["range_anchor"]] - p, axis=1)
     np.testing.assert_allclose(errors.error, ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(errors.anchor, log["range_anchor"])
+    # η (2-3)/(2-4) of each range's true position: brute force over a 1 mm grid of the path
+    grid = np.arange(0.0, session.path.length, 0.001)
+    pts = session.path.position(grid)
+    k = np.argmin(((p[::50, None, :] - pts[None, :, :]) ** 2).sum(2), axis=1)
+    d_eta = (errors.eta[::50] - grid[k] + 0.5 * session.path.length) % session.path.length - 0.5 * session.path.length
+    assert np.abs(d_eta).max() < 2e-3
     # and the barometer offset from the truth (mean altitude − true height)
     z = np.interp(log["baro_time"], log["est_time"], log["true_position"][:, 2])
     assert errors.baro_offset == pytest.approx(np.mean(log["baro_altitude"] - z), abs=1e-12)
+    # a lap without barometer samples keeps the session's offset
+    session.baro_offset = 0.37
+    no_baro = mc_pipeline(session, {**log, "baro_time": np.zeros(0), "baro_altitude": np.zeros(0)})
+    assert no_baro.baro_offset == 0.37
+    with pytest.raises(LapRejected, match="needs ground truth"):
+        mc_pipeline(session, {k: v for k, v in log.items() if k != "true_position"})
+
+
+def test_ribe_rejects_a_lap_in_which_any_anchor_is_silent(simulated_lap):
+    """Every anchor, the last index included (the classifier's subsequences need all of them)."""
+    sc, log = simulated_lap
+    session = Session("v", hello_body(sc, "ribe"))
+    for silent in (0, sc.n_anchors - 1):
+        keep = log["range_anchor"] != silent
+        lap = {**log, **{k: log[k][keep] for k in ("range_time", "range_anchor", "range", "range_los")}}
+        with pytest.raises(LapRejected, match=rf"anchor\(s\) \[{silent}\] sent no range"):
+            ribe_pipeline(session, lap)
 
 
 def _vote_reference(reliable, anchor, window, threshold):
@@ -56,11 +80,11 @@ def _vote_reference(reliable, anchor, window, threshold):
         for j, k in enumerate(idx):
             lo, hi = j - half, j - half + window
             share = np.mean([flags[min(max(i, 0), idx.size - 1)] for i in range(lo, hi)])
-            out[k] = reliable[k] and share < threshold - 1e-12
+            out[k] = reliable[k] and share < threshold
     return out
 
 
-@pytest.mark.parametrize("window, threshold", [(9, 0.3), (5, 0.5), (3, 0.34), (1, 0.3)])
+@pytest.mark.parametrize("window, threshold", [(9, 0.3), (5, 0.5), (4, 0.5), (3, 0.34), (2, 0.5), (1, 0.3)])
 def test_temporal_vote_matches_a_brute_force_window_count(window, threshold):
     rng = np.random.default_rng(window)
     anchor = rng.integers(0, 4, 400)
@@ -149,5 +173,49 @@ def test_ibe_pipeline_recovers_a_known_bias_trajectory_from_a_noise_free_lap():
     assert abs(result.baro_offset - syn.BARO_OFFSET) < 2e-3
     # the range errors (2-2) the RLS learns from are the injected bias trajectory
     np.testing.assert_allclose(errors.error, bias, rtol=0, atol=2e-3)
+    np.testing.assert_array_equal(errors.anchor, anchor)
+    assert set(errors.timings) == {"map", "errors"} and all(v > 0 for v in errors.timings.values())
     np.testing.assert_allclose(result.bias_control, control, rtol=0, atol=1e-2)
-    assert errors.diagnostics["map_position_error_median"] < 1e-3
+    d = errors.diagnostics
+    assert d["map_position_error_median"] < 1e-3 and d["map_position_error_p95"] >= d["map_position_error_median"]
+    assert d["map_iterations"] == result.iterations
+    assert d["map_cost_initial"] == result.cost[0] and d["map_cost_final"] == result.cost[-1]
+
+
+def test_ribe_takes_n_reliable_from_its_tuning(simulated_lap):
+    """N_rel: A − 2 by default (5 of 7, 6-1-1), the tuning's value otherwise; N_rel ≥ A rejected."""
+    sc, log = simulated_lap
+    from math import comb
+
+    default = _ribe(sc, log, refine_threshold=0.0)
+    assert default.diagnostics["classifier_n_combinations"] == comb(sc.n_anchors, sc.n_anchors - 2)
+    four = _ribe(sc, log, n_reliable=4, refine_threshold=0.0)
+    assert four.diagnostics["classifier_n_combinations"] == comb(sc.n_anchors, 4)
+    with pytest.raises(LapRejected, match=f"n_reliable = {sc.n_anchors} must be below"):
+        _ribe(sc, log, n_reliable=sc.n_anchors)
+
+
+def test_the_session_tuning_reaches_the_map(simulated_lap):
+    """Each noise setting of the tuning weighs its measurements in the MAP: ten times a sensor's
+    σ divides its whitened residual rms by several; the knot spacing sets the spline."""
+    sc, log = simulated_lap
+    plain = dict(vote_window=1, refine_threshold=0.0)
+    base = _ribe(sc, log, **plain).trajectory
+    for key, rms in (("accel_std", "accel"), ("gyro_std", "gyro"), ("uwb_std", "range"), ("baro_std", "baro")):
+        value = getattr(Session("v", hello_body(sc, "ribe")).tuning, key)
+        other = _ribe(sc, log, **plain, **{key: 10 * value}).trajectory
+        assert other.rms[rms] < 0.4 * base.rms[rms], (key, base.rms, other.rms)
+    coarse = _ribe(sc, log, **plain, knot_spacing=1.0).trajectory
+    assert coarse.position_control.shape[0] < 0.6 * base.position_control.shape[0]
+
+
+def test_map_imu_window_defaults_to_the_estimator_period(simulated_lap):
+    from offboard.frameworks import _lap_imu
+
+    sc, log = simulated_lap
+    session = Session("v", hello_body(sc, "ribe"))
+    session.tuning = dataclasses.replace(session.tuning, imu_period=0.0)
+    t, acc, gyr, count = _lap_imu(session, log)
+    assert np.median(count) == 5 and np.median(np.diff(t)) == pytest.approx(0.005)   # 1 kHz in 5 ms windows
+    session.tuning = dataclasses.replace(session.tuning, imu_period=0.02)
+    assert np.median(_lap_imu(session, log)[3]) == 20

@@ -114,7 +114,12 @@ def _configure_logging(level: int) -> None:
             text = record.getMessage()
             return text if record.levelno == logging.INFO else f"{record.levelname.lower()}: {text}"
 
-    handler = logging.StreamHandler(sys.stderr)
+    class _Stderr(logging.StreamHandler):
+        def emit(self, record):  # whatever sys.stderr is now (click's test runner swaps it)
+            self.stream = sys.stderr
+            super().emit(record)
+
+    handler = _Stderr()
     handler.setFormatter(_Format())
     root = logging.getLogger()
     for old in list(root.handlers):
