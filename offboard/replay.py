@@ -21,7 +21,7 @@ import numpy as np
 from offboard.session import Session
 from protocol.frameworks import get_framework
 from protocol.logfiles import read_message
-from protocol.tuning import tuning_keys
+from protocol.tuning import keys_taken
 
 __all__ = ["replay", "hello_from_files"]
 
@@ -47,8 +47,7 @@ def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progre
     if framework is not None and framework != hello.get("framework"):
         # the recorded tuning describes the vehicle (sensor noise, N_sub); keep the keys the
         # framework replayed takes and drop the others
-        keys = tuning_keys(get_framework(framework).tuning)
-        hello["tuning"] = {k: v for k, v in (hello.get("tuning") or {}).items() if k in keys}
+        hello["tuning"] = keys_taken(get_framework(framework).tuning, hello.get("tuning"))
         hello["framework"] = framework
     session = Session("replay", hello)
     out = Path(out_dir)

@@ -89,16 +89,15 @@ class Session:
         return body
 
     def _theta_fields(self, profiles) -> dict:
+        """The θ fields of a welcome/bias_update: those of ``profiles``, zeros if None."""
+        shape = (self.n_anchors, self.parametrization.n_basis)
         return {"parametrization": self.parametrization.kind, "n_basis": self.parametrization.n_basis,
-                "theta_mean": profiles.theta_mean.copy(), "theta_var": profiles.theta_var.copy(),
+                "theta_mean": profiles.theta_mean.copy() if profiles is not None else np.zeros(shape),
+                "theta_var": profiles.theta_var.copy() if profiles is not None else np.zeros(shape),
                 "variance_floor": float(self.tuning.variance_floor)}
 
     def _current_theta(self) -> dict:
-        if self.profiles is not None:
-            return self._theta_fields(self.profiles)
-        zeros = np.zeros((self.n_anchors, self.parametrization.n_basis))
-        return {"parametrization": self.parametrization.kind, "n_basis": self.parametrization.n_basis,
-                "theta_mean": zeros, "theta_var": zeros.copy(), "variance_floor": float(self.tuning.variance_floor)}
+        return self._theta_fields(self.profiles)
 
     def _kept(self, iteration: int, reason: str, timings=None) -> dict:
         body = {"iteration": iteration, "status": "kept", "reason": reason, **self._current_theta(),

@@ -22,7 +22,7 @@ from protocol.frameworks import PROFILE_KINDS
 from protocol.messages import ProtocolError, make_message, validate
 from protocol.transport import ClientTransport
 
-__all__ = ["LinkClient", "profiles_from_update"]
+__all__ = ["LinkClient", "mask_profiles", "profiles_from_update"]
 
 logger = logging.getLogger(__name__)
 
@@ -33,22 +33,25 @@ MAX_BACKOFF_S = 8.0          # s, realtime: the longest interval between re-send
 MAX_QUEUED_LAPS = 2          # realtime: the newest laps kept for a server that is away
 
 
-def profiles_from_update(body: dict, path_length: float, applies=PROFILE_KINDS) -> BiasProfiles:
-    """BiasProfiles from a bias_update (or welcome) body's θ fields, as the vehicle applies them.
-
-    applies: the profiles the framework applies (``protocol.frameworks.Framework.applies``): a
-    profile not applied is zeroed (its variance floor with it), so the estimator sees b̄ = 0
-    (variance only, F-3) or σ² = 0 (mean only, F-4). The variance floor is the body's
-    ``variance_floor`` (m², 0 if absent)."""
-    param = make_parametrization(body["parametrization"], int(body["n_basis"]), path_length)
-    mean = np.asarray(body["theta_mean"], dtype=np.float64)
-    var = np.asarray(body["theta_var"], dtype=np.float64)
-    floor = float(body.get("variance_floor", 0.0))
+def mask_profiles(profiles: BiasProfiles, applies=PROFILE_KINDS) -> BiasProfiles:
+    """The profiles as a framework applies them (``protocol.frameworks.Framework.applies``): a
+    profile not applied is zeroed (the variance with its floor), so the estimator sees b̄ = 0
+    (variance only, F-3) or σ² = 0 (mean only, F-4)."""
+    mean, var, floor = profiles.theta_mean, profiles.theta_var, profiles.variance_floor
     if "mean" not in applies:
         mean = np.zeros_like(mean)
     if "variance" not in applies:
         var, floor = np.zeros_like(var), 0.0
-    return BiasProfiles(param, mean, var, variance_floor=floor)
+    return BiasProfiles(profiles.parametrization, mean, var, variance_floor=floor)
+
+
+def profiles_from_update(body: dict, path_length: float, applies=PROFILE_KINDS) -> BiasProfiles:
+    """BiasProfiles from a bias_update (or welcome) body's θ fields, as the vehicle applies them
+    (``mask_profiles``); the variance floor is the body's ``variance_floor`` (m², 0 if absent)."""
+    param = make_parametrization(body["parametrization"], int(body["n_basis"]), path_length)
+    return mask_profiles(BiasProfiles(param, np.asarray(body["theta_mean"], dtype=np.float64),
+                                      np.asarray(body["theta_var"], dtype=np.float64),
+                                      variance_floor=float(body.get("variance_floor", 0.0))), applies)
 
 
 class LinkClient:

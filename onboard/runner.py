@@ -27,9 +27,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.controller import PathFollowingController
-from onboard.link import profiles_from_update
+from onboard.link import mask_profiles, profiles_from_update
 from onboard.logger import IterationLogger
 from protocol.frameworks import get_framework
+from protocol.rotation import matrix_from_quat
 
 __all__ = ["VehicleRunner", "RunResult", "FlightDiverged", "DEFAULT_CONTROL_PERIOD"]
 
@@ -97,7 +98,7 @@ class VehicleRunner:
         self.lap_timeout_s = lap_timeout_factor * path.length / self.controller.config.reference_speed
         self.logger = IterationLogger()
         if initial_bias is not None:
-            estimator.bias = _masked(initial_bias, self.framework.applies)
+            estimator.bias = mask_profiles(initial_bias, self.framework.applies)
         eta = estimator.eta
         L = path.length
         self._eta_unwrapped = eta if eta < 0.5 * L else eta - L
@@ -153,7 +154,7 @@ class VehicleRunner:
         if self.control_on_truth:
             if truth is None:
                 raise ValueError(f"framework {self.framework.name} controls on the true state: the source gives none")
-            R = truth[3] if truth[3] is not None else _matrix(truth[2])
+            R = truth[3] if truth[3] is not None else matrix_from_quat(truth[2])
             cmd = self.controller.command(truth[0], truth[1], R, self.dt)
         else:
             cmd = self.controller.command(est.p, est.v, est.R, self.dt, track=track)
@@ -192,10 +193,11 @@ class VehicleRunner:
         return True
 
     def _take_update(self, body) -> bool:
-        """A bias_update from the link: recorded (``writer``) if it is applied, then applied."""
-        if body is not None and body.get("status") == "updated" and self.writer is not None:
+        """A bias_update from the link: applied, and recorded (``writer``) if it was."""
+        applied = self.apply_update(body)
+        if applied and self.writer is not None:
             self.writer.update(body)
-        return self.apply_update(body)
+        return applied
 
     # ------------------------------------------------------------------ the flight
     def run(self, source, laps: int, on_lap=None, on_lap_log=None) -> RunResult:
@@ -327,19 +329,3 @@ class VehicleRunner:
         if bad_estimate or bad_truth:
             where = f", true position {np.round(truth[0], 2).tolist()}" if truth is not None else ""
             raise FlightDiverged(f"lap {lap} at t = {t:.2f} s{where}, estimate {np.round(p, 2).tolist()}")
-
-
-def _masked(profiles, applies):
-    """BiasProfiles with the profiles the framework does not apply zeroed."""
-    from protocol.bias import BiasProfiles
-
-    mean = profiles.theta_mean if "mean" in applies else np.zeros_like(profiles.theta_mean)
-    if "variance" in applies:
-        return BiasProfiles(profiles.parametrization, mean, profiles.theta_var, profiles.variance_floor)
-    return BiasProfiles(profiles.parametrization, mean, np.zeros_like(profiles.theta_var), 0.0)
-
-
-def _matrix(q):
-    from protocol.rotation import matrix_from_quat
-
-    return matrix_from_quat(np.asarray(q))

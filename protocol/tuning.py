@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field, fields
 
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "RibeTuning", "IbeTuning", "parse_tuning",
-           "tuning_keys", "tuning_table"]
+           "tuning_keys", "keys_taken", "tuning_table"]
 
 
 class TuningError(ValueError):
@@ -79,6 +79,13 @@ class IbeTuning(MapTuning):
 def tuning_keys(cls) -> tuple:
     """The key names of a tuning class, in declaration order."""
     return tuple(f.name for f in fields(cls))
+
+
+def keys_taken(cls, mapping: dict | None) -> dict:
+    """The entries of a tuning map that ``cls`` takes (None: a framework without server tuning
+    takes them all); for carrying a vehicle's description to another framework."""
+    mapping = dict(mapping or {})
+    return mapping if cls is None else {k: v for k, v in mapping.items() if k in tuning_keys(cls)}
 
 
 def _coerce(cls_name: str, f, value):

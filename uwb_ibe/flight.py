@@ -21,7 +21,7 @@ from onboard.sbe import SBE_FRAMEWORKS
 from protocol.frameworks import get_framework
 from protocol.logfiles import LapLogWriter
 from protocol.path import ReferencePath
-from protocol.tuning import tuning_keys
+from protocol.tuning import keys_taken
 from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
 from sim.world import CONTROL_RATE, World
@@ -68,8 +68,7 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     s = scenario.sensors
     vehicle = {"n_prior_samples": max(1, int(round(lap_time * s.uwb_rate / scenario.n_anchors))),
                "accel_std": s.accel_noise, "gyro_std": s.gyro_noise, "uwb_std": s.uwb_noise, "baro_std": s.baro_noise}
-    cls = get_framework(framework).tuning
-    tuning = vehicle if cls is None else {k: v for k, v in vehicle.items() if k in tuning_keys(cls)}
+    tuning = keys_taken(get_framework(framework).tuning, vehicle)
     return {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),
             "parametrization": parametrization, "n_basis": int(n_basis), "tuning": tuning}
