@@ -131,6 +131,10 @@ class Session:
         reason = self._check_log(log)
         if reason is not None:
             return self._kept(j, reason)
+        if self.last_update is None and np.isfinite(log.get("baro_offset", np.nan)):
+            # nothing learned yet: start from the vehicle's own barometer offset (a vehicle that
+            # zeroed its barometer reads altitude above sea level; the thesis's starts at 0)
+            self.baro_offset = float(log["baro_offset"])
         try:
             errors = PIPELINES[self.framework](self, log)
         except LapRejected as exc:

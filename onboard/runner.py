@@ -79,11 +79,15 @@ class VehicleRunner:
     or a ``protocol.logfiles.LapLogWriter`` (``--save-logs``; the caller writes the hello).
     control_period: nominal estimator period, s. initial_bias: BiasProfiles the vehicle starts
     with (the oracle's true profile), applied as the framework applies profiles.
+    baro_zero_samples: 0 (the thesis: the barometer offset o_bar starts at 0 and is learned
+    offboard) or N: the vehicle zeroes its barometer — the first N finite readings are not fused;
+    their mean minus the initial height estimate becomes the onboard offset (a real barometer
+    reads altitude above sea level).
     """
 
     def __init__(self, path, estimator, controller=None, *, framework: str = "base", link=None, writer=None,
                  control_period: float = DEFAULT_CONTROL_PERIOD, initial_bias=None,
-                 lap_timeout_factor: float = LAP_TIMEOUT_FACTOR):
+                 lap_timeout_factor: float = LAP_TIMEOUT_FACTOR, baro_zero_samples: int = 0):
         self.path = path
         self.estimator = estimator
         self.controller = controller or PathFollowingController(path, eta=estimator.eta)
@@ -107,6 +111,11 @@ class VehicleRunner:
         self.theta_iteration = 0          # lap whose θ the vehicle flies with (0: none)
         self._last_imu = (np.zeros(3), np.zeros(3))
         self._n_anchors = int(np.asarray(estimator.anchors).shape[0])
+        if baro_zero_samples < 0:
+            raise ValueError(f"baro_zero_samples must be >= 0, got {baro_zero_samples}")
+        self._baro_zero_left = int(baro_zero_samples)
+        self._baro_zero_readings = []
+        self._baro_zero_height = float(estimator.p[2])
         #: samples not used because they were non-finite (or a range of an unknown anchor); each
         #: lap's row counts its own as ``skipped_samples``
         self.skipped_samples = 0
@@ -138,10 +147,12 @@ class VehicleRunner:
             acc, gyr = self._last_imu
         est.predict(acc, gyr, self.dt if s.dt is None else s.dt)
         for _, altitude in s.baro:
-            if math.isfinite(altitude):
-                est.update_baro(altitude)
-            else:
+            if not math.isfinite(altitude):
                 self.skipped_samples += 1
+            elif self._baro_zero_left:
+                self._zero_barometer(altitude)
+            else:
+                est.update_baro(altitude)
         for r in s.ranges:
             if math.isfinite(r[2]) and 0 <= r[1] < self._n_anchors:
                 est.update_range(r[1], r[2])
@@ -180,6 +191,16 @@ class VehicleRunner:
         if finished:
             self.laps_completed += 1
         return cmd, finished
+
+    def _zero_barometer(self, altitude: float) -> None:
+        """Collect a zeroing reading; after the last one, the onboard o_bar = mean − initial height."""
+        self._baro_zero_readings.append(altitude)
+        self._baro_zero_left -= 1
+        if not self._baro_zero_left:
+            self.estimator.baro_offset = math.fsum(self._baro_zero_readings) / len(self._baro_zero_readings) \
+                - self._baro_zero_height
+            logger.info("barometer zeroed: offset %.3f m from %d readings", self.estimator.baro_offset,
+                        len(self._baro_zero_readings))
 
     # ------------------------------------------------------------------ θ
     def apply_update(self, body) -> bool:

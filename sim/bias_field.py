@@ -17,17 +17,19 @@ from __future__ import annotations
 import numpy as np
 
 from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares
-from sim.nlos import line_of_sight, nlos_bias_and_std
+from sim.nlos import LOS_TOLERANCE, line_of_sight, nlos_bias_and_std, segment_length_in_boxes
 
 __all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "true_profiles", "true_range_error_profile"]
 
 
 class AlongPathProfile:
     """Field bias and extra std on the reference path: eta (S,) m, bias (A, S) m, std (A, S) m,
-    los (A, S) bool."""
+    los (A, S) bool, random (A, S) m: the std σ_r of the non-repeatable NLOS error
+    (``sim.sensor_errors``; zeros without ``random_per_m``)."""
 
-    def __init__(self, eta, bias, std, los):
+    def __init__(self, eta, bias, std, los, random=None):
         self.eta, self.bias, self.std, self.los = eta, bias, std, los
+        self.random = np.zeros_like(bias) if random is None else random
 
 
 def along_path_profile(scenario, path, n_samples: int = 2000) -> AlongPathProfile:
@@ -38,19 +40,23 @@ def along_path_profile(scenario, path, n_samples: int = 2000) -> AlongPathProfil
     A = scenario.n_anchors
     bias = np.empty((A, n_samples))
     std = np.empty((A, n_samples))
+    random = np.zeros((A, n_samples))
     los = np.empty((A, n_samples), dtype=bool)
     for a in range(A):
         anchor = scenario.anchor_positions[a]
         bias[a], std[a] = nlos_bias_and_std(anchor, pts, obs.lower, obs.upper, obs.bias_per_m, obs.noise_per_m)
         los[a] = line_of_sight(anchor, pts, obs.lower, obs.upper)
-    return AlongPathProfile(eta, bias, std, los)
+        if np.any(obs.random_per_m):
+            random[a] = segment_length_in_boxes(anchor, pts, obs.lower, obs.upper) @ obs.random_per_m
+    return AlongPathProfile(eta, bias, std, los, random)
 
 
 class BiasField:
     """Range bias and extra noise std of one measurement, in the scenario's bias mode.
 
     ``bias_and_std(anchor, position, eta)`` → (bias m, std m, los bool); ``eta`` is the true path
-    variable of ``position`` (used by ``match``/``mismatch`` only).
+    variable of ``position`` (used by ``match``/``mismatch`` only). ``terms`` adds σ_r, the std of
+    the non-repeatable NLOS error; ``move_obstacle`` shifts a box (an environment change).
     """
 
     def __init__(self, scenario, path):
@@ -59,7 +65,8 @@ class BiasField:
         self.offsets = scenario.antenna_offsets
         obs = scenario.obstacles
         self._lower, self._upper = obs.lower, obs.upper
-        self._kb, self._kn = obs.bias_per_m, obs.noise_per_m
+        self._kb, self._kn, self._kr = obs.bias_per_m, obs.noise_per_m, obs.random_per_m
+        self.has_random = bool(np.any(self._kr))
         self._path_length = path.length
         if self.mode != "field":
             prof = along_path_profile(scenario, path)
@@ -70,6 +77,28 @@ class BiasField:
                 self._param = PiecewiseLinear(100, path.length)
             self._theta = np.stack([fit_least_squares(self._param, prof.eta, prof.bias[a])
                                     for a in range(scenario.n_anchors)])
+
+    def move_obstacle(self, index: int, move_by) -> None:
+        """Shift box ``index`` by ``move_by`` (3,) m (field mode)."""
+        if self.mode != "field":
+            raise ValueError(f"obstacles can move only in the field bias mode, not {self.mode}")
+        lower, upper = np.array(self._lower), np.array(self._upper)
+        lower[index] += move_by
+        upper[index] += move_by
+        self._lower, self._upper = lower, upper
+
+    def terms(self, anchor: int, position, eta: float):
+        """(bias m, std m, random parts, los bool) for anchor index ``anchor`` at true ``position``
+        (3,) m: the random parts are None, or (B,) m, σ_b = random_per_m[b] · L_b, the std of the
+        non-repeatable NLOS error through each box (field mode only: the scenario rejects
+        random_per_m in the others)."""
+        if not self.has_random:
+            bias, std, los = self.bias_and_std(anchor, position, eta)
+            return bias, std, None, los
+        L = segment_length_in_boxes(self.anchors[anchor], position, self._lower, self._upper)[0]
+        bias, std = float(L @ self._kb), float(L @ self._kn)
+        los = not np.any(L >= LOS_TOLERANCE)
+        return bias + float(self.offsets[anchor]), std, L * self._kr, los
 
     def bias_and_std(self, anchor: int, position, eta: float):
         """(bias, std, los) for anchor index ``anchor`` at true ``position`` (3,) m, true η m."""
@@ -86,17 +115,27 @@ class BiasField:
         return bias + float(self.offsets[anchor]), std, los
 
 
-def true_profiles(scenario, path, n_basis: int = 50) -> BiasProfiles:
+def true_profiles(scenario, path, n_basis: int = 50, offsets=None) -> BiasProfiles:
     """The along-path truth as piece-wise linear profiles (the ``oracle`` framework's θ).
 
-    Mean: the field's bias + antenna offset along the path. Variance: the extra NLOS variance
-    std² (the LOS noise Σuwb is the estimator's own and is not included).
+    Mean: the field's bias + the constant offset of each anchor (``offsets`` (A,) m, default the
+    scenario's ``antenna_offset``; a flight passes ``World.range_offsets``, which adds the drawn
+    ones) + the mean τ of the exponential excess. Variance: the extra NLOS variance std² + the
+    non-repeatable NLOS variance σ_r² + the excess's τ² (the LOS noise Σuwb is the
+    estimator's own and is not included). Outliers and the orientation bias are not in it.
     """
     prof = along_path_profile(scenario, path)
     param = PiecewiseLinear(n_basis, path.length)
     A = scenario.n_anchors
-    mean = np.stack([fit_least_squares(param, prof.eta, prof.bias[a] + scenario.antenna_offsets[a]) for a in range(A)])
-    var = np.stack([fit_least_squares(param, prof.eta, prof.std[a] ** 2) for a in range(A)])
+    offsets = scenario.antenna_offsets if offsets is None else np.asarray(offsets, dtype=np.float64)
+    uwb = scenario.sensors.uwb
+    tau = uwb.los_excess_mean
+    mean_field = prof.bias + (offsets[:, None] + tau if tau else offsets[:, None])
+    var_field = prof.std ** 2
+    if np.any(prof.random) or tau:
+        var_field = var_field + prof.random ** 2 + tau ** 2
+    mean = np.stack([fit_least_squares(param, prof.eta, mean_field[a]) for a in range(A)])
+    var = np.stack([fit_least_squares(param, prof.eta, var_field[a]) for a in range(A)])
     return BiasProfiles(param, mean, np.maximum(var, 0.0), variance_floor=0.0)
 
 

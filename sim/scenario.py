@@ -30,7 +30,11 @@ __all__ = [
     "MIN_WAYPOINTS",
     "ScenarioError",
     "SensorConfig",
+    "UwbErrorConfig",
+    "ImuErrorConfig",
+    "ObstacleChange",
     "VehicleConfig",
+    "REALISTIC_KEYS",
     "Obstacles",
     "Scenario",
     "load_scenario",
@@ -59,6 +63,123 @@ def _readonly(x, shape_tail: tuple[int, ...] | None = None) -> np.ndarray:
     return a
 
 
+
+# ----------------------------------------------------------------------------------------------
+# The realistic error model (sim/README.md, "Realistic errors"). Every key is off by default, so
+# the thesis's idealized setups (A, B) fly exactly as before. One spec per key: its name, unit,
+# default, constraint and meaning; the parser, the error messages and the README table use it.
+
+
+@dataclass(frozen=True)
+class _Key:
+    """One realistic-model key: kind is "number", "probability", "vec3" or "range" ([lo, hi])."""
+
+    name: str
+    kind: str
+    unit: str
+    default: Any
+    doc: str
+    low: float | None = None          # inclusive lower bound
+    above: float | None = None        # exclusive lower bound
+    below: float | None = None        # exclusive upper bound
+
+
+_UWB_ERROR_KEYS = (
+    _Key("offset_range", "range", "m", None,
+         "per-anchor constant offsets drawn uniformly in [lo, hi] once per seed, added to each anchor's "
+         "`antenna_offset` (none: only `antenna_offset`)"),
+    _Key("los_excess_mean", "number", "m", 0.0,
+         "mean of an exponential excess added to every range (LOS noise becomes ex-Gaussian: skewed, "
+         "mean shifted by this value)", low=0.0),
+    _Key("nlos_correlation_length", "number", "m", 0.5,
+         "correlation length, in metres travelled by the tag, of the non-repeatable NLOS error "
+         "(an Ornstein–Uhlenbeck process per anchor; re-drawn on every pass when ≪ the lap length)",
+         above=0.0),
+    _Key("outlier_rate", "probability", "1", 0.0, "probability that a range is a gross outlier", low=0.0),
+    _Key("outlier_scale", "number", "m", 0.5, "mean size of an outlier (exponential)", low=0.0),
+    _Key("outlier_negative_share", "probability", "1", 0.0, "share of outliers that are negative", low=0.0),
+    _Key("orientation_amplitude", "number", "m", 0.0,
+         "tag-antenna orientation bias amplitude: bias = amplitude · (u · d), d the unit direction to the "
+         "anchor in the body frame", low=0.0),
+    _Key("orientation_axis", "vec3", "—", (1.0, 0.0, 0.0),
+         "u, the body-frame direction of the largest orientation bias (normalised; not zero)"),
+    _Key("drop_probability", "probability", "1", 0.0,
+         "long-run share of ranges lost (packet loss); 1 is rejected (no range would ever arrive)",
+         low=0.0, below=1.0),
+    _Key("drop_burst_length", "number", "ranges", 1.0,
+         "mean length of a loss burst (Gilbert–Elliott two-state loss; 1: independent losses)", low=1.0),
+)
+
+_IMU_ERROR_KEYS = (
+    _Key("accel_noise_density", "number", "m/s²/√Hz", None,
+         "accelerometer white-noise density; the per-sample std is density·√imu_rate (replaces "
+         "`sensors.accel_noise`, which must then not be given)", low=0.0),
+    _Key("gyro_noise_density", "number", "rad/s/√Hz", None,
+         "gyroscope white-noise density (replaces `sensors.gyro_noise` likewise)", low=0.0),
+    _Key("accel_bias_std", "number", "m/s²", 0.0,
+         "std of the accelerometer turn-on bias, drawn once per seed on each axis", low=0.0),
+    _Key("gyro_bias_std", "number", "rad/s", 0.0,
+         "std of the gyroscope turn-on bias, drawn once per seed on each axis", low=0.0),
+    _Key("accel_bias_walk", "number", "m/s²/√s", 0.0,
+         "random-walk intensity of the accelerometer bias (std grows as walk·√t)", low=0.0),
+    _Key("gyro_bias_walk", "number", "rad/s/√s", 0.0,
+         "random-walk intensity of the gyroscope bias", low=0.0),
+    _Key("lowpass_cutoff", "number", "Hz", 0.0,
+         "cut-off of a first-order low-pass on both IMU outputs (0: none; below imu_rate / 2)", low=0.0),
+)
+
+_CHANGE_KEYS = ("after_lap", "obstacle", "move_by")
+
+#: every realistic-model key per scenario table, for the documentation check
+REALISTIC_KEYS = {"sensors.uwb": _UWB_ERROR_KEYS, "sensors.imu": _IMU_ERROR_KEYS}
+
+
+@dataclass(frozen=True)
+class UwbErrorConfig:
+    """The realistic UWB error model (all off by default; sim/README.md "Realistic errors").
+
+    offset_range: None or (lo, hi) m, per-anchor offsets drawn per seed. los_excess_mean m.
+    nlos_correlation_length m travelled. outlier_rate, outlier_negative_share:
+    probabilities; outlier_scale m. orientation_amplitude m; orientation_axis (3,) unit, body.
+    drop_probability: long-run loss share; drop_burst_length: mean burst, ranges.
+    """
+
+    offset_range: tuple | None = None
+    los_excess_mean: float = 0.0
+    nlos_correlation_length: float = 0.5
+    outlier_rate: float = 0.0
+    outlier_scale: float = 0.5
+    outlier_negative_share: float = 0.0
+    orientation_amplitude: float = 0.0
+    orientation_axis: tuple = (1.0, 0.0, 0.0)
+    drop_probability: float = 0.0
+    drop_burst_length: float = 1.0
+
+
+@dataclass(frozen=True)
+class ImuErrorConfig:
+    """The realistic IMU error model (all off by default). Densities (None: the per-sample std of
+    ``SensorConfig`` is given directly), turn-on bias stds, bias random walks and a low-pass
+    cut-off (0: none); units as in sim/README.md."""
+
+    accel_noise_density: float | None = None
+    gyro_noise_density: float | None = None
+    accel_bias_std: float = 0.0
+    gyro_bias_std: float = 0.0
+    accel_bias_walk: float = 0.0
+    gyro_bias_walk: float = 0.0
+    lowpass_cutoff: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class ObstacleChange:
+    """An environment change: obstacle index ``obstacle`` moves by ``move_by`` (3,) m once the
+    vehicle has completed ``after_lap`` laps (counted on its true path variable)."""
+
+    after_lap: int
+    obstacle: int
+    move_by: np.ndarray
+
 @dataclass(frozen=True)
 class SensorConfig:
     """Sensor rates and noise levels (thesis appendix C defaults).
@@ -72,7 +193,10 @@ class SensorConfig:
         baro_drift: random-walk intensity of the barometer offset, m/sqrt(s).
         baro_initial_offset: barometer offset at t = 0, m.
         uwb_rate: UWB range rate, Hz (one anchor per measurement, round robin).
-        uwb_noise: UWB range noise std in line of sight, m.
+        uwb_noise: UWB range noise std in line of sight, m (the Gaussian part).
+        uwb: the realistic UWB error model (off by default).
+        imu: the realistic IMU error model (off by default); with a density given, accel_noise /
+            gyro_noise hold the per-sample std it implies.
     """
 
     imu_rate: float = 1000.0
@@ -84,6 +208,8 @@ class SensorConfig:
     baro_initial_offset: float = 0.3
     uwb_rate: float = 200.0
     uwb_noise: float = 0.05
+    uwb: UwbErrorConfig = field(default_factory=UwbErrorConfig)
+    imu: ImuErrorConfig = field(default_factory=ImuErrorConfig)
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,16 +221,22 @@ class VehicleConfig:
         thrust_time_constant: first-order lag of the collective thrust, s.
         drag: linear drag coefficient, 1/s.
         start_offset: (3,) initial position relative to the path's first waypoint, m.
+        zero_barometer: the vehicle zeroes its barometer at the start (its onboard offset is the
+            first readings minus its initial height) instead of starting from o_bar = 0.
     """
 
     rate_time_constant: float = 0.03
     thrust_time_constant: float = 0.03
     drag: float = 0.1
     start_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    zero_barometer: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "start_offset", _readonly(self.start_offset).reshape(3))
         self.start_offset.setflags(write=False)
+
+
+_RANDOM_FIELDS = ("random_per_m", "random_skew", "random_tail")
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,6 +249,10 @@ class Obstacles:
         upper: (B, 3) maximum corners, m (``upper > lower`` on every axis).
         bias_per_m: (B,) range bias per metre of anchor-tag segment inside the box, m/m.
         noise_per_m: (B,) extra range-noise std per metre inside the box, m/m.
+        random_per_m: (B,) std of the non-repeatable NLOS error per metre inside the box, m/m
+            (zeros when not given: the thesis's model).
+        random_skew, random_tail: (B,) Tukey g and h of that error's shape (zeros: Gaussian;
+            sim.sensor_errors.tukey_gh).
     """
 
     names: tuple[str, ...] = ()
@@ -124,13 +260,21 @@ class Obstacles:
     upper: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     bias_per_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     noise_per_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    random_per_m: np.ndarray | None = None
+    random_skew: np.ndarray | None = None
+    random_tail: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "names", tuple(self.names))
-        for name, tail in (("lower", (3,)), ("upper", (3,)), ("bias_per_m", None), ("noise_per_m", None)):
+        for name in _RANDOM_FIELDS:
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(len(self.names)))
+        for name, tail in (("lower", (3,)), ("upper", (3,)), ("bias_per_m", None), ("noise_per_m", None),
+                           *((f, None) for f in _RANDOM_FIELDS)):
             object.__setattr__(self, name, _readonly(getattr(self, name), tail))
         b = len(self.names)
-        if not (self.lower.shape == self.upper.shape == (b, 3) and self.bias_per_m.shape == self.noise_per_m.shape == (b,)):
+        if not (self.lower.shape == self.upper.shape == (b, 3)
+                and all(getattr(self, f).shape == (b,) for f in ("bias_per_m", "noise_per_m") + _RANDOM_FIELDS)):
             raise ValueError(
                 f"Obstacles: inconsistent shapes: {b} names, lower {self.lower.shape}, upper {self.upper.shape}, "
                 f"bias_per_m {self.bias_per_m.shape}, noise_per_m {self.noise_per_m.shape}"
@@ -158,6 +302,7 @@ class Scenario:
         bias_noise: whether sensor noise is simulated (False: deterministic match/mismatch runs).
         sensors: sensor rates and noise levels.
         vehicle: vehicle settings.
+        changes: environment changes (obstacles that move after a lap), in file order.
     """
 
     name: str
@@ -172,8 +317,10 @@ class Scenario:
     bias_noise: bool = True
     sensors: SensorConfig = field(default_factory=SensorConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    changes: tuple = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "changes", tuple(self.changes))
         object.__setattr__(self, "waypoints", _readonly(self.waypoints, (3,)))
         object.__setattr__(self, "anchor_positions", _readonly(self.anchor_positions, (3,)))
         object.__setattr__(self, "antenna_offsets", _readonly(self.antenna_offsets).reshape(-1))
@@ -282,17 +429,18 @@ class _Ctx:
         return value
 
 
-_TOP_KEYS = ("name", "description", "path", "anchors", "obstacles", "bias", "sensors", "vehicle")
+_TOP_KEYS = ("name", "description", "path", "anchors", "obstacles", "bias", "sensors", "vehicle", "changes")
 _PATH_KEYS = ("waypoints", "reference_speed")
 _ANCHOR_KEYS = ("position", "antenna_offset")
-_OBSTACLE_KEYS = ("name", "min", "max", "bias_per_m", "noise_per_m")
+_OBSTACLE_KEYS = ("name", "min", "max", "bias_per_m", "noise_per_m", "random_per_m", "random_skew", "random_tail")
 _BIAS_KEYS = ("mode", "noise")
 _SENSOR_RATES = ("imu_rate", "baro_rate", "uwb_rate")
 _SENSOR_NONNEGATIVE = ("accel_noise", "gyro_noise", "baro_noise", "baro_drift", "uwb_noise")
 _SENSOR_SIGNED = ("baro_initial_offset",)
 _SENSOR_KEYS = ("imu_rate", "accel_noise", "gyro_noise", "baro_rate", "baro_noise", "baro_drift",
                 "baro_initial_offset", "uwb_rate", "uwb_noise")
-_VEHICLE_KEYS = ("rate_time_constant", "thrust_time_constant", "drag", "start_offset")
+_SENSOR_TABLES = ("uwb", "imu")
+_VEHICLE_KEYS = ("rate_time_constant", "thrust_time_constant", "drag", "start_offset", "zero_barometer")
 
 assert set(_SENSOR_KEYS) == set(_SENSOR_RATES + _SENSOR_NONNEGATIVE + _SENSOR_SIGNED)
 
@@ -333,7 +481,7 @@ def _parse_anchors(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, np.ndarray]:
 
 def _parse_obstacles(ctx: _Ctx, doc: dict) -> Obstacles:
     boxes = ctx.array_of_tables(ctx.get(doc, "obstacles", "", []), "obstacles")
-    names, lower, upper, bias, noise = [], [], [], [], []
+    names, lower, upper, bias, noise, random, skew, tail = [], [], [], [], [], [], [], []
     for i, o in enumerate(boxes):
         prefix = f"obstacles[{i}]."
         ctx.keys(o, _OBSTACLE_KEYS, prefix)
@@ -349,12 +497,20 @@ def _parse_obstacles(ctx: _Ctx, doc: dict) -> Obstacles:
                                nonnegative=True))
         noise.append(ctx.number(ctx.get(o, "noise_per_m", prefix, required=True), prefix + "noise_per_m",
                                 nonnegative=True))
+        random.append(ctx.number(ctx.get(o, "random_per_m", prefix, 0.0), prefix + "random_per_m", nonnegative=True))
+        skew.append(ctx.number(ctx.get(o, "random_skew", prefix, 0.0), prefix + "random_skew"))
+        tail.append(ctx.number(ctx.get(o, "random_tail", prefix, 0.0), prefix + "random_tail", nonnegative=True))
+        if not tail[-1] < 0.5:
+            ctx.fail(f"{prefix}random_tail must be < 0.5 (the error's variance is finite below it), got {tail[-1]:g}")
     return Obstacles(
         names=tuple(names),
         lower=np.array(lower, dtype=np.float64).reshape(-1, 3),
         upper=np.array(upper, dtype=np.float64).reshape(-1, 3),
         bias_per_m=np.array(bias, dtype=np.float64),
         noise_per_m=np.array(noise, dtype=np.float64),
+        random_per_m=np.array(random, dtype=np.float64),
+        random_skew=np.array(skew, dtype=np.float64),
+        random_tail=np.array(tail, dtype=np.float64),
     )
 
 
@@ -368,9 +524,47 @@ def _parse_bias(ctx: _Ctx, doc: dict) -> tuple[str, bool]:
     return mode, noise
 
 
+def _parse_keys(ctx: _Ctx, table: dict, specs: tuple, prefix: str) -> dict:
+    """Values of the realistic-model keys ``specs`` in ``table`` (defaults for absent keys)."""
+    ctx.keys(table, tuple(k.name for k in specs), prefix)
+    out = {}
+    for k in specs:
+        where = prefix + k.name
+        if k.name not in table:
+            out[k.name] = k.default
+            continue
+        value = table[k.name]
+        if k.kind == "vec3":
+            v = ctx.vec3(value, where)
+            if math.hypot(*v) < 1e-9:
+                ctx.fail(f"{where} must not be the zero vector")
+            out[k.name] = tuple(x / math.hypot(*v) for x in v)
+            continue
+        if k.kind == "range":
+            if not isinstance(value, list) or len(value) != 2:
+                ctx.fail(f"{where} must be a list of 2 numbers [lo, hi] ({k.unit}), got {_show(value)}")
+            lo, hi = (ctx.number(x, f"{where}[{i}]") for i, x in enumerate(value))
+            if lo > hi:
+                ctx.fail(f"{where} must have lo <= hi, got [{lo:g}, {hi:g}]")
+            out[k.name] = (lo, hi)
+            continue
+        x = ctx.number(value, where)
+        unit = "" if k.unit in ("1", "—") else f" {k.unit}"
+        if k.kind == "probability" and not 0.0 <= x <= 1.0:
+            ctx.fail(f"{where} is a probability and must be in [0, 1], got {_show(value)}")
+        if k.low is not None and x < k.low:
+            ctx.fail(f"{where} must be >= {k.low:g}{unit}, got {_show(value)}")
+        if k.above is not None and not x > k.above:
+            ctx.fail(f"{where} must be > {k.above:g}{unit}, got {_show(value)}")
+        if k.below is not None and not x < k.below:
+            ctx.fail(f"{where} must be < {k.below:g}{unit}, got {_show(value)}")
+        out[k.name] = x
+    return out
+
+
 def _parse_sensors(ctx: _Ctx, doc: dict) -> SensorConfig:
     sensors = ctx.table(ctx.get(doc, "sensors", "", {}), "sensors")
-    ctx.keys(sensors, _SENSOR_KEYS, "sensors.")
+    ctx.keys(sensors, _SENSOR_KEYS + _SENSOR_TABLES, "sensors.")
     defaults = SensorConfig()
     values = {}
     for key in _SENSOR_KEYS:
@@ -380,7 +574,36 @@ def _parse_sensors(ctx: _Ctx, doc: dict) -> SensorConfig:
             positive=key in _SENSOR_RATES,
             nonnegative=key in _SENSOR_NONNEGATIVE,
         )
-    return SensorConfig(**values)
+    uwb = _parse_keys(ctx, ctx.table(sensors.get("uwb", {}), "sensors.uwb"), _UWB_ERROR_KEYS, "sensors.uwb.")
+    imu = _parse_keys(ctx, ctx.table(sensors.get("imu", {}), "sensors.imu"), _IMU_ERROR_KEYS, "sensors.imu.")
+    for kind in ("accel", "gyro"):
+        density = imu[f"{kind}_noise_density"]
+        if density is not None:
+            if f"{kind}_noise" in sensors:
+                ctx.fail(f"give either sensors.{kind}_noise (per sample) or sensors.imu.{kind}_noise_density, not both")
+            values[f"{kind}_noise"] = density * math.sqrt(values["imu_rate"])
+    if not imu["lowpass_cutoff"] < 0.5 * values["imu_rate"]:
+        ctx.fail(f"sensors.imu.lowpass_cutoff must be below imu_rate / 2 = {0.5 * values['imu_rate']:g} Hz, "
+                 f"got {imu['lowpass_cutoff']:g}")
+    return SensorConfig(**values, uwb=UwbErrorConfig(**uwb), imu=ImuErrorConfig(**imu))
+
+
+def _parse_changes(ctx: _Ctx, doc: dict, obstacles: Obstacles) -> tuple:
+    changes = ctx.array_of_tables(ctx.get(doc, "changes", "", []), "changes")
+    out = []
+    for i, c in enumerate(changes):
+        prefix = f"changes[{i}]."
+        ctx.keys(c, _CHANGE_KEYS, prefix)
+        lap = ctx.get(c, "after_lap", prefix, required=True)
+        if isinstance(lap, bool) or not isinstance(lap, int) or lap < 1:
+            ctx.fail(f"{prefix}after_lap must be a whole number of laps >= 1, got {_show(lap)}")
+        name = ctx.string(ctx.get(c, "obstacle", prefix, required=True), prefix + "obstacle")
+        if name not in obstacles.names:
+            ctx.fail(f"{prefix}obstacle {name!r} is not an obstacle of this scenario "
+                     f"(obstacles: {', '.join(obstacles.names) or 'none'})")
+        move = np.array(ctx.vec3(ctx.get(c, "move_by", prefix, required=True), prefix + "move_by"))
+        out.append(ObstacleChange(int(lap), obstacles.names.index(name), move))
+    return tuple(out)
 
 
 def _parse_vehicle(ctx: _Ctx, doc: dict) -> VehicleConfig:
@@ -397,6 +620,7 @@ def _parse_vehicle(ctx: _Ctx, doc: dict) -> VehicleConfig:
         start_offset=np.array(
             ctx.vec3(ctx.get(vehicle, "start_offset", "vehicle.", [0.0, 0.0, 0.0]), "vehicle.start_offset")
         ),
+        zero_barometer=ctx.boolean(ctx.get(vehicle, "zero_barometer", "vehicle.", False), "vehicle.zero_barometer"),
     )
 
 
@@ -432,6 +656,12 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     bias_mode, bias_noise = _parse_bias(ctx, doc)
     sensors = _parse_sensors(ctx, doc)
     vehicle = _parse_vehicle(ctx, doc)
+    changes = _parse_changes(ctx, doc, obstacles)
+    if np.any(obstacles.random_per_m) and bias_mode != "field":
+        ctx.fail(f"obstacles' random_per_m needs bias.mode = \"field\" (the {bias_mode} profile has no "
+                 "obstructed length to scale it)")
+    if changes and bias_mode != "field":
+        ctx.fail(f"changes need bias.mode = \"field\" (the {bias_mode} profile is fixed along the path)")
     return Scenario(
         name=name,
         description=description,
@@ -445,6 +675,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         bias_noise=bias_noise,
         sensors=sensors,
         vehicle=vehicle,
+        changes=changes,
     )
 
 

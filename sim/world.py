@@ -7,10 +7,16 @@ One control period (1/``control_rate`` s) of ``World.step(thrust, body_rate)``:
   * the barometer, when due (50 Hz), gives altitude + a slowly drifting offset (random walk) +
     white noise Σbar;
   * the UWB radio, when due (200 Hz, anchors in round robin), gives ‖p_a − p‖ + antenna offset +
-    NLOS bias + LOS white noise Σuwb + NLOS noise (``sim.bias_field``).
+    NLOS bias + LOS white noise Σuwb + NLOS noise (``sim.bias_field``);
+  * with the realistic error model of the scenario (``sim.sensor_errors``, off in A and B): IMU
+    biases and low-pass, and the UWB's drawn offsets, skewed excess, non-repeatable NLOS error,
+    outliers, orientation bias and packet loss;
+  * the scenario's environment changes: an obstacle moves once the vehicle has flown N laps.
 
-Every random draw comes from one ``numpy.random.Generator`` seeded with ``seed``, in a fixed
-order, so the same seed (and the same commands) gives the same flight.
+The thesis's draws come from one ``numpy.random.Generator`` seeded with ``seed``, in a fixed
+order; the realistic UWB and IMU models draw from their own, seeded with ``[seed, 1]`` and
+``[seed, 2]``; so the same seed (and the same commands) gives the same flight, and switching one
+realistic part on or off never changes the draws of the others.
 """
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ import numpy as np
 
 from sim.bias_field import BiasField
 from sim.quadcopter import Quadcopter
+from sim.sensor_errors import ImuErrors, UwbErrors, imu_enabled, uwb_enabled
 
 __all__ = ["World", "Measurements", "RangeMeasurement", "CONTROL_RATE"]
 
@@ -84,6 +91,34 @@ class World:
         self._imu_dt = np.arange(1, n + 1) / s.imu_rate
         self._acc_std = s.accel_noise if self.noise else 0.0
         self._gyr_std = s.gyro_noise if self.noise else 0.0
+        # the realistic error model (None where the scenario leaves it off)
+        self.uwb_errors = (UwbErrors(s.uwb, scenario.anchor_positions, scenario.obstacles,
+                                     np.random.default_rng([seed, 1]), self.noise)
+                           if uwb_enabled(s.uwb) or self.bias_field.has_random else None)
+        self.imu_errors = (ImuErrors(s.imu, s.imu_rate, np.random.default_rng([seed, 2]))
+                           if imu_enabled(s.imu) else None)
+        self._orientation = s.uwb.orientation_amplitude > 0
+        self._changes = sorted(scenario.changes, key=lambda c: c.after_lap)
+        self._eta_unwrapped = self._eta if self._eta < 0.5 * path.length else self._eta - path.length
+        #: laps of the true path variable completed (tracked when the scenario has changes)
+        self.true_laps = 0
+
+    @property
+    def range_offsets(self) -> np.ndarray:
+        """(A,) constant range offset of each anchor, m: ``antenna_offset`` + the offset drawn for
+        this seed (``[sensors.uwb] offset_range``)."""
+        drawn = self.uwb_errors.offsets if self.uwb_errors is not None else 0.0
+        return np.asarray(self.scenario.antenna_offsets) + drawn
+
+    @property
+    def accel_bias(self) -> np.ndarray:
+        """(3,) current accelerometer bias, m/s² (zeros without the IMU model)."""
+        return self.imu_errors.accel_bias.copy() if self.imu_errors is not None else np.zeros(3)
+
+    @property
+    def gyro_bias(self) -> np.ndarray:
+        """(3,) current gyroscope bias, rad/s (zeros without the IMU model)."""
+        return self.imu_errors.gyro_bias.copy() if self.imu_errors is not None else np.zeros(3)
 
     # ----------------------------------------------------------------- truth
     @property
@@ -123,6 +158,9 @@ class World:
             noise = rng.standard_normal((n, 6))
             accel = accel + self._acc_std * noise[:, :3]
             gyro = gyro + self._gyr_std * noise[:, 3:]
+        if self.imu_errors is not None:
+            accel, gyro = self.imu_errors.apply(np.asarray(accel, dtype=np.float64),
+                                                np.asarray(gyro, dtype=np.float64), self.control_period)
         imu_time = t0 + self._imu_dt
         t = self.time
         baro = None
@@ -141,13 +179,29 @@ class World:
             self._next_uwb += self._uwb_period
             a = self._next_anchor
             self._next_anchor = (a + 1) % self.scenario.n_anchors
-            if self.bias_field.mode != "field":  # the true η is needed only by the η-profiles
-                self._eta = float(self.path.closest(p, eta_guess=self._eta, window=0.5).eta[0])
-            bias, std, los = self.bias_field.bias_and_std(a, p, self._eta)
-            diff = self.scenario.anchor_positions[a] - p
-            true_range = float(np.sqrt(diff @ diff))
-            err = bias
-            if self.noise:
-                err += np.hypot(s.uwb_noise, std) * rng.standard_normal()
-            rng_meas = RangeMeasurement(t, a, true_range + err, los, err)
+            if self.bias_field.mode != "field" or self._changes:  # the true η: profiles, lap count
+                self._track_true_eta(p)
+            white = rng.standard_normal() if self.noise else 0.0  # drawn for a lost range too
+            errors = self.uwb_errors
+            if errors is None or not errors.dropped():
+                bias, std, rnd, los = self.bias_field.terms(a, p, self._eta)
+                diff = self.scenario.anchor_positions[a] - p
+                true_range = float(np.sqrt(diff @ diff))
+                err = bias
+                if self.noise:
+                    err += np.hypot(s.uwb_noise, std) * white
+                if errors is not None:
+                    err += errors.error(a, p, self.vehicle.R if self._orientation else None, rnd)
+                rng_meas = RangeMeasurement(t, a, true_range + err, los, err)
         return Measurements(imu_time, accel, gyro, baro, rng_meas)
+
+    def _track_true_eta(self, p) -> None:
+        """Update the true η, count the true laps and apply the environment changes that are due."""
+        L = self.path.length
+        eta = float(self.path.closest(p, eta_guess=self._eta, window=0.5).eta[0])
+        self._eta_unwrapped += (eta - self._eta + 0.5 * L) % L - 0.5 * L
+        self._eta = eta
+        self.true_laps = max(self.true_laps, int(np.floor(self._eta_unwrapped / L)))
+        while self._changes and self.true_laps >= self._changes[0].after_lap:
+            change = self._changes.pop(0)
+            self.bias_field.move_obstacle(change.obstacle, change.move_by)

@@ -24,6 +24,7 @@ from protocol.path import ReferencePath
 from protocol.tuning import keys_taken
 from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
+from sim.sensor_errors import los_noise_std
 from sim.world import CONTROL_RATE, World
 from uwb_ibe.sim_source import SimulatorSource
 
@@ -50,12 +51,18 @@ class FlightResult:
     bias: object = None
 
 
+BARO_ZERO_SAMPLES = 10                         # readings a vehicle with zero_barometer averages (0.2 s at 50 Hz)
+
+
 def estimator_config_for(scenario) -> EstimatorConfig:
-    """The estimator's noise model from the scenario's sensor settings (appendix C values)."""
+    """The estimator's noise model from the scenario's sensor model: the IMU's per-sample white
+    noise (from its density where given), the barometer's noise and the LOS range noise std
+    √(σ_uwb² + τ²) (appendix C values in A and B). The realistic model's biases, outliers and NLOS
+    errors are what the frameworks are there to learn; they are not given to the estimator."""
     s = scenario.sensors
     return EstimatorConfig(accel_noise=s.accel_noise, gyro_noise=s.gyro_noise,
                            imu_samples_per_step=int(round(s.imu_rate / CONTROL_RATE)),
-                           baro_noise=s.baro_noise, uwb_noise=s.uwb_noise)
+                           baro_noise=s.baro_noise, uwb_noise=los_noise_std(s))
 
 
 def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str = "piecewise_linear") -> dict:
@@ -66,8 +73,10 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     path_length = ReferencePath(scenario.waypoints).length
     lap_time = path_length / scenario.reference_speed
     s = scenario.sensors
-    vehicle = {"n_prior_samples": max(1, int(round(lap_time * s.uwb_rate / scenario.n_anchors))),
-               "accel_std": s.accel_noise, "gyro_std": s.gyro_noise, "uwb_std": s.uwb_noise, "baro_std": s.baro_noise}
+    ranges_per_s = s.uwb_rate * (1.0 - s.uwb.drop_probability) / scenario.n_anchors
+    vehicle = {"n_prior_samples": max(1, int(round(lap_time * ranges_per_s))),
+               "accel_std": s.accel_noise, "gyro_std": s.gyro_noise, "uwb_std": los_noise_std(s),
+               "baro_std": s.baro_noise}
     tuning = keys_taken(get_framework(framework).tuning, vehicle)
     return {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),
@@ -75,7 +84,7 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
 
 
 def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_lap=None,
-        keep_logs: bool = False, save_logs=None) -> FlightResult:
+        keep_logs: bool = False, save_logs=None, initial_bias=None) -> FlightResult:
     """Fly ``iterations`` laps of ``scenario`` with ``framework`` in the simulator.
 
     link: an ``onboard.link.LinkClient`` for the frameworks that learn offboard (``lockstep``:
@@ -86,6 +95,8 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     keep_logs: keep every lap's log in ``FlightResult.logs``.
     save_logs: a directory for hello.msgpack, lap_NNNN.msgpack and update_NNNN.msgpack (the
         on-disk format, protocol.logfiles, that ``uwb-ibe offboard replay`` reads).
+    initial_bias: BiasProfiles to fly with from the start instead of the oracle's true profile
+        (applied as the framework applies profiles: give it to ``oracle`` to fly a chosen θ).
     """
     entry = get_framework(framework)
     path = ReferencePath(scenario.waypoints)
@@ -99,9 +110,11 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     if save_logs is not None:
         writer = LapLogWriter(save_logs)
         writer.hello(hello_body(scenario, framework))
-    oracle = true_profiles(scenario, path, ORACLE_N_BASIS) if entry.ground_truth == "bias" else None
+    if initial_bias is None and entry.ground_truth == "bias":
+        initial_bias = true_profiles(scenario, path, ORACLE_N_BASIS, offsets=world.range_offsets)
     runner = VehicleRunner(path, estimator, controller, framework=framework, link=link, writer=writer,
-                           control_period=world.control_period, initial_bias=oracle)
+                           control_period=world.control_period, initial_bias=initial_bias,
+                           baro_zero_samples=BARO_ZERO_SAMPLES if scenario.vehicle.zero_barometer else 0)
     realtime = runner.realtime
     result = FlightResult()
     deferred = []
