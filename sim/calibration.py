@@ -213,7 +213,8 @@ class Band:
     why: str
 
     def holds(self, value) -> bool:
-        return bool(np.isfinite(value) and self.low <= value <= self.high)
+        """Whether ``value`` lies in [low, high] (NaN never does; +inf does where high is +inf)."""
+        return bool(not np.isnan(value) and self.low <= value <= self.high)
 
 
 _ONE_FLIGHT = "one hand-flown flight of 3 loops: a single value, accepted within about ±50 %"

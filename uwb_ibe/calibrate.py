@@ -1,0 +1,100 @@
+"""The calibration benchmark: fly a scenario, compute the real-arena table from its logs.
+
+``calibrate(scenario, laps, seed)`` flies ``base`` and keeps its lap logs, computes every error
+statistic of ``sim.calibration`` from them, then flies the two behaviour rows on the same seed:
+``robust`` (Geman–McClure with the thesis's settings) against ``base``, and ``base`` with the
+true constant offsets and variances applied (each anchor's mean range error and its variance
+above the estimator's own σ_uwb², measured against the truth on the base flight, flown as the
+``oracle`` framework's θ), plus the means alone for reference. ``format_table`` prints it beside
+the real column and the accepted band (``uwb-ibe calibrate``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.bias import BiasProfiles, PiecewiseLinear
+from protocol.path import ReferencePath
+from sim.calibration import REAL_ARENA, check, flight_statistics, range_error_sample, rows
+from uwb_ibe.flight import FlightDiverged, estimator_config_for, fly
+
+__all__ = ["calibrate", "constant_truth", "format_table"]
+
+
+def constant_truth(logs, scenario, with_variance: bool = True) -> BiasProfiles:
+    """Constant per-anchor profiles from lap logs with truth: mean = the anchor's mean range
+    error (m), variance = its error variance minus the estimator's σ_uwb² (m², >= 0; zero with
+    ``with_variance=False``), on a piece-wise linear parametrization with N_b = 1 knot value
+    repeated (a constant function)."""
+    sample = range_error_sample(logs, scenario.anchor_positions)
+    A = scenario.n_anchors
+    own = estimator_config_for(scenario).uwb_noise ** 2
+    mean = np.array([sample.error[sample.anchor == a].mean() for a in range(A)])
+    var = np.array([max(sample.error[sample.anchor == a].var() - own, 0.0) for a in range(A)])
+    param = PiecewiseLinear(4, ReferencePath(scenario.waypoints).length)
+    ones = np.ones((1, param.n_basis))
+    return BiasProfiles(param, mean[:, None] * ones, (var if with_variance else 0 * var)[:, None] * ones)
+
+
+def _mae_p(result) -> float:
+    return float(np.mean([row["mae_p"] for row in result.iterations]))
+
+
+def _fly_mae(scenario, framework, laps, seed, notes, label, **kw) -> float:
+    """MAE p of a flight; +inf (and a note) if the vehicle was lost (FlightDiverged)."""
+    try:
+        return _mae_p(fly(scenario, framework, laps, seed, **kw))
+    except FlightDiverged as exc:
+        notes.append(f"{label}: the vehicle was lost ({exc})")
+        return float("inf")
+
+
+def calibrate(scenario, laps: int = 20, seed: int = 0, progress=None) -> dict:
+    """The calibration report of ``scenario`` (see module doc): {"stats", "values", "checks",
+    "mae_p"} with checks {row: (values, holds)} for every row of sim.calibration.REAL_ARENA."""
+    say = progress or (lambda text: None)
+    say(f"flying base, {laps} laps")
+    base = fly(scenario, "base", laps, seed, keep_logs=True)
+    stats = flight_statistics(base.logs, scenario.anchor_positions)
+    values = rows(stats)
+    mae, notes = {"base": _mae_p(base)}, []
+    say("flying robust")
+    mae["robust"] = _fly_mae(scenario, "robust", laps, seed, notes, "robust")
+    say("flying base with the true constant offsets and variances")
+    mae["constant"] = _fly_mae(scenario, "oracle", laps, seed, notes, "constant offsets and variances",
+                               initial_bias=constant_truth(base.logs, scenario))
+    say("flying base with the true constant offsets alone")
+    mae["constant_mean"] = _fly_mae(scenario, "oracle", laps, seed, notes, "constant offsets alone",
+                                    initial_bias=constant_truth(base.logs, scenario, with_variance=False))
+    values["robust_vs_base"] = [100.0 * (mae["robust"] / mae["base"] - 1.0)]
+    values["const_vs_base"] = [100.0 * (mae["constant"] / mae["base"] - 1.0)]
+    return {"stats": stats, "values": values, "checks": check(values), "mae_p": mae, "notes": notes,
+            "laps": laps, "seed": seed, "setup": scenario.name}
+
+
+def _fmt(values, percent: bool) -> str:
+    if not values:
+        return "— (no such anchor)"
+    f = (lambda x: (f"{x:+.0f} %" if np.isfinite(x) else "lost the vehicle")) if percent else (lambda x: f"{x:.3g}")
+    if len(values) == 1:
+        return f(values[0])
+    return f"{f(min(values))} … {f(max(values))} ({len(values)})"
+
+
+def format_table(report: dict) -> str:
+    """The report as a Markdown table: row, real flight, accepted band, simulated, holds."""
+    lines = [f"Calibration of {report['setup']}: base flight of {report['laps']} laps, seed {report['seed']}",
+             "", "| statistic | real flight | accepted | simulated | holds |", "|---|---|---|---|---|"]
+    for key, (values, holds) in report["checks"].items():
+        band = REAL_ARENA[key]
+        percent = key.endswith("_vs_base")
+        hi = "∞" if not np.isfinite(band.high) else f"{band.high:g}"
+        lines.append(f"| {band.row} | {band.real} | [{band.low:g}, {hi}] | {_fmt(values, percent)} | "
+                     f"{'yes' if holds else '**no**'} |")
+    m = report["mae_p"]
+    lines += ["", f"Onboard position error (MAE p over the laps): base {m['base']:.3f} m, robust {m['robust']:.3f} m, "
+                  f"true constant offsets and variances {m['constant']:.3f} m, offsets alone {m['constant_mean']:.3f} m "
+                  f"({100 * (m['constant_mean'] / m['base'] - 1):+.0f} %; real flight: +9 %)."]
+    lines += [f"Note: {n}." for n in report["notes"]]
+    n_ok = sum(h for _, h in report["checks"].values())
+    lines.append(f"{n_ok} of {len(report['checks'])} rows inside the accepted bands.")
+    return "\n".join(lines)
