@@ -45,7 +45,7 @@ def test_console_script_error_has_no_traceback(tmp_path):
 
 def test_unknown_setup_names_the_shipped_ones():
     res = CliRunner().invoke(main, ["onboard", "fly", "--setup", "Z"])
-    assert res.exit_code != 0 and "A, B" in res.output
+    assert res.exit_code != 0 and "A, A-real, B, B-real" in res.output
 
 
 def test_fly_writes_metrics(tmp_path):
@@ -133,3 +133,35 @@ def test_offboard_replay_with_csv_anchors_and_waypoints(tmp_path):
     res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--anchors", str(bad),
                                     "--waypoints", str(tmp_path / "waypoints.csv")])
     assert res.exit_code != 0 and "3 columns" in res.output and "Traceback" not in res.output
+
+
+REALISTIC = (Path(__file__).resolve().parents[1] / "sim" / "scenarios" / "A-real.toml").read_text()
+
+
+@pytest.mark.parametrize("old, new, needle", [
+    ("uwb_rate = 70.0", "uwb_rate = -70.0", "sensors.uwb_rate must be > 0"),
+    ("drop_probability = 0.1", "drop_probability = 1.5", "sensors.uwb.drop_probability is a probability and must be in [0, 1]"),
+    ("drop_probability = 0.1", "drop_probability = 1.0", "sensors.uwb.drop_probability must be < 1"),
+    ("outlier_rate = 0.01", "outlier_rat = 0.01", "unknown key 'sensors.uwb.outlier_rat'"),
+    ("outlier_scale = 0.12", "outlier_scale = -0.12", "sensors.uwb.outlier_scale must be >= 0 m"),
+    ("nlos_correlation_length = 0.3", "nlos_correlation_length = 0", "nlos_correlation_length must be > 0 m"),
+    ("lowpass_cutoff = 50.0", "lowpass_cutoff = 600.0", "sensors.imu.lowpass_cutoff must be below imu_rate / 2"),
+    ("accel_bias_walk = 0.002", "accel_bias_walk = -1", "sensors.imu.accel_bias_walk must be >= 0"),
+    ("random_tail = 0.05", "random_tail = 0.7", "random_tail must be < 0.5"),
+    ("[sensors.uwb]", "[sensors.uwb]\noffset_range = [0.1, -0.1]", "offset_range must have lo <= hi"),
+    ("orientation_axis = [1.0, 0.0, 0.0]", "orientation_axis = [0, 0, 0]", "orientation_axis must not be the zero vector"),
+    ("[sensors]", "[sensors]\naccel_noise = 0.5", "give either sensors.accel_noise"),
+    ("[vehicle]", '[[changes]]\nafter_lap = 3\nobstacle = "sofa"\nmove_by = [1, 0, 0]\n[vehicle]',
+     "changes[0].obstacle 'sofa' is not an obstacle"),
+    ("[vehicle]", '[[changes]]\nafter_lap = 0\nobstacle = "pillar"\nmove_by = [1, 0, 0]\n[vehicle]',
+     "changes[0].after_lap must be a whole number of laps >= 1"),
+    ("zero_barometer = true", "zero_barometer = 1", "vehicle.zero_barometer must be true or false"),
+])
+def test_malformed_realistic_key_one_line_error(tmp_path, old, new, needle):
+    assert old in REALISTIC, old
+    f = tmp_path / "bad.toml"
+    f.write_text(REALISTIC.replace(old, new, 1))
+    res = CliRunner().invoke(main, ["onboard", "fly", "--setup", str(f), "--iterations", "1", "--out", str(tmp_path)])
+    assert res.exit_code != 0
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("Error: scenario") and needle in lines[0], res.output

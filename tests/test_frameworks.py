@@ -219,3 +219,20 @@ def test_map_imu_window_defaults_to_the_estimator_period(simulated_lap):
     assert np.median(count) == 5 and np.median(np.diff(t)) == pytest.approx(0.005)   # 1 kHz in 5 ms windows
     session.tuning = dataclasses.replace(session.tuning, imu_period=0.02)
     assert np.median(_lap_imu(session, log)[3]) == 20
+
+
+def test_a_session_starts_from_the_vehicles_barometer_offset(simulated_lap):
+    """A barometer that reads altitude above sea level (+190 m) and a vehicle that zeroed it: the
+    lap's logged baro_offset seeds the session, so RIBE's MAP starts at the right height and its
+    o_bar lands on the truth (mean barometer − true height) instead of 190 m away."""
+    sc, log = simulated_lap
+    z = np.interp(log["baro_time"], log["est_time"], log["true_position"][:, 2])
+    true_offset = 190.0 + float(np.mean(log["baro_altitude"] - z))
+    lap = {**log, "baro_altitude": log["baro_altitude"] + 190.0, "baro_offset": 190.0}
+    session = Session("v", hello_body(sc, "ribe"))
+    body = session.process(lap)
+    assert body["status"] == "updated"
+    assert body["baro_offset"] == pytest.approx(true_offset, abs=0.15)
+    # once a lap is learned, the session's own estimate is kept (the next log's value is not used)
+    session.process({**lap, "iteration": 2, "baro_offset": 0.0})
+    assert session.baro_offset == pytest.approx(true_offset, abs=0.15)

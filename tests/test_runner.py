@@ -247,3 +247,28 @@ def test_server_variance_floor_tuning_reaches_the_vehicle():
     eta = np.linspace(0.0, path.length, 200, endpoint=False)
     var = np.concatenate([runner.estimator.bias.variance(a, eta) for a in range(sc.n_anchors)])
     assert var.min() == pytest.approx(0.02) and runner.estimator.bias.variance_floor == 0.02
+
+
+def test_a_vehicle_that_zeroes_its_barometer_fuses_only_the_readings_after_it():
+    """baro_zero_samples = 3: the first three readings set o_bar = their mean − the initial height
+    and move nothing; the fourth is fused against that offset (a Kalman update by hand)."""
+    sc = load_scenario("A")
+    path = ReferencePath(sc.waypoints)
+    est = make_estimator("base", path, sc.anchor_positions, estimator_config_for(sc), path.position(0.0)[0])
+    runner = VehicleRunner(path, est, baro_zero_samples=3)
+    h0 = float(est.p[2])
+    still = dict(imu_time=np.zeros(0), accel=np.zeros((0, 3)), gyro=np.zeros((0, 3)))
+    runner._last_imu = (np.array([0.0, 0.0, 9.81]), np.zeros(3))  # hover: the prediction keeps p
+    for k, dz in enumerate((0.1, -0.2, 0.4)):
+        runner.step(SensorStep(time=0.005 * (k + 1), baro=[(0.005 * (k + 1), 190.0 + h0 + dz)], **still))
+        assert est.p[2] == pytest.approx(h0, abs=1e-9)
+    assert est.baro_offset == pytest.approx(190.0 + 0.1, abs=1e-12)
+    P = est.P.copy()
+    est.predict(np.array([0.0, 0.0, 9.81]), np.zeros(3), 0.005)
+    P_pred, z_pred = est.P.copy(), float(est.p[2])
+    est.P, est.p[2] = P, h0
+    runner.step(SensorStep(time=0.02, baro=[(0.02, 190.0 + h0 + 0.6)], **still))
+    gain = P_pred[2, 2] / (P_pred[2, 2] + sc.sensors.baro_noise ** 2)
+    assert est.p[2] == pytest.approx(z_pred + gain * (190.0 + h0 + 0.6 - 190.1 - z_pred), abs=1e-9)
+    with pytest.raises(ValueError, match="baro_zero_samples"):
+        VehicleRunner(path, est, baro_zero_samples=-1)

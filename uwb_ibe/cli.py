@@ -483,3 +483,34 @@ def results(out, seeds, scale, workers, page_only):
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
+
+@main.command()
+@click.option("--setup", default="A-real", show_default=True,
+              help="Scenario name or TOML file (a realistic one: A-real, B-real, or your own arena's).")
+@click.option("--laps", type=click.IntRange(min=2), default=20, show_default=True,
+              help="Laps of each flight (the statistics settle with ~2000 ranges per anchor).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the report (every statistic, per anchor) to this JSON file.")
+def calibrate(setup, laps, seed, json_out):
+    """Compare a scenario's simulated errors with a real arena's.
+
+    Flies `base` on the scenario, computes the error statistics of a real two-way-ranging flight
+    through obstacles from the saved logs (per-anchor offsets, LOS and NLOS error distributions,
+    spatial repeatability, range rate, barometer, accelerometer), flies the behaviour rows
+    (`robust` against `base`; `base` with the true constant offsets and variances), and prints
+    each beside the real flight's value and the band a realistic scenario must fall in
+    (sim/README.md, "Calibration"). Exits 1 if a row is outside its band.
+    """
+    from uwb_ibe.calibrate import calibrate as run_calibration, format_table
+
+    scenario = _load_scenario(setup)
+    report = run_calibration(scenario, laps, seed, progress=lambda text: click.echo(text, err=True))
+    click.echo(format_table(report))
+    if json_out is not None:
+        doc = {"setup": report["setup"], "laps": laps, "seed": seed, "mae_p": report["mae_p"], "notes": report["notes"],
+               "stats": report["stats"], "rows": {k: {"values": v, "holds": h} for k, (v, h) in report["checks"].items()}}
+        write_json_atomic(json_out, doc)
+    if not all(h for _, h in report["checks"].values()):
+        sys.exit(1)
