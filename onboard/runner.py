@@ -44,7 +44,10 @@ LAP_TIMEOUT_FACTOR = 3.0               # a lap longer than this × L / η̇_ref 
 
 
 class FlightDiverged(RuntimeError):
-    """The estimate became non-finite or the vehicle (or its estimate) left the arena."""
+    """The estimate became non-finite or the vehicle (or its estimate) left the arena.
+    ``iterations``: the rows of the laps completed before (set by ``VehicleRunner.run``)."""
+
+    iterations: list = []
 
 
 @dataclass
@@ -246,6 +249,9 @@ class VehicleRunner:
             gc.freeze()
         try:
             return self._run(source, laps, on_lap, on_lap_log, result)
+        except FlightDiverged as exc:
+            exc.iterations = list(result.iterations)
+            raise
         finally:
             if self.realtime:
                 gc.unfreeze()

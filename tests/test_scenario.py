@@ -377,3 +377,24 @@ def test_readme_example_parses():
     assert match, "sim/README.md lost its example"
     sc = parse_scenario(match.group(1), "sim/README.md")
     assert sc.n_anchors == 4 and len(sc.obstacles) == 1
+
+
+def test_every_realistic_key_is_documented_in_the_sim_readme():
+    """The README's tables of the realistic model list every key the parser takes, with its unit."""
+    readme = (Path(scenario_module.__file__).resolve().parent / "README.md").read_text()
+    for table, keys in scenario_module.REALISTIC_KEYS.items():
+        assert f"`[{table}]`" in readme
+        for k in keys:
+            assert f"| `{k.name}` | {k.unit} |" in readme, k.name
+    for key in ("random_per_m", "random_skew", "random_tail", "zero_barometer", "after_lap", "move_by"):
+        assert f"| `{key}` |" in readme, key
+
+
+def test_realistic_scenarios_parse_and_set_their_model():
+    a = load_scenario("A-real")
+    assert a.sensors.uwb.drop_probability == 0.1 and a.sensors.accel_noise == pytest.approx(0.016 * 1000 ** 0.5)
+    assert a.vehicle.zero_barometer and np.any(a.obstacles.random_per_m > 0)
+    b = load_scenario("B-real")
+    assert b.sensors.uwb.offset_range == (-0.38, -0.22)
+    np.testing.assert_array_equal(b.anchor_positions, load_scenario("B").anchor_positions)
+    np.testing.assert_array_equal(a.waypoints, load_scenario("A").waypoints)

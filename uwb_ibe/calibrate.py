@@ -90,10 +90,11 @@ def format_table(report: dict) -> str:
         hi = "∞" if not np.isfinite(band.high) else f"{band.high:g}"
         lines.append(f"| {band.row} | {band.real} | [{band.low:g}, {hi}] | {_fmt(values, percent)} | "
                      f"{'yes' if holds else '**no**'} |")
-    m = report["mae_p"]
-    lines += ["", f"Onboard position error (MAE p over the laps): base {m['base']:.3f} m, robust {m['robust']:.3f} m, "
-                  f"true constant offsets and variances {m['constant']:.3f} m, offsets alone {m['constant_mean']:.3f} m "
-                  f"({100 * (m['constant_mean'] / m['base'] - 1):+.0f} %; real flight: +9 %)."]
+    m = {k: (f"{v:.3f} m" if np.isfinite(v) else "lost the vehicle") for k, v in report["mae_p"].items()}
+    alone = report["mae_p"]["constant_mean"] / report["mae_p"]["base"] - 1.0
+    lines += ["", f"Onboard position error (MAE p over the laps): base {m['base']}, robust {m['robust']}, "
+                  f"true constant offsets and variances {m['constant']}, offsets alone {m['constant_mean']} "
+                  f"({100 * alone:+.0f} % against base; real flight: +9 %)."]
     lines += [f"Note: {n}." for n in report["notes"]]
     n_ok = sum(h for _, h in report["checks"].values())
     lines.append(f"{n_ok} of {len(report['checks'])} rows inside the accepted bands.")

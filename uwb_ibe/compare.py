@@ -44,11 +44,12 @@ def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | N
             timeout_s: float = 60.0, variant: tuple = (), tuning: tuple = (), label: str | None = None) -> dict:
     """Fly one run and return its metrics document (also written to OUT/metrics.json, with the
     learned θ in OUT/theta.npz). variant: (field, value) replacements of the Scenario; tuning:
-    (key, value) server tuning overrides; label: stored in the document."""
+    (key, value) server tuning overrides; label: stored in the document. A flight that lost the
+    vehicle (FlightDiverged) gives the laps before it and ``diverged``: where it was lost."""
     import dataclasses
 
     from sim.scenario import load_scenario
-    from uwb_ibe.flight import fly, hello_body
+    from uwb_ibe.flight import FlightDiverged, FlightResult, fly, hello_body
 
     scenario = load_scenario(setup)
     if variant:
@@ -63,8 +64,15 @@ def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | N
             hello["tuning"].update(dict(tuning))
             link = LinkClient(endpoint, f"{label or setup + '-' + framework}-{seed}", hello, timeout_s=timeout_s)
             stack.callback(link.close)
-        result = fly(scenario, framework, iterations, seed, link=link)
+        try:
+            result = fly(scenario, framework, iterations, seed, link=link)
+        except FlightDiverged as exc:  # a lost vehicle is a result: its laps so far, and where
+            result, lost = FlightResult(iterations=exc.iterations), str(exc)
+        else:
+            lost = None
     doc = metrics_document(framework, scenario.name, seed, result)
+    if lost is not None:
+        doc["diverged"] = lost
     if label is not None:
         doc["label"] = label
     if out is not None:

@@ -57,7 +57,16 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
             out.append(E(f"{fw} {s}", s, fw, n(60 if s == "A" and fw in ("base", "ribe") else 30)))
     for fw in ("ribe-var", "ribe-const", "sbe-const", "sbe-const-md"):
         out.append(E(f"{fw} A", "A", fw, n(30)))
+    # the realistic arena (sim/README.md "Realistic errors"): measured, not tuned
+    for s in REALISTIC_SETUPS:
+        for fw in REALISTIC_FRAMEWORKS:
+            out.append(E(f"{fw} {s}", s, fw, n(30)))
     return out
+
+
+#: the realistic section's setups and frameworks
+REALISTIC_SETUPS = ("A-real", "B-real")
+REALISTIC_FRAMEWORKS = ("base", "robust", "mc", "ribe", "ibe", "oracle")
 
 
 def experiment_key(exp: Experiment) -> dict:
@@ -162,6 +171,52 @@ def _gain(docs, label, base, key="mae_xi"):
     return 100.0 * (1.0 - _m(docs, label, key) / _m(docs, base, key))
 
 
+def _kept(docs, label):
+    """The runs of ``label`` that flew every lap (a lost vehicle's run has ``diverged``)."""
+    return [d for d in docs.get(label, []) if "diverged" not in d]
+
+
+def _realistic_section(docs: dict, figure) -> list[str]:
+    """The realistic arena: the frameworks on A-real and B-real, numbers as they fall."""
+    if not all(f"base {s}" in docs for s in REALISTIC_SETUPS):
+        return []
+    lines = ["## The realistic arena (A-real, B-real)", "",
+             "The same frameworks on the rooms and paths of A and B with a real arena's errors "
+             "(sim/README.md, \"Realistic errors\"; `uwb-ibe calibrate` checks them against a real flight). "
+             "Nothing is tuned to these setups. A framework that lost the vehicle in a run (the estimate or the "
+             "vehicle left the arena) is counted in the last column; its other columns are over the runs that "
+             "flew every lap (— where none did).", "",
+             "| setup | framework | runs flown | MAE p (m) | MAE ξ (m) | MAE ξ̇ (m/s) | ξ below base | ξ̇ below base | worst lap ξ (m) | lost the vehicle |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in REALISTIC_SETUPS:
+        base_runs = {"base": _kept(docs, f"base {s}")}
+        base = {k: _m(base_runs, "base", k) for k in ("mae_xi", "mae_xi_dot")}
+        for fw in REALISTIC_FRAMEWORKS:
+            lab = f"{fw} {s}"
+            if lab not in docs:
+                continue
+            runs, kept = docs[lab], _kept(docs, lab)
+            lost = [d for d in runs if "diverged" in d]
+            lost_text = "; ".join(f"seed {d['seed']}: {d['diverged'].split(',')[0]}" for d in lost) or "no"
+            if kept:
+                sub = {lab: kept}
+                m = {k: _m(sub, lab, k) for k in ("mae_p", "mae_xi", "mae_xi_dot")}
+                worst = max(r["mae_xi"] for d in kept for r in d["iterations"])
+                lines.append(f"| {s} | {fw} | {len(kept)}/{len(runs)} | {m['mae_p']:.3f} | {m['mae_xi']:.3f} | "
+                             f"{m['mae_xi_dot']:.3f} | {100 * (1 - m['mae_xi'] / base['mae_xi']):.0f} % | "
+                             f"{100 * (1 - m['mae_xi_dot'] / base['mae_xi_dot']):.0f} % | {worst:.3f} | {lost_text} |")
+            else:
+                lines.append(f"| {s} | {fw} | 0/{len(runs)} | — | — | — | — | — | — | {lost_text} |")
+    flown = {lab: _kept(docs, lab) for s in REALISTIC_SETUPS for fw in REALISTIC_FRAMEWORKS
+             if (lab := f"{fw} {s}") in docs and _kept(docs, lab)}
+    for s in REALISTIC_SETUPS:
+        labels = [f"{fw} {s}" for fw in ("ribe", "ibe", "robust", "oracle", "base", "mc") if f"{fw} {s}" in flown]
+        lines.append(f"![realistic {s}]({figure(f'realistic_{s}', labels, docs=flown, title=f'realistic arena, {s}')})")
+    lines += ["", "The paper measured RIBE 26 % below base in a real arena; the numbers above are this "
+              "simulator's, with the reason for each difference in the notes below.", ""]
+    return lines
+
+
 def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
     """Figures in OUT/figures and the page OUT/results.md; returns the page's path."""
     from uwb_ibe.plots import plot_compare
@@ -169,7 +224,7 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
     fig = out / "figures"
     fig.mkdir(parents=True, exist_ok=True)
 
-    def figure(name, labels, bands=None, title=""):
+    def figure(name, labels, bands=None, title="", docs=docs):
         sel = {(lab, d["seed"]): d for lab in labels if lab in docs for d in docs[lab]}
         if bands is None:
             bands = tuple(lab for lab in labels if lab.split()[0] in ("base", "mc"))
@@ -282,6 +337,7 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
         claim("RIBE beats the robust M-estimation baseline on A (MAE ξ)",
               _m(docs, "ribe A", "mae_xi") < _m(docs, "robust A", "mae_xi"),
               f"ribe {_m(docs, 'ribe A', 'mae_xi'):.3f} m, robust {_m(docs, 'robust A', 'mae_xi'):.3f} m")
+    lines += _realistic_section(docs, figure)
     lines += ["## Claims", "", "| claim | holds | numbers |", "|---|---|---|"]
     for text, holds, numbers, _ in claims:
         lines.append(f"| {text} | {'**holds**' if holds else '**does not hold**'} | {numbers} |")
