@@ -11,7 +11,9 @@ flight through obstacles, with the reason for each band's width; ``check`` compa
 
 The range error is e = z − ‖p_a − p(t)‖ with the true tag position p at the range's time (m).
 An anchor is *line of sight* when at least 95 % of its ranges were in LOS (the simulator's flag
-``range_los``), *obstructed* when at least 20 % were not, *partly blocked* in between.
+``range_los``), *obstructed* when at least 20 % were not, *partly blocked* in between. A real
+log has no such flag: there a range counts as NLOS when it lies more than 0.15 m from its
+anchor's median error.
 """
 from __future__ import annotations
 
@@ -29,18 +31,21 @@ OBSTRUCTED_SHARE = 0.20       # share of NLOS ranges for an obstructed anchor
 PAIR_DISTANCE = 0.10          # m, the pair statistic's "taken ≤ 10 cm apart"
 PAIR_TIME = 5.0               # s, "≥ 5 s apart"
 LARGE_ERROR = 0.30            # m, the "|e − median| > 0.3 m" share
+NLOS_PROXY = 0.15             # m: without LOS flags, |e − median| above this counts as NLOS
 
 
 @dataclass
 class RangeErrorSample:
     """All ranges of a flight: time (M,) s, anchor (M,) int, error (M,) m, los (M,) bool,
-    position (M, 3) m (true tag position at the range)."""
+    position (M, 3) m (true tag position at the range); has_los: whether the logs carried LOS
+    flags (a simulated flight's do; a real log's do not, and ``los`` is then all True)."""
 
     time: np.ndarray
     anchor: np.ndarray
     error: np.ndarray
     los: np.ndarray
     position: np.ndarray
+    has_los: bool = True
 
 
 def _cat(logs, key, shape=(0,), dtype=np.float64):
@@ -60,9 +65,9 @@ def range_error_sample(logs, anchor_positions) -> RangeErrorSample:
     p = np.stack([np.interp(t, est_t, truth[:, k]) for k in range(3)], axis=1)
     d = np.asarray(anchor_positions, dtype=np.float64)[anchor] - p
     e = z - np.sqrt(np.einsum("ij,ij->i", d, d))
-    los = _cat(logs, "range_los", dtype=bool).astype(bool) if all("range_los" in g for g in logs) \
-        else np.ones(t.shape, dtype=bool)
-    return RangeErrorSample(t, anchor, e, los, p)
+    has_los = all("range_los" in g for g in logs)
+    los = _cat(logs, "range_los", dtype=bool).astype(bool) if has_los else np.ones(t.shape, dtype=bool)
+    return RangeErrorSample(t, anchor, e, los, p, has_los)
 
 
 def skewness(x) -> float:
@@ -156,7 +161,10 @@ def flight_statistics(logs, anchor_positions) -> dict:
             per.append(None)
             continue
         centred[m] = e - e.mean()
-        nlos_share = float(1.0 - s.los[m].mean())
+        if s.has_los:
+            nlos_share = float(1.0 - s.los[m].mean())
+        else:  # a real log: the share of ranges far from the anchor's median stands in for NLOS
+            nlos_share = float(np.mean(np.abs(e - np.median(e)) > NLOS_PROXY))
         cls = "los" if nlos_share <= 1.0 - LOS_ANCHOR_SHARE else ("obstructed" if nlos_share >= OBSTRUCTED_SHARE else "partly")
         med = float(np.median(e))
         corr, n_pairs = pair_correlation(s.position[m], s.time[m], e - e.mean())

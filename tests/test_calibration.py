@@ -116,3 +116,16 @@ def test_shipped_realistic_scenarios_fall_inside_the_real_arena(setup):
     bad = {k: v for k, (v, holds) in report["checks"].items() if not holds}
     assert set(report["checks"]) == set(REAL_ARENA)
     assert not bad, format_table(report)
+
+
+def test_without_los_flags_anchors_are_classed_by_their_spread():
+    """A real log has no range_los: an anchor with many errors far from its median is obstructed."""
+    anchors = np.array([[-4.0, -4, 0.5], [4, -4, 2.5], [4, 4, 0.5], [-4, 4, 2.5]])
+    logs = _synthetic_logs(np.zeros(3), 0.0, 0.0, 0.0, 0.1, anchors, np.zeros(4), 0.05)
+    rng = np.random.default_rng(5)
+    for log in logs:
+        del log["range_los"]
+        far = (log["range_anchor"] == 2) & (rng.random(log["range"].size) < 0.5)
+        log["range"] = log["range"] + far * rng.choice([-0.5, 0.5], log["range"].size)
+    classes = [p["class"] for p in flight_statistics(logs, anchors)["anchors"]]
+    assert classes == ["los", "los", "obstructed", "los"]
