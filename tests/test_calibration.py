@@ -129,3 +129,26 @@ def test_without_los_flags_anchors_are_classed_by_their_spread():
         log["range"] = log["range"] + far * rng.choice([-0.5, 0.5], log["range"].size)
     classes = [p["class"] for p in flight_statistics(logs, anchors)["anchors"]]
     assert classes == ["los", "los", "obstructed", "los"]
+
+
+def test_calibrate_on_recorded_logs_gives_the_statistics_of_the_flight(tmp_path):
+    """`uwb-ibe calibrate --logs DIR` on a flight's --save-logs: the same statistics as computed from
+    the flight's logs in memory (the on-disk route loses nothing), and one line for a bad folder."""
+    import json
+
+    from click.testing import CliRunner
+
+    from uwb_ibe.cli import main
+    from uwb_ibe.flight import fly
+
+    sc = load_scenario("A-real")
+    flight = fly(sc, "base", 3, 4, keep_logs=True, save_logs=tmp_path / "logs")
+    res = CliRunner().invoke(main, ["calibrate", "--logs", str(tmp_path / "logs"), "--json", str(tmp_path / "r.json")])
+    assert "recorded flight, 3 laps" in res.output and res.exit_code == 1  # 3 laps: the drift row is n/a
+    assert "n/a (the flight is too short" in res.output
+    doc = json.loads((tmp_path / "r.json").read_text())
+    ref = rows(flight_statistics(flight.logs, sc.anchor_positions))
+    for key in ("offset_each", "los_std", "pooled_skew", "pair_pooled", "baro_noise", "accel_bias"):
+        np.testing.assert_allclose(doc["rows"][key]["values"], ref[key], rtol=1e-12, atol=1e-15)
+    bad = CliRunner().invoke(main, ["calibrate", "--logs", str(tmp_path)])
+    assert bad.exit_code != 0 and bad.output.strip().count("\n") == 0 and "no lap_NNNN.msgpack" in bad.output

@@ -17,7 +17,7 @@ from protocol.path import ReferencePath
 from sim.calibration import REAL_ARENA, check, flight_statistics, range_error_sample, rows
 from uwb_ibe.flight import FlightDiverged, estimator_config_for, fly
 
-__all__ = ["calibrate", "constant_truth", "format_table"]
+__all__ = ["calibrate", "recorded_report", "constant_truth", "format_table"]
 
 
 def constant_truth(logs, scenario, with_variance: bool = True) -> BiasProfiles:
@@ -71,9 +71,21 @@ def calibrate(scenario, laps: int = 20, seed: int = 0, progress=None) -> dict:
             "laps": laps, "seed": seed, "setup": scenario.name}
 
 
+def recorded_report(logs, anchor_positions, name: str) -> dict:
+    """The error rows of the calibration table for a recorded flight (lap logs with
+    ``true_position``, e.g. a real flight with motion capture, written in the on-disk format):
+    the same statistics as ``calibrate``, no behaviour rows (nothing is flown)."""
+    stats = flight_statistics(logs, anchor_positions)
+    values = rows(stats)
+    return {"stats": stats, "values": values, "checks": check(values), "mae_p": None, "notes": [],
+            "laps": len(logs), "seed": None, "setup": name}
+
+
 def _fmt(values, percent: bool) -> str:
     if not values:
         return "— (no such anchor)"
+    if any(np.isnan(v) for v in values):
+        return "n/a (the flight is too short or has no such samples)"
     f = (lambda x: (f"{x:+.0f} %" if np.isfinite(x) else "lost the vehicle")) if percent else (lambda x: f"{x:.3g}")
     if len(values) == 1:
         return f(values[0])
@@ -82,7 +94,10 @@ def _fmt(values, percent: bool) -> str:
 
 def format_table(report: dict) -> str:
     """The report as a Markdown table: row, real flight, accepted band, simulated, holds."""
-    lines = [f"Calibration of {report['setup']}: base flight of {report['laps']} laps, seed {report['seed']}",
+    flown = report["seed"] is not None
+    head = (f"base flight of {report['laps']} laps, seed {report['seed']}" if flown
+            else f"recorded flight, {report['laps']} laps")
+    lines = [f"Calibration of {report['setup']}: {head}",
              "", "| statistic | real flight | accepted | simulated | holds |", "|---|---|---|---|---|"]
     for key, (values, holds) in report["checks"].items():
         band = REAL_ARENA[key]
@@ -90,11 +105,12 @@ def format_table(report: dict) -> str:
         hi = "∞" if not np.isfinite(band.high) else f"{band.high:g}"
         lines.append(f"| {band.row} | {band.real} | [{band.low:g}, {hi}] | {_fmt(values, percent)} | "
                      f"{'yes' if holds else '**no**'} |")
-    m = {k: (f"{v:.3f} m" if np.isfinite(v) else "lost the vehicle") for k, v in report["mae_p"].items()}
-    alone = report["mae_p"]["constant_mean"] / report["mae_p"]["base"] - 1.0
-    lines += ["", f"Onboard position error (MAE p over the laps): base {m['base']}, robust {m['robust']}, "
-                  f"true constant offsets and variances {m['constant']}, offsets alone {m['constant_mean']} "
-                  f"({100 * alone:+.0f} % against base; real flight: +9 %)."]
+    if report["mae_p"] is not None:
+        m = {k: (f"{v:.3f} m" if np.isfinite(v) else "lost the vehicle") for k, v in report["mae_p"].items()}
+        alone = report["mae_p"]["constant_mean"] / report["mae_p"]["base"] - 1.0
+        lines += ["", f"Onboard position error (MAE p over the laps): base {m['base']}, robust {m['robust']}, "
+                      f"true constant offsets and variances {m['constant']}, offsets alone {m['constant_mean']} "
+                      f"({100 * alone:+.0f} % against base; real flight: +9 %)."]
     lines += [f"Note: {n}." for n in report["notes"]]
     n_ok = sum(h for _, h in report["checks"].values())
     lines.append(f"{n_ok} of {len(report['checks'])} rows inside the accepted bands.")

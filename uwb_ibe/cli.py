@@ -493,7 +493,11 @@ if __name__ == "__main__":  # pragma: no cover
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the report (every statistic, per anchor) to this JSON file.")
-def calibrate(setup, laps, seed, json_out):
+@click.option("--logs", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Instead of flying: the statistics of a recorded flight with ground truth (hello.msgpack "
+                   "and lap_NNNN.msgpack with true_position, the on-disk format), e.g. your own arena's, to "
+                   "put beside a scenario's.")
+def calibrate(setup, laps, seed, json_out, logs):
     """Compare a scenario's simulated errors with a real arena's.
 
     Flies `base` on the scenario, computes the error statistics of a real two-way-ranging flight
@@ -503,10 +507,19 @@ def calibrate(setup, laps, seed, json_out):
     each beside the real flight's value and the band a realistic scenario must fall in
     (sim/README.md, "Calibration"). Exits 1 if a row is outside its band.
     """
-    from uwb_ibe.calibrate import calibrate as run_calibration, format_table
+    from uwb_ibe.calibrate import calibrate as run_calibration, format_table, recorded_report
 
-    scenario = _load_scenario(setup)
-    report = run_calibration(scenario, laps, seed, progress=lambda text: click.echo(text, err=True))
+    if logs is not None:
+        from onboard.sources import read_recorded_flight
+
+        try:
+            hello, laps_logged = read_recorded_flight(logs)
+            report = recorded_report(laps_logged, np.asarray(hello["anchors"], dtype=np.float64), str(logs))
+        except (ValueError, KeyError) as exc:
+            raise click.ClickException(str(exc) if str(logs) in str(exc) else f"{logs}: {exc}") from None
+    else:
+        scenario = _load_scenario(setup)
+        report = run_calibration(scenario, laps, seed, progress=lambda text: click.echo(text, err=True))
     click.echo(format_table(report))
     if json_out is not None:
         doc = {"setup": report["setup"], "laps": laps, "seed": seed, "mae_p": report["mae_p"], "notes": report["notes"],
