@@ -177,6 +177,63 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
                f"{doc['sim_time_s']:.1f} s simulated in {doc['wall_time_s']:.1f} s)")
 
 
+@onboard.command("replay")
+@click.argument("directory", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--framework", type=click.Choice([n for n in FRAMEWORK_NAMES if FRAMEWORKS[n].ground_truth != "bias"]),
+              default="ribe", show_default=True,
+              help="What the vehicle would have flown with (oracle needs the simulator's truth; truth and mc "
+                   "need ground truth in the logs).")
+@click.option("--server", default=None, metavar="URL",
+              help="A server (`uwb-ibe offboard serve`) for the frameworks that learn offboard [default: an "
+                   "in-process session].")
+@click.option("--timeout", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
+              help="Seconds to wait for each lap's θ from --server.")
+@click.option("--vehicle-id", default=None, help="Session id [default: replay-FRAMEWORK].")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
+              help="Directory for metrics.json.")
+@click.option("--quiet", is_flag=True, help="No per-lap progress lines on stderr.")
+def onboard_replay(directory, framework, server, timeout, vehicle_id, out, quiet):
+    """Re-fly a recorded flight's laps with learning: what it would have given.
+
+    DIRECTORY holds a recorded flight in the on-disk format (hello.msgpack, lap_NNNN.msgpack;
+    `onboard fly --save-logs`, or a real vehicle's logs). The vehicle runner re-estimates each lap
+    from its recorded sensors with θ(j − 1), open loop, and sends the lap to the offboard pipeline
+    for θ(j). With ground truth in the logs, metrics.json gets each lap's MAE and median of the
+    position error and MAE of the velocity error.
+    """
+    from onboard.runner import FlightDiverged
+    from onboard.sources import read_recorded_flight
+    from uwb_ibe.onboard_replay import replay_flight, replay_hello
+
+    vid = vehicle_id or f"replay-{framework}"
+    link = None
+    try:
+        if server is not None and FRAMEWORKS[framework].needs_server:
+            from onboard.link import LinkClient
+
+            hello, _ = read_recorded_flight(directory)
+            link = LinkClient(server, vid, replay_hello(hello, framework), timeout_s=timeout)
+
+        def progress(row):
+            if not quiet:
+                err = (f"  MAE p {row['mae_p']:.3f} m  median {row['median_p']:.3f} m" if "mae_p" in row else "")
+                click.echo(f"[replay {framework}] lap {row['iteration']:3d}  {row['duration_s']:6.2f} s  "
+                           f"ranges {row['n_range']:5d}{err}" + ("  (degraded: no θ)" if row.get("degraded") else ""),
+                           err=True)
+
+        doc = replay_flight(directory, framework, link=link, vehicle_id=vid, on_lap=progress)
+    except (ValueError, KeyError) as exc:
+        raise click.ClickException(str(exc)) from None
+    except FlightDiverged as exc:
+        raise click.ClickException(f"the replayed estimate diverged: {exc}") from None
+    finally:
+        if link is not None:
+            link.close()
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "metrics.json", doc)
+    click.echo(f"wrote {out / 'metrics.json'}  ({len(doc['iterations'])} laps replayed in {doc['wall_time_s']:.1f} s)")
+
+
 @main.group()
 def offboard():
     """The server process: learns the bias profiles from the vehicles' lap logs."""

@@ -1,0 +1,73 @@
+"""`uwb-ibe onboard replay`: the vehicle runner re-estimating a recorded flight lap by lap with the
+θ the offboard pipeline learns, against the flight itself and the server route."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from onboard.link import LinkClient
+from onboard.sources import read_recorded_flight
+from sim.scenario import load_scenario
+from uwb_ibe.cli import main
+from uwb_ibe.compare import local_server
+from uwb_ibe.flight import fly
+from uwb_ibe.onboard_replay import replay_flight, replay_hello
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A 10-lap base flight on A-real, seed 0, its logs saved (and its own metrics)."""
+    d = tmp_path_factory.mktemp("rec")
+    flight = fly(load_scenario("A-real"), "base", 10, 0, save_logs=d)
+    return d, flight
+
+
+def test_replaying_base_reproduces_the_flight(recording):
+    """Same sensors, same estimator: every lap's boundaries and range count; the position error of
+    lap 1 to 5 mm (the replay starts from the recording's first estimate, one period late, with
+    the initial covariance again) and, once that start is forgotten, of laps 3–10 to 10 µm."""
+    d, flight = recording
+    doc = replay_flight(d, "base")
+    assert [r["n_range"] for r in doc["iterations"]] == [r["n_range"] for r in flight.iterations]
+    np.testing.assert_allclose([r["mae_p"] for r in doc["iterations"]], [r["mae_p"] for r in flight.iterations],
+                               atol=5e-3)
+    np.testing.assert_allclose([r["mae_p"] for r in doc["iterations"][2:]], [r["mae_p"] for r in flight.iterations[2:]],
+                               rtol=0, atol=1e-5)
+
+
+def test_ribe_replay_beats_base_on_the_recording(recording):
+    """The acceptance of issue 11 on a recorded A-real flight: laps 3–10 median position error of
+    the ribe replay below the base replay's."""
+    d, _ = recording
+    medians = {fw: np.median([r["median_p"] for r in replay_flight(d, fw)["iterations"][2:10]]) for fw in ("base", "ribe")}
+    assert medians["ribe"] < medians["base"], medians
+
+
+def test_in_process_and_server_routes_learn_the_same(tmp_path):
+    sc = load_scenario("A-real")
+    fly(sc, "base", 3, 1, save_logs=tmp_path)
+    local = replay_flight(tmp_path, "ribe")
+    hello, _ = read_recorded_flight(tmp_path)
+    with local_server() as endpoint:
+        link = LinkClient(endpoint, "replay-ribe", replay_hello(hello, "ribe"), timeout_s=60.0)
+        try:
+            remote = replay_flight(tmp_path, "ribe", link=link)
+        finally:
+            link.close()
+    assert [r["offboard"]["status"] for r in remote["iterations"]] == ["updated"] * 3
+    np.testing.assert_allclose([r["mae_p"] for r in remote["iterations"]], [r["mae_p"] for r in local["iterations"]],
+                               rtol=0, atol=1e-9)
+
+
+def test_cli_replay_writes_metrics_and_rejects_what_it_cannot_do(recording, tmp_path):
+    d, _ = recording
+    res = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "mc", "--out", str(tmp_path / "o"), "--quiet"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert doc["schema"] == "uwb-ibe/replay/1" and len(doc["iterations"]) == 10 and "median_p" in doc["iterations"][3]
+    bad = CliRunner().invoke(main, ["onboard", "replay", str(tmp_path), "--out", str(tmp_path / "p")])
+    assert bad.exit_code != 0 and "no lap_NNNN.msgpack" in bad.output and not (tmp_path / "p").exists()
+    oracle = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "oracle"])
+    assert oracle.exit_code != 0 and "is not one of" in oracle.output

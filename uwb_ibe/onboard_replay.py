@@ -1,0 +1,131 @@
+"""``uwb-ibe onboard replay``: what learning would have given on a recorded flight.
+
+The real-flight analogue of the closed loop. The vehicle runner (``onboard.runner``) re-estimates
+a recorded flight (the on-disk lap logs, protocol/README.md §8) from its recorded sensors, open
+loop (``onboard.sources.RecordedSource``: the recorded vehicle flew where it flew). At each lap's
+end the lap's log goes to the offboard pipeline — in-process (``InProcessLink`` over an
+``offboard.session.Session``) or a server (``onboard.link.LinkClient``) — and the θ(j) that comes
+back is applied to the estimate of lap j + 1, exactly as on the vehicle. With ground truth in the
+logs (``true_position``, ``true_velocity``: a simulated flight, or motion capture written into the
+logs) every lap gets the MAE and the median of its position error and the MAE of its velocity.
+
+The estimator starts from the recording's first onboard estimate and its barometer offset, with
+the noise model of the recording's hello (its tuning: ``accel_std``, ``gyro_std``, ``uwb_std``,
+``baro_std``) — nothing from the truth.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from onboard.controller import ControllerConfig, PathFollowingController
+from onboard.estimator import EstimatorConfig
+from onboard.estimators import make_estimator
+from onboard.runner import VehicleRunner
+from onboard.sources import RecordedSource, read_recorded_flight
+from protocol.frameworks import get_framework
+from protocol.path import ReferencePath
+from protocol.tuning import keys_taken
+
+__all__ = ["InProcessLink", "replay_flight", "replay_hello", "estimator_config_from_hello", "REPLAY_SCHEMA"]
+
+logger = logging.getLogger(__name__)
+
+REPLAY_SCHEMA = "uwb-ibe/replay/1"
+
+
+class InProcessLink:
+    """The runner's lockstep link over an in-process offboard session: each lap's log goes to
+    ``session.process`` and its bias_update comes back (no socket, no serialisation)."""
+
+    mode = "lockstep"
+
+    def __init__(self, session):
+        self.session = session
+
+    def connect(self):
+        return None
+
+    def end_of_lap(self, iteration: int, log: dict, baro_offset: float):
+        return self.session.process({"iteration": int(iteration), "baro_offset": float(baro_offset), **log})
+
+    def close(self):
+        pass
+
+
+def estimator_config_from_hello(hello: dict, logs) -> EstimatorConfig:
+    """The estimator's noise model from a recording's hello tuning (defaults where a key is
+    absent) and the IMU samples per estimator period counted in its first lap."""
+    tuning = hello.get("tuning") or {}
+    d = EstimatorConfig()
+    first = logs[0]
+    est_t, imu_t = np.asarray(first["est_time"]), np.asarray(first["imu_time"])
+    per_period = np.diff(np.searchsorted(imu_t, est_t, side="right"))
+    n = int(round(float(np.median(per_period)))) if per_period.size else d.imu_samples_per_step
+    return EstimatorConfig(accel_noise=float(tuning.get("accel_std", d.accel_noise)),
+                           gyro_noise=float(tuning.get("gyro_std", d.gyro_noise)),
+                           imu_samples_per_step=max(1, n),
+                           baro_noise=float(tuning.get("baro_std", d.baro_noise)),
+                           uwb_noise=float(tuning.get("uwb_std", d.uwb_noise)))
+
+
+def _lap_errors(row, log):
+    """MAE / median of the position error and MAE of the velocity error of a lap with truth."""
+    if "true_position" not in log or len(log["true_position"]) != len(log["est_position"]):
+        return
+    e = np.linalg.norm(log["est_position"] - log["true_position"], axis=1)
+    row["mae_p"] = float(e.mean())
+    row["median_p"] = float(np.median(e))
+    if "true_velocity" in log:
+        row["mae_v"] = float(np.mean(np.linalg.norm(log["est_velocity"] - log["true_velocity"], axis=1)))
+
+
+def replay_hello(hello: dict, framework: str) -> dict:
+    """The hello of a recording, for replaying it with ``framework``: the recorded tuning keys
+    that describe the vehicle and that the framework takes (protocol.tuning.keys_taken)."""
+    return {**hello, "framework": framework, "tuning": keys_taken(get_framework(framework).tuning, hello.get("tuning"))}
+
+
+def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | None = None, on_lap=None) -> dict:
+    """Replay the recorded flight in ``directory`` with ``framework`` (see the module doc) and
+    return its metrics document (schema ``uwb-ibe/replay/1``: framework, recording, iterations).
+
+    link: None (the frameworks that learn offboard get an in-process session) or a link with the
+    runner's lockstep interface (``LinkClient`` to a server). ValueError for a recording that
+    cannot be read or a framework that needs what a recording does not have (the oracle's true
+    profile).
+    """
+    from offboard.session import Session
+
+    hello, logs = read_recorded_flight(directory)
+    entry = get_framework(framework)
+    if entry.ground_truth == "bias":
+        raise ValueError(f"framework {framework} needs the simulator's true bias profile; a recording has none")
+    if entry.ground_truth == "state" and "true_position" not in logs[0]:
+        raise ValueError(f"framework {framework} controls on the true state: the recording has no ground truth")
+    path = ReferencePath(np.asarray(hello["waypoints"], dtype=np.float64))
+    anchors = np.asarray(hello["anchors"], dtype=np.float64)
+    config = estimator_config_from_hello(hello, logs)
+    estimator = make_estimator(framework, path, anchors, config, np.asarray(logs[0]["est_position"][0]))
+    estimator.baro_offset = float(logs[0].get("baro_offset", 0.0))
+    own_link = None
+    if entry.needs_server and link is None:
+        own_link = link = InProcessLink(Session(vehicle_id or "replay", replay_hello(hello, framework)))
+    est_t = np.asarray(logs[0]["est_time"])
+    period = float(np.median(np.diff(est_t))) if est_t.size > 1 else 0.005
+    # the recording's own speed along the path (its first lap), for the runner's lap timeout
+    speed = path.length / max(float(est_t[-1] - est_t[0]), period) if len(logs) > 1 else 1.5
+    controller = PathFollowingController(path, ControllerConfig(reference_speed=speed), eta=estimator.eta)
+    runner = VehicleRunner(path, estimator, controller, framework=framework,
+                           link=link if entry.needs_server else None, control_period=period)
+    source = RecordedSource(logs)
+    try:
+        run = runner.run(source, 10 ** 9, on_lap=on_lap, on_lap_log=_lap_errors)
+    finally:
+        if own_link is not None:
+            own_link.close()
+    return {"schema": REPLAY_SCHEMA, "framework": framework, "recording": str(directory),
+            "setup": hello.get("setup"), "recorded_framework": hello.get("framework"),
+            "iterations": run.iterations, "replayed_s": round(float(run.sim_time_s), 6),
+            "wall_time_s": round(float(run.wall_time_s), 3)}
