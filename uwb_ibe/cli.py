@@ -584,3 +584,94 @@ def calibrate(setup, laps, seed, json_out, logs):
         write_json_atomic(json_out, doc)
     if not all(h for _, h in report["checks"].values()):
         sys.exit(1)
+
+
+def _vector(text: str | None, what: str, n: int = 3):
+    if text is None:
+        return None
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != n or not all(np.isfinite(values)):
+        raise click.BadParameter(f"{what} must be {n} comma-separated numbers, got {text!r}")
+    return np.array(values)
+
+
+_NOISE_KEYS = {"accel_std": "accel_noise", "gyro_std": "gyro_noise", "uwb_std": "uwb_noise", "baro_std": "baro_noise"}
+
+
+@main.group("import")
+def import_group():
+    """Import a recorded flight into the on-disk lap-log format (protocol/README.md §8)."""
+
+
+@import_group.command("csv")
+@click.argument("directory", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="New directory for hello.msgpack, lap_NNNN.msgpack and groundtruth.npz (written whole or not at all).")
+@click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Anchors CSV (id,x_m,y_m,z_m) [default: DIRECTORY/anchors.csv].")
+@click.option("--tag-offset", default=None, metavar="X,Y,Z", help="The UWB tag in the body frame, m (for the ground truth).")
+@click.option("--gate", default=None, metavar="X,Y,Z", help="Split laps where the vehicle passes this point (m) "
+              "in the direction of most passes.")
+@click.option("--gate-radius", type=click.FloatRange(min=0.01), default=1.0, show_default=True,
+              help="A pass of the gate comes within this distance, m.")
+@click.option("--lap-times", default=None, metavar="T0,T1,...", help="Instead of --gate: the lap boundaries, s.")
+@click.option("--waypoints", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="The path's waypoints, CSV rows x,y,z (m) [default: the flight's average loop].")
+@click.option("--airborne-above", type=float, default=None, metavar="Z",
+              help="Use only the time the vehicle is above Z m (ground truth, else the barometer above its start).")
+@click.option("--start-position", default=None, metavar="X,Y,Z",
+              help="Where the vehicle stood at the start, m [default: multilateration of the first ranges].")
+@click.option("--truth-in-logs", is_flag=True, help="Also put the ground truth into the lap logs (true_*).")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="The vehicle's noise model: accel_std (m/s² per sample), gyro_std (rad/s), uwb_std (m), "
+                   "baro_std (m) [default: the thesis's 3.4, 0.14, 0.05, 0.44].")
+def import_csv(directory, out, anchors, tag_offset, gate, gate_radius, lap_times, waypoints, airborne_above,
+               start_position, truth_in_logs, settings):
+    """Import a flight recorded as CSV files (imu.csv, uwb.csv, baro.csv, optional groundtruth.csv
+    and anchors.csv; the layout and units in docs/importing.md).
+
+    The onboard estimate is computed by the vehicle runner over the recorded sensors (no ground
+    truth used); the ground truth goes to OUT/groundtruth.npz, which `onboard replay` reads.
+    """
+    import dataclasses
+
+    from onboard.estimator import EstimatorConfig
+    from uwb_ibe.importing import RecordingError, import_recording, read_csv_flight
+
+    config = EstimatorConfig()
+    for item in settings:
+        key, _, value = item.partition("=")
+        if key not in _NOISE_KEYS:
+            raise click.BadParameter(f"unknown key {key!r} (allowed: {', '.join(_NOISE_KEYS)})", param_hint="--set")
+        try:
+            x = float(value)
+        except ValueError:
+            x = float("nan")
+        if not (np.isfinite(x) and x > 0):
+            raise click.BadParameter(f"{key} must be a positive number, got {value!r}", param_hint="--set")
+        config = dataclasses.replace(config, **{_NOISE_KEYS[key]: x})
+    if (gate is None) == (lap_times is None):
+        raise click.UsageError("give exactly one of --gate X,Y,Z and --lap-times T0,T1,...")
+    times = None
+    if lap_times is not None:
+        try:
+            times = [float(t) for t in lap_times.split(",")]
+        except ValueError:
+            raise click.BadParameter(f"--lap-times must be comma-separated seconds, got {lap_times!r}") from None
+    try:
+        wp = None
+        if waypoints is not None:
+            wp = np.loadtxt(waypoints, delimiter=",", ndmin=2, comments="#")
+            if wp.shape[1] != 3:
+                raise RecordingError(f"{waypoints}: waypoints must have 3 columns x,y,z")
+        rec = read_csv_flight(directory, anchors, _vector(tag_offset, "--tag-offset") if tag_offset else (0.0, 0.0, 0.0))
+        summary = import_recording(rec, out, gate=_vector(gate, "--gate"), lap_times=times, waypoints=wp,
+                                   airborne_above=airborne_above, truth_in_logs=truth_in_logs, config=config,
+                                   gate_radius=gate_radius, start_position=_vector(start_position, "--start-position"))
+    except (RecordingError, ValueError, OSError) as exc:
+        raise click.ClickException(" ".join(str(exc).split())) from None
+    click.echo(f"wrote {out}: {summary['laps']} laps, {rec.anchors.shape[0]} anchors"
+               + (", ground truth in groundtruth.npz" if rec.truth is not None else ""))

@@ -7,7 +7,7 @@ end the lap's log goes to the offboard pipeline — in-process (``InProcessLink`
 ``offboard.session.Session``) or a server (``onboard.link.LinkClient``) — and the θ(j) that comes
 back is applied to the estimate of lap j + 1, exactly as on the vehicle. With ground truth in the
 logs (``true_position``, ``true_velocity``: a simulated flight, or motion capture written into the
-logs) every lap gets the MAE and the median of its position error and the MAE of its velocity.
+logs) or in an import's side file ``groundtruth.npz``, every lap gets the MAE and the median of its position error and the MAE of its velocity.
 
 The estimator starts from the recording's first onboard estimate and its barometer offset, with
 the noise model of the recording's hello (its tuning: ``accel_std``, ``gyro_std``, ``uwb_std``,
@@ -16,6 +16,7 @@ the noise model of the recording's hello (its tuning: ``accel_std``, ``gyro_std`
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 
@@ -27,6 +28,8 @@ from onboard.sources import RecordedSource, read_recorded_flight
 from protocol.frameworks import get_framework
 from protocol.path import ReferencePath
 from protocol.tuning import keys_taken
+
+GROUNDTRUTH_FILE = "groundtruth.npz"   # the side file of an import (uwb_ibe.importing)
 
 __all__ = ["InProcessLink", "replay_flight", "replay_hello", "estimator_config_from_hello", "REPLAY_SCHEMA"]
 
@@ -81,6 +84,25 @@ def _lap_errors(row, log):
         row["mae_v"] = float(np.mean(np.linalg.norm(log["est_velocity"] - log["true_velocity"], axis=1)))
 
 
+def _attach_side_truth(directory, logs) -> None:
+    """Give laps without ``true_*`` the ground truth of the side file ``groundtruth.npz`` (an
+    import's; time, position, velocity, quaternion), interpolated at their est_time."""
+    f = Path(directory) / GROUNDTRUTH_FILE
+    if not f.exists() or all("true_position" in g for g in logs):
+        return
+    with np.load(f) as gt:
+        t, p, v, q = gt["time"], gt["position"], gt["velocity"], gt["quaternion"]
+    for log in logs:
+        if "true_position" in log:
+            continue
+        te = np.asarray(log["est_time"])
+        if te.size == 0 or te[0] < t[0] - 1e-6 or te[-1] > t[-1] + 1e-6:
+            continue  # the side file does not cover this lap
+        log["true_position"] = np.stack([np.interp(te, t, p[:, k]) for k in range(3)], axis=1)
+        log["true_velocity"] = np.stack([np.interp(te, t, v[:, k]) for k in range(3)], axis=1)
+        log["true_quaternion"] = q[np.clip(np.searchsorted(t, te - 1e-9), 0, t.size - 1)]
+
+
 def replay_hello(hello: dict, framework: str) -> dict:
     """The hello of a recording, for replaying it with ``framework``: the recorded tuning keys
     that describe the vehicle and that the framework takes (protocol.tuning.keys_taken)."""
@@ -99,6 +121,7 @@ def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | Non
     from offboard.session import Session
 
     hello, logs = read_recorded_flight(directory)
+    _attach_side_truth(directory, logs)
     entry = get_framework(framework)
     if entry.ground_truth == "bias":
         raise ValueError(f"framework {framework} needs the simulator's true bias profile; a recording has none")

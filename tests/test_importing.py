@@ -1,0 +1,140 @@
+"""Importing recorded flights (uwb_ibe.importing, `uwb-ibe import csv`): the geometry helpers
+against analytic cases, a simulated flight written as CSV and imported against the same flight's
+own logs, and every bad file answered with one line and nothing written."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from onboard.sources import read_recorded_flight
+from protocol.rotation import so3_exp
+from sim.scenario import load_scenario
+from uwb_ibe.cli import main
+from uwb_ibe.flight import estimator_config_for, fly
+from uwb_ibe.importing import attitude_from_accel, gate_passes, multilaterate
+from uwb_ibe.onboard_replay import replay_flight
+
+HEADERS = {"imu.csv": "time_s,ax_mps2,ay_mps2,az_mps2,gx_radps,gy_radps,gz_radps", "uwb.csv": "time_s,anchor_id,range_m",
+           "baro.csv": "time_s,altitude_m", "groundtruth.csv": "time_s,x_m,y_m,z_m,qw,qx,qy,qz",
+           "anchors.csv": "id,x_m,y_m,z_m"}
+ID0 = 20  # the CSV's anchor ids are 20, 21, ... (not the indices)
+
+
+def export_csv(recording: Path, out: Path) -> None:
+    """Our own writer of the documented CSV layout, from a flight's --save-logs directory."""
+    hello, logs = read_recorded_flight(recording)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def cat(k):
+        return np.concatenate([g[k] for g in logs])
+
+    tables = {"imu.csv": np.column_stack([cat("imu_time"), cat("accel"), cat("gyro")]),
+              "uwb.csv": np.column_stack([cat("range_time"), cat("range_anchor") + ID0, cat("range")]),
+              "baro.csv": np.column_stack([cat("baro_time"), cat("baro_altitude")]),
+              "groundtruth.csv": np.column_stack([cat("est_time"), cat("true_position"), cat("true_quaternion")]),
+              "anchors.csv": np.column_stack([np.arange(len(hello["anchors"])) + ID0, hello["anchors"]])}
+    for name, data in tables.items():
+        np.savetxt(out / name, data, delimiter=",", header=HEADERS[name], comments="", fmt="%.17g")
+
+
+def test_multilateration_recovers_a_point_from_exact_ranges():
+    rng = np.random.default_rng(0)
+    anchors = rng.uniform(-5, 5, (6, 3))
+    p = np.array([1.0, -0.5, 1.2])
+    idx = np.arange(6).repeat(3)
+    np.testing.assert_allclose(multilaterate(anchors, idx, np.linalg.norm(anchors[idx] - p, axis=1)), p, atol=1e-9)
+
+
+@pytest.mark.parametrize("roll,pitch", [(0.0, 0.0), (0.2, -0.1), (-0.3, 0.25)])
+def test_attitude_from_accel_recovers_roll_and_pitch(roll, pitch):
+    R = so3_exp(np.array([0.0, pitch, 0.0])) @ so3_exp(np.array([roll, 0.0, 0.0]))  # yaw 0
+    f = R.T @ np.array([0.0, 0.0, 9.81])  # specific force at rest, body frame
+    np.testing.assert_allclose(attitude_from_accel(f), R, atol=1e-12)
+
+
+def test_gate_passes_on_a_circle_in_one_direction():
+    t = np.arange(0, 30, 0.01)
+    w = 2 * math.pi / 10.0  # one loop every 10 s
+    p = np.stack([2 * np.cos(w * t), 2 * np.sin(w * t), np.ones_like(t)], axis=1)
+    # starting and ending at the gate: the start opens lap 1, the end closes lap 3
+    np.testing.assert_allclose(gate_passes(t, p, [2.0, 0.0, 1.0], 0.5), [0.0, 10.0, 20.0, 29.99], atol=0.011)
+    np.testing.assert_allclose(gate_passes(t, p[::-1], [2.0, 0.0, 1.0], 0.5), [0.0, 9.99, 19.99, 29.99], atol=0.011)
+    # a loop with one pass the other way (a turn back through the gate) keeps the majority's
+    back = np.concatenate([p[:1500], p[1500:1000:-1], p[1000:1500], p[1500:]])
+    tb = np.arange(back.shape[0]) * 0.01
+    got = gate_passes(tb, back, [2.0, 0.0, 1.0], 0.5)
+    assert len(got) == 4 and np.all(np.diff(got) > 5.0)
+
+
+@pytest.fixture(scope="module")
+def csv_flight(tmp_path_factory):
+    """A 6-lap base flight on A-real (seed 2), its logs, and the same flight as CSV files."""
+    d = tmp_path_factory.mktemp("flight")
+    sc = load_scenario("A-real")
+    fly(sc, "base", 6, 2, save_logs=d / "logs")
+    export_csv(d / "logs", d / "csv")
+    return sc, d
+
+
+def _import(sc, d, out, *extra):
+    c = estimator_config_for(sc)
+    start = ",".join(str(x) for x in sc.waypoints[0] + sc.vehicle.start_offset)
+    return CliRunner().invoke(main, ["import", "csv", str(d / "csv"), "--out", str(out), "--gate", start,
+                                     "--start-position", start, "--set", f"accel_std={c.accel_noise}",
+                                     "--set", f"gyro_std={c.gyro_noise}", "--set", f"uwb_std={c.uwb_noise}",
+                                     "--set", f"baro_std={c.baro_noise}", *extra])
+
+
+def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, tmp_path):
+    """Imported (its own waypoints, start and noise model given) and replayed with base, the
+    flight shows per-lap position errors within 10 % of the replay of its --save-logs. (RIBE on
+    the two does not stay within 10 %: one range more or less in lap 1 changes θ(1), and the
+    laps after follow; an open point of issue 11.)"""
+    sc, d = csv_flight
+    np.savetxt(tmp_path / "wp.csv", sc.waypoints, delimiter=",")
+    res = _import(sc, d, tmp_path / "imp", "--waypoints", str(tmp_path / "wp.csv"))
+    assert res.exit_code == 0, res.output
+    assert "6 laps, 7 anchors, ground truth" in res.output
+    hello, laps = read_recorded_flight(tmp_path / "imp")
+    assert len(laps) == 6 and "true_position" not in laps[0]   # the truth is in the side file only
+    own = [r["mae_p"] for r in replay_flight(d / "logs", "base")["iterations"]]
+    imp = [r["mae_p"] for r in replay_flight(tmp_path / "imp", "base")["iterations"]][:len(own)]
+    np.testing.assert_allclose(imp, own, rtol=0.10)
+    # the ground truth of the side file is the flight's, at the estimator times
+    with np.load(tmp_path / "imp" / "groundtruth.npz") as gt:
+        _, flown = read_recorded_flight(d / "logs")
+        t = np.concatenate([g["est_time"] for g in flown])
+        p = np.concatenate([g["true_position"] for g in flown])
+        k = np.searchsorted(t, gt["time"][100])
+        np.testing.assert_allclose(gt["position"][100], p[k], atol=1e-9)
+
+
+BAD = [
+    ("uwb.csv", lambda t: t.replace("anchor_id", "anchor"), "header must be time_s,anchor_id,range_m"),
+    ("uwb.csv", lambda t: t.split("\n", 1)[0] + "\n", "no ranges"),
+    ("uwb.csv", lambda t: t.replace(f",{ID0 + 3},", ",99,", 1), "anchor id 99 is not in"),
+    ("imu.csv", lambda t: t.replace("\n", "\n0.5,nan,0,9.8,0,0,0\n", 1), "non-finite value"),
+    ("baro.csv", None, "baro.csv: missing"),
+    ("anchors.csv", lambda t: t.split("\n")[0] + "\n" + "\n".join(t.split("\n")[1:4]) + "\n", "at least 4 are needed"),
+    ("imu.csv", lambda t: t[: len(t) // 2] + "0.1,2,x\n", "cannot read"),
+]
+
+
+@pytest.mark.parametrize("name, change, needle", BAD)
+def test_bad_csv_files_get_one_line_and_nothing_is_written(csv_flight, tmp_path, name, change, needle):
+    sc, d = csv_flight
+    bad = tmp_path / "csv"
+    bad.mkdir()
+    for f in (d / "csv").iterdir():
+        (bad / f.name).write_text(f.read_text())
+    if change is None:
+        (bad / name).unlink()
+    else:
+        (bad / name).write_text(change((bad / name).read_text()))
+    res = CliRunner().invoke(main, ["import", "csv", str(bad), "--out", str(tmp_path / "o"), "--gate", "3,0,1.5"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0], res.output
+    assert not (tmp_path / "o").exists() and not any(p.name.startswith(".o.") for p in tmp_path.iterdir())
