@@ -71,3 +71,28 @@ def test_cli_replay_writes_metrics_and_rejects_what_it_cannot_do(recording, tmp_
     assert bad.exit_code != 0 and "no lap_NNNN.msgpack" in bad.output and not (tmp_path / "p").exists()
     oracle = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "oracle"])
     assert oracle.exit_code != 0 and "is not one of" in oracle.output
+
+
+def test_tuning_overrides_reach_the_estimator_and_bad_keys_are_refused(recording, tmp_path):
+    """--set accel_std=… replays as a recording whose hello says so; unknown or out-of-range keys
+    get one line naming the key."""
+    import shutil
+
+    from protocol.logfiles import read_message, write_message
+
+    d, _ = recording
+    edited = tmp_path / "edited"
+    shutil.copytree(d, edited)
+    hello = read_message(edited / "hello.msgpack", "hello")["body"]
+    hello["tuning"]["accel_std"] = 0.3
+    write_message(edited / "hello.msgpack", "hello", hello)
+    by_option = replay_flight(d, "base", tuning={"accel_std": 0.3})["iterations"]
+    by_file = replay_flight(edited, "base")["iterations"]
+    default = replay_flight(d, "base")["iterations"]
+    assert [r["mae_p"] for r in by_option] == [r["mae_p"] for r in by_file]
+    assert abs(by_option[4]["mae_p"] - default[4]["mae_p"]) > 1e-4
+    for setting, needle in (("knot_spacing=0.3", "tuning.knot_spacing is not a key of base"),
+                            ("accel_std=-1", "tuning.accel_std must be > 0"), ("accel_std=x", "must be a number")):
+        res = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "base", "--set", setting,
+                                        "--out", str(tmp_path / "o")])
+        assert res.exit_code != 0 and needle in res.output and not (tmp_path / "o").exists(), res.output

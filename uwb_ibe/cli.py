@@ -191,8 +191,13 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
 @click.option("--vehicle-id", default=None, help="Session id [default: replay-FRAMEWORK].")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
               help="Directory for metrics.json.")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="Replace a tuning key of the recording's hello: the vehicle's noise model (accel_std, gyro_std, "
+                   "uwb_std, baro_std, n_prior_samples) or the framework's (protocol/README.md lists them).")
+@click.option("--tuning", "tuning_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="A TOML file of KEY = VALUE lines, as --set (--set wins).")
 @click.option("--quiet", is_flag=True, help="No per-lap progress lines on stderr.")
-def onboard_replay(directory, framework, server, timeout, vehicle_id, out, quiet):
+def onboard_replay(directory, framework, server, timeout, vehicle_id, out, settings, tuning_file, quiet):
     """Re-fly a recorded flight's laps with learning: what it would have given.
 
     DIRECTORY holds a recorded flight in the on-disk format (hello.msgpack, lap_NNNN.msgpack;
@@ -203,15 +208,22 @@ def onboard_replay(directory, framework, server, timeout, vehicle_id, out, quiet
     """
     from onboard.runner import FlightDiverged
     from onboard.sources import read_recorded_flight
-    from uwb_ibe.onboard_replay import replay_flight, replay_hello
+    from protocol.tuning import TuningError
+    from uwb_ibe.onboard_replay import check_tuning, replay_flight, replay_hello
 
     vid = vehicle_id or f"replay-{framework}"
     link = None
+    tuning = _tuning_overrides(tuning_file, settings)
+    try:
+        check_tuning(framework, tuning)
+    except TuningError as exc:
+        raise click.ClickException(str(exc)) from None
     try:
         if server is not None and FRAMEWORKS[framework].needs_server:
             from onboard.link import LinkClient
 
             hello, _ = read_recorded_flight(directory)
+            hello = {**hello, "tuning": {**(hello.get("tuning") or {}), **tuning}}
             link = LinkClient(server, vid, replay_hello(hello, framework), timeout_s=timeout)
 
         def progress(row):
@@ -221,7 +233,7 @@ def onboard_replay(directory, framework, server, timeout, vehicle_id, out, quiet
                            f"ranges {row['n_range']:5d}{err}" + ("  (degraded: no θ)" if row.get("degraded") else ""),
                            err=True)
 
-        doc = replay_flight(directory, framework, link=link, vehicle_id=vid, on_lap=progress)
+        doc = replay_flight(directory, framework, link=link, vehicle_id=vid, on_lap=progress, tuning=tuning)
     except (ValueError, KeyError) as exc:
         raise click.ClickException(str(exc)) from None
     except FlightDiverged as exc:
@@ -232,6 +244,29 @@ def onboard_replay(directory, framework, server, timeout, vehicle_id, out, quiet
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "metrics.json", doc)
     click.echo(f"wrote {out / 'metrics.json'}  ({len(doc['iterations'])} laps replayed in {doc['wall_time_s']:.1f} s)")
+
+
+def _tuning_overrides(tuning_file, settings) -> dict:
+    """KEY = VALUE pairs from a TOML file and --set options (numbers; --set wins)."""
+    out = {}
+    if tuning_file is not None:
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+            import tomli as tomllib
+        try:
+            out.update(tomllib.loads(tuning_file.read_text(encoding="utf-8")))
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise click.ClickException(f"{tuning_file}: not a TOML file of KEY = VALUE lines: {exc}") from None
+    for item in settings:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="--set")
+        try:
+            out[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+        except ValueError:
+            raise click.BadParameter(f"{key.strip()} must be a number, got {value!r}", param_hint="--set") from None
+    return out
 
 
 @main.group()

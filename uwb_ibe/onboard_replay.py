@@ -109,18 +109,42 @@ def replay_hello(hello: dict, framework: str) -> dict:
     return {**hello, "framework": framework, "tuning": keys_taken(get_framework(framework).tuning, hello.get("tuning"))}
 
 
-def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | None = None, on_lap=None) -> dict:
+#: the tuning keys that describe the vehicle itself (its estimator's noise model), taken by every framework
+VEHICLE_KEYS = ("accel_std", "gyro_std", "uwb_std", "baro_std", "n_prior_samples")
+
+
+def check_tuning(framework: str, overrides: dict) -> dict:
+    """``overrides`` validated for replaying with ``framework``: the vehicle's keys (VEHICLE_KEYS)
+    and the framework's own (protocol.tuning); TuningError (one line, naming the key) otherwise."""
+    from protocol.tuning import MapTuning, TuningError, parse_tuning, tuning_keys
+
+    cls = get_framework(framework).tuning
+    allowed = set(VEHICLE_KEYS) | (set(tuning_keys(cls)) if cls is not None else set())
+    unknown = sorted(set(overrides) - allowed)
+    if unknown:
+        raise TuningError(f"tuning.{unknown[0]} is not a key of {framework} (allowed: {', '.join(sorted(allowed))})")
+    parse_tuning(MapTuning, {k: v for k, v in overrides.items() if k in tuning_keys(MapTuning)})
+    if cls is not None:
+        parse_tuning(cls, {k: v for k, v in overrides.items() if k in tuning_keys(cls)})
+    return dict(overrides)
+
+
+def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | None = None, on_lap=None,
+                  tuning: dict | None = None) -> dict:
     """Replay the recorded flight in ``directory`` with ``framework`` (see the module doc) and
     return its metrics document (schema ``uwb-ibe/replay/1``: framework, recording, iterations).
 
     link: None (the frameworks that learn offboard get an in-process session) or a link with the
-    runner's lockstep interface (``LinkClient`` to a server). ValueError for a recording that
+    runner's lockstep interface (``LinkClient`` to a server). tuning: keys that replace the
+    recording's hello tuning (check_tuning), e.g. the vehicle's noise model. ValueError for a recording that
     cannot be read or a framework that needs what a recording does not have (the oracle's true
     profile).
     """
     from offboard.session import Session
 
     hello, logs = read_recorded_flight(directory)
+    if tuning:
+        hello = {**hello, "tuning": {**(hello.get("tuning") or {}), **check_tuning(framework, tuning)}}
     _attach_side_truth(directory, logs)
     entry = get_framework(framework)
     if entry.ground_truth == "bias":
