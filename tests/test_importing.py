@@ -138,3 +138,112 @@ def test_bad_csv_files_get_one_line_and_nothing_is_written(csv_flight, tmp_path,
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0], res.output
     assert not (tmp_path / "o").exists() and not any(p.name.startswith(".o.") for p in tmp_path.iterdir())
+
+
+# ------------------------------------------------------------------------------ Crazyflie
+CF_TYPES = {"estAcceleration": (1, [("acc.x", "f"), ("acc.y", "f"), ("acc.z", "f")]),
+            "estGyroscope": (2, [("gyro.x", "f"), ("gyro.y", "f"), ("gyro.z", "f")]),
+            "estBarometer": (3, [("baro.asl", "f")]),
+            "estDistance": (4, [("distance.id", "B"), ("distance.distance", "f")]),
+            "estPose": (5, [("locSrv.x", "f"), ("locSrv.y", "f"), ("locSrv.z", "f"), ("locSrv.qx", "f"),
+                            ("locSrv.qy", "f"), ("locSrv.qz", "f"), ("locSrv.qw", "f")])}
+
+
+def export_crazyflie(recording: Path, out: Path, split: int = 2) -> list:
+    """Our own encoder: a flight's --save-logs as Crazyflie event logs (g, deg/s, float32), in
+    ``split`` files; returns their paths. Records in time order."""
+    from uwb_ibe.crazyflie import encode_usdlog
+
+    hello, logs = read_recorded_flight(recording)
+
+    def cat(k):
+        return np.concatenate([g[k] for g in logs])
+
+    rec = []
+    for t, a, g in zip(cat("imu_time"), cat("accel") / 9.81, np.rad2deg(cat("gyro"))):
+        rec += [("estAcceleration", t, tuple(a)), ("estGyroscope", t, tuple(g))]
+    rec += [("estBarometer", t, (z,)) for t, z in zip(cat("baro_time"), cat("baro_altitude"))]
+    rec += [("estDistance", t, (int(a) + ID0, r)) for t, a, r in zip(cat("range_time"), cat("range_anchor"), cat("range"))]
+    q = cat("true_quaternion")
+    rec += [("estPose", t, (*p, qq[1], qq[2], qq[3], qq[0])) for t, p, qq in zip(cat("est_time"), cat("true_position"), q)]
+    rec.sort(key=lambda r: r[1])
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k, part in enumerate(np.array_split(np.arange(len(rec)), split)):
+        paths.append(out / f"log{k:02d}")
+        paths[-1].write_bytes(encode_usdlog(CF_TYPES, [rec[i] for i in part]))
+    a = np.asarray(hello["anchors"])
+    np.savetxt(out / "anchors.csv", np.column_stack([np.arange(len(a)) + ID0, a]), delimiter=",",
+               header=HEADERS["anchors.csv"], comments="", fmt="%.17g")
+    return paths
+
+
+def test_usdlog_encoder_and_decoder_agree():
+    from uwb_ibe.crazyflie import decode_usdlog, encode_usdlog
+
+    for version in (1, 2):
+        data = encode_usdlog(CF_TYPES, [("estDistance", 0.5, (3, 2.25)), ("estBarometer", 0.75, (190.5,)),
+                                        ("estDistance", 1.0, (4, 3.5))], version=version)
+        ev = decode_usdlog(data)
+        assert set(ev) == {"estDistance", "estBarometer"}
+        np.testing.assert_array_equal(ev["estDistance"]["distance.id"], [3, 4])
+        np.testing.assert_array_equal(ev["estDistance"]["distance.distance"], [2.25, 3.5])
+        np.testing.assert_allclose(ev["estDistance"]["timestamp"], [0.5, 1.0])
+        assert ev["estBarometer"]["baro.asl"][0] == 190.5
+
+
+def test_a_crazyflie_flight_imports_and_replays_like_its_own_logs(csv_flight, tmp_path):
+    """A simulated A-real flight written by our encoder (two files), imported and replayed with
+    base: per-lap position errors within 10 % of the replay of the flight's own --save-logs."""
+    sc, d = csv_flight
+    paths = export_crazyflie(d / "logs", tmp_path / "cf")
+    np.savetxt(tmp_path / "wp.csv", sc.waypoints, delimiter=",")
+    c = estimator_config_for(sc)
+    start = ",".join(str(x) for x in sc.waypoints[0] + sc.vehicle.start_offset)
+    res = CliRunner().invoke(main, ["import", "crazyflie", *map(str, paths), "--anchors", str(tmp_path / "cf" / "anchors.csv"),
+                                    "--out", str(tmp_path / "imp"), "--gate", start, "--start-position", start,
+                                    "--waypoints", str(tmp_path / "wp.csv"), "--set", f"accel_std={c.accel_noise}",
+                                    "--set", f"gyro_std={c.gyro_noise}", "--set", f"uwb_std={c.uwb_noise}",
+                                    "--set", f"baro_std={c.baro_noise}"])
+    assert res.exit_code == 0, res.output
+    own = [r["mae_p"] for r in replay_flight(d / "logs", "base")["iterations"]]
+    imp = [r["mae_p"] for r in replay_flight(tmp_path / "imp", "base")["iterations"]][:len(own)]
+    np.testing.assert_allclose(imp, own, rtol=0.10)
+
+
+def _corrupt(kind, data):
+    import struct
+    import zlib
+
+    if kind == "magic":
+        return b"\x00" + data[1:]
+    if kind == "truncated":
+        return data[: len(data) // 2]
+    if kind == "unknown id":  # a record with event id 99, CRC recomputed
+        body = data[:-4] + struct.pack("<HQ", 99, 0)
+        return body + struct.pack("<I", zlib.crc32(body))
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind, needle", [("magic", "not a Crazyflie event log"), ("truncated", "CRC-32 does not match"),
+                                          ("unknown id", "unknown event id 99"), ("anchor", "anchor id 25 is not in"),
+                                          ("no ranges", "no ranges (no estDistance events)")])
+def test_bad_crazyflie_logs_get_one_line_and_nothing_is_written(tmp_path, kind, needle):
+    from uwb_ibe.crazyflie import encode_usdlog
+
+    records = [("estAcceleration", 0.001 * k, (0.0, 0.0, 1.0)) for k in range(5)]
+    records += [("estGyroscope", 0.001 * k, (0.0, 0.0, 0.0)) for k in range(5)]
+    records += [("estBarometer", 0.002, (190.0,))]
+    if kind != "no ranges":
+        records += [("estDistance", 0.003, (25 if kind == "anchor" else ID0, 2.0))]
+    data = encode_usdlog(CF_TYPES, records)
+    if kind in ("magic", "truncated", "unknown id"):
+        data = _corrupt(kind, data)
+    (tmp_path / "log00").write_bytes(data)
+    np.savetxt(tmp_path / "anchors.csv", np.column_stack([np.arange(4) + ID0, np.eye(4, 3)]), delimiter=",",
+               header=HEADERS["anchors.csv"], comments="", fmt="%.17g")
+    res = CliRunner().invoke(main, ["import", "crazyflie", str(tmp_path / "log00"), "--anchors", str(tmp_path / "anchors.csv"),
+                                    "--out", str(tmp_path / "o"), "--gate", "0,0,1"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0] and str(tmp_path / "log00") in lines[0], res.output
+    assert not (tmp_path / "o").exists()

@@ -641,53 +641,48 @@ def import_group():
     """Import a recorded flight into the on-disk lap-log format (protocol/README.md §8)."""
 
 
-@import_group.command("csv")
-@click.argument("directory", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="New directory for hello.msgpack, lap_NNNN.msgpack and groundtruth.npz (written whole or not at all).")
-@click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="Anchors CSV (id,x_m,y_m,z_m) [default: DIRECTORY/anchors.csv].")
-@click.option("--tag-offset", default=None, metavar="X,Y,Z", help="The UWB tag in the body frame, m (for the ground truth).")
-@click.option("--gate", default=None, metavar="X,Y,Z", help="Split laps where the vehicle passes this point (m) "
-              "in the direction of most passes.")
-@click.option("--gate-radius", type=click.FloatRange(min=0.01), default=1.0, show_default=True,
-              help="A pass of the gate comes within this distance, m.")
-@click.option("--lap-times", default=None, metavar="T0,T1,...", help="Instead of --gate: the lap boundaries, s.")
-@click.option("--waypoints", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="The path's waypoints, CSV rows x,y,z (m) [default: the flight's average loop].")
-@click.option("--airborne-above", type=float, default=None, metavar="Z",
-              help="Use only the time the vehicle is above Z m (ground truth, else the barometer above its start).")
-@click.option("--start-position", default=None, metavar="X,Y,Z",
-              help="Where the vehicle stood at the start, m [default: multilateration of the first ranges].")
-@click.option("--truth-in-logs", is_flag=True, help="Also put the ground truth into the lap logs (true_*).")
-@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
-              help="The vehicle's noise model: accel_std (m/s² per sample), gyro_std (rad/s), uwb_std (m), "
-                   "baro_std (m) [default: the thesis's 3.4, 0.14, 0.05, 0.44].")
-def import_csv(directory, out, anchors, tag_offset, gate, gate_radius, lap_times, waypoints, airborne_above,
-               start_position, truth_in_logs, settings):
-    """Import a flight recorded as CSV files (imu.csv, uwb.csv, baro.csv, optional groundtruth.csv
-    and anchors.csv; the layout and units in docs/importing.md).
+def _import_options(f):
+    """The options every importer takes (docs/importing.md)."""
+    options = [
+        click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+                     help="New directory for hello.msgpack, lap_NNNN.msgpack and groundtruth.npz (written whole or not at all)."),
+        click.option("--tag-offset", default=None, metavar="X,Y,Z", help="The UWB tag in the body frame, m (for the ground truth)."),
+        click.option("--gate", default=None, metavar="X,Y,Z", help="Split laps where the vehicle passes this point (m) "
+                     "in the direction of most passes."),
+        click.option("--gate-radius", type=click.FloatRange(min=0.01), default=1.0, show_default=True,
+                     help="A pass of the gate comes within this distance, m."),
+        click.option("--lap-times", default=None, metavar="T0,T1,...", help="Instead of --gate: the lap boundaries, s."),
+        click.option("--waypoints", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+                     help="The path's waypoints, CSV rows x,y,z (m) [default: the flight's average loop]."),
+        click.option("--airborne-above", type=float, default=None, metavar="Z",
+                     help="Use only the time the vehicle is above Z m (ground truth, else the barometer above its start)."),
+        click.option("--start-position", default=None, metavar="X,Y,Z",
+                     help="Where the vehicle stood at the start, m [default: multilateration of the first ranges]."),
+        click.option("--truth-in-logs", is_flag=True, help="Also put the ground truth into the lap logs (true_*)."),
+        click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+                     help="The vehicle's noise model: accel_std (m/s² per sample), gyro_std (rad/s), uwb_std (m), "
+                          "baro_std (m) [default: the thesis's 3.4, 0.14, 0.05, 0.44]."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
 
-    The onboard estimate is computed by the vehicle runner over the recorded sensors (no ground
-    truth used); the ground truth goes to OUT/groundtruth.npz, which `onboard replay` reads.
-    """
+
+def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, airborne_above, start_position,
+               truth_in_logs, settings):
+    """Read a Recording with ``read(tag_offset)`` and import it (uwb_ibe.importing)."""
     import dataclasses
 
     from onboard.estimator import EstimatorConfig
-    from uwb_ibe.importing import RecordingError, import_recording, read_csv_flight
+    from uwb_ibe.importing import RecordingError, import_recording
 
     config = EstimatorConfig()
-    for item in settings:
-        key, _, value = item.partition("=")
+    for key, x in _tuning_overrides(None, settings).items():
         if key not in _NOISE_KEYS:
             raise click.BadParameter(f"unknown key {key!r} (allowed: {', '.join(_NOISE_KEYS)})", param_hint="--set")
-        try:
-            x = float(value)
-        except ValueError:
-            x = float("nan")
         if not (np.isfinite(x) and x > 0):
-            raise click.BadParameter(f"{key} must be a positive number, got {value!r}", param_hint="--set")
-        config = dataclasses.replace(config, **{_NOISE_KEYS[key]: x})
+            raise click.BadParameter(f"{key} must be a positive number, got {x!r}", param_hint="--set")
+        config = dataclasses.replace(config, **{_NOISE_KEYS[key]: float(x)})
     if (gate is None) == (lap_times is None):
         raise click.UsageError("give exactly one of --gate X,Y,Z and --lap-times T0,T1,...")
     times = None
@@ -702,7 +697,7 @@ def import_csv(directory, out, anchors, tag_offset, gate, gate_radius, lap_times
             wp = np.loadtxt(waypoints, delimiter=",", ndmin=2, comments="#")
             if wp.shape[1] != 3:
                 raise RecordingError(f"{waypoints}: waypoints must have 3 columns x,y,z")
-        rec = read_csv_flight(directory, anchors, _vector(tag_offset, "--tag-offset") if tag_offset else (0.0, 0.0, 0.0))
+        rec = read(_vector(tag_offset, "--tag-offset") if tag_offset else (0.0, 0.0, 0.0))
         summary = import_recording(rec, out, gate=_vector(gate, "--gate"), lap_times=times, waypoints=wp,
                                    airborne_above=airborne_above, truth_in_logs=truth_in_logs, config=config,
                                    gate_radius=gate_radius, start_position=_vector(start_position, "--start-position"))
@@ -710,3 +705,37 @@ def import_csv(directory, out, anchors, tag_offset, gate, gate_radius, lap_times
         raise click.ClickException(" ".join(str(exc).split())) from None
     click.echo(f"wrote {out}: {summary['laps']} laps, {rec.anchors.shape[0]} anchors"
                + (", ground truth in groundtruth.npz" if rec.truth is not None else ""))
+
+
+@import_group.command("csv")
+@click.argument("directory", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Anchors CSV (id,x_m,y_m,z_m) [default: DIRECTORY/anchors.csv].")
+@_import_options
+def import_csv(directory, anchors, **options):
+    """Import a flight recorded as CSV files (imu.csv, uwb.csv, baro.csv, optional groundtruth.csv
+    and anchors.csv; the layout and units in docs/importing.md).
+
+    The onboard estimate is computed by the vehicle runner over the recorded sensors (no ground
+    truth used); the ground truth goes to OUT/groundtruth.npz, which `onboard replay` reads.
+    """
+    from uwb_ibe.importing import read_csv_flight
+
+    _do_import(lambda offset: read_csv_flight(directory, anchors, offset), **options)
+
+
+@import_group.command("crazyflie")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), required=True,
+              help="Anchors CSV (id,x_m,y_m,z_m), the ids the estDistance events use.")
+@_import_options
+def import_crazyflie(logs, anchors, **options):
+    """Import Crazyflie micro-SD event logs (LOGS: one or more files, merged in time order).
+
+    Reads the estimator's event triggers: estAcceleration (g), estGyroscope (deg/s), estBarometer
+    (baro.asl, m), estDistance (anchor id, distance m) and, as ground truth, estPose (x, y, z, qx,
+    qy, qz, qw). The format is decoded here (docs/importing.md); nothing of Bitcraze's is needed.
+    """
+    from uwb_ibe.crazyflie import read_crazyflie_logs
+
+    _do_import(lambda offset: read_crazyflie_logs(list(logs), anchors, offset), **options)

@@ -19,6 +19,7 @@ Every problem raises ``RecordingError`` with one line naming the file and what i
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import shutil
@@ -37,7 +38,7 @@ from protocol.path import ReferencePath
 from protocol.rotation import matrix_from_quat
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 
-__all__ = ["Recording", "RecordingError", "read_csv_flight", "multilaterate", "attitude_from_accel",
+__all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "multilaterate", "attitude_from_accel",
            "gate_passes", "average_loop", "import_recording", "GROUNDTRUTH_FILE", "CSV_COLUMNS"]
 
 logger = logging.getLogger(__name__)
@@ -128,11 +129,7 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
         raise RecordingError(f"{d / 'uwb.csv'}: no ranges")
     if imu.shape[0] < 2:
         raise RecordingError(f"{d / 'imu.csv'}: fewer than 2 IMU samples")
-    ids = anchors[:, 0].astype(np.int64)
-    if len(set(ids.tolist())) != ids.size:
-        raise RecordingError(f"{apath}: an anchor id appears twice")
-    if ids.size < 4:
-        raise RecordingError(f"{apath}: {ids.size} anchors, at least 4 are needed")
+    ids = check_anchor_ids(anchors[:, 0], apath)
     index = {int(i): k for k, i in enumerate(ids)}
     unknown = sorted(set(uwb[:, 1].astype(np.int64).tolist()) - set(index))
     if unknown:
@@ -140,12 +137,31 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
                              + (f" (nor {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
     tr = None
     if truth is not None and truth.shape[0] >= 2:
-        q = truth[:, 4:8] / np.linalg.norm(truth[:, 4:8], axis=1, keepdims=True)
-        pos = truth[:, 1:4] + np.einsum("kij,j->ki", matrix_from_quat(q), np.asarray(tag_offset, dtype=np.float64))
-        tr = (truth[:, 0], pos, q)
-    return Recording(imu[:, 0], imu[:, 1:4], imu[:, 4:7], baro[:, 0], baro[:, 1], uwb[:, 0],
-                     np.array([index[int(i)] for i in uwb[:, 1]], dtype=np.int64), uwb[:, 2],
-                     anchors[:, 1:4], ids, tr)
+        tr = (truth[:, 0], truth[:, 1:4], truth[:, 4:8] / np.linalg.norm(truth[:, 4:8], axis=1, keepdims=True))
+    rec = Recording(imu[:, 0], imu[:, 1:4], imu[:, 4:7], baro[:, 0], baro[:, 1], uwb[:, 0],
+                    np.array([index[int(i)] for i in uwb[:, 1]], dtype=np.int64), uwb[:, 2],
+                    anchors[:, 1:4], ids, tr)
+    return with_tag_offset(rec, tag_offset)
+
+
+def check_anchor_ids(ids, where) -> np.ndarray:
+    """The anchor ids (A,) as integers; RecordingError if one repeats or fewer than 4."""
+    ids = np.asarray(ids).astype(np.int64)
+    if len(set(ids.tolist())) != ids.size:
+        raise RecordingError(f"{where}: an anchor id appears twice")
+    if ids.size < 4:
+        raise RecordingError(f"{where}: {ids.size} anchors, at least 4 are needed")
+    return ids
+
+
+def with_tag_offset(rec: Recording, tag_offset) -> Recording:
+    """``rec`` with its ground truth moved from the body to the tag: p + R·offset, offset (3,) m in
+    the body frame."""
+    if rec.truth is None:
+        return rec
+    t, p, q = rec.truth
+    moved = p + np.einsum("kij,j->ki", matrix_from_quat(q), np.asarray(tag_offset, dtype=np.float64))
+    return dataclasses.replace(rec, truth=(t, moved, q))
 
 
 # ------------------------------------------------------------------------------ geometry

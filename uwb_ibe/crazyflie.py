@@ -1,0 +1,174 @@
+"""The Crazyflie micro-SD event log: decoder, encoder, and its flight as a ``Recording``.
+
+The format, as the Crazyflie firmware's uSD-card deck writes it in event-based mode (documented by
+Bitcraze's ``tools/usdlog``), little-endian throughout:
+
+* byte 0: the magic 0xBC; uint16 version (1 or 2); uint16 the number of event types;
+* per event type: uint16 id, its name (NUL-terminated), uint16 the number of variables, and per
+  variable ``name(c)`` NUL-terminated, ``c`` a Python ``struct`` format character (f, i, B, …);
+* records until the last 4 bytes: uint16 event id, the timestamp (version 1: uint32 ms; version 2:
+  uint64 µs), then the event's variables packed in order;
+* the last 4 bytes: the CRC-32 of everything before them.
+
+``decode_usdlog(data)`` → {event name: {variable: (N,) array, "timestamp": (N,) s}};
+``encode_usdlog`` writes the same format (for test fixtures and converters). ``recording_from_events``
+reads the estimator's event triggers: ``estAcceleration`` (acc.x/y/z, g), ``estGyroscope``
+(gyro.x/y/z, deg/s), ``estBarometer`` (baro.asl, m), ``estDistance`` (id, distance m) and, as
+ground truth, ``estPose`` (x, y, z m, qx, qy, qz, qw).
+"""
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from protocol.rotation import STANDARD_GRAVITY
+from uwb_ibe.importing import Recording, RecordingError
+
+__all__ = ["MAGIC", "decode_usdlog", "encode_usdlog", "recording_from_events", "read_crazyflie_logs"]
+
+MAGIC = 0xBC
+
+
+def _name(data: bytes, i: int, where: str) -> tuple[str, int]:
+    end = data.find(b"\x00", i)
+    if end < 0:
+        raise RecordingError(f"{where}: truncated header (a name has no terminating NUL)")
+    try:
+        return data[i:end].decode("utf-8"), end + 1
+    except UnicodeDecodeError:
+        raise RecordingError(f"{where}: corrupt header (a name is not UTF-8)") from None
+
+
+def decode_usdlog(data: bytes, where: str = "<bytes>") -> dict:
+    """The events of one log file's bytes (see the module doc); RecordingError naming ``where``
+    for a wrong magic or version, a truncated file, a CRC mismatch or an unknown event id."""
+    if len(data) < 9 or data[0] != MAGIC:
+        raise RecordingError(f"{where}: not a Crazyflie event log (first byte {data[:1].hex() or 'missing'}, expected bc)")
+    if zlib.crc32(data[:-4]) != struct.unpack("<I", data[-4:])[0]:
+        raise RecordingError(f"{where}: CRC-32 does not match: the file is truncated or corrupt")
+    version, n_types = struct.unpack("<HH", data[1:5])
+    if version not in (1, 2):
+        raise RecordingError(f"{where}: unsupported event-log version {version} (1 and 2 are known)")
+    head = struct.Struct("<HI" if version == 1 else "<HQ")
+    scale = 1e-3 if version == 1 else 1e-6   # timestamps: ms / µs → s
+    types, i = {}, 5
+    for _ in range(n_types):
+        if i + 2 > len(data) - 4:
+            raise RecordingError(f"{where}: truncated header")
+        (eid,) = struct.unpack("<H", data[i:i + 2])
+        name, i = _name(data, i + 2, where)
+        (nv,) = struct.unpack("<H", data[i:i + 2])
+        i += 2
+        variables, fmt = [], "<"
+        for _ in range(nv):
+            spec, i = _name(data, i, where)
+            if len(spec) < 4 or spec[-3] != "(" or spec[-1] != ")":
+                raise RecordingError(f"{where}: variable {spec!r} of {name} is not name(type)")
+            variables.append(spec[:-3])
+            fmt += spec[-2]
+        try:
+            types[eid] = (name, variables, struct.Struct(fmt))
+        except struct.error:
+            raise RecordingError(f"{where}: event {name} has an unknown variable type in {fmt[1:]!r}") from None
+    out = {name: {v: [] for v in variables + ["timestamp"]} for name, variables, _ in types.values()}
+    end = len(data) - 4
+    while i < end:
+        if i + head.size > end:
+            raise RecordingError(f"{where}: truncated record at byte {i}")
+        eid, stamp = head.unpack_from(data, i)
+        i += head.size
+        if eid not in types:
+            raise RecordingError(f"{where}: unknown event id {eid} at byte {i - head.size}")
+        name, variables, body = types[eid]
+        if i + body.size > end:
+            raise RecordingError(f"{where}: truncated record of {name} at byte {i - head.size}")
+        for v, x in zip(variables, body.unpack_from(data, i)):
+            out[name][v].append(x)
+        out[name]["timestamp"].append(stamp * scale)
+        i += body.size
+    return {n: {k: np.asarray(v, dtype=np.float64) for k, v in ev.items()} for n, ev in out.items() if ev["timestamp"]}
+
+
+def encode_usdlog(types: dict, records, version: int = 2) -> bytes:
+    """Bytes of an event log. types: {event name: (id, [(variable, struct char), ...])};
+    records: iterable of (event name, time s, values tuple) in file order."""
+    parts = [struct.pack("<BHH", MAGIC, version, len(types))]
+    structs = {}
+    for name, (eid, variables) in types.items():
+        parts.append(struct.pack("<H", eid) + name.encode() + b"\x00" + struct.pack("<H", len(variables)))
+        parts += [f"{v}({c})".encode() + b"\x00" for v, c in variables]
+        structs[name] = (eid, struct.Struct("<" + "".join(c for _, c in variables)))
+    head = struct.Struct("<HI" if version == 1 else "<HQ")
+    scale = 1e3 if version == 1 else 1e6
+    for name, t, values in records:
+        eid, body = structs[name]
+        parts.append(head.pack(eid, int(round(t * scale))) + body.pack(*values))
+    data = b"".join(parts)
+    return data + struct.pack("<I", zlib.crc32(data))
+
+
+def _column(ev: dict, suffix: str, event: str, where: str) -> np.ndarray:
+    """The variable of ``ev`` whose name ends in ``suffix`` (e.g. "x" matches "acc.x")."""
+    for name, values in ev.items():
+        if name == suffix or name.endswith("." + suffix):
+            return values
+    raise RecordingError(f"{where}: event {event} has no variable *{suffix} (it has {', '.join(k for k in ev if k != 'timestamp')})")
+
+
+def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndarray, where: str) -> Recording:
+    """A Recording from decoded events (see the module doc); anchors (A, 3) m with their ids (A,)."""
+    for need in ("estAcceleration", "estGyroscope", "estBarometer"):
+        if need not in events:
+            raise RecordingError(f"{where}: no {need} events")
+    if "estDistance" not in events:
+        raise RecordingError(f"{where}: no ranges (no estDistance events)")
+    acc, gyr, baro, dist = (events[k] for k in ("estAcceleration", "estGyroscope", "estBarometer", "estDistance"))
+    t_imu = acc["timestamp"]
+    accel = STANDARD_GRAVITY * np.stack([_column(acc, c, "estAcceleration", where) for c in "xyz"], axis=1)
+    g = np.stack([_column(gyr, c, "estGyroscope", where) for c in "xyz"], axis=1)
+    gyro = np.deg2rad(np.stack([np.interp(t_imu, gyr["timestamp"], g[:, k]) for k in range(3)], axis=1))
+    ids = _column(dist, "id", "estDistance", where).astype(np.int64)
+    index = {int(i): k for k, i in enumerate(anchor_ids)}
+    unknown = sorted(set(ids.tolist()) - set(index))
+    if unknown:
+        raise RecordingError(f"{where}: anchor id {unknown[0]} is not in the anchors file")
+    truth = None
+    if "estPose" in events:
+        pose = events["estPose"]
+        q = np.stack([_column(pose, c, "estPose", where) for c in ("qw", "qx", "qy", "qz")], axis=1)
+        p = np.stack([_column(pose, c, "estPose", where) for c in "xyz"], axis=1)
+        truth = (pose["timestamp"], p, q / np.linalg.norm(q, axis=1, keepdims=True))
+    return Recording(t_imu, accel, gyro, baro["timestamp"], _column(baro, "asl", "estBarometer", where),
+                     dist["timestamp"], np.array([index[int(i)] for i in ids], dtype=np.int64),
+                     _column(dist, "distance", "estDistance", where), np.asarray(anchors, dtype=np.float64),
+                     np.asarray(anchor_ids), truth)
+
+
+def read_crazyflie_logs(paths, anchors_csv, tag_offset=(0.0, 0.0, 0.0)) -> Recording:
+    """A Recording from one or more event-log files (their events merged in time order) and an
+    anchors CSV (id,x_m,y_m,z_m); ``tag_offset`` moves the ground truth to the tag."""
+    from uwb_ibe.importing import _read_table, check_anchor_ids, with_tag_offset
+
+    merged: dict = {}
+    for path in paths:
+        try:
+            data = open(path, "rb").read()
+        except OSError as exc:
+            raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        for name, ev in decode_usdlog(data, str(path)).items():
+            dst = merged.setdefault(name, {k: [] for k in ev})
+            if set(dst) != set(ev):
+                raise RecordingError(f"{path}: event {name} has other variables than in the files before")
+            for k, v in ev.items():
+                dst[k].append(v)
+    events = {}
+    for name, ev in merged.items():
+        cols = {k: np.concatenate(v) for k, v in ev.items()}
+        order = np.argsort(cols["timestamp"], kind="stable")
+        events[name] = {k: v[order] for k, v in cols.items()}
+    table = _read_table(Path(anchors_csv), layout="anchors.csv")
+    rec = recording_from_events(events, table[:, 1:4], check_anchor_ids(table[:, 0], anchors_csv), str(paths[0]))
+    return with_tag_offset(rec, tag_offset)
