@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import gc
 import logging
+from collections import deque
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -39,6 +40,10 @@ _add_reduce = np.add.reduce
 
 DEFAULT_CONTROL_PERIOD = 1.0 / 200.0   # s, the thesis's 200 Hz estimator and controller
 DIVERGENCE_CHECK_STEPS = 20            # periods between checks that the flight is still sane
+MAX_PATH_DEVIATION_M = 3.0             # m: an estimate this far from the reference path has run away
+INNOVATION_WINDOW = 50                 # the last ranges whose innovations the consistency check looks at
+INNOVATION_LIMIT_M = 1.0               # m: an innovation beyond this disagrees with the estimate
+INNOVATION_FAR_SHARE = 0.9             # share of the window's ranges that disagree: the estimate is lost
 MAX_DISTANCE_M = 100.0                 # m from the origin: a vehicle (or estimate) further out has left the arena
 LAP_TIMEOUT_FACTOR = 3.0               # a lap longer than this × L / η̇_ref is ended as not completed
 
@@ -119,6 +124,7 @@ class VehicleRunner:
         self._baro_zero_left = int(baro_zero_samples)
         self._baro_zero_readings = []
         self._baro_zero_height = float(estimator.p[2])
+        self._far = deque(maxlen=INNOVATION_WINDOW)  # the last ranges: did each disagree with the estimate?
         #: samples not used because they were non-finite (or a range of an unknown anchor); each
         #: lap's row counts its own as ``skipped_samples``
         self.skipped_samples = 0
@@ -158,7 +164,8 @@ class VehicleRunner:
                 est.update_baro(altitude)
         for r in s.ranges:
             if math.isfinite(r[2]) and 0 <= r[1] < self._n_anchors:
-                est.update_range(r[1], r[2])
+                innovation = est.update_range(r[1], r[2])
+                self._far.append(innovation is not None and abs(innovation) > INNOVATION_LIMIT_M)
             else:
                 self.skipped_samples += 1
         track = self.path.track(est.p, est.eta)
@@ -350,9 +357,23 @@ class VehicleRunner:
         self._take_update(body)
 
     def _check_sane(self, lap: int, t: float, truth) -> None:
+        """FlightDiverged if the estimate is non-finite or out of the arena, the truth (where there
+        is one) out of the arena, the estimate more than MAX_PATH_DEVIATION_M from the path, or
+        INNOVATION_FAR_SHARE of the last INNOVATION_WINDOW ranges disagree with it by more than
+        INNOVATION_LIMIT_M (the vehicle is lost although every number is finite)."""
         p = self.estimator.p
         bad_estimate = not math.isfinite(float(p.sum())) or float(np.abs(p).max()) > MAX_DISTANCE_M
         bad_truth = truth is not None and float(np.abs(truth[0]).max()) > MAX_DISTANCE_M
-        if bad_estimate or bad_truth:
-            where = f", true position {np.round(truth[0], 2).tolist()}" if truth is not None else ""
-            raise FlightDiverged(f"lap {lap} at t = {t:.2f} s{where}, estimate {np.round(p, 2).tolist()}")
+        why = ""
+        if not (bad_estimate or bad_truth):
+            off_path = float(np.linalg.norm(p - self.path.position(self.estimator.eta)[0]))
+            far = self._far
+            if off_path > MAX_PATH_DEVIATION_M:
+                why = f": the estimate is {off_path:.1f} m from the path"
+            elif len(far) == far.maxlen and sum(far) >= INNOVATION_FAR_SHARE * far.maxlen:
+                why = (f": {sum(far)} of the last {far.maxlen} ranges disagree with the estimate by more than "
+                       f"{INNOVATION_LIMIT_M:g} m")
+            else:
+                return
+        where = f", true position {np.round(truth[0], 2).tolist()}" if truth is not None else ""
+        raise FlightDiverged(f"lap {lap} at t = {t:.2f} s{why}{where}, estimate {np.round(p, 2).tolist()}")

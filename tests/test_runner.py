@@ -138,12 +138,18 @@ def test_recorded_source_cuts_samples_into_periods():
         RecordedSource([{**lap, "est_time": np.array([0.01, 0.01, 0.03])}])
 
 
+_A = load_scenario("A")
+_HOVER = ReferencePath(_A.waypoints).position(0.0)[0]   # where _hover_runner's estimate starts
+
+
 class _Scripted:
-    """A source of still-standing steps (hover) for the runner's own logic."""
+    """A source of still-standing steps (hover at the path's start, ranges and barometer exact)
+    for the runner's own logic."""
 
     def __init__(self, n, dt=0.005, position=None, nan_at=None, thrust=9.81, aiding=True):
         self.k, self.n, self.dt, self.position, self.nan_at, self.thrust = 0, n, dt, position, nan_at, thrust
         self.aiding = aiding
+        self.ranges = np.linalg.norm(_A.anchor_positions - _HOVER, axis=1)
 
     def next_step(self, command):
         if self.k >= self.n:
@@ -151,8 +157,8 @@ class _Scripted:
         self.k += 1
         t = self.k * self.dt
         acc = np.array([[0.0, 0.0, self.thrust]])
-        baro = [(t, 1.0)] if self.aiding else []
-        ranges = [(t, self.k % 7, 3.0, None)] if self.aiding else []
+        baro = [(t, float(_HOVER[2]))] if self.aiding else []
+        ranges = [(t, self.k % 7, float(self.ranges[self.k % 7]), None)] if self.aiding else []
         if self.nan_at is not None and self.k == self.nan_at:
             acc, baro, ranges = acc * np.nan, [(t, np.nan)], [(t, 0, np.inf, None), (t, 99, 3.0, None)]
         truth = None if self.position is None else (self.position, np.zeros(3), np.array([1.0, 0, 0, 0]), None)
@@ -272,3 +278,31 @@ def test_a_vehicle_that_zeroes_its_barometer_fuses_only_the_readings_after_it():
     assert est.p[2] == pytest.approx(z_pred + gain * (190.0 + h0 + 0.6 - 190.1 - z_pred), abs=1e-9)
     with pytest.raises(ValueError, match="baro_zero_samples"):
         VehicleRunner(path, est, baro_zero_samples=-1)
+
+
+def test_a_finite_runaway_is_caught_by_the_path_and_innovation_checks(tmp_path):
+    """Every number finite, the vehicle lost all the same: ranges that all disagree with the
+    estimate by more than a metre, or an estimate 3 m off the path, end the flight with the reason."""
+    sc = load_scenario("A")
+    fly(sc, "base", 1, seed=3, save_logs=tmp_path)
+    hello, recorded = read_recorded_flight(tmp_path)
+    lap = recorded[0]
+    late = lap["range_time"] > 4.0
+    lap["range"] = lap["range"] + 3.0 * late  # from t = 4 s every range is 3 m long
+    path = ReferencePath(sc.waypoints)
+    est = make_estimator("base", path, sc.anchor_positions, estimator_config_for(sc), sc.waypoints[0])
+    with pytest.raises(FlightDiverged, match=r"the estimate is 4.\d m from the path") as info:
+        VehicleRunner(path, est).run(RecordedSource([lap]), 1)   # the long ranges drag it away
+    assert "lap 1 at t = 4.1" in str(info.value)
+    est = make_estimator("base", path, sc.anchor_positions, estimator_config_for(sc), sc.waypoints[0])
+    runner = VehicleRunner(path, est)
+    runner._check_sane(1, 0.0, None)  # on the path, no ranges yet: nothing
+    runner._far.extend([False] * 6 + [True] * 44)
+    runner._check_sane(1, 0.0, None)  # 44 of 50 disagree: below the 90 %
+    runner._far.append(True)
+    with pytest.raises(FlightDiverged, match=r"45 of the last 50 ranges disagree with the estimate by more than 1 m"):
+        runner._check_sane(1, 0.0, None)
+    runner._far.clear()
+    est.p = est.p + np.array([0.0, 0.0, 3.5])
+    with pytest.raises(FlightDiverged, match=r"the estimate is 3.5 m from the path"):
+        runner._check_sane(1, 0.0, None)
