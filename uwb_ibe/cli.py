@@ -564,8 +564,10 @@ def results(out, seeds, scale, workers, page_only):
     from uwb_ibe.results import load_runs, run_experiments, write_results
 
     def progress(k, n, label, seed, doc):
-        click.echo(f"[{k}/{n}] {label} seed {seed}: {len(doc['iterations'])} laps, last MAE ξ "
-                   f"{doc['iterations'][-1]['mae_xi']:.3f} m ({doc['wall_time_s']:.0f} s)", err=True)
+        laps = doc["iterations"]
+        last = f", last MAE ξ {laps[-1]['mae_xi']:.3f} m" if laps else ""
+        lost = f", lost the vehicle: {doc['diverged']}" if "diverged" in doc else ""
+        click.echo(f"[{k}/{n}] {label} seed {seed}: {len(laps)} laps{last}{lost} ({doc['wall_time_s']:.0f} s)", err=True)
 
     docs = load_runs(out) if page_only else run_experiments(out, seeds, scale, workers, progress)
     command = f"uwb-ibe results --out {out} --seeds {seeds}" + (f" --scale {scale:g}" if scale != 1.0 else "")
