@@ -133,6 +133,18 @@ def test_offboard_replay_with_csv_anchors_and_waypoints(tmp_path):
     res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--anchors", str(bad),
                                     "--waypoints", str(tmp_path / "waypoints.csv")])
     assert res.exit_code != 0 and "3 columns" in res.output and "Traceback" not in res.output
+    # the CSV route takes tuning: a smaller prior weight N_sub moves θ towards the lap's errors
+    # (the RLS prior Π₀⁻¹ = N_sub·UUᵀ), an unknown key gets one line
+    geometry = ["--anchors", str(tmp_path / "anchors.csv"), "--waypoints", str(tmp_path / "waypoints.csv")]
+    res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--framework", "mc", *geometry,
+                                    "--set", "n_prior_samples=5", "--out", str(tmp_path / "out5")])
+    assert res.exit_code == 0, res.output
+    light = np.load(tmp_path / "out5" / "theta_0001.npz")["theta_mean"]
+    spread = lambda th: np.abs(th - th.mean(axis=1, keepdims=True)).mean()  # noqa: E731
+    assert spread(light) > 2 * spread(theta["theta_mean"])
+    res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--framework", "mc", *geometry,
+                                    "--set", "n_prior_sample=5", "--out", str(tmp_path / "outx")])
+    assert res.exit_code != 0 and "n_prior_sample" in res.output and not (tmp_path / "outx").exists()
 
 
 REALISTIC = (Path(__file__).resolve().parents[1] / "sim" / "scenarios" / "A-real.toml").read_text()

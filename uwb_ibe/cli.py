@@ -367,7 +367,12 @@ def keys_generate(directory):
               help="N_b of the piece-wise linear profiles (with --anchors).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
               help="Directory for theta_j.npz, range_errors_j.npz, trajectory_j.npz and diagnostics.json.")
-def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, out):
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="A tuning key of the framework (protocol/README.md lists them), over the hello's; with "
+                   "--anchors/--waypoints the only way to describe the vehicle (e.g. n_prior_samples, accel_std).")
+@click.option("--tuning", "tuning_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="A TOML file of KEY = VALUE lines, as --set (--set wins).")
+def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, out, settings, tuning_file):
     """Run the server's pipeline over recorded lap logs (LAPS: lap_NNNN.msgpack files, in order).
 
     The lap-log format is one UWB-IBE/1 iteration_log message per file (protocol/README.md);
@@ -388,6 +393,17 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
             if not hello_path.exists():
                 raise click.ClickException(f"no {hello_path}: give --hello FILE or --anchors/--waypoints CSV files")
             hello = read_message(hello_path, "hello")["body"]
+        overrides = _tuning_overrides(tuning_file, settings)
+        if overrides:
+            from protocol.frameworks import get_framework
+            from protocol.tuning import TuningError, keys_taken, parse_tuning
+
+            cls = get_framework(framework).tuning
+            try:
+                parse_tuning(cls, overrides)
+            except TuningError as exc:
+                raise click.ClickException(f"{exc} (framework {framework})") from None
+            hello = {**hello, "tuning": {**keys_taken(cls, hello.get("tuning")), **overrides}}
 
         def progress(s):
             d = s["diagnostics"]
