@@ -40,9 +40,7 @@ def test_server_away_20_s_mid_flight(caplog):
             threading.Thread(target=outage, daemon=True).start()
 
     caplog.set_level(logging.INFO, logger="onboard.link")
-    # 5 s: longer than a restarted server's first answer (a new session's first lap, with the
-    # pipeline's first-call costs: 2–3 s on a loaded 2-core machine), far shorter than the outage
-    link = LinkClient(endpoint, "rt", hello_body(sc, "mc"), timeout_s=5.0, mode="realtime")
+    link = LinkClient(endpoint, "rt", hello_body(sc, "mc"), timeout_s=3.0, mode="realtime")
     t0 = time.monotonic()
     try:
         res = fly(sc, "mc", 5, seed=1, link=link, on_lap=on_lap)
