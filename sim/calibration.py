@@ -78,24 +78,32 @@ def skewness(x) -> float:
     return float(np.mean(c ** 3) / m2 ** 1.5) if m2 > 0 else 0.0
 
 
-def pair_correlation(position, time, error, max_distance: float = PAIR_DISTANCE, min_time: float = PAIR_TIME):
-    """Pearson correlation of the errors of all pairs of ranges taken at most ``max_distance`` m
-    apart and at least ``min_time`` s apart, and the number of pairs ((nan, 0) without pairs).
-
-    position (M, 3) m, time (M,) s, error (M,) m (one anchor's, its mean removed by the caller
-    when pooling). Pairs found with a k-d tree (scipy), each unordered pair once; the correlation
-    is symmetric over the pair's order."""
+def _pairs(position, time, max_distance: float = PAIR_DISTANCE, min_time: float = PAIR_TIME) -> np.ndarray:
+    """(P, 2) index pairs of the ranges taken at most ``max_distance`` m apart and at least
+    ``min_time`` s apart (a k-d tree, scipy; each unordered pair once)."""
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(position).query_pairs(max_distance, output_type="ndarray")
     if pairs.size == 0:
-        return float("nan"), 0
-    pairs = pairs[np.abs(time[pairs[:, 0]] - time[pairs[:, 1]]) >= min_time]
+        return pairs.reshape(0, 2)
+    return pairs[np.abs(time[pairs[:, 0]] - time[pairs[:, 1]]) >= min_time]
+
+
+def _symmetric_corr(x, y):
+    """Pearson correlation over the pairs in both orders ((x, y) and (y, x))."""
+    return float(np.corrcoef(np.concatenate([x, y]), np.concatenate([y, x]))[0, 1])
+
+
+def pair_correlation(position, time, error, max_distance: float = PAIR_DISTANCE, min_time: float = PAIR_TIME):
+    """Pearson correlation of the errors of all pairs of ranges taken at most ``max_distance`` m
+    apart and at least ``min_time`` s apart, and the number of pairs ((nan, P) with fewer than 3).
+
+    position (M, 3) m, time (M,) s, error (M,) m (one anchor's, its mean removed by the caller
+    when pooling). The correlation is symmetric over the pair's order."""
+    pairs = _pairs(position, time, max_distance, min_time)
     if pairs.shape[0] < 3:
         return float("nan"), int(pairs.shape[0])
-    a = np.concatenate([error[pairs[:, 0]], error[pairs[:, 1]]])
-    b = np.concatenate([error[pairs[:, 1]], error[pairs[:, 0]]])
-    return float(np.corrcoef(a, b)[0, 1]), int(pairs.shape[0])
+    return _symmetric_corr(error[pairs[:, 0]], error[pairs[:, 1]]), int(pairs.shape[0])
 
 
 def _barometer(logs):
@@ -189,23 +197,18 @@ def flight_statistics(logs, anchor_positions) -> dict:
 
 def pair_correlation_pooled(sample: RangeErrorSample, centred, used):
     """The pair correlation over all anchors' pairs, each anchor's mean removed (pairs are
-    within one anchor only): one pass per anchor, the pairs' products pooled."""
+    within one anchor only): one pass per anchor, the pairs pooled."""
     xs, ys = [], []
-    from scipy.spatial import cKDTree
-
     for a in np.unique(sample.anchor[used]):
         m = np.flatnonzero(sample.anchor == a)
-        pairs = cKDTree(sample.position[m]).query_pairs(PAIR_DISTANCE, output_type="ndarray")
-        if pairs.size == 0:
-            continue
-        pairs = pairs[np.abs(sample.time[m][pairs[:, 0]] - sample.time[m][pairs[:, 1]]) >= PAIR_TIME]
+        pairs = _pairs(sample.position[m], sample.time[m])
         e = centred[m]
-        xs += [e[pairs[:, 0]], e[pairs[:, 1]]]
-        ys += [e[pairs[:, 1]], e[pairs[:, 0]]]
-    if not xs:
+        xs.append(e[pairs[:, 0]])
+        ys.append(e[pairs[:, 1]])
+    n = sum(x.size for x in xs)
+    if n == 0:
         return float("nan"), 0
-    x, y = np.concatenate(xs), np.concatenate(ys)
-    return float(np.corrcoef(x, y)[0, 1]), int(x.size // 2)
+    return _symmetric_corr(np.concatenate(xs), np.concatenate(ys)), int(n)
 
 
 # ------------------------------------------------------------------------------------ targets

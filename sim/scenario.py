@@ -72,12 +72,12 @@ def _readonly(x, shape_tail: tuple[int, ...] | None = None) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Key:
-    """One realistic-model key: kind is "number", "probability", "vec3" or "range" ([lo, hi])."""
+    """One realistic-model key: kind is "number", "probability", "vec3" or "range" ([lo, hi]); its
+    default is the field's in UwbErrorConfig / ImuErrorConfig."""
 
     name: str
     kind: str
     unit: str
-    default: Any
     doc: str
     low: float | None = None          # inclusive lower bound
     above: float | None = None        # exclusive lower bound
@@ -85,46 +85,45 @@ class _Key:
 
 
 _UWB_ERROR_KEYS = (
-    _Key("offset_range", "range", "m", None,
+    _Key("offset_range", "range", "m",
          "per-anchor constant offsets drawn uniformly in [lo, hi] once per seed, added to each anchor's "
          "`antenna_offset` (none: only `antenna_offset`)"),
-    _Key("los_excess_mean", "number", "m", 0.0,
+    _Key("los_excess_mean", "number", "m",
          "mean of an exponential excess added to every range (LOS noise becomes ex-Gaussian: skewed, "
          "mean shifted by this value)", low=0.0),
-    _Key("nlos_correlation_length", "number", "m", 0.5,
+    _Key("nlos_correlation_length", "number", "m",
          "correlation length, in metres travelled by the tag, of the non-repeatable NLOS error "
          "(an Ornstein–Uhlenbeck process per anchor; re-drawn on every pass when ≪ the lap length)",
          above=0.0),
-    _Key("outlier_rate", "probability", "1", 0.0, "probability that a range is a gross outlier", low=0.0),
-    _Key("outlier_scale", "number", "m", 0.5, "mean size of an outlier (exponential)", low=0.0),
-    _Key("outlier_negative_share", "probability", "1", 0.0, "share of outliers that are negative", low=0.0),
-    _Key("orientation_amplitude", "number", "m", 0.0,
+    _Key("outlier_rate", "probability", "1", "probability that a range is a gross outlier", low=0.0),
+    _Key("outlier_scale", "number", "m", "mean size of an outlier (exponential)", low=0.0),
+    _Key("outlier_negative_share", "probability", "1", "share of outliers that are negative", low=0.0),
+    _Key("orientation_amplitude", "number", "m",
          "tag-antenna orientation bias amplitude: bias = amplitude · (u · d), d the unit direction to the "
          "anchor in the body frame", low=0.0),
-    _Key("orientation_axis", "vec3", "—", (1.0, 0.0, 0.0),
+    _Key("orientation_axis", "vec3", "—",
          "u, the body-frame direction of the largest orientation bias (normalised; not zero)"),
-    _Key("drop_probability", "probability", "1", 0.0,
+    _Key("drop_probability", "probability", "1",
          "long-run share of ranges lost (packet loss); 1 is rejected (no range would ever arrive)",
          low=0.0, below=1.0),
-    _Key("drop_burst_length", "number", "ranges", 1.0,
+    _Key("drop_burst_length", "number", "ranges",
          "mean length of a loss burst (Gilbert–Elliott two-state loss; 1: independent losses)", low=1.0),
 )
 
 _IMU_ERROR_KEYS = (
-    _Key("accel_noise_density", "number", "m/s²/√Hz", None,
+    _Key("accel_noise_density", "number", "m/s²/√Hz",
          "accelerometer white-noise density; the per-sample std is density·√imu_rate (replaces "
          "`sensors.accel_noise`, which must then not be given)", low=0.0),
-    _Key("gyro_noise_density", "number", "rad/s/√Hz", None,
+    _Key("gyro_noise_density", "number", "rad/s/√Hz",
          "gyroscope white-noise density (replaces `sensors.gyro_noise` likewise)", low=0.0),
-    _Key("accel_bias_std", "number", "m/s²", 0.0,
+    _Key("accel_bias_std", "number", "m/s²",
          "std of the accelerometer turn-on bias, drawn once per seed on each axis", low=0.0),
-    _Key("gyro_bias_std", "number", "rad/s", 0.0,
+    _Key("gyro_bias_std", "number", "rad/s",
          "std of the gyroscope turn-on bias, drawn once per seed on each axis", low=0.0),
-    _Key("accel_bias_walk", "number", "m/s²/√s", 0.0,
+    _Key("accel_bias_walk", "number", "m/s²/√s",
          "random-walk intensity of the accelerometer bias (std grows as walk·√t)", low=0.0),
-    _Key("gyro_bias_walk", "number", "rad/s/√s", 0.0,
-         "random-walk intensity of the gyroscope bias", low=0.0),
-    _Key("lowpass_cutoff", "number", "Hz", 0.0,
+    _Key("gyro_bias_walk", "number", "rad/s/√s", "random-walk intensity of the gyroscope bias", low=0.0),
+    _Key("lowpass_cutoff", "number", "Hz",
          "cut-off of a first-order low-pass on both IMU outputs (0: none; below imu_rate / 2)", low=0.0),
 )
 
@@ -525,13 +524,13 @@ def _parse_bias(ctx: _Ctx, doc: dict) -> tuple[str, bool]:
 
 
 def _parse_keys(ctx: _Ctx, table: dict, specs: tuple, prefix: str) -> dict:
-    """Values of the realistic-model keys ``specs`` in ``table`` (defaults for absent keys)."""
+    """Values of the realistic-model keys ``specs`` given in ``table`` (absent keys take the
+    config class's defaults)."""
     ctx.keys(table, tuple(k.name for k in specs), prefix)
     out = {}
     for k in specs:
         where = prefix + k.name
         if k.name not in table:
-            out[k.name] = k.default
             continue
         value = table[k.name]
         if k.kind == "vec3":
@@ -574,18 +573,20 @@ def _parse_sensors(ctx: _Ctx, doc: dict) -> SensorConfig:
             positive=key in _SENSOR_RATES,
             nonnegative=key in _SENSOR_NONNEGATIVE,
         )
-    uwb = _parse_keys(ctx, ctx.table(sensors.get("uwb", {}), "sensors.uwb"), _UWB_ERROR_KEYS, "sensors.uwb.")
-    imu = _parse_keys(ctx, ctx.table(sensors.get("imu", {}), "sensors.imu"), _IMU_ERROR_KEYS, "sensors.imu.")
+    uwb = UwbErrorConfig(**_parse_keys(ctx, ctx.table(sensors.get("uwb", {}), "sensors.uwb"), _UWB_ERROR_KEYS,
+                                       "sensors.uwb."))
+    imu = ImuErrorConfig(**_parse_keys(ctx, ctx.table(sensors.get("imu", {}), "sensors.imu"), _IMU_ERROR_KEYS,
+                                       "sensors.imu."))
     for kind in ("accel", "gyro"):
-        density = imu[f"{kind}_noise_density"]
+        density = getattr(imu, f"{kind}_noise_density")
         if density is not None:
             if f"{kind}_noise" in sensors:
                 ctx.fail(f"give either sensors.{kind}_noise (per sample) or sensors.imu.{kind}_noise_density, not both")
             values[f"{kind}_noise"] = density * math.sqrt(values["imu_rate"])
-    if not imu["lowpass_cutoff"] < 0.5 * values["imu_rate"]:
+    if not imu.lowpass_cutoff < 0.5 * values["imu_rate"]:
         ctx.fail(f"sensors.imu.lowpass_cutoff must be below imu_rate / 2 = {0.5 * values['imu_rate']:g} Hz, "
-                 f"got {imu['lowpass_cutoff']:g}")
-    return SensorConfig(**values, uwb=UwbErrorConfig(**uwb), imu=ImuErrorConfig(**imu))
+                 f"got {imu.lowpass_cutoff:g}")
+    return SensorConfig(**values, uwb=uwb, imu=imu)
 
 
 def _parse_changes(ctx: _Ctx, doc: dict, obstacles: Obstacles) -> tuple:

@@ -39,18 +39,19 @@ __all__ = ["tukey_gh", "tukey_gh_moments", "loss_transitions", "UwbErrors", "Imu
            "imu_enabled", "los_noise_std"]
 
 
-def tukey_gh(x, g, h):
+def tukey_gh(x, g, h, moments=None):
     """The Tukey g-and-h transform of standard normal draws x (any shape), standardised to mean 0
     and variance 1: T(x) = ((e^{g x} − 1)/g · e^{h x²/2} − μ)/σ with μ, σ² of tukey_gh_moments
     (g → 0: x e^{h x²/2}); g skews (g > 0: a long positive tail), h >= 0 thickens both tails.
-    Monotone in x for h >= 0. So σ_r · T has std σ_r whatever the shape."""
+    Monotone in x for h >= 0. So σ_r · T has std σ_r whatever the shape. ``moments``: the
+    (μ, σ²) of tukey_gh_moments(g, h), when the caller has them already."""
     x = np.asarray(x, dtype=np.float64)
     core = np.expm1(g * x) / g if g else x
     if h:
         core = core * np.exp(0.5 * h * x * x)
     if not (g or h):
         return core
-    mean, var = tukey_gh_moments(g, h)
+    mean, var = tukey_gh_moments(g, h) if moments is None else moments
     return (core - mean) / math.sqrt(var)
 
 
@@ -60,13 +61,15 @@ class _Shapes:
     def __init__(self, skew, tail):
         self.skew = [float(g) for g in skew]
         self.tail = [float(h) for h in tail]
+        # each shape's (μ, σ²), once, not at every range
+        self.moments = [tukey_gh_moments(g, h) if (g or h) else None for g, h in zip(self.skew, self.tail)]
 
     def combine(self, parts, x: float) -> float:
         """Σ_b parts[b] · T_b(x), parts (B,) m (σ_r of each obstacle on this segment)."""
         total = 0.0
         for b, s in enumerate(parts):
             if s > 0.0:
-                total += s * float(tukey_gh(x, self.skew[b], self.tail[b]))
+                total += s * float(tukey_gh(x, self.skew[b], self.tail[b], self.moments[b]))
         return total
 
 

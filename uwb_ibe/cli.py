@@ -40,6 +40,15 @@ def _lap_line(row: dict) -> str:
             f"ξ {row['mae_xi']:.3f} m  ξ̇ {row['mae_xi_dot']:.3f} m/s")
 
 
+def _tuning_options(set_help: str):
+    """The --set KEY=VALUE and --tuning FILE options of a command (read by _tuning_overrides)."""
+    def apply(f):
+        f = click.option("--tuning", "tuning_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+                         default=None, help="A TOML file of KEY = VALUE lines, as --set (--set wins).")(f)
+        return click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", help=set_help)(f)
+    return apply
+
+
 def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Path | None, quiet: bool = False,
                 server: str | None = None, mode: str = "lockstep", timeout: float = 30.0, vehicle_id: str | None = None,
                 save_logs: Path | None = None, curve_keys: Path | None = None):
@@ -191,11 +200,8 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
 @click.option("--vehicle-id", default=None, help="Session id [default: replay-FRAMEWORK].")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
               help="Directory for metrics.json.")
-@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
-              help="Replace a tuning key of the recording's hello: the vehicle's noise model (accel_std, gyro_std, "
-                   "uwb_std, baro_std, n_prior_samples) or the framework's (protocol/README.md lists them).")
-@click.option("--tuning", "tuning_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="A TOML file of KEY = VALUE lines, as --set (--set wins).")
+@_tuning_options("Replace a tuning key of the recording's hello: the vehicle's noise model (accel_std, gyro_std, "
+                  "uwb_std, baro_std, n_prior_samples) or the framework's (protocol/README.md lists them).")
 @click.option("--quiet", is_flag=True, help="No per-lap progress lines on stderr.")
 def onboard_replay(directory, framework, server, timeout, vehicle_id, out, settings, tuning_file, quiet):
     """Re-fly a recorded flight's laps with learning: what it would have given.
@@ -367,11 +373,8 @@ def keys_generate(directory):
               help="N_b of the piece-wise linear profiles (with --anchors).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
               help="Directory for theta_j.npz, range_errors_j.npz, trajectory_j.npz and diagnostics.json.")
-@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
-              help="A tuning key of the framework (protocol/README.md lists them), over the hello's; with "
-                   "--anchors/--waypoints the only way to describe the vehicle (e.g. n_prior_samples, accel_std).")
-@click.option("--tuning", "tuning_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="A TOML file of KEY = VALUE lines, as --set (--set wins).")
+@_tuning_options("A tuning key of the framework (protocol/README.md lists them), over the hello's; with "
+                  "--anchors/--waypoints the only way to describe the vehicle (e.g. n_prior_samples, accel_std).")
 def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, out, settings, tuning_file):
     """Run the server's pipeline over recorded lap logs (LAPS: lap_NNNN.msgpack files, in order).
 

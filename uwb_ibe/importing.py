@@ -253,13 +253,12 @@ def _flight_log(rec: Recording, t0: float, t1: float) -> dict:
             "est_eta": np.zeros(n)}
 
 
-def _truth_at(rec: Recording, t):
-    """(position, velocity, quaternion) of the ground truth at times t (linear interpolation;
-    velocity by central differences)."""
+def _truth_at(rec: Recording, t, velocity):
+    """(position, velocity, quaternion) of the ground truth at times t (linear interpolation);
+    ``velocity`` (Nt, 3) m/s: the truth's velocity at its own times (central differences, once)."""
     tt, p, q = rec.truth
     pos = np.stack([np.interp(t, tt, p[:, k]) for k in range(3)], axis=1)
-    vel_all = np.gradient(p, tt, axis=0)
-    vel = np.stack([np.interp(t, tt, vel_all[:, k]) for k in range(3)], axis=1)
+    vel = np.stack([np.interp(t, tt, velocity[:, k]) for k in range(3)], axis=1)
     idx = np.clip(np.searchsorted(tt, t), 0, tt.size - 1)
     return pos, vel, q[idx]
 
@@ -351,13 +350,14 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
                   "tuning": {"n_prior_samples": max(1, int(np.median(per_anchor))), "accel_std": config.accel_noise,
                              "gyro_std": config.gyro_noise, "uwb_std": config.uwb_noise, "baro_std": config.baro_noise}})
     truth_t, truth_p, truth_v, truth_q = [], [], [], []
+    velocity = np.gradient(rec.truth[1], rec.truth[0], axis=0) if rec.truth is not None else None
     for j, (t0, t1) in enumerate(zip(bounds[:-1], bounds[1:]), 1):
         lap = _flight_log(rec, t0, t1)
         m = (est_t > t0) & (est_t <= t1)
         lap.update(est_time=est_t[m], est_position=est_p[m], est_velocity=est_v[m], est_quaternion=est_q[m],
                    est_eta=est_eta[m])
         if rec.truth is not None:
-            p, v, q = _truth_at(rec, est_t[m])
+            p, v, q = _truth_at(rec, est_t[m], velocity)
             truth_t.append(est_t[m]), truth_p.append(p), truth_v.append(v), truth_q.append(q)
             if truth_in_logs:
                 lap.update(true_position=p, true_velocity=v, true_quaternion=q)
