@@ -11,10 +11,12 @@ taken from the firmware.
 
 The MAP range update with a robust measurement term is
 
-    x⁺ = argmin ½‖x − x⁻‖²_{P⁻¹} + c² ρ(r(x)/(cσ)),   r(x) = z − h(x),
+    x⁺ = argmin ½‖x − x⁻‖²_{P⁻¹} + c² ρ(r(x)/(c·s)),   r(x) = z − h(x),
 
-with σ = σ_uwb (``config.uwb_noise``, m) and the Geman–McClure function of a normalised
-residual u = e/c, e = r/σ:
+with s = √P_y the standard deviation of the innovation that the unscented transform predicts,
+P_y = H P⁻ Hᵀ + σ²_b + σ² (the state's spread of the sigma points' ranges, the bias profile's
+variance σ²_b if ``bias`` is set, and σ² = σ_uwb², ``config.uwb_noise`` m), and the
+Geman–McClure function of a normalised residual u = e/c, e = r/s:
 
     ρ(u) = (u²/2)/(1 + u²),   ψ(u) = ρ'(u) = u/(1 + u²)²,   w(u) = ψ(u)/u = 1/(1 + u²)².
 
@@ -24,24 +26,51 @@ outlier has almost no influence). Each IRLS step is a Kalman update from the sam
 the measurement variance inflated to σ²/w; the weight is re-evaluated from the residual at the
 current iterate:
 
-    x₀ = x⁻;  for j = 0 … iterations − 1:  w_j = w(r(x_j)/(cσ)),  x_{j+1} = UKF(x⁻, P⁻; σ²/w_j).
+    x₀ = x⁻;  for j = 0 … iterations − 1:  w_j = w(r(x_j)/(c·s)),  x_{j+1} = UKF(x⁻, P⁻; σ²/w_j).
+
+Why s and not σ_uwb: a residual is judged against what the filter expects it to be. With an
+uncertain state (after the start, after a stretch of rejected ranges, with a learned variance
+profile) a range several σ_uwb from the prediction can be entirely consistent, and judging it
+against σ_uwb alone rejects exactly the ranges that would correct the state; with s it is kept.
+For a well-converged filter H P Hᵀ ≪ σ², so P_y ≈ σ² and the rule is the σ_uwb rule. The same
+s, the prior's, normalises every iterate's residual: it is the uncertainty of the prediction
+the residual is measured against, and it does not depend on w (the reweighted innovation
+variance P_y − σ² + σ²/w would grow as w falls and make the weight a function of itself).
 
 The UKF statistics (ȳ, P_xy, P_y − σ²) do not depend on the noise, so the unscented transform
 (``onboard.estimator.unscented_range_update``, 2n sigma points (3-5)–(3-9)) runs once and every
 reweighted update is a scalar rescaling: with S_w = P_y − σ² + σ²/w and g = P_y/S_w,
-dx_w = g·dx, P_w = P⁻ − g(P⁻ − P⁺). The bias profile's variance σ²(η), if ``bias`` is set, stays
-un-weighted inside P_y; only Σuwb is inflated. r(x_j) uses h at the iterate's mean position,
+dx_w = g·dx, P_w = P⁻ − g(P⁻ − P⁺). The bias profile's variance σ²_b stays un-weighted inside
+P_y; only Σuwb is inflated. r(x_j) uses h at the iterate's mean position,
 ‖p_a − p_j‖ + b̄(η(p_j)).
 
-Defaults: ``scale`` c = 3.0 (in units of σ_uwb, so 0.15 m for σ_uwb = 0.05 m): for Gaussian
-LOS noise the M-estimator keeps ≈ 91 % asymptotic efficiency (c = 2: 78 %, c = 3.79: 95 %;
-(E ψ')²/E ψ² under N(0, 1)), while a range biased by 0.3 m (6σ, a typical NLOS error in the
-thesis's appendix A) gets w = 1/(1 + 4)² = 0.04 and by 0.5 m w ≈ 0.007; a 0.1 m residual keeps
-w ≈ 0.52. ``iterations`` = 3 (the firmware uses 2). Started from the prior, the iterates
-approach the IRLS fixed point from the down-weighted side (w_j grows): for a 1σ residual the
-final w ≈ 0.94–0.97 and the correction is within 3.5 % of the plain UKF's (0.5σ: 0.8 %); for a
-3σ residual w goes 0.25, 0.37, 0.43 (fixed point ≈ 0.47), so 3 iterations stay conservative;
-a gross outlier (20σ) keeps w < 1e-3 from the first iteration.
+Recovery: a redescending update cannot pull back an estimate that is already wrong by many s —
+every range then looks like an outlier, gets w ≈ 0 and the state is never corrected (nor, with
+a small process noise, does P grow fast enough to re-admit them). The estimator counts the
+consecutive updates whose final weight is below ``recovery_weight`` (``rejected_run``); when
+``recovery_after`` of them are in a row, the next update is applied un-weighted (w = 1, the
+plain UKF update of ``OnlineEstimator``), the count restarts from 0 and ``recoveries`` goes up
+by one. Any update with w ≥ ``recovery_weight`` resets the count, so one NLOS anchor among good
+ones never triggers it. ``recovery_after=None`` disables it.
+
+Defaults: ``scale`` c = 3.0 (in units of s, so 0.15 m for a converged filter with
+σ_uwb = 0.05 m, more while the state is uncertain). For Gaussian noise the M-estimator keeps
+≈ 91 % asymptotic efficiency (c = 2: 78 %, c = 3.79: 95 %; (E ψ')²/E ψ² under N(0, 1)); these
+figures are for e ~ N(0, 1), which is what the innovation normalised by s is for a consistent
+filter, and for a well-converged one s ≈ σ_uwb, so they are the figures of the σ_uwb rule. An
+innovation of 6 s (0.3 m for s = 0.05 m, a typical NLOS error in the thesis's appendix A) gets
+w = 1/(1 + 4)² = 0.04, of 10 s w ≈ 0.007; 2 s keeps w ≈ 0.48. ``iterations`` = 3 (the firmware
+uses 2). Started from the prior, the iterates approach the IRLS fixed point from the
+down-weighted side (w_j grows, the more the larger H P Hᵀ/σ² is, since the update then removes
+more of the residual): with H P Hᵀ = σ² (P_y = 2σ²) a 1 s residual gets w 0.81, 0.94, 0.94 and
+a correction within 3 % of the plain UKF's (0.5 s: 0.7 %), a 3 s residual w 0.25, 0.37, 0.43
+(fixed point ≈ 0.47), so 3 iterations stay conservative; for a converged filter (H P Hᵀ ≪ σ²)
+the residual barely changes between iterates and w ≈ w(e/c) of the first (1 s: 0.81, 3 s:
+0.26). A gross outlier (20 s) keeps w < 1e-3 from the first iteration. ``recovery_weight`` =
+0.1 (w < 0.1 is e > 1.47c ≈ 4.4 s: a range the update practically ignores) and
+``recovery_after`` = 40 ranges: about six rounds of setups A/B's 7 anchors (0.2 s at 200 Hz,
+0.6 s at A-real's 70 Hz), and fewer than the 45 of 50 far ranges at which the vehicle runner
+declares the flight lost, so a recovery is tried before that check can end the flight.
 """
 from __future__ import annotations
 
@@ -52,7 +81,10 @@ import numpy as np
 from onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
 
 __all__ = ["RobustEstimator", "geman_mcclure_rho", "geman_mcclure_psi", "geman_mcclure_weight",
-           "make_robust"]
+           "make_robust", "RECOVERY_AFTER", "RECOVERY_WEIGHT"]
+
+RECOVERY_AFTER = 40     # consecutive rejected updates before one is applied un-weighted
+RECOVERY_WEIGHT = 0.1   # a final weight below this counts as a rejection
 
 
 def geman_mcclure_rho(e, scale: float = 1.0):
@@ -77,24 +109,38 @@ def geman_mcclure_weight(e, scale: float = 1.0):
 class RobustEstimator(OnlineEstimator):
     """OnlineEstimator (section 3-1) with an IRLS Geman–McClure range update (see module doc).
 
-    Extra parameters: ``scale`` c (units of σ_uwb, default 3.0), ``iterations`` (IRLS steps,
-    default 3, >= 1). Prediction and barometer update are the parent's. After each
-    ``update_range``: ``last_weight`` (final w), ``last_innovation`` (z − ȳ of the prior, m).
+    Extra parameters: ``scale`` c (units of the innovation std s = √P_y, default 3.0),
+    ``iterations`` (IRLS steps, default 3, >= 1), ``recovery_after`` (consecutive rejected
+    updates before one is applied un-weighted, default ``RECOVERY_AFTER`` = 40; None: never),
+    ``recovery_weight`` (a final weight below it is a rejection, default ``RECOVERY_WEIGHT`` =
+    0.1). Prediction and barometer update are the parent's. After each ``update_range``:
+    ``last_weight`` (final w; 1 on a recovery), ``last_innovation`` (z − ȳ of the prior, m),
+    ``last_innovation_std`` (s, m); ``rejected_run`` (the current run of rejections) and
+    ``recoveries`` (un-weighted updates so far).
     """
 
     def __init__(self, path, anchor_positions, config: EstimatorConfig | None = None,
                  position=None, velocity=None, attitude=None, eta: float | None = None, *,
-                 scale: float = 3.0, iterations: int = 3):
+                 scale: float = 3.0, iterations: int = 3, recovery_after: int | None = RECOVERY_AFTER,
+                 recovery_weight: float = RECOVERY_WEIGHT):
         super().__init__(path, anchor_positions, config, position, velocity, attitude, eta)
         if not (math.isfinite(scale) and scale > 0.0):
-            raise ValueError(f"scale must be finite and > 0 (units of sigma_uwb), got {scale!r}")
+            raise ValueError(f"scale must be finite and > 0 (units of the innovation std), got {scale!r}")
         if int(iterations) < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations!r}")
+        if recovery_after is not None and int(recovery_after) < 1:
+            raise ValueError(f"recovery_after must be >= 1 or None (no recovery), got {recovery_after!r}")
+        if not (math.isfinite(recovery_weight) and 0.0 < recovery_weight <= 1.0):
+            raise ValueError(f"recovery_weight must be in (0, 1], got {recovery_weight!r}")
         self.scale = float(scale)
         self.iterations = int(iterations)
-        self._res_scale = self.scale * self.config.uwb_noise  # cσ, m
+        self.recovery_after = None if recovery_after is None else int(recovery_after)
+        self.recovery_weight = float(recovery_weight)
         self.last_weight = 1.0
         self.last_innovation = math.nan
+        self.last_innovation_std = math.nan
+        self.rejected_run = 0  # consecutive updates with final weight < recovery_weight
+        self.recoveries = 0    # updates applied un-weighted by the recovery
 
     def _bias_at(self, anchor: int):
         """(b̄, σ²) of ``anchor`` at sigma-point positions (k, 3) → ((k,), (k,)), or None."""
@@ -125,22 +171,30 @@ class RobustEstimator(OnlineEstimator):
         dx, P_post, innovation, P_y = unscented_range_update(
             p0, self.P, self.anchors[a], z, var, self._bias_at(a))
         S = P_y - var  # state (and bias-variance) part of the innovation variance
-        inv_cs = 1.0 / self._res_scale
-        g = 0.0  # x₀ = prior
-        w = 1.0
-        for _ in range(self.iterations):
-            u = (z - self._predicted_range(a, p0 + g * dx[:3])) * inv_cs
-            w = 1.0 / (1.0 + u * u) ** 2
-            g = P_y * w / (S * w + var)  # = P_y/S_w, safe for w → 0
+        if self.recovery_after is not None and self.rejected_run >= self.recovery_after:
+            # every range of the last recovery_after was rejected: this one un-weighted (plain UKF)
+            g = w = 1.0
+            self.rejected_run = 0
+            self.recoveries += 1
+        else:
+            inv_cs = 1.0 / (self.scale * math.sqrt(P_y))  # 1/(c·√P_y), the prior's P_y throughout
+            g = 0.0  # x₀ = prior
+            w = 1.0
+            for _ in range(self.iterations):
+                u = (z - self._predicted_range(a, p0 + g * dx[:3])) * inv_cs
+                w = 1.0 / (1.0 + u * u) ** 2
+                g = P_y * w / (S * w + var)  # = P_y/S_w, safe for w → 0
+            self.rejected_run = self.rejected_run + 1 if w < self.recovery_weight else 0
         self.P = self.P - g * (self.P - P_post)
         self._apply(g * dx)
         self.last_weight = w
         self.last_innovation = innovation
+        self.last_innovation_std = math.sqrt(P_y)
         return innovation
 
 
 def make_robust(path, anchors, config: EstimatorConfig | None = None, position=None,
                 **overrides) -> RobustEstimator:
-    """A RobustEstimator with the module's defaults (c = 3σ_uwb, 3 iterations); ``overrides``
-    go to the constructor."""
+    """A RobustEstimator with the module's defaults (c = 3 innovation stds, 3 iterations,
+    recovery after 40 rejected ranges); ``overrides`` go to the constructor."""
     return RobustEstimator(path, anchors, config, position=position, **overrides)

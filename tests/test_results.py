@@ -92,17 +92,18 @@ def test_results_resume_reuses_only_runs_with_the_same_key(tmp_path, monkeypatch
 
 
 def test_a_run_that_loses_the_vehicle_is_recorded_and_shown_as_lost():
-    """robust on A-real, seed 0, loses the vehicle in lap 2 (sim/README.md): run_one keeps the
-    lap before and where; the realistic section counts it as lost and averages the others."""
+    """robust on A-real, seed 2, loses the vehicle in lap 5 (its estimate runs off the path):
+    run_one keeps the laps before and where; the realistic section counts it as lost and
+    averages the others."""
     from uwb_ibe.compare import run_one
     from uwb_ibe.results import _realistic_section
 
-    doc = run_one("A-real", "robust", 0, 6)
-    assert doc["diverged"].startswith("lap 2 ") and len(doc["iterations"]) == 1
+    doc = run_one("A-real", "robust", 2, 6)
+    assert doc["diverged"].startswith("lap 5 ") and len(doc["iterations"]) == 4
     base = run_one("A-real", "base", 0, 3)
     docs = {"base A-real": [base], "base B-real": [base], "robust A-real": [doc]}
     lines = _realistic_section(docs, lambda name, labels, docs=None, title="": f"{name}.png")
     row = next(ln for ln in lines if ln.startswith("| A-real | robust"))
-    assert "| 0/1 | — |" in row and "seed 0: lap 2 at t" in row
+    assert "| 0/1 | — |" in row and "seed 2: lap 5 at t" in row
     row = next(ln for ln in lines if ln.startswith("| A-real | base"))
     assert "| 1/1 |" in row and "| 0 % | 0 % |" in row
