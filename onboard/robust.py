@@ -45,13 +45,22 @@ P_y; only Σuwb is inflated. r(x_j) uses h at the iterate's mean position,
 ‖p_a − p_j‖ + b̄(η(p_j)).
 
 Recovery: a redescending update cannot pull back an estimate that is already wrong by many s —
-every range then looks like an outlier, gets w ≈ 0 and the state is never corrected (nor, with
-a small process noise, does P grow fast enough to re-admit them). The estimator counts the
-consecutive updates whose final weight is below ``recovery_weight`` (``rejected_run``); when
-``recovery_after`` of them are in a row, the next update is applied un-weighted (w = 1, the
-plain UKF update of ``OnlineEstimator``), the count restarts from 0 and ``recoveries`` goes up
-by one. Any update with w ≥ ``recovery_weight`` resets the count, so one NLOS anchor among good
-ones never triggers it. ``recovery_after=None`` disables it.
+the ranges then look like outliers, get w ≈ 0 and the state is never corrected (nor, with a
+small process noise, does P grow fast enough to re-admit them). Not every range is rejected,
+though: an anchor whose line of sight is perpendicular to the error measures almost the same
+distance to the estimate as to the truth and still agrees (its update moves the state along its
+own line of sight, not back). The estimator therefore keeps, for the last ``recovery_window``
+weighted updates, whether each one's final weight was below ``recovery_weight`` (a rejection;
+``rejected_in_window`` counts them); when the window is full and at least ``recovery_share`` of
+it are rejections, the recovery is triggered: ``recoveries`` goes up by one, the window is
+emptied, and the next ``recovery_updates`` range updates are applied un-weighted (w = 1, the
+plain UKF update of ``OnlineEstimator``, exactly; ``plain_left`` counts those still to come).
+The un-weighted updates are not entered into the window, so the next trigger needs a full
+window of weighted updates again. One NLOS anchor among good ones (one in 7 rejected) is far
+below the share and never triggers it. ``recovery_window=None`` disables the recovery;
+``recovery_share=1`` with ``recovery_updates=1`` is the rule "after ``recovery_window``
+consecutive rejections, one un-weighted update" (the window is emptied at every trigger, so a
+full window of rejections is a run of that many in a row).
 
 Defaults: ``scale`` c = 3.0 (in units of s, so 0.15 m for a converged filter with
 σ_uwb = 0.05 m, more while the state is uncertain). For Gaussian noise the M-estimator keeps
@@ -66,14 +75,29 @@ more of the residual): with H P Hᵀ = σ² (P_y = 2σ²) a 1 s residual gets w 
 a correction within 3 % of the plain UKF's (0.5 s: 0.7 %), a 3 s residual w 0.25, 0.37, 0.43
 (fixed point ≈ 0.47), so 3 iterations stay conservative; for a converged filter (H P Hᵀ ≪ σ²)
 the residual barely changes between iterates and w ≈ w(e/c) of the first (1 s: 0.81, 3 s:
-0.26). A gross outlier (20 s) keeps w < 1e-3 from the first iteration. ``recovery_weight`` =
-0.1 (w < 0.1 is e > 1.47c ≈ 4.4 s: a range the update practically ignores) and
-``recovery_after`` = 40 ranges: about six rounds of setups A/B's 7 anchors (0.2 s at 200 Hz,
-0.6 s at A-real's 70 Hz), and fewer than the 45 of 50 far ranges at which the vehicle runner
-declares the flight lost, so a recovery is tried before that check can end the flight.
+0.26). A gross outlier (20 s) keeps w < 1e-3 from the first iteration.
+
+The recovery's defaults were chosen by flying the realistic setups (A-real, B-real, seeds 0–2,
+30 laps each; sim/README.md has the table). ``recovery_weight`` = 0.1 (w < 0.1 is e > 1.47c ≈
+4.4 s: a range the update practically ignores). ``recovery_window`` = 40 updates: about six
+rounds of setups A/B's 7 anchors (0.2 s at 200 Hz, 0.6 s at A-real's 70 Hz), and fewer than
+the 45 of 50 far ranges at which the vehicle runner declares the flight lost, so a recovery is
+tried before that check can end the flight. ``recovery_share`` = 0.75: the rule of 40
+*consecutive* rejections (share 1, one un-weighted update) lost the vehicle in 4 of those 6
+runs, since the anchors that still agree with a lost estimate break every run of rejections;
+with 75 % (30 of 40) and one round all 6 flew 30 laps (with 100 % and one round 4 of 6 were
+still lost); in a flight that is not lost the rejected share is mostly lower (0.38–0.53 of all
+ranges on A-real and B-real, where a recovery triggers 9–120 times in 30 laps; 0.05 on setup
+A, where it never triggers). ``recovery_updates`` = None, i.e. one per anchor: one round of the
+anchors, so the plain updates see every line of sight (one un-weighted update per trigger, with
+the 75 % share, still lost 2 of 6 runs). The price is that a triggered recovery also
+applies NLOS-biased ranges un-weighted, so on the realistic setups the robust update is worse
+than the plain estimator (``base``; MAE ξ over laps 10–30 +19 … +48 % on A-real, +62 … +115 %
+on B-real), while on setup A it stays better (about half of ``base``'s).
 """
 from __future__ import annotations
 
+import collections
 import math
 
 import numpy as np
@@ -81,9 +105,11 @@ import numpy as np
 from onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
 
 __all__ = ["RobustEstimator", "geman_mcclure_rho", "geman_mcclure_psi", "geman_mcclure_weight",
-           "make_robust", "RECOVERY_AFTER", "RECOVERY_WEIGHT"]
+           "make_robust", "RECOVERY_WINDOW", "RECOVERY_SHARE", "RECOVERY_UPDATES", "RECOVERY_WEIGHT"]
 
-RECOVERY_AFTER = 40     # consecutive rejected updates before one is applied un-weighted
+RECOVERY_WINDOW = 40    # weighted updates over which the share of rejections is taken
+RECOVERY_SHARE = 0.75   # share of rejections in a full window that triggers a recovery
+RECOVERY_UPDATES = None  # un-weighted updates per recovery; None: one per anchor (one round)
 RECOVERY_WEIGHT = 0.1   # a final weight below this counts as a rejection
 
 
@@ -110,37 +136,56 @@ class RobustEstimator(OnlineEstimator):
     """OnlineEstimator (section 3-1) with an IRLS Geman–McClure range update (see module doc).
 
     Extra parameters: ``scale`` c (units of the innovation std s = √P_y, default 3.0),
-    ``iterations`` (IRLS steps, default 3, >= 1), ``recovery_after`` (consecutive rejected
-    updates before one is applied un-weighted, default ``RECOVERY_AFTER`` = 40; None: never),
-    ``recovery_weight`` (a final weight below it is a rejection, default ``RECOVERY_WEIGHT`` =
-    0.1). Prediction and barometer update are the parent's. After each ``update_range``:
-    ``last_weight`` (final w; 1 on a recovery), ``last_innovation`` (z − ȳ of the prior, m),
-    ``last_innovation_std`` (s, m); ``rejected_run`` (the current run of rejections) and
-    ``recoveries`` (un-weighted updates so far).
+    ``iterations`` (IRLS steps, default 3, >= 1); the recovery: ``recovery_window`` (weighted
+    updates looked back over, default ``RECOVERY_WINDOW`` = 40; None: no recovery),
+    ``recovery_share`` (share of rejections in a full window that triggers it, in (0, 1],
+    default ``RECOVERY_SHARE`` = 0.75), ``recovery_updates`` (un-weighted updates per trigger,
+    >= 1, default ``RECOVERY_UPDATES`` = None: the number of anchors, one round),
+    ``recovery_weight`` (a final weight below it is a rejection, in (0, 1], default
+    ``RECOVERY_WEIGHT`` = 0.1); the module doc gives the reasons for each default. Prediction
+    and barometer update are the parent's. After each ``update_range``: ``last_weight`` (final
+    w; 1 for an un-weighted update), ``last_innovation`` (z − ȳ of the prior, m),
+    ``last_innovation_std`` (s, m); ``rejected_in_window`` (rejections among the window's
+    updates), ``plain_left`` (un-weighted updates still to come) and ``recoveries`` (triggers
+    so far).
     """
 
     def __init__(self, path, anchor_positions, config: EstimatorConfig | None = None,
                  position=None, velocity=None, attitude=None, eta: float | None = None, *,
-                 scale: float = 3.0, iterations: int = 3, recovery_after: int | None = RECOVERY_AFTER,
+                 scale: float = 3.0, iterations: int = 3,
+                 recovery_window: int | None = RECOVERY_WINDOW,
+                 recovery_share: float = RECOVERY_SHARE,
+                 recovery_updates: int | None = RECOVERY_UPDATES,
                  recovery_weight: float = RECOVERY_WEIGHT):
         super().__init__(path, anchor_positions, config, position, velocity, attitude, eta)
         if not (math.isfinite(scale) and scale > 0.0):
             raise ValueError(f"scale must be finite and > 0 (units of the innovation std), got {scale!r}")
         if int(iterations) < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations!r}")
-        if recovery_after is not None and int(recovery_after) < 1:
-            raise ValueError(f"recovery_after must be >= 1 or None (no recovery), got {recovery_after!r}")
+        if recovery_window is not None and int(recovery_window) < 1:
+            raise ValueError(f"recovery_window must be >= 1 or None (no recovery), got {recovery_window!r}")
+        if not (math.isfinite(recovery_share) and 0.0 < recovery_share <= 1.0):
+            raise ValueError(f"recovery_share must be in (0, 1], got {recovery_share!r}")
+        if recovery_updates is not None and int(recovery_updates) < 1:
+            raise ValueError(f"recovery_updates must be >= 1 or None (one per anchor), got {recovery_updates!r}")
         if not (math.isfinite(recovery_weight) and 0.0 < recovery_weight <= 1.0):
             raise ValueError(f"recovery_weight must be in (0, 1], got {recovery_weight!r}")
         self.scale = float(scale)
         self.iterations = int(iterations)
-        self.recovery_after = None if recovery_after is None else int(recovery_after)
+        self.recovery_window = None if recovery_window is None else int(recovery_window)
+        self.recovery_share = float(recovery_share)
+        self.recovery_updates = len(self.anchors) if recovery_updates is None else int(recovery_updates)
         self.recovery_weight = float(recovery_weight)
+        # rejections in a full window that trigger: ⌈share·window⌉ (the rounding guards 0.7·40 = 28.000…04)
+        self._trigger_count = (None if self.recovery_window is None
+                               else max(1, math.ceil(round(self.recovery_share * self.recovery_window, 9))))
+        self._window = collections.deque(maxlen=self.recovery_window or 1)  # True: rejected
+        self.rejected_in_window = 0
+        self.plain_left = 0
+        self.recoveries = 0
         self.last_weight = 1.0
         self.last_innovation = math.nan
         self.last_innovation_std = math.nan
-        self.rejected_run = 0  # consecutive updates with final weight < recovery_weight
-        self.recoveries = 0    # updates applied un-weighted by the recovery
 
     def _bias_at(self, anchor: int):
         """(b̄, σ²) of ``anchor`` at sigma-point positions (k, 3) → ((k,), (k,)), or None."""
@@ -171,11 +216,20 @@ class RobustEstimator(OnlineEstimator):
         dx, P_post, innovation, P_y = unscented_range_update(
             p0, self.P, self.anchors[a], z, var, self._bias_at(a))
         S = P_y - var  # state (and bias-variance) part of the innovation variance
-        if self.recovery_after is not None and self.rejected_run >= self.recovery_after:
-            # every range of the last recovery_after was rejected: this one un-weighted (plain UKF)
-            g = w = 1.0
-            self.rejected_run = 0
+        if (self.plain_left == 0 and self._trigger_count is not None
+                and len(self._window) == self.recovery_window
+                and self.rejected_in_window >= self._trigger_count):
+            # at least recovery_share of the last recovery_window were rejected: a recovery
             self.recoveries += 1
+            self.plain_left = self.recovery_updates
+            self._window.clear()
+            self.rejected_in_window = 0
+        if self.plain_left > 0:
+            # un-weighted: the plain UKF update of OnlineEstimator.update_range, bit for bit
+            self.plain_left -= 1
+            self.P = P_post
+            self._apply(dx)
+            w = 1.0
         else:
             inv_cs = 1.0 / (self.scale * math.sqrt(P_y))  # 1/(c·√P_y), the prior's P_y throughout
             g = 0.0  # x₀ = prior
@@ -184,9 +238,14 @@ class RobustEstimator(OnlineEstimator):
                 u = (z - self._predicted_range(a, p0 + g * dx[:3])) * inv_cs
                 w = 1.0 / (1.0 + u * u) ** 2
                 g = P_y * w / (S * w + var)  # = P_y/S_w, safe for w → 0
-            self.rejected_run = self.rejected_run + 1 if w < self.recovery_weight else 0
-        self.P = self.P - g * (self.P - P_post)
-        self._apply(g * dx)
+            if self._trigger_count is not None:
+                rejected = w < self.recovery_weight
+                if len(self._window) == self.recovery_window:
+                    self.rejected_in_window -= self._window[0]
+                self._window.append(rejected)
+                self.rejected_in_window += rejected
+            self.P = self.P - g * (self.P - P_post)
+            self._apply(g * dx)
         self.last_weight = w
         self.last_innovation = innovation
         self.last_innovation_std = math.sqrt(P_y)
@@ -195,6 +254,7 @@ class RobustEstimator(OnlineEstimator):
 
 def make_robust(path, anchors, config: EstimatorConfig | None = None, position=None,
                 **overrides) -> RobustEstimator:
-    """A RobustEstimator with the module's defaults (c = 3 innovation stds, 3 iterations,
-    recovery after 40 rejected ranges); ``overrides`` go to the constructor."""
+    """A RobustEstimator with the module's defaults (c = 3 innovation stds, 3 iterations; a
+    recovery of one round of un-weighted updates when 75 % of the last 40 were rejected);
+    ``overrides`` go to the constructor."""
     return RobustEstimator(path, anchors, config, position=position, **overrides)

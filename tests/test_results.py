@@ -91,19 +91,39 @@ def test_results_resume_reuses_only_runs_with_the_same_key(tmp_path, monkeypatch
     assert (tmp_path / "results.md").exists() and "wrote" in res.output
 
 
+def _a_real_unflyable_after(lap: int, bias_per_m: float = 0.5):
+    """A-real's (obstacles, changes) with one more box, an enclosure 1 m beyond every anchor with
+    ``bias_per_m`` and no noise, parked 1 km away and moved over the arena once ``lap`` laps are
+    flown: from then on every range reads 50 % long (for bias_per_m 0.5), which no position
+    agrees with — a flight no estimator survives (base and robust both lose it in the next lap)."""
+    from sim.scenario import ObstacleChange, Obstacles, load_scenario
+
+    sc = load_scenario("A-real")
+    o = sc.obstacles
+    lo, hi = sc.anchor_positions.min(0) - 1.0, sc.anchor_positions.max(0) + 1.0
+    park = np.array([1000.0, 0.0, 0.0])
+    obstacles = Obstacles(names=o.names + ("enclosure",), lower=np.vstack([o.lower, lo + park]),
+                          upper=np.vstack([o.upper, hi + park]), bias_per_m=np.r_[o.bias_per_m, bias_per_m],
+                          noise_per_m=np.r_[o.noise_per_m, 0.0], random_per_m=np.r_[o.random_per_m, 0.0],
+                          random_skew=np.r_[o.random_skew, 0.0], random_tail=np.r_[o.random_tail, 0.0])
+    return (("obstacles", obstacles), ("changes", sc.changes + (ObstacleChange(lap, len(o.names), -park),)))
+
+
 def test_a_run_that_loses_the_vehicle_is_recorded_and_shown_as_lost():
-    """robust on A-real, seed 2, loses the vehicle in lap 5 (its estimate runs off the path):
-    run_one keeps the laps before and where; the realistic section counts it as lost and
+    """robust on A-real, seed 2, with every range 50 % long from lap 4 on (an enclosure moved
+    over the arena after lap 3: a flight no estimator survives) loses the vehicle in lap 4:
+    run_one keeps the 3 laps before it and where; the realistic section counts it as lost and
     averages the others."""
     from uwb_ibe.compare import run_one
     from uwb_ibe.results import _realistic_section
 
-    doc = run_one("A-real", "robust", 2, 6)
-    assert doc["diverged"].startswith("lap 5 ") and len(doc["iterations"]) == 4
+    doc = run_one("A-real", "robust", 2, 6, variant=_a_real_unflyable_after(3))
+    assert doc["diverged"].startswith("lap 4 ") and len(doc["iterations"]) == 3
+    assert [r["iteration"] for r in doc["iterations"]] == [1, 2, 3] and all(r["mae_p"] < 1.0 for r in doc["iterations"])
     base = run_one("A-real", "base", 0, 3)
     docs = {"base A-real": [base], "base B-real": [base], "robust A-real": [doc]}
     lines = _realistic_section(docs, lambda name, labels, docs=None, title="": f"{name}.png")
     row = next(ln for ln in lines if ln.startswith("| A-real | robust"))
-    assert "| 0/1 | — |" in row and "seed 2: lap 5 at t" in row
+    assert "| 0/1 | — |" in row and "seed 2: lap 4 at t" in row
     row = next(ln for ln in lines if ln.startswith("| A-real | base"))
     assert "| 1/1 |" in row and "| 0 % | 0 % |" in row

@@ -5,8 +5,11 @@ differences; the update against an IRLS written here over a brute-force 2n-point
 Cholesky factor, every iteration re-run from the prior with Σuwb/w, the residual normalised by
 the brute-force UKF's own innovation std √P_y); the plain OnlineEstimator for small residuals,
 for residuals large against σ_uwb but small against an uncertain state's innovation std, for
-gross outliers and for the recovery's un-weighted update; a static hover with one biased
-anchor; an estimator lost by 2 m with a small covariance, with and without the recovery.
+gross outliers and (bit for bit) for the recovery's un-weighted updates; the recovery's
+trigger (the share of rejections in a full window) on crafted sequences of rejected and
+accepted ranges; an estimate lost by 2 m with a small covariance where one anchor still
+agrees, under the windowed rule, the rule of consecutive rejections and none, with and without
+a hover IMU; a static hover with one biased anchor.
 """
 
 import math
@@ -15,7 +18,7 @@ import numpy as np
 import pytest
 
 from onboard.estimator import EstimatorConfig, OnlineEstimator
-from onboard.robust import (RECOVERY_AFTER, RobustEstimator, geman_mcclure_psi, geman_mcclure_rho,
+from onboard.robust import (RECOVERY_SHARE, RECOVERY_WINDOW, RobustEstimator, geman_mcclure_psi, geman_mcclure_rho,
                             geman_mcclure_weight, make_robust)
 from protocol.path import ReferencePath
 
@@ -166,7 +169,7 @@ def test_gross_outlier_barely_moves_the_state(path):
         assert abs(innov - 20.0 * s) < 0.05
         np.testing.assert_allclose(rob.last_innovation_std, s, rtol=1e-6)
         assert rob.last_weight < 1e-3
-        assert rob.rejected_run == 1 and rob.recoveries == 0
+        assert rob.rejected_in_window == 1 and rob.recoveries == 0
         ratios.append(np.linalg.norm(rob.p - p0) / np.linalg.norm(plain.p - p0))
     assert max(ratios) < 0.01
     assert np.linalg.norm(plain.p - p0) > 0.01  # the plain update does move a lot
@@ -197,58 +200,184 @@ def test_residual_large_against_sigma_uwb_but_small_against_innovation_std(path)
         np.testing.assert_allclose(rob.P, plain.P, rtol=0, atol=0.01 * np.abs(P - plain.P).max())
 
 
-def test_recovery_update_is_the_plain_update_and_resets_the_count(path):
-    """After recovery_after consecutive rejections the next update is the plain UKF's exactly;
-    an accepted update resets the run."""
-    rng = np.random.default_rng(5)
-    rob, plain = pair(path, rng, recovery_after=4)
-    p0 = rob.p.copy()
-    far = lambda a: float(np.linalg.norm(ANCHORS[a] - rob.p)) + 1.5  # noqa: E731
-    for k in range(3):
-        rob.update_range(k, far(k))
-    assert rob.rejected_run == 3
-    rob.update_range(0, float(np.linalg.norm(ANCHORS[0] - rob.p)))  # consistent: accepted
-    assert rob.rejected_run == 0 and rob.last_weight > 0.9
-    for k in range(4):
-        rob.update_range(k, far(k))
-        assert rob.last_weight < 0.1
-    assert rob.rejected_run == 4 and rob.recoveries == 0
-    plain.p, plain.v, plain.R, plain.P = rob.p.copy(), rob.v.copy(), rob.R.copy(), rob.P.copy()
-    z = far(5)
-    rob.update_range(5, z)
-    plain.update_range(5, z)
-    assert rob.recoveries == 1 and rob.rejected_run == 0 and rob.last_weight == 1.0
-    np.testing.assert_allclose(rob.p, plain.p, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(rob.v, plain.v, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(rob.P, plain.P, rtol=0, atol=1e-14)
-    assert np.linalg.norm(rob.p - p0) > 0.05
-    rob.update_range(6, far(6))  # rejected again: the run restarts from 1
-    assert rob.rejected_run == 1 and rob.recoveries == 1
+# ------------------------------------------------------------------ 3. the recovery
 
 
-@pytest.mark.parametrize("recovery_after", [RECOVERY_AFTER, None])
-def test_recovery_brings_back_an_estimate_lost_by_2_m(path, recovery_after):
-    """Estimate 2 m from the truth with a small covariance (position std 3 cm), 3000 consistent
-    noisy ranges from the true position round robin over the seven anchors (updates only, so P
-    cannot grow back): every range is an outlier to the estimate. With the recovery the
-    un-weighted updates walk it back (< 0.3 m, then the ordinary updates take over: < 0.1 m);
-    without it the estimate stays > 1 m away."""
+CONSECUTIVE = {"recovery_share": 1.0, "recovery_updates": 1}  # the rule "40 rejected in a row, then one plain"
+
+
+def _far(est, a, offset=1.5):
+    """A range to anchor a that the estimate rejects: offset (m) beyond its predicted range."""
+    return float(np.linalg.norm(ANCHORS[a] - est.p)) + offset
+
+
+def _near(est, a):
+    """A range to anchor a that agrees with the estimate (residual 0: w = 1)."""
+    return float(np.linalg.norm(ANCHORS[a] - est.p))
+
+
+def _feed(est, pattern, start=0):
+    """Weighted updates round robin from anchor ``start``: 'r' a rejected range, 'a' an accepted
+    one; asserts each got the weight it was meant to get."""
+    for k, c in enumerate(pattern):
+        a = (start + k) % 7
+        est.update_range(a, _far(est, a) if c == "r" else _near(est, a))
+        assert (est.last_weight < 0.1) if c == "r" else (est.last_weight > 0.9), (k, c, est.last_weight)
+
+
+@pytest.mark.parametrize("accepted", [10, 11])
+def test_recovery_triggers_at_the_share_of_a_full_window(path, accepted):
+    """Window 40, share 0.75: a full window with 30 rejections (10 accepted, spread over it)
+    triggers a recovery at the next update, one with 29 does not (until the window has slid on
+    to 30); fewer than 40 updates never trigger, however many were rejected."""
+    rng = np.random.default_rng(11)
+    rob, _ = pair(path, rng)
+    assert (rob.recovery_window, rob.recovery_share, rob.recovery_updates) == (40, 0.75, 7)
+    _feed(rob, "r" * 39)  # 39 rejections in a row, window not full yet: nothing
+    assert rob.rejected_in_window == 39 and rob.recoveries == 0 and rob.plain_left == 0
+    rob, _ = pair(path, rng)
+    pattern = ["r"] * 40
+    for k in np.linspace(0, 39, accepted).round().astype(int):
+        pattern[k] = "a"
+    assert pattern.count("a") == accepted
+    _feed(rob, pattern)
+    assert rob.rejected_in_window == 40 - accepted and rob.recoveries == 0
+    rob.update_range(5, _far(rob, 5))  # the 41st: the window before it decides
+    if accepted == 10:
+        assert rob.recoveries == 1 and rob.last_weight == 1.0 and rob.plain_left == 6
+        assert rob.rejected_in_window == 0  # the window was emptied
+    else:
+        assert rob.recoveries == 0 and rob.last_weight < 0.1 and rob.plain_left == 0
+        # the window slides: the oldest (accepted) left, a rejection came in, so 30 now …
+        assert rob.rejected_in_window == 30
+        rob.update_range(6, _far(rob, 6))  # … and the next update is a recovery
+        assert rob.recoveries == 1 and rob.last_weight == 1.0
+
+
+@pytest.mark.parametrize("recovery_updates", [None, 3])
+def test_recovery_applies_the_plain_update_n_times_then_weights_again(path, recovery_updates):
+    """Once triggered, the next recovery_updates (default: one per anchor, 7) updates are
+    onboard.estimator's plain UKF update bit for bit (with a bias profile set, so its path is
+    covered too), however far the range; then the weighted update resumes, the emptied window
+    must fill again (40 weighted updates) before the next trigger, and ``recoveries`` counts
+    the triggers."""
+    from onboard.link import profiles_from_update
+
+    rng = np.random.default_rng(12)
+    rob, plain = pair(path, rng, recovery_updates=recovery_updates)
+    body = {"parametrization": "piecewise_linear", "n_basis": 8,
+            "theta_mean": rng.uniform(-0.2, 0.3, (7, 8)), "theta_var": rng.uniform(0.002, 0.03, (7, 8))}
+    rob.bias = plain.bias = profiles_from_update(body, path.length, ("mean", "variance"))
+    n = 7 if recovery_updates is None else recovery_updates
+    _feed(rob, "r" * 40)
+    for trigger in (1, 2):  # the first update of each block triggers (the window before it is full)
+        p_before = rob.p.copy()
+        for k in range(n):
+            plain.p, plain.v, plain.R, plain.P = rob.p.copy(), rob.v.copy(), rob.R.copy(), rob.P.copy()
+            plain.eta = rob.eta
+            a = (3 + k) % 7
+            z = _far(rob, a, 1.0)
+            assert rob.update_range(a, z) == plain.update_range(a, z)
+            assert rob.recoveries == trigger and rob.last_weight == 1.0 and rob.plain_left == n - 1 - k
+            np.testing.assert_array_equal(rob.p, plain.p)
+            np.testing.assert_array_equal(rob.v, plain.v)
+            np.testing.assert_array_equal(rob.R, plain.R)
+            np.testing.assert_array_equal(rob.P, plain.P)
+        assert np.linalg.norm(rob.p - p_before) > 0.1  # the plain updates did move it
+        rob.update_range(1, _far(rob, 1))  # weighted again
+        assert rob.last_weight < 0.1 and rob.recoveries == trigger and rob.rejected_in_window == 1
+        _feed(rob, "r" * 38, start=2)  # 39 weighted since the trigger: no new one yet
+        assert rob.recoveries == trigger and rob.rejected_in_window == 39
+        rob.update_range(5, _far(rob, 5))  # the 40th fills the window; the next update triggers
+        assert rob.recoveries == trigger and rob.last_weight < 0.1 and rob.rejected_in_window == 40
+    assert rob.recoveries == 2
+
+
+def test_share_one_and_one_update_is_the_consecutive_rule(path):
+    """recovery_share=1, recovery_updates=1: a window of 40 with one accepted range never
+    triggers; 40 rejections in a row do, for exactly one plain update, after which the run
+    starts again from 0."""
+    rob, _ = pair(path, np.random.default_rng(14), **CONSECUTIVE)
+    _feed(rob, "r" * 39 + "a" + "r" * 39)
+    assert rob.recoveries == 0 and rob.rejected_in_window == 39
+    _feed(rob, "r")  # the 40th in a row
+    rob.update_range(3, _far(rob, 3))
+    assert rob.recoveries == 1 and rob.last_weight == 1.0 and rob.plain_left == 0
+    _feed(rob, "r" * 40, start=4)  # weighted again at once; 40 more in a row needed
+    assert rob.recoveries == 1
+    rob.update_range(2, _far(rob, 2))
+    assert rob.recoveries == 2 and rob.last_weight == 1.0
+
+
+def test_recovery_none_disables_it(path):
+    rob, _ = pair(path, np.random.default_rng(13), recovery_window=None)
+    _feed(rob, "r" * 200)
+    assert rob.recoveries == 0 and rob.plain_left == 0 and rob.rejected_in_window == 0
+
+
+def _lost_by_2_m(path, direction_deg, predict, **kw):
+    """Estimate 2 m from a hovering truth (horizontal, ``direction_deg``) with a small
+    covariance (position std 3 cm), 3000 steps of consistent noisy ranges (σ = 5 cm) from the
+    true position round robin over the seven anchors; with ``predict`` a hover IMU (small
+    noise: accelerometer 0.5 m/s² per sample, as the realistic setups'), else updates only.
+    Returns the estimator, its final error (m), the weights and the longest run of rejections
+    before its first recovery (all of them if none)."""
     p_true = path.position(2.0)[0]
-    est = RobustEstimator(path, ANCHORS, position=p_true + np.array([2.0, 0.0, 0.0]),
-                          recovery_after=recovery_after)
+    d = 2.0 * np.array([math.cos(math.radians(direction_deg)), math.sin(math.radians(direction_deg)), 0.0])
+    cfg = EstimatorConfig(accel_noise=0.5, gyro_noise=0.01)
+    est = RobustEstimator(path, ANCHORS, cfg, position=p_true + d, **kw)
     est.P = np.diag([0.03 ** 2] * 3 + [0.05 ** 2] * 3 + [0.02 ** 2] * 3)
     rng = np.random.default_rng(0)
-    weights = []
+    weights, run, longest = [], 0, 0
     for i in range(3000):
+        if predict:
+            est.predict(np.array([0.0, 0.0, 9.81]) + rng.normal(0.0, 0.5 / math.sqrt(5), 3),
+                        rng.normal(0.0, 0.01 / math.sqrt(5), 3), 0.005)
         a = i % 7
         est.update_range(a, float(np.linalg.norm(ANCHORS[a] - p_true)) + rng.normal(0.0, 0.05))
         weights.append(est.last_weight)
-    err = float(np.linalg.norm(est.p - p_true))
-    assert max(weights[:recovery_after or 40]) < 0.1  # the premise: all rejected at first
-    if recovery_after is None:
-        assert est.recoveries == 0 and err > 1.0
-    else:
-        assert est.recoveries >= 1 and err < 0.1
+        if est.recoveries == 0:
+            run = run + 1 if est.last_weight < 0.1 else 0
+            longest = max(longest, run)
+    return est, float(np.linalg.norm(est.p - p_true)), np.array(weights), longest
+
+
+@pytest.mark.parametrize("direction,windowed_err", [(240, 0.1), (135, 0.4), (300, 0.4)])
+def test_lost_estimate_with_one_agreeing_anchor_windowed_recovers_consecutive_never_triggers(
+        path, direction, windowed_err):
+    """Lost by 2 m in a direction where one of the seven anchors (its line of sight about
+    perpendicular to the error) still agrees with the estimate: 6 of 7 ranges rejected (> 75 %),
+    but no run of 40 in a row. Updates only, so P cannot grow. The consecutive rule never
+    triggers and the estimate stays > 1.1 m off; the windowed rule triggers at the 41st update
+    and its round of plain updates brings it back (240°: < 0.1 m, the ordinary updates take
+    over; 135°, 300°: within 0.4 m — from a 3 cm covariance one round removes only part of the
+    error and, with P unable to grow, the rest stays; the hover test below has process noise)."""
+    est_c, err_c, w_c, longest_c = _lost_by_2_m(path, direction, False, **CONSECUTIVE)
+    est_w, err_w, w_w, _ = _lost_by_2_m(path, direction, False)
+    # the premise: at the start more than 75 % are rejected, but the agreeing anchor breaks every run
+    assert 0.8 <= np.mean(w_c[:40] < 0.1) < 1.0 and np.mean(w_w[:40] < 0.1) >= 0.8
+    assert longest_c < 40
+    assert est_c.recoveries == 0 and err_c > 1.1
+    assert est_w.recoveries >= 1 and w_w[40] == 1.0 and err_w < windowed_err
+    assert err_w < 0.3 * err_c
+
+
+def test_lost_hovering_estimate_windowed_recovers_in_every_direction(path):
+    """The same 2 m error with a hover IMU of small noise in seven directions: without a
+    recovery the estimate runs away (> 5 m: its velocity is never corrected); the consecutive
+    rule triggers only once everything is rejected and still ends lost (> 1 m) in some; the
+    windowed rule brings every one back to < 0.1 m."""
+    errs = {"windowed": [], "consecutive": [], "none": []}
+    for direction in (0, 45, 90, 135, 180, 240, 300):
+        errs["windowed"].append(_lost_by_2_m(path, direction, True)[1])
+        errs["consecutive"].append(_lost_by_2_m(path, direction, True, **CONSECUTIVE)[1])
+        errs["none"].append(_lost_by_2_m(path, direction, True, recovery_window=None)[1])
+    assert min(errs["none"]) > 5.0
+    assert max(errs["consecutive"]) > 1.0
+    assert max(errs["windowed"]) < 0.1
+
+
+# ------------------------------------------------------------------ 4. in use
 
 
 def test_hover_with_biased_anchor_beats_online_estimator(path):
@@ -281,10 +410,14 @@ def test_options_and_factory(path):
     assert isinstance(est, RobustEstimator) and est.scale == 2.0 and est.iterations == 2
     assert RobustEstimator(path, ANCHORS, position=p0).scale == 3.0
     est = RobustEstimator(path, ANCHORS, position=p0)
-    assert est.recovery_after == RECOVERY_AFTER == 40 and est.recovery_weight == 0.1
-    assert est.recoveries == 0 and est.rejected_run == 0
-    assert RobustEstimator(path, ANCHORS, position=p0, recovery_after=None).recovery_after is None
-    for bad in ({"scale": 0.0}, {"scale": float("nan")}, {"iterations": 0}, {"recovery_after": 0},
-                {"recovery_weight": 0.0}, {"recovery_weight": 1.5}, {"recovery_weight": float("nan")}):
+    assert est.recovery_window == RECOVERY_WINDOW == 40 and est.recovery_share == RECOVERY_SHARE == 0.75
+    assert est.recovery_updates == len(ANCHORS) and est.recovery_weight == 0.1
+    assert RobustEstimator(path, ANCHORS[:5], position=p0).recovery_updates == 5  # one round, whatever the count
+    assert est.recoveries == 0 and est.rejected_in_window == 0 and est.plain_left == 0
+    assert RobustEstimator(path, ANCHORS, position=p0, recovery_window=None).recovery_window is None
+    for bad in ({"scale": 0.0}, {"scale": float("nan")}, {"iterations": 0}, {"recovery_window": 0},
+                {"recovery_share": 0.0}, {"recovery_share": 1.01}, {"recovery_share": float("nan")},
+                {"recovery_updates": 0}, {"recovery_weight": 0.0}, {"recovery_weight": 1.5},
+                {"recovery_weight": float("nan")}):
         with pytest.raises(ValueError):
             RobustEstimator(path, ANCHORS, position=p0, **bad)
