@@ -10,12 +10,13 @@ and diagnostics. The session feeds the errors to the RLS filter (``offboard.rls`
   ranges, and p(t_k) is that trajectory — for every range, reliable or not. No ground truth.
 * ``ribe-var`` — the same errors; the vehicle uses only the variance profile (F-3).
 * ``ribe-const`` — the errors replaced by their mean per anchor, so the RLS filter learns a
-  constant bias (F-4); the vehicle uses only the mean.
+  constant bias (F-4), with one variance per anchor (the thesis applies only the mean).
 * ``ibe`` — chapter 5: the MAP over all ranges with a bias trajectory per anchor (N_c = 6 or 8
   control points, tuning ``bias_control_points``), errors of all ranges from its trajectory.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,12 +25,22 @@ __all__ = ["RangeErrors", "LapRejected", "PIPELINES", "positions_at", "range_err
 
 
 class LapRejected(ValueError):
-    """The lap cannot be used (the reason says why); the previous θ is kept."""
+    """The lap cannot be used (the reason says why); the previous θ is kept. ``diagnostics``:
+    what was measured on the way (e.g. the MAP's conditioning), reported with the reason."""
+
+    def __init__(self, reason: str, diagnostics: dict | None = None):
+        super().__init__(reason)
+        self.diagnostics = dict(diagnostics or {})
 
 
 @dataclass
 class RangeErrors:
-    """B(j): anchor (M,) int, eta (M,) m, error (M,) m; baro_offset m; diagnostics; timings s."""
+    """B(j): anchor (M,) int, eta (M,) m, error (M,) m; baro_offset m; diagnostics; timings s.
+
+    antenna_offset (A,) m: the lap's constant offset per anchor (RIBE's MAP), which the session
+    keeps for the next lap's classifier and MAP prior; squared_residual (M,) m²: if set, the
+    targets of the variance filter instead of (e − b̄(η))² (ribe-const: one variance per anchor).
+    """
 
     anchor: np.ndarray
     eta: np.ndarray
@@ -39,6 +50,8 @@ class RangeErrors:
     timings: dict = field(default_factory=dict)
     trajectory: object = None          # the MAP result (RIBE, IBE), for replay outputs
     reliable: np.ndarray | None = None  # (M,) the classifier's verdict (RIBE)
+    antenna_offset: np.ndarray | None = None
+    squared_residual: np.ndarray | None = None
 
 
 def positions_at(times, sample_times, positions) -> np.ndarray:
@@ -93,22 +106,48 @@ def _truth_at(log, times):
     return positions_at(times, log["est_time"], log["true_position"])
 
 
+#: Levenberg–Marquardt iterations of the Huber stage (IRLS converges linearly where many ranges
+#: sit on the loss's linear part; 10 left 1 of 12 measured laps of A-real/B-real unconverged)
+ROBUST_MAX_ITERATIONS = 20
+
+
 def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
     """The spline MAP (6-9)/(5-9) of one lap on the ranges ``selected`` (bool (Nr,)), from the
-    onboard estimates (or ``start`` = (time, position, quaternion)); imu = average_imu(...)."""
+    onboard estimates (or ``start`` = (time, position, quaternion)); imu = average_imu(...).
+    RIBE (bias_control_points 0): the antenna offsets held by a prior of std ``offset_prior_std``
+    on the session's learned offsets once it has some, and the Huber loss ``huber_scale``."""
     from offboard.spline_map import MapProblem, solve_map
 
     tun = session.tuning
     t_imu, acc, gyr, count = imu
+    if bias_control_points:
+        prior_std, prior_mean = float(tun.bias_prior_std), None
+    else:
+        learned = getattr(session, "antenna_offset", None)
+        prior_std = float(getattr(tun, "offset_prior_std", 0.0)) if learned is not None else 0.0
+        prior_mean = learned
     problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
                          log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
                          accel_std=tun.accel_std, gyro_std=tun.gyro_std, uwb_std=tun.uwb_std,
                          baro_std=tun.baro_std, attitude_prior_std=tun.attitude_prior_std,
-                         bias_control_points=bias_control_points,
-                         range_bias_prior_std=float(tun.bias_prior_std) if bias_control_points else 0.0)
+                         bias_control_points=bias_control_points, range_bias_prior_std=prior_std,
+                         range_bias_prior_mean=prior_mean,
+                         robust_scale=0.0 if bias_control_points else float(getattr(tun, "huber_scale", 0.0)))
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
-    return solve_map(problem, p, q, t, baro_offset=session.baro_offset if baro_offset is None else baro_offset,
-                     knot_spacing=tun.knot_spacing)
+    o_bar = session.baro_offset if baro_offset is None else baro_offset
+    if problem.robust_scale > 0:
+        # least squares first, then the Huber loss from its solution: started far from the
+        # optimum (offsets of 6 σ_uwb, a barometer offset still to find) the Huber loss treats
+        # whole anchors as outliers and settles on a shifted trajectory (measured on A-real:
+        # median error 0.19 m against 0.07 m from the least-squares start)
+        first = solve_map(dataclasses.replace(problem, robust_scale=0.0), p, q, t, baro_offset=o_bar,
+                          knot_spacing=tun.knot_spacing)
+        t = log["est_time"]
+        p, q, o_bar = first.position(t), first.quaternion(t), first.baro_offset
+        initial = first.antenna_offset if not bias_control_points else first.bias_control.ravel()
+        return solve_map(problem, p, q, t, baro_offset=o_bar, initial_bias=initial, knot_spacing=tun.knot_spacing,
+                         max_iterations=ROBUST_MAX_ITERATIONS)
+    return solve_map(problem, p, q, t, baro_offset=o_bar, knot_spacing=tun.knot_spacing)
 
 
 def _lap_imu(session, log):
@@ -125,18 +164,47 @@ def _errors_from_map(session, log, result):
     if not result.converged:
         raise LapRejected(f"the spline MAP did not converge in {result.iterations} iterations "
                           f"(cost {result.cost[0]:.0f} → {result.cost[-1]:.0f})")
+    diag = {"map_converged": True, "map_iterations": int(result.iterations),
+            "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
+            **{f"map_rms_{k}": v for k, v in result.rms.items()}, **map_plausibility(session, log, result)}
     p = result.position(log["range_time"])
     e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
     eta = session.path.closest(p).eta
-    diag = {"map_converged": True, "map_iterations": int(result.iterations),
-            "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
-            **{f"map_rms_{k}": v for k, v in result.rms.items()}}
     truth = _truth_at(log, log["range_time"])
     if truth is not None:
         err = np.linalg.norm(p - truth, axis=1)
         diag["map_position_error_median"] = float(np.median(err))
         diag["map_position_error_p95"] = float(np.percentile(err, 95))
     return eta, e, diag
+
+
+def map_plausibility(session, log, result) -> dict:
+    """The MAP's departure from the onboard estimate and its conditioning, as diagnostics
+    (m): ``map_departure_median``/``_p95`` — ‖p_MAP(t) − p_onboard(t)‖ over the estimator samples;
+    ``map_translation_std_x/y/z`` — the std of a common shift of the trajectory
+    (``MapResult.translation_std``); ``map_offset_std_max``, ``map_baro_offset_std``. Raises
+    LapRejected (with them) when the departure's 95th percentile exceeds ``max_map_departure`` or
+    a translation std exceeds ``max_translation_std`` (frameworks whose tuning has these keys):
+    an onboard estimate that flew the lap is rarely a metre off everywhere, and a MAP that can
+    shift the whole lap freely has put the shift into the offsets."""
+    departure = np.linalg.norm(result.position(log["est_time"]) - log["est_position"], axis=1)
+    diag = {"map_departure_median": float(np.median(departure)),
+            "map_departure_p95": float(np.percentile(departure, 95)),
+            **{f"map_translation_std_{c}": float(v) for c, v in zip("xyz", result.translation_std)},
+            "map_baro_offset_std": float(result.baro_offset_std)}
+    if result.offset_std is not None and result.offset_std.size:
+        diag["map_offset_std_max"] = float(np.max(result.offset_std))
+    tun = session.tuning
+    limit = getattr(tun, "max_map_departure", None)
+    if limit is not None and diag["map_departure_p95"] > limit:
+        raise LapRejected(f"the MAP trajectory departs from the onboard estimate by {diag['map_departure_p95']:.2f} m "
+                          f"(95th percentile), more than max_map_departure = {limit:g} m", diag)
+    limit = getattr(tun, "max_translation_std", None)
+    worst = float(np.max(result.translation_std))
+    if limit is not None and not worst <= limit:
+        raise LapRejected(f"the MAP is ill-conditioned: a common shift of the trajectory has std {worst:.3f} m, "
+                          f"more than max_translation_std = {limit:g} m", diag)
+    return diag
 
 
 def ribe_pipeline(session, log) -> RangeErrors:
@@ -164,7 +232,11 @@ def ribe_pipeline(session, log) -> RangeErrors:
         raise LapRejected(f"the lap has fewer ranges ({log['range'].size}) than one subsequence of {A}")
     p_mid = positions_at(mid, log["est_time"], log["est_position"])
     v_mid = positions_at(mid, log["est_time"], log["est_velocity"])
-    cls = classify_reliable(log["range_time"], log["range_anchor"], log["range"], session.anchors, n_rel,
+    # the consistency test on ranges less the offsets the session has learned (an addition: real
+    # offsets spread over ~0.3 m, six σ_uwb, and would make whole anchors look inconsistent)
+    learned = getattr(session, "antenna_offset", None)
+    ranges = log["range"] - learned[log["range_anchor"]] if learned is not None else log["range"]
+    cls = classify_reliable(log["range_time"], log["range_anchor"], ranges, session.anchors, n_rel,
                             baro_time=log["baro_time"], baro_altitude=log["baro_altitude"],
                             baro_offset=session.baro_offset, uwb_std=tun.uwb_std, baro_std=tun.baro_std,
                             initial_position=p_mid, velocity=v_mid, los=log.get("range_los"))
@@ -207,7 +279,8 @@ def ribe_pipeline(session, log) -> RangeErrors:
         diag[f"antenna_offset_{a}"] = float(o)
     # (the classifier's own verdict, before the vote and the refinement, is in diagnostics as classifier_*)
     return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
-                       {"classifier": t1 - t0, "map": t2 - t1, "errors": t3 - t2}, trajectory=result, reliable=rel)
+                       {"classifier": t1 - t0, "map": t2 - t1, "errors": t3 - t2}, trajectory=result, reliable=rel,
+                       antenna_offset=result.antenna_offset.copy())
 
 
 def ibe_pipeline(session, log) -> RangeErrors:
@@ -228,13 +301,18 @@ def ibe_pipeline(session, log) -> RangeErrors:
 
 
 def ribe_const_pipeline(session, log) -> RangeErrors:
-    """RIBE's errors replaced by their mean per anchor (a constant bias per anchor, F-4)."""
+    """RIBE's errors replaced by their mean per anchor (a constant bias per anchor, F-4), and
+    the variance filter fed each anchor's mean squared deviation from that mean (a constant
+    variance per anchor: the thesis's F-4 keeps only the mean)."""
     errors = ribe_pipeline(session, log)
     e = errors.error.copy()
+    sq = np.empty_like(e)
     for a in np.unique(errors.anchor):
         sel = errors.anchor == a
         e[sel] = e[sel].mean()
+        sq[sel] = np.mean((errors.error[sel] - e[sel]) ** 2)
     errors.error = e
+    errors.squared_residual = sq
     return errors
 
 

@@ -105,8 +105,9 @@ class BiasProfileFilter:
         H = p.regressors(eta)
         return np.linalg.lstsq(H, np.ones(eta.size), rcond=None)[0]
 
-    def update(self, anchor, eta, error) -> BiasProfiles:
-        """One lap's range-error set B(j): anchor (M,) int, eta (M,) m, error (M,) m."""
+    def update(self, anchor, eta, error, squared_residual=None) -> BiasProfiles:
+        """One lap's range-error set B(j): anchor (M,) int, eta (M,) m, error (M,) m.
+        squared_residual (M,) m²: the variance filter's targets, if not (e − Hᵀθ_b̄(j))² (5-18)."""
         anchor = np.asarray(anchor)
         eta = np.asarray(eta, dtype=np.float64)
         error = np.asarray(error, dtype=np.float64)
@@ -116,8 +117,12 @@ class BiasProfileFilter:
             H = p.regressors(eta[sel])
             e = error[sel]
             theta_mean = self.mean[a].update(H, e)
-            residual = e - H @ theta_mean
-            self.var[a].update(H, residual * residual)  # (5-17), (5-18)
+            if squared_residual is None:
+                residual = e - H @ theta_mean
+                target = residual * residual  # (5-17), (5-18)
+            else:
+                target = np.asarray(squared_residual, dtype=np.float64)[sel]
+            self.var[a].update(H, target)
         self.iterations += 1
         return self.profiles()
 

@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from offboard.frameworks import PIPELINES, LapRejected
+from offboard.holdout import compare_on_holdout, holdout_mask
 from offboard.rls import BiasProfileFilter
 from protocol.bias import make_parametrization
 from protocol.frameworks import FRAMEWORKS
@@ -37,28 +38,37 @@ class Session:
         except TuningError as exc:
             raise ProtocolError("bad_field", f"hello.{exc} (framework {self.framework})") from None
         self.tuning = tuning
+        self.applies = FRAMEWORKS[self.framework].applies
         self.anchors = np.asarray(hello["anchors"], dtype=np.float64)
         try:
             self.path = ReferencePath(hello["waypoints"])
             self.parametrization = make_parametrization(hello["parametrization"], hello["n_basis"], self.path.length)
         except ValueError as exc:
             raise ProtocolError("bad_field", f"hello: {exc}") from None
-        self.filter = BiasProfileFilter(self.parametrization, self.anchors.shape[0],
-                                        forgetting=tuning.forgetting, prior_variance=tuning.prior_variance,
-                                        n_prior_samples=tuning.n_prior_samples,
-                                        variance_floor=tuning.variance_floor)
+        # n_prior_samples 0: counted on the first lap (the filter is made again then)
+        self.filter = self._make_filter(tuning.n_prior_samples or 1)
         self.iteration = 0
         self.baro_offset = 0.0
+        self.antenna_offset = None  # (A,) m, the offsets learned by the last lap's MAP (RIBE)
         self.profiles = None
         self.last_update = None
         self.last_errors = None  # the RangeErrors of the last processed lap (replay writes them)
         self.seq = 0
 
+    def _make_filter(self, n_prior_samples: int) -> BiasProfileFilter:
+        tuning = self.tuning
+        return BiasProfileFilter(self.parametrization, self.anchors.shape[0], forgetting=tuning.forgetting,
+                                 prior_variance=tuning.prior_variance, n_prior_samples=int(n_prior_samples),
+                                 variance_floor=tuning.variance_floor)
+
     def to_state(self) -> dict:
         """What ``offboard.state`` writes: enough to resume exactly where the session was."""
-        return {"vehicle": self.vehicle, "hello": self.hello, "iteration": self.iteration,
-                "baro_offset": float(self.baro_offset), "filter": self.filter.state(),
-                "last_update": self.last_update, "seq": self.seq}
+        state = {"vehicle": self.vehicle, "hello": self.hello, "iteration": self.iteration,
+                 "baro_offset": float(self.baro_offset), "filter": self.filter.state(),
+                 "last_update": self.last_update, "seq": self.seq}
+        if self.antenna_offset is not None:
+            state["antenna_offset"] = [float(o) for o in self.antenna_offset]
+        return state
 
     @classmethod
     def from_state(cls, state: dict) -> "Session":
@@ -69,6 +79,11 @@ class Session:
         session.baro_offset = float(state["baro_offset"])
         session.last_update = state["last_update"]
         session.seq = int(state.get("seq", 0))
+        if state.get("antenna_offset") is not None:
+            offsets = np.asarray(state["antenna_offset"], dtype=np.float64)
+            if offsets.shape != (session.n_anchors,) or not np.all(np.isfinite(offsets)):
+                raise ValueError(f"antenna_offset of shape {offsets.shape} does not fit {session.n_anchors} anchors")
+            session.antenna_offset = offsets
         if session.filter.iterations:
             session.profiles = session.filter.profiles()
         return session
@@ -99,12 +114,30 @@ class Session:
     def _current_theta(self) -> dict:
         return self._theta_fields(self.profiles)
 
-    def _kept(self, iteration: int, reason: str, timings=None) -> dict:
+    def _kept(self, iteration: int, reason: str, timings=None, diagnostics=None) -> dict:
         body = {"iteration": iteration, "status": "kept", "reason": reason, **self._current_theta(),
                 "baro_offset": float(self.baro_offset)}
         if timings:
             body["timings"] = timings
+        if diagnostics:
+            body["diagnostics"] = diagnostics
         return body
+
+    def _holdout(self, errors, range_time):
+        """The held-out check (offboard.holdout) of this lap's update, or None when off."""
+        held = holdout_mask(range_time, float(self.tuning.holdout_share))
+        if "mean" not in self.applies or held.sum() < 10 or (~held).sum() < 10:
+            return None
+        previous = self.filter.state()
+        sq = errors.squared_residual
+        try:
+            candidate = self.filter.update(errors.anchor[~held], errors.eta[~held], errors.error[~held],
+                                           None if sq is None else sq[~held])
+        except np.linalg.LinAlgError:
+            return None  # a weak prior (small n_prior_samples) leaves the held-out blocks' η undetermined
+        finally:
+            self.filter.load_state(previous)
+        return compare_on_holdout(candidate, self.profiles, errors.anchor[held], errors.eta[held], errors.error[held])
 
     def _check_log(self, log: dict) -> str | None:
         """A reason why the lap cannot be used, or None."""
@@ -138,13 +171,28 @@ class Session:
         try:
             errors = PIPELINES[self.framework](self, log)
         except LapRejected as exc:
-            return self._kept(j, str(exc))
+            return self._kept(j, str(exc), diagnostics=exc.diagnostics)
         t1 = time.perf_counter()
         self.last_errors = errors
         if not (np.all(np.isfinite(errors.error)) and np.all(np.isfinite(errors.eta))):
             return self._kept(j, "the pipeline produced non-finite range errors")
+        diagnostics = {"n_range": int(errors.error.size),
+                       "mean_abs_range_error": float(np.mean(np.abs(errors.error)))}
+        diagnostics.update(errors.diagnostics)
+        if self.filter.iterations == 0 and not self.tuning.n_prior_samples:
+            # N_sub counted on the first lap: its ranges per anchor (median over the anchors)
+            counted = max(1, int(np.median(np.bincount(errors.anchor, minlength=self.n_anchors))))
+            self.filter = self._make_filter(counted)
+            diagnostics["n_prior_samples"] = counted
+        verdict = self._holdout(errors, log["range_time"])
+        if verdict is not None:
+            diagnostics.update(verdict.diagnostics())
+            if verdict.worse:
+                return self._kept(j, f"the new θ predicts the held-out ranges worse than the current one "
+                                     f"(rms {np.sqrt(verdict.score_new):.3f} m against {np.sqrt(verdict.score_current):.3f} m)",
+                                     diagnostics=diagnostics)
         previous = self.filter.state()
-        profiles = self.filter.update(errors.anchor, errors.eta, errors.error)
+        profiles = self.filter.update(errors.anchor, errors.eta, errors.error, errors.squared_residual)
         t2 = time.perf_counter()
         if not (np.all(np.isfinite(profiles.theta_mean)) and np.all(np.isfinite(profiles.theta_var))
                 and np.isfinite(errors.baro_offset)):
@@ -152,13 +200,12 @@ class Session:
             return self._kept(j, "the RLS update produced a non-finite θ; the update was undone")
         self.profiles = profiles
         self.baro_offset = float(errors.baro_offset)
+        if errors.antenna_offset is not None and np.all(np.isfinite(errors.antenna_offset)):
+            self.antenna_offset = np.asarray(errors.antenna_offset, dtype=np.float64).copy()
         self.iteration = j
         timings = {**errors.timings, "pipeline": t1 - t0, "rls": t2 - t1, "total": time.perf_counter() - t0}
         body = {"iteration": j, "status": "updated", **self._theta_fields(profiles),
                 "baro_offset": self.baro_offset, "timings": timings}
-        diagnostics = {"n_range": int(errors.error.size),
-                       "mean_abs_range_error": float(np.mean(np.abs(errors.error)))}
-        diagnostics.update(errors.diagnostics)
         body["diagnostics"] = diagnostics
         self.last_update = body
         return body

@@ -38,7 +38,7 @@ from torch.func import jacfwd, vmap
 
 from protocol.rotation import GRAVITY, quaternion_matrix_rows
 
-__all__ = ["UniformCubicBSpline", "MapProblem", "MapResult", "solve_map", "average_imu"]
+__all__ = ["UniformCubicBSpline", "MapProblem", "MapResult", "solve_map", "average_imu", "huber_cost", "huber_weight"]
 
 # Levenberg–Marquardt (solve_map): the damping μ scales diag(JᵀJ) (Marquardt's scaling)
 LM_INITIAL_DAMPING = 1e-2      # μ at the first iteration
@@ -175,7 +175,13 @@ class MapProblem:
     (RIBE: the reliable ones). baro_time/altitude (Nz,). anchors (A, 3).
     bias_control_points: 0 — one constant antenna offset o_a per anchor (RIBE, (6-8)); N_c ≥ 4 —
     a bias trajectory b_a(t) per anchor, a uniform cubic B-spline in time with N_c control points
-    over the lap (IBE, (5-5)). range_bias_prior_std: optional zero-mean prior on those parameters.
+    over the lap (IBE, (5-5)). range_bias_prior_std (m): optional prior on those parameters,
+    centred on ``range_bias_prior_mean`` ((A·L,) m; zeros if None) — RIBE holds its antenna
+    offsets near the previous lap's this way (an addition: the thesis frees them every lap).
+    robust_scale k (dimensionless, in units of the range's σ; 0: least squares as in (6-9)): the
+    Huber loss ρ(r) = ½r² for |r| ≤ k, k|r| − ½k² beyond, on the whitened range residuals r
+    (an addition: NLOS ranges the classifier let through pull the trajectory linearly, not
+    quadratically).
     """
 
     imu_time: np.ndarray
@@ -196,6 +202,8 @@ class MapProblem:
     attitude_prior_std: float = 0.0
     range_bias_prior_std: float = 0.0
     bias_control_points: int = 0
+    range_bias_prior_mean: np.ndarray | None = None
+    robust_scale: float = 0.0
 
 
 @dataclass
@@ -203,7 +211,14 @@ class MapResult:
     """position_control (K, 3), quaternion_control (K, 4), antenna_offset (A,) m (RIBE) or
     bias_control (A, N_c) m (IBE), baro_offset m,
     the spline, converged, iterations, cost history (½‖r‖²), residual rms per measurement type,
-    and the wall time s."""
+    and the wall time s.
+
+    Conditioning (the Gauss–Newton covariance (JᵀJ)⁻¹ of the last linearisation, whitened
+    residuals, so in m): ``translation_std`` (3,) m — the std of a common shift of the whole
+    trajectory (the mean of the position control points), the direction that free antenna
+    offsets and the barometer offset make weakly observable; ``offset_std`` (A,) m — of the
+    antenna offsets (RIBE; None for IBE); ``baro_offset_std`` m.
+    """
 
     spline: UniformCubicBSpline
     position_control: np.ndarray
@@ -216,6 +231,9 @@ class MapResult:
     cost: list = field(default_factory=list)
     rms: dict = field(default_factory=dict)
     seconds: float = 0.0
+    translation_std: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    offset_std: np.ndarray | None = None
+    baro_offset_std: float = float("nan")
 
     def position(self, t) -> np.ndarray:
         return self.spline.evaluate(self.position_control, t)
@@ -226,6 +244,24 @@ class MapResult:
     def quaternion(self, t) -> np.ndarray:
         q = self.spline.evaluate(self.quaternion_control, t)
         return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def huber_cost(r, k: float) -> np.ndarray:
+    """Huber loss of whitened residuals r (any shape): ½r² for |r| ≤ k, k|r| − ½k² beyond; k ≤ 0
+    is plain least squares ½r²."""
+    r = np.asarray(r, dtype=np.float64)
+    if k <= 0:
+        return 0.5 * r * r
+    a = np.abs(r)
+    return np.where(a <= k, 0.5 * r * r, k * a - 0.5 * k * k)
+
+
+def huber_weight(r, k: float) -> np.ndarray:
+    """IRLS weight ρ'(r)/r of the Huber loss: 1 for |r| ≤ k, k/|r| beyond (ones for k ≤ 0)."""
+    r = np.asarray(r, dtype=np.float64)
+    if k <= 0:
+        return np.ones_like(r)
+    return np.minimum(1.0, k / np.maximum(np.abs(r), 1e-300))
 
 
 class _Assembler:
@@ -274,6 +310,9 @@ class _Assembler:
         self.prior_w = 1.0 / P.attitude_prior_std if P.attitude_prior_std > 0 else 0.0
         self.cq0 = None  # set by solve_map: the starting quaternion control points
         self.offset_prior_w = 1.0 / P.range_bias_prior_std if P.range_bias_prior_std > 0 else 0.0
+        self.offset_prior_mean = (np.zeros(self.A * self.L) if P.range_bias_prior_mean is None
+                                  else np.asarray(P.range_bias_prior_mean, dtype=np.float64).reshape(self.A * self.L))
+        self.robust_scale = float(P.robust_scale)
         # column index tables
         j4 = np.arange(4)
         self.imu_cols = np.concatenate([
@@ -309,11 +348,16 @@ class _Assembler:
         r_rng = _F_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.rng[3], self.inv_uwb)[:, 0]
         r_bar = _F_BARO(cpb, o_b, self.bar[0], self.bar[1], self.inv_bar)[:, 0]
         r_norm = _F_NORM(cq, self.cq0, self.norm_w, self.prior_w).reshape(-1)
-        r_norm = torch.cat([r_norm, torch.as_tensor(x)[self.o_uwb: self.o_bar] * self.offset_prior_w])
+        r_off = (torch.as_tensor(x)[self.o_uwb: self.o_bar] - torch.as_tensor(self.offset_prior_mean)) * self.offset_prior_w
+        r_norm = torch.cat([r_norm, r_off])
         return r_imu, r_rng, r_bar, r_norm
 
     def cost(self, x) -> float:
-        return 0.5 * float(sum((r * r).sum() for r in self.residuals(x)))
+        """The MAP's negative log posterior: ½‖r‖² over every residual, the ranges' through
+        ``huber_cost`` when ``robust_scale`` > 0."""
+        r_imu, r_rng, r_bar, r_norm = self.residuals(x)
+        quadratic = sum(float((r * r).sum()) for r in (r_imu, r_bar, r_norm))
+        return 0.5 * quadratic + float(np.sum(huber_cost(r_rng.numpy(), self.robust_scale)))
 
     def linearize(self, x):
         """r (m,) and the dense Jacobian J (m, n) assembled from the local Jacobians."""
@@ -345,18 +389,26 @@ class _Assembler:
         o += 5 * self.K
         # zero-mean prior on the range-bias parameters (range_bias_prior_std): linear
         J[o + np.arange(self.A * self.L), self.o_uwb + np.arange(self.A * self.L)] = self.offset_prior_w
-        r_off = torch.as_tensor(x)[self.o_uwb: self.o_bar].numpy() * self.offset_prior_w
-        r = np.concatenate([r_imu.reshape(-1).numpy(), r_rng.numpy(), r_bar.numpy(), r_norm.numpy(), r_off])
+        r_off = (torch.as_tensor(x)[self.o_uwb: self.o_bar].numpy() - self.offset_prior_mean) * self.offset_prior_w
+        r_rng = r_rng.numpy()
+        if self.robust_scale > 0:
+            # IRLS: the Huber loss as least squares with weights w(r) at the current residuals
+            root_w = np.sqrt(huber_weight(r_rng, self.robust_scale))
+            r_rng = r_rng * root_w
+            J[n_imu: n_imu + n_rng] *= root_w[:, None]
+        r = np.concatenate([r_imu.reshape(-1).numpy(), r_rng, r_bar.numpy(), r_norm.numpy(), r_off])
         return r, J
 
 
 def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial_time, *,
-              baro_offset: float = 0.0, knot_spacing: float = 0.5, max_iterations: int = 10,
+              baro_offset: float = 0.0, initial_bias=None, knot_spacing: float = 0.5, max_iterations: int = 10,
               tolerance: float = 1e-3, position_tolerance: float = 1e-6, trace: list | None = None) -> MapResult:
     """MAP trajectory of one lap (6-9) by Levenberg–Marquardt from the onboard estimates.
 
     initial_time (Ne,), initial_position (Ne, 3), initial_quaternion (Ne, 4): the onboard
-    estimates, fitted by the splines to start from; baro_offset: the previous lap's o_bar.
+    estimates, fitted by the splines to start from; baro_offset: the previous lap's o_bar;
+    initial_bias: the range-bias parameters to start from ((A·L,) m; the prior mean if the
+    problem has one, else zeros).
     """
     wall0 = time.perf_counter()
     t_all = np.concatenate([problem.imu_time, problem.range_time, problem.baro_time, initial_time])
@@ -370,12 +422,14 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     cq /= np.linalg.norm(cq, axis=1, keepdims=True)
     asm = _Assembler(spline, problem)
     asm.cq0 = torch.as_tensor(cq.copy())
-    x = np.concatenate([cp.ravel(), cq.ravel(), np.zeros(asm.A * asm.L), [baro_offset]])
+    bias0 = asm.offset_prior_mean if initial_bias is None else np.asarray(initial_bias, dtype=np.float64).reshape(-1)
+    x = np.concatenate([cp.ravel(), cq.ravel(), bias0, [baro_offset]])
     cost = asm.cost(torch.as_tensor(x))
     history = [cost]
     mu = LM_INITIAL_DAMPING
     converged = False
     it = 0
+    H = None
     for it in range(1, max_iterations + 1):
         r, J = asm.linearize(torch.as_tensor(x))
         H = J.T @ J
@@ -411,10 +465,31 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
            "range": float(np.sqrt(np.mean(r_rng ** 2))) if r_rng.size else 0.0,
            "baro": float(np.sqrt(np.mean(r_bar ** 2))) if r_bar.size else 0.0}
     K, A = asm.K, asm.A
+    conditioning = _conditioning(H, asm) if H is not None else {}
     return MapResult(spline=spline, position_control=x[: 3 * K].reshape(K, 3),
                      quaternion_control=x[3 * K: 7 * K].reshape(K, 4),
                      antenna_offset=x[7 * K: 7 * K + A].copy() if asm.L == 1 else np.zeros(A),
                      bias_control=x[7 * K: 7 * K + A * asm.L].reshape(A, asm.L).copy() if asm.L > 1 else None,
                      baro_offset=float(x[-1]),
                      converged=converged, iterations=it, cost=history, rms=rms,
-                     seconds=time.perf_counter() - wall0)
+                     seconds=time.perf_counter() - wall0, **conditioning)
+
+
+def _conditioning(H, asm) -> dict:
+    """MapResult's conditioning fields from the information matrix H = JᵀJ (n, n) (see MapResult)."""
+    K, A = asm.K, asm.A
+    # the directions: the mean of each position coordinate's control points, the offsets, o_bar
+    rows = np.zeros((3 + A + 1, asm.n))
+    for c in range(3):
+        rows[c, c: 3 * K: 3] = 1.0 / K
+    if asm.L == 1:
+        rows[3 + np.arange(A), asm.o_uwb + np.arange(A)] = 1.0
+    rows[-1, asm.o_bar] = 1.0
+    try:
+        cov_rows = np.linalg.solve(H, rows.T)  # H⁻¹ Rᵀ
+        var = np.einsum("ij,ji->i", rows, cov_rows)
+    except np.linalg.LinAlgError:
+        var = np.full(rows.shape[0], np.inf)
+    std = np.sqrt(np.maximum(var, 0.0))
+    return {"translation_std": std[:3], "offset_std": std[3: 3 + A] if asm.L == 1 else None,
+            "baro_offset_std": float(std[-1])}

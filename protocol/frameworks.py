@@ -94,8 +94,8 @@ _ALL = (
               applies=("mean", "variance"), thesis="chapter 6", tuning=RibeTuning),
     Framework("ribe-var", OFFBOARD, "ribe, the vehicle applies only the variance profile",
               applies=("variance",), thesis="F-3", tuning=RibeTuning),
-    Framework("ribe-const", OFFBOARD, "ribe with a constant bias per anchor, the vehicle applies only the mean",
-              applies=("mean",), constant=True, thesis="F-4", tuning=RibeTuning),
+    Framework("ribe-const", OFFBOARD, "ribe with a constant bias mean and variance per anchor",
+              applies=("mean", "variance"), constant=True, thesis="F-4", tuning=RibeTuning),
     Framework("ibe", OFFBOARD, "iterative bias estimation: spline MAP over all ranges with bias trajectories",
               applies=("mean", "variance"), thesis="chapter 5", tuning=IbeTuning),
 )

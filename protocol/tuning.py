@@ -36,9 +36,11 @@ class RlsTuning:
     forgetting: float = _key(0.9, "-", "λ̄, forgetting factor of both RLS filters (5-14)", low=0.0, high=1.0,
                              low_open=True)
     prior_variance: float = _key(0.15 ** 2, "m^2", "θ̄_σ², prior of the variance profile", low=0.0)
-    n_prior_samples: int = _key(429, "-", "N_sub: expected ranges per anchor per lap, weight of the prior Π₀⁻¹ = UUᵀ",
-                                low=1)
+    n_prior_samples: int = _key(0, "-", "N_sub: ranges per anchor per lap, weight of the prior Π₀⁻¹ = UUᵀ "
+                                "(0: counted on the session's first lap)", low=0)
     variance_floor: float = _key(1e-4, "m^2", "lower bound of the variance σ²(η) the vehicle evaluates", low=0.0)
+    holdout_share: float = _key(0.2, "-", "share of a lap's ranges (in 1 s blocks) held out to check that the new θ "
+                                "predicts them better than the last one (0: no check)", low=0.0, high=0.5)
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,14 @@ class RibeTuning(MapTuning):
     vote_threshold: float = _key(0.3, "-", "an anchor excluded in at least this share of them is unreliable there",
                                  low=0.0, high=1.0)
     max_range_gap: float = _key(1.0, "s", "a longer gap between ranges makes the lap unusable", low=0.0, low_open=True)
+    offset_prior_std: float = _key(0.02, "m", "prior of the MAP's antenna offsets on the session's learned ones "
+                                   "(0: free every lap, as the thesis)", low=0.0)
+    huber_scale: float = _key(2.0, "σ_uwb", "Huber loss of the MAP's reliable ranges beyond this residual "
+                              "(0: least squares, as the thesis)", low=0.0)
+    max_map_departure: float = _key(1.0, "m", "a lap whose MAP trajectory departs further from the onboard estimate "
+                                    "(95th percentile) is kept", low=0.0, low_open=True)
+    max_translation_std: float = _key(0.1, "m", "a lap whose MAP leaves a common shift of the trajectory less certain "
+                                      "than this is kept (ill-conditioned)", low=0.0, low_open=True)
 
 
 @dataclass(frozen=True)

@@ -139,9 +139,13 @@ def test_offboard_replay_with_csv_anchors_and_waypoints(tmp_path):
     res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--framework", "mc", *geometry,
                                     "--set", "n_prior_samples=5", "--out", str(tmp_path / "out5")])
     assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--framework", "mc", *geometry,
+                                    "--set", "n_prior_samples=1000", "--out", str(tmp_path / "out1000")])
+    assert res.exit_code == 0, res.output
     light = np.load(tmp_path / "out5" / "theta_0001.npz")["theta_mean"]
+    heavy = np.load(tmp_path / "out1000" / "theta_0001.npz")["theta_mean"]
     spread = lambda th: np.abs(th - th.mean(axis=1, keepdims=True)).mean()  # noqa: E731
-    assert spread(light) > 2 * spread(theta["theta_mean"])
+    assert spread(light) > 2 * spread(heavy)
     res = CliRunner().invoke(main, ["offboard", "replay", str(logs / "lap_0001.msgpack"), "--framework", "mc", *geometry,
                                     "--set", "n_prior_sample=5", "--out", str(tmp_path / "outx")])
     assert res.exit_code != 0 and "n_prior_sample" in res.output and not (tmp_path / "outx").exists()

@@ -199,7 +199,8 @@ def test_the_session_tuning_reaches_the_map(simulated_lap):
     """Each noise setting of the tuning weighs its measurements in the MAP: ten times a sensor's
     σ divides its whitened residual rms by several; the knot spacing sets the spline."""
     sc, log = simulated_lap
-    plain = dict(vote_window=1, refine_threshold=0.0)
+    # (ten times a sensor's σ loosens the MAP: its plausibility limits off here)
+    plain = dict(vote_window=1, refine_threshold=0.0, max_translation_std=10.0, max_map_departure=10.0)
     base = _ribe(sc, log, **plain).trajectory
     for key, rms in (("accel_std", "accel"), ("gyro_std", "gyro"), ("uwb_std", "range"), ("baro_std", "baro")):
         value = getattr(Session("v", hello_body(sc, "ribe")).tuning, key)

@@ -205,7 +205,7 @@ def test_truth_framework_needs_truth_and_offboard_needs_a_link():
 
 
 @pytest.mark.parametrize("framework, mean_applied, var_applied", [
-    ("ribe", True, True), ("ribe-var", False, True), ("ribe-const", True, False), ("mc", True, True)])
+    ("ribe", True, True), ("ribe-var", False, True), ("ribe-const", True, True), ("mc", True, True)])
 def test_runner_applies_the_profiles_its_framework_applies(framework, mean_applied, var_applied):
     runner, path = _hover_runner(framework, link=RecordedLink("/nonexistent"))
     rng = np.random.default_rng(0)

@@ -1,0 +1,214 @@
+"""Learning that does not make things worse (issue: real flights): the MAP's Huber loss, its
+offset prior and conditioning, the plausibility checks of a lap, the held-out check of an
+update, ribe-const's variances and the counted prior weight — each against an independent
+reference (finite differences, Monte Carlo, the truth of a simulated lap, the batch RLS)."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from offboard.frameworks import LapRejected, ribe_const_pipeline, ribe_pipeline
+from offboard.holdout import compare_on_holdout, holdout_mask
+from offboard.rls import BiasProfileFilter
+from offboard.session import Session
+from offboard.spline_map import huber_cost, huber_weight
+from protocol.bias import BiasProfiles, make_parametrization
+from sim.scenario import load_scenario
+from uwb_ibe.flight import fly, hello_body
+
+
+@pytest.fixture(scope="module")
+def real_lap():
+    """One lap of A-real (offsets −0.05 … −0.6 m, non-repeatable NLOS error, outliers)."""
+    sc = load_scenario("A-real")
+    log = fly(sc, "base", 1, seed=0, keep_logs=True).logs[0]
+    # the vehicle zeroed its barometer (~190 m above sea level): the offset it would send
+    offset = float(np.mean(log["baro_altitude"] - np.interp(log["baro_time"], log["est_time"], log["est_position"][:, 2])))
+    return sc, {"iteration": 1, "baro_offset": offset, **log}
+
+
+@pytest.fixture(scope="module")
+def real_laps():
+    """Three laps of A-real, seed 0, as the vehicle sends them."""
+    sc = load_scenario("A-real")
+    logs = fly(sc, "base", 3, seed=0, keep_logs=True).logs
+    out = []
+    for j, log in enumerate(logs, 1):
+        offset = float(np.mean(log["baro_altitude"] - np.interp(log["baro_time"], log["est_time"], log["est_position"][:, 2])))
+        out.append({"iteration": j, "baro_offset": offset, **log})
+    return sc, out
+
+
+def _session(sc, framework="ribe", baro_offset=None, **tuning):
+    hello = hello_body(sc, framework)
+    hello["tuning"].update(tuning)
+    session = Session("v", hello)
+    if baro_offset is not None:  # what Session.process seeds from the lap (for calling pipelines directly)
+        session.baro_offset = baro_offset
+    return session
+
+
+def test_huber_weight_is_the_derivative_of_its_cost_over_r():
+    r = np.linspace(-8.0, 8.0, 321)
+    h = 1e-6
+    for k in (0.0, 1.0, 2.5):
+        derivative = (huber_cost(r + h, k) - huber_cost(r - h, k)) / (2 * h)
+        np.testing.assert_allclose(huber_weight(r, k) * r, derivative, atol=1e-6)
+    # quadratic inside k, linear outside, continuous at k
+    assert huber_cost(2.0, 2.0) == pytest.approx(2.0) and huber_cost(4.0, 2.0) == pytest.approx(6.0)
+
+
+def test_holdout_blocks_are_every_kth_second():
+    t = np.arange(0.0, 20.0, 0.01)
+    held = holdout_mask(t, 0.2)
+    assert held.mean() == pytest.approx(0.2, abs=0.01)
+    blocks = np.unique(np.floor(t[held]).astype(int))
+    np.testing.assert_array_equal(blocks, np.arange(2, 20, 5))
+    assert not holdout_mask(t, 0.0).any()
+
+
+def test_holdout_check_refuses_a_worse_mean_and_rarely_a_good_one():
+    """Monte Carlo: held-out errors of a known profile. A candidate equal to the current θ in
+    distribution (fitted on other draws) is called worse in ≲ 5 % of trials; a candidate whose
+    mean is 0.1 m off (2 σ of the errors) is called worse in every trial."""
+    par = make_parametrization("piecewise_linear", 20, 10.0)
+    rng = np.random.default_rng(0)
+    truth = rng.normal(0.0, 0.2, (3, 20))
+    zeros = np.zeros((3, 20))
+
+    def profiles(mean):
+        return BiasProfiles(par, mean, zeros + 0.01)
+
+    false_alarms = detected = 0
+    for _ in range(200):
+        anchor = rng.integers(0, 3, 400)
+        eta = rng.uniform(0.0, 10.0, 400)
+        error = par.evaluate_at(eta, truth[anchor]) + rng.normal(0.0, 0.05, 400)
+        current = profiles(truth + rng.normal(0.0, 0.01, truth.shape))
+        same = profiles(truth + rng.normal(0.0, 0.01, truth.shape))
+        false_alarms += compare_on_holdout(same, current, anchor, eta, error).worse
+        detected += compare_on_holdout(profiles(truth + 0.1), current, anchor, eta, error).worse
+    assert false_alarms <= 10 and detected == 200
+    # no θ yet: errors with a 0.3 m offset are predicted better by a θ holding it
+    anchor = rng.integers(0, 3, 400)
+    eta = rng.uniform(0.0, 10.0, 400)
+    error = 0.3 + rng.normal(0.0, 0.05, 400)
+    verdict = compare_on_holdout(profiles(zeros + 0.3), None, anchor, eta, error)
+    assert verdict.verdict == "better" and not verdict.worse
+
+
+def test_a_lap_whose_update_predicts_worse_is_kept(real_lap):
+    """A lap whose errors are shifted by 0.3 m outside the held-out blocks: the candidate θ
+    fitted on them predicts the held-out blocks worse than the θ before, so the lap is kept with
+    the reason and the previous θ stays."""
+    sc, log = real_lap
+    session = _session(sc, "mc")
+    first = session.process(log)
+    assert first["status"] == "updated"
+    second = {**log, "iteration": 2}
+    held = holdout_mask(log["range_time"], session.tuning.holdout_share)
+    # the pipeline's errors come from the true position: shift the training ranges by 0.3 m
+    second["range"] = log["range"] + np.where(held, 0.0, 0.3)
+    reply = session.process(second)
+    assert reply["status"] == "kept" and "held-out" in reply["reason"], reply.get("reason")
+    assert reply["diagnostics"]["holdout_verdict"] == "worse"
+    np.testing.assert_array_equal(reply["theta_mean"], first["theta_mean"])
+    # the same lap unshifted is an update, and says which way it went
+    again = session.process({**log, "iteration": 2})
+    assert again["status"] == "updated" and again["diagnostics"]["holdout_verdict"] in ("better", "no detectable change")
+
+
+def test_ribe_learns_the_offsets_of_a_real_arena_and_reports_its_conditioning(real_laps):
+    """The MAP's antenna offsets of the anchors that are in line of sight somewhere on the lap
+    are the simulator's constant offsets (drawn offset + antenna offset + the LOS excess mean)
+    to within 10 cm on every lap and 6 cm rms after lap 3 (laps flown with base: the MAP starts
+    from a poorer onboard estimate than in a RIBE flight) — the session carries them from lap to
+    lap (classifier, MAP prior); each lap is well conditioned (a common shift of the trajectory
+    within a few cm) and its MAP trajectory well below the onboard estimate's error."""
+    from protocol.path import ReferencePath
+    from sim.world import World
+
+    sc, logs = real_laps
+    world = World(sc, ReferencePath(sc.waypoints), 0)
+    truth = world.range_offsets + sc.sensors.uwb.los_excess_mean
+    log = logs[0]
+    seen = np.array([log["range_los"][log["range_anchor"] == a].mean() > 0.3 for a in range(sc.n_anchors)])
+    assert seen.sum() >= 5
+    session = _session(sc)
+    for j, log in enumerate(logs, 1):
+        reply = session.process(log)
+        assert reply["status"] == "updated", reply.get("reason")
+        diag = reply["diagnostics"]
+        assert max(diag[f"map_translation_std_{c}"] for c in "xyz") < 0.06
+        onboard = np.median(np.linalg.norm(log["est_position"] - log["true_position"], axis=1))
+        assert diag["map_position_error_median"] < 0.6 * onboard, (j, diag["map_position_error_median"], onboard)
+        miss = session.antenna_offset[seen] - truth[seen]
+        assert np.abs(miss).max() < 0.1 and (j < 3 or np.sqrt(np.mean(miss ** 2)) < 0.06), (j, miss)
+        np.testing.assert_array_equal(session.antenna_offset, [diag[f"antenna_offset_{a}"] for a in range(sc.n_anchors)])
+    resumed = Session.from_state(session.to_state())
+    np.testing.assert_array_equal(resumed.antenna_offset, session.antenna_offset)
+
+
+def test_huber_loss_resists_nlos_ranges_let_through(real_lap):
+    """Ranges of the lap's most obstructed anchor all taken as reliable (the classifier's worst
+    case): the Huber MAP's trajectory stays closer to the truth than the least-squares one."""
+    from offboard.frameworks import _lap_imu, _solve_lap_map, positions_at
+
+    sc, log = real_lap
+    los = log["range_los"]
+    worst = int(np.argmin([los[log["range_anchor"] == a].mean() for a in range(sc.n_anchors)]))
+    selected = los | (log["range_anchor"] == worst)
+    truth = positions_at(log["est_time"], log["est_time"], log["true_position"])
+    err = {}
+    for k in (0.0, 2.0):
+        session = _session(sc, baro_offset=log["baro_offset"], huber_scale=k)
+        result = _solve_lap_map(session, log, selected, _lap_imu(session, log))
+        err[k] = np.median(np.linalg.norm(result.position(log["est_time"]) - truth, axis=1))
+    assert err[2.0] < err[0.0], err
+
+
+def test_a_map_far_from_the_onboard_estimate_is_kept_with_its_diagnostics(real_lap):
+    sc, log = real_lap
+    session = _session(sc, max_map_departure=0.05)
+    reply = session.process(log)
+    assert reply["status"] == "kept" and "departs from the onboard estimate" in reply["reason"]
+    assert reply["diagnostics"]["map_departure_p95"] > 0.05 and "map_translation_std_z" in reply["diagnostics"]
+    session = _session(sc, max_translation_std=0.001)
+    reply = session.process(log)
+    assert reply["status"] == "kept" and "ill-conditioned" in reply["reason"]
+
+
+def test_ribe_const_learns_one_mean_and_one_variance_per_anchor(real_lap):
+    """ribe-const feeds the variance filter each anchor's mean squared deviation: with a weak
+    prior (n_prior_samples 1) θ_σ² evaluates to that value along the whole path."""
+    sc, log = real_lap
+    session = _session(sc, "ribe-const", baro_offset=log["baro_offset"], n_prior_samples=1, holdout_share=0.0)
+    errors = ribe_const_pipeline(session, log)
+    raw = ribe_pipeline(_session(sc, "ribe", baro_offset=log["baro_offset"], n_prior_samples=1), log)
+    reply = session.process(log)
+    assert reply["status"] == "updated"
+    for a in range(sc.n_anchors):
+        sel = raw.anchor == a
+        e = raw.error[sel]
+        # evaluated where the lap has ranges (the weak prior leaves the rest of the path free)
+        mean = session.profiles.mean(a, errors.eta[sel])
+        var = session.profiles.variance(a, errors.eta[sel])
+        # (the median: a piece of the path where the anchor's ranges were lost is left to the prior)
+        assert np.median(mean) == pytest.approx(e.mean(), abs=5e-3)
+        assert np.median(var) == pytest.approx(max(np.var(e), 1e-4), rel=0.05)
+    assert errors.squared_residual is not None
+
+
+def test_prior_weight_is_counted_on_the_first_lap():
+    """n_prior_samples 0: N_sub is the first lap's median number of ranges per anchor, and the
+    filter's prior Π₀⁻¹ equals the one a session told that number explicitly would use."""
+    sc = load_scenario("A")
+    log = {"iteration": 1, "baro_offset": 0.0, **fly(sc, "base", 1, seed=1, keep_logs=True).logs[0]}
+    counted = int(np.median(np.bincount(log["range_anchor"], minlength=sc.n_anchors)))
+    auto = _session(sc, "mc", n_prior_samples=0, holdout_share=0.0)
+    told = _session(sc, "mc", n_prior_samples=counted, holdout_share=0.0)
+    r1, r2 = auto.process(log), told.process(log)
+    assert r1["diagnostics"]["n_prior_samples"] == counted
+    np.testing.assert_allclose(r1["theta_mean"], r2["theta_mean"], atol=1e-12)
+    reference = BiasProfileFilter(told.parametrization, sc.n_anchors, n_prior_samples=counted)
+    np.testing.assert_allclose(auto.filter.mean[0].prior_weight, reference.mean[0].prior_weight)
