@@ -52,6 +52,7 @@ class RangeErrors:
     reliable: np.ndarray | None = None  # (M,) the classifier's verdict (RIBE)
     antenna_offset: np.ndarray | None = None
     squared_residual: np.ndarray | None = None
+    baro_offset_std: float = float("nan")  # m, the std of baro_offset (nan: not known)
 
 
 def positions_at(times, sample_times, positions) -> np.ndarray:
@@ -77,9 +78,10 @@ def mc_pipeline(session, log) -> RangeErrors:
     if log["baro_time"].size:
         z_true = np.interp(log["baro_time"], log["est_time"], log["true_position"][:, 2])
         baro_offset = float(np.mean(log["baro_altitude"] - z_true))
+        baro_std = float(np.std(log["baro_altitude"] - z_true) / np.sqrt(log["baro_time"].size))
     else:
-        baro_offset = session.baro_offset
-    return RangeErrors(log["range_anchor"], eta, e, baro_offset)
+        baro_offset, baro_std = session.baro_offset, float("nan")
+    return RangeErrors(log["range_anchor"], eta, e, baro_offset, baro_offset_std=baro_std)
 
 
 def temporal_vote(reliable, range_anchor, window: int, threshold: float) -> np.ndarray:
@@ -232,23 +234,39 @@ def ribe_pipeline(session, log) -> RangeErrors:
         raise LapRejected(f"the lap has fewer ranges ({log['range'].size}) than one subsequence of {A}")
     p_mid = positions_at(mid, log["est_time"], log["est_position"])
     v_mid = positions_at(mid, log["est_time"], log["est_velocity"])
-    # the consistency test on ranges less the offsets the session has learned (an addition: real
-    # offsets spread over ~0.3 m, six σ_uwb, and would make whole anchors look inconsistent)
-    learned = getattr(session, "antenna_offset", None)
-    ranges = log["range"] - learned[log["range_anchor"]] if learned is not None else log["range"]
-    cls = classify_reliable(log["range_time"], log["range_anchor"], ranges, session.anchors, n_rel,
-                            baro_time=log["baro_time"], baro_altitude=log["baro_altitude"],
-                            baro_offset=session.baro_offset, uwb_std=tun.uwb_std, baro_std=tun.baro_std,
-                            initial_position=p_mid, velocity=v_mid, los=log.get("range_los"))
     order = np.argsort(log["range_time"], kind="stable")
-    rel = np.empty_like(cls.reliable)
-    rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(tun.vote_window),
-                               float(tun.vote_threshold))
+
+    def classify(offsets, baro_offset):
+        # the consistency test on ranges less the antenna offsets learned so far (an addition: real
+        # offsets spread over ~0.3 m, six σ_uwb, and would make whole anchors look inconsistent)
+        ranges = log["range"] - offsets[log["range_anchor"]] if offsets is not None else log["range"]
+        cls = classify_reliable(log["range_time"], log["range_anchor"], ranges, session.anchors, n_rel,
+                                baro_time=log["baro_time"], baro_altitude=log["baro_altitude"],
+                                baro_offset=baro_offset, uwb_std=tun.uwb_std, baro_std=tun.baro_std,
+                                initial_position=p_mid, velocity=v_mid, los=log.get("range_los"))
+        rel = np.empty_like(cls.reliable)
+        rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(tun.vote_window),
+                                   float(tun.vote_threshold))
+        if rel.sum() < 4:
+            raise LapRejected("the classifier found fewer than 4 reliable ranges")
+        return cls, rel
+
+    learned = getattr(session, "antenna_offset", None)
+    cls, rel = classify(learned, session.baro_offset)
     t1 = time.perf_counter()
-    if rel.sum() < 4:
-        raise LapRejected("the classifier found fewer than 4 reliable ranges")
     imu = _lap_imu(session, log)
     result = _solve_lap_map(session, log, rel, imu)
+    reclassified = False
+    if learned is None and tun.reclassify_first_lap and result.converged:
+        # nothing learned yet (the session's first lap): classify once more with this MAP's offsets
+        # and barometer offset, and solve again from its trajectory — the classifier ↔ MAP
+        # iteration of the thesis's outlook, where it helps most (measured on B-real seed 2:
+        # lap 1's reliable precision 0.79, the next laps' 0.91–0.96 with learned offsets)
+        cls, rel = classify(result.antenna_offset, result.baro_offset)
+        t_est = log["est_time"]
+        result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
+                                baro_offset=result.baro_offset)
+        reclassified = True
     dropped = 0
     if tun.refine_threshold > 0 and result.converged:
         # refinement (an addition to the thesis): reliable ranges that the MAP trajectory — which the
@@ -269,6 +287,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
     t3 = time.perf_counter()
     diag = {f"classifier_{k}": v for k, v in cls.diagnostics.items() if isinstance(v, (int, float))}
     diag["refine_dropped"] = dropped
+    diag["reclassified"] = reclassified
     diag["vote_dropped"] = int(cls.reliable.sum() - (cls.reliable & rel).sum()) - dropped
     los = log.get("range_los")
     if los is not None and rel.any():
@@ -280,7 +299,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
     # (the classifier's own verdict, before the vote and the refinement, is in diagnostics as classifier_*)
     return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
                        {"classifier": t1 - t0, "map": t2 - t1, "errors": t3 - t2}, trajectory=result, reliable=rel,
-                       antenna_offset=result.antenna_offset.copy())
+                       antenna_offset=result.antenna_offset.copy(), baro_offset_std=result.baro_offset_std)
 
 
 def ibe_pipeline(session, log) -> RangeErrors:
@@ -297,7 +316,7 @@ def ibe_pipeline(session, log) -> RangeErrors:
     eta, e, diag = _errors_from_map(session, log, result)
     t2 = time.perf_counter()
     return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
-                       {"map": t1 - t0, "errors": t2 - t1}, trajectory=result)
+                       {"map": t1 - t0, "errors": t2 - t1}, trajectory=result, baro_offset_std=result.baro_offset_std)
 
 
 def ribe_const_pipeline(session, log) -> RangeErrors:

@@ -206,6 +206,8 @@ class Session:
         timings = {**errors.timings, "pipeline": t1 - t0, "rls": t2 - t1, "total": time.perf_counter() - t0}
         body = {"iteration": j, "status": "updated", **self._theta_fields(profiles),
                 "baro_offset": self.baro_offset, "timings": timings}
+        if np.isfinite(errors.baro_offset_std):
+            body["baro_offset_std"] = float(errors.baro_offset_std)
         body["diagnostics"] = diagnostics
         self.last_update = body
         return body

@@ -485,9 +485,15 @@ def _conditioning(H, asm) -> dict:
     if asm.L == 1:
         rows[3 + np.arange(A), asm.o_uwb + np.arange(A)] = 1.0
     rows[-1, asm.o_bar] = 1.0
+    # a parameter no residual touches (an anchor without a reliable range this lap and no prior)
+    # is left out: it does not move the others, its own std is infinite
+    free = np.diag(H) <= 0.0
+    H = H.copy()
+    H[free, free] = 1.0
     try:
         cov_rows = np.linalg.solve(H, rows.T)  # H⁻¹ Rᵀ
         var = np.einsum("ij,ji->i", rows, cov_rows)
+        var[np.abs(rows[:, free]).sum(1) > 0] = np.inf
     except np.linalg.LinAlgError:
         var = np.full(rows.shape[0], np.inf)
     std = np.sqrt(np.maximum(var, 0.0))

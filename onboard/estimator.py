@@ -33,7 +33,10 @@ class EstimatorConfig:
     accel_noise: σ_acc, m/s² per IMU sample (Σacc = σ² I). gyro_noise: σ_gyr, rad/s per sample.
     imu_samples_per_step: IMU samples averaged into one estimator step (1 kHz / 200 Hz = 5).
     baro_noise: σ_bar, m. uwb_noise: σ_uwb, m (LOS). initial_position_std m,
-    initial_velocity_std m/s, initial_attitude_std rad: P0.
+    initial_velocity_std m/s, initial_attitude_std rad: P0. baro_drift: m/√s, how fast the
+    barometer's offset is expected to wander (a random walk); the vehicle uses it to judge how
+    well its own offset still holds (``onboard.runner.VehicleRunner.apply_update``), 0: it never
+    wanders.
     """
 
     accel_noise: float = 3.4
@@ -44,6 +47,7 @@ class EstimatorConfig:
     initial_position_std: float = 0.1
     initial_velocity_std: float = 0.1
     initial_attitude_std: float = 0.05
+    baro_drift: float = 0.0
 
 
 def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):

@@ -124,6 +124,13 @@ class VehicleRunner:
         self._baro_zero_left = int(baro_zero_samples)
         self._baro_zero_readings = []
         self._baro_zero_height = float(estimator.p[2])
+        # how well the onboard barometer offset is supported: its variance when it was set, m², and
+        # when (apply_update); inf until the vehicle has an offset of its own (the thesis: 0, learned offboard)
+        self._baro_offset_var = math.inf
+        self._baro_offset_set_at = 0.0
+        self._now = 0.0
+        #: server barometer offsets not applied because the vehicle's own was better supported
+        self.baro_offsets_refused = 0
         self._far = deque(maxlen=INNOVATION_WINDOW)  # the last ranges: did each disagree with the estimate?
         #: samples not used because they were non-finite (or a range of an unknown anchor); each
         #: lap's row counts its own as ``skipped_samples``
@@ -155,6 +162,7 @@ class VehicleRunner:
         if acc is None:  # no (usable) IMU sample this period: hold the last reading
             acc, gyr = self._last_imu
         est.predict(acc, gyr, self.dt if s.dt is None else s.dt)
+        self._now = s.time
         for _, altitude in s.baro:
             if not math.isfinite(altitude):
                 self.skipped_samples += 1
@@ -209,17 +217,43 @@ class VehicleRunner:
         if not self._baro_zero_left:
             self.estimator.baro_offset = math.fsum(self._baro_zero_readings) / len(self._baro_zero_readings) \
                 - self._baro_zero_height
+            self._baro_offset_var = self.estimator.config.baro_noise ** 2 / len(self._baro_zero_readings)
+            self._baro_offset_set_at = self._now
             logger.info("barometer zeroed: offset %.3f m from %d readings", self.estimator.baro_offset,
                         len(self._baro_zero_readings))
 
     # ------------------------------------------------------------------ θ
+    def own_baro_offset_std(self) -> float:
+        """How well the vehicle's barometer offset holds now, m: the std it had when it was set
+        (zeroing: σ_bar/√N; a server's: its ``baro_offset_std``) grown by the drift as a random
+        walk, √(σ₀² + baro_drift²·(t − t_set)); inf while the vehicle has none of its own."""
+        drift = getattr(self.estimator.config, "baro_drift", 0.0)
+        return math.sqrt(self._baro_offset_var + drift * drift * max(0.0, self._now - self._baro_offset_set_at))
+
     def apply_update(self, body) -> bool:
         """Apply a bias_update (or welcome) body with θ: the framework's profiles and the barometer
-        offset. Returns False (nothing applied) for None or a body whose status is not updated."""
+        offset. Returns False (nothing applied) for None or a body whose status is not updated.
+
+        The server's barometer offset is applied only when it is better supported than the
+        vehicle's own: when the update carries no ``baro_offset_std`` (a server that does not
+        say), or when that std is below ``own_baro_offset_std()``. A vehicle that zeroed its
+        barometer (σ_bar/√N, e.g. 4 cm from 10 readings of 0.13 m) keeps its offset until its
+        drift makes it less certain than the server's MAP estimate; one that did not (the
+        thesis's) has none of its own and always applies the server's."""
         if body is None or body.get("status") != "updated":
             return False
         self.estimator.bias = profiles_from_update(body, self.path.length, self.framework.applies)
-        self.estimator.baro_offset = float(body["baro_offset"])
+        server_std = body.get("baro_offset_std")
+        if server_std is None or not math.isfinite(server_std):
+            self.estimator.baro_offset = float(body["baro_offset"])
+        elif server_std < self.own_baro_offset_std():
+            self.estimator.baro_offset = float(body["baro_offset"])
+            self._baro_offset_var = float(server_std) ** 2
+            self._baro_offset_set_at = self._now
+        else:
+            self.baro_offsets_refused += 1
+            logger.debug("kept the onboard barometer offset (std %.3f m) over the server's (%.3f m)",
+                         self.own_baro_offset_std(), server_std)
         self.theta_iteration = int(body["iteration"])
         return True
 

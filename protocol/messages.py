@@ -141,6 +141,8 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "reason": Field("str", "-", "why θ was kept (status kept)", required=False),
         **_THETA_FIELDS,
         "baro_offset": Field("float", "m", "estimated barometer offset o_bar to apply"),
+        "baro_offset_std": Field("float", "m", "std of that estimate: the vehicle applies the offset only when it "
+                                 "is better supported than its own (absent: always)", required=False, min=0),
         "variance_floor": Field("float", "m^2", "lower bound of the variance σ²(η) the vehicle evaluates (0 if absent)",
                                 required=False, min=0),
         "diagnostics": Field("map", "-", "per-stage diagnostics (numbers, strings)", required=False),

@@ -68,6 +68,8 @@ class RibeTuning(MapTuning):
     vote_threshold: float = _key(0.3, "-", "an anchor excluded in at least this share of them is unreliable there",
                                  low=0.0, high=1.0)
     max_range_gap: float = _key(1.0, "s", "a longer gap between ranges makes the lap unusable", low=0.0, low_open=True)
+    reclassify_first_lap: int = _key(1, "-", "on the session's first lap, classify again with the MAP's offsets "
+                                     "and solve again (0: once, as the thesis)", low=0, high=1)
     offset_prior_std: float = _key(0.02, "m", "prior of the MAP's antenna offsets on the session's learned ones "
                                    "(0: free every lap, as the thesis)", low=0.0)
     huber_scale: float = _key(2.0, "σ_uwb", "Huber loss of the MAP's reliable ranges beyond this residual "

@@ -113,9 +113,10 @@ def test_vote_and_refinement_each_narrow_the_reliable_set_towards_line_of_sight(
     MAP contradicts by more than refine_threshold × σ_uwb; each only removes."""
     sc, log = simulated_lap
     los = log["range_los"]
-    plain = _ribe(sc, log, vote_window=1, refine_threshold=0.0)
-    voted = _ribe(sc, log, vote_window=9, refine_threshold=0.0)
-    full = _ribe(sc, log)  # vote and refinement (the defaults)
+    once = dict(reclassify_first_lap=0)  # one classification (the first-lap second pass would classify anew)
+    plain = _ribe(sc, log, vote_window=1, refine_threshold=0.0, **once)
+    voted = _ribe(sc, log, vote_window=9, refine_threshold=0.0, **once)
+    full = _ribe(sc, log, **once)  # vote and refinement (the defaults)
     assert plain.diagnostics["vote_dropped"] == 0 and plain.diagnostics["refine_dropped"] == 0
     removed_by_vote = plain.reliable & ~voted.reliable
     assert not np.any(voted.reliable & ~plain.reliable)

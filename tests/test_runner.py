@@ -280,6 +280,38 @@ def test_a_vehicle_that_zeroes_its_barometer_fuses_only_the_readings_after_it():
         VehicleRunner(path, est, baro_zero_samples=-1)
 
 
+def test_the_servers_barometer_offset_is_applied_only_when_better_supported():
+    """A vehicle that zeroed its barometer on N readings holds its offset with std σ_bar/√N, grown
+    by the drift as a random walk; a server offset with a larger std is not applied, one with a
+    smaller std is (and its std becomes the vehicle's); an update that gives no std is applied
+    (the thesis's vehicle: no offset of its own, always applies)."""
+    import dataclasses
+
+    sc = load_scenario("A-real")
+    path = ReferencePath(sc.waypoints)
+    config = dataclasses.replace(estimator_config_for(sc), baro_noise=0.2, baro_drift=0.02)
+    est = make_estimator("base", path, sc.anchor_positions, config, path.position(0.0)[0])
+    runner = VehicleRunner(path, est, baro_zero_samples=4)
+    assert runner.own_baro_offset_std() == np.inf
+    still = dict(imu_time=np.zeros(0), accel=np.zeros((0, 3)), gyro=np.zeros((0, 3)))
+    runner._last_imu = (np.array([0.0, 0.0, 9.81]), np.zeros(3))
+    for k in range(4):
+        runner.step(SensorStep(time=0.01 * (k + 1), baro=[(0.01 * (k + 1), 190.0)], **still))
+    own = float(est.baro_offset)
+    assert runner.own_baro_offset_std() == pytest.approx(0.2 / 2, rel=1e-12)   # σ/√N at the zeroing time
+    body = {"iteration": 1, "status": "updated", "parametrization": "piecewise_linear", "n_basis": 4,
+            "theta_mean": np.zeros((sc.n_anchors, 4)), "theta_var": np.zeros((sc.n_anchors, 4)), "baro_offset": 190.5}
+    assert runner.apply_update({**body, "baro_offset_std": 0.15})
+    assert est.baro_offset == own and runner.baro_offsets_refused == 1
+    # 100 s later the drift has grown the vehicle's std to √(0.1² + 0.02²·100) = 0.2236 m
+    runner.step(SensorStep(time=100.04, **still))
+    assert runner.own_baro_offset_std() == pytest.approx(np.sqrt(0.01 + 0.04), rel=1e-9)
+    assert runner.apply_update({**body, "iteration": 2, "baro_offset_std": 0.15})
+    assert est.baro_offset == 190.5 and runner.own_baro_offset_std() == pytest.approx(0.15)
+    assert runner.apply_update({**body, "iteration": 3, "baro_offset": 190.7})   # no std: applied
+    assert est.baro_offset == 190.7
+
+
 def test_a_finite_runaway_is_caught_by_the_path_and_innovation_checks(tmp_path):
     """Every number finite, the vehicle lost all the same: ranges that all disagree with the
     estimate by more than a metre, or an estimate 3 m off the path, end the flight with the reason."""

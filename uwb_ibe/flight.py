@@ -57,13 +57,13 @@ BARO_ZERO_SAMPLES = 10                         # readings a vehicle with zero_ba
 def estimator_config_for(scenario) -> EstimatorConfig:
     """The estimator's noise model from the scenario's sensor model: the IMU's per-sample white
     noise (from its density where given), the barometer's noise and the LOS range noise std
-    √(σ_uwb² + τ²) (appendix C values in A and B). The barometer offset stays the thesis's: fixed
-    onboard, learned offboard. The realistic model's range biases, outliers and NLOS errors are
+    √(σ_uwb² + τ²) (appendix C values in A and B), and the barometer's drift. The barometer offset
+    stays the thesis's: fixed onboard, learned offboard. The realistic model's range biases, outliers and NLOS errors are
     what the frameworks are there to learn; they are not given to the estimator."""
     s = scenario.sensors
     return EstimatorConfig(accel_noise=s.accel_noise, gyro_noise=s.gyro_noise,
                            imu_samples_per_step=int(round(s.imu_rate / CONTROL_RATE)),
-                           baro_noise=s.baro_noise, uwb_noise=los_noise_std(s))
+                           baro_noise=s.baro_noise, uwb_noise=los_noise_std(s), baro_drift=s.baro_drift)
 
 
 def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str = "piecewise_linear") -> dict:
