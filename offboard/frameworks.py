@@ -108,9 +108,11 @@ def _truth_at(log, times):
     return positions_at(times, log["est_time"], log["true_position"])
 
 
-#: Levenberg–Marquardt iterations of the Huber stage (IRLS converges linearly where many ranges
-#: sit on the loss's linear part; 10 left 1 of 12 measured laps of A-real/B-real unconverged)
-ROBUST_MAX_ITERATIONS = 20
+#: Levenberg–Marquardt iterations of each stage of the Huber solve (IRLS converges linearly where
+#: many ranges sit on the loss's linear part: 10 left 1 of 12 measured laps of A-real/B-real
+#: unconverged, and an imported flight's first lap needed 13–16); the limit costs only laps that
+#: need it (most converge in 5–9)
+ROBUST_MAX_ITERATIONS = 30
 
 
 def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
@@ -143,7 +145,7 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
         # whole anchors as outliers and settles on a shifted trajectory (measured on A-real:
         # median error 0.19 m against 0.07 m from the least-squares start)
         first = solve_map(dataclasses.replace(problem, robust_scale=0.0), p, q, t, baro_offset=o_bar,
-                          knot_spacing=tun.knot_spacing)
+                          knot_spacing=tun.knot_spacing, max_iterations=ROBUST_MAX_ITERATIONS)
         t = log["est_time"]
         p, q, o_bar = first.position(t), first.quaternion(t), first.baro_offset
         initial = first.antenna_offset if not bias_control_points else first.bias_control.ravel()

@@ -23,6 +23,15 @@ from protocol.path import ReferencePath
 
 __all__ = ["Session"]
 
+def lap_baro_offset(log) -> float:
+    """The lap's barometer offset as the onboard estimate sees it, m: mean(z_bar − p̂_z(t_bar))
+    over the barometer samples (the onboard height interpolated at their times); nan without any."""
+    if log["baro_time"].size == 0 or log["est_time"].size < 2:
+        return float("nan")
+    z = np.interp(log["baro_time"], log["est_time"], log["est_position"][:, 2])
+    return float(np.mean(log["baro_altitude"] - z))
+
+
 class Session:
     """State of one vehicle on the server."""
 
@@ -164,10 +173,18 @@ class Session:
         reason = self._check_log(log)
         if reason is not None:
             return self._kept(j, reason)
-        if self.last_update is None and np.isfinite(log.get("baro_offset", np.nan)):
-            # nothing learned yet: start from the vehicle's own barometer offset (a vehicle that
-            # zeroed its barometer reads altitude above sea level; the thesis's starts at 0)
-            self.baro_offset = float(log["baro_offset"])
+        if self.last_update is None:
+            # nothing learned yet: start from the lap's own barometer offset — the mean of the
+            # barometer less the onboard height, the offset the onboard trajectory the MAP starts
+            # from agrees with (a barometer reads altitude above sea level; the thesis's o_bar
+            # starts at 0) — else the vehicle's (the log's baro_offset). Measured: started from
+            # the vehicle's zeroing instead, one flight's first-lap MAP settled 0.2 m away in one
+            # offset, and its CSV import (a few ms of lap boundary apart) did not.
+            seed = lap_baro_offset(log)
+            if np.isfinite(seed):
+                self.baro_offset = seed
+            elif np.isfinite(log.get("baro_offset", np.nan)):
+                self.baro_offset = float(log["baro_offset"])
         try:
             errors = PIPELINES[self.framework](self, log)
         except LapRejected as exc:

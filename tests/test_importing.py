@@ -70,6 +70,13 @@ def test_gate_passes_on_a_circle_in_one_direction():
 
 
 @pytest.fixture(scope="module")
+def own_replays(csv_flight):
+    """Per-lap MAE p of the replays of the flight's own --save-logs, base and ribe."""
+    _, d = csv_flight
+    return {fw: [r["mae_p"] for r in replay_flight(d / "logs", fw)["iterations"]] for fw in ("base", "ribe")}
+
+
+@pytest.fixture(scope="module")
 def csv_flight(tmp_path_factory):
     """A 6-lap base flight on A-real (seed 2), its logs, and the same flight as CSV files."""
     d = tmp_path_factory.mktemp("flight")
@@ -88,11 +95,12 @@ def _import(sc, d, out, *extra):
                                      "--set", f"baro_std={c.baro_noise}", *extra])
 
 
-def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, tmp_path):
-    """Imported (its own waypoints, start and noise model given) and replayed with base, the
-    flight shows per-lap position errors within 10 % of the replay of its --save-logs. (RIBE on
-    the two does not stay within 10 %: one range more or less in lap 1 changes θ(1), and the
-    laps after follow; an open point of issue 11.)"""
+def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, own_replays, tmp_path):
+    """Imported (its own waypoints, start and noise model given) and replayed with base and with
+    ribe, the flight shows per-lap position errors within 10 % of the replays of its --save-logs
+    (the import cuts laps at the gate, a few ms from the vehicle's own lap ends; ribe's θ(1)
+    depends on where its first MAP starts, which is why the session seeds the barometer offset
+    from the lap itself)."""
     sc, d = csv_flight
     np.savetxt(tmp_path / "wp.csv", sc.waypoints, delimiter=",")
     res = _import(sc, d, tmp_path / "imp", "--waypoints", str(tmp_path / "wp.csv"))
@@ -100,9 +108,9 @@ def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, tmp_path
     assert "6 laps, 7 anchors, ground truth" in res.output
     hello, laps = read_recorded_flight(tmp_path / "imp")
     assert len(laps) == 6 and "true_position" not in laps[0]   # the truth is in the side file only
-    own = [r["mae_p"] for r in replay_flight(d / "logs", "base")["iterations"]]
-    imp = [r["mae_p"] for r in replay_flight(tmp_path / "imp", "base")["iterations"]][:len(own)]
-    np.testing.assert_allclose(imp, own, rtol=0.10)
+    for fw, own in own_replays.items():
+        imp = [r["mae_p"] for r in replay_flight(tmp_path / "imp", fw)["iterations"]][:len(own)]
+        np.testing.assert_allclose(imp, own, rtol=0.10, err_msg=fw)
     # the ground truth of the side file is the flight's, at the estimator times
     with np.load(tmp_path / "imp" / "groundtruth.npz") as gt:
         _, flown = read_recorded_flight(d / "logs")
@@ -192,9 +200,10 @@ def test_usdlog_encoder_and_decoder_agree():
         assert ev["estBarometer"]["baro.asl"][0] == 190.5
 
 
-def test_a_crazyflie_flight_imports_and_replays_like_its_own_logs(csv_flight, tmp_path):
+def test_a_crazyflie_flight_imports_and_replays_like_its_own_logs(csv_flight, own_replays, tmp_path):
     """A simulated A-real flight written by our encoder (two files), imported and replayed with
-    base: per-lap position errors within 10 % of the replay of the flight's own --save-logs."""
+    base and ribe: per-lap position errors within 10 % of the replays of the flight's own
+    --save-logs."""
     sc, d = csv_flight
     paths = export_crazyflie(d / "logs", tmp_path / "cf")
     np.savetxt(tmp_path / "wp.csv", sc.waypoints, delimiter=",")
@@ -206,9 +215,9 @@ def test_a_crazyflie_flight_imports_and_replays_like_its_own_logs(csv_flight, tm
                                     "--set", f"gyro_std={c.gyro_noise}", "--set", f"uwb_std={c.uwb_noise}",
                                     "--set", f"baro_std={c.baro_noise}"])
     assert res.exit_code == 0, res.output
-    own = [r["mae_p"] for r in replay_flight(d / "logs", "base")["iterations"]]
-    imp = [r["mae_p"] for r in replay_flight(tmp_path / "imp", "base")["iterations"]][:len(own)]
-    np.testing.assert_allclose(imp, own, rtol=0.10)
+    for fw, own in own_replays.items():
+        imp = [r["mae_p"] for r in replay_flight(tmp_path / "imp", fw)["iterations"]][:len(own)]
+        np.testing.assert_allclose(imp, own, rtol=0.10, err_msg=fw)
 
 
 def _corrupt(kind, data):
