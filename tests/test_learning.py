@@ -212,3 +212,17 @@ def test_prior_weight_is_counted_on_the_first_lap():
     np.testing.assert_allclose(r1["theta_mean"], r2["theta_mean"], atol=1e-12)
     reference = BiasProfileFilter(told.parametrization, sc.n_anchors, n_prior_samples=counted)
     np.testing.assert_allclose(auto.filter.mean[0].prior_weight, reference.mean[0].prior_weight)
+
+
+def test_the_first_lap_classified_again_with_its_maps_offsets_is_more_reliable(real_lap):
+    """Nothing learned yet: the classifier's first pass tests ranges that carry offsets of up to
+    −0.6 m; classified again with the first MAP's offsets, the reliable set holds more truly
+    line-of-sight ranges (the simulator's LOS flags as the reference) and the MAP is closer to
+    the truth."""
+    sc, log = real_lap
+    once = ribe_pipeline(_session(sc, baro_offset=log["baro_offset"], reclassify_first_lap=0), log)
+    twice = ribe_pipeline(_session(sc, baro_offset=log["baro_offset"]), log)
+    assert twice.diagnostics["reclassified"] and not once.diagnostics["reclassified"]
+    assert twice.diagnostics["reliable_precision"] > once.diagnostics["reliable_precision"] + 0.05, (
+        once.diagnostics["reliable_precision"], twice.diagnostics["reliable_precision"])
+    assert twice.diagnostics["map_position_error_median"] < once.diagnostics["map_position_error_median"]
