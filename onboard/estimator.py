@@ -35,8 +35,10 @@ class EstimatorConfig:
     baro_noise: σ_bar, m. uwb_noise: σ_uwb, m (LOS). initial_position_std m,
     initial_velocity_std m/s, initial_attitude_std rad: P0. baro_drift: m/√s, how fast the
     barometer's offset is expected to wander (a random walk); the vehicle uses it to judge how
-    well its own offset still holds (``onboard.runner.VehicleRunner.apply_update``), 0: it never
-    wanders.
+    well its own offset still holds (``onboard.runner.VehicleRunner.apply_update``). Default
+    0.01 m/√s (~8 cm a minute, the simulator's default drift): with 0 a vehicle that once took a
+    server's offset would trust it forever and stop following the barometer's real drift
+    (measured on a 10-lap A-real replay: laps 7–10 median error 0.19–0.31 m against 0.10–0.16 m).
     """
 
     accel_noise: float = 3.4
@@ -47,7 +49,7 @@ class EstimatorConfig:
     initial_position_std: float = 0.1
     initial_velocity_std: float = 0.1
     initial_attitude_std: float = 0.05
-    baro_drift: float = 0.0
+    baro_drift: float = 0.01
 
 
 def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):

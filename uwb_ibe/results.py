@@ -323,7 +323,8 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
     if const and "ribe A" in docs:
         lines += ["## F-4 — constant bias", "",
                   "Thesis: constant-bias estimation (SBE N_b 1 with and without Mahalanobis gating, RIBE with "
-                  "the mean error per anchor) improves less than RIBE.", "",
+                  "the mean error per anchor) improves less than RIBE. Here `ribe-const` also carries each anchor's "
+                  "variance (the thesis's applies the mean only).", "",
                   "| framework | MAE ξ (m) | MAE ξ̇ (m/s) | ξ below base |", "|---|---|---|---|"]
         for lab in const + ["ribe A", "robust A"]:
             if lab in docs:
