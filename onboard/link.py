@@ -11,6 +11,8 @@ polls ``poll()`` every control step, applying θ when it arrives.
 """
 from __future__ import annotations
 
+import math
+
 import logging
 import time
 
@@ -68,6 +70,8 @@ class LinkClient:
                  mode: str = "lockstep", transport=None, resend_s: float = 5.0, curve=None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
+        if not (isinstance(timeout_s, (int, float)) and math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"timeout_s must be a finite number of seconds > 0, got {timeout_s!r}")
         self.server = server
         self.vehicle = vehicle
         self.hello_body = hello_body

@@ -181,3 +181,17 @@ def test_malformed_realistic_key_one_line_error(tmp_path, old, new, needle):
     assert res.exit_code != 0
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("Error: scenario") and needle in lines[0], res.output
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_non_finite_numbers_are_refused_where_a_range_is_checked(value):
+    """A NaN passes every `>= min` comparison: --timeout nan once made the lockstep vehicle
+    re-send lap 1 in a tight loop forever. Every numeric range option refuses it in one line."""
+    from onboard.link import LinkClient
+
+    for args in (["onboard", "fly", "--server", "tcp://127.0.0.1:1", "--timeout", value],
+                 ["onboard", "replay", ".", "--timeout", value], ["results", "--scale", value]):
+        res = CliRunner().invoke(main, args)
+        assert res.exit_code == 2 and "is not a finite number" in res.output, (args, res.output)
+    with pytest.raises(ValueError, match="finite number of seconds"):
+        LinkClient("tcp://127.0.0.1:1", "v", {}, timeout_s=float(value))

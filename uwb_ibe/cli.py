@@ -20,6 +20,18 @@ from protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS, OFFBOARD, framework
 FRAMEWORKS_OFFBOARD = framework_names(OFFBOARD)
 
 
+class FiniteFloatRange(click.FloatRange):
+    """click.FloatRange that also refuses nan and ±inf (a NaN passes every ``min`` comparison)."""
+
+    def convert(self, value, param, ctx):
+        import math
+
+        number = click.FLOAT.convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        return super().convert(number, param, ctx)
+
+
 def _frameworks_help(names) -> str:
     """One clause per framework, from the registry (protocol.frameworks)."""
     return "; ".join(f"{n}: {FRAMEWORKS[n].description}" for n in names)
@@ -161,7 +173,7 @@ def onboard():
 @click.option("--mode", type=click.Choice(["lockstep", "realtime"]), default="lockstep", show_default=True,
               help="lockstep: wait at each lap's end for θ (reproducible); realtime: pace the simulation "
                    "to the wall clock and apply θ when it arrives.")
-@click.option("--timeout", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
+@click.option("--timeout", type=FiniteFloatRange(min=0.1), default=30.0, show_default=True,
               help="Seconds a lap's end waits for θ in lockstep mode (and for the server's welcome); "
                    "after it the vehicle flies on with the last θ.")
 @click.option("--vehicle-id", default=None, help="Session id on the server [default: SETUP-FRAMEWORK-seedSEED].")
@@ -195,7 +207,7 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
 @click.option("--server", default=None, metavar="URL",
               help="A server (`uwb-ibe offboard serve`) for the frameworks that learn offboard [default: an "
                    "in-process session].")
-@click.option("--timeout", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
+@click.option("--timeout", type=FiniteFloatRange(min=0.1), default=30.0, show_default=True,
               help="Seconds to wait for each lap's θ from --server.")
 @click.option("--vehicle-id", default=None, help="Session id [default: replay-FRAMEWORK].")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
@@ -568,7 +580,7 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("docs"), show_default=True,
               help="Directory for results.md, figures/ and runs/ (runs already there are reused).")
 @click.option("--seeds", type=click.IntRange(min=1), default=3, show_default=True, help="Seeds per experiment.")
-@click.option("--scale", type=click.FloatRange(min=0.001), default=1.0, show_default=True,
+@click.option("--scale", type=FiniteFloatRange(min=0.001), default=1.0, show_default=True,
               help="Multiplies every experiment's lap count (0.02: a quick smoke run).")
 @click.option("--workers", type=click.IntRange(min=1), default=None, help="Parallel runs [default: CPU cores].")
 @click.option("--page-only", is_flag=True, help="Fly nothing: write the page from the runs already in OUT/runs.")
@@ -725,7 +737,7 @@ def _import_options(f):
         click.option("--tag-offset", default=None, metavar="X,Y,Z", help="The UWB tag in the body frame, m (for the ground truth)."),
         click.option("--gate", default=None, metavar="X,Y,Z", help="Split laps where the vehicle passes this point (m) "
                      "in the direction of most passes."),
-        click.option("--gate-radius", type=click.FloatRange(min=0.01), default=1.0, show_default=True,
+        click.option("--gate-radius", type=FiniteFloatRange(min=0.01), default=1.0, show_default=True,
                      help="A pass of the gate comes within this distance, m."),
         click.option("--lap-times", default=None, metavar="T0,T1,...", help="Instead of --gate: the lap boundaries, s."),
         click.option("--waypoints", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
