@@ -131,6 +131,8 @@ class VehicleRunner:
         self._now = 0.0
         #: server barometer offsets not applied because the vehicle's own was better supported
         self.baro_offsets_refused = 0
+        #: updates whose θ did not fit this vehicle (shape, parametrization), not applied
+        self.theta_refused = 0
         self._far = deque(maxlen=INNOVATION_WINDOW)  # the last ranges: did each disagree with the estimate?
         #: samples not used because they were non-finite (or a range of an unknown anchor); each
         #: lap's row counts its own as ``skipped_samples``
@@ -232,7 +234,9 @@ class VehicleRunner:
 
     def apply_update(self, body) -> bool:
         """Apply a bias_update (or welcome) body with θ: the framework's profiles and the barometer
-        offset. Returns False (nothing applied) for None or a body whose status is not updated.
+        offset. Returns False (nothing applied) for None, a body whose status is not updated, or
+        one whose θ does not fit this vehicle (another anchor count or n_basis, an unknown or
+        invalid parametrization: logged, counted in ``theta_refused``; the lap is then degraded).
 
         The server's barometer offset is applied only when it is better supported than the
         vehicle's own: when the update carries no ``baro_offset_std`` (a server that does not
@@ -242,7 +246,19 @@ class VehicleRunner:
         thesis's) has none of its own and always applies the server's."""
         if body is None or body.get("status") != "updated":
             return False
-        self.estimator.bias = profiles_from_update(body, self.path.length, self.framework.applies)
+        try:
+            profiles = profiles_from_update(body, self.path.length, self.framework.applies)
+            shape = (self._n_anchors, profiles.parametrization.n_basis)
+            if profiles.theta_mean.shape != shape or profiles.theta_var.shape != shape:
+                raise ValueError(f"θ of shape {profiles.theta_mean.shape}/{profiles.theta_var.shape}, "
+                                 f"this vehicle needs {shape} ({self._n_anchors} anchors × n_basis)")
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            # a well-formed message whose θ does not fit this vehicle: fly on with the θ it has
+            self.theta_refused += 1
+            logger.warning("runner: θ of lap %s not applied, it does not fit this vehicle: %s",
+                           body.get("iteration"), exc)
+            return False
+        self.estimator.bias = profiles
         server_std = body.get("baro_offset_std")
         if server_std is None or not math.isfinite(server_std):
             self.estimator.baro_offset = float(body["baro_offset"])

@@ -338,3 +338,36 @@ def test_a_finite_runaway_is_caught_by_the_path_and_innovation_checks(tmp_path):
     est.p = est.p + np.array([0.0, 0.0, 3.5])
     with pytest.raises(FlightDiverged, match=r"the estimate is 3.5 m from the path"):
         runner._check_sane(1, 0.0, None)
+
+
+def test_a_theta_that_does_not_fit_the_vehicle_is_refused_and_the_flight_goes_on():
+    """Well-formed replies whose θ does not fit (another anchor count, an n_basis that is not the
+    arrays', no parametrization, an even Fourier n_basis) are not applied: apply_update says
+    False, the θ flown stays, and a flight fed only such replies completes with degraded laps."""
+    runner, path = _hover_runner("ribe", link=RecordedLink("/nonexistent"))
+    good = {"iteration": 1, "status": "updated", "parametrization": "piecewise_linear", "n_basis": 10,
+            "theta_mean": np.full((7, 10), 0.1), "theta_var": np.full((7, 10), 0.01), "baro_offset": 0.0}
+    assert runner.apply_update(good)
+    flown = runner.estimator.bias
+    bad = [{**good, "theta_mean": np.zeros((6, 10)), "theta_var": np.zeros((6, 10))},
+           {**good, "n_basis": 12},
+           {k: v for k, v in good.items() if k != "parametrization"},
+           {**good, "parametrization": "fourier", "n_basis": 10},
+           {**good, "parametrization": "splines"}]
+    for j, body in enumerate(bad, 2):
+        assert not runner.apply_update({**body, "iteration": j, "baro_offset": 5.0})
+        assert runner.estimator.bias is flown and runner.theta_iteration == 1 and runner.estimator.baro_offset == 0.0
+    assert runner.theta_refused == len(bad)
+
+    class BadServer:  # the lockstep link interface, answering every lap with a θ of 3 anchors
+        mode = "lockstep"
+
+        def connect(self, timeout_s=None):
+            return None
+
+        def end_of_lap(self, iteration, log, baro_offset):
+            return {**good, "iteration": iteration, "theta_mean": np.zeros((3, 10)), "theta_var": np.zeros((3, 10))}
+
+    sc = load_scenario("A")
+    res = fly(sc, "ribe", 2, seed=0, link=BadServer())
+    assert len(res.iterations) == 2 and all(r.get("degraded") for r in res.iterations)
