@@ -108,3 +108,34 @@ def test_two_kills_during_a_ribe_flight_change_nothing(tmp_path):
     assert iters[0] >= 2 and iters[1] >= 5, iters
     assert _strip(killed) == _strip(reference)
     assert state_path(state, "A-ribe-seed2").exists()
+
+
+def test_ids_that_differ_only_outside_the_safe_characters_never_share_a_state_file(tmp_path):
+    """fleet/a, fleet_a, fleet a, drone-α, drone-β, Drone and drone: one file each, each loads
+    back as itself; a safe lower-case id keeps its plain name; a file an earlier version named
+    for an id is replaced by the new one; two files holding one vehicle are refused."""
+    sc = load_scenario("A")
+    hello = hello_body(sc, "mc")
+    ids = ["fleet/a", "fleet_a", "fleet a", "drone-α", "drone-β", "Drone", "drone"]
+    for k, vid in enumerate(ids):
+        session = Session(vid, hello)
+        session.iteration = k + 1
+        save_state(tmp_path, session.to_state())
+    paths = {state_path(tmp_path, vid) for vid in ids}
+    assert len(paths) == len(ids) and len(list(tmp_path.glob("*.state"))) == len(ids)
+    assert state_path(tmp_path, "drone") == tmp_path / "drone.state"
+    loaded = load_states(tmp_path)
+    assert {vid: loaded[vid]["iteration"] for vid in ids} == {vid: k + 1 for k, vid in enumerate(ids)}
+    # an earlier version's file for "fleet/a" (fleet_a.state, now the plain id fleet_a's) is left alone
+    # when it holds fleet_a; one named the old way for "fleet a" holding it is replaced on save
+    legacy = tmp_path / "fleet_a_legacy"
+    legacy.mkdir()
+    old = Session("fleet a", hello)
+    (legacy / "fleet_a.state").write_bytes(
+        encode({"format": "uwb-ibe/session-state/1", "protocol_version": 1, **old.to_state()}))
+    save_state(legacy, old.to_state())
+    assert not (legacy / "fleet_a.state").exists() and state_path(legacy, "fleet a").exists()
+    # two files that claim one vehicle: refused, naming both
+    (legacy / "copy.state").write_bytes(state_path(legacy, "fleet a").read_bytes())
+    with pytest.raises(StateError, match="both hold vehicle 'fleet a'"):
+        load_states(legacy)
