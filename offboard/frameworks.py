@@ -77,8 +77,9 @@ def mc_pipeline(session, log) -> RangeErrors:
     # barometer offset from the truth: mean of altitude − true height over the lap
     if log["baro_time"].size:
         z_true = np.interp(log["baro_time"], log["est_time"], log["true_position"][:, 2])
-        baro_offset = float(np.mean(log["baro_altitude"] - z_true))
-        baro_std = float(np.std(log["baro_altitude"] - z_true) / np.sqrt(log["baro_time"].size))
+        residual = log["baro_altitude"] - z_true
+        baro_offset = float(np.mean(residual))
+        baro_std = float(np.std(residual) / np.sqrt(residual.size))
     else:
         baro_offset, baro_std = session.baro_offset, float("nan")
     return RangeErrors(log["range_anchor"], eta, e, baro_offset, baro_offset_std=baro_std)

@@ -10,7 +10,7 @@ import pytest
 from offboard.frameworks import LapRejected, ribe_const_pipeline, ribe_pipeline
 from offboard.holdout import compare_on_holdout, holdout_mask
 from offboard.rls import BiasProfileFilter
-from offboard.session import Session
+from offboard.session import Session, lap_baro_offset
 from offboard.spline_map import huber_cost, huber_weight
 from protocol.bias import BiasProfiles, make_parametrization
 from sim.scenario import load_scenario
@@ -23,8 +23,7 @@ def real_lap():
     sc = load_scenario("A-real")
     log = fly(sc, "base", 1, seed=0, keep_logs=True).logs[0]
     # the vehicle zeroed its barometer (~190 m above sea level): the offset it would send
-    offset = float(np.mean(log["baro_altitude"] - np.interp(log["baro_time"], log["est_time"], log["est_position"][:, 2])))
-    return sc, {"iteration": 1, "baro_offset": offset, **log}
+    return sc, {"iteration": 1, "baro_offset": lap_baro_offset(log), **log}
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +33,7 @@ def real_laps():
     logs = fly(sc, "base", 3, seed=0, keep_logs=True).logs
     out = []
     for j, log in enumerate(logs, 1):
-        offset = float(np.mean(log["baro_altitude"] - np.interp(log["baro_time"], log["est_time"], log["est_position"][:, 2])))
-        out.append({"iteration": j, "baro_offset": offset, **log})
+        out.append({"iteration": j, "baro_offset": lap_baro_offset(log), **log})
     return sc, out
 
 
