@@ -42,8 +42,8 @@ def _fly(args):
 
 
 def true_offsets(setup: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(A,) the scenario's constant range offset per anchor for ``seed`` (m), and (A,) bool: the
-    anchor is in line of sight on at least 30 % of a base lap's ranges."""
+    """(A,) the scenario's constant range offset per anchor for ``seed`` (m), and (A,) the share of
+    a base lap's ranges of each anchor that are in line of sight."""
     from protocol.path import ReferencePath
     from sim.scenario import load_scenario
     from sim.world import World
@@ -52,8 +52,8 @@ def true_offsets(setup: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
     sc = load_scenario(setup)
     world = World(sc, ReferencePath(sc.waypoints), seed)
     log = fly(sc, "base", 1, seed, keep_logs=True).logs[0]
-    seen = np.array([log["range_los"][log["range_anchor"] == a].mean() >= 0.3 for a in range(sc.n_anchors)])
-    return world.range_offsets + sc.sensors.uwb.los_excess_mean, seen
+    los_share = np.array([log["range_los"][log["range_anchor"] == a].mean() for a in range(sc.n_anchors)])
+    return world.range_offsets + sc.sensors.uwb.los_excess_mean, los_share
 
 
 def main(argv=None) -> int:
@@ -88,13 +88,15 @@ def main(argv=None) -> int:
                   + ", ".join(f"{w:.2f}" for w in worst))
         rms_all, rms_seen = [], []
         for k, d in zip(SEEDS, docs["ribe"]):
-            truth, seen = true_offsets(s, k)
+            truth, los_share = true_offsets(s, k)
+            seen = los_share >= 0.3
             o = d["iterations"][-1]["offboard"]
             miss = np.array([o[f"antenna_offset_{a}"] for a in range(truth.size)]) - truth
             rms_all.append(np.sqrt(np.mean(miss ** 2)))
             rms_seen.append(np.sqrt(np.mean(miss[seen] ** 2)))
             print(f"  ribe seed {k}: offsets − truth (m) " + " ".join(f"{m:+.3f}{'' if v else '*'}" for m, v in zip(miss, seen)))
-        print("  (* obstructed on more than 70 % of its ranges)")
+        print("  (* in line of sight on " + ", ".join(f"anchor {a}: {100 * los_share[a]:.0f} %" for a in np.flatnonzero(~seen))
+              + " of its ranges)")
         print(f"  ribe offsets rms: all anchors {', '.join(f'{r:.3f}' for r in rms_all)} m; "
               f"anchors in line of sight {', '.join(f'{r:.3f}' for r in rms_seen)} m")
         rows = [r.get("offboard", {}) for d in docs["ribe"] for r in d["iterations"]]
