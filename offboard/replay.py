@@ -21,9 +21,10 @@ import numpy as np
 from offboard.session import Session
 from protocol.frameworks import get_framework
 from protocol.logfiles import read_message
+from protocol.messages import make_message, validate
 from protocol.tuning import keys_taken
 
-__all__ = ["replay", "hello_from_files"]
+__all__ = ["replay", "hello_from_files", "lap_order", "OUTPUTS"]
 
 
 def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 50,
@@ -41,23 +42,58 @@ def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 
     return body
 
 
+#: what a replay writes into its output directory (an earlier replay's are replaced)
+OUTPUTS = ("theta_*.npz", "range_errors_*.npz", "trajectory_*.npz", "diagnostics.json")
+
+
+def lap_order(lap_files) -> list:
+    """The lap files in lap order, every file read and validated first (so a bad file stops the
+    replay before anything is written). ValueError naming the files if one is given twice or two
+    hold the same lap index (e.g. the laps of two flights mixed) — a lap is never dropped or
+    answered as a re-send silently."""
+    seen: dict = {}
+    for path in lap_files:
+        path = Path(path)
+        if path.resolve() in {p.resolve() for p in seen.values()}:
+            raise ValueError(f"{path} is given twice")
+        j = int(read_message(path, "iteration_log")["body"]["iteration"])
+        if j in seen:
+            raise ValueError(f"{seen[j]} and {path} both hold lap {j} (the laps of two flights?): replay one "
+                             "flight's laps")
+        seen[j] = path
+    return [seen[j] for j in sorted(seen)]
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float) + "\n")
+    tmp.replace(path)
+
+
 def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progress=None) -> list:
-    """Run the pipeline over the laps; returns the list of per-lap summaries (also written)."""
+    """Run the pipeline over the laps (in lap order, ``lap_order``); returns the list of per-lap
+    summaries. ``diagnostics.json`` is rewritten after every lap (a replay stopped half-way keeps
+    the laps it did); an earlier replay's outputs in ``out_dir`` are replaced."""
     hello = dict(hello)
     if framework is not None and framework != hello.get("framework"):
         # the recorded tuning describes the vehicle (sensor noise, N_sub); keep the keys the
         # framework replayed takes and drop the others
         hello["tuning"] = keys_taken(get_framework(framework).tuning, hello.get("tuning"))
         hello["framework"] = framework
+    validate(make_message("hello", "replay", 1, hello))  # ProtocolError naming the field: 3 anchors, NaN, N_b
+    ordered = lap_order(lap_files)
     session = Session("replay", hello)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for pattern in OUTPUTS:
+        for stale in out.glob(pattern):
+            stale.unlink()
     summaries = []
-    for path in lap_files:
+    for path in ordered:
         msg = read_message(path, "iteration_log")
         body = msg["body"]
         update = session.process(body)
-        j = int(update["iteration"])
+        j = int(body["iteration"])
         np.savez(out / f"theta_{j:04d}.npz", theta_mean=update["theta_mean"], theta_var=update["theta_var"],
                  baro_offset=update["baro_offset"], status=update["status"],
                  parametrization=update["parametrization"], n_basis=update["n_basis"])
@@ -76,7 +112,7 @@ def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progre
                    "reason": update.get("reason"), "diagnostics": update.get("diagnostics", {}),
                    "timings": update.get("timings", {}), "baro_offset": update["baro_offset"]}
         summaries.append(summary)
+        _write_json(out / "diagnostics.json", summaries)
         if progress is not None:
             progress(summary)
-    (out / "diagnostics.json").write_text(json.dumps(summaries, indent=1, default=float) + "\n")
     return summaries

@@ -7,19 +7,23 @@ answered and forgotten, a failing pipeline is an ``internal`` error for that mes
 """
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
 
 from offboard.session import Session
-from offboard.state import StateError, load_states, save_state
+from offboard.state import SessionStore, StateError
 from protocol.codec import CodecError, decode, encode
 from protocol.messages import ProtocolError, make_message, validate
 from protocol.transport import DEFAULT_MAX_MESSAGE, ServerTransport
 
-__all__ = ["OffboardServer"]
+__all__ = ["OffboardServer", "DEFAULT_SESSION_EXPIRY_S"]
 
 SERVER_ID = "server"
+DEFAULT_SESSION_EXPIRY_S = 24 * 3600.0  # s a session may stay idle before the server forgets it
+DEFAULT_MAX_QUEUED_BYTES = 256 * 1024 * 1024  # bytes of lap logs waiting for a worker, all sessions together
+IN_FLIGHT_POLL_MS = 5  # ms, the longest a finished lap waits for the socket loop to send its reply
 
 logger = logging.getLogger(__name__)
 
@@ -27,28 +31,104 @@ logger = logging.getLogger(__name__)
 class OffboardServer:
     """Serves vehicles on ``endpoint`` (tcp://127.0.0.1:5555 by default in the CLI).
 
-    ``handle(frames)`` → reply bytes (the whole protocol logic, testable without sockets);
-    ``serve(stop)`` runs the socket loop until ``stop`` (a threading.Event) is set.
+    ``handle(frames, peer)`` → reply bytes (the whole protocol logic, testable without sockets;
+    ``peer`` is the CURVE public key of the sender, None without CURVE); ``serve(stop)`` runs the
+    socket loop until ``stop`` (a threading.Event) is set.
+
+    Sessions are keyed by the token their welcome hands out (protocol/README.md §6): a hello
+    without ``resume`` opens a new one, a lap is taken only with its session's token and, under
+    CURVE, only from the key that opened the session. A session idle for ``session_expiry_s`` is
+    forgotten (and deleted from the state directory); when the server holds ``max_sessions``, a
+    new one takes the place of the longest-idle session that never learned a lap, else ``busy``.
+
+    ``workers`` > 0: ``serve`` solves laps in that many worker processes (``offboard.workers``),
+    so heartbeats, hellos and other vehicles are answered while a lap is solved; laps of one
+    session in order, one at a time; at most ``max_queued_bytes`` of lap logs waiting (a lap
+    beyond is answered ``busy``). 0: every lap is solved in the socket loop (``handle``).
     """
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
-                 transport=None, state_dir=None, curve=None, max_sessions: int = 256):
+                 transport=None, state_dir=None, curve=None, max_sessions: int = 256,
+                 session_expiry_s: float = DEFAULT_SESSION_EXPIRY_S, workers: int = 0,
+                 max_queued_bytes: int = DEFAULT_MAX_QUEUED_BYTES):
         self.max_message = int(max_message)
+        self.workers = int(workers)
+        self.max_queued_bytes = int(max_queued_bytes)
+        self.pool = None
+        self._waiting: dict = {}   # token → deque of queued laps (dicts: identity, seq, vehicle, body, nbytes, askers)
+        self._inflight: dict = {}  # token → (future, lap)
+        self.queued_bytes = 0
         self.max_sessions = int(max_sessions)
+        self.session_expiry_s = float(session_expiry_s)
         self.state_dir = state_dir
-        self.sessions: dict[str, Session] = {}
+        self.sessions: dict[str, Session] = {}  # token → session
+        self.store = None
         if state_dir is not None:
-            # refuse to start on a corrupt or foreign state file (StateError) before binding
-            for vehicle, state in load_states(state_dir).items():
-                try:
-                    self.sessions[vehicle] = Session.from_state(state)
-                except (ValueError, KeyError, ProtocolError) as exc:
-                    raise StateError(f"state of vehicle {vehicle!r} in {state_dir} does not fit its hello: {exc}") from None
-                logger.info("session %r: loaded from %s at iteration %d", vehicle, state_dir, self.sessions[vehicle].iteration)
-        self.transport = transport or ServerTransport(endpoint, max_message=self.max_message, curve=curve)
+            # refuse to start on a locked, unwritable or corrupt state directory before binding
+            self.store = SessionStore(state_dir)
+            try:
+                for token, state in self.store.load().items():
+                    try:
+                        self.sessions[token] = Session.from_state(state)
+                    except (ValueError, KeyError, ProtocolError) as exc:
+                        raise StateError(f"state of session {token!r} (vehicle {state['vehicle']!r}) in {state_dir} "
+                                         f"does not fit its hello: {exc}") from None
+                    logger.info("session %r: loaded from %s at iteration %d", state["vehicle"], state_dir,
+                                self.sessions[token].iteration)
+                self._expire(time.time())
+            except StateError:
+                self.store.close()
+                raise
+        try:
+            self.transport = transport or ServerTransport(endpoint, max_message=self.max_message, curve=curve)
+        except BaseException:
+            if self.store is not None:
+                self.store.close()
+            raise
         self.endpoint = self.transport.endpoint
+        if self.workers > 0:
+            from offboard.workers import LapPool
+
+            self.pool = LapPool(self.workers)
         self.counters = {"frames": 0, "errors": 0, "updates": 0}
         self._seq = 0
+        self._swept = time.monotonic()
+
+    # ------------------------------------------------------------------ sessions
+    def _expire(self, now: float) -> None:
+        """Forget the sessions idle for longer than session_expiry_s (and their stored state)."""
+        for token, session in list(self.sessions.items()):
+            if now - session.last_seen > self.session_expiry_s:
+                del self.sessions[token]
+                if self.store is not None:
+                    self.store.delete(token)
+                logger.info("session %r: expired after %.0f s idle", session.vehicle, now - session.last_seen)
+
+    def _make_room(self, vehicle: str, owner) -> None:
+        """Before a new session: under CURVE the same key's earlier session of this vehicle is
+        replaced (the same vehicle starting a new flight); when full, the longest-idle session
+        that never learned a lap gives way; else ProtocolError busy."""
+        if owner is not None:
+            for token, s in list(self.sessions.items()):
+                if s.vehicle == vehicle and s.owner == owner:
+                    del self.sessions[token]
+                    if self.store is not None:
+                        self.store.delete(token)
+        if len(self.sessions) < self.max_sessions:
+            return
+        idle = [s for s in self.sessions.values() if s.iteration == 0]
+        if not idle:
+            raise ProtocolError("busy", f"the server already serves its maximum of {self.max_sessions} sessions")
+        victim = min(idle, key=lambda s: s.last_seen)
+        del self.sessions[victim.token]
+        logger.info("session %r: dropped (never learned a lap) to make room", victim.vehicle)
+
+    def _session_of(self, token, vehicle: str, owner):
+        """The session with ``token`` if it belongs to ``vehicle`` and ``owner``, else None."""
+        session = self.sessions.get(token) if isinstance(token, str) else None
+        if session is None or session.vehicle != vehicle or session.owner != owner:
+            return None
+        return session
 
     # ------------------------------------------------------------------ protocol logic
     def _error(self, code: str, reason: str, vehicle: str = "?", re: int | None = None) -> bytes:
@@ -56,9 +136,14 @@ class OffboardServer:
         self._seq += 1
         return encode(make_message("error", vehicle, self._seq, {"code": code, "reason": reason}, re=re))
 
-    def handle(self, frames: list) -> bytes:
-        """One request (the frames after the routing identity) → the encoded reply."""
+    def handle(self, frames: list, peer: str | None = None, identity: bytes | None = None) -> bytes | None:
+        """One request (the frames after the routing identity) → the encoded reply; None when a
+        lap went to the worker pool (only with ``identity``: its reply is sent when it is done)."""
         self.counters["frames"] += 1
+        now = time.monotonic()
+        if now - self._swept > 1.0:
+            self._swept = now
+            self._expire(time.time())
         if len(frames) != 1:
             return self._error("bad_encoding", f"a message is exactly one frame, got {len(frames)}")
         frame = frames[0]
@@ -68,63 +153,181 @@ class OffboardServer:
             msg = decode(frame)
         except CodecError as exc:
             return self._error("bad_encoding", str(exc))
-        vehicle = msg.get("vehicle") if isinstance(msg, dict) and isinstance(msg.get("vehicle"), str) else "?"
-        seq = msg.get("seq") if isinstance(msg, dict) and isinstance(msg.get("seq"), int) else None
+        vehicle = msg.get("vehicle") if isinstance(msg, dict) else None
+        vehicle = vehicle if isinstance(vehicle, str) and 0 < len(vehicle) <= 128 else "?"
+        seq = msg.get("seq") if isinstance(msg, dict) else None
+        seq = seq if isinstance(seq, int) and not isinstance(seq, bool) and -2 ** 63 <= seq < 2 ** 63 else None
         try:
             validate(msg)
-            return self._dispatch(msg)
+            return self._dispatch(msg, peer, identity, len(frame))
         except ProtocolError as exc:
             return self._error(exc.code, exc.reason, vehicle, seq)
+        except StateError as exc:
+            logger.error("state directory: %s", exc)
+            return self._error("internal", f"the server could not save the session: {exc}", vehicle, seq)
         except Exception as exc:  # noqa: BLE001 - the server must survive any handler failure
             logger.error("internal error handling %r from %r: %r", msg.get("type"), vehicle, exc)
             return self._error("internal", f"{type(exc).__name__}: {exc}", vehicle, seq)
 
-    def _dispatch(self, msg: dict) -> bytes:
+    def _dispatch(self, msg: dict, peer, identity=None, nbytes: int = 0) -> bytes | None:
         mtype, vehicle, seq, body = msg["type"], msg["vehicle"], msg["seq"], msg["body"]
         if mtype == "hello":
-            session = self.sessions.get(vehicle)
-            if session is None or session.framework != body["framework"] or not _same_geometry(session, body):
-                if session is None and len(self.sessions) >= self.max_sessions:
-                    raise ProtocolError("busy", f"the server already serves its maximum of {self.max_sessions} sessions")
-                session = Session(vehicle, body)
-                self.sessions[vehicle] = session
+            session = self._session_of(body.get("resume"), vehicle, peer)
+            if session is not None and not (session.framework == body["framework"] and _same_geometry(session, body)
+                                            and session.hello.get("tuning") == body.get("tuning")):
+                logger.info("session %r: hello with another framework, geometry or tuning: a new session", vehicle)
+                session = None
+            if session is None:
+                new = Session(vehicle, body, owner=peer)  # validates the tuning before making room
+                self._make_room(vehicle, peer)
+                session = self.sessions[new.token] = new
                 logger.info("session %r: new, framework %s, %d anchors", vehicle, session.framework, session.n_anchors)
             else:
                 logger.info("session %r: resumed at iteration %d", vehicle, session.iteration)
+            session.last_seen = time.time()
             return encode(make_message("welcome", SERVER_ID, session.next_seq(), session.welcome_body(), re=seq))
         if mtype == "heartbeat":
             self._seq += 1
             return encode(make_message("heartbeat", SERVER_ID, self._seq, {"time": time.time()}, re=seq))
         if mtype == "iteration_log":
-            session = self.sessions.get(vehicle)
+            session = self._session_of(body.get("session"), vehicle, peer)
             if session is None:
-                raise ProtocolError("no_session", f"vehicle {vehicle!r} sent an iteration_log before hello")
+                raise ProtocolError("no_session", f"vehicle {vehicle!r} has no session with that token on this server "
+                                                  "(say hello, then send the welcome's session token)")
+            session.last_seen = time.time()
+            resent = session.last_update is not None and int(body["iteration"]) <= session.iteration
+            if self.pool is not None and identity is not None and not resent:
+                session._check_limits(body)  # bad_field now, not from a worker
+                self._enqueue(session, {"identity": identity, "seq": seq, "vehicle": vehicle, "body": body,
+                                        "nbytes": nbytes})
+                return None
             body_out = session.process(body)
-            if self.state_dir is not None:
-                save_state(self.state_dir, session.to_state())  # before the reply: a lost reply loses nothing
+            if self.store is not None and not resent and session.iteration > 0:
+                self.store.save(session.to_state(), session.last_seen)  # before the reply: a lost reply loses nothing
             self.counters["updates"] += 1
             status = body_out["status"]
-            logger.info("session %r: lap %d %s", vehicle, body_out["iteration"], status
+            logger.info("session %r: lap %d %s", vehicle, int(body["iteration"]),
+                        f"re-sent, answered with lap {body_out['iteration']}'s update" if resent else status
                         + (f" ({body_out['reason']})" if status == "kept" else
                            f" in {body_out.get('timings', {}).get('total', 0.0):.3f} s"))
             return encode(make_message("bias_update", SERVER_ID, session.next_seq(), body_out, re=seq))
         raise ProtocolError("unexpected_type", f"the server does not accept {mtype!r} messages")
+
+    # ------------------------------------------------------------------ the worker pool
+    def _enqueue(self, session: Session, lap: dict) -> None:
+        """Queue a lap for the pool: the same lap again (a re-send while it waits or is solved)
+        joins it and is answered with it; over the byte bound it is ProtocolError busy."""
+        j = int(lap["body"]["iteration"])
+        queued = list(self._waiting.get(session.token, ()))
+        if session.token in self._inflight:
+            queued.append(self._inflight[session.token][1])
+        for other in queued:
+            if int(other["body"]["iteration"]) == j:
+                other["askers"].append((lap["identity"], lap["seq"]))
+                return
+        if self.queued_bytes + lap["nbytes"] > self.max_queued_bytes:
+            raise ProtocolError("busy", f"the server's lap queue is full ({self.queued_bytes} bytes waiting, at most "
+                                        f"{self.max_queued_bytes}): send the lap again later")
+        lap["askers"] = [(lap["identity"], lap["seq"])]
+        self.queued_bytes += lap["nbytes"]
+        self._waiting.setdefault(session.token, collections.deque()).append(lap)
+        self._start(session.token)
+
+    def _start(self, token: str) -> None:
+        """Send the session's next queued lap to the pool, unless one of its laps is there."""
+        waiting = self._waiting.get(token)
+        while token not in self._inflight and waiting:
+            lap = waiting.popleft()
+            session = self.sessions.get(token)
+            if session is None:  # expired while the lap waited
+                self.queued_bytes -= lap["nbytes"]
+                self._reply_all(lap, self._error("no_session", "the session expired", lap["vehicle"], lap["seq"]))
+                continue
+            if session.last_update is not None and int(lap["body"]["iteration"]) <= session.iteration:
+                self.queued_bytes -= lap["nbytes"]  # became a re-send while it waited
+                self._reply_all(lap, encode(make_message("bias_update", SERVER_ID, session.next_seq(),
+                                                         session.last_update, re=lap["seq"])))
+                continue
+            self._inflight[token] = (self.pool.submit(session.to_state(), lap["body"]), lap)
+        if not waiting:
+            self._waiting.pop(token, None)
+
+    def _reply_all(self, lap: dict, reply: bytes) -> None:
+        for identity, _ in lap["askers"]:
+            self.transport.send(identity, reply)
+
+    def _collect(self) -> None:
+        """Take the laps the pool has finished: the session's new state (saved before the
+        reply), the bias_update to everyone who sent the lap, the session's next lap started."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        for token, (future, lap) in list(self._inflight.items()):
+            if not future.done():
+                continue
+            del self._inflight[token]
+            self.queued_bytes -= lap["nbytes"]
+            vehicle, j = lap["vehicle"], int(lap["body"]["iteration"])
+            try:
+                state, body_out = future.result()
+            except Exception as exc:  # noqa: BLE001 - a failed lap is an error reply, never a stopped server
+                logger.error("internal error solving lap %d of %r: %r", j, vehicle, exc)
+                if isinstance(exc, BrokenProcessPool):
+                    from offboard.workers import LapPool
+
+                    logger.error("a worker process died: starting the pool again")
+                    self.pool.close()
+                    self.pool = LapPool(self.workers)
+                for identity, seq in lap["askers"]:
+                    self.transport.send(identity, self._error("internal", f"{type(exc).__name__}: {exc}", vehicle, seq))
+                self._start(token)
+                continue
+            session = self.sessions.get(token)
+            if session is not None:
+                updated = Session.from_state(state)
+                updated.last_seen, updated.seq = session.last_seen, session.seq
+                self.sessions[token] = session = updated
+                try:
+                    if self.store is not None and session.iteration > 0:
+                        self.store.save(session.to_state(), session.last_seen)
+                except StateError as exc:
+                    logger.error("state directory: %s", exc)
+                    for identity, seq in lap["askers"]:
+                        self.transport.send(identity, self._error(
+                            "internal", f"the server could not save the session: {exc}", vehicle, seq))
+                    self._start(token)
+                    continue
+            self.counters["updates"] += 1
+            status = body_out["status"]
+            logger.info("session %r: lap %d %s", vehicle, j, status + (
+                f" ({body_out['reason']})" if status == "kept" else
+                f" in {body_out.get('timings', {}).get('total', 0.0):.3f} s"))
+            for identity, seq in lap["askers"]:
+                seq_out = session.next_seq() if session is not None else 0
+                self.transport.send(identity, encode(make_message("bias_update", SERVER_ID, seq_out, body_out, re=seq)))
+            self._start(token)
 
     # ------------------------------------------------------------------ socket loop
     def serve(self, stop: threading.Event | None = None, poll_ms: int = 100):
         """Receive and answer until ``stop`` is set (forever if None)."""
         stop = stop or threading.Event()
         while not stop.is_set():
-            got = self.transport.recv(poll_ms)
-            if got is None:
-                continue
-            identity, frames = got
-            reply = self.handle(frames)
-            if reply is not None:
-                self.transport.send(identity, reply)
+            got = self.transport.recv(IN_FLIGHT_POLL_MS if self._inflight else poll_ms)
+            if got is not None:
+                identity, frames, peer = got
+                reply = self.handle(frames, peer, identity if self.pool is not None else None)
+                if reply is not None:
+                    self.transport.send(identity, reply)
+            if self._inflight:
+                self._collect()
 
     def close(self):
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
         self.transport.close()
+        if self.store is not None:
+            self.store.close()
+            self.store = None
 
 
 def _same_geometry(session: Session, hello: dict) -> bool:

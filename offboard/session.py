@@ -17,11 +17,41 @@ from offboard.holdout import compare_on_holdout, holdout_mask
 from offboard.rls import BiasProfileFilter
 from protocol.bias import make_parametrization
 from protocol.frameworks import FRAMEWORKS
-from protocol.tuning import TuningError, parse_tuning
+from protocol.limits import MAX_ITERATION_JUMP, MAX_MAP_KNOTS
+from protocol.tuning import MapTuning, TuningError, parse_tuning
 from protocol.messages import ProtocolError
 from protocol.path import ReferencePath
 
-__all__ = ["Session"]
+__all__ = ["Session", "sorted_log", "lap_span"]
+
+#: the streams of an iteration_log: its time field, then the fields sampled at those times
+_STREAMS = (("imu_time", "accel", "gyro"), ("baro_time", "baro_altitude"),
+            ("range_time", "range_anchor", "range", "range_los"))
+
+
+def sorted_log(log: dict) -> dict:
+    """``log`` with each sensor stream (IMU, barometer, ranges) in time order (a stable sort; a
+    stream already in order is left as it is). A vehicle may send samples as they came off its
+    buses; the pipeline's interpolation needs them sorted."""
+    out = dict(log)
+    for time_field, *fields in _STREAMS:
+        t = log[time_field]
+        if t.size > 1 and np.any(np.diff(t) < 0):
+            order = np.argsort(t, kind="stable")
+            for name in (time_field, *fields):
+                if name in log:
+                    out[name] = log[name][order]
+    return out
+
+
+def lap_span(log: dict) -> float:
+    """s, from the first to the last finite time stamp over every time field of a log."""
+    times = [t[np.isfinite(t)] for t in (log[f] for f in ("imu_time", "baro_time", "range_time", "est_time"))]
+    times = [t for t in times if t.size]
+    if not times:
+        return 0.0
+    return float(max(t.max() for t in times) - min(t.min() for t in times))
+
 
 def lap_baro_offset(log) -> float:
     """The lap's barometer offset as the onboard estimate sees it, m: mean(z_bar − p̂_z(t_bar))
@@ -35,9 +65,19 @@ def lap_baro_offset(log) -> float:
 class Session:
     """State of one vehicle on the server."""
 
-    def __init__(self, vehicle: str, hello: dict):
+    def __init__(self, vehicle: str, hello: dict, token: str | None = None, owner: str | None = None):
+        import secrets
+
         self.vehicle = vehicle
-        self.hello = hello
+        #: the session token the welcome hands out: a vehicle resumes this session (hello.resume)
+        #: and sends laps to it (iteration_log.session) only with it
+        self.token = token or secrets.token_hex(16)
+        #: the CURVE public key (Z85) of the client that opened it, None without CURVE: only that
+        #: key may use the session
+        self.owner = owner
+        self.last_seen = time.time()  # s since the epoch: the last message of this session
+        self.hello = {k: v for k, v in hello.items() if k != "resume"}
+        hello = self.hello
         self.framework = hello["framework"]
         if self.framework not in PIPELINES:
             raise ProtocolError("unsupported", f"framework {self.framework!r} is not served "
@@ -72,7 +112,8 @@ class Session:
 
     def to_state(self) -> dict:
         """What ``offboard.state`` writes: enough to resume exactly where the session was."""
-        state = {"vehicle": self.vehicle, "hello": self.hello, "iteration": self.iteration,
+        state = {"token": self.token, "owner": self.owner, "vehicle": self.vehicle, "hello": self.hello,
+                 "iteration": self.iteration,
                  "baro_offset": float(self.baro_offset), "filter": self.filter.state(),
                  "last_update": self.last_update, "seq": self.seq}
         if self.antenna_offset is not None:
@@ -82,7 +123,8 @@ class Session:
     @classmethod
     def from_state(cls, state: dict) -> "Session":
         """A session resumed from ``to_state()``; ValueError if the state does not fit its hello."""
-        session = cls(state["vehicle"], state["hello"])
+        session = cls(state["vehicle"], state["hello"], token=state["token"], owner=state.get("owner"))
+        session.last_seen = float(state.get("last_seen", session.last_seen))
         session.filter.load_state(state["filter"])
         session.iteration = int(state["iteration"])
         session.baro_offset = float(state["baro_offset"])
@@ -106,7 +148,7 @@ class Session:
         return self.seq
 
     def welcome_body(self) -> dict:
-        body = {"session": self.vehicle, "framework": self.framework, "iteration": self.iteration,
+        body = {"session": self.token, "framework": self.framework, "iteration": self.iteration,
                 "baro_offset": float(self.baro_offset)}
         if self.profiles is not None:
             body.update(self._theta_fields(self.profiles))
@@ -161,18 +203,41 @@ class Session:
             return f"range_anchor holds indices outside 0..{self.n_anchors - 1}"
         if np.any(np.diff(log["est_time"]) <= 0):
             return "est_time is not strictly increasing"
+        if isinstance(self.tuning, MapTuning):  # the spline MAP integrates the IMU and needs a height reference
+            if log["imu_time"].size < 2:
+                return f"the lap has {log['imu_time'].size} IMU samples; the {self.framework} MAP needs at least 2"
+            if log["baro_time"].size == 0:
+                return f"the lap has no barometer samples; the {self.framework} MAP needs them for its height"
         return None
 
+    def _check_limits(self, log: dict) -> None:
+        """ProtocolError bad_field for a lap the server will not take at all (protocol.limits):
+        an implausible jump of the lap index, or more MAP knots than MAX_MAP_KNOTS."""
+        j = int(log["iteration"])
+        if self.last_update is not None and j > self.iteration + MAX_ITERATION_JUMP:
+            raise ProtocolError("bad_field", f"iteration_log.iteration {j} skips more than {MAX_ITERATION_JUMP} laps "
+                                             f"ahead of the session's last lap {self.iteration}")
+        if isinstance(self.tuning, MapTuning):
+            span = lap_span(log)
+            if span / self.tuning.knot_spacing > MAX_MAP_KNOTS:
+                raise ProtocolError("bad_field", f"iteration_log spans {span:.3f} s: with knot_spacing "
+                                                 f"{self.tuning.knot_spacing:g} s its MAP would have "
+                                                 f"{span / self.tuning.knot_spacing:.0f} knots, more than the limit "
+                                                 f"of {MAX_MAP_KNOTS}")
+
     def process(self, log: dict) -> dict:
-        """One lap's iteration_log body → bias_update body (see module doc)."""
+        """One lap's iteration_log body → bias_update body (see module doc). ProtocolError
+        (bad_field) for a lap beyond the limits (``_check_limits``), before any work."""
         j = int(log["iteration"])
         self.last_errors = None
         if self.last_update is not None and j <= self.iteration:
             return self.last_update  # a re-sent lap: answer it again, do not learn it twice
+        self._check_limits(log)
         t0 = time.perf_counter()
         reason = self._check_log(log)
         if reason is not None:
             return self._kept(j, reason)
+        log = sorted_log(log)
         if self.last_update is None:
             # nothing learned yet: start from the lap's own barometer offset — the mean of the
             # barometer less the onboard height, the offset the onboard trajectory the MAP starts

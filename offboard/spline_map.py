@@ -499,3 +499,18 @@ def _conditioning(H, asm) -> dict:
     std = np.sqrt(np.maximum(var, 0.0))
     return {"translation_std": std[:3], "offset_std": std[3: 3 + A] if asm.L == 1 else None,
             "baro_offset_std": float(std[-1])}
+
+
+def warm_up() -> None:
+    """Solve a tiny MAP once (2 s hovering, 4 anchors): PyTorch's first calls of the vectorised
+    Jacobians cost seconds, which a server's worker pays at start instead of at a vehicle's
+    first lap."""
+    t = np.arange(0.0, 2.0, 0.02)
+    anchors = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 2.0], [4.0, 4.0, 0.0], [0.0, 4.0, 2.0]])
+    p = np.array([2.0, 2.0, 1.0])
+    ra = np.arange(t.size) % 4
+    problem = MapProblem(imu_time=t, accel=np.tile([0.0, 0.0, 9.81], (t.size, 1)), gyro=np.zeros((t.size, 3)),
+                         imu_count=np.ones(t.size), range_time=t, range_anchor=ra,
+                         range=np.linalg.norm(anchors[ra] - p, axis=1), baro_time=t[::5],
+                         baro_altitude=np.full(t[::5].size, 1.0), anchors=anchors)
+    solve_map(problem, np.tile(p, (t.size, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1)), t, max_iterations=1)

@@ -1,101 +1,140 @@
 """Session state on disk (``uwb-ibe offboard serve --state-dir DIR``): nothing learned is lost.
 
-After every update the server writes the vehicle's session — the hello it was opened with, the
-RLS filters' state (Φ, S, θ per anchor and profile), the lap index, the barometer offset and the
-last bias_update — to ``DIR/<vehicle>.state`` (``state_path``: ids that are not plain get a hash of
-the exact id in the name) atomically (a temporary file, fsync, rename), in the
-protocol's codec (msgpack, arrays as typed binary). On start the server reads every state file;
-one that does not decode, lacks a field, or was written for another format or protocol version
-is refused with a ``StateError`` naming the file and the problem — never silently reused.
+One SQLite database, ``DIR/sessions.sqlite3`` (the standard library's ``sqlite3``; WAL journal,
+``synchronous=FULL``), one row per session keyed by its token: the vehicle id, the CURVE key that
+opened it (if any), when it was last used, and the state itself — the hello it was opened with,
+the RLS filters' state (Φ, S, θ per anchor and profile), the lap index, the barometer offset and
+the last bias_update — in the protocol's codec (msgpack, arrays as typed binary). The server
+writes a session in one transaction after every update that learned something, before it
+replies (``SessionStore.save``): a kill at any moment leaves the last committed state.
+
+The store takes the database's lock for as long as it is open (``locking_mode=EXCLUSIVE``): a
+second server on the same directory is refused at start with a ``StateError``. A row that does
+not decode, lacks a field, holds an out-of-range value or was written for another format or
+protocol version is refused with a ``StateError`` naming the session and the problem — never
+silently reused; so is a directory of an earlier version's ``*.state`` files.
 """
 from __future__ import annotations
 
-import os
-import re
+import math
+import sqlite3
+import time
 from pathlib import Path
 
 from protocol.codec import CodecError, decode, encode
-from protocol.messages import PROTOCOL_VERSION
+from protocol.limits import MAX_ITERATION
+from protocol.messages import PROTOCOL_VERSION, ProtocolError, validate, make_message
 
-__all__ = ["STATE_FORMAT", "StateError", "save_state", "load_states", "state_path"]
+__all__ = ["STATE_FORMAT", "DATABASE", "StateError", "SessionStore"]
 
-STATE_FORMAT = "uwb-ibe/session-state/1"
+STATE_FORMAT = "uwb-ibe/session-state/2"
+DATABASE = "sessions.sqlite3"
+
+_REQUIRED = ("token", "vehicle", "hello", "iteration", "baro_offset", "filter", "last_update")
 
 
 class StateError(ValueError):
-    """A state file that cannot be used (corrupt, incomplete, or another version)."""
+    """A state directory or session that cannot be used (corrupt, incomplete, another version,
+    locked by another server, not writable)."""
 
 
-def _legacy_path(directory, vehicle: str) -> Path:
-    return Path(directory) / (re.sub(r"[^A-Za-z0-9._-]", "_", vehicle) + ".state")
-
-
-def state_path(directory, vehicle: str) -> Path:
-    """DIR/<vehicle>.state for an id of lower-case letters, digits and ``._-`` alone; any other
-    id has its characters outside those replaced by ``_`` and 16 hex digits of the SHA-256 of
-    the exact id appended (``fleet_a-3f1c….state``), so ids that differ only there (``fleet/a``,
-    ``fleet_a``, ``fleet a``, ``drone-α``, ``drone-β``) or only in case (on a case-insensitive
-    file system) never share a file."""
-    import hashlib
-
-    if re.fullmatch(r"[a-z0-9._-]+", vehicle) and not vehicle.startswith("."):
-        return Path(directory) / f"{vehicle}.state"
-    safe = re.sub(r"[^A-Za-z0-9._-]", "_", vehicle).lstrip(".")
-    digest = hashlib.sha256(vehicle.encode("utf-8", "surrogatepass")).hexdigest()[:16]
-    return Path(directory) / f"{safe}-{digest}.state"
-
-
-def save_state(directory, state: dict) -> Path:
-    """Write one session's state atomically; returns the file."""
-    path = state_path(directory, state["vehicle"])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = encode({"format": STATE_FORMAT, "protocol_version": PROTOCOL_VERSION, **state})
-    tmp = path.with_suffix(".state.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    legacy = _legacy_path(directory, state["vehicle"])
-    if legacy != path and legacy.exists():
-        # the file an earlier version named for this id: gone once the new one is written (if it
-        # holds this vehicle; another vehicle's file that collided there is left alone)
+def _check_state(state, where: str) -> dict:
+    """The state dict, checked field by field; StateError naming ``where`` and the field."""
+    if not isinstance(state, dict):
+        raise StateError(f"{where} does not hold a session state")
+    if state.get("format") != STATE_FORMAT or state.get("protocol_version") != PROTOCOL_VERSION:
+        raise StateError(f"{where} is {state.get('format')!r} for protocol version {state.get('protocol_version')!r}; "
+                         f"this server reads {STATE_FORMAT!r} for version {PROTOCOL_VERSION}")
+    missing = [k for k in _REQUIRED if k not in state]
+    if missing:
+        raise StateError(f"{where} lacks {', '.join(missing)}")
+    it = state["iteration"]
+    if not (isinstance(it, int) and not isinstance(it, bool) and 0 <= it <= MAX_ITERATION):
+        raise StateError(f"{where}: iteration must be an integer in 0..{MAX_ITERATION}, got {it!r}")
+    o = state["baro_offset"]
+    if not (isinstance(o, (int, float)) and not isinstance(o, bool) and math.isfinite(o)):
+        raise StateError(f"{where}: baro_offset must be a finite number, got {o!r}")
+    if not isinstance(state["vehicle"], str) or not isinstance(state["token"], str):
+        raise StateError(f"{where}: vehicle and token must be strings")
+    for name, mtype in (("hello", "hello"), ("last_update", "bias_update")):
+        if name == "last_update" and state[name] is None:
+            continue
+        if not isinstance(state[name], dict):
+            raise StateError(f"{where}: {name} must be a {mtype} body, got {type(state[name]).__name__}")
         try:
-            if decode(legacy.read_bytes()).get("vehicle") == state["vehicle"]:
-                legacy.unlink()
-        except (OSError, CodecError, AttributeError):
-            pass
-    return path
+            validate(make_message(mtype, "server" if mtype == "bias_update" else state["vehicle"], 1, state[name]))
+        except ProtocolError as exc:
+            raise StateError(f"{where}: {name} is not a valid {mtype} body: {exc.reason}") from None
+    if state["last_update"] is None and it:
+        raise StateError(f"{where}: iteration {it} without a last_update")
+    if state["last_update"] is not None and state["last_update"]["iteration"] != it:
+        raise StateError(f"{where}: last_update is for lap {state['last_update']['iteration']}, iteration is {it}")
+    return state
 
 
-_REQUIRED = ("vehicle", "hello", "iteration", "baro_offset", "filter", "last_update")
+class SessionStore:
+    """The sessions of one ``--state-dir``: ``load()`` → {token: state}, ``save(state)``,
+    ``delete(token)``, ``close()``. Opening it creates the directory and the database if needed,
+    checks that they can be written, and takes the lock (StateError otherwise)."""
 
-
-def load_states(directory) -> dict:
-    """vehicle → state dict for every ``*.state`` file in ``directory`` (missing dir: none)."""
-    directory = Path(directory)
-    if not directory.exists():
-        return {}
-    out = {}
-    for path in sorted(directory.glob("*.state")):
+    def __init__(self, directory):
+        self.directory = Path(directory)
+        old = sorted(self.directory.glob("*.state")) if self.directory.is_dir() else []
+        if old:
+            raise StateError(f"{self.directory} holds {len(old)} session file(s) of an earlier version "
+                             f"({old[0].name}, …) that no vehicle can resume (they have no session token); "
+                             "move them away or use another --state-dir")
         try:
-            state = decode(path.read_bytes())
-        except (OSError, CodecError) as exc:
-            raise StateError(f"state file {path} is corrupt ({exc}); move it away to start that vehicle afresh") from None
-        if not isinstance(state, dict):
-            raise StateError(f"state file {path} does not hold a session state")
-        if state.get("format") != STATE_FORMAT or state.get("protocol_version") != PROTOCOL_VERSION:
-            raise StateError(f"state file {path} is {state.get('format')!r} for protocol version "
-                             f"{state.get('protocol_version')!r}; this server reads {STATE_FORMAT!r} for version "
-                             f"{PROTOCOL_VERSION}: move it away to start that vehicle afresh")
-        missing = [k for k in _REQUIRED if k not in state]
-        if missing:
-            raise StateError(f"state file {path} lacks {', '.join(missing)}; move it away to start afresh")
-        vehicle = state["vehicle"]
-        if vehicle in out:
-            raise StateError(f"state files {out[vehicle]['_path']} and {path} both hold vehicle {vehicle!r}; "
-                             "move the stale one away")
-        out[vehicle] = {**state, "_path": str(path)}
-    for state in out.values():
-        del state["_path"]
-    return out
+            self.directory.mkdir(parents=True, exist_ok=True)
+            db = sqlite3.connect(self.directory / DATABASE, isolation_level=None, timeout=0)
+        except (OSError, sqlite3.Error) as exc:
+            raise StateError(f"cannot open the state directory {self.directory}: {exc}") from None
+        try:
+            db.execute("PRAGMA locking_mode=EXCLUSIVE")
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=FULL")
+            db.execute("BEGIN EXCLUSIVE")  # takes the lock, held until close
+            db.execute("CREATE TABLE IF NOT EXISTS sessions (token TEXT PRIMARY KEY, vehicle TEXT NOT NULL, "
+                       "owner TEXT, last_seen REAL NOT NULL, state BLOB NOT NULL)")
+            db.execute("COMMIT")
+        except sqlite3.OperationalError as exc:
+            db.close()
+            if "locked" in str(exc):
+                raise StateError(f"{self.directory / DATABASE} is in use by another server (one server per "
+                                 "--state-dir)") from None
+            raise StateError(f"cannot use the state directory {self.directory}: {exc}") from None
+        self.db = db
+
+    def load(self) -> dict:
+        """token → state (with ``last_seen``, s since the epoch) of every stored session."""
+        out = {}
+        for token, vehicle, owner, last_seen, blob in self.db.execute(
+                "SELECT token, vehicle, owner, last_seen, state FROM sessions ORDER BY token"):
+            where = f"session {token!r} (vehicle {vehicle!r}) in {self.directory / DATABASE}"
+            try:
+                state = decode(bytes(blob))
+            except CodecError as exc:
+                raise StateError(f"{where} is corrupt ({exc}); delete it to start that vehicle afresh") from None
+            state = _check_state(state, where)
+            if state["token"] != token or state["vehicle"] != vehicle:
+                raise StateError(f"{where} holds the state of session {state['token']!r} of {state['vehicle']!r}")
+            out[token] = {**{k: v for k, v in state.items() if k not in ("format", "protocol_version")},
+                          "owner": owner, "last_seen": float(last_seen)}
+        return out
+
+    def save(self, state: dict, last_seen: float | None = None) -> None:
+        """Write one session's state in one transaction (committed when this returns)."""
+        blob = encode({"format": STATE_FORMAT, "protocol_version": PROTOCOL_VERSION,
+                       **{k: v for k, v in state.items() if k not in ("owner", "last_seen")}})
+        try:
+            self.db.execute("INSERT OR REPLACE INTO sessions VALUES (?, ?, ?, ?, ?)",
+                            (state["token"], state["vehicle"], state.get("owner"),
+                             time.time() if last_seen is None else last_seen, blob))
+        except sqlite3.Error as exc:
+            raise StateError(f"cannot write session {state['token']!r} to {self.directory / DATABASE}: {exc}") from None
+
+    def delete(self, token: str) -> None:
+        self.db.execute("DELETE FROM sessions WHERE token = ?", (token,))
+
+    def close(self) -> None:
+        self.db.close()

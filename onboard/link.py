@@ -33,6 +33,10 @@ RETRY_PAUSE_S = 0.05         # s, pause before retrying a send that found no con
 LAP_END_CONNECT_S = 1.0      # s, longest hello at a lockstep lap end without a session
 MAX_BACKOFF_S = 8.0          # s, realtime: the longest interval between re-sends
 MAX_QUEUED_LAPS = 2          # realtime: the newest laps kept for a server that is away
+ERROR_BACKOFF_S = 0.5        # s, first pause before re-sending a lap the server answered busy/internal
+#: error codes after which re-sending the same lap may succeed (the server was full or failed);
+#: after any other code the same bytes would be refused again, so the lap is given up
+RETRYABLE_ERRORS = ("busy", "internal", "no_session")
 
 
 def mask_profiles(profiles: BiasProfiles, applies=PROFILE_KINDS) -> BiasProfiles:
@@ -91,6 +95,9 @@ class LinkClient:
         self._next_try = 0.0
         self._backoff = self.resend_s
         self._asked_at = None
+        self.token = None          # the welcome's session token (hello.resume, iteration_log.session)
+        self._last_error = None    # code of the last error answering our pending request
+        self._said = set()         # error notices already logged (each (code, reason) once)
         self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0}
 
     # ------------------------------------------------------------------ low level
@@ -113,6 +120,9 @@ class LinkClient:
 
     def _notice_down(self, what: str):
         if not self._warned:
+            refused = getattr(self.transport, "refused", None)
+            if refused is not None and refused():
+                what += " — it refused this vehicle's CURVE key (not among its authorized/ keys)"
             logger.warning("link: server %s %s; flying on with the last θ (will keep trying)", self.server, what)
             self._warned = True
 
@@ -121,15 +131,35 @@ class LinkClient:
             logger.info("link: server %s answered again", self.server)
             self._warned = False
 
+    def _say_error(self, body: dict, what: str):
+        """Log a server error once per (code, reason): a server refusing every lap the same way
+        does not flood the log."""
+        key = (body["code"], body["reason"])
+        if key not in self._said:
+            self._said.add(key)
+            logger.warning("link: server answered %s with %s: %s", what, body["code"], body["reason"])
+
+    def _hello(self) -> dict:
+        """The hello body: the caller's, with ``resume`` once a welcome gave this flight a session."""
+        return {**self.hello_body, "resume": self.token} if self.token else self.hello_body
+
+    def _welcomed(self, body: dict):
+        self.welcome = body
+        self.token = body["session"]
+        self.last_iteration = max(self.last_iteration, int(body["iteration"]))
+
     # ------------------------------------------------------------------ session
-    def connect(self, timeout_s: float | None = None):
-        """Say hello and wait for the welcome; returns its body or None (server absent)."""
+    def connect(self, timeout_s: float | None = None, refuse: bool = True):
+        """Say hello and wait for the welcome; returns its body or None (server absent). A
+        refusal (an error answering the hello, e.g. busy) raises ConnectionRefusedError if
+        ``refuse`` (the flight's start), else is logged once and returns None (mid-flight: the
+        vehicle flies on)."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
         seq = None
         while time.monotonic() < deadline:
             if seq is None:
-                seq = self._send("hello", self.hello_body)
+                seq = self._send("hello", self._hello())
                 if seq is None:
                     time.sleep(RETRY_PAUSE_S)
                     continue
@@ -137,13 +167,16 @@ class LinkClient:
             if msg is None:
                 continue
             if msg["type"] == "welcome" and msg.get("re") == seq:
-                self.welcome = msg["body"]
-                self.last_iteration = max(self.last_iteration, int(msg["body"]["iteration"]))
+                self._welcomed(msg["body"])
                 self._notice_up()
                 return self.welcome
             if msg["type"] == "error" and msg.get("re") == seq:
                 self.counters["errors"] += 1
-                raise ConnectionRefusedError(f"server refused hello: {msg['body']['code']}: {msg['body']['reason']}")
+                if refuse:
+                    raise ConnectionRefusedError(f"server refused hello: {msg['body']['code']}: {msg['body']['reason']}")
+                self._say_error(msg["body"], "hello")
+                self._last_error = msg["body"]["code"]
+                return None
         self._notice_down(f"did not answer hello within {timeout:.1f} s")
         return None
 
@@ -161,11 +194,13 @@ class LinkClient:
             del self._queue[:-self.max_queued]  # bounded: only the newest laps wait for a server
             self._pump(force=True)
             return None
+        self._last_error = None
         if self.welcome is None:
-            self.connect(timeout_s=min(self.timeout_s, LAP_END_CONNECT_S))
+            self.connect(timeout_s=min(self.timeout_s, LAP_END_CONNECT_S), refuse=False)
         deadline = time.monotonic() + self.timeout_s
+        backoff = ERROR_BACKOFF_S
         while True:
-            seq = self._send("iteration_log", body) if self.welcome is not None else None
+            seq = self._send("iteration_log", {**body, "session": self.token}) if self.welcome is not None else None
             if seq is not None:
                 self.counters["sent_logs"] += 1
                 self._pending = (seq, int(iteration))
@@ -176,16 +211,30 @@ class LinkClient:
                         return got
                     if self._pending is None:  # answered with an error
                         break
+            if self._last_error is not None and self._last_error not in RETRYABLE_ERRORS:
+                break  # the same log would be refused the same way: give this lap up
             if time.monotonic() >= deadline:
                 break
             if self._lost_session or self.welcome is None:
                 self._lost_session = False
                 self.welcome = None
-                self.connect(timeout_s=max(0.1, min(self.resend_s, deadline - time.monotonic())))
+                self._last_error = None
+                self.connect(timeout_s=max(0.1, min(self.resend_s, deadline - time.monotonic())), refuse=False)
+                if self._last_error is not None:  # the hello was refused (busy): back off before the next
+                    if self._last_error not in RETRYABLE_ERRORS:
+                        break
+                    time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
+                    backoff = min(2.0 * backoff, MAX_BACKOFF_S)
+            elif self._last_error is not None:  # busy or internal: back off before the same lap again
+                time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
+                backoff = min(2.0 * backoff, MAX_BACKOFF_S)
             else:
                 time.sleep(min(RETRY_PAUSE_S, max(0.0, deadline - time.monotonic())))
-        self.counters["timeouts"] += 1
-        self._notice_down(f"sent no θ for lap {iteration} within {self.timeout_s:.1f} s")
+            self._last_error = None
+        if self._last_error is None:
+            self.counters["timeouts"] += 1
+            self._notice_down(f"sent no θ for lap {iteration} within {self.timeout_s:.1f} s")
+        self._last_error = None
         self.degraded = True
         self._pending = None
         return None
@@ -204,9 +253,9 @@ class LinkClient:
         if self._asked_at is not None and now - self._asked_at > self.timeout_s:
             self._notice_down(f"has not answered for {self.timeout_s:.1f} s")
         if self.welcome is None:
-            self._send("hello", self.hello_body)
+            self._send("hello", self._hello())
         elif self._queue:
-            seq = self._send("iteration_log", self._queue[0])
+            seq = self._send("iteration_log", {**self._queue[0], "session": self.token})
             if seq is not None:
                 self.counters["sent_logs"] += 1
                 self._pending = (seq, int(self._queue[0]["iteration"]))
@@ -237,8 +286,7 @@ class LinkClient:
             timeout_ms = 0
             mtype, body = msg["type"], msg["body"]
             if mtype == "welcome":
-                self.welcome = body
-                self.last_iteration = max(self.last_iteration, int(body["iteration"]))
+                self._welcomed(body)
                 if self.mode == "realtime":
                     self._answered()
                     self._pump(force=True)
@@ -268,8 +316,12 @@ class LinkClient:
                         self.welcome = None
                         self._pump(force=True)
                 else:
-                    logger.warning("link: server error %s: %s", body["code"], body["reason"])
+                    self._say_error(body, "a request")
                 if self._pending is not None and msg.get("re") == self._pending[0]:
+                    self._last_error = body["code"]
+                    if self.mode == "realtime" and body["code"] not in RETRYABLE_ERRORS and self._queue:
+                        self._queue.pop(0)  # refused as it is: give this lap up, go on with the next
+                        self._last_error = None
                     self._pending = None
                     return None
             # welcome / heartbeat replies: nothing to apply

@@ -78,11 +78,26 @@ def decode(data: bytes):
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise CodecError("message is not bytes")
     try:
-        return msgpack.unpackb(bytes(data), raw=False, ext_hook=_ext_hook, strict_map_key=True,
-                               use_list=True)
+        message = msgpack.unpackb(bytes(data), raw=False, ext_hook=_ext_hook, strict_map_key=True,
+                                  use_list=True)
     except CodecError:
         raise
     except msgpack.ExtraData:
         raise CodecError("trailing bytes after the message") from None
     except (msgpack.UnpackException, ValueError, TypeError) as exc:
-        raise CodecError(f"not valid msgpack: {exc}") from None
+        raise CodecError(f"not valid msgpack: {str(exc) or type(exc).__name__}") from None
+    _refuse_timestamps(message)
+    return message
+
+
+def _refuse_timestamps(obj) -> None:
+    """CodecError for a msgpack Timestamp (extension type -1, which msgpack decodes by itself
+    instead of passing it to the ext hook): the spec allows extension type 1 alone."""
+    if isinstance(obj, msgpack.Timestamp):
+        raise CodecError("unknown msgpack extension type -1 (timestamp)")
+    if isinstance(obj, dict):
+        for value in obj.values():
+            _refuse_timestamps(value)
+    elif isinstance(obj, list):
+        for value in obj:
+            _refuse_timestamps(value)

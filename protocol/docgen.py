@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from protocol.frameworks import FRAMEWORKS, framework_table
+from protocol.limits import limits_table
 from protocol.messages import ERROR_CODES, SCHEMAS, schema_table
 from protocol.tuning import tuning_table
 
@@ -32,6 +33,7 @@ def blocks() -> dict:
     out = {f"schema-{mtype}": schema_table(mtype) for mtype in SCHEMAS}
     out["error-codes"] = "\n".join(["| code | meaning |", "|---|---|"]
                                    + [f"| `{code}` | {meaning} |" for code, meaning in ERROR_CODES.items()])
+    out["limits"] = limits_table()
     out["frameworks"] = framework_table()
     out["tuning"] = tuning_table({name: f.tuning for name, f in FRAMEWORKS.items() if f.tuning is not None})
     return out

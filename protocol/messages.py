@@ -18,6 +18,9 @@ import numpy as np
 
 from protocol.bias import KINDS
 from protocol.frameworks import FRAMEWORK_NAMES
+from protocol.limits import (MAX_ANCHORS, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES, MAX_ITERATION,
+                             MAX_LAP_DURATION_S, MAX_MAP_ENTRIES, MAX_N_BASIS, MAX_RANGES, MAX_STRING,
+                             MAX_WAYPOINTS, MIN_ANCHORS)
 
 #: the bias parametrizations a θ may use (protocol.bias.KINDS)
 PARAMETRIZATIONS = tuple(KINDS)
@@ -42,9 +45,9 @@ ERROR_CODES = {
     "unexpected_type": "a message type the receiver does not accept in its role (e.g. a welcome sent to the server)",
     "bad_field": "a body field is missing, of the wrong type or shape, or out of range",
     "too_large": "the frame exceeds the receiver's size limit",
-    "no_session": "an iteration_log from a vehicle that has not said hello",
+    "no_session": "an iteration_log without the token of a session of its vehicle id (say hello first)",
     "unsupported": "the framework or parametrization asked for is not served",
-    "busy": "the server already serves its maximum number of sessions (a new vehicle id is refused)",
+    "busy": "the server already holds its maximum number of sessions, all of which have learned (a new session is refused)",
     "internal": "the receiver failed while handling a valid message",
 }
 
@@ -64,7 +67,8 @@ class Field:
 
     For arrays: ``dtype`` is "float", "int" or "bool"; ``shape`` a tuple of ints, None (any) or
     symbolic names shared within one body (e.g. ("A", 3) and ("A", "Nb")); ``finite`` requires
-    every element finite. ``min`` bounds numbers (int/float) or the first dimension of arrays.
+    every element finite. ``min`` and ``max`` bound numbers (int/float) or the first dimension of
+    arrays (protocol.limits).
     """
 
     kind: str
@@ -76,14 +80,22 @@ class Field:
     finite: bool = False
     min: float | None = None
     choices: tuple | None = None
+    max: float | None = None
 
 
-def _a(dtype, shape, unit, doc, required=True, finite=False, min=None):
-    return Field("array", unit, doc, required, dtype, shape, finite, min)
+def _a(dtype, shape, unit, doc, required=True, finite=False, min=None, max=None):
+    return Field("array", unit, doc, required, dtype, shape, finite, min, max=max)
+
+
+#: rows allowed along each symbolic dimension (protocol.limits)
+_MAX_ROWS = {"A": MAX_ANCHORS, "W": MAX_WAYPOINTS, "Nb": MAX_N_BASIS, "Ni": MAX_IMU_SAMPLES, "Nr": MAX_RANGES,
+             "Ne": MAX_ESTIMATES, "Nz": MAX_BARO_SAMPLES}
 
 
 _LOG_FIELDS = {
-    "iteration": Field("int", "-", "lap index j, from 1", min=1),
+    "session": Field("str", "-", "the welcome's session token (required by the server; lap files omit it)",
+                     required=False),
+    "iteration": Field("int", "-", "lap index j, from 1", min=1, max=MAX_ITERATION),
     "baro_offset": Field("float", "m", "barometer offset the vehicle subtracted during this lap"),
     "imu_time": _a("float", ("Ni",), "s", "IMU sample times"),
     "accel": _a("float", ("Ni", 3), "m/s^2", "specific force, body frame"),
@@ -106,7 +118,7 @@ _LOG_FIELDS = {
 
 _THETA_FIELDS = {
     "parametrization": Field("str", "-", "bias parametrization", choices=PARAMETRIZATIONS),
-    "n_basis": Field("int", "-", "N_b, parameters per anchor and profile", min=1),
+    "n_basis": Field("int", "-", "N_b, parameters per anchor and profile", min=1, max=MAX_N_BASIS),
     "theta_mean": _a("float", ("A", "Nb"), "m", "θ_b̄ per anchor (5-16)", finite=True),
     "theta_var": _a("float", ("A", "Nb"), "m^2", "θ_σ² per anchor", finite=True),
 }
@@ -116,19 +128,23 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     "hello": {
         "framework": Field("str", "-", "framework the server runs for this vehicle", choices=FRAMEWORKS),
         "setup": Field("str", "-", "scenario name (informational)", required=False),
-        "anchors": _a("float", ("A", 3), "m", "anchor positions, world frame", finite=True, min=4),
+        "anchors": _a("float", ("A", 3), "m", "anchor positions, world frame", finite=True,
+                      min=MIN_ANCHORS),
         "waypoints": _a("float", ("W", 3), "m", "closed reference path waypoints", finite=True, min=4),
         "parametrization": Field("str", "-", "bias parametrization", choices=PARAMETRIZATIONS),
-        "n_basis": Field("int", "-", "N_b per anchor", min=1),
+        "n_basis": Field("int", "-", "N_b per anchor", min=1, max=MAX_N_BASIS),
         "tuning": Field("map", "-", "framework tuning: key → number (the tuning table below)", required=False),
+        "resume": Field("str", "-", "the session token of an earlier welcome, to resume that session (absent: a new "
+                        "session)", required=False),
     },
     "welcome": {
-        "session": Field("str", "-", "session id the server keeps for this vehicle"),
+        "session": Field("str", "-", "session token: sent in every iteration_log and as a re-hello's resume"),
         "framework": Field("str", "-", "framework served", choices=FRAMEWORKS),
-        "iteration": Field("int", "-", "last lap index the session has processed (0: new)", min=0),
+        "iteration": Field("int", "-", "last lap index the session has processed (0: new)", min=0,
+                           max=MAX_ITERATION),
         "baro_offset": Field("float", "m", "barometer offset to apply"),
         "parametrization": Field("str", "-", "bias parametrization", required=False, choices=PARAMETRIZATIONS),
-        "n_basis": Field("int", "-", "N_b", required=False, min=1),
+        "n_basis": Field("int", "-", "N_b", required=False, min=1, max=MAX_N_BASIS),
         "theta_mean": _a("float", ("A", "Nb"), "m", "resumed θ_b̄, if any", required=False, finite=True),
         "theta_var": _a("float", ("A", "Nb"), "m^2", "resumed θ_σ², if any", required=False, finite=True),
         "variance_floor": Field("float", "m^2", "lower bound of the variance σ²(η) the vehicle evaluates (0 if absent)",
@@ -136,7 +152,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     },
     "iteration_log": _LOG_FIELDS,
     "bias_update": {
-        "iteration": Field("int", "-", "lap index j whose log produced this θ(j)", min=1),
+        "iteration": Field("int", "-", "lap index j whose log produced this θ(j)", min=1, max=MAX_ITERATION),
         "status": Field("str", "-", "updated: new θ; kept: the previous θ is kept (see reason)", choices=("updated", "kept")),
         "reason": Field("str", "-", "why θ was kept (status kept)", required=False),
         **_THETA_FIELDS,
@@ -177,8 +193,11 @@ def schema_table(mtype: str) -> str:
     rows = ["| field | type | unit | required | meaning |", "|---|---|---|---|---|"]
     for name, f in SCHEMAS[mtype].items():
         limit = ""
-        if f.min is not None:
-            limit = f" (≥ {f.min:g})" if f.kind != "array" else f" (≥ {f.min:g} rows)"
+        if f.kind != "array" and (f.min is not None or f.max is not None):
+            limit = " (" + ", ".join(([f"≥ {f.min:g}"] if f.min is not None else [])
+                                     + ([f"≤ {f.max:g}"] if f.max is not None else [])) + ")"
+        elif f.min is not None:
+            limit = f" (≥ {f.min:g} rows)"
         rows.append(f"| `{name}` | {_type_text(f)}{limit} | {f.unit} | {'yes' if f.required else 'no'} | {f.doc} |")
     return "\n".join(rows)
 
@@ -214,7 +233,7 @@ def validate(msg) -> dict:
         raise ProtocolError("bad_envelope", "envelope field 're' must be an integer")
     extra = set(msg) - set(_ENVELOPE) - {"re"}
     if extra:
-        raise ProtocolError("bad_envelope", f"unknown envelope field(s) {sorted(extra)}")
+        raise ProtocolError("bad_envelope", f"unknown envelope field(s) {sorted(map(repr, extra))}")
     if msg["version"] != PROTOCOL_VERSION:
         raise ProtocolError("version_mismatch", f"protocol version {msg['version']} is not supported (this side speaks {PROTOCOL_VERSION})")
     if msg["type"] not in SCHEMAS:
@@ -229,7 +248,7 @@ def _validate_body(mtype: str, body: dict) -> None:
     schema = SCHEMAS[mtype]
     extra = set(body) - set(schema)
     if extra:
-        raise ProtocolError("bad_field", f"{mtype}: unknown field(s) {sorted(map(str, extra))}")
+        raise ProtocolError("bad_field", f"{mtype}: unknown field(s) {sorted(map(repr, extra))}")
     dims: dict[str, int] = {}
     for name, f in schema.items():
         where = f"{mtype}.{name}"
@@ -241,6 +260,8 @@ def _validate_body(mtype: str, body: dict) -> None:
         if f.kind == "str":
             if not isinstance(v, str):
                 raise ProtocolError("bad_field", f"{where} must be a string, got {type(v).__name__}")
+            if len(v) > MAX_STRING:
+                raise ProtocolError("bad_field", f"{where} must have at most {MAX_STRING} characters, got {len(v)}")
             if f.choices is not None and v not in f.choices:
                 raise ProtocolError("bad_field", f"{where} must be one of {', '.join(f.choices)}, got {v!r}")
         elif f.kind == "int":
@@ -248,6 +269,8 @@ def _validate_body(mtype: str, body: dict) -> None:
                 raise ProtocolError("bad_field", f"{where} must be an integer, got {type(v).__name__}")
             if f.min is not None and v < f.min:
                 raise ProtocolError("bad_field", f"{where} must be >= {f.min:g}, got {v}")
+            if f.max is not None and v > f.max:
+                raise ProtocolError("bad_field", f"{where} must be <= {f.max:g}, got {v}")
         elif f.kind == "float":
             if not (isinstance(v, float) or _is_int(v)):
                 raise ProtocolError("bad_field", f"{where} must be a number, got {type(v).__name__}")
@@ -261,11 +284,35 @@ def _validate_body(mtype: str, body: dict) -> None:
         elif f.kind == "map":
             if not isinstance(v, dict):
                 raise ProtocolError("bad_field", f"{where} must be a map, got {type(v).__name__}")
+            if len(v) > MAX_MAP_ENTRIES:
+                raise ProtocolError("bad_field", f"{where} must have at most {MAX_MAP_ENTRIES} entries, got {len(v)}")
             for k, item in v.items():
+                if not isinstance(k, str) or len(k) > MAX_STRING or (isinstance(item, str) and len(item) > MAX_STRING):
+                    raise ProtocolError("bad_field", f"{where}: keys are strings and strings have at most "
+                                                     f"{MAX_STRING} characters")
                 if not (isinstance(item, (str, bool, float, int)) or item is None):
                     raise ProtocolError("bad_field", f"{where}.{k} must be a number, string or boolean")
         elif f.kind == "array":
             _check_array(where, v, f, dims)
+    if mtype == "iteration_log":
+        _check_lap_span(body)
+
+
+_TIME_FIELDS = ("imu_time", "baro_time", "range_time", "est_time")
+
+
+def _check_lap_span(body: dict) -> None:
+    """MAX_LAP_DURATION_S between the first and the last finite time stamp of an iteration_log."""
+    lows, highs = [], []
+    for name in _TIME_FIELDS:
+        t = body[name]
+        t = t[np.isfinite(t)] if t.dtype.kind == "f" else t
+        if t.size:
+            lows.append(float(t.min()))
+            highs.append(float(t.max()))
+    if lows and max(highs) - min(lows) > MAX_LAP_DURATION_S:
+        raise ProtocolError("bad_field", f"iteration_log spans {max(highs) - min(lows):.6g} s from its first to its "
+                                         f"last time stamp, more than the limit of {MAX_LAP_DURATION_S:g} s")
 
 
 _DTYPE_KINDS = {"float": "f", "int": "iu", "bool": "b"}
@@ -283,6 +330,9 @@ def _check_array(where, v, f: Field, dims: dict) -> None:
             if isinstance(want, int) and want != got:
                 raise ProtocolError("bad_field", f"{where} must have shape {f.shape}, got {v.shape}")
             if isinstance(want, str):
+                if got > _MAX_ROWS.get(want, got):
+                    raise ProtocolError("bad_field", f"{where} has {got} along {want!r}, more than the limit of "
+                                                     f"{_MAX_ROWS[want]}")
                 if want in dims and dims[want] != got:
                     raise ProtocolError("bad_field", f"{where} has {got} along {want!r}, other fields have {dims[want]}")
                 dims.setdefault(want, got)

@@ -15,7 +15,7 @@ from urllib.parse import urlparse
 import zmq
 
 __all__ = ["DEFAULT_MAX_MESSAGE", "ServerTransport", "ClientTransport", "is_loopback_endpoint",
-           "generate_keys", "server_curve", "client_curve", "CurveKeyError"]
+           "generate_keys", "server_curve", "client_curve", "CurveKeyError", "KEY_FILES"]
 
 DEFAULT_MAX_MESSAGE = 16 * 1024 * 1024  # bytes; a 15 s lap's log is ~1.5 MB
 HEARTBEAT_IVL_MS = 1000                 # ms between ZMTP heartbeats (pyzmq's ZMQ_HEARTBEAT_IVL)
@@ -29,7 +29,10 @@ RECONNECT_IVL_MAX_MS = 2000             # ms, the longest interval between recon
 
 
 def is_loopback_endpoint(endpoint: str) -> bool:
-    """Whether a tcp:// endpoint binds/connects a loopback address only."""
+    """Whether an endpoint is reachable from this machine only: a tcp:// one on a loopback
+    address, or any ipc:// (a local socket file) or inproc:// one."""
+    if endpoint.startswith(("ipc://", "inproc://")):
+        return True
     u = urlparse(endpoint)
     host = u.hostname or ""
     if host == "localhost":
@@ -44,27 +47,48 @@ class CurveKeyError(ValueError):
     """A CURVE key directory that lacks a file or holds an unreadable one."""
 
 
+KEY_FILES = ("server.key", "server.key_secret", "vehicle.key", "vehicle.key_secret")
+
+
 def generate_keys(directory) -> dict:
     """ZeroMQ CURVE keys for both sides in one directory (pyzmq's certificate files):
     server.key / server.key_secret, vehicle.key / vehicle.key_secret, and authorized/vehicle.key —
-    the vehicle public keys the server accepts (add more vehicles' ``.key`` files there)."""
+    the vehicle public keys the server accepts (add more vehicles' ``.key`` files there).
+
+    Whatever the umask: the directory and authorized/ are 0700, secrets 0600, public keys 0644.
+    CurveKeyError if DIR already holds key files (they would be replaced: every vehicle holding
+    the old ones would be locked out)."""
     import shutil
     from pathlib import Path
 
     import zmq.auth
 
     d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    server_public, server_secret = zmq.auth.create_certificates(d, "server")
-    vehicle_public, vehicle_secret = zmq.auth.create_certificates(d, "vehicle")
-    (d / "authorized").mkdir(exist_ok=True)
-    shutil.copy(vehicle_public, d / "authorized" / "vehicle.key")
-    for secret in (server_secret, vehicle_secret):
-        Path(secret).chmod(0o600)
+    present = [name for name in KEY_FILES if (d / name).exists()]
+    if present:
+        raise CurveKeyError(f"{d} already holds {', '.join(present)}: generating again would replace them "
+                            "(choose a new directory, or remove them first)")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        d.chmod(0o700)
+        server_public, server_secret = zmq.auth.create_certificates(d, "server")
+        vehicle_public, vehicle_secret = zmq.auth.create_certificates(d, "vehicle")
+        (d / "authorized").mkdir(exist_ok=True)
+        (d / "authorized").chmod(0o700)
+        shutil.copy(vehicle_public, d / "authorized" / "vehicle.key")
+        for public in (server_public, vehicle_public, d / "authorized" / "vehicle.key"):
+            Path(public).chmod(0o644)
+        for secret in (server_secret, vehicle_secret):
+            Path(secret).chmod(0o600)
+    except OSError as exc:
+        raise CurveKeyError(f"cannot write keys to {d}: {exc.strerror or exc}") from None
     return {"server": server_secret, "vehicle": vehicle_secret, "authorized": d / "authorized"}
 
 
 def _load(path, secret: bool):
+    import os
+    import stat
+
     import zmq.auth
 
     try:
@@ -73,23 +97,67 @@ def _load(path, secret: bool):
         raise CurveKeyError(f"cannot read CURVE key file {path}: {exc}") from None
     if secret and private is None:
         raise CurveKeyError(f"{path} holds no secret key")
+    if secret and os.name == "posix":
+        mode = stat.S_IMODE(os.stat(path).st_mode)
+        if mode & 0o077:
+            raise CurveKeyError(f"{path} holds a secret key but is readable by others (mode {mode:04o}): "
+                                f"chmod 600 {path}")
     return public, private
+
+
+class _AuthLog:
+    """The log pyzmq's authenticator writes to, with its refusals raised from debug to one
+    warning per client key (the server used to log nothing when a vehicle's key was refused)."""
+
+    def __init__(self, logger):
+        self.logger = logger
+        self.refused = set()
+
+    def debug(self, msg, *args):
+        if args and "DENIED" in (msg % args) and "client_key" in msg:
+            key = args[-1]
+            if key not in self.refused:
+                self.refused.add(key)
+                self.logger.warning("refused a client whose CURVE public key %s is not in authorized/",
+                                    key.decode() if isinstance(key, bytes) else key)
+            return
+        self.logger.debug(msg, *args)
+
+    def info(self, msg, *args):
+        self.logger.info(msg, *args)
+
+    def warning(self, msg, *args):
+        self.logger.warning(msg, *args)
+
+    def error(self, msg, *args):
+        self.logger.error(msg, *args)
 
 
 def server_curve(directory, context=None):
     """Start pyzmq's ZAP authenticator accepting the public keys in DIR/authorized and return
-    (authenticator, (server_public, server_secret)) for ``ServerTransport(curve=...)``."""
+    (authenticator, (server_public, server_secret)) for ``ServerTransport(curve=...)``.
+
+    CurveKeyError if the server secret is unreadable or readable by others, or if any ``.key``
+    file in authorized/ is not a public key (one bad file used to leave a server that said
+    ``listening`` and accepted nobody), or if authorized/ holds none."""
+    import logging
     from pathlib import Path
 
     from zmq.auth.thread import ThreadAuthenticator
 
     d = Path(directory)
     public, secret = _load(d / "server.key_secret", secret=True)
-    if not (d / "authorized").is_dir():
-        raise CurveKeyError(f"{d / 'authorized'} (the accepted vehicle public keys) does not exist")
-    auth = ThreadAuthenticator(context or zmq.Context.instance())
+    authorized = d / "authorized"
+    if not authorized.is_dir():
+        raise CurveKeyError(f"{authorized} (the accepted vehicle public keys) does not exist")
+    keys = sorted(authorized.glob("*.key"))
+    if not keys:
+        raise CurveKeyError(f"{authorized} holds no vehicle public key (*.key): no vehicle could connect")
+    for key in keys:
+        _load(key, secret=False)
+    auth = ThreadAuthenticator(context or zmq.Context.instance(), log=_AuthLog(logging.getLogger("offboard.server")))
     auth.start()
-    auth.configure_curve(domain="*", location=str(d / "authorized"))
+    auth.configure_curve(domain="*", location=str(authorized))
     return auth, (public, secret)
 
 
@@ -127,6 +195,9 @@ class ServerTransport:
         sock.setsockopt(zmq.RCVHWM, SERVER_RECV_QUEUE)
         sock.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a reconnecting vehicle takes its identity back
         _heartbeats(sock)
+        if "://[" in endpoint:  # tcp://[::1]:5555, tcp://[::]:5555 (only then: it changes how IPv4 binds are named)
+            sock.setsockopt(zmq.IPV6, 1)
+        self.curve = curve is not None
         if curve is not None:
             sock.curve_server = True
             sock.curve_publickey, sock.curve_secretkey = curve
@@ -137,10 +208,18 @@ class ServerTransport:
         self._poller.register(sock, zmq.POLLIN)
 
     def recv(self, timeout_ms: int):
+        """(routing identity, frames, peer) or None after ``timeout_ms``; peer is the sender's
+        CURVE public key (Z85, the ZAP User-Id pyzmq's authenticator sets) or None without CURVE."""
         if not self._poller.poll(timeout_ms):
             return None
-        frames = self.socket.recv_multipart(copy=True)
-        return frames[0], frames[1:]
+        frames = self.socket.recv_multipart(copy=False)
+        peer = None
+        if self.curve:
+            try:
+                peer = frames[-1].get("User-Id")
+            except zmq.ZMQError:
+                peer = None
+        return frames[0].bytes, [f.bytes for f in frames[1:]], peer
 
     def send(self, identity: bytes, data: bytes) -> bool:
         try:
@@ -172,10 +251,15 @@ class ClientTransport:
         sock.setsockopt(zmq.RECONNECT_IVL_MAX, RECONNECT_IVL_MAX_MS)
         sock.setsockopt(zmq.SNDHWM, CLIENT_SEND_QUEUE)
         _heartbeats(sock)
+        if "://[" in endpoint:  # tcp://[::1]:5555, tcp://[::]:5555 (only then: it changes how IPv4 binds are named)
+            sock.setsockopt(zmq.IPV6, 1)
         if identity is not None:
             sock.setsockopt(zmq.IDENTITY, identity)
+        self._monitor = None
+        self.auth_refused = False  # the server refused this client's CURVE key (seen by ``refused``)
         if curve is not None:
             sock.curve_publickey, sock.curve_secretkey, sock.curve_serverkey = curve
+            self._monitor = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_AUTH)
         sock.connect(endpoint)
         self.endpoint = endpoint
         self.socket = sock
@@ -195,5 +279,17 @@ class ClientTransport:
         frames = self.socket.recv_multipart(copy=True)
         return frames[0] if len(frames) == 1 else b"".join(frames)
 
+    def refused(self) -> bool:
+        """Whether the server has refused this client's CURVE key (a ZMTP handshake that failed
+        authentication: the key is not in the server's authorized/), so far; never blocks."""
+        if self._monitor is not None:
+            while self._monitor.poll(0):
+                self._monitor.recv_multipart()
+                self.auth_refused = True
+        return self.auth_refused
+
     def close(self):
+        if self._monitor is not None:
+            self.socket.disable_monitor()
+            self._monitor.close(0)
         self.socket.close(0)

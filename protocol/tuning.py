@@ -24,9 +24,11 @@ class TuningError(ValueError):
     """A tuning map that does not fit its class; the message names the key."""
 
 
-def _key(default, unit: str, doc: str, *, low=None, high=None, low_open=False):
-    """A tuning key: default, unit, doc line, bounds low ≤ value ≤ high (low < value if low_open)."""
-    return field(default=default, metadata={"unit": unit, "doc": doc, "low": low, "high": high, "low_open": low_open})
+def _key(default, unit: str, doc: str, *, low=None, high=None, low_open=False, zero_ok=False):
+    """A tuning key: default, unit, doc line, bounds low ≤ value ≤ high (low < value if low_open;
+    0 allowed besides if zero_ok: "0: off" keys whose other values need a floor)."""
+    return field(default=default, metadata={"unit": unit, "doc": doc, "low": low, "high": high, "low_open": low_open,
+                                            "zero_ok": zero_ok})
 
 
 @dataclass(frozen=True)
@@ -35,10 +37,11 @@ class RlsTuning:
 
     forgetting: float = _key(0.9, "-", "λ̄, forgetting factor of both RLS filters (5-14)", low=0.0, high=1.0,
                              low_open=True)
-    prior_variance: float = _key(0.15 ** 2, "m^2", "θ̄_σ², prior of the variance profile", low=0.0)
+    prior_variance: float = _key(0.15 ** 2, "m^2", "θ̄_σ², prior of the variance profile", low=0.0, high=100.0)
     n_prior_samples: int = _key(0, "-", "N_sub: ranges per anchor per lap, weight of the prior Π₀⁻¹ = UUᵀ "
-                                "(0: counted on the session's first lap)", low=0)
-    variance_floor: float = _key(1e-4, "m^2", "lower bound of the variance σ²(η) the vehicle evaluates", low=0.0)
+                                "(0: counted on the session's first lap)", low=0, high=50_000)
+    variance_floor: float = _key(1e-4, "m^2", "lower bound of the variance σ²(η) the vehicle evaluates", low=0.0,
+                                 high=100.0)
     holdout_share: float = _key(0.2, "-", "share of a lap's ranges (in 1 s blocks) held out to check that the new θ "
                                 "predicts them better than the last one (0: no check)", low=0.0, high=0.5)
 
@@ -47,45 +50,50 @@ class RlsTuning:
 class MapTuning(RlsTuning):
     """The vehicle's sensor noise and the continuous-time spline MAP (6-7)–(6-9)."""
 
-    accel_std: float = _key(3.4, "m/s^2", "accelerometer noise per IMU sample (appendix C)", low=0.0, low_open=True)
-    gyro_std: float = _key(0.14, "rad/s", "gyroscope noise per IMU sample (appendix C)", low=0.0, low_open=True)
-    uwb_std: float = _key(0.05, "m", "σ_uwb of a line-of-sight range", low=0.0, low_open=True)
-    baro_std: float = _key(0.44, "m", "barometer noise", low=0.0, low_open=True)
-    knot_spacing: float = _key(0.5, "s", "spacing of the MAP's B-spline knots", low=0.0, low_open=True)
-    imu_period: float = _key(0.02, "s", "IMU averaging window of the MAP (0: the estimator period)", low=0.0)
+    accel_std: float = _key(3.4, "m/s^2", "accelerometer noise per IMU sample (appendix C)", low=1e-4, high=100.0)
+    gyro_std: float = _key(0.14, "rad/s", "gyroscope noise per IMU sample (appendix C)", low=1e-5, high=10.0)
+    uwb_std: float = _key(0.05, "m", "σ_uwb of a line-of-sight range", low=1e-4, high=10.0)
+    baro_std: float = _key(0.44, "m", "barometer noise", low=1e-4, high=100.0)
+    knot_spacing: float = _key(0.5, "s", "spacing of the MAP's B-spline knots", low=0.05, high=10.0)
+    imu_period: float = _key(0.02, "s", "IMU averaging window of the MAP (0: the estimator period)", low=1e-3,
+                              high=1.0, zero_ok=True)
     attitude_prior_std: float = _key(0.01, "rad", "weak prior of the MAP's attitude on the onboard estimate",
-                                     low=0.0)
+                                     low=0.0, high=10.0)
 
 
 @dataclass(frozen=True)
 class RibeTuning(MapTuning):
     """The reliable-range classifier (6-2)–(6-6) and the additions of ``ribe``."""
 
-    n_reliable: int = _key(0, "-", "N_rel, ranges kept per subsequence (0: A − 2, 5 of 7 as in 6-1-1)", low=0)
+    n_reliable: int = _key(0, "-", "N_rel, ranges kept per subsequence (0: A − 2, 5 of 7 as in 6-1-1)", low=0, high=16)
     refine_threshold: float = _key(3.0, "σ_uwb", "drop reliable ranges the MAP contradicts by more than this (0: off)",
-                                   low=0.0)
-    vote_window: int = _key(9, "-", "subsequences in the classifier's temporal vote (≤ 1: off)", low=0)
+                                   low=0.0, high=1000.0)
+    vote_window: int = _key(9, "-", "subsequences in the classifier's temporal vote (≤ 1: off)", low=0, high=100)
     vote_threshold: float = _key(0.3, "-", "an anchor excluded in at least this share of them is unreliable there",
                                  low=0.0, high=1.0)
-    max_range_gap: float = _key(1.0, "s", "a longer gap between ranges makes the lap unusable", low=0.0, low_open=True)
+    max_range_gap: float = _key(1.0, "s", "a longer gap between ranges makes the lap unusable", low=0.0, low_open=True,
+                                 high=120.0)
     reclassify_first_lap: int = _key(1, "-", "on the session's first lap, classify again with the MAP's offsets "
                                      "and solve again (0: once, as the thesis)", low=0, high=1)
     offset_prior_std: float = _key(0.02, "m", "prior of the MAP's antenna offsets on the session's learned ones "
-                                   "(0: free every lap, as the thesis)", low=0.0)
+                                   "(0: free every lap, as the thesis)", low=0.0, high=10.0)
     huber_scale: float = _key(2.0, "σ_uwb", "Huber loss of the MAP's reliable ranges beyond this residual "
-                              "(0: least squares, as the thesis)", low=0.0)
+                              "(0: least squares, as the thesis)", low=0.0, high=1000.0)
     max_map_departure: float = _key(1.0, "m", "a lap whose MAP trajectory departs further from the onboard estimate "
-                                    "(95th percentile) is kept", low=0.0, low_open=True)
+                                    "(95th percentile) is kept", low=0.0, low_open=True, high=1000.0)
     max_translation_std: float = _key(0.1, "m", "a lap whose MAP leaves a common shift of the trajectory less certain "
-                                      "than this is kept (ill-conditioned)", low=0.0, low_open=True)
+                                      "than this is kept (ill-conditioned)", low=0.0, low_open=True,
+                                      high=1000.0)
 
 
 @dataclass(frozen=True)
 class IbeTuning(MapTuning):
     """Chapter 5: a bias trajectory b_a(t) per anchor in the MAP."""
 
-    bias_control_points: int = _key(6, "-", "N_c, control points of each anchor's bias trajectory (5-1)", low=4)
-    bias_prior_std: float = _key(0.0, "m", "zero-mean prior of those control points (0: none, as the thesis)", low=0.0)
+    bias_control_points: int = _key(6, "-", "N_c, control points of each anchor's bias trajectory (5-1)", low=4,
+                                   high=64)
+    bias_prior_std: float = _key(0.0, "m", "zero-mean prior of those control points (0: none, as the thesis)", low=0.0,
+                                  high=100.0)
 
 
 def tuning_keys(cls) -> tuple:
@@ -98,6 +106,10 @@ def keys_taken(cls, mapping: dict | None) -> dict:
     takes them all); for carrying a vehicle's description to another framework."""
     mapping = dict(mapping or {})
     return mapping if cls is None else {k: v for k, v in mapping.items() if k in tuning_keys(cls)}
+
+
+def _unit(metadata) -> str:
+    return "" if metadata["unit"] == "-" else f" {metadata['unit']}"
 
 
 def _coerce(cls_name: str, f, value):
@@ -114,10 +126,13 @@ def _coerce(cls_name: str, f, value):
         value = float(value)
     m = f.metadata
     low, high = m["low"], m["high"]
+    if m["zero_ok"] and value == 0:
+        return value
     if low is not None and (value <= low if m["low_open"] else value < low):
-        raise TuningError(f"{where} must be {'>' if m['low_open'] else '>='} {low:g} {m['unit']}, got {value!r}")
+        raise TuningError(f"{where} must be {'0 or ' if m['zero_ok'] else ''}{'>' if m['low_open'] else '>='} "
+                          f"{low:g}{_unit(m)}, got {value!r}")
     if high is not None and value > high:
-        raise TuningError(f"{where} must be <= {high:g} {m['unit']}, got {value!r}")
+        raise TuningError(f"{where} must be <= {high:g}{_unit(m)}, got {value!r}")
     return value
 
 
@@ -142,7 +157,7 @@ def _bounds(f) -> str:
     m = f.metadata
     parts = []
     if m["low"] is not None:
-        parts.append(f"{'>' if m['low_open'] else '≥'} {m['low']:g}")
+        parts.append(f"{'0 or ' if m['zero_ok'] else ''}{'>' if m['low_open'] else '≥'} {m['low']:g}")
     if m["high"] is not None:
         parts.append(f"≤ {m['high']:g}")
     return ", ".join(parts) or "-"

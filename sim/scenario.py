@@ -24,10 +24,17 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli backport
     import tomli as tomllib  # type: ignore[no-redef]
 
+from protocol.limits import MAX_ANCHORS as LIMIT_MAX_ANCHORS
+from protocol.limits import MAX_LAP_DURATION_S as LIMIT_MAX_LAP_DURATION_S
+from protocol.limits import MAX_WAYPOINTS as LIMIT_MAX_WAYPOINTS
+
 __all__ = [
     "BIAS_MODES",
     "MIN_ANCHORS",
     "MIN_WAYPOINTS",
+    "MAX_ANCHORS",
+    "MAX_WAYPOINTS",
+    "MAX_COORDINATE_M",
     "ScenarioError",
     "SensorConfig",
     "UwbErrorConfig",
@@ -48,6 +55,20 @@ __all__ = [
 BIAS_MODES = ("field", "match", "mismatch")
 MIN_ANCHORS = 4
 MIN_WAYPOINTS = 4
+#: Bounds a scenario must keep so that the flight it describes can be flown and sent (sim/README.md,
+#: "Scenario bounds"): the protocol's anchor and waypoint counts and lap duration
+#: (protocol.limits); every coordinate within the arena, which the vehicle runner leaves as
+#: diverged at 100 m from the origin; sensor rates the simulator steps (the IMU a whole multiple
+#: of the 200 Hz control rate, at most one range and one barometer sample per control step); noise
+#: above zero where the estimators divide by it.
+MAX_ANCHORS = LIMIT_MAX_ANCHORS
+MAX_WAYPOINTS = LIMIT_MAX_WAYPOINTS
+MAX_COORDINATE_M = 50.0
+MIN_LAP_DURATION_S = 2.0
+MAX_LAP_DURATION_S = LIMIT_MAX_LAP_DURATION_S
+CONTROL_RATE_HZ = 200.0
+MAX_IMU_RATE_HZ = 8000.0
+MIN_NOISE = 1e-4  # m, uwb_noise and baro_noise
 
 
 class ScenarioError(ValueError):
@@ -410,6 +431,14 @@ class _Ctx:
             self.fail(f"{where} must be a list of 3 numbers, got {_show(value)}")
         return [self.number(v, f"{where}[{k}]") for k, v in enumerate(value)]
 
+    def coordinates(self, value: Any, where: str) -> list[float]:
+        """A point of the arena: 3 numbers, each within ±MAX_COORDINATE_M."""
+        v = self.vec3(value, where)
+        if max(abs(x) for x in v) > MAX_COORDINATE_M:
+            self.fail(f"{where} = {_show(value)} is outside the arena: every coordinate must be within "
+                      f"±{MAX_COORDINATE_M:g} m of the origin (the vehicle counts 100 m out as lost)")
+        return v
+
     def string(self, value: Any, where: str, *, nonempty: bool = False) -> str:
         if not isinstance(value, str):
             self.fail(f"{where} must be a string, got {_show(value)}")
@@ -452,7 +481,9 @@ def _parse_path(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, float]:
         ctx.fail(f"path.waypoints must be a list of points [x, y, z], got {_show(raw)}")
     if len(raw) < MIN_WAYPOINTS:
         ctx.fail(f"path.waypoints needs at least {MIN_WAYPOINTS} points, got {len(raw)}")
-    waypoints = np.array([ctx.vec3(p, f"path.waypoints[{i}]") for i, p in enumerate(raw)], dtype=np.float64)
+    if len(raw) > MAX_WAYPOINTS:
+        ctx.fail(f"path.waypoints has {len(raw)} points, more than the protocol's {MAX_WAYPOINTS}")
+    waypoints = np.array([ctx.coordinates(p, f"path.waypoints[{i}]") for i, p in enumerate(raw)], dtype=np.float64)
     # The path is closed: a zero-length segment (repeated point, or the first point repeated at
     # the end) has no direction and breaks the spline's arc-length parametrisation.
     n = len(waypoints)
@@ -462,6 +493,13 @@ def _parse_path(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, float]:
             hint = " (the path is closed: do not repeat the first point at the end)" if j == 0 else ""
             ctx.fail(f"path.waypoints[{i}] and path.waypoints[{j}] are the same point{hint}")
     speed = ctx.number(ctx.get(path, "reference_speed", "path.", 1.5), "path.reference_speed", positive=True)
+    # the closed polyline's length: the spline through the waypoints is about as long
+    length = float(np.linalg.norm(np.roll(waypoints, -1, axis=0) - waypoints, axis=1).sum())
+    lap = length / speed
+    if not MIN_LAP_DURATION_S <= lap <= MAX_LAP_DURATION_S:
+        ctx.fail(f"a lap of the path (about {length:.4g} m at path.reference_speed {speed:g} m/s) would take "
+                 f"{lap:.3g} s; it must take {MIN_LAP_DURATION_S:g} to {MAX_LAP_DURATION_S:g} s (a lap's log is "
+                 "sent whole, and the protocol bounds its span)")
     return waypoints, speed
 
 
@@ -469,11 +507,13 @@ def _parse_anchors(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, np.ndarray]:
     anchors = ctx.array_of_tables(ctx.get(doc, "anchors", "", required=True), "anchors")
     if len(anchors) < MIN_ANCHORS:
         ctx.fail(f"needs at least {MIN_ANCHORS} anchors, got {len(anchors)}")
+    if len(anchors) > MAX_ANCHORS:
+        ctx.fail(f"has {len(anchors)} anchors, more than the protocol's {MAX_ANCHORS}")
     positions, offsets = [], []
     for i, a in enumerate(anchors):
         prefix = f"anchors[{i}]."
         ctx.keys(a, _ANCHOR_KEYS, prefix)
-        positions.append(ctx.vec3(ctx.get(a, "position", prefix, required=True), prefix + "position"))
+        positions.append(ctx.coordinates(ctx.get(a, "position", prefix, required=True), prefix + "position"))
         offsets.append(ctx.number(ctx.get(a, "antenna_offset", prefix, 0.0), prefix + "antenna_offset"))
     return np.array(positions, dtype=np.float64), np.array(offsets, dtype=np.float64)
 
@@ -577,6 +617,20 @@ def _parse_sensors(ctx: _Ctx, doc: dict) -> SensorConfig:
                                        "sensors.uwb."))
     imu = ImuErrorConfig(**_parse_keys(ctx, ctx.table(sensors.get("imu", {}), "sensors.imu"), _IMU_ERROR_KEYS,
                                        "sensors.imu."))
+    rate = values["imu_rate"]
+    multiple = rate / CONTROL_RATE_HZ
+    if not (CONTROL_RATE_HZ <= rate <= MAX_IMU_RATE_HZ and abs(multiple - round(multiple)) < 1e-9):
+        ctx.fail(f"sensors.imu_rate must be a whole multiple of the {CONTROL_RATE_HZ:g} Hz control rate from "
+                 f"{CONTROL_RATE_HZ:g} to {MAX_IMU_RATE_HZ:g} Hz (the simulator steps the IMU within each control "
+                 f"step), got {rate:g}")
+    for key in ("uwb_rate", "baro_rate"):
+        if values[key] > CONTROL_RATE_HZ:
+            ctx.fail(f"sensors.{key} must be at most {CONTROL_RATE_HZ:g} Hz (one sample per control step), "
+                     f"got {values[key]:g}")
+    for key in ("uwb_noise", "baro_noise"):
+        if values[key] < MIN_NOISE:
+            ctx.fail(f"sensors.{key} must be at least {MIN_NOISE:g} m (the estimators weigh each measurement by "
+                     f"1/{key}²), got {values[key]:g}")
     for kind in ("accel", "gyro"):
         density = getattr(imu, f"{kind}_noise_density")
         if density is not None:
@@ -731,7 +785,7 @@ def load_scenario(name_or_path: str | os.PathLike) -> Scenario:
             "is a directory, not a file" if path.is_dir() else "no such file")
         raise ScenarioError(" ".join(f"scenario '{source}': {what} ({_shipped_hint()})".split()))
     try:
-        text = path.read_bytes().decode("utf-8")
+        text = path.read_bytes().decode("utf-8-sig")  # a byte-order mark (Windows editors) is not content
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"scenario '{source}': not valid TOML: file is not UTF-8 ({exc.reason} at byte {exc.start})") from None
     except OSError as exc:

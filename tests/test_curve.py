@@ -1,6 +1,7 @@
 import pytest
 """Strangers are kept out: ZeroMQ CURVE through pyzmq's authenticator."""
 import json
+import time
 import subprocess
 
 import zmq
@@ -104,3 +105,115 @@ def test_public_bind_without_curve_warns(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+# ---------------------------------------------------------------- issue "hardening", item 16
+def test_keys_generate_refuses_a_directory_that_holds_keys(tmp_path):
+    keys = tmp_path / "keys"
+    first = subprocess.run([EXE, "keys", "generate", str(keys)], capture_output=True, text=True, timeout=60)
+    assert first.returncode == 0, first.stderr
+    before = (keys / "server.key_secret").read_bytes()
+    again = subprocess.run([EXE, "keys", "generate", str(keys)], capture_output=True, text=True, timeout=60)
+    assert again.returncode != 0 and "already holds" in again.stderr and "Traceback" not in again.stderr
+    assert (keys / "server.key_secret").read_bytes() == before
+
+
+def test_key_files_get_their_modes_whatever_the_umask(tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0)
+    try:
+        generate_keys(tmp_path / "keys")
+    finally:
+        os.umask(old)
+    mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
+    keys = tmp_path / "keys"
+    assert mode(keys) == 0o700 and mode(keys / "authorized") == 0o700
+    assert mode(keys / "server.key_secret") == mode(keys / "vehicle.key_secret") == 0o600
+    assert mode(keys / "server.key") == mode(keys / "authorized" / "vehicle.key") == 0o644
+
+
+@pytest.mark.parametrize("spoil, needle", [
+    (lambda k: (k / "authorized" / "junk.key").write_text("not a key"), "junk.key"),
+    (lambda k: (k / "server.key_secret").chmod(0o644), "readable by others"),
+    (lambda k: (k / "authorized" / "vehicle.key").unlink(), "holds no vehicle public key"),
+])
+def test_the_server_refuses_unusable_keys_at_start(tmp_path, spoil, needle):
+    """One junk .key used to leave a server that said `listening` and accepted nobody; a 0644
+    server secret was taken silently."""
+    keys = tmp_path / "keys"
+    generate_keys(keys)
+    spoil(keys)
+    res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--curve-keys", str(keys)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert "listening" not in res.stderr
+
+
+@pytest.mark.slow
+def test_a_refused_key_is_said_on_both_sides(tmp_path):
+    """The server logs the refused key once; the vehicle says its key was refused, instead of
+    looking at a dead server."""
+    keys, stranger = tmp_path / "keys", tmp_path / "stranger"
+    generate_keys(keys)
+    generate_keys(stranger)
+    (stranger / "server.key").write_bytes((keys / "server.key").read_bytes())  # the right server, an unknown vehicle
+    proc, endpoint = _serve(keys)
+    try:
+        res = subprocess.run([EXE, "onboard", "fly", "--framework", "mc", "--iterations", "1", "--server", endpoint,
+                              "--curve-keys", str(stranger), "--timeout", "1", "--out", str(tmp_path / "out")],
+                             capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0 and "refused this vehicle's CURVE key" in res.stderr, res.stderr
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    refused = [line for line in proc.lines if "refused a client whose CURVE public key" in line]
+    assert len(refused) == 1, proc.lines
+
+
+def test_under_curve_a_session_belongs_to_the_key_that_opened_it(tmp_path):
+    """Item 8: any holder of an accepted key could use another vehicle's session. Two accepted
+    keys; the second, with the first's vehicle id and token, gets no_session."""
+    import threading
+
+    from offboard.server import OffboardServer
+    from protocol.messages import make_message, validate
+    from protocol.transport import server_curve
+    from tests.protocol_examples import _log_body
+
+    keys, second = tmp_path / "keys", tmp_path / "second"
+    generate_keys(keys)
+    generate_keys(second)
+    (keys / "authorized" / "second.key").write_bytes((second / "vehicle.key").read_bytes())
+    (second / "server.key").write_bytes((keys / "server.key").read_bytes())
+    auth, curve = server_curve(keys)
+    srv = OffboardServer("tcp://127.0.0.1:*", curve=curve)
+    stop = threading.Event()
+    th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
+    th.start()
+    try:
+        def ask(transport, msg):
+            deadline = time.monotonic() + 5
+            while not transport.send(encode(msg)) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            return validate(decode(transport.recv(5000)))
+
+        owner = ClientTransport(srv.endpoint, curve=client_curve(keys))
+        other = ClientTransport(srv.endpoint, curve=client_curve(second))
+        hello = examples()["hello"]
+        token = ask(owner, hello)["body"]["session"]
+        assert srv.sessions[token].owner == zmq.auth.load_certificate(keys / "vehicle.key")[0].decode()
+        log = {**_log_body(), "iteration": 1, "session": token}
+        stolen = ask(other, make_message("iteration_log", hello["vehicle"], 2, log))
+        assert stolen["body"]["code"] == "no_session"
+        resumed = ask(other, {**hello, "body": {**hello["body"], "resume": token}})["body"]
+        assert resumed["session"] != token
+        assert ask(owner, make_message("iteration_log", hello["vehicle"], 3, log))["body"]["status"] == "updated"
+        owner.close()
+        other.close()
+    finally:
+        stop.set()
+        th.join(5)
+        srv.close()
+        auth.stop()

@@ -1,7 +1,6 @@
 import pytest
 """Bad input at volume: ≥ 10,000 random and mutated messages while a vehicle flies."""
 import threading
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -13,16 +12,9 @@ from sim.scenario import load_scenario
 from tests.protocol_examples import examples
 from uwb_ibe.flight import fly, hello_body
 
-from tests.util import free_port as _free_port, start_server
+from tests.util import free_port as _free_port, rss_kb, start_server
 
 N_MESSAGES = 10_000
-
-
-def _rss_kb(pid, field="VmRSS"):
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    return 0
 
 
 def _mutations(rng):
@@ -88,7 +80,7 @@ def test_fuzzing_while_a_vehicle_flies():
         sock.close()
 
     try:
-        rss_start = _rss_kb(server.pid)
+        rss_start = rss_kb(server.pid)
         fuzzer = threading.Thread(target=fuzz, daemon=True)
         fuzzer.start()
         link = LinkClient(endpoint, "A-mc-fuzzed", hello_body(sc, "mc"), timeout_s=60)
@@ -97,8 +89,8 @@ def test_fuzzing_while_a_vehicle_flies():
         stop.set()
         fuzzer.join(120)
         assert server.poll() is None, "the server died"
-        peak_kb = _rss_kb(server.pid, "VmHWM")
-        rss_end = _rss_kb(server.pid)
+        peak_kb = rss_kb(server.pid, "VmHWM")
+        rss_end = rss_kb(server.pid)
     finally:
         server.terminate()
         server.wait(timeout=10)

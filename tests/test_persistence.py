@@ -10,8 +10,8 @@ import pytest
 
 from offboard.server import OffboardServer
 from offboard.session import Session
-from offboard.state import StateError, load_states, save_state, state_path
-from protocol.codec import encode
+from offboard.state import DATABASE, STATE_FORMAT, SessionStore, StateError
+from protocol.codec import decode, encode
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
@@ -32,27 +32,124 @@ def test_session_state_round_trip(tmp_path):
     logs = fly(sc, "base", 2, seed=3, keep_logs=True).logs
     a = Session("v", hello_body(sc, "mc"))
     a.process({"iteration": 1, "baro_offset": 0.0, **logs[0]})
-    save_state(tmp_path, a.to_state())
-    b = Session.from_state(load_states(tmp_path)["v"])
+    store = SessionStore(tmp_path)
+    store.save(a.to_state())
+    store.close()
+    store = SessionStore(tmp_path)
+    b = Session.from_state(store.load()[a.token])
+    store.close()
+    assert b.token == a.token and b.vehicle == "v"
     ua = a.process({"iteration": 2, "baro_offset": 0.0, **logs[1]})
     ub = b.process({"iteration": 2, "baro_offset": 0.0, **logs[1]})
     assert np.array_equal(ua["theta_mean"], ub["theta_mean"]) and np.array_equal(ua["theta_var"], ub["theta_var"])
     assert ua["baro_offset"] == ub["baro_offset"]
 
 
-@pytest.mark.parametrize("content, needle", [
+def _learned_state():
+    session = Session("v", hello_body(load_scenario("A"), "mc"))
+    session.iteration = 1
+    session.last_update = {**session._kept(1, "test"), "status": "updated"}
+    del session.last_update["reason"]
+    return session.to_state()
+
+
+def _write_row(directory, token, blob):
+    import sqlite3
+
+    store = SessionStore(directory)
+    store.close()
+    db = sqlite3.connect(directory / DATABASE)
+    db.execute("INSERT INTO sessions VALUES (?, ?, ?, ?, ?)", (token, "v", None, time.time(), blob))
+    db.commit()
+    db.close()
+
+
+def _state_blob(**changes):
+    return encode({"format": STATE_FORMAT, "protocol_version": 1, **{**_learned_state(), "token": "t", **changes}})
+
+
+@pytest.mark.parametrize("blob, needle", [
     (b"\xc1 garbage", "corrupt"),
     (encode({"format": "uwb-ibe/session-state/0", "protocol_version": 1, "vehicle": "v"}), "session-state/0"),
-    (encode({"format": "uwb-ibe/session-state/1", "protocol_version": 9, "vehicle": "v"}), "version"),
-    (encode({"format": "uwb-ibe/session-state/1", "protocol_version": 1, "vehicle": "v"}), "lacks"),
+    (encode({"format": STATE_FORMAT, "protocol_version": 9, "vehicle": "v"}), "version"),
+    (encode({"format": STATE_FORMAT, "protocol_version": 1, "vehicle": "v"}), "lacks"),
+    (_state_blob(iteration=-5), "iteration must be an integer"),
+    (_state_blob(baro_offset=float("nan")), "baro_offset must be a finite number"),
+    (_state_blob(last_update="garbage"), "bias_update"),
+    (_state_blob(hello={"framework": "mc"}), "hello"),
+    (_state_blob(token="other"), "holds the state of session 'other'"),
 ])
-def test_bad_state_file_is_refused(tmp_path, content, needle):
-    (tmp_path / "v.state").write_bytes(content)
+def test_a_bad_stored_session_is_refused_at_start(tmp_path, blob, needle):
+    """Issue "hardening" item 15: a stored session is checked field by field (an iteration of
+    -5, a NaN barometer offset or a last_update of "garbage" used to load and then make the
+    welcome protocol-invalid); the server and the CLI refuse it with one line."""
+    _write_row(tmp_path, "t", blob)
     with pytest.raises(StateError, match=needle):
         OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path)
     res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--state-dir", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
-    assert res.returncode != 0 and needle in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode != 0 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_an_earlier_versions_state_files_are_refused_with_one_line(tmp_path):
+    (tmp_path / "v.state").write_bytes(encode({"format": "uwb-ibe/session-state/1", "protocol_version": 1}))
+    res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--state-dir", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0 and "earlier version" in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_two_servers_on_one_state_dir(tmp_path):
+    """Issue "hardening" item 6: the second server is refused at start (both used to start and
+    overwrite each other's sessions); once the first is gone the directory is free again."""
+    first = start_server("--bind", "tcp://127.0.0.1:*", "--state-dir", tmp_path)
+    try:
+        assert first.endpoint is not None
+        res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--state-dir", str(tmp_path)],
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode != 0 and "in use by another server" in res.stderr and "Traceback" not in res.stderr
+    finally:
+        first.terminate()
+        first.wait(timeout=10)
+    OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path).close()
+
+
+def test_a_state_dir_that_cannot_be_made_is_refused_at_start(tmp_path):
+    """Item 15: an uncreatable --state-dir used to be accepted, then every lap failed."""
+    (tmp_path / "file").write_text("not a directory")
+    res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--state-dir",
+                          str(tmp_path / "file" / "state")], capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0 and "cannot open the state directory" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_only_sessions_that_learned_are_stored_and_idle_ones_expire(tmp_path):
+    """Item 11: a hello alone, or laps that were all kept, store nothing (squatted sessions used to
+    be persisted, so after a restart new vehicles got busy); a session idle past the expiry is
+    forgotten, in memory and on disk."""
+    from protocol.messages import make_message
+    from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
+
+    hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
+             "n_basis": 3, "tuning": {"n_prior_samples": 10}}
+    srv = OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path, session_expiry_s=60.0)
+    try:
+        tokens = []
+        for vid in ("squat", "kept", "learner"):
+            welcome = decode(srv.handle([encode(make_message("hello", vid, 1, hello))]))
+            tokens.append(welcome["body"]["session"])
+        bad = {**_log_body(), "iteration": 1, "session": tokens[1]}
+        bad["range"] = np.full(4, np.nan)
+        assert decode(srv.handle([encode(make_message("iteration_log", "kept", 2, bad))]))["body"]["status"] == "kept"
+        good = {**_log_body(), "iteration": 1, "session": tokens[2]}
+        assert decode(srv.handle([encode(make_message("iteration_log", "learner", 2, good))]))["body"]["status"] == "updated"
+        assert set(srv.store.load()) == {tokens[2]}
+        srv.sessions[tokens[2]].last_seen -= 61.0
+        srv._swept -= 2.0
+        srv.handle([encode(make_message("heartbeat", "x", 1, {}))])
+        assert tokens[2] not in srv.sessions and tokens[0] in srv.sessions
+        assert srv.store.load() == {}
+    finally:
+        srv.close()
 
 
 @pytest.mark.slow
@@ -107,35 +204,23 @@ def test_two_kills_during_a_ribe_flight_change_nothing(tmp_path):
     iters = [int(ln[0].rsplit("iteration", 1)[1]) for ln in loaded]
     assert iters[0] >= 2 and iters[1] >= 5, iters
     assert _strip(killed) == _strip(reference)
-    assert state_path(state, "A-ribe-seed2").exists()
+    store = SessionStore(state)
+    assert [s["vehicle"] for s in store.load().values()] == ["A-ribe-seed2"]
+    store.close()
 
 
-def test_ids_that_differ_only_outside_the_safe_characters_never_share_a_state_file(tmp_path):
-    """fleet/a, fleet_a, fleet a, drone-α, drone-β, Drone and drone: one file each, each loads
-    back as itself; a safe lower-case id keeps its plain name; a file an earlier version named
-    for an id is replaced by the new one; two files holding one vehicle are refused."""
-    sc = load_scenario("A")
-    hello = hello_body(sc, "mc")
+def test_ids_that_differ_only_outside_the_safe_characters_never_share_stored_state(tmp_path):
+    """fleet/a, fleet_a, fleet a, drone-α, drone-β, Drone and drone: one stored session each,
+    each loads back as itself (issue "hardening" item 2; sessions are rows keyed by token)."""
+    hello = hello_body(load_scenario("A"), "mc")
     ids = ["fleet/a", "fleet_a", "fleet a", "drone-α", "drone-β", "Drone", "drone"]
+    store = SessionStore(tmp_path)
     for k, vid in enumerate(ids):
         session = Session(vid, hello)
         session.iteration = k + 1
-        save_state(tmp_path, session.to_state())
-    paths = {state_path(tmp_path, vid) for vid in ids}
-    assert len(paths) == len(ids) and len(list(tmp_path.glob("*.state"))) == len(ids)
-    assert state_path(tmp_path, "drone") == tmp_path / "drone.state"
-    loaded = load_states(tmp_path)
-    assert {vid: loaded[vid]["iteration"] for vid in ids} == {vid: k + 1 for k, vid in enumerate(ids)}
-    # an earlier version's file for "fleet/a" (fleet_a.state, now the plain id fleet_a's) is left alone
-    # when it holds fleet_a; one named the old way for "fleet a" holding it is replaced on save
-    legacy = tmp_path / "fleet_a_legacy"
-    legacy.mkdir()
-    old = Session("fleet a", hello)
-    (legacy / "fleet_a.state").write_bytes(
-        encode({"format": "uwb-ibe/session-state/1", "protocol_version": 1, **old.to_state()}))
-    save_state(legacy, old.to_state())
-    assert not (legacy / "fleet_a.state").exists() and state_path(legacy, "fleet a").exists()
-    # two files that claim one vehicle: refused, naming both
-    (legacy / "copy.state").write_bytes(state_path(legacy, "fleet a").read_bytes())
-    with pytest.raises(StateError, match="both hold vehicle 'fleet a'"):
-        load_states(legacy)
+        session.last_update = {**session._kept(k + 1, "test"), "status": "updated"}
+        del session.last_update["reason"]
+        store.save(session.to_state())
+    loaded = store.load()
+    store.close()
+    assert {s["vehicle"]: s["iteration"] for s in loaded.values()} == {vid: k + 1 for k, vid in enumerate(ids)}

@@ -179,9 +179,10 @@ def _mc_log(iteration, seed, offset):
     return body
 
 
-def _hello(vehicle, seq=1):
+def _hello(vehicle, seq=1, **changes):
     msg = examples()["hello"]
     msg["vehicle"], msg["seq"] = vehicle, seq
+    msg["body"] = {**msg["body"], **changes}
     return encode(msg)
 
 
@@ -203,7 +204,8 @@ def test_server_answers_bad_input_with_error_and_keeps_serving(server, frames, c
     good = _raw_client(server.endpoint)
     welcome = _ask(good, _hello("good-vehicle"))
     assert welcome["type"] == "welcome" and welcome["re"] == 1
-    upd = _ask(good, encode(make_message("iteration_log", "good-vehicle", 2, _mc_log(1, 0, [0.1, 0, 0, 0]))))
+    log = {**_mc_log(1, 0, [0.1, 0, 0, 0]), "session": welcome["body"]["session"]}
+    upd = _ask(good, encode(make_message("iteration_log", "good-vehicle", 2, log)))
     assert upd["type"] == "bias_update" and upd["body"]["status"] == "updated" and upd["re"] == 2
     bad.close()
     good.close()
@@ -223,8 +225,9 @@ def test_heartbeat_is_answered(server):
 
 def test_bad_laps_keep_theta_and_say_why(server):
     sock = _raw_client(server.endpoint)
-    _ask(sock, _hello("v"))
-    first = _ask(sock, encode(make_message("iteration_log", "v", 2, _mc_log(1, 0, [0.2, 0, 0, 0]))))["body"]
+    token = _ask(sock, _hello("v"))["body"]["session"]
+    first = _ask(sock, encode(make_message("iteration_log", "v", 2, {**_mc_log(1, 0, [0.2, 0, 0, 0]),
+                                                                      "session": token})))["body"]
     cases = {
         "non-finite": lambda b: b["range"].__setitem__(3, np.nan),
         "outside 0..3": lambda b: b["range_anchor"].__setitem__(0, 9),
@@ -233,7 +236,7 @@ def test_bad_laps_keep_theta_and_say_why(server):
         "ground truth": lambda b: b.pop("true_position"),
     }
     for k, (needle, spoil) in enumerate(cases.items()):
-        body = _mc_log(2 + k, 1, [0.5, 0.5, 0.5, 0.5])
+        body = {**_mc_log(2 + k, 1, [0.5, 0.5, 0.5, 0.5]), "session": token}
         spoil(body)
         reply = _ask(sock, encode(make_message("iteration_log", "v", 10 + k, body)))
         assert reply["type"] == "bias_update"
@@ -245,13 +248,15 @@ def test_bad_laps_keep_theta_and_say_why(server):
 
 def test_two_vehicles_get_independent_theta(server):
     a, b = _raw_client(server.endpoint), _raw_client(server.endpoint)
-    _ask(a, _hello("veh-a"))
-    _ask(b, _hello("veh-b"))
+    ta = _ask(a, _hello("veh-a"))["body"]["session"]
+    tb = _ask(b, _hello("veh-b"))["body"]["session"]
     # interleave the two vehicles' laps
     ua = ub = None
     for j in (1, 2):
-        ua = _ask(a, encode(make_message("iteration_log", "veh-a", 1 + j, _mc_log(j, j, [0.3, 0.0, 0.0, 0.0]))))["body"]
-        ub = _ask(b, encode(make_message("iteration_log", "veh-b", 1 + j, _mc_log(j, 10 + j, [0.0, 0.0, -0.2, 0.0]))))["body"]
+        ua = _ask(a, encode(make_message("iteration_log", "veh-a", 1 + j,
+                                         {**_mc_log(j, j, [0.3, 0.0, 0.0, 0.0]), "session": ta})))["body"]
+        ub = _ask(b, encode(make_message("iteration_log", "veh-b", 1 + j,
+                                         {**_mc_log(j, 10 + j, [0.0, 0.0, -0.2, 0.0]), "session": tb})))["body"]
     # each learned its own offsets: a constant error c gives θ ≈ s·c on every knot, with the same
     # shrinkage s < 1 towards the prior θ̄ = 0 for both (same amount of data per anchor)
     sa = ua["theta_mean"][0] / 0.3
@@ -261,10 +266,10 @@ def test_two_vehicles_get_independent_theta(server):
     # and exactly what a server serving only that vehicle computes
     alone = OffboardServer("tcp://127.0.0.1:*")
     try:
-        alone.handle([_hello("veh-a")])
+        t = decode(alone.handle([_hello("veh-a")]))["body"]["session"]
         for j in (1, 2):
             ref = decode(alone.handle([encode(make_message("iteration_log", "veh-a", 1 + j,
-                                                           _mc_log(j, j, [0.3, 0.0, 0.0, 0.0])))]))["body"]
+                                                           {**_mc_log(j, j, [0.3, 0.0, 0.0, 0.0]), "session": t}))]))["body"]
         assert np.array_equal(ref["theta_mean"], ua["theta_mean"])
     finally:
         alone.close()
@@ -272,20 +277,46 @@ def test_two_vehicles_get_independent_theta(server):
 
 def test_resent_lap_is_answered_again_not_learned_twice(server):
     sock = _raw_client(server.endpoint)
-    _ask(sock, _hello("r"))
-    log = encode(make_message("iteration_log", "r", 2, _mc_log(1, 0, [0.1, 0.1, 0.1, 0.1])))
+    token = _ask(sock, _hello("r"))["body"]["session"]
+    log = encode(make_message("iteration_log", "r", 2, {**_mc_log(1, 0, [0.1, 0.1, 0.1, 0.1]), "session": token}))
     first = _ask(sock, log)["body"]
     again = _ask(sock, log)["body"]
     assert np.array_equal(first["theta_mean"], again["theta_mean"]) and again["iteration"] == 1
-    assert server.sessions["r"].filter.iterations == 1
+    assert server.sessions[token].filter.iterations == 1
 
 
 def test_hello_again_resumes_the_session(server):
     sock = _raw_client(server.endpoint)
-    _ask(sock, _hello("again"))
-    upd = _ask(sock, encode(make_message("iteration_log", "again", 2, _mc_log(1, 0, [0.1, 0, 0, 0]))))["body"]
-    welcome = _ask(sock, _hello("again", seq=3))["body"]
+    token = _ask(sock, _hello("again"))["body"]["session"]
+    upd = _ask(sock, encode(make_message("iteration_log", "again", 2,
+                                         {**_mc_log(1, 0, [0.1, 0, 0, 0]), "session": token})))["body"]
+    welcome = _ask(sock, _hello("again", seq=3, resume=token))["body"]
+    assert welcome["session"] == token
     assert welcome["iteration"] == 1 and np.array_equal(welcome["theta_mean"], upd["theta_mean"])
+    # without resume, the same vehicle id starts a new session (a new flight), and the old one
+    # is left as it was
+    fresh = _ask(sock, _hello("again", seq=4))["body"]
+    assert fresh["session"] != token and fresh["iteration"] == 0 and "theta_mean" not in fresh
+    assert server.sessions[token].iteration == 1
+
+
+def test_a_lap_needs_its_sessions_token(server):
+    """Issue "hardening" item 8: a lap under another vehicle's id, or with a wrong token, is
+    no_session and changes nothing (any peer could reset or freeze another vehicle's session)."""
+    victim, spoofer = _raw_client(server.endpoint), _raw_client(server.endpoint)
+    token = _ask(victim, _hello("victim"))["body"]["session"]
+    _ask(victim, encode(make_message("iteration_log", "victim", 2, {**_mc_log(1, 0, [0.1, 0, 0, 0]), "session": token})))
+    for spoof in ({}, {"session": "0" * 32}, {"session": token[:-1] + "x"}):
+        log = {**_mc_log(10 ** 5, 1, [1.0, 1.0, 1.0, 1.0]), **spoof}
+        reply = _ask(spoofer, encode(make_message("iteration_log", "victim", 2, log)))
+        assert reply["body"]["code"] == "no_session", reply
+    # a hello as the victim with other geometry opens the spoofer's own session
+    other = _ask(spoofer, _hello("victim", anchors=ANCHORS + 1.0))["body"]
+    assert other["session"] != token
+    session = server.sessions[token]
+    assert session.iteration == 1 and np.array_equal(session.anchors, ANCHORS)
+    upd = _ask(victim, encode(make_message("iteration_log", "victim", 3, {**_mc_log(2, 2, [0.1, 0, 0, 0]), "session": token})))
+    assert upd["body"]["status"] == "updated" and upd["body"]["iteration"] == 2
 
 
 # ---------------------------------------------------------------- the vehicle's side
@@ -296,8 +327,8 @@ class DroppingServer(OffboardServer):
         super().__init__(*args, **kwargs)
         self.drop = set(drop)
 
-    def handle(self, frames):
-        reply = super().handle(frames)
+    def handle(self, frames, peer=None, identity=None):
+        reply = super().handle(frames, peer, identity)
         msg = decode(reply)
         if msg["type"] == "bias_update" and msg["body"]["iteration"] in self.drop:
             self.drop.discard(msg["body"]["iteration"])

@@ -107,7 +107,7 @@ def test_parse_tuning_defaults_and_types():
     (RibeTuning, {"uwb_std": "0.05"}, "uwb_std must be a number"),
     (RibeTuning, {"uwb_std": None}, "uwb_std must be a number"),
     (RibeTuning, {"uwb_std": float("nan")}, "uwb_std must be finite"),
-    (RibeTuning, {"uwb_std": 0.0}, "uwb_std must be > 0"),
+    (RibeTuning, {"uwb_std": 0.0}, "uwb_std must be >= 0.0001 m"),
     (RibeTuning, {"forgetting": 1.5}, "forgetting must be <= 1"),
     (RibeTuning, {"forgetting": 0.0}, "forgetting must be > 0"),
     (RlsTuning, {"accel_std": 3.4}, "accel_std are not taken by this framework"),
@@ -132,7 +132,7 @@ def test_session_validates_tuning_in_one_place():
     ribe = hello_body(sc, "ribe")
     assert set(ribe["tuning"]) <= set(tuning_keys(RibeTuning)) and "uwb_std" in ribe["tuning"]
     ribe["tuning"]["knot_spacing"] = -1.0
-    with pytest.raises(ProtocolError, match="knot_spacing must be > 0"):
+    with pytest.raises(ProtocolError, match="knot_spacing must be >= 0.05 s"):
         Session("v", ribe)
 
 

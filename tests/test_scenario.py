@@ -62,7 +62,7 @@ FULL = textwrap.dedent(
     noise = false
 
     [sensors]
-    imu_rate = 500
+    imu_rate = 400
     accel_noise = 1.0
     gyro_noise = 0.1
     baro_rate = 25.0
@@ -156,7 +156,7 @@ def test_full_file_parses_with_right_shapes_and_values(tmp_path):
     np.testing.assert_array_equal(ob.noise_per_m, [0.15, 0.1])
     assert sc.bias_mode == "mismatch" and sc.bias_noise is False
     assert sc.sensors == SensorConfig(
-        imu_rate=500.0, accel_noise=1.0, gyro_noise=0.1, baro_rate=25.0, baro_noise=0.2,
+        imu_rate=400.0, accel_noise=1.0, gyro_noise=0.1, baro_rate=25.0, baro_noise=0.2,
         baro_drift=0.0, baro_initial_offset=-0.5, uwb_rate=100.0, uwb_noise=0.08,
     )
     assert sc.vehicle.rate_time_constant == 0.05
@@ -276,6 +276,25 @@ MALFORMED = {
                          "vehicle.start_offset must be a list of 3 numbers"),
     "obstacle name not string": (_replace('name = "box"', "name = 7"), "obstacles[0].name must be a string"),
     "overflowing float": (_replace("drag = 0.1", "drag = 1e400"), "vehicle.drag must be a finite number"),
+    # values that validated but broke the flight (issue "hardening", item 12)
+    "zero uwb noise": (_replace("uwb_noise = 0.05", "uwb_noise = 0"), "sensors.uwb_noise must be at least 0.0001 m"),
+    "zero baro noise": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nbaro_noise = 0"),
+                        "sensors.baro_noise must be at least"),
+    "anchor far away": (_replace("position = [3, 3, 2]", "position = [3, 1e300, 2]"),
+                        "anchors[2].position = [3, 1e+300, 2] is outside the arena"),
+    "waypoint 10 km out": (_replace("[[0, 0, 1],", "[[10000, 0, 1],"), "path.waypoints[0] = [10000, 0, 1] is outside"),
+    "slow imu": (_replace("imu_rate = 1000.0", "imu_rate = 0.5"), "sensors.imu_rate must be a whole multiple of the 200"),
+    "imu not a multiple": (_replace("imu_rate = 1000.0", "imu_rate = 300.0"), "whole multiple"),
+    "huge imu rate": (_replace("imu_rate = 1000.0", "imu_rate = 1e7"), "sensors.imu_rate must be a whole multiple"),
+    "uwb above the control rate": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nuwb_rate = 400.0"),
+                                   "sensors.uwb_rate must be at most 200 Hz"),
+    "crawling speed": (_replace("[path]\n", "[path]\nreference_speed = 1e-6\n"), "would take 4e+06 s"),
+    "waypoints 1 mm apart": (_replace("[[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]]",
+                                      "[[0, 0, 1], [0.001, 0, 1], [0.001, 0.001, 1], [0, 0.001, 1]]"),
+                             "would take 0.00267 s"),
+    "17 anchors": (BASE.replace("[[anchors]]", "".join(f"[[anchors]]\nposition = [{k % 5}, {k // 5}, 2]\n"
+                                                       for k in range(13)) + "[[anchors]]", 1),
+                   "has 17 anchors, more than the protocol's 16"),
 }
 
 

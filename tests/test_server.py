@@ -27,8 +27,8 @@ def _ask(srv, frame):
     return validate(decode(srv.handle([frame])))
 
 
-def _learn_one_lap(srv, vehicle):
-    body = {**_log_body(n_imu=40, n_baro=4, n_range=4, n_est=8), "iteration": 1}
+def _learn_one_lap(srv, vehicle, token):
+    body = {**_log_body(n_imu=40, n_baro=4, n_range=4, n_est=8), "iteration": 1, "session": token}
     body["est_time"] = np.arange(8) * 5e-3
     body["est_position"] = np.tile([3.0, 2.5, 1.5], (8, 1))
     body["est_velocity"] = np.zeros((8, 3))
@@ -42,29 +42,47 @@ def _learn_one_lap(srv, vehicle):
 
 
 def test_same_hello_resumes_changed_geometry_starts_a_new_session(server):
-    assert _ask(server, _hello("v"))["body"]["iteration"] == 0
-    _learn_one_lap(server, "v")
-    resumed = _ask(server, _hello("v", seq=3))["body"]
-    assert resumed["iteration"] == 1 and "theta_mean" in resumed
+    """A hello that resumes its session with another framework, geometry, parametrization or
+    tuning gets a new session (issue "hardening" item 10: a changed tuning used to be ignored)."""
+    welcome = _ask(server, _hello("v"))["body"]
+    assert welcome["iteration"] == 0
+    _learn_one_lap(server, "v", welcome["session"])
+    resumed = _ask(server, _hello("v", seq=3, resume=welcome["session"]))["body"]
+    assert resumed["iteration"] == 1 and "theta_mean" in resumed and resumed["session"] == welcome["session"]
     for change in (dict(anchors=ANCHORS + [0.0, 0.0, 0.1]), dict(waypoints=WAYPOINTS[::-1].copy()),
-                   dict(n_basis=4), dict(parametrization="fourier"), dict(framework="ribe")):
-        server.sessions.pop("v", None)  # a session that has learned one lap under the first geometry
-        _ask(server, _hello("v", seq=4))
-        _learn_one_lap(server, "v")
-        assert _ask(server, _hello("v", seq=5))["body"]["iteration"] == 1
-        fresh = _ask(server, _hello("v", seq=6, **change))["body"]
-        assert fresh["iteration"] == 0 and "theta_mean" not in fresh, change
-        session = server.sessions["v"]
+                   dict(n_basis=4), dict(parametrization="fourier"), dict(framework="ribe"),
+                   dict(tuning={"n_prior_samples": 11})):
+        server.sessions.clear()
+        token = _ask(server, _hello("v", seq=4))["body"]["session"]
+        _learn_one_lap(server, "v", token)
+        assert _ask(server, _hello("v", seq=5, resume=token))["body"]["iteration"] == 1
+        fresh = _ask(server, _hello("v", seq=6, resume=token, **change))["body"]
+        assert fresh["iteration"] == 0 and "theta_mean" not in fresh and fresh["session"] != token, change
+        session = server.sessions[fresh["session"]]
         assert session.framework == change.get("framework", "mc") and session.iteration == 0
 
 
 def test_busy_when_full_but_known_vehicles_still_served(server):
-    assert _ask(server, _hello("a"))["type"] == "welcome"
-    assert _ask(server, _hello("b"))["type"] == "welcome"
-    refused = _ask(server, _hello("c"))
+    """Full of sessions that learned: a new vehicle is busy, the known ones are served. A
+    session that never learned gives way to a new one (squatters cannot fill the server)."""
+    ta = _ask(server, _hello("a"))["body"]["session"]
+    tb = _ask(server, _hello("b"))["body"]["session"]
+    tc = _ask(server, _hello("c"))["body"]["session"]  # takes the place of a, the longest idle that never learned
+    assert set(server.sessions) == {tb, tc}
+    _learn_one_lap(server, "b", tb)
+    _learn_one_lap(server, "c", tc)
+    refused = _ask(server, _hello("d"))
     assert refused["type"] == "error" and refused["body"]["code"] == "busy"
     assert "maximum of 2 sessions" in refused["body"]["reason"] and refused["re"] == 1
-    assert "c" not in server.sessions
-    # the two known vehicles are still answered, resumed and allowed to learn
-    assert _ask(server, _hello("a", seq=2))["type"] == "welcome"
-    _learn_one_lap(server, "b")
+    assert {s.vehicle for s in server.sessions.values()} == {"b", "c"}
+    # the two known vehicles are still answered, resumed
+    assert _ask(server, _hello("b", seq=2, resume=tb))["body"]["iteration"] == 1
+    assert ta not in server.sessions
+
+
+def test_the_error_reply_never_carries_an_invalid_vehicle_id(server):
+    """Issue "hardening" item 17: a request with an empty or over-long vehicle id used to get an
+    error reply with that id copied in, which the vehicle's own validation then refused."""
+    for vehicle in ("", "x" * 129):
+        reply = _ask(server, encode(make_message("hello", vehicle, 1, {})))
+        assert reply["body"]["code"] == "bad_envelope" and reply["vehicle"] == "?"

@@ -190,7 +190,7 @@ def test_cli_tune_writes_the_file_and_rejects_what_it_cannot_tune(recording, tmp
              ([str(tmp_path / "missing")], "not a directory"),
              ([str(d), "--laps", "4"], "needs at least 5"),
              ([str(d), "--set", "knot_spacing=0.3"], "tuning.knot_spacing is not a noise setting"),
-             ([str(d), "--set", "uwb_std=-1"], "tuning.uwb_std must be > 0")]
+             ([str(d), "--set", "uwb_std=-1"], "tuning.uwb_std must be >= 0.0001 m")]
     for args, needle in cases:
         res = CliRunner().invoke(main, ["tune", *args, "--out", str(tmp_path / "x.toml")])
         assert res.exit_code != 0 and needle in res.output, (args, res.output)

@@ -18,9 +18,13 @@ def free_port() -> int:
 
 
 def start_server(*args):
-    """Start `uwb-ibe offboard serve ARGS`, wait for its `listening on` line; returns the process
+    """Start `uwb-ibe offboard serve ARGS` (with ``--workers 1`` unless ARGS say), wait for its
+    `listening on` line; returns the process
     with ``.endpoint`` and ``.lines`` (its stderr, collected by a thread from then on)."""
-    proc = subprocess.Popen([EXE, "offboard", "serve", *map(str, args)], stderr=subprocess.PIPE, text=True)
+    args = [*map(str, args)]
+    if "--workers" not in args:  # one lap worker (not one per core): the suite starts many servers
+        args += ["--workers", "1"]
+    proc = subprocess.Popen([EXE, "offboard", "serve", *args], stderr=subprocess.PIPE, text=True)
     proc.lines = []
     proc.endpoint = None
     for line in proc.stderr:
@@ -35,3 +39,11 @@ def start_server(*args):
 def link_notices(caplog) -> list:
     """The messages the vehicle's link logged (logger ``onboard.link``) during a test."""
     return [r.getMessage() for r in caplog.records if r.name == "onboard.link"]
+
+
+def rss_kb(pid, field="VmRSS") -> int:
+    """A process's resident memory (``VmRSS``) or its peak (``VmHWM``), kB, from /proc (Linux)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    return 0

@@ -32,6 +32,88 @@ class FiniteFloatRange(click.FloatRange):
         return super().convert(number, param, ctx)
 
 
+class Endpoint(click.ParamType):
+    """A ZeroMQ endpoint: tcp://HOST:PORT (PORT 1–65535; ``*`` too where ``bind``), ipc://PATH or
+    inproc://NAME — checked when the command line is read (``--server garbage`` used to end in a
+    ZMQError traceback, ``--bind tcp://127.0.0.1:93827`` to bind port 28291)."""
+
+    name = "endpoint"
+
+    def __init__(self, bind: bool = False):
+        self.bind = bind
+
+    def convert(self, value, param, ctx):
+        import re
+
+        m = re.fullmatch(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):(\*|\d{1,5})", value)
+        if m:
+            port = m.group(2)
+            if port == "*" and not self.bind:
+                self.fail(f"{value!r}: a vehicle connects to a port, not '*'", param, ctx)
+            if port != "*" and not 1 <= int(port) <= 65535:
+                self.fail(f"{value!r}: port {port} is not in 1–65535", param, ctx)
+            return value
+        if re.fullmatch(r"(ipc|inproc)://\S+", value):
+            return value
+        self.fail(f"{value!r} is not a ZeroMQ endpoint (tcp://HOST:PORT, e.g. tcp://127.0.0.1:5555)", param, ctx)
+
+
+SEED = click.IntRange(min=0, max=2 ** 32 - 1)
+
+
+class OutputDir(click.Path):
+    """A directory the command writes into, checked when the command line is read — not found
+    unwritable after the whole flight (issue "hardening" item 13). ``no_laps``: also
+    refuse a directory that already holds a recorded flight's lap files (their stale laps would
+    mix with the new ones)."""
+
+    name = "directory"
+
+    def __init__(self, no_laps: bool = False, new: bool = False):
+        super().__init__(file_okay=False, path_type=Path)
+        self.no_laps = no_laps
+        self.new = new  # a new directory written whole at the end: check where it will go, make nothing
+
+    def convert(self, value, param, ctx):
+        import os
+
+        path = super().convert(value, param, ctx)
+        if self.new:
+            if path.exists() and (not path.is_dir() or any(path.iterdir())):
+                self.fail(f"{str(path)!r} exists and is not an empty directory", param, ctx)
+            OutputDir().convert(str(path.parent), param, ctx)
+            return path
+        # nothing is made here (a command refused later leaves nothing behind): the directory, or
+        # the nearest of its parents that exists, must be a directory this process may write to
+        existing = path
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir():
+            self.fail(f"cannot write to {str(path)!r}: {str(existing)!r} is not a directory", param, ctx)
+        if not os.access(existing, os.W_OK | os.X_OK):
+            self.fail(f"cannot write to {str(path)!r}: {str(existing)!r} is not writable", param, ctx)
+        if self.no_laps:
+            old = sorted(path.glob("lap_*.msgpack"))
+            if old:
+                self.fail(f"{str(path)!r} already holds a recorded flight ({len(old)} lap files): choose an empty "
+                          "directory or remove them", param, ctx)
+        return path
+
+
+class OutputFile(click.Path):
+    """A file the command writes, its directory checked when the command line is read."""
+
+    name = "file"
+
+    def __init__(self):
+        super().__init__(dir_okay=False, path_type=Path)
+
+    def convert(self, value, param, ctx):
+        path = super().convert(value, param, ctx)
+        OutputDir().convert(str(path.parent), param, ctx)
+        return path
+
+
 def _frameworks_help(names) -> str:
     """One clause per framework, from the registry (protocol.frameworks)."""
     return "; ".join(f"{n}: {FRAMEWORKS[n].description}" for n in names)
@@ -166,9 +248,9 @@ def onboard():
                    + ", ".join(FRAMEWORKS_OFFBOARD) + ") need --server.")
 @click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True,
               help="Number of laps (iterations) to fly.")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=SEED, default=0, show_default=True,
               help="Seed of the simulation's random generator: the same seed gives the same flight.")
-@click.option("--server", default=None, metavar="URL",
+@click.option("--server", type=Endpoint(), default=None, metavar="URL",
               help="Offboard server endpoint, e.g. tcp://127.0.0.1:5555 (frameworks that learn offboard).")
 @click.option("--mode", type=click.Choice(["lockstep", "realtime"]), default="lockstep", show_default=True,
               help="lockstep: wait at each lap's end for θ (reproducible); realtime: pace the simulation "
@@ -176,10 +258,11 @@ def onboard():
 @click.option("--timeout", type=FiniteFloatRange(min=0.1), default=30.0, show_default=True,
               help="Seconds a lap's end waits for θ in lockstep mode (and for the server's welcome); "
                    "after it the vehicle flies on with the last θ.")
-@click.option("--vehicle-id", default=None, help="Session id on the server [default: SETUP-FRAMEWORK-seedSEED].")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("out"), show_default=True,
+@click.option("--vehicle-id", default=None,
+              help="Vehicle id on the server (each flight gets its own session) [default: SETUP-FRAMEWORK-seedSEED].")
+@click.option("--out", type=OutputDir(), default=Path("out"), show_default=True,
               help="Directory for metrics.json (created if missing).")
-@click.option("--save-logs", type=click.Path(file_okay=False, path_type=Path), default=None,
+@click.option("--save-logs", type=OutputDir(no_laps=True), default=None,
               help="Also write each lap's iteration_log (and the hello) into this directory, in the "
                    "on-disk format that `uwb-ibe offboard replay` reads.")
 @click.option("--curve-keys", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
@@ -204,13 +287,14 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
               default="ribe", show_default=True,
               help="What the vehicle would have flown with (oracle needs the simulator's truth; truth and mc "
                    "need ground truth in the logs).")
-@click.option("--server", default=None, metavar="URL",
+@click.option("--server", type=Endpoint(), default=None, metavar="URL",
               help="A server (`uwb-ibe offboard serve`) for the frameworks that learn offboard [default: an "
                    "in-process session].")
 @click.option("--timeout", type=FiniteFloatRange(min=0.1), default=30.0, show_default=True,
               help="Seconds to wait for each lap's θ from --server.")
-@click.option("--vehicle-id", default=None, help="Session id [default: replay-FRAMEWORK].")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
+@click.option("--vehicle-id", default=None,
+              help="Vehicle id on the server (each replay gets its own session) [default: replay-FRAMEWORK].")
+@click.option("--out", type=OutputDir(), default=Path("replay-out"), show_default=True,
               help="Directory for metrics.json.")
 @_tuning_options("Replace a tuning key of the recording's hello: the vehicle's noise model (accel_std, gyro_std, "
                   "uwb_std, baro_std, n_prior_samples) or the framework's (protocol/README.md lists them).")
@@ -273,7 +357,7 @@ def _tuning_overrides(tuning_file, settings) -> dict:
         except ModuleNotFoundError:  # pragma: no cover - Python 3.10
             import tomli as tomllib
         try:
-            out.update(tomllib.loads(tuning_file.read_text(encoding="utf-8")))
+            out.update(tomllib.loads(tuning_file.read_text(encoding="utf-8-sig")))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise click.ClickException(f"{tuning_file}: not a TOML file of KEY = VALUE lines: {exc}") from None
     for item in settings:
@@ -293,20 +377,27 @@ def offboard():
 
 
 @offboard.command("serve")
-@click.option("--bind", default="tcp://127.0.0.1:5555", show_default=True,
+@click.option("--bind", type=Endpoint(bind=True), default="tcp://127.0.0.1:5555", show_default=True,
               help="ZeroMQ endpoint to bind (ROUTER). Loopback by default; tcp://127.0.0.1:* picks a free port.")
-@click.option("--max-message", type=click.IntRange(min=1024), default=16 * 1024 * 1024, show_default=True,
+@click.option("--max-message", type=click.IntRange(min=1024, max=1 << 30), default=16 * 1024 * 1024, show_default=True,
               help="Largest accepted frame, bytes; larger ones are answered with error too_large.")
 @click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Write each session's state here after every update (atomically) and resume it on "
-                   "restart; a corrupt or foreign state file stops the server with a message.")
+              help="Keep the sessions in DIR/sessions.sqlite3, written after every update that learned "
+                   "something (one transaction, before the reply) and resumed on restart. One server per "
+                   "directory; a locked, unwritable or corrupt one stops the server at start with a message.")
 @click.option("--curve-keys", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="Encrypt and authenticate with ZeroMQ CURVE: the server key pair and the accepted "
                    "vehicle public keys (DIR/authorized/*.key) from `uwb-ibe keys generate DIR`.")
 @click.option("--max-sessions", type=click.IntRange(min=1), default=256, show_default=True,
-              help="Most vehicles served at once; a hello from one more is answered with error busy.")
+              help="Most sessions held at once; when full, a new one replaces the longest-idle session "
+                   "that never learned a lap, else the hello is answered with error busy.")
+@click.option("--session-expiry", type=FiniteFloatRange(min=1.0), default=24 * 3600.0, show_default=True,
+              help="Seconds a session may stay idle before the server forgets it (and its stored state).")
+@click.option("--workers", type=click.IntRange(min=0, max=256), default=None,
+              help="Worker processes solving laps, so that no lap blocks the server (0: solve in the socket "
+                   "loop) [default: the cores].")
 @click.option("--quiet", is_flag=True, help="Do not log each session event on stderr.")
-def offboard_serve(bind, max_message, state_dir, curve_keys, max_sessions, quiet):
+def offboard_serve(bind, max_message, state_dir, curve_keys, max_sessions, session_expiry, workers, quiet):
     """Serve vehicles until interrupted (Ctrl-C or SIGTERM).
 
     Prints `listening on ENDPOINT` on stderr once bound, then one line per session event.
@@ -326,7 +417,11 @@ def offboard_serve(bind, max_message, state_dir, curve_keys, max_sessions, quiet
             auth, curve = server_curve(curve_keys)
         if quiet:  # session events are info; warnings and errors still show
             logging.getLogger("offboard.server").setLevel(logging.WARNING)
-        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve, max_sessions=max_sessions)
+        from offboard.workers import default_workers
+
+        server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve, max_sessions=max_sessions,
+                                session_expiry_s=session_expiry,
+                                workers=default_workers() if workers is None else workers)
     except CurveKeyError as exc:
         raise click.ClickException(str(exc)) from None
     except zmq.ZMQError as exc:
@@ -361,10 +456,14 @@ def keys():
 def keys_generate(directory):
     """Write a server key pair and a vehicle key pair into DIRECTORY (one directory serves both
     sides: `offboard serve --curve-keys DIR` and `onboard fly --curve-keys DIR`). The server accepts
-    the vehicle public keys in DIRECTORY/authorized/; secret files are mode 0600."""
-    from protocol.transport import generate_keys
+    the vehicle public keys in DIRECTORY/authorized/; secret files are mode 0600, the directories
+    0700. A DIRECTORY that already holds keys is refused (its pairs would be replaced)."""
+    from protocol.transport import CurveKeyError, generate_keys
 
-    files = generate_keys(directory)
+    try:
+        files = generate_keys(directory)
+    except CurveKeyError as exc:
+        raise click.ClickException(str(exc)) from None
     click.echo(f"wrote {files['server']} (server), {files['vehicle']} (vehicle), "
                f"{files['authorized']}/vehicle.key (accepted by the server)")
 
@@ -383,7 +482,7 @@ def keys_generate(directory):
               help="With --anchors: a CSV of the closed path's waypoints x,y,z (m).")
 @click.option("--n-basis", type=click.IntRange(min=2), default=50, show_default=True,
               help="N_b of the piece-wise linear profiles (with --anchors).")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("replay-out"), show_default=True,
+@click.option("--out", type=OutputDir(), default=Path("replay-out"), show_default=True,
               help="Directory for theta_j.npz, range_errors_j.npz, trajectory_j.npz and diagnostics.json.")
 @_tuning_options("A tuning key of the framework (protocol/README.md lists them), over the hello's; with "
                   "--anchors/--waypoints the only way to describe the vehicle (e.g. n_prior_samples, accel_std).")
@@ -427,7 +526,7 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
             click.echo(f"lap {s['iteration']:3d} {s['status']:8s} {s['timings'].get('total', 0.0):6.3f} s"
                        + (f"  ({s['reason']})" if s["reason"] else "") + extra, err=True)
 
-        summaries = replay(hello, sorted(laps), out, framework=framework, progress=progress)
+        summaries = replay(hello, laps, out, framework=framework, progress=progress)
     except (ValueError, ProtocolError) as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(f"wrote {out}: {len(summaries)} laps "
@@ -435,10 +534,10 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
 
 
 @main.command()
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-out"), show_default=True,
+@click.option("--out", type=OutputDir(), default=Path("demo-out"), show_default=True,
               help="Directory for the runs' metrics.json files and the plot.")
 @click.option("--iterations", type=click.IntRange(min=1), default=10, show_default=True, help="Laps per run.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed.")
 @click.option("--framework", type=click.Choice(FRAMEWORKS_OFFBOARD), default="ribe",
               show_default=True, help="The learning framework the vehicle flies with the server: "
                                       + _frameworks_help(FRAMEWORKS_OFFBOARD) + ".")
@@ -517,7 +616,7 @@ def demo(out, iterations, seed, framework):
 @click.option("--window", default=None, metavar="FIRST:LAST",
               help="Laps (from 1, inclusive) averaged in the summary [default: the last third of the laps].")
 @click.option("--workers", type=click.IntRange(min=1), default=None, help="Parallel runs [default: CPU cores].")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("compare-out"), show_default=True,
+@click.option("--out", type=OutputDir(), default=Path("compare-out"), show_default=True,
               help="Directory for OUT/<framework>/seed<k>/metrics.json, summary.md, summary.csv and laps.png.")
 def compare(setup, frameworks, seeds, iterations, window, workers, out):
     """Run every framework × seed, write each run's metrics, a summary table and plots.
@@ -530,6 +629,8 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
     from uwb_ibe.plots import plot_compare
 
     names = [f.strip() for f in frameworks.split(",") if f.strip()]
+    if not names:
+        raise click.BadParameter(f"{frameworks!r} names no framework (e.g. base,mc)", param_hint="--frameworks")
     unknown = [f for f in names if f not in FRAMEWORKS]
     if unknown:
         raise click.ClickException(f"unknown framework(s) {', '.join(unknown)} (known: {', '.join(FRAMEWORK_NAMES)})")
@@ -577,7 +678,7 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
 
 
 @main.command()
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("docs"), show_default=True,
+@click.option("--out", type=OutputDir(), default=Path("docs"), show_default=True,
               help="Directory for results.md, figures/ and runs/ (runs already there are reused).")
 @click.option("--seeds", type=click.IntRange(min=1), default=3, show_default=True, help="Seeds per experiment.")
 @click.option("--scale", type=FiniteFloatRange(min=0.001), default=1.0, show_default=True,
@@ -601,6 +702,10 @@ def results(out, seeds, scale, workers, page_only):
         click.echo(f"[{k}/{n}] {label} seed {seed}: {len(laps)} laps{last}{lost} ({doc['wall_time_s']:.0f} s)", err=True)
 
     docs = load_runs(out) if page_only else run_experiments(out, seeds, scale, workers, progress)
+    if not docs:
+        raise click.ClickException(f"no runs in {out / 'runs'}: run without --page-only first")
+    if page_only:  # the page says how many seeds it is from: those of the runs, not the option's default
+        seeds = max(len(runs) for runs in docs.values())
     command = f"uwb-ibe results --out {out} --seeds {seeds}" + (f" --scale {scale:g}" if scale != 1.0 else "")
     page = write_results(docs, out, seeds, command)
     click.echo(f"wrote {page}")
@@ -615,7 +720,7 @@ if __name__ == "__main__":  # pragma: no cover
               help="Scenario name or TOML file (a realistic one: A-real, B-real, or your own arena's).")
 @click.option("--laps", type=click.IntRange(min=2), default=20, show_default=True,
               help="Laps of each flight (the statistics settle with ~2000 ranges per anchor).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the report (every statistic, per anchor) to this JSON file.")
 @click.option("--logs", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
@@ -662,7 +767,7 @@ def calibrate(setup, laps, seed, json_out, logs):
               help="The comma-separated noise settings to fit (the others stay as they start).")
 @click.option("--max-evals", type=click.IntRange(min=1), default=200, show_default=True,
               help="Most likelihood evaluations (each a run of the estimator over the fitted laps).")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("tuning.toml"), show_default=True,
+@click.option("--out", type=OutputFile(), default=Path("tuning.toml"), show_default=True,
               help="The tuning file to write (TOML KEY = VALUE lines, as --tuning FILE takes).")
 @_tuning_options("Start from this noise setting instead of the recording's own (accel_std, gyro_std, uwb_std, "
                   "baro_std); the report's 'before'.")
@@ -732,7 +837,7 @@ def import_group():
 def _import_options(f):
     """The options every importer takes (docs/importing.md)."""
     options = [
-        click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+        click.option("--out", type=OutputDir(new=True), required=True,
                      help="New directory for hello.msgpack, lap_NNNN.msgpack and groundtruth.npz (written whole or not at all)."),
         click.option("--tag-offset", default=None, metavar="X,Y,Z", help="The UWB tag in the body frame, m (for the ground truth)."),
         click.option("--gate", default=None, metavar="X,Y,Z", help="Split laps where the vehicle passes this point (m) "
@@ -742,7 +847,7 @@ def _import_options(f):
         click.option("--lap-times", default=None, metavar="T0,T1,...", help="Instead of --gate: the lap boundaries, s."),
         click.option("--waypoints", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
                      help="The path's waypoints, CSV rows x,y,z (m) [default: the flight's average loop]."),
-        click.option("--airborne-above", type=float, default=None, metavar="Z",
+        click.option("--airborne-above", type=FiniteFloatRange(), default=None, metavar="Z",
                      help="Use only the time the vehicle is above Z m (ground truth, else the barometer above its start)."),
         click.option("--start-position", default=None, metavar="X,Y,Z",
                      help="Where the vehicle stood at the start, m [default: multilateration of the first ranges]."),

@@ -1,0 +1,77 @@
+"""Lap solves in worker processes, so that no lap blocks the server (protocol/README.md §6).
+
+The server's socket loop keeps every session; a lap is solved in a process of a
+``concurrent.futures.ProcessPoolExecutor`` from the session's state (``Session.to_state``) and
+the lap's body, and comes back as the session's new state and the ``bias_update`` body
+(``solve_lap``). Laps of one session are solved one at a time, in order (the server queues the
+next until the last is back); laps of different sessions run side by side. The workers import
+the pipeline (and warm PyTorch) when the pool starts, so a vehicle never waits for that.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+
+__all__ = ["LapPool", "solve_lap", "default_workers"]
+
+logger = logging.getLogger(__name__)
+
+
+def default_workers() -> int:
+    """Worker processes by default: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS
+        return max(1, os.cpu_count() or 1)
+
+
+def solve_lap(state: dict, log: dict) -> tuple[dict, dict]:
+    """(the session's state after the lap, the bias_update body): ``Session.process`` on a
+    session rebuilt from ``state``. Runs in a worker process."""
+    from offboard.session import Session
+
+    session = Session.from_state(state)
+    body = session.process(log)
+    return session.to_state(), body
+
+
+def _warm() -> None:
+    """Worker initializer: import the pipeline and run one tiny MAP, so the first lap a vehicle
+    sends does not pay for PyTorch's start-up."""
+    try:
+        from offboard import frameworks, spline_map  # noqa: F401
+
+        spline_map.warm_up()
+    except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs the first lap time
+        logger.warning("worker warm-up failed: %r", exc)
+
+
+def _ready() -> int:
+    import time
+
+    time.sleep(0.05)  # long enough for the other workers to take the other calls
+    return os.getpid()
+
+
+class LapPool:
+    """``workers`` processes solving laps (``submit(state, log)`` → a Future of ``solve_lap``)."""
+
+    def __init__(self, workers: int):
+        import multiprocessing
+
+        self.workers = int(workers)
+        # spawn: a fork of a process holding ZeroMQ sockets and threads is not safe
+        self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_warm)
+        # start them now and wait until they are warm: the server listens only then, so no lap a
+        # vehicle sends waits for a worker's start-up
+        from concurrent.futures import wait
+
+        wait([self.executor.submit(_ready) for _ in range(self.workers)])
+
+    def submit(self, state: dict, log: dict):
+        return self.executor.submit(solve_lap, state, log)
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)

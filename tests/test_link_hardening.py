@@ -1,0 +1,112 @@
+"""The vehicle's link against a server that refuses (issue "hardening", items 4, 7 and 9): a
+new flight with the same vehicle id gets a new session; a refused re-hello mid-flight and laps
+the server fails are degraded laps, never a lost flight; a lap refused as it is goes once, one
+that failed is re-sent with a backoff."""
+import logging
+import threading
+
+import pytest
+
+from offboard.server import OffboardServer
+from onboard.link import LinkClient
+from protocol.codec import decode, encode
+from protocol.messages import make_message
+from sim.scenario import load_scenario
+from uwb_ibe.flight import fly, hello_body
+
+
+class ScriptedServer(OffboardServer):
+    """An OffboardServer whose answers can be replaced: ``script(msg)`` → an (code, reason) error
+    to answer instead, or None to answer normally. Counts the requests by type."""
+
+    def __init__(self, *args, script=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.script = script or (lambda msg: None)
+        self.seen = []
+
+    def handle(self, frames, peer=None, identity=None):
+        msg = decode(frames[0])
+        self.seen.append(msg["type"])
+        refusal = self.script(msg)
+        if refusal is not None:
+            return encode(make_message("error", "server", 1, {"code": refusal[0], "reason": refusal[1]}, re=msg["seq"]))
+        return super().handle(frames, peer, identity)
+
+
+@pytest.fixture()
+def serving():
+    started = []
+
+    def start(**kwargs):
+        srv = ScriptedServer("tcp://127.0.0.1:*", **kwargs)
+        stop = threading.Event()
+        th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
+        th.start()
+        started.append((srv, stop, th))
+        return srv
+
+    yield start
+    for srv, stop, th in started:
+        stop.set()
+        th.join(5)
+        srv.close()
+
+
+def test_a_second_flight_with_the_same_id_gets_a_new_session(serving):
+    """Item 4: the second flight used to resume the first's session: its laps 1–2 were taken as
+    re-sends (never learned, each waiting the full timeout) and lap 1 flew with the old θ."""
+    srv = serving()
+    sc = load_scenario("A")
+    first = LinkClient(srv.endpoint, "same-id", hello_body(sc, "mc"), timeout_s=20.0)
+    fly(sc, "mc", 2, seed=0, link=first)
+    first.close()
+    second = LinkClient(srv.endpoint, "same-id", hello_body(sc, "mc"), timeout_s=20.0)
+    res = fly(sc, "mc", 2, seed=0, link=second)
+    second.close()
+    assert second.token != first.token and second.welcome["iteration"] == 0
+    rows = res.iterations
+    assert [r["offboard"]["status"] for r in rows] == ["updated", "updated"]
+    assert not any(r.get("degraded") for r in rows) and max(r["offboard_latency_s"] for r in rows) < 10
+    assert srv.sessions[second.token].iteration == 2 and srv.sessions[first.token].iteration == 2
+
+
+def test_a_busy_re_hello_mid_flight_is_a_degraded_lap_not_a_lost_flight(serving, caplog):
+    """Item 7: the server forgets the session after lap 1 and is full when the vehicle says hello
+    again; the flight used to end with ConnectionRefusedError and no metrics."""
+    state = {"hellos": 0}
+
+    def script(msg):
+        if msg["type"] == "hello":
+            state["hellos"] += 1
+            if state["hellos"] > 1:
+                return ("busy", "the server already holds its maximum of 1 sessions")
+        return None
+
+    srv = serving(script=script)
+    sc = load_scenario("A")
+    caplog.set_level(logging.INFO, logger="onboard.link")
+    link = LinkClient(srv.endpoint, "turned-away", hello_body(sc, "mc"), timeout_s=1.5, resend_s=0.3)
+    def on_lap(row):
+        if row["iteration"] == 1:
+            srv.sessions.clear()  # the session is gone: lap 2 gets no_session, the re-hello busy
+
+    res = fly(sc, "mc", 3, seed=0, link=link, on_lap=on_lap)
+    link.close()
+    assert len(res.iterations) == 3
+    assert [bool(r.get("degraded")) for r in res.iterations] == [False, True, True]
+    busy = [r.getMessage() for r in caplog.records if "answered hello with busy" in r.getMessage()]
+    assert len(busy) == 1, busy  # said once
+
+
+@pytest.mark.parametrize("code, most", [("bad_field", 1), ("internal", 4)])
+def test_a_refused_lap_is_not_re_sent_in_a_tight_loop(serving, code, most):
+    """Item 9: a lap the server failed was re-sent every ~50 ms (155 internal errors in 16 s).
+    Now a lap refused as it is (bad_field) goes once; busy/internal back off 0.5, 1, 2 … s."""
+    srv = serving(script=lambda msg: (code, "refused for the test") if msg["type"] == "iteration_log" else None)
+    sc = load_scenario("A")
+    link = LinkClient(srv.endpoint, "refused", hello_body(sc, "mc"), timeout_s=3.0, resend_s=0.3)
+    res = fly(sc, "mc", 2, seed=0, link=link)
+    link.close()
+    assert all(r.get("degraded") for r in res.iterations)
+    per_lap = srv.seen.count("iteration_log") / 2
+    assert 1 <= per_lap <= most, srv.seen
