@@ -40,7 +40,8 @@ def arrays(draw):
         shape = (draw(st.sampled_from([limits.MAX_ANCHORS + 1, limits.MAX_N_BASIS + 1])),) + shape[1:]
     arr = np.zeros(shape, dtype=dtype)
     if dtype.kind == "f" and arr.size and draw(st.booleans()):
-        arr.flat[draw(st.integers(0, arr.size - 1))] = draw(st.sampled_from([np.nan, np.inf, -np.inf, 1e308]))
+        with np.errstate(over="ignore"):  # 1e308 in a float32 array is inf: a boundary value too
+            arr.flat[draw(st.integers(0, arr.size - 1))] = draw(st.sampled_from([np.nan, np.inf, -np.inf, 1e308]))
     return arr
 
 
