@@ -291,7 +291,14 @@ class VehicleRunner:
         result = RunResult()
         link = self.link
         if link is not None and not self.realtime:
-            welcome = link.connect()
+            # a refusal (busy, a framework the server does not run, bad tuning) is said once and
+            # the vehicle flies on without θ, saying hello again at each lap's end: it never
+            # loses the flight (its laps are marked degraded)
+            try:
+                welcome = link.connect()
+            except ConnectionRefusedError as exc:
+                logger.warning("%s; flying on without θ (hello again at each lap's end)", exc)
+                welcome = None
             if welcome is not None and "theta_mean" in welcome:
                 if self.writer is not None:
                     self.writer.welcome(welcome)

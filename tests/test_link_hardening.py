@@ -110,3 +110,20 @@ def test_a_refused_lap_is_not_re_sent_in_a_tight_loop(serving, code, most):
     assert all(r.get("degraded") for r in res.iterations)
     per_lap = srv.seen.count("iteration_log") / 2
     assert 1 <= per_lap <= most, srv.seen
+
+
+def test_a_hello_refused_at_the_start_flies_on_and_writes_every_lap(serving, tmp_path):
+    """A server that refuses the flight's first hello (unsupported here): the flight used to end
+    with one line and no metrics; now it flies without θ, its laps degraded, metrics written."""
+    import json
+
+    from click.testing import CliRunner
+
+    from uwb_ibe.cli import main
+
+    srv = serving(script=lambda msg: ("unsupported", "not served here") if msg["type"] == "hello" else None)
+    res = CliRunner().invoke(main, ["onboard", "fly", "--framework", "mc", "--iterations", "2", "--server",
+                                    srv.endpoint, "--timeout", "1", "--out", str(tmp_path), "--quiet"])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((tmp_path / "metrics.json").read_text())["iterations"]
+    assert [r.get("degraded") for r in rows] == [True, True]

@@ -181,8 +181,6 @@ def _fly_to_dir(setup: str, framework: str, iterations: int, seed: int, out: Pat
         result = fly(scenario, framework, iterations, seed, on_lap=progress, link=link, save_logs=save_logs)
     except FlightDiverged as exc:
         raise click.ClickException(f"flight diverged: {exc}") from None
-    except ConnectionRefusedError as exc:
-        raise click.ClickException(str(exc)) from None
     finally:
         if link is not None:
             link.close()
