@@ -94,8 +94,10 @@ class Session:
             self.parametrization = make_parametrization(hello["parametrization"], hello["n_basis"], self.path.length)
         except ValueError as exc:
             raise ProtocolError("bad_field", f"hello: {exc}") from None
-        # n_prior_samples 0: counted on the first lap (the filter is made again then)
-        self.filter = self._make_filter(tuning.n_prior_samples or 1)
+        # made when first needed (``filter``): a hello answered by the socket loop never builds the
+        # prior Π₀⁻¹ = UᵀU (seconds for N_b = 255 and n_prior_samples = 50,000; the pool's worker
+        # builds it with the first lap). n_prior_samples 0: counted on the first lap.
+        self._filter = None
         self.iteration = 0
         self.baro_offset = 0.0
         self.antenna_offset = None  # (A,) m, the offsets learned by the last lap's MAP (RIBE)
@@ -103,6 +105,17 @@ class Session:
         self.last_update = None
         self.last_errors = None  # the RangeErrors of the last processed lap (replay writes them)
         self.seq = 0
+
+    @property
+    def filter(self) -> BiasProfileFilter:
+        """The RLS filters of the mean and variance profiles, made on first use."""
+        if self._filter is None:
+            self._filter = self._make_filter(self.tuning.n_prior_samples or 1)
+        return self._filter
+
+    @filter.setter
+    def filter(self, value: BiasProfileFilter) -> None:
+        self._filter = value
 
     def _make_filter(self, n_prior_samples: int) -> BiasProfileFilter:
         tuning = self.tuning
@@ -114,7 +127,8 @@ class Session:
         """What ``offboard.state`` writes: enough to resume exactly where the session was."""
         state = {"token": self.token, "owner": self.owner, "vehicle": self.vehicle, "hello": self.hello,
                  "iteration": self.iteration,
-                 "baro_offset": float(self.baro_offset), "filter": self.filter.state(),
+                 "baro_offset": float(self.baro_offset),
+                 "filter": self._filter.state() if self._filter is not None else None,
                  "last_update": self.last_update, "seq": self.seq}
         if self.antenna_offset is not None:
             state["antenna_offset"] = [float(o) for o in self.antenna_offset]
@@ -125,7 +139,8 @@ class Session:
         """A session resumed from ``to_state()``; ValueError if the state does not fit its hello."""
         session = cls(state["vehicle"], state["hello"], token=state["token"], owner=state.get("owner"))
         session.last_seen = float(state.get("last_seen", session.last_seen))
-        session.filter.load_state(state["filter"])
+        if state["filter"] is not None:
+            session.filter.load_state(state["filter"])
         session.iteration = int(state["iteration"])
         session.baro_offset = float(state["baro_offset"])
         session.last_update = state["last_update"]
@@ -135,7 +150,7 @@ class Session:
             if offsets.shape != (session.n_anchors,) or not np.all(np.isfinite(offsets)):
                 raise ValueError(f"antenna_offset of shape {offsets.shape} does not fit {session.n_anchors} anchors")
             session.antenna_offset = offsets
-        if session.filter.iterations:
+        if session._filter is not None and session.filter.iterations:
             session.profiles = session.filter.profiles()
         return session
 

@@ -152,3 +152,27 @@ def test_the_readme_lists_every_limit():
 
     text = (Path(__file__).resolve().parents[1] / "protocol" / "README.md").read_text()
     assert limits.limits_table() in text
+
+
+def test_a_hello_does_not_build_the_rls_prior_in_the_socket_loop():
+    """The 100,000-message fuzz run found a 1.2 s stall of the socket loop: a hello with a Fourier
+    N_b of 255 and n_prior_samples 50,000 built the prior Π₀⁻¹ from 50,000 regressor rows. The
+    filter is now made with the first lap (in the worker where there is a pool); the state sent
+    to a worker carries no filter until then, and the session built from it learns the same."""
+    from offboard.session import Session
+
+    srv = OffboardServer("tcp://127.0.0.1:*")
+    try:
+        hello = _hello(framework="mc", parametrization="fourier", n_basis=255, tuning={"n_prior_samples": 50_000})
+        welcome = decode(srv.handle([encode(hello)]))
+        session = srv.sessions[welcome["body"]["session"]]
+        assert session._filter is None and session.to_state()["filter"] is None
+    finally:
+        srv.close()
+    small = _hello(framework="mc", tuning={"n_prior_samples": 10})["body"]
+    body = {**_log_body(), "iteration": 1}
+    direct = Session("v", small).process(body)
+    fresh = Session("v", small)
+    rebuilt = Session.from_state(fresh.to_state())
+    assert rebuilt._filter is None
+    np.testing.assert_array_equal(rebuilt.process(body)["theta_mean"], direct["theta_mean"])
