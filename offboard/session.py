@@ -19,10 +19,10 @@ from protocol.bias import make_parametrization
 from protocol.frameworks import FRAMEWORKS
 from protocol.limits import MAX_ITERATION_JUMP, MAX_MAP_KNOTS
 from protocol.tuning import MapTuning, TuningError, parse_tuning
-from protocol.messages import ProtocolError
+from protocol.messages import ProtocolError, lap_span
 from protocol.path import ReferencePath
 
-__all__ = ["Session", "sorted_log", "lap_span"]
+__all__ = ["Session", "sorted_log"]
 
 #: the streams of an iteration_log: its time field, then the fields sampled at those times
 _STREAMS = (("imu_time", "accel", "gyro"), ("baro_time", "baro_altitude"),
@@ -42,15 +42,6 @@ def sorted_log(log: dict) -> dict:
                 if name in log:
                     out[name] = log[name][order]
     return out
-
-
-def lap_span(log: dict) -> float:
-    """s, from the first to the last finite time stamp over every time field of a log."""
-    times = [t[np.isfinite(t)] for t in (log[f] for f in ("imu_time", "baro_time", "range_time", "est_time"))]
-    times = [t for t in times if t.size]
-    if not times:
-        return 0.0
-    return float(max(t.max() for t in times) - min(t.min() for t in times))
 
 
 def lap_baro_offset(log) -> float:

@@ -27,7 +27,7 @@ PARAMETRIZATIONS = tuple(KINDS)
 
 __all__ = [
     "PROTOCOL_VERSION", "MESSAGE_TYPES", "ERROR_CODES", "FRAMEWORKS", "ProtocolError", "Field",
-    "SCHEMAS", "make_message", "validate", "schema_table",
+    "SCHEMAS", "make_message", "validate", "schema_table", "lap_span",
 ]
 
 PROTOCOL_VERSION = 1
@@ -301,17 +301,21 @@ def _validate_body(mtype: str, body: dict) -> None:
 _TIME_FIELDS = ("imu_time", "baro_time", "range_time", "est_time")
 
 
+def lap_span(body: dict) -> float:
+    """s, from the first to the last finite time stamp over every time field of an iteration_log
+    body (0 without any)."""
+    times = [t[np.isfinite(t)] if t.dtype.kind == "f" else t for t in (body[name] for name in _TIME_FIELDS)]
+    times = [t for t in times if t.size]
+    if not times:
+        return 0.0
+    return float(max(t.max() for t in times) - min(t.min() for t in times))
+
+
 def _check_lap_span(body: dict) -> None:
     """MAX_LAP_DURATION_S between the first and the last finite time stamp of an iteration_log."""
-    lows, highs = [], []
-    for name in _TIME_FIELDS:
-        t = body[name]
-        t = t[np.isfinite(t)] if t.dtype.kind == "f" else t
-        if t.size:
-            lows.append(float(t.min()))
-            highs.append(float(t.max()))
-    if lows and max(highs) - min(lows) > MAX_LAP_DURATION_S:
-        raise ProtocolError("bad_field", f"iteration_log spans {max(highs) - min(lows):.6g} s from its first to its "
+    span = lap_span(body)
+    if span > MAX_LAP_DURATION_S:
+        raise ProtocolError("bad_field", f"iteration_log spans {span:.6g} s from its first to its "
                                          f"last time stamp, more than the limit of {MAX_LAP_DURATION_S:g} s")
 
 
