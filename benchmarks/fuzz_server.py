@@ -2,7 +2,9 @@
 flies RIBE laps against it (issue "hardening", acceptance): ``--messages`` Hypothesis-generated
 messages of every type (tests/fuzzing.py: valid envelopes with mutated bodies, boundary values,
 type confusion), each of which must get exactly one reply of the protocol within 10 s; a
-heartbeat every 20 ms on another socket throughout, its latency percentiles printed; the
+heartbeat every 20 ms from another process throughout (so the fuzzer's and the vehicle's Python
+work in this process cannot delay it), its latency percentiles printed with the messages being
+fuzzed at the slowest heartbeats; the
 server's RSS at start, at the end and its peak; and the vehicle's metrics against the same flight
 with no fuzzing (equal apart from the link's latencies).
 
@@ -13,11 +15,22 @@ Not a test: it prints (100,000 messages take ~10–15 minutes on 2 cores).
 from __future__ import annotations
 
 import argparse
+import bisect
+import multiprocessing
 import platform
 import threading
 import time
 
 import numpy as np
+
+
+def _watch(endpoint, stop, out):
+    """In a process of its own: heartbeats until ``stop`` is set, then (latencies s, sent_at s, lost)."""
+    from tests.fuzzing import Heartbeats
+
+    watch = Heartbeats(endpoint, stop)
+    watch.run()
+    out.send((watch.latencies, watch.sent_at, watch.lost))
 
 
 def main(argv=None) -> int:
@@ -34,7 +47,7 @@ def main(argv=None) -> int:
     from protocol.codec import decode
     from protocol.messages import ERROR_CODES, validate
     from sim.scenario import load_scenario
-    from tests.fuzzing import Heartbeats, dealer, frame, mutated_messages
+    from tests.fuzzing import dealer, frame, mutated_messages
     from tests.test_fuzz_properties import _strip
     from tests.util import rss_kb, start_server
     from uwb_ibe.flight import fly, hello_body
@@ -49,13 +62,16 @@ def main(argv=None) -> int:
                     link=LinkClient(server.endpoint, "quiet", hello_body(sc, args.framework), timeout_s=120))
         quiet_s = time.perf_counter() - t0
         rss_start = rss_kb(server.pid)
-        watch = Heartbeats(server.endpoint)
-        watch.start()
+        mp = multiprocessing.get_context("spawn")
+        stop, (got, out) = mp.Event(), mp.Pipe(duplex=False)
+        watcher = mp.Process(target=_watch, args=(server.endpoint, stop, out), daemon=True)
+        watcher.start()
         flown = {}
+        fuzzed = []  # (time.time() when sent, type, encoded bytes) of every fuzz message
 
         def vehicle():
             # fly for as long as the fuzzing lasts: the same flight again and again
-            while not watch.stop.is_set():
+            while not stop.is_set():
                 flown["res"] = fly(sc, args.framework, args.laps, seed=7, link=LinkClient(
                     server.endpoint, f"fuzzed-{len(flown)}", hello_body(sc, args.framework), timeout_s=120))
                 flown["n"] = flown.get("n", 0) + 1
@@ -65,12 +81,14 @@ def main(argv=None) -> int:
         flyer = threading.Thread(target=vehicle, daemon=True)
         flyer.start()
         sock = dealer(server.endpoint)
-        t_fuzz = time.perf_counter()
+        t_fuzz, t_fuzz_wall = time.perf_counter(), time.time()
 
         @settings(max_examples=args.messages, deadline=None, database=None, suppress_health_check=list(HealthCheck))
         @given(mutated_messages())
         def one(msg):
-            sock.send(frame(msg))
+            data = frame(msg)
+            fuzzed.append((time.time(), str(msg.get("type", "?")) if isinstance(msg, dict) else "?", len(data)))
+            sock.send(data)
             counts["sent"] += 1
             if counts["sent"] % 10_000 == 0:
                 print(f"  {counts['sent']} messages, {time.perf_counter() - t_fuzz:.0f} s", flush=True)
@@ -87,22 +105,30 @@ def main(argv=None) -> int:
 
         one()
         fuzz_s = time.perf_counter() - t_fuzz
-        watch.stop.set()
+        stop.set()
+        latencies, sent_at, lost = got.recv()
+        watcher.join(10)
         flyer.join(600)
-        watch.join(10)
         alive = server.poll() is None
         peak_kb, rss_end = rss_kb(server.pid, "VmHWM"), rss_kb(server.pid)
     finally:
         server.terminate()
         server.wait(timeout=30)
-    lat = 1000 * np.array(watch.latencies)
+    lat = 1000 * np.array(latencies)
     print(f"machine: {platform.processor() or platform.machine()}, Python {platform.python_version()}, "
           f"server workers {args.workers}")
     print(f"{counts['sent']} messages in {fuzz_s:.0f} s ({counts['sent'] / fuzz_s:.0f}/s): {counts['errors']} error "
           f"replies, {counts['sent'] - counts['errors'] - counts['unanswered'] - counts['invalid']} other replies, "
           f"{counts['unanswered']} unanswered within 10 s, {counts['invalid']} replies outside the protocol")
-    print(f"heartbeats: {lat.size} answered, {watch.lost} lost; latency p50 {np.percentile(lat, 50):.1f} ms, "
-          f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms")
+    print(f"heartbeats: {lat.size} answered, {lost} lost; latency p50 {np.percentile(lat, 50):.1f} ms, "
+          f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms; {int((lat > 100).sum())} over 100 ms")
+    times = [f[0] for f in fuzzed]
+    for i in np.argsort(lat)[::-1][:3]:
+        # the fuzz message being answered when the heartbeat was sent (the last one sent before it)
+        k = bisect.bisect(times, sent_at[i]) - 1
+        what = f"{fuzzed[k][1]} of {fuzzed[k][2]} bytes sent {1000 * (sent_at[i] - fuzzed[k][0]):.0f} ms before" \
+            if k >= 0 else "no fuzz message yet"
+        print(f"  slow heartbeat: {lat[i]:.1f} ms, {sent_at[i] - t_fuzz_wall:.1f} s into the fuzzing; in flight: {what}")
     print(f"vehicle: {flown.get('n', 0)} flights of {args.laps} {args.framework} laps during the fuzzing "
           f"(one alone took {quiet_s:.0f} s); metrics {'DIFFER from' if flown.get('differs') else 'equal to'} the "
           "flight without fuzzing")

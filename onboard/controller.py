@@ -14,8 +14,8 @@ is ω_cmd = −k_R e_R + ω_ff with e_R = ½ vee(R_desᵀR − RᵀR_des) and ω
 feed-forward thrust direction along the path at η̇; the collective thrust command (mass
 normalised, m/s²) is the projection of a_des − g on the body z axis.
 
-Written on Python floats: it runs once per 200 Hz step on 3-vectors, where numpy's per-call cost
-would dominate.
+Compiled by numba (``control_law``; ``control_law.py_func`` is the same code in Python): it runs
+once per 200 Hz step on 3-vectors, where numpy's per-call cost would dominate.
 """
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from protocol.rotation import STANDARD_GRAVITY
 
@@ -77,8 +78,12 @@ class PathFollowingController:
 
     def reset(self):
         """Zero the integrators."""
-        self._int_xi1 = self._int_xi2 = 0.0
-        self._int_speed = 0.0
+        self._integrators = np.zeros(3)  # ∫ξ₁ dt, ∫ξ₂ dt (m·s), ∫(η̇_ref − η̇) dt (m)
+        c = self.config
+        self._gains = np.array([c.reference_speed, c.transversal_kp, c.transversal_kd, c.transversal_ki,
+                                c.tangential_kp, c.tangential_ki, c.attitude_gain, c.max_tilt,
+                                c.max_acceleration, c.transversal_integral_limit, c.tangential_integral_limit,
+                                c.feedforward_step], dtype=np.float64)
 
     def command(self, p, v, R, dt: float, track=None) -> ControlCommand:
         """One step: p (3,) m, v (3,) m/s, R (3, 3) body → world, dt s (integration period).
@@ -90,71 +95,112 @@ class PathFollowingController:
             track = path.track(p, self.eta)
         eta = float(track[0])
         self.eta = eta
-        tx, ty, tz, nx, ny, nz, bx, by, bz, kx, ky, kz = path.frame_at(eta).tolist()
-        ex, ey, ez = track[1].tolist()
-        vx, vy, vz = v.tolist()
-        xi1 = ex * nx + ey * ny + ez * nz
-        xi2 = ex * bx + ey * by + ez * bz
-        xd1 = vx * nx + vy * ny + vz * nz
-        xd2 = vx * bx + vy * by + vz * bz
-        eta_dot = (vx * tx + vy * ty + vz * tz) / max(1.0 - (kx * ex + ky * ey + kz * ez), MIN_PATH_SPEED_DIVISOR)
-
-        # linear controllers on the transformed subsystems
-        speed_err = c.reference_speed - eta_dot
-        lim = c.tangential_integral_limit
-        self._int_speed = min(max(self._int_speed + speed_err * dt, -lim), lim)
-        u_eta = c.tangential_kp * speed_err + c.tangential_ki * self._int_speed
-        lim = c.transversal_integral_limit
-        self._int_xi1 = min(max(self._int_xi1 + xi1 * dt, -lim), lim)
-        self._int_xi2 = min(max(self._int_xi2 + xi2 * dt, -lim), lim)
-        u1 = -c.transversal_kp * xi1 - c.transversal_kd * xd1 - c.transversal_ki * self._int_xi1
-        u2 = -c.transversal_kp * xi2 - c.transversal_kd * xd2 - c.transversal_ki * self._int_xi2
-
-        ed2 = eta_dot * eta_dot
-        ax = u_eta * tx + u1 * nx + u2 * bx + kx * ed2
-        ay = u_eta * ty + u1 * ny + u2 * by + ky * ed2
-        az = u_eta * tz + u1 * nz + u2 * bz + kz * ed2
-        norm = math.sqrt(ax * ax + ay * ay + az * az)
-        if norm > c.max_acceleration:
-            s = c.max_acceleration / norm
-            ax, ay, az = ax * s, ay * s, az * s
-        fx, fy, fz = ax, ay, az + G
-        horiz = math.hypot(fx, fy)
-        max_h = max(fz, MIN_VERTICAL_ACCEL) * math.tan(c.max_tilt)
-        if horiz > max_h:
-            s = max_h / horiz
-            fx, fy = fx * s, fy * s
-        zx, zy, zz = _unit(fx, fy, fz)
-        R_des = _rotation_from_z(zx, zy, zz)
-
-        # body-rate feed-forward: rotation rate of the feed-forward thrust direction along the path
-        k1 = path.frame_at(eta + c.feedforward_step)
-        a0 = _unit(kx * ed2, ky * ed2, kz * ed2 + G)
-        a1 = _unit(float(k1[9]) * ed2, float(k1[10]) * ed2, float(k1[11]) * ed2 + G)
-        rate = eta_dot / c.feedforward_step
-        dzx, dzy, dzz = (a1[0] - a0[0]) * rate, (a1[1] - a0[1]) * rate, (a1[2] - a0[2]) * rate
-        wfx = a0[1] * dzz - a0[2] * dzy
-        wfy = a0[2] * dzx - a0[0] * dzz
-        wfz = a0[0] * dzy - a0[1] * dzx
-        w_ff = R.T @ np.array([wfx, wfy, wfz])
-
-        E = R_des.T @ R
-        e_R = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-        body_rate = -c.attitude_gain * e_R + w_ff
-        thrust = fx * float(R[0, 2]) + fy * float(R[1, 2]) + fz * float(R[2, 2])
-        return ControlCommand(thrust=max(thrust, 0.0), body_rate=body_rate, eta=eta, eta_dot=eta_dot,
+        out = np.empty(6)
+        body_rate = np.empty(3)
+        control_law(self._gains, self._integrators, eta, np.asarray(track[1], dtype=np.float64),
+                    np.asarray(v, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+                    path._grid_frames, path._grid_step_eta, path.length, float(dt), out, body_rate)
+        thrust, eta_dot, xi1, xi2, xd1, xd2 = out.tolist()
+        return ControlCommand(thrust=thrust, body_rate=body_rate, eta=eta, eta_dot=eta_dot,
                               xi=(xi1, xi2), xi_dot=(xd1, xd2))
 
 
-def _unit(x, y, z):
+@njit(cache=True)
+def _frame(frames, step, length, eta, out):
+    """``ReferencePath.frame_at``: [t, n, b, κn] (12,) at η (m), linear between the samples of
+    frames (S, 12) spaced step m apart, into out."""
+    x = (eta % length) / step
+    i0 = int(x)
+    w = x - i0
+    n = frames.shape[0]
+    a, b = i0 % n, (i0 + 1) % n
+    for k in range(12):
+        out[k] = frames[a, k] * (1.0 - w) + frames[b, k] * w
+
+
+@njit(cache=True)
+def _unit_k(x, y, z):
     n = math.sqrt(x * x + y * y + z * z)
     return x / n, y / n, z / n
 
 
-def _rotation_from_z(zx, zy, zz):
-    """R_des (3, 3) with third column z (unit) and yaw ψ = 0: y = z × e_x normalised, x = y × z."""
-    yx, yy, yz = _unit(0.0, zz, -zy)
+@njit(cache=True)
+def control_law(gains, integrators, eta, offset, v, R, frames, step, length, dt, out, body_rate):
+    """The PFC of the module doc at path variable η (m) with the transversal offset
+    p − σ(λ*) (3,) m, velocity v (3,) m/s and attitude R (3, 3).
+
+    gains (12,): ``PathFollowingController._gains`` (the config's values in field order).
+    integrators (3,): ∫ξ₁, ∫ξ₂ (m·s), ∫(η̇_ref − η̇) (m), updated in place. frames, step, length:
+    the path's frame table (``ReferencePath.frame_at``). out (6,) ← (thrust m/s², η̇ m/s, ξ₁, ξ₂
+    m, ξ̇₁, ξ̇₂ m/s); body_rate (3,) ← ω_cmd rad/s."""
+    reference_speed, kp_x, kd_x, ki_x, kp_t, ki_t, k_att, max_tilt, max_acc, lim_x, lim_t, ff_step = (
+        gains[0], gains[1], gains[2], gains[3], gains[4], gains[5], gains[6], gains[7], gains[8], gains[9],
+        gains[10], gains[11])
+    fr = np.empty(12)
+    _frame(frames, step, length, eta, fr)
+    tx, ty, tz, nx, ny, nz, bx, by, bz, kx, ky, kz = (fr[0], fr[1], fr[2], fr[3], fr[4], fr[5], fr[6], fr[7],
+                                                      fr[8], fr[9], fr[10], fr[11])
+    ex, ey, ez = offset[0], offset[1], offset[2]
+    vx, vy, vz = v[0], v[1], v[2]
+    xi1 = ex * nx + ey * ny + ez * nz
+    xi2 = ex * bx + ey * by + ez * bz
+    xd1 = vx * nx + vy * ny + vz * nz
+    xd2 = vx * bx + vy * by + vz * bz
+    eta_dot = (vx * tx + vy * ty + vz * tz) / max(1.0 - (kx * ex + ky * ey + kz * ez), MIN_PATH_SPEED_DIVISOR)
+
+    # linear controllers on the transformed subsystems
+    speed_err = reference_speed - eta_dot
+    integrators[2] = min(max(integrators[2] + speed_err * dt, -lim_t), lim_t)
+    u_eta = kp_t * speed_err + ki_t * integrators[2]
+    integrators[0] = min(max(integrators[0] + xi1 * dt, -lim_x), lim_x)
+    integrators[1] = min(max(integrators[1] + xi2 * dt, -lim_x), lim_x)
+    u1 = -kp_x * xi1 - kd_x * xd1 - ki_x * integrators[0]
+    u2 = -kp_x * xi2 - kd_x * xd2 - ki_x * integrators[1]
+
+    ed2 = eta_dot * eta_dot
+    ax = u_eta * tx + u1 * nx + u2 * bx + kx * ed2
+    ay = u_eta * ty + u1 * ny + u2 * by + ky * ed2
+    az = u_eta * tz + u1 * nz + u2 * bz + kz * ed2
+    norm = math.sqrt(ax * ax + ay * ay + az * az)
+    if norm > max_acc:
+        s = max_acc / norm
+        ax, ay, az = ax * s, ay * s, az * s
+    fx, fy, fz = ax, ay, az + G
+    horiz = math.hypot(fx, fy)
+    max_h = max(fz, MIN_VERTICAL_ACCEL) * math.tan(max_tilt)
+    if horiz > max_h:
+        s = max_h / horiz
+        fx, fy = fx * s, fy * s
+    zx, zy, zz = _unit_k(fx, fy, fz)
+    # R_des with third column z and yaw ψ = 0: y = z × e_x normalised, x = y × z
+    yx, yy, yz = _unit_k(0.0, zz, -zy)
     xx = yy * zz - yz * zy
     xy = yz * zx - yx * zz
     xz = yx * zy - yy * zx
-    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
+
+    # body-rate feed-forward: rotation rate of the feed-forward thrust direction along the path
+    k1 = np.empty(12)
+    _frame(frames, step, length, eta + ff_step, k1)
+    a0x, a0y, a0z = _unit_k(kx * ed2, ky * ed2, kz * ed2 + G)
+    a1x, a1y, a1z = _unit_k(k1[9] * ed2, k1[10] * ed2, k1[11] * ed2 + G)
+    rate = eta_dot / ff_step
+    dzx, dzy, dzz = (a1x - a0x) * rate, (a1y - a0y) * rate, (a1z - a0z) * rate
+    wfx = a0y * dzz - a0z * dzy
+    wfy = a0z * dzx - a0x * dzz
+    wfz = a0x * dzy - a0y * dzx
+
+    # e_R = ½ vee(R_desᵀR − RᵀR_des), E = R_desᵀ R with R_des = [x y z] (columns)
+    E = np.empty((3, 3))
+    for j in range(3):
+        E[0, j] = xx * R[0, j] + xy * R[1, j] + xz * R[2, j]
+        E[1, j] = yx * R[0, j] + yy * R[1, j] + yz * R[2, j]
+        E[2, j] = zx * R[0, j] + zy * R[1, j] + zz * R[2, j]
+    e0 = 0.5 * (E[2, 1] - E[1, 2])
+    e1 = 0.5 * (E[0, 2] - E[2, 0])
+    e2 = 0.5 * (E[1, 0] - E[0, 1])
+    for i in range(3):  # ω_ff = Rᵀ w_ff
+        body_rate[i] = -k_att * (e0, e1, e2)[i] + (R[0, i] * wfx + R[1, i] * wfy + R[2, i] * wfz)
+    thrust = fx * R[0, 2] + fy * R[1, 2] + fz * R[2, 2]
+    out[0] = max(thrust, 0.0)
+    out[1] = eta_dot
+    out[2], out[3], out[4], out[5] = xi1, xi2, xd1, xd2

@@ -14,13 +14,16 @@ covariance P (9, 9) is over (δp, δv, δ). The gyro is used directly as the ang
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from protocol.rotation import GRAVITY as _G, skew, so3_exp
+from protocol.rotation import GRAVITY as _G
 
 GRAVITY = np.array(_G)  # m/s², world frame (z up)
+GRAVITY_Z = float(_G[2])
 _I3 = np.eye(3)
 
 __all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update"]
@@ -66,56 +69,147 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
     [L₁₁; L₂₁] = nP[:, :3] L₁₁⁻ᵀ with L₁₁ = chol(nP₁₁), so (3-8) needs only the 3×3 factor:
     P_xy = nP[:, :3] L₁₁⁻ᵀ w, w_j = (y⁽ʲ⁺⁾ − y⁽ʲ⁻⁾)/(2n).
 
-    Returns (dx (n,), P_post (n, n), innovation z − ȳ, P_y).
+    The arithmetic is compiled (``sigma_positions`` and ``unscented_update_from``, numba);
+    their ``.py_func`` is the same code in Python. Returns (dx (n,), P_post (n, n),
+    innovation z − ȳ, P_y).
     """
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    dx = np.empty(P.shape[0])
+    P_post = np.empty_like(P)
+    if bias_at is None:  # one compiled call
+        ok, innovation, P_y = unscented_update_no_bias(np.asarray(x_p, dtype=np.float64), P,
+                                                       np.asarray(anchor, dtype=np.float64), float(z),
+                                                       float(noise_var), dx, P_post)
+        if not ok:
+            raise _not_positive_definite(P)
+        return dx, P_post, innovation, P_y
+    pts = np.empty((7, 3))
+    chol = np.empty(6)
+    if not sigma_positions(np.asarray(x_p, dtype=np.float64), P, pts, chol):
+        raise _not_positive_definite(P)
+    if bias_at is not None:
+        b_mean, b_var = bias_at(pts)
+        b_mean = np.asarray(b_mean, dtype=np.float64)
+        b_var = np.asarray(b_var, dtype=np.float64)
+        with_bias = True
+    else:
+        b_mean = b_var = _NO_BIAS
+        with_bias = False
+    innovation, P_y = unscented_update_from(P, pts, chol, np.asarray(anchor, dtype=np.float64), float(z),
+                                            float(noise_var), b_mean, b_var, with_bias, dx, P_post)
+    return dx, P_post, innovation, P_y
+
+
+_NO_BIAS = np.zeros(7)
+
+
+@njit(cache=True)
+def linear_height_update(P, innovation, noise_var, dx, P_post):
+    """Kalman update (3-3) with a direct measurement of the height p_z (state index 2):
+    K = P[:, 2] / (P₂₂ + noise_var), dx = K · innovation (n,), P_post = P − K P[2, :] (n, n)."""
     n = P.shape[0]
-    # 3×3 Cholesky of n·P_pp on floats (numpy's per-call cost exceeds the arithmetic here)
+    s = P[2, 2] + noise_var
+    K = np.empty(n)
+    for i in range(n):
+        K[i] = P[i, 2] / s
+        dx[i] = K[i] * innovation
+    for i in range(n):
+        for j in range(n):
+            P_post[i, j] = P[i, j] - K[i] * P[2, j]
+
+
+@njit(cache=True)
+def sigma_positions(x_p, P, pts, chol):
+    """The 7 distinct sigma-point positions of ``unscented_range_update`` into pts (7, 3) m:
+    x⁻, x⁻ + L₁₁[:, j], x⁻ − L₁₁[:, j] (j = 0..2), L₁₁ = chol(n P₁₁) (n = P's size); its
+    entries (l00, l10, l20, l11, l21, l22) into chol (6,). False if n P₁₁ is not positive
+    definite (also NaN)."""
+    n = P.shape[0]
     a00, a01, a02 = n * P[0, 0], n * P[0, 1], n * P[0, 2]
     a11, a12, a22 = n * P[1, 1], n * P[1, 2], n * P[2, 2]
     d0 = a00
-    if not d0 > 0.0:  # also NaN; a negative pivot would make ** 0.5 complex
-        raise _not_positive_definite(P)
-    l00 = d0 ** 0.5
+    if not d0 > 0.0:  # also NaN; a negative pivot would make the root NaN
+        return False
+    l00 = math.sqrt(d0)
     l10, l20 = a01 / l00, a02 / l00
     d1 = a11 - l10 * l10
     if not d1 > 0.0:
-        raise _not_positive_definite(P)
-    l11 = d1 ** 0.5
+        return False
+    l11 = math.sqrt(d1)
     l21 = (a12 - l20 * l10) / l11
     d2 = a22 - l20 * l20 - l21 * l21
     if not d2 > 0.0:
-        raise _not_positive_definite(P)
-    l22 = d2 ** 0.5
-    Lp = np.array([[l00, l10, l20], [0.0, l11, l21], [0.0, 0.0, l22]])  # row j: column j of L₁₁
+        return False
+    l22 = math.sqrt(d2)
+    chol[0], chol[1], chol[2], chol[3], chol[4], chol[5] = l00, l10, l20, l11, l21, l22
+    # row j of the ± offsets: column j of L₁₁
+    for k in range(3):
+        pts[0, k] = x_p[k]
+    off = ((l00, l10, l20), (0.0, l11, l21), (0.0, 0.0, l22))
+    for j in range(3):
+        for k in range(3):
+            pts[1 + j, k] = x_p[k] + off[j][k]
+            pts[4 + j, k] = x_p[k] - off[j][k]
+    return True
+
+
+@njit(cache=True)
+def unscented_update_no_bias(x_p, P, anchor, z, noise_var, dx, P_post):
+    """``sigma_positions`` then ``unscented_update_from`` without a bias profile, in one call.
+    Returns (ok, z − ȳ, P_y); ok False: n P₁₁ is not positive definite (nothing written)."""
     pts = np.empty((7, 3))
-    pts[0] = x_p
-    pts[1:4] = x_p + Lp
-    pts[4:7] = x_p - Lp
-    diff = anchor - pts
-    y = np.sqrt((diff * diff).sum(1))
-    if bias_at is not None:
-        b_mean, b_var = bias_at(pts)
-        y = y + b_mean
-        var_mean = (2 * (n - 3) * b_var[0] + b_var[1:].sum()) / (2 * n)
-    else:
-        var_mean = 0.0
-    y = y.tolist()
+    chol = np.empty(6)
+    if not sigma_positions(x_p, P, pts, chol):
+        return False, 0.0, 0.0
+    innovation, P_y = unscented_update_from(P, pts, chol, anchor, z, noise_var, _NO_BIAS, _NO_BIAS, False, dx, P_post)
+    return True, innovation, P_y
+
+
+@njit(cache=True)
+def unscented_update_from(P, pts, chol, anchor, z, noise_var, b_mean, b_var, with_bias, dx, P_post):
+    """(3-6)–(3-9) from the sigma positions and factor of ``sigma_positions``: the predicted
+    ranges ‖p_a − x⁽ⁱ⁾‖ (+ b̄ at each, with_bias), their mean ȳ and variance P_y (+ the mean σ²
+    and Σuwb = noise_var), P_xy and the gain K; writes dx = K (z − ȳ) (n,) and
+    P_post = P − K Kᵀ P_y (n, n). Returns (z − ȳ, P_y)."""
+    n = P.shape[0]
+    l00, l10, l20, l11, l21, l22 = chol[0], chol[1], chol[2], chol[3], chol[4], chol[5]
+    y = np.empty(7)
+    for i in range(7):
+        d0 = anchor[0] - pts[i, 0]
+        d1 = anchor[1] - pts[i, 1]
+        d2 = anchor[2] - pts[i, 2]
+        y[i] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    var_mean = 0.0
+    if with_bias:
+        for i in range(7):
+            y[i] = y[i] + b_mean[i]
+        var_mean = (2 * (n - 3) * b_var[0] + (b_var[1] + b_var[2] + b_var[3] + b_var[4] + b_var[5]
+                                              + b_var[6])) / (2 * n)
     # pts[0] stands for 2(n − 3) sigma points, pts[1:7] for one each
     m0 = 2 * (n - 3)
-    y_bar = (m0 * y[0] + sum(y[1:])) / (2 * n)
-    dy = [v - y_bar for v in y]
-    P_y = (m0 * dy[0] ** 2 + sum(d * d for d in dy[1:])) / (2 * n) + var_mean + noise_var  # (3-7)
-    w0, w1, w2 = [(dy[1 + j] - dy[4 + j]) / (2 * n) for j in range(3)]
+    y_bar = (m0 * y[0] + (y[1] + y[2] + y[3] + y[4] + y[5] + y[6])) / (2 * n)
+    s = 0.0
+    for i in range(1, 7):
+        s += (y[i] - y_bar) * (y[i] - y_bar)
+    dy0 = y[0] - y_bar
+    P_y = (m0 * dy0 * dy0 + s) / (2 * n) + var_mean + noise_var  # (3-7)
+    w0 = ((y[1] - y_bar) - (y[4] - y_bar)) / (2 * n)
+    w1 = ((y[2] - y_bar) - (y[5] - y_bar)) / (2 * n)
+    w2 = ((y[3] - y_bar) - (y[6] - y_bar)) / (2 * n)
     # u = L₁₁⁻ᵀ w (back substitution with the upper-triangular L₁₁ᵀ)
     u2 = w2 / l22
     u1 = (w1 - l21 * u2) / l11
     u0 = (w0 - l10 * u1 - l20 * u2) / l00
-    P_xy = P[:, :3] @ np.array([n * u0, n * u1, n * u2])  # (3-8)
-    K = P_xy / P_y  # (3-9)
+    c0, c1, c2 = n * u0, n * u1, n * u2
     innovation = z - y_bar
-    dx = K * innovation
-    P_post = P - np.outer(K, K) * P_y
-    return dx, P_post, innovation, P_y
+    K = np.empty(n)
+    for i in range(n):
+        K[i] = (P[i, 0] * c0 + P[i, 1] * c1 + P[i, 2] * c2) / P_y  # (3-8), (3-9)
+        dx[i] = K[i] * innovation
+    for i in range(n):
+        for j in range(n):
+            P_post[i, j] = P[i, j] - K[i] * K[j] * P_y
+    return innovation, P_y
 
 
 def _not_positive_definite(P) -> np.linalg.LinAlgError:
@@ -160,27 +254,16 @@ class OnlineEstimator:
         self._baro_var = c.baro_noise ** 2
         self._q_dt = None
         self._F = np.eye(9)
-        self._F_dt = None
 
     # -------------------------------------------------------------- prediction (3-2)
     def predict(self, acc, gyro, dt: float):
         """EKF prediction over dt (s) with the step's mean specific force acc (3,) m/s² (body) and
-        mean body rate gyro (3,) rad/s."""
-        R = self.R
-        a_world = R @ acc + GRAVITY
-        self.p = self.p + dt * self.v + (0.5 * dt * dt) * a_world
-        self.v = self.v + dt * a_world
-        dR = so3_exp(gyro * dt)
-        self.R = R @ dR
-        Ra = R @ skew(acc)
-        F = self._F
-        if dt != self._F_dt:
-            F[0:3, 3:6] = dt * _I3
-            self._F_dt = dt
-        F[0:3, 6:9] = (-0.5 * dt * dt) * Ra
-        F[3:6, 6:9] = -dt * Ra
-        F[6:9, 6:9] = dR.T  # exp(−[[ω dt]]×)
-        self.P = F @ self.P @ F.T + self._process_noise(dt)
+        mean body rate gyro (3,) rad/s (compiled: ``predict_state``)."""
+        # new arrays, never written in place: the lap log keeps references to the old ones
+        p, v, R, P = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((9, 9))
+        predict_state(self.p, self.v, self.R, self.P, np.asarray(acc, dtype=np.float64),
+                      np.asarray(gyro, dtype=np.float64), float(dt), self._process_noise(dt), self._F, p, v, R, P)
+        self.p, self.v, self.R, self.P = p, v, R, P
 
     def _process_noise(self, dt: float) -> np.ndarray:
         """Q (9, 9) of one step: acceleration noise into p (½dt²) and v (dt), gyro into δ (dt)."""
@@ -198,11 +281,11 @@ class OnlineEstimator:
     def update_baro(self, altitude: float):
         """Linear Kalman update with a barometer altitude (m), corrected by ``baro_offset``."""
         P = self.P
-        innovation = altitude - self.baro_offset - self.p[2]
-        s = P[2, 2] + self._baro_var
-        K = P[:, 2] / s
-        self._apply(K * innovation)
-        self.P = P - np.outer(K, P[2, :])
+        dx = np.empty(P.shape[0])
+        P_post = np.empty_like(P)
+        linear_height_update(P, float(altitude - self.baro_offset - self.p[2]), self._baro_var, dx, P_post)
+        self._apply(dx)
+        self.P = P_post
 
     # -------------------------------------------------------------- range (3-4)–(3-9)
     def update_range(self, anchor: int, z: float) -> float:
@@ -222,6 +305,90 @@ class OnlineEstimator:
         return innovation
 
     def _apply(self, dx):
-        self.p = self.p + dx[0:3]
-        self.v = self.v + dx[3:6]
-        self.R = self.R @ so3_exp(dx[6:9])
+        """x ⊕ dx: p += dx[0:3], v += dx[3:6], R ← R exp([[dx[6:9]]]×) (new arrays)."""
+        p, v, R = np.empty(3), np.empty(3), np.empty((3, 3))
+        apply_correction(self.p, self.v, self.R, np.asarray(dx, dtype=np.float64), p, v, R)
+        self.p, self.v, self.R = p, v, R
+
+
+@njit(cache=True)
+def _so3_exp(x, y, z, out):
+    """exp([[φ]]×) (3, 3) of φ = (x, y, z) rad into out (Rodrigues; protocol.rotation.so3_exp)."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    out[0, 0], out[0, 1], out[0, 2] = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
+    out[1, 0], out[1, 1], out[1, 2] = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
+    out[2, 0], out[2, 1], out[2, 2] = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
+
+
+@njit(cache=True)
+def _rotate(R, dR, out):
+    """out = R dR, (3, 3) each."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = R[i, 0] * dR[0, j] + R[i, 1] * dR[1, j] + R[i, 2] * dR[2, j]
+
+
+@njit(cache=True)
+def apply_correction(p, v, R, dx, p_out, v_out, R_out):
+    """The error-state correction x ⊕ dx: p_out = p + dx[0:3] (3,) m, v_out = v + dx[3:6] (3,)
+    m/s, R_out = R exp([[dx[6:9]]]×) (3, 3) (dx[9:], if any, is the caller's)."""
+    for k in range(3):
+        p_out[k] = p[k] + dx[k]
+        v_out[k] = v[k] + dx[3 + k]
+    dR = np.empty((3, 3))
+    _so3_exp(dx[6], dx[7], dx[8], dR)
+    _rotate(R, dR, R_out)
+
+
+@njit(cache=True)
+def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
+    """(3-2) over dt (s): p (3,) m, v (3,) m/s, R (3, 3) with the mean specific force acc (3,)
+    m/s² (body) and rate gyro (3,) rad/s → p_out, v_out, R_out; the Jacobian F (9, 9) of
+    (δp, δv, δ) written into F (callers such as the SBE use it), and P_out = F P Fᵀ + Q (9, 9)."""
+    G = GRAVITY_Z
+    aw = np.empty(3)
+    for i in range(3):
+        aw[i] = R[i, 0] * acc[0] + R[i, 1] * acc[1] + R[i, 2] * acc[2]
+    aw[2] += G
+    for i in range(3):
+        p_out[i] = p[i] + dt * v[i] + (0.5 * dt * dt) * aw[i]
+        v_out[i] = v[i] + dt * aw[i]
+    dR = np.empty((3, 3))
+    _so3_exp(gyro[0] * dt, gyro[1] * dt, gyro[2] * dt, dR)
+    # Ra = R [[acc]]× with the rotation before this step
+    ax, ay, az = acc[0], acc[1], acc[2]
+    Ra = np.empty((3, 3))
+    for i in range(3):
+        r0, r1, r2 = R[i, 0], R[i, 1], R[i, 2]
+        Ra[i, 0] = r1 * az - r2 * ay
+        Ra[i, 1] = -r0 * az + r2 * ax
+        Ra[i, 2] = r0 * ay - r1 * ax
+    _rotate(R, dR, R_out)
+    for i in range(9):
+        for j in range(9):
+            F[i, j] = 1.0 if i == j else 0.0
+    for i in range(3):
+        F[i, 3 + i] = dt
+        for j in range(3):
+            F[i, 6 + j] = (-0.5 * dt * dt) * Ra[i, j]
+            F[3 + i, 6 + j] = -dt * Ra[i, j]
+            F[6 + i, 6 + j] = dR[j, i]  # exp(−[[ω dt]]×)
+    FP = np.empty((9, 9))
+    for i in range(9):
+        for j in range(9):
+            acc_ = 0.0
+            for k in range(9):
+                acc_ += F[i, k] * P[k, j]
+            FP[i, j] = acc_
+    for i in range(9):
+        for j in range(9):
+            acc_ = 0.0
+            for k in range(9):
+                acc_ += FP[i, k] * F[j, k]
+            P_out[i, j] = acc_ + Q[i, j]

@@ -16,9 +16,10 @@ from dataclasses import dataclass
 from math import factorial
 
 import numpy as np
+from numba import njit
 from scipy.interpolate import CubicHermiteSpline, make_interp_spline
 
-__all__ = ["ReferencePath", "ClosestPoint"]
+__all__ = ["ReferencePath", "ClosestPoint", "track_local"]
 
 
 
@@ -250,30 +251,15 @@ class ReferencePath:
         """Closest point of ONE position near a known path variable — the 200 Hz fast path.
 
         point: (3,) m; eta_guess: m, e.g. the previous step's η. Newton steps of the local model
-        of :meth:`closest` from sample to sample on Python floats (a vehicle moves < 1 cm per
-        step, so one or two steps do); falls back to :meth:`closest` with a ±0.5 m window if it
-        has not settled within 4 steps.
+        of :meth:`closest` from sample to sample (``track_local``, compiled: a vehicle moves
+        < 1 cm per step, so one or two steps do); falls back to :meth:`closest` with a ±0.5 m
+        window if it has not settled within 4 steps.
         Returns (eta m, offset (3,) = p − σ(λ*) m, tangent (3,)).
         """
-        px, py, pz = float(point[0]), float(point[1]), float(point[2])
-        h = self._grid_step_eta
-        n = self._grid_table.shape[0]
-        eta = float(eta_guess) % self.length
-        table = self._grid_table
-        for _ in range(4):
-            i = int(eta / h + 0.5) % n
-            gx, gy, gz, tx, ty, tz, kx, ky, kz, ei = table[i].tolist()
-            rx, ry, rz = px - gx, py - gy, pz - gz
-            delta = (rx * tx + ry * ty + rz * tz) / max(1.0 - (rx * kx + ry * ky + rz * kz), 0.1)
-            if -h <= delta <= h:
-                fx = gx + delta * (tx + 0.5 * delta * kx)
-                fy = gy + delta * (ty + 0.5 * delta * ky)
-                fz = gz + delta * (tz + 0.5 * delta * kz)
-                ux, uy, uz = tx + delta * kx, ty + delta * ky, tz + delta * kz
-                un = (ux * ux + uy * uy + uz * uz) ** -0.5
-                return ((ei + delta) % self.length, np.array([px - fx, py - fy, pz - fz]),
-                        np.array([ux * un, uy * un, uz * un]))
-            eta = (ei + max(min(delta, 0.5), -0.5)) % self.length
+        out = np.empty(7)
+        if track_local(self._grid_table, self._grid_step_eta, self.length, float(point[0]), float(point[1]),
+                       float(point[2]), float(eta_guess), out):
+            return float(out[0]), out[1:4], out[4:7]
         cp = self.closest(point, eta_guess=float(eta_guess), window=0.5)
         return float(cp.eta[0]), cp.offset[0], cp.tangent[0]
 
@@ -321,3 +307,33 @@ class ReferencePath:
         d = self._grid_points[idx] - p[:, None, :]  # (M, W, 3)
         d2 = (d * d).sum(2)
         return idx[np.arange(p.shape[0]), d2.argmin(1)]
+
+
+@njit(cache=True)
+def track_local(table, h, length, px, py, pz, eta_guess, out):
+    """``ReferencePath.track`` on the sample table (S, 10) rows [σ_i, t_i, κn_i, η_i] spaced h m:
+    up to 4 Newton steps δ = r·t / (1 − r·κn) of the local model from the nearest sample.
+    Writes out (7,) = (η m, p − σ (3,) m, unit tangent (3,)) and returns True once a step stays
+    within ±h; False if it has not settled (the caller falls back to the windowed search)."""
+    n = table.shape[0]
+    eta = eta_guess % length
+    for _ in range(4):
+        i = int(eta / h + 0.5) % n
+        gx, gy, gz = table[i, 0], table[i, 1], table[i, 2]
+        tx, ty, tz = table[i, 3], table[i, 4], table[i, 5]
+        kx, ky, kz = table[i, 6], table[i, 7], table[i, 8]
+        ei = table[i, 9]
+        rx, ry, rz = px - gx, py - gy, pz - gz
+        delta = (rx * tx + ry * ty + rz * tz) / max(1.0 - (rx * kx + ry * ky + rz * kz), 0.1)
+        if -h <= delta <= h:
+            fx = gx + delta * (tx + 0.5 * delta * kx)
+            fy = gy + delta * (ty + 0.5 * delta * ky)
+            fz = gz + delta * (tz + 0.5 * delta * kz)
+            ux, uy, uz = tx + delta * kx, ty + delta * ky, tz + delta * kz
+            un = (ux * ux + uy * uy + uz * uz) ** -0.5
+            out[0] = (ei + delta) % length
+            out[1], out[2], out[3] = px - fx, py - fy, pz - fz
+            out[4], out[5], out[6] = ux * un, uy * un, uz * un
+            return True
+        eta = (ei + max(min(delta, 0.5), -0.5)) % length
+    return False

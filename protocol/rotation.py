@@ -51,18 +51,32 @@ def so3_exp(phi) -> np.ndarray:
 
 
 def quat_from_matrix(R) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of rotation matrices R (..., 3, 3); sign chosen with w >= 0."""
+    """Unit quaternion (w, x, y, z) of rotation matrices R (..., 3, 3); sign chosen with w >= 0.
+
+    Shepperd's method: the largest of 4w², 4x², 4y², 4z² (from the trace and the diagonal) gives
+    its component by a square root, the other three come from off-diagonal sums and differences
+    divided by it, so every component is as accurate as R (an error δ in R moves q by ~δ; taking
+    each component's own square root would move a small one by ~√δ)."""
     R = np.asarray(R, dtype=np.float64)
-    flat = R.reshape(-1, 3, 3)
-    m00, m11, m22 = flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2]
-    q = np.empty((flat.shape[0], 4))
-    q[:, 0] = 0.5 * np.sqrt(np.maximum(0.0, 1.0 + m00 + m11 + m22))
-    q[:, 1] = 0.5 * np.sqrt(np.maximum(0.0, 1.0 + m00 - m11 - m22))
-    q[:, 2] = 0.5 * np.sqrt(np.maximum(0.0, 1.0 - m00 + m11 - m22))
-    q[:, 3] = 0.5 * np.sqrt(np.maximum(0.0, 1.0 - m00 - m11 + m22))
-    q[:, 1] = np.copysign(q[:, 1], flat[:, 2, 1] - flat[:, 1, 2])
-    q[:, 2] = np.copysign(q[:, 2], flat[:, 0, 2] - flat[:, 2, 0])
-    q[:, 3] = np.copysign(q[:, 3], flat[:, 1, 0] - flat[:, 0, 1])
+    m = R.reshape(-1, 3, 3)
+    m00, m01, m02 = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    m10, m11, m12 = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
+    m20, m21, m22 = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    four_sq = np.stack([1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22,
+                        1.0 - m00 + m11 - m22, 1.0 - m00 - m11 + m22], axis=1)  # 4w², 4x², 4y², 4z²
+    k = np.argmax(four_sq, axis=1)
+    big = np.sqrt(np.maximum(four_sq[np.arange(m.shape[0]), k], 1e-300))  # 2 × the largest component
+    # 4 × (each pair of components) from the off-diagonal entries
+    wx, wy, wz = m21 - m12, m02 - m20, m10 - m01
+    xy, xz, yz = m01 + m10, m02 + m20, m12 + m21
+    rows = {0: (big * big, wx, wy, wz), 1: (wx, big * big, xy, xz),
+            2: (wy, xy, big * big, yz), 3: (wz, xz, yz, big * big)}
+    q = np.empty((m.shape[0], 4))
+    for j, parts in rows.items():
+        sel = k == j
+        if np.any(sel):
+            q[sel] = np.stack([p[sel] for p in parts], axis=1) / (2.0 * big[sel, None])
+    q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     return q.reshape(R.shape[:-2] + (4,))
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares
-from sim.nlos import LOS_TOLERANCE, line_of_sight, nlos_bias_and_std, segment_length_in_boxes
+from sim.nlos import LOS_TOLERANCE, line_of_sight, nlos_bias_and_std, segment_length_in_boxes, segment_lengths_one, field_bias_and_std_one
 
 __all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "true_profiles", "true_range_error_profile"]
 
@@ -64,9 +64,14 @@ class BiasField:
         self.anchors = scenario.anchor_positions
         self.offsets = scenario.antenna_offsets
         obs = scenario.obstacles
-        self._lower, self._upper = obs.lower, obs.upper
-        self._kb, self._kn, self._kr = obs.bias_per_m, obs.noise_per_m, obs.random_per_m
+        self._lower = np.ascontiguousarray(np.asarray(obs.lower, dtype=np.float64).reshape(-1, 3))
+        self._upper = np.ascontiguousarray(np.asarray(obs.upper, dtype=np.float64).reshape(-1, 3))
+        self._kb, self._kn, self._kr = (np.ascontiguousarray(obs.bias_per_m, dtype=np.float64),
+                                        np.ascontiguousarray(obs.noise_per_m, dtype=np.float64),
+                                        np.ascontiguousarray(obs.random_per_m, dtype=np.float64))
+        self.anchors = np.ascontiguousarray(self.anchors, dtype=np.float64)
         self.has_random = bool(np.any(self._kr))
+        self._offset_list = [float(x) for x in np.asarray(self.offsets, dtype=np.float64)]
         self._path_length = path.length
         if self.mode != "field":
             prof = along_path_profile(scenario, path)
@@ -82,7 +87,7 @@ class BiasField:
         """Shift box ``index`` by ``move_by`` (3,) m (field mode)."""
         if self.mode != "field":
             raise ValueError(f"obstacles can move only in the field bias mode, not {self.mode}")
-        lower, upper = np.array(self._lower), np.array(self._upper)
+        lower, upper = self._lower.copy(), self._upper.copy()
         lower[index] += move_by
         upper[index] += move_by
         self._lower, self._upper = lower, upper
@@ -95,16 +100,22 @@ class BiasField:
         if not self.has_random:
             bias, std, los = self.bias_and_std(anchor, position, eta)
             return bias, std, None, los
-        L = segment_length_in_boxes(self.anchors[anchor], position, self._lower, self._upper)[0]
+        L = self._segment(anchor, position)
         bias, std = float(L @ self._kb), float(L @ self._kn)
         los = not np.any(L >= LOS_TOLERANCE)
         return bias + float(self.offsets[anchor]), std, L * self._kr, los
 
+    def _segment(self, anchor: int, position) -> np.ndarray:
+        """(B,) m of the anchor–position segment inside each obstacle (``segment_lengths_one``)."""
+        L = np.empty(self._lower.shape[0])
+        segment_lengths_one(self.anchors[anchor], np.asarray(position, dtype=np.float64), self._lower, self._upper, L)
+        return L
+
     def bias_and_std(self, anchor: int, position, eta: float):
         """(bias, std, los) for anchor index ``anchor`` at true ``position`` (3,) m, true η m."""
         if self.mode == "field":
-            b, s = nlos_bias_and_std(self.anchors[anchor], position, self._lower, self._upper, self._kb, self._kn)
-            bias, std = float(b[0]), float(s[0])
+            bias, std = field_bias_and_std_one(self.anchors[anchor], position, self._lower, self._upper,
+                                               self._kb, self._kn)
             los = std == 0.0 and bias == 0.0
         else:
             e = np.array([eta % self._path_length])
@@ -112,7 +123,7 @@ class BiasField:
             prof = self._profile
             std = float(np.interp(e[0], prof.eta, prof.std[anchor], period=self._path_length))
             los = bool(prof.los[anchor][int(e[0] / self._path_length * prof.eta.size) % prof.eta.size])
-        return bias + float(self.offsets[anchor]), std, los
+        return bias + self._offset_list[anchor], std, los
 
 
 def true_profiles(scenario, path, n_basis: int = 50, offsets=None) -> BiasProfiles:

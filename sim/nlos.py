@@ -13,9 +13,12 @@ All arrays are float64.
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-__all__ = ["segment_length_in_boxes", "nlos_bias_and_std", "line_of_sight", "LOS_TOLERANCE"]
+import numpy as np
+from numba import njit
+
+__all__ = ["segment_length_in_boxes", "segment_lengths_one", "field_bias_and_std_one", "nlos_bias_and_std", "line_of_sight", "LOS_TOLERANCE"]
 
 #: Obstructed length (m) below which a segment counts as line of sight.
 LOS_TOLERANCE = 1e-9
@@ -79,6 +82,40 @@ def segment_length_in_boxes(start, end, lower, upper) -> np.ndarray:
     t_in = np.maximum.reduce(np.minimum(t1, t2), axis=2, initial=0.0)
     t_out = np.minimum.reduce(np.maximum(t1, t2), axis=2, initial=1.0)
     return np.maximum(t_out - t_in, 0.0) * length[:, None]
+
+
+@njit(cache=True)
+def segment_lengths_one(start, end, lower, upper, out):
+    """``segment_length_in_boxes`` of ONE segment start (3,) → end (3,) m through boxes
+    lower/upper (B, 3) m, into out (B,) m: the same slab method on scalars (compiled: it runs at
+    the UWB rate inside the simulation loop)."""
+    d0, d1, d2 = end[0] - start[0], end[1] - start[1], end[2] - start[2]
+    length = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    d = (d0, d1, d2)
+    for b in range(lower.shape[0]):
+        t_in, t_out = 0.0, 1.0
+        for k in range(3):
+            dk = d[k]
+            inv = 1.0 / (_PARALLEL if abs(dk) <= _PARALLEL else dk)
+            t1 = (lower[b, k] - start[k]) * inv
+            t2 = (upper[b, k] - start[k]) * inv
+            t_in = max(t_in, min(t1, t2))
+            t_out = min(t_out, max(t1, t2))
+        out[b] = max(t_out - t_in, 0.0) * length
+
+
+@njit(cache=True)
+def field_bias_and_std_one(start, end, lower, upper, bias_per_m, noise_per_m):
+    """``nlos_bias_and_std`` of ONE segment start (3,) → end (3,) m: (bias m, std m), the
+    lengths of ``segment_lengths_one`` weighted by bias_per_m and noise_per_m (B,)."""
+    L = np.empty(lower.shape[0])
+    segment_lengths_one(start, end, lower, upper, L)
+    bias = 0.0
+    std = 0.0
+    for b in range(L.shape[0]):
+        bias += L[b] * bias_per_m[b]
+        std += L[b] * noise_per_m[b]
+    return bias, std
 
 
 def nlos_bias_and_std(anchor_positions, tag_positions, lower, upper, bias_per_m, noise_per_m) -> tuple:

@@ -20,6 +20,7 @@ realistic part on or off never changes the draws of the others.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,7 @@ from sim.sensor_errors import ImuErrors, UwbErrors, imu_enabled, uwb_enabled
 __all__ = ["World", "Measurements", "RangeMeasurement", "CONTROL_RATE"]
 
 CONTROL_RATE = 200.0
+NORMALS_BLOCK = 4096  # standard normals of the thesis's stream drawn at once (World._normals)
 
 
 @dataclass
@@ -89,6 +91,9 @@ class World:
         self._eta = float(path.path_variable(start)[0])
         n = self.imu_per_step
         self._imu_dt = np.arange(1, n + 1) / s.imu_rate
+        self._buffer, self._buffer_next = np.zeros(0), 0   # the thesis's normals, drawn ahead (_normals)
+        self._baro_walk = s.baro_drift * math.sqrt(self._baro_period)  # m per barometer sample of the offset's walk
+        self._anchor_rows = [tuple(float(x) for x in row) for row in scenario.anchor_positions]
         self._acc_std = s.accel_noise if self.noise else 0.0
         self._gyr_std = s.gyro_noise if self.noise else 0.0
         # the realistic error model (None where the scenario leaves it off)
@@ -143,53 +148,71 @@ class World:
         return self._eta
 
     # ----------------------------------------------------------------- stepping
+    def _normals(self, k: int) -> int:
+        """Index of the next k standard normals of the thesis's stream in ``self._buffer``.
+
+        The stream is drawn in blocks (one call per NORMALS_BLOCK numbers instead of several
+        per period); a Generator's standard normals drawn as one array are the same numbers, in
+        the same order, as drawn one by one, so the flight is unchanged."""
+        i = self._buffer_next
+        left = self._buffer.shape[0] - i
+        if k > left:
+            self._buffer = np.concatenate([self._buffer[i:], self.rng.standard_normal(max(NORMALS_BLOCK, k - left))])
+            i = 0
+        self._buffer_next = i + k
+        return i
+
     def step(self, thrust: float, body_rate_cmd) -> Measurements:
         """Advance one control period with the commands (m/s², (3,) rad/s); returns the sensors'
         output over the period, time-stamped."""
         n = self.imu_per_step
-        forces, rates = self.vehicle.step(thrust, body_rate_cmd, n)
+        noise = self.noise
+        if noise:  # white IMU noise, added by the integration to each sample (row: 3 accel, 3 gyro)
+            i = self._normals(6 * n)  # first: it may draw a new block
+            accel, gyro = self.vehicle.step(thrust, body_rate_cmd, n, (self._buffer, i, self._acc_std, self._gyr_std))
+        else:
+            accel, gyro = self.vehicle.step(thrust, body_rate_cmd, n)
         t0 = self.time
         self._step_index += 1
         self.time = self._step_index * self.control_period
-        rng = self.rng
-        accel = np.asarray(forces)
-        gyro = np.asarray(rates)
-        if self.noise:
-            noise = rng.standard_normal((n, 6))
-            accel = accel + self._acc_std * noise[:, :3]
-            gyro = gyro + self._gyr_std * noise[:, 3:]
         if self.imu_errors is not None:
-            accel, gyro = self.imu_errors.apply(np.asarray(accel, dtype=np.float64),
-                                                np.asarray(gyro, dtype=np.float64), self.control_period)
+            accel, gyro = self.imu_errors.apply(accel, gyro, self.control_period)
         imu_time = t0 + self._imu_dt
         t = self.time
         baro = None
         s = self.scenario.sensors
-        p = self.vehicle.p
+        state = self.vehicle._state
         if t + 1e-9 >= self._next_baro:
             self._next_baro += self._baro_period
-            if self.noise:
-                self.baro_offset += s.baro_drift * np.sqrt(self._baro_period) * rng.standard_normal()
-                z = p[2] + self.baro_offset + s.baro_noise * rng.standard_normal()
+            if noise:
+                i = self._normals(2)
+                buf = self._buffer
+                self.baro_offset += self._baro_walk * float(buf[i])
+                z = float(state[2]) + self.baro_offset + s.baro_noise * float(buf[i + 1])
             else:
-                z = p[2] + self.baro_offset
-            baro = (t, float(z))
+                z = float(state[2]) + self.baro_offset
+            baro = (t, z)
         rng_meas = None
         if t + 1e-9 >= self._next_uwb:
             self._next_uwb += self._uwb_period
             a = self._next_anchor
             self._next_anchor = (a + 1) % self.scenario.n_anchors
+            p = state[0:3].copy()
             if self.bias_field.mode != "field" or self._changes:  # the true η: profiles, lap count
                 self._track_true_eta(p)
-            white = rng.standard_normal() if self.noise else 0.0  # drawn for a lost range too
+            white = 0.0
+            if noise:  # drawn for a lost range too
+                i = self._normals(1)  # before reading the buffer: it may draw a new block
+                white = float(self._buffer[i])
             errors = self.uwb_errors
             if errors is None or not errors.dropped():
                 bias, std, rnd, los = self.bias_field.terms(a, p, self._eta)
-                diff = self.scenario.anchor_positions[a] - p
-                true_range = float(np.sqrt(diff @ diff))
+                ax, ay, az = self._anchor_rows[a]
+                dx, dy, dz = ax - float(state[0]), ay - float(state[1]), az - float(state[2])
+                true_range = math.sqrt(dx * dx + dy * dy + dz * dz)
                 err = bias
-                if self.noise:
-                    err += np.hypot(s.uwb_noise, std) * white
+                if noise:
+                    err += math.hypot(s.uwb_noise, std) * white
                 if errors is not None:
                     err += errors.error(a, p, self.vehicle.R if self._orientation else None, rnd)
                 rng_meas = RangeMeasurement(t, a, true_range + err, los, err)

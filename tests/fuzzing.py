@@ -105,11 +105,14 @@ def dealer(endpoint):
 
 class Heartbeats(threading.Thread):
     """Sends a heartbeat every 20 ms on its own socket and records each round trip (s) in
-    ``latencies``; ``lost`` counts those unanswered for 2 s."""
+    ``latencies`` and when it was sent (``time.time()``, s) in ``sent_at``; ``lost`` counts those
+    unanswered for 2 s. ``stop``: a threading.Event, or any object with ``is_set()`` (a
+    multiprocessing Event, to watch from another process)."""
 
-    def __init__(self, endpoint):
+    def __init__(self, endpoint, stop=None):
         super().__init__(daemon=True)
-        self.endpoint, self.stop, self.latencies, self.lost = endpoint, threading.Event(), [], 0
+        self.endpoint, self.latencies, self.sent_at, self.lost = endpoint, [], [], 0
+        self.stop = stop if stop is not None else threading.Event()
 
     def run(self):
         from protocol.codec import decode
@@ -119,6 +122,7 @@ class Heartbeats(threading.Thread):
         while not self.stop.is_set():
             seq += 1
             t0 = time.perf_counter()
+            wall = time.time()
             sock.send(encode(make_message("heartbeat", "watch", seq, {})))
             while True:
                 if not sock.poll(2000):
@@ -127,6 +131,7 @@ class Heartbeats(threading.Thread):
                 reply = decode(sock.recv())
                 if reply.get("re") == seq:
                     self.latencies.append(time.perf_counter() - t0)
+                    self.sent_at.append(wall)
                     break
             time.sleep(0.02)
         sock.close()

@@ -39,10 +39,8 @@ def _same_estimates(original_logs, replayed_logs, atol):
         np.testing.assert_array_equal(a["est_time"], b["est_time"])
         for key in ("est_position", "est_velocity", "est_eta"):
             np.testing.assert_allclose(b[key], a[key], rtol=0, atol=atol, err_msg=key)
-        # the logged quaternion comes from protocol.rotation.quat_from_matrix, whose small
-        # components are square roots of small differences: a 1e-13 difference of R shows as up
-        # to ~√1e-16 = 1e-8 in q, hence the looser tolerance there
-        np.testing.assert_allclose(b["est_quaternion"], a["est_quaternion"], rtol=0, atol=1e-8)
+        # the logged quaternion (protocol.rotation.quat_from_matrix) is as accurate as R
+        np.testing.assert_allclose(b["est_quaternion"], a["est_quaternion"], rtol=0, atol=atol)
         for key in ("imu_time", "accel", "range", "range_anchor", "baro_altitude"):
             np.testing.assert_array_equal(b[key], a[key])
 
