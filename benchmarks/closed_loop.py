@@ -30,6 +30,22 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} logical cores, Python {platform.python_version()}, {platform.system()}"
 
 
+def python_speed() -> float:
+    """Seconds this machine takes for a fixed pure-Python loop (10 million additions), best of
+    3: the same code's ratio moves with it, so runs of different sittings or machines compare
+    only through it (a shared host may run several times slower than on another day)."""
+    import time
+
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        s = 0
+        for i in range(10_000_000):
+            s += i
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--laps", type=int, default=10)
@@ -38,8 +54,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     scenario = load_scenario(args.setup)
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; a 10M-step Python loop takes {python_speed():.2f} s")
     print(f"setup {args.setup}, {args.laps} laps, seed {args.seed}, one process (one core)")
+    fly(scenario, "base", 1, args.seed)  # warm-up: the compiled kernels built (first run) or loaded from cache
     print(f"{'framework':10s} {'sim s':>8s} {'wall s':>8s} {'ratio':>7s}   share: sim  estimator  controller  logger  other")
     for fw in args.frameworks.split(","):
         r = fly(scenario, fw, args.laps, args.seed)

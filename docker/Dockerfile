@@ -44,6 +44,14 @@ RUN pip install -c constraints.txt . \
  && rm -rf build ./*.egg-info \
  && uwb-ibe --version
 
+# The closed loop's compiled kernels (numba), built once here into a cache the service user owns
+# (site-packages is root's): one lap each of a framework without and one with a bias profile
+# compiles every kernel, so no container compiles at its first flight.
+ENV NUMBA_CACHE_DIR=/var/cache/uwb-ibe/numba
+RUN mkdir -p "$NUMBA_CACHE_DIR" \
+ && python -c "from sim.scenario import load_scenario; from uwb_ibe.flight import fly; [fly(load_scenario('A'), f, 1, 0) for f in ('base', 'oracle')]" \
+ && chown -R uwb:uwb /var/cache/uwb-ibe
+
 USER uwb
 WORKDIR /home/uwb
 

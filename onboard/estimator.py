@@ -296,8 +296,7 @@ class OnlineEstimator:
         bias_at = None
         if bias is not None:
             def bias_at(pts):
-                eta = self.path.closest(pts, eta_guess=self.eta, window=0.5).eta
-                return bias.mean_and_variance(anchor, eta)
+                return bias.mean_and_variance(anchor, self.path.path_variable_near(pts, self.eta, 0.5))
 
         dx, self.P, innovation, _ = unscented_range_update(
             self.p, self.P, self.anchors[anchor], z, self._uwb_var, bias_at)

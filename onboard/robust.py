@@ -193,7 +193,7 @@ class RobustEstimator(OnlineEstimator):
         if bias is None:
             return None
         def bias_at(pts):
-            eta = self.path.closest(pts, eta_guess=self.eta, window=0.5).eta
+            eta = self.path.path_variable_near(pts, self.eta, 0.5)
             return bias.mean_and_variance(anchor, eta)
 
         return bias_at

@@ -26,6 +26,7 @@ import time as _time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from onboard.controller import PathFollowingController
 from onboard.link import mask_profiles, profiles_from_update
@@ -36,7 +37,6 @@ from protocol.rotation import matrix_from_quat
 __all__ = ["VehicleRunner", "RunResult", "FlightDiverged", "DEFAULT_CONTROL_PERIOD"]
 
 logger = logging.getLogger(__name__)
-_add_reduce = np.add.reduce
 
 DEFAULT_CONTROL_PERIOD = 1.0 / 200.0   # s, the thesis's 200 Hz estimator and controller
 DIVERGENCE_CHECK_STEPS = 20            # periods between checks that the flight is still sane
@@ -66,6 +66,22 @@ class RunResult:
     wall_time_s: float = 0.0
     timing: dict = field(default_factory=dict)
     bias: object = None
+
+
+@njit(cache=True)
+def imu_mean(accel, gyro, acc, gyr):
+    """The mean of the rows of accel (n, 3) and gyro (n, 3), n ≥ 1, summed in row order (as
+    numpy's mean over axis 0) into acc (3,) and gyr (3,). Returns whether all six are finite."""
+    n = accel.shape[0]
+    for k in range(3):
+        a, g = accel[0, k], gyro[0, k]
+        for i in range(1, n):
+            a += accel[i, k]
+            g += gyro[i, k]
+        acc[k] = a / n
+        gyr[k] = g / n
+    total = acc[0] + acc[1] + acc[2] + gyr[0] + gyr[1] + gyr[2]
+    return math.isfinite(total)
 
 
 def offboard_summary(body: dict) -> dict:
@@ -152,11 +168,9 @@ class VehicleRunner:
         acc = gyr = None
         n = s.accel.shape[0]
         if n:
-            # the period's mean IMU reading; add.reduce / n is numpy's mean, bit for bit, without
-            # its Python-level overhead (~4 µs a period)
-            acc, gyr = _add_reduce(s.accel, 0) / n, _add_reduce(s.gyro, 0) / n
-            a, g = acc.tolist(), gyr.tolist()
-            if math.isfinite(a[0] + a[1] + a[2] + g[0] + g[1] + g[2]):
+            # the period's mean IMU reading (numpy's mean over the rows, bit for bit)
+            acc, gyr = np.empty(3), np.empty(3)
+            if imu_mean(s.accel, s.gyro, acc, gyr):
                 self._last_imu = (acc, gyr)
             else:  # a non-finite IMU sample: the period is flown on the last good reading
                 self.skipped_samples += 1

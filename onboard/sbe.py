@@ -230,7 +230,7 @@ class SequentialBiasEstimator(OnlineEstimator):
     def _sigma_eta(self, pos) -> np.ndarray:
         """η (m,) of sigma-point positions pos (m, 3) m: closest point (2-3)/(2-4) within
         ±``eta_window`` of ``eta``."""
-        return self.path.closest(pos, eta_guess=self.eta, window=self.eta_window).eta
+        return self.path.path_variable_near(pos, self.eta, self.eta_window)
 
     def update_range(self, anchor: int, z: float) -> float:
         """Simplex-UKF update (4-3)–(4-5), (3-9) with the range z (m) of anchor index ``anchor``.

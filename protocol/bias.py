@@ -9,14 +9,17 @@ metres (taken modulo the path length ``L``).  Two periodic regressor families ar
 * :class:`Fourier` -- the truncated real Fourier series (2-12)/(2-13), ``N_b = 2C + 1``.
 
 :class:`BiasProfiles` holds, per anchor, the parameters of the bias mean and variance (2-7).
-Everything is float64; this module depends on numpy only.
+Everything is float64; this module depends on numpy (and numba for the vehicle's hot path,
+``profile_mean_and_variance``).
 """
 
 from __future__ import annotations
 
+import math
 import operator
 
 import numpy as np
+from numba import njit
 
 __all__ = [
     "PiecewiseLinear",
@@ -195,6 +198,38 @@ class Fourier(_Parametrization):
 
 
 KINDS = {PiecewiseLinear.kind: PiecewiseLinear, Fourier.kind: Fourier}
+_NO_OMEGA = np.zeros(0)
+
+
+@njit(cache=True)
+def profile_mean_and_variance(kind, theta_row, eta, path_length, scale, omega, variance_floor, mean, var):
+    """(2-7)/(2-8) of one anchor: mean[m] = h(η_m)ᵀ θ_b̄ and var[m] = max(h(η_m)ᵀ θ_σ², floor) at
+    eta (M,) m into mean, var (M,). theta_row (2, N_b): the mean and variance parameters.
+    kind 0: piece-wise linear (2-10) on N_b knots spaced 1/scale m, wrapping to knot 0; kind 1:
+    Fourier (2-12) with angular frequencies omega (N_b,) rad/m, cos for even columns (h_1 = 1),
+    sin for odd."""
+    n = theta_row.shape[1]
+    for m in range(eta.shape[0]):
+        if kind == 0:
+            u = (eta[m] % path_length) * scale
+            i0 = int(math.floor(u))
+            w = u - i0
+            i0 %= n  # u == N_b from rounding -> knot 0 with w = 0
+            i1 = i0 + 1
+            if i1 == n:
+                i1 = 0
+            b = theta_row[0, i0] * (1.0 - w) + theta_row[0, i1] * w
+            v = theta_row[1, i0] * (1.0 - w) + theta_row[1, i1] * w
+        else:
+            b = 0.0
+            v = 0.0
+            for j in range(n):
+                phase = eta[m] * omega[j]
+                h = math.cos(phase) if j % 2 == 0 else math.sin(phase)
+                b += h * theta_row[0, j]
+                v += h * theta_row[1, j]
+        mean[m] = b
+        var[m] = max(v, variance_floor)
 
 
 def make_parametrization(kind: str, n_basis: int, path_length: float):
@@ -315,9 +350,18 @@ class BiasProfiles:
         return np.maximum(self.parametrization.evaluate(eta, self._row(anchor)[1]), self.variance_floor)
 
     def mean_and_variance(self, anchor: int, eta) -> tuple[np.ndarray, np.ndarray]:
-        """Mean (M,) [m] and floored variance (M,) [m^2] (2-7) of ``anchor`` at eta (M,), one pass."""
-        mv = self.parametrization.evaluate(eta, self._row(anchor))  # (2, M)
-        return mv[0], np.maximum(mv[1], self.variance_floor)
+        """Mean (M,) [m] and floored variance (M,) [m^2] (2-7) of ``anchor`` at eta (M,), one pass
+        (compiled: ``profile_mean_and_variance``; the vehicle asks for 7 path variables at every
+        range)."""
+        eta = _as_eta(eta)
+        row = self._row(anchor)
+        p = self.parametrization
+        mean, var = np.empty(eta.shape[0]), np.empty(eta.shape[0])
+        if p.kind == PiecewiseLinear.kind:
+            profile_mean_and_variance(0, row, eta, p.path_length, p._scale, _NO_OMEGA, self.variance_floor, mean, var)
+        else:
+            profile_mean_and_variance(1, row, eta, p.path_length, 0.0, p._omega, self.variance_floor, mean, var)
+        return mean, var
 
     def to_dict(self) -> dict:
         """Plain-type snapshot: ``{"kind", "n_basis", "path_length", "theta_mean", "theta_var",

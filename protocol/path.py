@@ -18,6 +18,7 @@ from math import factorial
 import numpy as np
 from numba import njit
 from scipy.interpolate import CubicHermiteSpline, make_interp_spline
+from scipy.spatial import cKDTree
 
 __all__ = ["ReferencePath", "ClosestPoint", "track_local"]
 
@@ -116,6 +117,7 @@ class ReferencePath:
         pad_idx = np.arange(-self._pad, n_grid + self._pad) % n_grid
         self._padded_points = self._grid_points[pad_idx]
         self._padded_sq = self._grid_sq[pad_idx]
+        self._tree = None  # cKDTree of the samples, for the global search (_coarse_global)
 
     # ------------------------------------------------------------------ low-level evaluation
     def _eval(self, u, nu: int = 0) -> np.ndarray:
@@ -263,6 +265,17 @@ class ReferencePath:
         cp = self.closest(point, eta_guess=float(eta_guess), window=0.5)
         return float(cp.eta[0]), cp.offset[0], cp.tangent[0]
 
+    def path_variable_near(self, points, eta_guess: float, window: float = 0.5) -> np.ndarray:
+        """η of a few positions (M, 3) m near one path variable: ``closest(points, eta_guess,
+        window).eta`` (the nearest sample within ±window m, then the local Newton step), compiled
+        (``local_path_variable``): the vehicle asks for the 7 sigma points of every range."""
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        half = min(int(np.ceil(window / self._grid_step_eta)), self._pad)
+        out = np.empty(p.shape[0])
+        local_path_variable(self._padded_points, self._padded_sq, self._grid_table, self._pad, half,
+                            self._grid_step_eta, self.length, p, float(eta_guess), out)
+        return out
+
     def _newton_exact(self, p, eta):
         """One Newton step on the exact spline from η (M,); returns (η, σ(η), t(η))."""
         u = self._u_from_eta(eta)
@@ -278,15 +291,13 @@ class ReferencePath:
         """η (2-3)/(2-4) of positions (M, 3) → (M,) m. See :meth:`closest`."""
         return self.closest(points, eta_guess).eta
 
-    def _coarse_global(self, p, chunk: int = 2048) -> np.ndarray:
-        grid = self._grid_points
-        out = np.empty(p.shape[0], dtype=np.int64)
-        g2 = self._grid_sq
-        for start in range(0, p.shape[0], chunk):
-            q = p[start:start + chunk]
-            d2 = g2[None, :] - 2.0 * q @ grid.T
-            out[start:start + chunk] = np.argmin(d2, axis=1)
-        return out
+    def _coarse_global(self, p) -> np.ndarray:
+        """Index of the nearest sample of the whole lap for each point (M, 3): a k-d tree of the
+        samples (scipy's cKDTree, built on first use), O(log S) per point instead of a pass over
+        all S samples."""
+        if self._tree is None:
+            self._tree = cKDTree(self._grid_points)
+        return self._tree.query(p)[1].astype(np.int64)
 
     def _coarse_local(self, p, eta_guess, window) -> np.ndarray:
         """Index of the nearest sample within ±window m of eta_guess (scalar: one window shared
@@ -337,3 +348,29 @@ def track_local(table, h, length, px, py, pz, eta_guess, out):
             return True
         eta = (ei + max(min(delta, 0.5), -0.5)) % length
     return False
+
+
+@njit(cache=True)
+def local_path_variable(padded_points, padded_sq, table, pad, half, step, length, points, eta_guess, out):
+    """``ReferencePath.closest(points, eta_guess, window).eta`` for a scalar guess: for each point
+    (M, 3) the sample of least distance within ±half samples of the guess's (searched in the
+    table of samples padded by ``pad`` at both ends, (S + 2 pad, 3), and their squared norms),
+    then one Newton step δ = r·t / (1 − r·κn) of the local model, clipped to ±step; η into out
+    (M,) m, in [0, L)."""
+    n = table.shape[0]
+    centre = int((eta_guess % length) / step) % n
+    lo = centre + pad - half
+    for m in range(points.shape[0]):
+        px, py, pz = points[m, 0], points[m, 1], points[m, 2]
+        best, best_k = np.inf, 0
+        for k in range(2 * half + 1):
+            c = lo + k
+            d2 = padded_sq[c] - 2.0 * (px * padded_points[c, 0] + py * padded_points[c, 1] + pz * padded_points[c, 2])
+            if d2 < best:
+                best, best_k = d2, k
+        i = (best_k + lo - pad) % n
+        rx, ry, rz = px - table[i, 0], py - table[i, 1], pz - table[i, 2]
+        delta = (rx * table[i, 3] + ry * table[i, 4] + rz * table[i, 5]) / max(
+            1.0 - (rx * table[i, 6] + ry * table[i, 7] + rz * table[i, 8]), 0.1)
+        delta = min(max(delta, -step), step)
+        out[m] = (table[i, 9] + delta) % length

@@ -74,6 +74,11 @@ class Quadcopter:
         """Body rates (3,) rad/s."""
         return self._state[10:13].copy()
 
+    def position_velocity_attitude(self):
+        """(p (3,) m, v (3,) m/s, q (4,) (w, x, y, z)): views of one copy of the state."""
+        state = self._state.copy()
+        return state[0:3], state[3:6], state[6:10]
+
     @property
     def thrust(self) -> float:
         """Mass-normalised collective thrust T, m/s²."""

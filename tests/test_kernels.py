@@ -271,3 +271,40 @@ def test_every_local_framework_flies_the_laps_it_flew_before_compilation():
                 worst = max(worst, abs(new[name] - value) / abs(value))
                 assert new[name] == pytest.approx(value, rel=METRICS_RTOL), (key, name)
     print(f"largest relative change of a lap's MAE: {worst:.1e}")
+
+
+def test_the_periods_imu_mean_is_numpys_bit_for_bit():
+    from onboard.runner import imu_mean
+
+    for n in (1, 2, 5, 10, 40):
+        accel, gyro = RNG.normal(0, 5, (n, 3)), RNG.normal(0, 1, (n, 3))
+        acc, gyr = np.empty(3), np.empty(3)
+        assert imu_mean(accel, gyro, acc, gyr)
+        assert np.array_equal(acc, accel.mean(0)) and np.array_equal(gyr, gyro.mean(0))
+        accel[RNG.integers(n), RNG.integers(3)] = np.nan
+        assert not imu_mean(accel, gyro, acc, gyr)
+
+
+def test_the_path_variable_near_a_guess_is_the_windowed_closest_point(path):
+    for window in (0.5, 0.2):
+        guess = RNG.uniform(0, path.length)
+        pts = path.position(guess + RNG.uniform(-0.3, 0.3, 7)) + RNG.normal(0, 0.05, (7, 3))
+        ref = path.closest(pts, eta_guess=guess, window=window).eta
+        got = path.path_variable_near(pts, guess, window)
+        d = (got - ref + 0.5 * path.length) % path.length - 0.5 * path.length
+        assert np.abs(d).max() < 1e-12
+
+
+@pytest.mark.parametrize("kind,n", [("piecewise_linear", 50), ("fourier", 11)])
+def test_the_compiled_profile_is_the_parametrizations_regressors_times_theta(kind, n):
+    from protocol.bias import BiasProfiles, make_parametrization
+
+    param = make_parametrization(kind, n, 23.7)
+    tm, tv = RNG.normal(0, 0.1, (3, n)), RNG.normal(0.01, 0.01, (3, n))
+    prof = BiasProfiles(param, tm, tv, variance_floor=0.004)
+    eta = np.concatenate([RNG.uniform(-30, 60, 500), [0.0, 23.7, 23.7 - 1e-15]])
+    H = param.regressors(eta)
+    for a in range(3):
+        mean, var = prof.mean_and_variance(a, eta)
+        np.testing.assert_allclose(mean, H @ tm[a], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(var, np.maximum(H @ tv[a], 0.004), rtol=0, atol=1e-14)

@@ -61,6 +61,26 @@ class Endpoint(click.ParamType):
 SEED = click.IntRange(min=0, max=2 ** 32 - 1)
 
 
+class SchedulerAddress(click.ParamType):
+    """A Dask scheduler's address, tcp://HOST:PORT or tls://HOST:PORT, checked when read."""
+
+    name = "address"
+
+    def convert(self, value, param, ctx):
+        import re
+
+        m = re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):(\d{1,5})", value)
+        if not m or not 1 <= int(m.group(3)) <= 65535:
+            self.fail(f"{value!r} is not a Dask scheduler address (tcp://HOST:PORT, e.g. tcp://10.0.0.5:8786)",
+                      param, ctx)
+        return value
+
+
+SCHEDULER_HELP = ("Run on the Dask cluster of the scheduler at tcp://HOST:PORT ('dask scheduler', then "
+                  "'dask worker tcp://HOST:PORT' on each machine, this package installed there) "
+                  "[default: a local cluster of --workers processes].")
+
+
 class OutputDir(click.Path):
     """A directory the command writes into, checked when the command line is read — not found
     unwritable after the whole flight (issue "hardening" item 13). ``no_laps``: also
@@ -613,10 +633,12 @@ def demo(out, iterations, seed, framework):
 @click.option("--iterations", type=click.IntRange(min=1), default=15, show_default=True, help="Laps per run.")
 @click.option("--window", default=None, metavar="FIRST:LAST",
               help="Laps (from 1, inclusive) averaged in the summary [default: the last third of the laps].")
-@click.option("--workers", type=click.IntRange(min=1), default=None, help="Parallel runs [default: CPU cores].")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Parallel runs on the local cluster [default: CPU cores].")
+@click.option("--scheduler", type=SchedulerAddress(), default=None, help=SCHEDULER_HELP)
 @click.option("--out", type=OutputDir(), default=Path("compare-out"), show_default=True,
               help="Directory for OUT/<framework>/seed<k>/metrics.json, summary.md, summary.csv and laps.png.")
-def compare(setup, frameworks, seeds, iterations, window, workers, out):
+def compare(setup, frameworks, seeds, iterations, window, workers, scheduler, out):
     """Run every framework × seed, write each run's metrics, a summary table and plots.
 
     Frameworks that learn offboard get their own loopback server per run. The plot shows MAE p,
@@ -649,7 +671,13 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
                    f"({doc['sim_time_s']:.0f} s simulated in {doc['wall_time_s']:.0f} s)", err=True)
 
     click.echo(f"{len(names) * seeds} runs of {iterations} laps on setup {scenario.name}...", err=True)
-    docs = run_many(setup, names, range(seeds), iterations, out=out, workers=workers, progress=progress)
+    from uwb_ibe.campaign import CampaignError
+
+    try:
+        docs = run_many(setup, names, range(seeds), iterations, out=out, workers=workers, progress=progress,
+                        scheduler=scheduler)
+    except CampaignError as exc:
+        raise click.ClickException(str(exc)) from None
     rows = summarise(docs, (lo, hi))
     click.echo(write_summary(rows, out))
     plot_compare(docs, out / "laps.png", title=f"setup {scenario.name}, {seeds} seed(s)")
@@ -681,15 +709,18 @@ def compare(setup, frameworks, seeds, iterations, window, workers, out):
 @click.option("--seeds", type=click.IntRange(min=1), default=3, show_default=True, help="Seeds per experiment.")
 @click.option("--scale", type=FiniteFloatRange(min=0.001), default=1.0, show_default=True,
               help="Multiplies every experiment's lap count (0.02: a quick smoke run).")
-@click.option("--workers", type=click.IntRange(min=1), default=None, help="Parallel runs [default: CPU cores].")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Parallel runs on the local cluster [default: CPU cores].")
+@click.option("--scheduler", type=SchedulerAddress(), default=None, help=SCHEDULER_HELP)
 @click.option("--page-only", is_flag=True, help="Fly nothing: write the page from the runs already in OUT/runs.")
-def results(out, seeds, scale, workers, page_only):
+def results(out, seeds, scale, workers, scheduler, page_only):
     """Reproduce the thesis's experiments and write OUT/results.md with its figures.
 
     Fig. 4-2 (SBE match/mismatch/real, N_b 11 and 3, A and B), Fig. 5-2 (IBE N_c 6 and 8, A and
     B), Fig. 6-2/6-3 (RIBE with base and mc, A and B), F-3 (variance only), F-4 (constant bias),
-    plus the oracle and robust baselines; each claim is computed from the runs. 30–60 minutes
-    on 2 cores at --scale 1 --seeds 3; an interrupted run resumes from the runs it finished.
+    plus the oracle and robust baselines; each claim is computed from the runs, which run on
+    Dask (a local cluster, or --scheduler's) and are written as they arrive; an interrupted run
+    resumes from the runs it finished.
     """
     from uwb_ibe.results import load_runs, run_experiments, write_results
 
@@ -699,7 +730,12 @@ def results(out, seeds, scale, workers, page_only):
         lost = f", lost the vehicle: {doc['diverged']}" if "diverged" in doc else ""
         click.echo(f"[{k}/{n}] {label} seed {seed}: {len(laps)} laps{last}{lost} ({doc['wall_time_s']:.0f} s)", err=True)
 
-    docs = load_runs(out) if page_only else run_experiments(out, seeds, scale, workers, progress)
+    from uwb_ibe.campaign import CampaignError
+
+    try:
+        docs = load_runs(out) if page_only else run_experiments(out, seeds, scale, workers, progress, scheduler)
+    except CampaignError as exc:
+        raise click.ClickException(str(exc)) from None
     if not docs:
         raise click.ClickException(f"no runs in {out / 'runs'}: run without --page-only first")
     if page_only:  # the page says how many seeds it is from: those of the runs, not the option's default

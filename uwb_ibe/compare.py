@@ -1,8 +1,9 @@
 """Run frameworks × seeds and summarise them (``uwb-ibe compare``, the benchmarks).
 
-Each run is one process of a pool over the machine's cores; a framework that learns offboard
-gets its own server (an ``OffboardServer`` on a free loopback port, in a thread of that worker
-process), so runs never share a session and the results do not depend on the scheduling.
+The runs are a campaign on Dask (``uwb_ibe.campaign``: one worker process per core by default,
+or a cluster's); a framework that learns offboard gets its own server (an ``OffboardServer`` on
+a free loopback port, in a thread of the worker process that flies it), so runs never share a
+session and the results do not depend on the scheduling.
 """
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import csv
 import os
 import threading
 from contextlib import ExitStack, contextmanager
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +18,7 @@ import numpy as np
 from protocol.frameworks import FRAMEWORKS
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
-__all__ = ["local_server", "run_one", "run_many", "summarise", "write_summary", "METRIC_KEYS"]
+__all__ = ["local_server", "fly_run", "write_run", "run_one", "run_many", "summarise", "write_summary", "METRIC_KEYS"]
 
 METRIC_KEYS = ("mae_p", "mae_v", "mae_xi", "mae_xi_dot")
 
@@ -40,12 +40,13 @@ def local_server():
         server.close()
 
 
-def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | None = None,
-            timeout_s: float = 60.0, variant: tuple = (), tuning: tuple = (), label: str | None = None) -> dict:
-    """Fly one run and return its metrics document (also written to OUT/metrics.json, with the
-    learned θ in OUT/theta.npz). variant: (field, value) replacements of the Scenario; tuning:
-    (key, value) server tuning overrides; label: stored in the document. A flight that lost the
-    vehicle (FlightDiverged) gives the laps before it and ``diverged``: where it was lost."""
+def fly_run(setup: str, framework: str, seed: int, iterations: int, timeout_s: float = 60.0,
+             variant: tuple = (), tuning: tuple = (), label: str | None = None) -> tuple:
+    """Fly one run: (its metrics document, the learned θ as arrays for theta.npz or None).
+    variant: (field, value) replacements of the Scenario; tuning: (key, value) server tuning
+    overrides; label: stored in the document. A flight that lost the vehicle (FlightDiverged)
+    gives the laps before it and ``diverged``: where it was lost. A pure function of its
+    arguments (writes nothing): the unit of work of a campaign (``uwb_ibe.campaign``)."""
     import dataclasses
 
     from sim.scenario import load_scenario
@@ -75,36 +76,60 @@ def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | N
         doc["diverged"] = lost
     if label is not None:
         doc["label"] = label
+    theta = None
+    if result.bias is not None:
+        b = result.bias
+        theta = {"theta_mean": b.theta_mean, "theta_var": b.theta_var, "kind": b.parametrization.kind,
+                 "n_basis": b.parametrization.n_basis, "path_length": b.parametrization.path_length,
+                 "variance_floor": b.variance_floor}
+    return doc, theta
+
+
+def write_run(out, doc: dict, theta: dict | None = None) -> None:
+    """OUT/metrics.json (atomically) and, with a θ, OUT/theta.npz."""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    if theta is not None:
+        np.savez(Path(out) / "theta.npz", **theta)
+    write_json_atomic(Path(out) / "metrics.json", doc)
+
+
+def run_one(setup: str, framework: str, seed: int, iterations: int, out: str | None = None,
+            timeout_s: float = 60.0, variant: tuple = (), tuning: tuple = (), label: str | None = None) -> dict:
+    """``fly_run`` here, in this process, and return its metrics document (also written to
+    OUT/metrics.json, with the learned θ in OUT/theta.npz)."""
+    doc, theta = fly_run(setup, framework, seed, iterations, timeout_s, variant, tuning, label)
     if out is not None:
-        Path(out).mkdir(parents=True, exist_ok=True)
-        write_json_atomic(Path(out) / "metrics.json", doc)
-        if result.bias is not None:
-            b = result.bias
-            np.savez(Path(out) / "theta.npz", theta_mean=b.theta_mean, theta_var=b.theta_var,
-                     kind=b.parametrization.kind, n_basis=b.parametrization.n_basis,
-                     path_length=b.parametrization.path_length, variance_floor=b.variance_floor)
+        write_run(out, doc, theta)
     return doc
 
 
-def _job(args):
-    return args, run_one(*args)
+def _fly_job(job):
+    """A compare job (setup, framework, seed, laps) on a campaign worker."""
+    setup, framework, seed, iterations = job
+    return fly_run(setup, framework, seed, iterations)
 
 
 def run_many(setup: str, frameworks, seeds, iterations: int, out=None, workers: int | None = None,
-             progress=None) -> dict:
-    """All (framework, seed) runs in parallel; returns {(framework, seed): metrics document}.
-    With ``out``, each run writes OUT/<framework>/seed<k>/metrics.json."""
-    jobs = [(setup, fw, int(seed), iterations, None if out is None else str(Path(out) / fw / f"seed{seed}"))
-            for fw in frameworks for seed in seeds]
+             progress=None, scheduler: str | None = None) -> dict:
+    """All (framework, seed) runs on Dask (``uwb_ibe.campaign``: a LocalCluster of ``workers``
+    processes, or the scheduler at ``scheduler``); returns {(framework, seed): metrics document}.
+    With ``out``, each run's OUT/<framework>/seed<k>/metrics.json is written as it arrives."""
+    from uwb_ibe.campaign import cluster_client, run_jobs
+
+    jobs = [(setup, fw, int(seed), iterations) for fw in frameworks for seed in seeds]
     docs = {}
-    workers = workers or os.cpu_count() or 1
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-        futures = [pool.submit(_job, j) for j in jobs]
-        for k, fut in enumerate(as_completed(futures), 1):
-            (s, fw, seed, _, _), doc = fut.result()
-            docs[(fw, seed)] = doc
-            if progress is not None:
-                progress(k, len(jobs), fw, seed, doc)
+
+    def arrived(job, result):
+        _, fw, seed, _ = job
+        doc, theta = result
+        if out is not None:
+            write_run(Path(out) / fw / f"seed{seed}", doc, theta)
+        docs[(fw, seed)] = doc
+        if progress is not None:
+            progress(len(docs), len(jobs), fw, seed, doc)
+
+    with cluster_client(scheduler, min(workers or os.cpu_count() or 1, len(jobs))) as client:
+        run_jobs(client, _fly_job, jobs, arrived)
     return docs
 
 

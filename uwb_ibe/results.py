@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,16 +76,14 @@ def experiment_key(exp: Experiment) -> dict:
 
 
 def _run(job):
-    exp, seed, out_dir = job
-    from uwb_ibe.compare import run_one
-    from uwb_ibe.metrics import write_json_atomic
+    """One experiment × seed on a campaign worker → its metrics document (written by the caller)."""
+    exp, seed, _ = job
+    from uwb_ibe.compare import fly_run
 
-    doc = run_one(exp.setup, exp.framework, seed, exp.laps, None, timeout_s=120.0, variant=exp.variant,
-                  tuning=exp.tuning, label=exp.label)
+    doc, _ = fly_run(exp.setup, exp.framework, seed, exp.laps, timeout_s=120.0, variant=exp.variant,
+                     tuning=exp.tuning, label=exp.label)
     doc["experiment"] = experiment_key(exp)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    write_json_atomic(Path(out_dir) / "metrics.json", doc)
-    return job, doc
+    return doc
 
 
 def _run_dir(out: Path, exp: Experiment, seed: int) -> Path:
@@ -113,11 +110,17 @@ def load_runs(out: Path) -> dict:
     return docs
 
 
-def run_experiments(out: Path, seeds: int, scale: float = 1.0, workers: int | None = None, progress=None) -> dict:
-    """Run every experiment × seed and return {label: [metrics documents]}. A run whose
-    metrics.json exists with the same experiment key (label, setup, framework, laps, variant,
-    tuning) is reused, so an interrupted rerun resumes; one with another key (e.g. from a run at
-    another ``scale``) is flown again and replaced."""
+def run_experiments(out: Path, seeds: int, scale: float = 1.0, workers: int | None = None, progress=None,
+                    scheduler: str | None = None) -> dict:
+    """Run every experiment × seed and return {label: [metrics documents]}: a campaign on Dask
+    (``uwb_ibe.campaign``: a LocalCluster of ``workers`` processes, or the scheduler at
+    ``scheduler``), each run's metrics.json written here as it arrives. A run whose metrics.json
+    exists with the same experiment key (label, setup, framework, laps, variant, tuning) is
+    reused, so an interrupted rerun resumes; one with another key (e.g. from a run at another
+    ``scale``) is flown again and replaced."""
+    from uwb_ibe.campaign import cluster_client, run_jobs
+    from uwb_ibe.metrics import write_json_atomic
+
     jobs, docs = [], {}
     for exp in experiments(scale):
         for seed in range(seeds):
@@ -130,13 +133,20 @@ def run_experiments(out: Path, seeds: int, scale: float = 1.0, workers: int | No
                 jobs.append((exp, seed, str(d)))
     # the longest runs first, so the pool does not end on one long job
     jobs.sort(key=lambda j: -j[0].laps * (3 if j[0].framework.startswith(("ibe", "ribe")) else 1))
-    with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
-        futures = [pool.submit(_run, j) for j in jobs]
-        for k, fut in enumerate(as_completed(futures), 1):
-            (exp, seed, _), doc = fut.result()
-            docs.setdefault(exp.label, []).append(doc)
-            if progress:
-                progress(k, len(jobs), exp.label, seed, doc)
+    done = [0]
+
+    def arrived(job, doc):
+        exp, seed, out_dir = job
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(out_dir) / "metrics.json", doc)
+        docs.setdefault(exp.label, []).append(doc)
+        done[0] += 1
+        if progress:
+            progress(done[0], len(jobs), exp.label, seed, doc)
+
+    if jobs:
+        with cluster_client(scheduler, min(workers or os.cpu_count() or 1, len(jobs))) as client:
+            run_jobs(client, _run, jobs, arrived)
     for label in docs:
         docs[label].sort(key=lambda d: d["seed"])
     return docs

@@ -54,4 +54,4 @@ class SimulatorSource:
         return SensorStep(world.time, meas.imu_time, meas.accel, meas.gyro,
                           [meas.baro] if meas.baro is not None else [],
                           [(r.time, r.anchor, r.range, r.los)] if r is not None else [],
-                          None, (vehicle.p, vehicle.v, vehicle.q, vehicle.R if self.truth_rotation else None))
+                          None, (*vehicle.position_velocity_attitude(), vehicle.R if self.truth_rotation else None))
