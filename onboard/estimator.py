@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from protocol.rotation import GRAVITY as _G
+from protocol.rotation import GRAVITY as _G, so3_exp_into
 
 GRAVITY = np.array(_G)  # m/s², world frame (z up)
 GRAVITY_Z = float(_G[2])
@@ -311,21 +311,6 @@ class OnlineEstimator:
 
 
 @njit(cache=True)
-def _so3_exp(x, y, z, out):
-    """exp([[φ]]×) (3, 3) of φ = (x, y, z) rad into out (Rodrigues; protocol.rotation.so3_exp)."""
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-12:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-    out[0, 0], out[0, 1], out[0, 2] = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
-    out[1, 0], out[1, 1], out[1, 2] = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
-    out[2, 0], out[2, 1], out[2, 2] = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
-
-
-@njit(cache=True)
 def _rotate(R, dR, out):
     """out = R dR, (3, 3) each."""
     for i in range(3):
@@ -341,7 +326,7 @@ def apply_correction(p, v, R, dx, p_out, v_out, R_out):
         p_out[k] = p[k] + dx[k]
         v_out[k] = v[k] + dx[3 + k]
     dR = np.empty((3, 3))
-    _so3_exp(dx[6], dx[7], dx[8], dR)
+    so3_exp_into(dx[6], dx[7], dx[8], dR)
     _rotate(R, dR, R_out)
 
 
@@ -359,7 +344,7 @@ def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
         p_out[i] = p[i] + dt * v[i] + (0.5 * dt * dt) * aw[i]
         v_out[i] = v[i] + dt * aw[i]
     dR = np.empty((3, 3))
-    _so3_exp(gyro[0] * dt, gyro[1] * dt, gyro[2] * dt, dR)
+    so3_exp_into(gyro[0] * dt, gyro[1] * dt, gyro[2] * dt, dR)
     # Ra = R [[acc]]× with the rotation before this step
     ax, ay, az = acc[0], acc[1], acc[2]
     Ra = np.empty((3, 3))

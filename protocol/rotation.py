@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 __all__ = ["STANDARD_GRAVITY", "GRAVITY", "cross", "skew", "so3_exp", "quat_from_matrix", "matrix_from_quat",
            "quaternion_matrix_rows"]
@@ -33,7 +34,15 @@ def skew(w) -> np.ndarray:
 
 def so3_exp(phi) -> np.ndarray:
     """Rotation matrix exp([[φ]]×) (3, 3) of a rotation vector φ (3,), rad (Rodrigues)."""
-    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    out = np.empty((3, 3))
+    so3_exp_into(float(phi[0]), float(phi[1]), float(phi[2]), out)
+    return out
+
+
+@njit(cache=True)
+def so3_exp_into(x, y, z, out):
+    """exp([[φ]]×) of φ = (x, y, z) rad into out (3, 3) (Rodrigues; compiled, for the kernels
+    of the closed loop)."""
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
         a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
@@ -41,13 +50,9 @@ def so3_exp(phi) -> np.ndarray:
         th = math.sqrt(th2)
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-    return np.array(
-        [
-            [1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y],
-            [b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x],
-            [b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)],
-        ]
-    )
+    out[0, 0], out[0, 1], out[0, 2] = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
+    out[1, 0], out[1, 1], out[1, 2] = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
+    out[2, 0], out[2, 1], out[2, 2] = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
 
 
 def quat_from_matrix(R) -> np.ndarray:
