@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from protocol.path import frame_into
 from protocol.rotation import STANDARD_GRAVITY
 
 G = STANDARD_GRAVITY  # m/s²
@@ -74,22 +75,21 @@ class PathFollowingController:
         self.path = path
         self.config = config or ControllerConfig()
         self.eta = float(eta)
+        c = self.config  # the gains as control_law takes them (the config is frozen)
+        self._gains = np.array([c.reference_speed, c.transversal_kp, c.transversal_kd, c.transversal_ki,
+                                c.tangential_kp, c.tangential_ki, c.attitude_gain, c.max_tilt,
+                                c.max_acceleration, c.transversal_integral_limit, c.tangential_integral_limit,
+                                c.feedforward_step], dtype=np.float64)
         self.reset()
 
     def reset(self):
         """Zero the integrators."""
         self._integrators = np.zeros(3)  # ∫ξ₁ dt, ∫ξ₂ dt (m·s), ∫(η̇_ref − η̇) dt (m)
-        c = self.config
-        self._gains = np.array([c.reference_speed, c.transversal_kp, c.transversal_kd, c.transversal_ki,
-                                c.tangential_kp, c.tangential_ki, c.attitude_gain, c.max_tilt,
-                                c.max_acceleration, c.transversal_integral_limit, c.tangential_integral_limit,
-                                c.feedforward_step], dtype=np.float64)
 
     def command(self, p, v, R, dt: float, track=None) -> ControlCommand:
         """One step: p (3,) m, v (3,) m/s, R (3, 3) body → world, dt s (integration period).
 
         track: (η, p − σ(λ*)) of p from ``path.track`` if the caller has it already."""
-        c = self.config
         path = self.path
         if track is None:
             track = path.track(p, self.eta)
@@ -103,19 +103,6 @@ class PathFollowingController:
         thrust, eta_dot, xi1, xi2, xd1, xd2 = out.tolist()
         return ControlCommand(thrust=thrust, body_rate=body_rate, eta=eta, eta_dot=eta_dot,
                               xi=(xi1, xi2), xi_dot=(xd1, xd2))
-
-
-@njit(cache=True)
-def _frame(frames, step, length, eta, out):
-    """``ReferencePath.frame_at``: [t, n, b, κn] (12,) at η (m), linear between the samples of
-    frames (S, 12) spaced step m apart, into out."""
-    x = (eta % length) / step
-    i0 = int(x)
-    w = x - i0
-    n = frames.shape[0]
-    a, b = i0 % n, (i0 + 1) % n
-    for k in range(12):
-        out[k] = frames[a, k] * (1.0 - w) + frames[b, k] * w
 
 
 @njit(cache=True)
@@ -137,7 +124,7 @@ def control_law(gains, integrators, eta, offset, v, R, frames, step, length, dt,
         gains[0], gains[1], gains[2], gains[3], gains[4], gains[5], gains[6], gains[7], gains[8], gains[9],
         gains[10], gains[11])
     fr = np.empty(12)
-    _frame(frames, step, length, eta, fr)
+    frame_into(frames, step, length, eta, fr)
     tx, ty, tz, nx, ny, nz, bx, by, bz, kx, ky, kz = (fr[0], fr[1], fr[2], fr[3], fr[4], fr[5], fr[6], fr[7],
                                                       fr[8], fr[9], fr[10], fr[11])
     ex, ey, ez = offset[0], offset[1], offset[2]
@@ -180,7 +167,7 @@ def control_law(gains, integrators, eta, offset, v, R, frames, step, length, dt,
 
     # body-rate feed-forward: rotation rate of the feed-forward thrust direction along the path
     k1 = np.empty(12)
-    _frame(frames, step, length, eta + ff_step, k1)
+    frame_into(frames, step, length, eta + ff_step, k1)
     a0x, a0y, a0z = _unit_k(kx * ed2, ky * ed2, kz * ed2 + G)
     a1x, a1y, a1z = _unit_k(k1[9] * ed2, k1[10] * ed2, k1[11] * ed2 + G)
     rate = eta_dot / ff_step

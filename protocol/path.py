@@ -20,7 +20,7 @@ from numba import njit
 from scipy.interpolate import CubicHermiteSpline, make_interp_spline
 from scipy.spatial import cKDTree
 
-__all__ = ["ReferencePath", "ClosestPoint", "track_local"]
+__all__ = ["ReferencePath", "ClosestPoint", "frame_into", "track_local"]
 
 
 
@@ -175,12 +175,10 @@ class ReferencePath:
     def frame_at(self, eta: float) -> np.ndarray:
         """Frenet–Serret frame at one path variable, fast: (12,) = [t, n, b, κn] linearly
         interpolated between the two neighbouring samples (not renormalised: the samples are
-        ~1 cm apart, so the error is O(κ² h²) ≈ 1e-5)."""
-        x = (float(eta) % self.length) / self._grid_step_eta
-        i0 = int(x)
-        w = x - i0
-        n = self._grid_frames.shape[0]
-        return self._grid_frames[i0 % n] * (1.0 - w) + self._grid_frames[(i0 + 1) % n] * w
+        ~1 cm apart, so the error is O(κ² h²) ≈ 1e-5); compiled: ``frame_into``."""
+        out = np.empty(12)
+        frame_into(self._grid_frames, self._grid_step_eta, self.length, float(eta), out)
+        return out
 
     def frames_exact(self, eta):
         """Frenet–Serret frames along the path (appendix D) from the spline's derivatives.
@@ -318,6 +316,19 @@ class ReferencePath:
         d = self._grid_points[idx] - p[:, None, :]  # (M, W, 3)
         d2 = (d * d).sum(2)
         return idx[np.arange(p.shape[0]), d2.argmin(1)]
+
+
+@njit(cache=True)
+def frame_into(frames, step, length, eta, out):
+    """``ReferencePath.frame_at``: [t, n, b, κn] (12,) at η (m), linear between the samples of
+    frames (S, 12) spaced step m apart, into out."""
+    x = (eta % length) / step
+    i0 = int(x)
+    w = x - i0
+    n = frames.shape[0]
+    a, b = i0 % n, (i0 + 1) % n
+    for k in range(12):
+        out[k] = frames[a, k] * (1.0 - w) + frames[b, k] * w
 
 
 @njit(cache=True)

@@ -5,7 +5,6 @@ are solved, the server's memory stays bounded, and the flight is unchanged; a ve
 mutated welcomes and updates always completes its flight. benchmarks/fuzz_server.py runs the
 same at 100,000 messages."""
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
