@@ -91,7 +91,9 @@ N_REPLIES = 10_000
 
 
 class MutatingServer(threading.Thread):
-    """A fake server: answers every request with a burst of mutated welcomes and bias_updates
+    """A fake server: answers the first request with all its mutated welcomes and bias_updates
+    (sent whatever the vehicle's pace, so the count does not depend on how many requests a loaded
+    machine gets through)
     (bodies of the real ones with fields dropped, retyped, resized, out of bounds), then — for a
     hello — a real welcome, so the vehicle keeps asking."""
 
@@ -138,7 +140,7 @@ class MutatingServer(threading.Thread):
                 req = decode(data)
             except CodecError:
                 continue
-            burst = min(self.n_replies - self.sent, 2500) if self.sent < self.n_replies else 0
+            burst = self.n_replies - self.sent if self.sent < self.n_replies else 0
             for _ in range(burst):
                 self.sock.send_multipart([identity, self._mutant(["welcome", "bias_update"][self.rng.integers(2)],
                                                                  req["seq"])])
