@@ -45,11 +45,13 @@ with or without motion compensation and with the linear or an onboard start; max
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from itertools import combinations
 from math import comb
 
 import numpy as np
+from numba import njit
 
 __all__ = ["Classification", "classify_reliable", "subsequence_mid_times", "combination_table"]
 
@@ -184,7 +186,7 @@ def _min_eigenvalue(h00, h11, h22, h01, h02, h12):
     return q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
 
 
-def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterations):
+def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterations, compiled=True):
     """Batched (Gauss–)Newton with line search for (6-4)/(6-5) of every (subsequence, combination).
 
     a (S, M, 3) m, z (S, M) m, table (C, n) int, nb (S,) barometer counts, ybar (S,) m and
@@ -208,6 +210,9 @@ def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterati
     tried. It is a local method: a combination whose cost has several minima
     (biased ranges, weak geometry) gets the minimum reached from the start.
 
+    compiled: run the iterations in ``_newton_kernel`` (one problem at a time, numba; ~10× faster)
+    instead of the vectorised numpy loop below, which stays as its reference.
+
     Returns positions (S, C, 3) m, residuals (S, C) dimensionless, the largest accepted step of
     the last iteration (m) and the number of problems whose last accepted step exceeds 1e-6 m.
     """
@@ -225,6 +230,9 @@ def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterati
     scales = 0.5 ** np.arange(6)
     last = np.zeros(cost.shape)
     act = np.arange(cost.size)           # problems still moving (frozen once a step < 1e-12 m)
+    if compiled:
+        _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, int(iterations), _STEP_TOL)
+        act = act[:0]
     for _ in range(iterations):
         if not act.size:
             break
@@ -279,6 +287,115 @@ def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterati
     res = cost.reshape(shape) + (scatter / baro_std ** 2)[:, None]
     p = np.stack([px, py, pz], axis=-1).reshape(shape + (3,))
     return p, res, float(last.max()) if last.size else 0.0, int(np.count_nonzero(last > 1e-6))
+
+
+@njit(cache=True)
+def _problem_cost(px, py, pz, ax, ay, az, zk, j, wu, wb, yb):
+    """``_cost`` of one problem j at (px, py, pz)."""
+    c = 0.0
+    for k in range(ax.shape[0]):
+        e = zk[k, j] - math.sqrt((px - ax[k, j]) ** 2 + (py - ay[k, j]) ** 2 + (pz - az[k, j]) ** 2)
+        c += e * e
+    return wu * c + wb * (pz - yb) ** 2
+
+
+@njit(cache=True)
+def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iterations, step_tol):
+    """``_gauss_newton``'s iterations, one problem at a time (compiled): the same modified Newton
+    step, the same backtracking over {1, 1/2, …, 1/32} and the same freezing below ``step_tol``;
+    the 3×3 system solved by Cholesky (the shifted Hessian is positive definite) instead of
+    LAPACK's LU, so the positions agree to rounding. px, py, pz, cost, last (P,) updated in place."""
+    n = ax.shape[0]
+    for j in range(ax.shape[1]):
+        qx, qy, qz = px[j], py[j], pz[j]
+        cj = cost[j]
+        moved = 0.0
+        for _ in range(iterations):
+            n00 = n11 = n22 = n01 = n02 = n12 = 0.0
+            gx = gy = gz = 0.0
+            sw = s00 = s11 = s22 = s01 = s02 = s12 = 0.0
+            for k in range(n):
+                dx, dy, dz = qx - ax[k, j], qy - ay[k, j], qz - az[k, j]
+                d = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
+                ux, uy, uz = dx / d, dy / d, dz / d
+                e = zk[k, j] - d
+                w = wu * e / d
+                sw += w
+                n00 += ux * ux
+                n11 += uy * uy
+                n22 += uz * uz
+                n01 += ux * uy
+                n02 += ux * uz
+                n12 += uy * uz
+                gx += ux * e
+                gy += uy * e
+                gz += uz * e
+                s00 += w * ux * ux
+                s11 += w * uy * uy
+                s22 += w * uz * uz
+                s01 += w * ux * uy
+                s02 += w * ux * uz
+                s12 += w * uy * uz
+            n00 *= wu
+            n11 *= wu
+            n22 = wu * n22 + wb[j]
+            n01 *= wu
+            n02 *= wu
+            n12 *= wu
+            gx *= wu
+            gy *= wu
+            gz = wu * gz + wb[j] * (yb[j] - qz)
+            tr = n00 + n11 + n22
+            h00 = n00 - sw + s00
+            h11 = n11 - sw + s11
+            h22 = n22 - sw + s22
+            h01 = n01 + s01
+            h02 = n02 + s02
+            h12 = n12 + s12
+            # smallest eigenvalue (``_min_eigenvalue``)
+            q = (h00 + h11 + h22) / 3.0
+            p1 = h01 * h01 + h02 * h02 + h12 * h12
+            p = max(math.sqrt(((h00 - q) ** 2 + (h11 - q) ** 2 + (h22 - q) ** 2 + 2.0 * p1) / 6.0), 1e-300)
+            b00, b11, b22 = (h00 - q) / p, (h11 - q) / p, (h22 - q) / p
+            b01, b02, b12 = h01 / p, h02 / p, h12 / p
+            r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+            phi = math.acos(min(1.0, max(-1.0, r))) / 3.0
+            lmin = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+            shift = max(0.0, 1e-3 * tr - lmin) + _DAMPING * tr + _DAMPING_FLOOR
+            h00 += shift
+            h11 += shift
+            h22 += shift
+            # Cholesky of the 3×3 and the two triangular solves
+            l00 = math.sqrt(h00)
+            l10 = h01 / l00
+            l20 = h02 / l00
+            l11 = math.sqrt(max(h11 - l10 * l10, 1e-300))
+            l21 = (h12 - l20 * l10) / l11
+            l22 = math.sqrt(max(h22 - l20 * l20 - l21 * l21, 1e-300))
+            y0 = gx / l00
+            y1 = (gy - l10 * y0) / l11
+            y2 = (gz - l20 * y0 - l21 * y1) / l22
+            sz = y2 / l22
+            sy = (y1 - l21 * sz) / l11
+            sx = (y0 - l10 * sy - l20 * sz) / l00
+            taken = 0.0
+            f = 1.0
+            for _ in range(6):
+                cand = _problem_cost(qx + f * sx, qy + f * sy, qz + f * sz, ax, ay, az, zk, j, wu, wb[j], yb[j])
+                if cand < cj:
+                    taken = f
+                    cj = cand
+                    break
+                f *= 0.5
+            qx += taken * sx
+            qy += taken * sy
+            qz += taken * sz
+            moved = taken * math.sqrt(sx * sx + sy * sy + sz * sz)
+            if moved < step_tol:
+                break
+        px[j], py[j], pz[j] = qx, qy, qz
+        cost[j] = cj
+        last[j] = moved
 
 
 def classify_reliable(range_time, range_anchor, ranges, anchors, n_reliable=5, *,

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch.func import jacfwd, vmap
 
+from offboard.map_jacobians import CompiledProblem, solve_arrow, solver_order
 from protocol.rotation import GRAVITY, quaternion_matrix_rows
 
 __all__ = ["UniformCubicBSpline", "MapProblem", "MapResult", "solve_map", "average_imu", "huber_cost", "huber_weight"]
@@ -402,14 +403,20 @@ class _Assembler:
 
 def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial_time, *,
               baro_offset: float = 0.0, initial_bias=None, knot_spacing: float = 0.5, max_iterations: int = 10,
-              tolerance: float = 1e-3, position_tolerance: float = 1e-6, trace: list | None = None) -> MapResult:
+              tolerance: float = 1e-3, position_tolerance: float = 1e-6, trace: list | None = None,
+              jacobian: str = "analytic") -> MapResult:
     """MAP trajectory of one lap (6-9) by Levenberg–Marquardt from the onboard estimates.
 
     initial_time (Ne,), initial_position (Ne, 3), initial_quaternion (Ne, 4): the onboard
     estimates, fitted by the splines to start from; baro_offset: the previous lap's o_bar;
     initial_bias: the range-bias parameters to start from ((A·L,) m; the prior mean if the
-    problem has one, else zeros).
+    problem has one, else zeros). jacobian: ``"analytic"`` — the compiled hand-written Jacobians
+    of ``offboard.map_jacobians``, accumulated straight into JᵀJ (milliseconds per iteration);
+    ``"autodiff"`` — PyTorch's forward-mode Jacobians of this module's residual functions (the
+    reference; the two agree to rounding, tests/test_map_jacobians.py).
     """
+    if jacobian not in ("analytic", "autodiff"):
+        raise ValueError(f"jacobian must be 'analytic' or 'autodiff', got {jacobian!r}")
     wall0 = time.perf_counter()
     t_all = np.concatenate([problem.imu_time, problem.range_time, problem.baro_time, initial_time])
     spline = UniformCubicBSpline(float(t_all.min()), float(t_all.max()), knot_spacing)
@@ -424,23 +431,34 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     asm.cq0 = torch.as_tensor(cq.copy())
     bias0 = asm.offset_prior_mean if initial_bias is None else np.asarray(initial_bias, dtype=np.float64).reshape(-1)
     x = np.concatenate([cp.ravel(), cq.ravel(), bias0, [baro_offset]])
-    cost = asm.cost(torch.as_tensor(x))
+    # the normal equations in the solver's order (control points interleaved: banded plus an arrow)
+    order = solver_order(asm.K, asm.n)
+    if jacobian == "analytic":
+        compiled = CompiledProblem(asm)
+        cost_at, normal_equations = compiled.cost, lambda x: compiled.normal_equations(x)[:2]
+    else:
+        cost_at = lambda x: asm.cost(torch.as_tensor(x))
+
+        def normal_equations(x):
+            r, J = asm.linearize(torch.as_tensor(x))
+            J = J[:, order]
+            return J.T @ J, J.T @ r
+    cost = cost_at(x)
     history = [cost]
     mu = LM_INITIAL_DAMPING
     converged = False
     it = 0
     H = None
     for it in range(1, max_iterations + 1):
-        r, J = asm.linearize(torch.as_tensor(x))
-        H = J.T @ J
-        g = J.T @ r
+        H, g = normal_equations(x)
         d = np.diag(H).copy()
         d[d <= 0] = 1.0
         accepted = False
         for _ in range(LM_MAX_TRIES):
-            step = -np.linalg.solve(H + mu * np.diag(d), g)
+            step = np.empty_like(x)
+            step[order] = -solve_arrow(H + mu * np.diag(d), g, asm.K)
             x_new = x + step
-            cost_new = asm.cost(torch.as_tensor(x_new))
+            cost_new = cost_at(x_new)
             if np.isfinite(cost_new) and cost_new < cost:
                 accepted = True
                 break
@@ -459,13 +477,16 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
         if decrease < tolerance or np.max(np.abs(step[: 3 * asm.K])) < position_tolerance:
             converged = True
             break
-    r_imu, r_rng, r_bar, r_norm = (t.numpy() for t in asm.residuals(torch.as_tensor(x)))
+    if jacobian == "analytic":
+        r_imu, r_rng, r_bar = compiled.residuals(x)
+    else:
+        r_imu, r_rng, r_bar, _ = (t.numpy() for t in asm.residuals(torch.as_tensor(x)))
     rms = {"accel": float(np.sqrt(np.mean(r_imu[:, :3] ** 2))) if r_imu.size else 0.0,
            "gyro": float(np.sqrt(np.mean(r_imu[:, 3:] ** 2))) if r_imu.size else 0.0,
            "range": float(np.sqrt(np.mean(r_rng ** 2))) if r_rng.size else 0.0,
            "baro": float(np.sqrt(np.mean(r_bar ** 2))) if r_bar.size else 0.0}
     K, A = asm.K, asm.A
-    conditioning = _conditioning(H, asm) if H is not None else {}
+    conditioning = _conditioning(H, asm, order) if H is not None else {}
     return MapResult(spline=spline, position_control=x[: 3 * K].reshape(K, 3),
                      quaternion_control=x[3 * K: 7 * K].reshape(K, 4),
                      antenna_offset=x[7 * K: 7 * K + A].copy() if asm.L == 1 else np.zeros(A),
@@ -475,8 +496,9 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
                      seconds=time.perf_counter() - wall0, **conditioning)
 
 
-def _conditioning(H, asm) -> dict:
-    """MapResult's conditioning fields from the information matrix H = JᵀJ (n, n) (see MapResult)."""
+def _conditioning(H, asm, order) -> dict:
+    """MapResult's conditioning fields from the information matrix H = JᵀJ (n, n) in the
+    solver's ``order`` (``map_jacobians.solver_order``; see MapResult)."""
     K, A = asm.K, asm.A
     # the directions: the mean of each position coordinate's control points, the offsets, o_bar
     rows = np.zeros((3 + A + 1, asm.n))
@@ -485,13 +507,14 @@ def _conditioning(H, asm) -> dict:
     if asm.L == 1:
         rows[3 + np.arange(A), asm.o_uwb + np.arange(A)] = 1.0
     rows[-1, asm.o_bar] = 1.0
+    rows = rows[:, order]
     # a parameter no residual touches (an anchor without a reliable range this lap and no prior)
     # is left out: it does not move the others, its own std is infinite
     free = np.diag(H) <= 0.0
     H = H.copy()
     H[free, free] = 1.0
     try:
-        cov_rows = np.linalg.solve(H, rows.T)  # H⁻¹ Rᵀ
+        cov_rows = solve_arrow(H, rows.T, asm.K)  # H⁻¹ Rᵀ
         var = np.einsum("ij,ji->i", rows, cov_rows)
         var[np.abs(rows[:, free]).sum(1) > 0] = np.inf
     except np.linalg.LinAlgError:
