@@ -2,8 +2,10 @@
 
 Flies setup A with the reference speed lowered so that one lap lasts 15 s (the thesis's lap),
 records a few laps, and runs the RIBE pipeline of a server session over them, printing per lap the
-wall time of every stage, the ratio lap duration / update time, and the accuracy diagnostics. The
-first lap of a process includes torch's one-off tracing and is reported separately. Not a test.
+wall time of every stage, the ratio lap duration / update time, and the accuracy diagnostics.
+Before lap 1 it runs the warm-up a server's workers run at start (``offboard.frameworks.warm_up``),
+so lap 1 is what a vehicle's first lap costs; it is reported apart from the median, because it
+does more work (it reclassifies with its own MAP). Not a test.
 
     .venv/bin/python -m benchmarks.offboard [--laps 4] [--lap-seconds 15] [--framework ribe]
 """
@@ -12,10 +14,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 
 import numpy as np
 
 from benchmarks.closed_loop import machine
+from offboard.frameworks import warm_up
 from offboard.session import Session
 from protocol.path import ReferencePath
 from sim.scenario import load_scenario
@@ -34,8 +38,13 @@ def main(argv=None):
     sc = dataclasses.replace(sc, reference_speed=length / args.lap_seconds)
     print(f"machine: {machine()}")
     print(f"setup A at {sc.reference_speed:.3f} m/s (a {args.lap_seconds:.0f} s lap), framework {args.framework}, "
-          f"{args.laps} laps, torch threads: default")
+          f"{args.laps} laps")
     res = fly(sc, "base", args.laps, args.seed, keep_logs=True)
+    # what a server's worker does at start (offboard/workers.py), so lap 1 is the first lap a
+    # vehicle sees after the server started
+    warm0 = time.perf_counter()
+    warm_up()
+    print(f"warm-up at server start: {time.perf_counter() - warm0:.2f} s")
     session = Session("bench", hello_body(sc, args.framework))
     stages = ("classifier", "map", "errors", "rls", "total")
     print(f"{'lap':>3s} {'dur s':>6s} " + " ".join(f"{s:>10s}" for s in stages) + "  lap/update  MAP err  precision recall")
@@ -49,7 +58,7 @@ def main(argv=None):
         print(f"{j:3d} {row['duration_s']:6.2f} " + " ".join(f"{t.get(s, float('nan')):10.3f}" for s in stages)
               + f"  {row['duration_s'] / t.get('total', np.nan):9.1f}x  {d.get('map_position_error_median', np.nan):6.3f}"
               + f"  {d.get('reliable_precision', np.nan):9.3f} {d.get('reliable_recall', np.nan):6.3f}"
-              + ("  (includes torch warm-up)" if j == 1 else "") + (f"  {upd['status']}: {upd.get('reason')}" if upd['status'] != "updated" else ""))
+              + ("  (the first lap after the warm-up)" if j == 1 else "") + (f"  {upd['status']}: {upd.get('reason')}" if upd['status'] != "updated" else ""))
     if totals:
         print(f"laps 2..{args.laps}: offboard update median {np.median(totals):.3f} s, "
               f"max {np.max(totals):.3f} s; lap duration per update {args.lap_seconds / np.median(totals):.1f}x")

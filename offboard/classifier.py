@@ -231,7 +231,8 @@ def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterati
     last = np.zeros(cost.shape)
     act = np.arange(cost.size)           # problems still moving (frozen once a step < 1e-12 m)
     if compiled:
-        _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, int(iterations), _STEP_TOL)
+        _newton_kernel(*(np.ascontiguousarray(v.T) for v in (ax, ay, az, zk)), wu, wb, yb, px, py, pz, cost, last,
+                       int(iterations), _STEP_TOL)
         act = act[:0]
     for _ in range(iterations):
         if not act.size:
@@ -291,10 +292,10 @@ def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterati
 
 @njit(cache=True)
 def _problem_cost(px, py, pz, ax, ay, az, zk, j, wu, wb, yb):
-    """``_cost`` of one problem j at (px, py, pz)."""
+    """``_cost`` of one problem j at (px, py, pz); ax, ay, az, zk (P, n)."""
     c = 0.0
-    for k in range(ax.shape[0]):
-        e = zk[k, j] - math.sqrt((px - ax[k, j]) ** 2 + (py - ay[k, j]) ** 2 + (pz - az[k, j]) ** 2)
+    for k in range(ax.shape[1]):
+        e = zk[j, k] - math.sqrt((px - ax[j, k]) ** 2 + (py - ay[j, k]) ** 2 + (pz - az[j, k]) ** 2)
         c += e * e
     return wu * c + wb * (pz - yb) ** 2
 
@@ -304,9 +305,10 @@ def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iteration
     """``_gauss_newton``'s iterations, one problem at a time (compiled): the same modified Newton
     step, the same backtracking over {1, 1/2, …, 1/32} and the same freezing below ``step_tol``;
     the 3×3 system solved by Cholesky (the shifted Hessian is positive definite) instead of
-    LAPACK's LU, so the positions agree to rounding. px, py, pz, cost, last (P,) updated in place."""
-    n = ax.shape[0]
-    for j in range(ax.shape[1]):
+    LAPACK's LU, so the positions agree to rounding. Anchors and ranges ax, ay, az, zk (P, n)
+    (one problem's data contiguous); px, py, pz, cost, last (P,) updated in place."""
+    n = ax.shape[1]
+    for j in range(ax.shape[0]):
         qx, qy, qz = px[j], py[j], pz[j]
         cj = cost[j]
         moved = 0.0
@@ -315,10 +317,10 @@ def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iteration
             gx = gy = gz = 0.0
             sw = s00 = s11 = s22 = s01 = s02 = s12 = 0.0
             for k in range(n):
-                dx, dy, dz = qx - ax[k, j], qy - ay[k, j], qz - az[k, j]
+                dx, dy, dz = qx - ax[j, k], qy - ay[j, k], qz - az[j, k]
                 d = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
                 ux, uy, uz = dx / d, dy / d, dz / d
-                e = zk[k, j] - d
+                e = zk[j, k] - d
                 w = wu * e / d
                 sw += w
                 n00 += ux * ux

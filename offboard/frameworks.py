@@ -116,11 +116,14 @@ def _truth_at(log, times):
 ROBUST_MAX_ITERATIONS = 30
 
 
-def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
+def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0,
+                   initial_bias=None):
     """The spline MAP (6-9)/(5-9) of one lap on the ranges ``selected`` (bool (Nr,)), from the
     onboard estimates (or ``start`` = (time, position, quaternion)); imu = average_imu(...).
     RIBE (bias_control_points 0): the antenna offsets held by a prior of std ``offset_prior_std``
-    on the session's learned offsets once it has some, and the Huber loss ``huber_scale``."""
+    on the session's learned offsets once it has some, and the Huber loss ``huber_scale``.
+    initial_bias ((A·L,) m): where a start is a MAP solution already, its range-bias parameters;
+    the Huber loss is then solved from there directly, without the least-squares stage."""
     from offboard.spline_map import MapProblem, solve_map
 
     tun = session.tuning
@@ -140,6 +143,9 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
                          robust_scale=0.0 if bias_control_points else float(getattr(tun, "huber_scale", 0.0)))
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     o_bar = session.baro_offset if baro_offset is None else baro_offset
+    if problem.robust_scale > 0 and initial_bias is not None:
+        return solve_map(problem, p, q, t, baro_offset=o_bar, initial_bias=initial_bias, knot_spacing=tun.knot_spacing,
+                         max_iterations=ROBUST_MAX_ITERATIONS)
     if problem.robust_scale > 0:
         # least squares first, then the Huber loss from its solution: started far from the
         # optimum (offsets of 6 σ_uwb, a barometer offset still to find) the Huber loss treats
@@ -281,10 +287,11 @@ def ribe_pipeline(session, log) -> RangeErrors:
         keep = rel & (np.abs(resid) <= tun.refine_threshold * tun.uwb_std)
         dropped = int(rel.sum() - keep.sum())
         if dropped and keep.sum() >= 4:
+            # from the MAP just solved: a few ranges fewer, the Huber loss straight from its solution
             rel = keep
             t_est = log["est_time"]
             result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
-                                    baro_offset=result.baro_offset)
+                                    baro_offset=result.baro_offset, initial_bias=result.antenna_offset)
     t2 = time.perf_counter()
     eta, e, map_diag = _errors_from_map(session, log, result)
     t3 = time.perf_counter()
@@ -336,6 +343,27 @@ def ribe_const_pipeline(session, log) -> RangeErrors:
     errors.error = e
     errors.squared_residual = sq
     return errors
+
+
+def warm_up() -> None:
+    """Run every compiled kernel of the pipelines once on a tiny synthetic lap (4 anchors, 2 s of
+    hovering): the MAP (offboard.spline_map.warm_up), the classifier and the path lookups. numba
+    loads each kernel from its on-disk cache on the first call of a process (or compiles it, the
+    first time on a machine); a server's workers pay that at start instead of a vehicle's first lap."""
+    from offboard.classifier import classify_reliable
+    from offboard.spline_map import warm_up as map_warm_up
+    from protocol.path import ReferencePath
+
+    map_warm_up()
+    anchors = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 2.0], [4.0, 4.0, 0.0], [0.0, 4.0, 2.0]])
+    t = np.arange(0.0, 2.0, 0.02)
+    ra = np.arange(t.size) % 4
+    p = np.array([2.0, 2.0, 1.0])
+    classify_reliable(t, ra, np.linalg.norm(anchors[ra] - p, axis=1), anchors, 3, baro_time=t[::5],
+                      baro_altitude=np.full(t[::5].size, 1.0), initial_position=np.tile(p, (t.size // 4, 1)),
+                      velocity=np.zeros((t.size // 4, 3)))
+    ReferencePath(np.array([[0.0, 0.0, 1.0], [4.0, 0.0, 1.0], [4.0, 4.0, 1.0], [0.0, 4.0, 1.0]])).closest(
+        np.tile(p, (5, 1)))
 
 
 PIPELINES = {"mc": mc_pipeline, "ribe": ribe_pipeline, "ribe-var": ribe_pipeline, "ribe-const": ribe_const_pipeline,

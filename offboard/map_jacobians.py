@@ -401,12 +401,12 @@ class CompiledProblem:
     def __init__(self, asm):
         f64 = lambda a: np.ascontiguousarray(np.asarray(a, dtype=np.float64))
         i64 = lambda a: np.ascontiguousarray(np.asarray(a, dtype=np.int64))
-        w0, w1, w2, acc, gyr = (f64(t.numpy()) for t in asm.imu)
-        rw0, rwb, ranchor, rz = (f64(t.numpy()) for t in asm.rng)
-        bw0, bz = (f64(t.numpy()) for t in asm.bar)
+        w0, w1, w2, acc, gyr = (f64(a) for a in asm.imu)
+        rw0, rwb, ranchor, rz = (f64(a) for a in asm.rng)
+        bw0, bz = (f64(a) for a in asm.bar)
         self.n = asm.n
         bias_index = asm.o_uwb + i64(asm.rng_bias_idx).reshape(len(asm.rng_i), -1)
-        self._args = (asm.K, i64(asm.imu_i), w0, w1, w2, acc, gyr, f64(asm.imu_scale.numpy()),
+        self._args = (asm.K, i64(asm.imu_i), w0, w1, w2, acc, gyr, f64(asm.imu_scale),
                       i64(asm.rng_i), rw0, bias_index, f64(rwb.reshape(bias_index.shape)), ranchor, rz,
                       float(asm.inv_uwb), float(asm.robust_scale),
                       i64(asm.bar_i), bw0, int(asm.o_bar), bz, float(asm.inv_bar),

@@ -29,11 +29,14 @@ position change is below 1e-6 m, or no descending step left. A solve that hits
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from numba import njit
 from torch.func import jacfwd, vmap
 
 from offboard.map_jacobians import CompiledProblem, solve_arrow, solver_order
@@ -50,6 +53,45 @@ LM_MAX_TRIES = 10              # rejected steps per iteration before the point i
 
 
 _M = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
+
+
+@njit(cache=True)
+def _basis(t, t0, dt, n_segments, order):
+    """(first control index (M,), weights (M, 4)) of the uniform cubic B-spline at t (M,): the
+    row (1, u, u², u³) — or its first or second derivative in t — times the basis matrix M."""
+    n = t.shape[0]
+    first = np.empty(n, np.int64)
+    W = np.empty((n, 4))
+    for m in range(n):
+        x = (t[m] - t0) / dt
+        i = min(max(int(math.floor(x)), 0), n_segments - 1)
+        u = x - i
+        if order == 0:
+            U = (1.0, u, u * u, u * u * u)
+        elif order == 1:
+            U = (0.0, 1.0 / dt, 2.0 * u / dt, 3.0 * u * u / dt)
+        else:
+            U = (0.0, 0.0, 2.0 / (dt * dt), 6.0 * u / (dt * dt))
+        first[m] = i
+        for j in range(4):
+            W[m, j] = U[0] * _M[0, j] + U[1] * _M[1, j] + U[2] * _M[2, j] + U[3] * _M[3, j]
+    return first, W
+
+
+@njit(cache=True)
+def _banded_normal_equations(first, W, values, n):
+    """BᵀB in upper banded form (4, n) (band[3 − d, j] = (BᵀB)[j − d, j]) and Bᵀ values (n, D)
+    for basis rows with first control index first (M,) and weights W (M, 4)."""
+    band = np.zeros((4, n))
+    rhs = np.zeros((n, values.shape[1]))
+    for m in range(first.shape[0]):
+        i = first[m]
+        for a in range(4):
+            for d in range(4 - a):
+                band[3 - d, i + a + d] += W[m, a] * W[m, a + d]
+            for k in range(values.shape[1]):
+                rhs[i + a, k] += W[m, a] * values[m, k]
+    return band, rhs
 
 
 class UniformCubicBSpline:
@@ -69,27 +111,23 @@ class UniformCubicBSpline:
         self.n_control = self.n_segments + 3
 
     def basis(self, t, order: int = 0):
-        x = (np.asarray(t, dtype=np.float64) - self.t0) / self.dt
-        i = np.clip(np.floor(x).astype(np.int64), 0, self.n_segments - 1)
-        u = x - i
-        if order == 0:
-            U = np.stack([np.ones_like(u), u, u * u, u ** 3], axis=1)
-        elif order == 1:
-            U = np.stack([np.zeros_like(u), np.ones_like(u), 2 * u, 3 * u * u], axis=1) / self.dt
-        elif order == 2:
-            U = np.stack([np.zeros_like(u), np.zeros_like(u), 2 * np.ones_like(u), 6 * u], axis=1) / self.dt ** 2
-        else:
+        if order not in (0, 1, 2):
             raise ValueError("order must be 0, 1 or 2")
-        return i, U @ _M
+        return _basis(np.ascontiguousarray(np.asarray(t, dtype=np.float64).reshape(-1)), self.t0, self.dt,
+                      self.n_segments, order)
 
     def fit(self, t, values, ridge: float = 1e-6) -> np.ndarray:
-        """Least-squares control points (n_control, D) of samples values (M, D) at times t (M,)."""
+        """Least-squares control points (n_control, D) of samples values (M, D) at times t (M,):
+        (BᵀB + ridge I) c = Bᵀ values, B (M, n_control) the basis matrix. BᵀB is banded (a
+        sample touches 4 consecutive points), so it is built as its 4 diagonals and solved by a
+        banded Cholesky (``scipy.linalg.solveh_banded``)."""
+        from scipy.linalg import solveh_banded
+
         i, W = self.basis(t)
-        B = np.zeros((len(t), self.n_control))
-        rows = np.arange(len(t))[:, None]
-        B[rows, i[:, None] + np.arange(4)] = W
-        A = B.T @ B + ridge * np.eye(self.n_control)
-        return np.linalg.solve(A, B.T @ values)
+        values = np.asarray(values, dtype=np.float64)
+        band, rhs = _banded_normal_equations(i, W, values, self.n_control)
+        band[3] += ridge
+        return solveh_banded(band, rhs, check_finite=False)
 
     def evaluate(self, control, t, order: int = 0) -> np.ndarray:
         i, W = self.basis(t, order)
@@ -279,15 +317,15 @@ class _Assembler:
         self.o_uwb = 7 * self.K
         self.o_bar = 7 * self.K + self.A * self.L
         P = problem
-        tt = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)
         # IMU
         i, w0 = spline.basis(P.imu_time, 0)
         _, w1 = spline.basis(P.imu_time, 1)
         _, w2 = spline.basis(P.imu_time, 2)
         self.imu_i = i
-        self.imu = (tt(w0), tt(w1), tt(w2), tt(P.accel), tt(P.gyro))
+        self.imu = (w0, w1, w2, f64(P.accel), f64(P.gyro))
         sq = np.sqrt(P.imu_count)[:, None]
-        self.imu_scale = tt(np.hstack([np.repeat(sq, 3, 1) / P.accel_std, np.repeat(sq, 3, 1) / P.gyro_std]))
+        self.imu_scale = np.hstack([np.repeat(sq, 3, 1) / P.accel_std, np.repeat(sq, 3, 1) / P.gyro_std])
         # ranges
         i, w0 = spline.basis(P.range_time, 0)
         self.rng_i = i
@@ -300,12 +338,12 @@ class _Assembler:
                                                    spline.n_segments * spline.dt / (self.L - 3))
             ib, wb = self.bias_spline.basis(P.range_time, 0)
             self.rng_bias_idx = self.rng_anchor[:, None] * self.L + ib[:, None] + np.arange(4)
-        self.rng = (tt(w0), tt(wb), tt(P.anchors[self.rng_anchor]), tt(P.range))
+        self.rng = (w0, f64(wb), f64(P.anchors[self.rng_anchor]), f64(P.range))
         self.inv_uwb = 1.0 / P.uwb_std
         # barometer
         i, w0 = spline.basis(P.baro_time, 0)
         self.bar_i = i
-        self.bar = (tt(w0), tt(P.baro_altitude))
+        self.bar = (w0, f64(P.baro_altitude))
         self.inv_bar = 1.0 / P.baro_std
         self.norm_w = float(P.quaternion_norm_weight)
         self.prior_w = 1.0 / P.attitude_prior_std if P.attitude_prior_std > 0 else 0.0
@@ -326,6 +364,14 @@ class _Assembler:
                                         np.full((len(self.bar_i), 1), self.o_bar)], axis=1)
         self.norm_cols = 3 * self.K + 4 * np.arange(self.K)[:, None] + np.arange(4)
 
+    def _tensors(self):
+        """The data as torch tensors (imu, imu_scale, rng, bar), made on the first autodiff call."""
+        if not hasattr(self, "_torch_data"):
+            tt = lambda a: torch.as_tensor(a)
+            self._torch_data = (tuple(tt(a) for a in self.imu), tt(self.imu_scale), tuple(tt(a) for a in self.rng),
+                                tuple(tt(a) for a in self.bar))
+        return self._torch_data
+
     def _split(self, x):
         x = torch.as_tensor(x)
         cp = x[: 3 * self.K].reshape(self.K, 3)
@@ -344,10 +390,11 @@ class _Assembler:
     def residuals(self, x):
         """Whitened residual blocks (imu (Ni, 6), range (Nr,), baro (Nz,), norm (K,))."""
         cpi, cqi, cpr, o_r, cpb, o_b, cq = self._local(x)
-        w0, w1, w2, acc, gyr = self.imu
-        r_imu = _F_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0) * self.imu_scale
-        r_rng = _F_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.rng[3], self.inv_uwb)[:, 0]
-        r_bar = _F_BARO(cpb, o_b, self.bar[0], self.bar[1], self.inv_bar)[:, 0]
+        imu, imu_scale, rng, bar = self._tensors()
+        w0, w1, w2, acc, gyr = imu
+        r_imu = _F_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0) * imu_scale
+        r_rng = _F_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)[:, 0]
+        r_bar = _F_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)[:, 0]
         r_norm = _F_NORM(cq, self.cq0, self.norm_w, self.prior_w).reshape(-1)
         r_off = (torch.as_tensor(x)[self.o_uwb: self.o_bar] - torch.as_tensor(self.offset_prior_mean)) * self.offset_prior_w
         r_norm = torch.cat([r_norm, r_off])
@@ -363,14 +410,15 @@ class _Assembler:
     def linearize(self, x):
         """r (m,) and the dense Jacobian J (m, n) assembled from the local Jacobians."""
         cpi, cqi, cpr, o_r, cpb, o_b, cq = self._local(x)
-        w0, w1, w2, acc, gyr = self.imu
+        imu, imu_scale, rng, bar = self._tensors()
+        w0, w1, w2, acc, gyr = imu
         (J_imu_p, J_imu_q), r_imu = _J_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0)
-        r_imu = r_imu * self.imu_scale
-        J_imu = torch.cat([J_imu_p.reshape(-1, 6, 12), J_imu_q.reshape(-1, 6, 16)], dim=2) * self.imu_scale[:, :, None]
-        (J_rp, J_ro), r_rng = _J_RANGE(cpr, o_r, self.rng[0], self.rng[1], self.rng[2], self.rng[3], self.inv_uwb)
+        r_imu = r_imu * imu_scale
+        J_imu = torch.cat([J_imu_p.reshape(-1, 6, 12), J_imu_q.reshape(-1, 6, 16)], dim=2) * imu_scale[:, :, None]
+        (J_rp, J_ro), r_rng = _J_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)
         r_rng = r_rng[:, 0]
         J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, 4 if self.L > 1 else 1)], dim=1)
-        (J_bp, J_bo), r_bar = _J_BARO(cpb, o_b, self.bar[0], self.bar[1], self.inv_bar)
+        (J_bp, J_bo), r_bar = _J_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)
         r_bar = r_bar[:, 0]
         J_bar = torch.cat([J_bp.reshape(-1, 4), J_bo.reshape(-1, 1)], dim=1)
         J_norm, r_norm = _J_NORM(cq, self.cq0, self.norm_w, self.prior_w)  # (K, 5, 4), (K, 5)
@@ -525,9 +573,9 @@ def _conditioning(H, asm, order) -> dict:
 
 
 def warm_up() -> None:
-    """Solve a tiny MAP once (2 s hovering, 4 anchors): PyTorch's first calls of the vectorised
-    Jacobians cost seconds, which a server's worker pays at start instead of at a vehicle's
-    first lap."""
+    """Solve a tiny MAP (2 s hovering, 4 anchors) with antenna offsets and with bias trajectories:
+    the first call of each compiled kernel in a process loads it (numba's cache), which a
+    server's worker pays at start instead of at a vehicle's first lap."""
     t = np.arange(0.0, 2.0, 0.02)
     anchors = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 2.0], [4.0, 4.0, 0.0], [0.0, 4.0, 2.0]])
     p = np.array([2.0, 2.0, 1.0])
@@ -536,4 +584,6 @@ def warm_up() -> None:
                          imu_count=np.ones(t.size), range_time=t, range_anchor=ra,
                          range=np.linalg.norm(anchors[ra] - p, axis=1), baro_time=t[::5],
                          baro_altitude=np.full(t[::5].size, 1.0), anchors=anchors)
-    solve_map(problem, np.tile(p, (t.size, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1)), t, max_iterations=1)
+    start = (np.tile(p, (t.size, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1)), t)
+    solve_map(problem, *start, max_iterations=1)
+    solve_map(dataclasses.replace(problem, bias_control_points=4, robust_scale=2.0), *start, max_iterations=1)

@@ -5,7 +5,7 @@ The server's socket loop keeps every session; a lap is solved in a process of a
 the lap's body, and comes back as the session's new state and the ``bias_update`` body
 (``solve_lap``). Laps of one session are solved one at a time, in order (the server queues the
 next until the last is back); laps of different sessions run side by side. The workers import
-the pipeline (and warm PyTorch) when the pool starts, so a vehicle never waits for that.
+the pipeline (and run its compiled kernels once) when the pool starts, so a vehicle never waits for that.
 """
 from __future__ import annotations
 
@@ -37,12 +37,12 @@ def solve_lap(state: dict, log: dict) -> tuple[dict, dict]:
 
 
 def _warm() -> None:
-    """Worker initializer: import the pipeline and run one tiny MAP, so the first lap a vehicle
-    sends does not pay for PyTorch's start-up."""
+    """Worker initializer: import the pipeline and run its compiled kernels once
+    (``offboard.frameworks.warm_up``), so the first lap a vehicle sends does not pay for loading them."""
     try:
-        from offboard import frameworks, spline_map  # noqa: F401
+        from offboard import frameworks
 
-        spline_map.warm_up()
+        frameworks.warm_up()
     except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs the first lap time
         logger.warning("worker warm-up failed: %r", exc)
 
