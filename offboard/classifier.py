@@ -303,7 +303,9 @@ def _problem_cost(px, py, pz, ax, ay, az, zk, j, wu, wb, yb):
 @njit(cache=True)
 def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iterations, step_tol):
     """``_gauss_newton``'s iterations, one problem at a time (compiled): the same modified Newton
-    step, the same backtracking over {1, 1/2, …, 1/32} and the same freezing below ``step_tol``;
+    step (its shift from the smallest eigenvalue, computed only where H − 1e-3·tr(N)·I is not
+    positive definite, i.e. where the shift is not just the damping), the same backtracking over
+    {1, 1/2, …, 1/32} and the same freezing below ``step_tol``;
     the 3×3 system solved by Cholesky (the shifted Hessian is positive definite) instead of
     LAPACK's LU, so the positions agree to rounding. Anchors and ranges ax, ay, az, zk (P, n)
     (one problem's data contiguous); px, py, pz, cost, last (P,) updated in place."""
@@ -354,16 +356,31 @@ def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iteration
             h01 = n01 + s01
             h02 = n02 + s02
             h12 = n12 + s12
-            # smallest eigenvalue (``_min_eigenvalue``)
-            q = (h00 + h11 + h22) / 3.0
-            p1 = h01 * h01 + h02 * h02 + h12 * h12
-            p = max(math.sqrt(((h00 - q) ** 2 + (h11 - q) ** 2 + (h22 - q) ** 2 + 2.0 * p1) / 6.0), 1e-300)
-            b00, b11, b22 = (h00 - q) / p, (h11 - q) / p, (h22 - q) / p
-            b01, b02, b12 = h01 / p, h02 / p, h12 / p
-            r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
-            phi = math.acos(min(1.0, max(-1.0, r))) / 3.0
-            lmin = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-            shift = max(0.0, 1e-3 * tr - lmin) + _DAMPING * tr + _DAMPING_FLOOR
+            # λ_min ≥ 1e-3·tr(N) needs no shift: H − 1e-3·tr(N)·I positive definite (its Cholesky
+            # pivots positive) — the common case — spares the eigenvalue
+            c = 1e-3 * tr
+            a0 = h00 - c
+            pd = a0 > 0.0
+            if pd:
+                l10 = h01 / a0
+                a1 = h11 - c - h01 * l10
+                pd = a1 > 0.0
+                if pd:
+                    m12 = h12 - h02 * l10
+                    pd = h22 - c - h02 * h02 / a0 - m12 * m12 / a1 > 0.0
+            if pd:
+                shift = _DAMPING * tr + _DAMPING_FLOOR
+            else:
+                # smallest eigenvalue (``_min_eigenvalue``)
+                q = (h00 + h11 + h22) / 3.0
+                p1 = h01 * h01 + h02 * h02 + h12 * h12
+                p = max(math.sqrt(((h00 - q) ** 2 + (h11 - q) ** 2 + (h22 - q) ** 2 + 2.0 * p1) / 6.0), 1e-300)
+                b00, b11, b22 = (h00 - q) / p, (h11 - q) / p, (h22 - q) / p
+                b01, b02, b12 = h01 / p, h02 / p, h12 / p
+                r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+                phi = math.acos(min(1.0, max(-1.0, r))) / 3.0
+                lmin = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+                shift = max(0.0, 1e-3 * tr - lmin) + _DAMPING * tr + _DAMPING_FLOOR
             h00 += shift
             h11 += shift
             h22 += shift

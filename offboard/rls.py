@@ -19,7 +19,7 @@ import numpy as np
 
 from protocol.bias import BiasProfiles
 
-__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight"]
+__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight", "solve_all"]
 
 
 def uniform_prior_weight(parametrization, n_samples: int) -> np.ndarray:
@@ -49,13 +49,18 @@ class RecursiveLeastSquares:
 
     def update(self, H, y) -> np.ndarray:
         """One lap: H (M, N_b), y (M,); returns the new θ (5-16)."""
+        self.accumulate(H, y)
+        self.theta = np.linalg.solve(self.phi, self.s) + self.prior_mean
+        return self.theta
+
+    def accumulate(self, H, y) -> None:
+        """(5-15) of one lap: Φ and S updated, θ not yet (``update`` solves for it; ``solve_all``
+        solves several filters' θ in one call)."""
         H = np.asarray(H, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         lam = self.forgetting
         self.phi = lam * self.phi + H.T @ H
         self.s = lam * self.s + H.T @ (y - H @ self.prior_mean)
-        self.theta = np.linalg.solve(self.phi, self.s) + self.prior_mean
-        return self.theta
 
     def state(self) -> dict:
         return {"phi": self.phi.copy(), "s": self.s.copy(), "theta": self.theta.copy()}
@@ -75,6 +80,13 @@ class RecursiveLeastSquares:
 
     def load_state(self, state: dict) -> None:
         self.phi, self.s, self.theta = self.checked_state(state)
+
+
+def solve_all(filters) -> None:
+    """θ = Φ⁻¹ S + θ̄ (5-16) of every filter in one stacked ``np.linalg.solve`` (filters of one size)."""
+    theta = np.linalg.solve(np.stack([f.phi for f in filters]), np.stack([f.s for f in filters])[..., None])[..., 0]
+    for f, t in zip(filters, theta):
+        f.theta = t + f.prior_mean
 
 
 class BiasProfileFilter:
@@ -111,18 +123,20 @@ class BiasProfileFilter:
         anchor = np.asarray(anchor)
         eta = np.asarray(eta, dtype=np.float64)
         error = np.asarray(error, dtype=np.float64)
-        p = self.parametrization
-        for a in range(self.n_anchors):
-            sel = anchor == a
-            H = p.regressors(eta[sel])
-            e = error[sel]
-            theta_mean = self.mean[a].update(H, e)
+        regressors = self.parametrization.regressors(eta)   # (M, N_b), once for every anchor
+        rows = [anchor == a for a in range(self.n_anchors)]
+        for a, sel in enumerate(rows):
+            self.mean[a].accumulate(regressors[sel], error[sel])
+        solve_all(self.mean)
+        for a, sel in enumerate(rows):
+            H = regressors[sel]
             if squared_residual is None:
-                residual = e - H @ theta_mean
+                residual = error[sel] - H @ self.mean[a].theta
                 target = residual * residual  # (5-17), (5-18)
             else:
                 target = np.asarray(squared_residual, dtype=np.float64)[sel]
-            self.var[a].update(H, target)
+            self.var[a].accumulate(H, target)
+        solve_all(self.var)
         self.iterations += 1
         return self.profiles()
 
@@ -137,6 +151,12 @@ class BiasProfileFilter:
         return {"iterations": self.iterations,
                 "mean": [f.state() for f in self.mean],
                 "var": [f.state() for f in self.var]}
+
+    def restore(self, state: dict) -> None:
+        """Go back to a ``state()`` this filter produced (unchecked: ``load_state`` for stored ones)."""
+        for f, st in zip(self.mean + self.var, state["mean"] + state["var"]):
+            f.phi, f.s, f.theta = st["phi"], st["s"], st["theta"]
+        self.iterations = state["iterations"]
 
     def load_state(self, state: dict) -> None:
         """Restore a ``state()``; all or nothing (a bad state raises ValueError and changes nothing)."""

@@ -193,7 +193,7 @@ class Session:
         except np.linalg.LinAlgError:
             return None  # a weak prior (small n_prior_samples) leaves the held-out blocks' η undetermined
         finally:
-            self.filter.load_state(previous)
+            self.filter.restore(previous)
         return compare_on_holdout(candidate, self.profiles, errors.anchor[held], errors.eta[held], errors.error[held])
 
     def _check_log(self, log: dict) -> str | None:

@@ -134,15 +134,12 @@ class ReferencePath:
         return out
 
     def _eval_all(self, u):
-        """σ, σ', σ'' at u (M,), each (M, 3), sharing the piece lookup."""
-        u = np.mod(u, self._u_period)
+        """σ, σ', σ'' at u (M,), each (M, 3), sharing the piece lookup (compiled: ``eval_quintic``)."""
+        u = np.mod(np.asarray(u, dtype=np.float64).reshape(-1), self._u_period)
         idx = np.clip(np.searchsorted(self._u_breaks, u, side="right") - 1, 0, self._coef.shape[1] - 1)
-        x = (u - self._u_breaks[idx])[:, None]
-        c = self._coef[:, idx]
-        s0 = ((((c[5] * x + c[4]) * x + c[3]) * x + c[2]) * x + c[1]) * x + c[0]
-        s1 = (((5 * c[5] * x + 4 * c[4]) * x + 3 * c[3]) * x + 2 * c[2]) * x + c[1]
-        s2 = ((20 * c[5] * x + 12 * c[4]) * x + 6 * c[3]) * x + 2 * c[2]
-        return s0, s1, s2
+        out = np.empty((3, u.shape[0], 3))
+        eval_quintic(self._coef, self._u_breaks, u, idx, out)
+        return out[0], out[1], out[2]
 
     def _speed(self, u) -> np.ndarray:
         """‖dσ/du‖, u of any shape."""
@@ -316,6 +313,21 @@ class ReferencePath:
         d = self._grid_points[idx] - p[:, None, :]  # (M, W, 3)
         d2 = (d * d).sum(2)
         return idx[np.arange(p.shape[0]), d2.argmin(1)]
+
+
+@njit(cache=True)
+def eval_quintic(coef, breaks, u, piece, out):
+    """σ, σ', σ'' (out[0], out[1], out[2], each (M, 3)) of the quintic pieces coef (6, P, 3)
+    (coefficients of x⁰…x⁵, x = u − breaks[piece]) at u (M,) in the pieces piece (M,), by Horner."""
+    for m in range(u.shape[0]):
+        i = piece[m]
+        x = u[m] - breaks[i]
+        for d in range(3):
+            c0, c1, c2, c3, c4, c5 = (coef[0, i, d], coef[1, i, d], coef[2, i, d], coef[3, i, d], coef[4, i, d],
+                                      coef[5, i, d])
+            out[0, m, d] = ((((c5 * x + c4) * x + c3) * x + c2) * x + c1) * x + c0
+            out[1, m, d] = (((5 * c5 * x + 4 * c4) * x + 3 * c3) * x + 2 * c2) * x + c1
+            out[2, m, d] = ((20 * c5 * x + 12 * c4) * x + 6 * c3) * x + 2 * c2
 
 
 @njit(cache=True)

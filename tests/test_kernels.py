@@ -308,3 +308,24 @@ def test_the_compiled_profile_is_the_parametrizations_regressors_times_theta(kin
         mean, var = prof.mean_and_variance(a, eta)
         np.testing.assert_allclose(mean, H @ tm[a], rtol=0, atol=1e-14)
         np.testing.assert_allclose(var, np.maximum(H @ tv[a], 0.004), rtol=0, atol=1e-14)
+
+
+def test_eval_quintic_equals_its_python_and_the_numpy_horner_it_replaced():
+    from protocol.path import eval_quintic
+
+    path = ReferencePath(load_scenario("A").waypoints)
+    u = np.concatenate([RNG.uniform(0, path._u_period, 500), path._u_breaks[:5]])
+    piece = np.clip(np.searchsorted(path._u_breaks, u, side="right") - 1, 0, path._coef.shape[1] - 1)
+    outs = []
+    for fn in (eval_quintic, eval_quintic.py_func):
+        out = np.empty((3, u.size, 3))
+        fn(path._coef, path._u_breaks, u, piece, out)
+        outs.append(out)
+    assert np.array_equal(outs[0], outs[1])
+    x = (u - path._u_breaks[piece])[:, None]
+    c = path._coef[:, piece]
+    ref = (((((c[5] * x + c[4]) * x + c[3]) * x + c[2]) * x + c[1]) * x + c[0],
+           (((5 * c[5] * x + 4 * c[4]) * x + 3 * c[3]) * x + 2 * c[2]) * x + c[1],
+           ((20 * c[5] * x + 12 * c[4]) * x + 6 * c[3]) * x + 2 * c[2])
+    for k in range(3):
+        assert np.array_equal(outs[0][k], ref[k])
