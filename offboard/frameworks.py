@@ -116,14 +116,11 @@ def _truth_at(log, times):
 ROBUST_MAX_ITERATIONS = 30
 
 
-def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0,
-                   initial_bias=None):
+def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
     """The spline MAP (6-9)/(5-9) of one lap on the ranges ``selected`` (bool (Nr,)), from the
     onboard estimates (or ``start`` = (time, position, quaternion)); imu = average_imu(...).
     RIBE (bias_control_points 0): the antenna offsets held by a prior of std ``offset_prior_std``
-    on the session's learned offsets once it has some, and the Huber loss ``huber_scale``.
-    initial_bias ((A·L,) m): where a start is a MAP solution already, its range-bias parameters;
-    the Huber loss is then solved from there directly, without the least-squares stage."""
+    on the session's learned offsets once it has some, and the Huber loss ``huber_scale``."""
     from offboard.spline_map import MapProblem, solve_map
 
     tun = session.tuning
@@ -143,16 +140,13 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
                          robust_scale=0.0 if bias_control_points else float(getattr(tun, "huber_scale", 0.0)))
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     o_bar = session.baro_offset if baro_offset is None else baro_offset
-    if problem.robust_scale > 0 and initial_bias is not None:
-        return solve_map(problem, p, q, t, baro_offset=o_bar, initial_bias=initial_bias, knot_spacing=tun.knot_spacing,
-                         max_iterations=ROBUST_MAX_ITERATIONS)
     if problem.robust_scale > 0:
         # least squares first, then the Huber loss from its solution: started far from the
         # optimum (offsets of 6 σ_uwb, a barometer offset still to find) the Huber loss treats
         # whole anchors as outliers and settles on a shifted trajectory (measured on A-real:
         # median error 0.19 m against 0.07 m from the least-squares start)
         first = solve_map(dataclasses.replace(problem, robust_scale=0.0), p, q, t, baro_offset=o_bar,
-                          knot_spacing=tun.knot_spacing, max_iterations=ROBUST_MAX_ITERATIONS)
+                          knot_spacing=tun.knot_spacing, max_iterations=ROBUST_MAX_ITERATIONS, conditioning=False)
         t = log["est_time"]
         p, q, o_bar = first.position(t), first.quaternion(t), first.baro_offset
         initial = first.antenna_offset if not bias_control_points else first.bias_control.ravel()
@@ -287,11 +281,10 @@ def ribe_pipeline(session, log) -> RangeErrors:
         keep = rel & (np.abs(resid) <= tun.refine_threshold * tun.uwb_std)
         dropped = int(rel.sum() - keep.sum())
         if dropped and keep.sum() >= 4:
-            # from the MAP just solved: a few ranges fewer, the Huber loss straight from its solution
             rel = keep
             t_est = log["est_time"]
             result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
-                                    baro_offset=result.baro_offset, initial_bias=result.antenna_offset)
+                                    baro_offset=result.baro_offset)
     t2 = time.perf_counter()
     eta, e, map_diag = _errors_from_map(session, log, result)
     t3 = time.perf_counter()

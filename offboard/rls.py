@@ -123,18 +123,24 @@ class BiasProfileFilter:
         anchor = np.asarray(anchor)
         eta = np.asarray(eta, dtype=np.float64)
         error = np.asarray(error, dtype=np.float64)
-        regressors = self.parametrization.regressors(eta)   # (M, N_b), once for every anchor
-        rows = [anchor == a for a in range(self.n_anchors)]
+        # the ranges grouped by anchor once (a stable sort: each anchor's rows a slice, in order)
+        order = np.argsort(anchor, kind="stable")
+        bounds = np.searchsorted(anchor[order], np.arange(self.n_anchors + 1))
+        regressors = self.parametrization.regressors(eta[order])   # (M, N_b), once for every anchor
+        error = error[order]
+        rows = [slice(bounds[a], bounds[a + 1]) for a in range(self.n_anchors)]
         for a, sel in enumerate(rows):
             self.mean[a].accumulate(regressors[sel], error[sel])
         solve_all(self.mean)
+        if squared_residual is not None:
+            squared_residual = np.asarray(squared_residual, dtype=np.float64)[order]
         for a, sel in enumerate(rows):
             H = regressors[sel]
             if squared_residual is None:
                 residual = error[sel] - H @ self.mean[a].theta
                 target = residual * residual  # (5-17), (5-18)
             else:
-                target = np.asarray(squared_residual, dtype=np.float64)[sel]
+                target = squared_residual[sel]
             self.var[a].accumulate(H, target)
         solve_all(self.var)
         self.iterations += 1

@@ -1,4 +1,4 @@
-"""Non-causal continuous-time MAP estimator of one lap's trajectory (6-7)–(6-9), PyTorch autodiff.
+"""Non-causal continuous-time MAP estimator of one lap's trajectory (6-7)–(6-9).
 
 The trajectory is a uniform cubic B-spline in time for the position p(t) (3 component splines)
 and for the attitude quaternion q(t) (4 component splines, body → world, Hamilton, (w, x, y, z)),
@@ -18,10 +18,13 @@ The measurement models, each residual divided by its noise standard deviation:
 The IMU is averaged over windows of the estimator period (the thesis assumes it unbiased).
 
 Solver: Levenberg–Marquardt. Every residual touches the 4 consecutive control points of its
-spline segment (plus an offset), so its Jacobian is computed locally with
-``torch.func.vmap(torch.func.jacfwd(...))`` — forward mode, vectorised over residuals — and
-assembled into a dense J (residuals × parameters, mostly zeros) whose JᵀJ is banded. The damped
-normal equations (JᵀJ + μ diag JᵀJ) δ = −Jᵀr are solved densely (≈ 200 parameters). Convergence:
+spline segment (plus an offset). The Jacobians come from ``offboard.map_jacobians`` — written out
+by hand, compiled, accumulated straight into JᵀJ and Jᵀr — or, with ``jacobian="autodiff"``,
+from the PyTorch functions of this module with ``torch.func.vmap(torch.func.jacfwd(...))``
+(forward mode, vectorised over residuals), assembled into a dense J: the reference the analytic
+ones are tested against. With the control points interleaved (``map_jacobians.solver_order``),
+JᵀJ is banded plus a dense arrow (offsets, o_bar), and the damped normal equations
+(JᵀJ + μ diag JᵀJ) δ = −Jᵀr are solved by a banded-plus-arrow Cholesky. Convergence:
 an accepted step that lowers the cost by less than ``tolerance`` (relative, 1e-3 by default: on
 a 15 s lap the positions then move by well under a millimetre), or a step whose largest
 position change is below 1e-6 m, or no descending step left. A solve that hits
@@ -452,7 +455,7 @@ class _Assembler:
 def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial_time, *,
               baro_offset: float = 0.0, initial_bias=None, knot_spacing: float = 0.5, max_iterations: int = 10,
               tolerance: float = 1e-3, position_tolerance: float = 1e-6, trace: list | None = None,
-              jacobian: str = "analytic") -> MapResult:
+              jacobian: str = "analytic", conditioning: bool = True) -> MapResult:
     """MAP trajectory of one lap (6-9) by Levenberg–Marquardt from the onboard estimates.
 
     initial_time (Ne,), initial_position (Ne, 3), initial_quaternion (Ne, 4): the onboard
@@ -461,7 +464,8 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     problem has one, else zeros). jacobian: ``"analytic"`` — the compiled hand-written Jacobians
     of ``offboard.map_jacobians``, accumulated straight into JᵀJ (milliseconds per iteration);
     ``"autodiff"`` — PyTorch's forward-mode Jacobians of this module's residual functions (the
-    reference; the two agree to rounding, tests/test_map_jacobians.py).
+    reference; the two agree to rounding, tests/test_map_jacobians.py). conditioning: compute the
+    conditioning fields (False for a stage whose result is only a start: they stay NaN).
     """
     if jacobian not in ("analytic", "autodiff"):
         raise ValueError(f"jacobian must be 'analytic' or 'autodiff', got {jacobian!r}")
@@ -534,7 +538,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
            "range": float(np.sqrt(np.mean(r_rng ** 2))) if r_rng.size else 0.0,
            "baro": float(np.sqrt(np.mean(r_bar ** 2))) if r_bar.size else 0.0}
     K, A = asm.K, asm.A
-    conditioning = _conditioning(H, asm, order) if H is not None else {}
+    conditioning = _conditioning(H, asm, order) if H is not None and conditioning else {}
     return MapResult(spline=spline, position_control=x[: 3 * K].reshape(K, 3),
                      quaternion_control=x[3 * K: 7 * K].reshape(K, 4),
                      antenna_offset=x[7 * K: 7 * K + A].copy() if asm.L == 1 else np.zeros(A),
