@@ -336,47 +336,41 @@ def _evaluate(x, K, imu_seg, imu_w0, imu_w1, imu_w2, acc, gyr, imu_scale,
             for b in range(28):
                 H[cols[a], cols[b]] += Hs[a, b]
         start = end
-    # the ranges: consecutive ranges of one segment share its 12 position columns, so they are
-    # summed into a small local block over (those 12, every bias parameter) and scattered once
-    # per run of equal segments
+    # the ranges: consecutive ranges of one segment share its 12 position columns, so each run
+    # of equal segments becomes one dense block over (those 12, every bias parameter), rows
+    # scaled by √w (IRLS), whose BLAS product JₛᵀJₛ is scattered into H once
     nbias = bias_count
     size = 12 + nbias
-    loc_H = np.zeros((size, size))
-    loc_g = np.zeros(size)
-    loc_idx = np.empty(12 + L, np.int64)
     cols_r = np.empty(size, np.int64)
     for l in range(nbias):
         cols_r[12 + l] = pos[bias_start + l]
     k = 0
     while k < n_rng:
         s = rng_seg[k]
+        end = k + 1
+        while end < n_rng and rng_seg[end] == s:
+            end += 1
+        Js = np.zeros((end - k, size))
+        rs = np.empty(end - k)
+        for m in range(k, end):
+            _, w = _huber(r_rng[m], robust_scale)
+            sw = math.sqrt(w)
+            for a in range(12):
+                Js[m - k, a] = sw * J_rng[m, a]
+            for l in range(L):
+                Js[m - k, 12 + rng_bias_index[m, l] - bias_start] += sw * J_rng[m, 12 + l]
+            rs[m - k] = sw * r_rng[m]
+        Hs = np.dot(Js.T, Js)
+        gs = np.dot(Js.T, rs)
         for j in range(4):
             for l in range(3):
                 cols_r[3 * j + l] = pos[3 * (s + j) + l]
-        while k < n_rng and rng_seg[k] == s:
-            _, w = _huber(r_rng[k], robust_scale)
-            for a in range(12):
-                loc_idx[a] = a
-            for l in range(L):
-                loc_idx[12 + l] = 12 + rng_bias_index[k, l] - bias_start
-            for a in range(12 + L):           # the upper triangle (loc_idx increases with a)
-                ja = w * J_rng[k, a]
-                ia = loc_idx[a]
-                loc_g[ia] += ja * r_rng[k]
-                for b in range(a, 12 + L):
-                    loc_H[ia, loc_idx[b]] += ja * J_rng[k, b]
-            k += 1
         for a in range(size):
-            if loc_g[a] != 0.0:
-                g[cols_r[a]] += loc_g[a]
-                loc_g[a] = 0.0
-            for b in range(a, size):
-                h = loc_H[a, b]
-                if h != 0.0:
-                    H[cols_r[a], cols_r[b]] += h
-                    if b != a:
-                        H[cols_r[b], cols_r[a]] += h
-                    loc_H[a, b] = 0.0
+            g[cols_r[a]] += gs[a]
+            for b in range(size):
+                if Hs[a, b] != 0.0:
+                    H[cols_r[a], cols_r[b]] += Hs[a, b]
+        k = end
     cols_b = np.empty(5, np.int64)
     Jb = np.empty((1, 5))
     rk = np.empty(1)
@@ -512,16 +506,19 @@ def solver_order(K: int, n: int) -> np.ndarray:
     return np.concatenate([points, np.arange(7 * K, n)]).astype(np.int64)
 
 
-def solve_arrow(M, b, K: int):
+def solve_arrow(M, b, K: int, add_diagonal=None):
     """x with M x = b for M (n, n) symmetric positive definite in ``solver_order`` (its first 7K
     rows and columns banded with half-bandwidth ``BANDWIDTH``, the rest dense), b (n,) or (n, r).
     A banded-plus-arrow Cholesky: O(7K·27² + 7K·27·m + m³) for m = n − 7K arrow rows, ~0.1–0.3 ms
-    here against ~2 ms for LAPACK's dense LU of n ≈ 240. Where a pivot is not positive it falls
-    back to ``np.linalg.solve`` (its result, or its LinAlgError)."""
+    here against ~2 ms for LAPACK's dense LU of n ≈ 240. add_diagonal (n,): solve (M + diag(it)) x
+    = b instead (Levenberg–Marquardt's damping) without forming that matrix. Where a pivot is not
+    positive it falls back to ``np.linalg.solve`` (its result, or its LinAlgError)."""
     b = np.asarray(b, dtype=np.float64)
     L = np.array(M, dtype=np.float64, order="C")
+    if add_diagonal is not None:
+        L[np.diag_indices_from(L)] += add_diagonal
     if not _arrow_cholesky(L, 7 * K, BANDWIDTH):
-        return np.linalg.solve(M, b)
+        return np.linalg.solve(M if add_diagonal is None else M + np.diag(add_diagonal), b)
     x = np.array(b.reshape(b.shape[0], -1), order="C")
     _arrow_solve(L, 7 * K, BANDWIDTH, x)
     return x.reshape(b.shape)

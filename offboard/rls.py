@@ -83,10 +83,9 @@ class RecursiveLeastSquares:
 
 
 def solve_all(filters) -> None:
-    """θ = Φ⁻¹ S + θ̄ (5-16) of every filter in one stacked ``np.linalg.solve`` (filters of one size)."""
-    theta = np.linalg.solve(np.stack([f.phi for f in filters]), np.stack([f.s for f in filters])[..., None])[..., 0]
-    for f, t in zip(filters, theta):
-        f.theta = t + f.prior_mean
+    """θ = Φ⁻¹ S + θ̄ (5-16) of every filter."""
+    for f in filters:
+        f.theta = np.linalg.solve(f.phi, f.s) + f.prior_mean
 
 
 class BiasProfileFilter:

@@ -508,7 +508,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
         accepted = False
         for _ in range(LM_MAX_TRIES):
             step = np.empty_like(x)
-            step[order] = -solve_arrow(H + mu * np.diag(d), g, asm.K)
+            step[order] = -solve_arrow(H, g, asm.K, add_diagonal=mu * d)
             x_new = x + step
             cost_new = cost_at(x_new)
             if np.isfinite(cost_new) and cost_new < cost:
