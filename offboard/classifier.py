@@ -220,20 +220,24 @@ def _gauss_newton(a, z, table, nb, ybar, scatter, p0, uwb_std, baro_std, iterati
     shape = (n_sub, c)
     # flat problem axis P = S·C: anchors and ranges (n, P) (sums over n run along rows),
     # barometer weight and mean (P,)
-    ax, ay, az = (np.ascontiguousarray(a[:, table, i].reshape(n_sub * c, -1).T) for i in range(3))
-    zk = np.ascontiguousarray(z[:, table].reshape(n_sub * c, -1).T)
     wu = 1.0 / uwb_std ** 2
     wb = np.repeat(nb / baro_std ** 2, c)
     yb = np.repeat(ybar, c)
     px, py, pz = (np.repeat(p0[:, i], c) for i in range(3))
-    cost = _cost(px, py, pz, ax, ay, az, zk, wu, wb, yb)
+    if compiled:  # the kernel reads one problem's data contiguously: (P, n), as the gather gives it
+        per_problem = [np.ascontiguousarray(a[:, table, i].reshape(n_sub * c, -1)) for i in range(3)]
+        per_problem.append(np.ascontiguousarray(z[:, table].reshape(n_sub * c, -1)))
+        cost = np.empty(n_sub * c)
+        last = np.zeros(n_sub * c)
+        _newton_kernel(*per_problem, wu, wb, yb, px, py, pz, cost, last, int(iterations), _STEP_TOL)
+        iterations = 0
+    else:
+        ax, ay, az = (np.ascontiguousarray(a[:, table, i].reshape(n_sub * c, -1).T) for i in range(3))
+        zk = np.ascontiguousarray(z[:, table].reshape(n_sub * c, -1).T)
+        cost = _cost(px, py, pz, ax, ay, az, zk, wu, wb, yb)
+        last = np.zeros(cost.shape)
     scales = 0.5 ** np.arange(6)
-    last = np.zeros(cost.shape)
     act = np.arange(cost.size)           # problems still moving (frozen once a step < 1e-12 m)
-    if compiled:
-        _newton_kernel(*(np.ascontiguousarray(v.T) for v in (ax, ay, az, zk)), wu, wb, yb, px, py, pz, cost, last,
-                       int(iterations), _STEP_TOL)
-        act = act[:0]
     for _ in range(iterations):
         if not act.size:
             break
@@ -308,11 +312,12 @@ def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iteration
     {1, 1/2, …, 1/32} and the same freezing below ``step_tol``;
     the 3×3 system solved by Cholesky (the shifted Hessian is positive definite) instead of
     LAPACK's LU, so the positions agree to rounding. Anchors and ranges ax, ay, az, zk (P, n)
-    (one problem's data contiguous); px, py, pz, cost, last (P,) updated in place."""
+    (one problem's data contiguous); px, py, pz (P,) the start, updated in place; cost, last (P,)
+    out: the final cost and the last accepted step."""
     n = ax.shape[1]
     for j in range(ax.shape[0]):
         qx, qy, qz = px[j], py[j], pz[j]
-        cj = cost[j]
+        cj = _problem_cost(qx, qy, qz, ax, ay, az, zk, j, wu, wb[j], yb[j])
         moved = 0.0
         for _ in range(iterations):
             n00 = n11 = n22 = n01 = n02 = n12 = 0.0
