@@ -18,32 +18,11 @@ import torch
 from offboard import classifier as cl
 from offboard import spline_map as sm
 from offboard.map_jacobians import BANDWIDTH, CompiledProblem, solve_arrow, solver_order
-from tests.test_spline_map import (ANCHORS, ANTENNA_OFFSET, BARO_OFFSET, make_problem, onboard_guess, true_position,
-                                   true_quaternion)
+from tests.test_spline_map import ANCHORS, make_problem, near_solution, onboard_guess, true_position
 
 
-def _assembler(bias_control_points, robust_scale, seed=7, outliers=0.0):
-    rng = np.random.default_rng(seed)
-    P = make_problem(3.0, rng=rng)
-    P.attitude_prior_std = 0.02
-    P.range_bias_prior_std = 0.05
-    P.bias_control_points = bias_control_points
-    P.robust_scale = robust_scale
-    if outliers:
-        # NLOS-like positive errors on every 7th range: many of them beyond the Huber threshold
-        P.range = P.range.copy()
-        P.range[::7] += outliers * rng.uniform(0.5, 1.5, P.range[::7].size)
-    s = sm.UniformCubicBSpline(0.0, 3.0, 0.5)
-    t = np.arange(3001) / 1000.0
-    cp = s.fit(t, true_position(t)) + 0.01 * rng.standard_normal((s.n_control, 3))
-    cq = s.fit(t, true_quaternion(t)) + 0.01 * rng.standard_normal((s.n_control, 4))
-    asm = sm._Assembler(s, P)
-    cq0 = s.fit(t, true_quaternion(t)) + 0.02 * rng.standard_normal((s.n_control, 4))
-    asm.cq0 = torch.as_tensor(cq0 / np.linalg.norm(cq0, axis=1, keepdims=True))
-    L = max(1, bias_control_points)
-    bias = np.repeat(ANTENNA_OFFSET, L) + 0.01 * rng.standard_normal(len(ANCHORS) * L)
-    x = np.concatenate([cp.ravel(), cq.ravel(), bias, [BARO_OFFSET + 0.02]])
-    return asm, x
+def _assembler(bias_control_points, robust_scale, outliers=0.0):
+    return near_solution(bias_control_points, robust_scale, outliers=outliers, bias_jitter=0.01)
 
 
 CASES = [(0, 0.0, 0.0), (0, 2.0, 0.3), (6, 0.0, 0.0), (6, 2.0, 0.3)]

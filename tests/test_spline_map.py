@@ -328,16 +328,21 @@ def test_range_baro_and_norm_residuals():
 
 
 # ---------------------------------------------------------------------- 3. Jacobian
-@pytest.fixture(scope="module", params=[0, 6], ids=["antenna_offsets", "bias_trajectories"])
-def assembler_near_solution(request):
-    """A 3 s problem with noisy data, both priors active, at x = truth fit + perturbation; range
-    biases as one offset per anchor (RIBE) or as 6-control-point bias trajectories (IBE)."""
-    rng = np.random.default_rng(7)
+def near_solution(bias_control_points, robust_scale=0.0, outliers=0.0, bias_jitter=0.005, seed=7):
+    """(assembler, x): a 3 s problem with noisy data, both priors active, at x = truth fit +
+    perturbation; range biases as one offset per anchor (bias_control_points 0, RIBE) or as
+    bias trajectories (IBE); outliers > 0 adds NLOS-like positive errors of 0.5–1.5 × outliers m
+    to every 7th range (for the Huber loss, robust_scale)."""
+    rng = np.random.default_rng(seed)
     t_end = 3.0
     P = make_problem(t_end, rng=rng)
     P.attitude_prior_std = 0.02
     P.range_bias_prior_std = 0.05
-    P.bias_control_points = request.param
+    P.bias_control_points = bias_control_points
+    P.robust_scale = robust_scale
+    if outliers:
+        P.range = P.range.copy()
+        P.range[::7] += outliers * rng.uniform(0.5, 1.5, P.range[::7].size)
     s = UniformCubicBSpline(0.0, t_end, 0.5)
     t = np.arange(3001) / 1000.0
     cp = s.fit(t, true_position(t)) + 0.01 * rng.standard_normal((s.n_control, 3))
@@ -345,11 +350,17 @@ def assembler_near_solution(request):
     asm = sm._Assembler(s, P)
     cq0 = s.fit(t, true_quaternion(t)) + 0.02 * rng.standard_normal((s.n_control, 4))
     asm.cq0 = torch.as_tensor(cq0 / np.linalg.norm(cq0, axis=1, keepdims=True))
-    L = max(1, request.param)
-    bias = np.repeat(ANTENNA_OFFSET, L) + 0.005 * rng.standard_normal(len(ANCHORS) * L)
+    L = max(1, bias_control_points)
+    bias = np.repeat(ANTENNA_OFFSET, L) + bias_jitter * rng.standard_normal(len(ANCHORS) * L)
     x = np.concatenate([cp.ravel(), cq.ravel(), bias, [BARO_OFFSET + 0.02]])
     assert x.size == asm.n
     return asm, x
+
+
+@pytest.fixture(scope="module", params=[0, 6], ids=["antenna_offsets", "bias_trajectories"])
+def assembler_near_solution(request):
+    """``near_solution`` with antenna offsets (RIBE) or 6-control-point bias trajectories (IBE)."""
+    return near_solution(request.param)
 
 
 def _residual_vector(asm, x):
