@@ -44,12 +44,13 @@ RUN pip install -c constraints.txt . \
  && rm -rf build ./*.egg-info \
  && uwb-ibe --version
 
-# The closed loop's compiled kernels (numba), built once here into a cache the service user owns
-# (site-packages is root's): one lap each of a framework without and one with a bias profile
-# compiles every kernel, so no container compiles at its first flight.
+# The compiled kernels (numba), built once here into a cache the service user owns (site-packages
+# is root's): one lap each of a framework without and one with a bias profile compiles the closed
+# loop's, the offboard warm-up the lap update's, so no container compiles at its first flight or lap.
 ENV NUMBA_CACHE_DIR=/var/cache/uwb-ibe/numba
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
  && python -c "from sim.scenario import load_scenario; from uwb_ibe.flight import fly; [fly(load_scenario('A'), f, 1, 0) for f in ('base', 'oracle')]" \
+ && python -c "from offboard.frameworks import warm_up; warm_up()" \
  && chown -R uwb:uwb /var/cache/uwb-ibe
 
 USER uwb
