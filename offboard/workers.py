@@ -36,9 +36,27 @@ def solve_lap(state: dict, log: dict) -> tuple[dict, dict]:
     return session.to_state(), body
 
 
+#: how often a worker checks that the server that started it is still there, s
+PARENT_CHECK_SECONDS = 1.0
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Exit this worker once its parent (the server) is gone: a server killed with SIGKILL cannot
+    shut its pool down, and its workers would otherwise wait on the call queue for ever."""
+    import time
+
+    while os.getppid() == parent:
+        time.sleep(PARENT_CHECK_SECONDS)
+    os._exit(0)
+
+
 def _warm() -> None:
-    """Worker initializer: import the pipeline and run its compiled kernels once
-    (``offboard.frameworks.warm_up``), so the first lap a vehicle sends does not pay for loading them."""
+    """Worker initializer: watch the server process (``_exit_with_parent``), import the pipeline
+    and run its compiled kernels once (``offboard.frameworks.warm_up``), so the first lap a
+    vehicle sends does not pay for loading them."""
+    import threading
+
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True, name="parent-watch").start()
     try:
         from offboard import frameworks
 
