@@ -55,7 +55,11 @@ def test_server_away_20_s_mid_flight(caplog):
     assert res.sim_time_s / res.wall_time_s > 0.98
     print(f"worst step interval {1e3 * res.timing['worst_step_interval']:.1f} ms, "
           f"per lap {[round(1e3 * r['worst_step_interval_s'], 1) for r in rows]} ms, wall {wall:.1f} s")
-    assert res.timing["worst_step_interval"] < 0.1, res.timing["worst_step_interval"]
+    # no step waited on the network: a wait would last the link's 3 s timeout or the 20 s outage.
+    # The bound leaves room for the scheduling of a loaded 2-core machine (a server restarting and
+    # warming its worker beside the vehicle): per-lap worst steps of 19–191 ms measured here, with the code
+    # before the compiled lap update as well (93–586 ms run alone), where 0.1 s failed now and then
+    assert res.timing["worst_step_interval"] < 0.25, res.timing["worst_step_interval"]
     # lap 2 flew with θ(1) (it arrived before the outage); laps flown during the outage are degraded
     assert rows[1]["theta_from_lap"] == 1 and not rows[1].get("degraded")
     assert any(r.get("degraded") for r in rows[2:4])
