@@ -19,7 +19,7 @@ import numpy as np
 
 from protocol.bias import BiasProfiles
 
-__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight", "solve_all"]
+__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight"]
 
 
 def uniform_prior_weight(parametrization, n_samples: int) -> np.ndarray:
@@ -49,18 +49,13 @@ class RecursiveLeastSquares:
 
     def update(self, H, y) -> np.ndarray:
         """One lap: H (M, N_b), y (M,); returns the new θ (5-16)."""
-        self.accumulate(H, y)
-        self.theta = np.linalg.solve(self.phi, self.s) + self.prior_mean
-        return self.theta
-
-    def accumulate(self, H, y) -> None:
-        """(5-15) of one lap: Φ and S updated, θ not yet (``update`` solves for it; ``solve_all``
-        solves several filters' θ in one call)."""
         H = np.asarray(H, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         lam = self.forgetting
         self.phi = lam * self.phi + H.T @ H
         self.s = lam * self.s + H.T @ (y - H @ self.prior_mean)
+        self.theta = np.linalg.solve(self.phi, self.s) + self.prior_mean
+        return self.theta
 
     def state(self) -> dict:
         return {"phi": self.phi.copy(), "s": self.s.copy(), "theta": self.theta.copy()}
@@ -80,12 +75,6 @@ class RecursiveLeastSquares:
 
     def load_state(self, state: dict) -> None:
         self.phi, self.s, self.theta = self.checked_state(state)
-
-
-def solve_all(filters) -> None:
-    """θ = Φ⁻¹ S + θ̄ (5-16) of every filter."""
-    for f in filters:
-        f.theta = np.linalg.solve(f.phi, f.s) + f.prior_mean
 
 
 class BiasProfileFilter:
@@ -127,21 +116,19 @@ class BiasProfileFilter:
         bounds = np.searchsorted(anchor[order], np.arange(self.n_anchors + 1))
         regressors = self.parametrization.regressors(eta[order])   # (M, N_b), once for every anchor
         error = error[order]
-        rows = [slice(bounds[a], bounds[a + 1]) for a in range(self.n_anchors)]
-        for a, sel in enumerate(rows):
-            self.mean[a].accumulate(regressors[sel], error[sel])
-        solve_all(self.mean)
         if squared_residual is not None:
             squared_residual = np.asarray(squared_residual, dtype=np.float64)[order]
-        for a, sel in enumerate(rows):
+        for a in range(self.n_anchors):
+            sel = slice(bounds[a], bounds[a + 1])
             H = regressors[sel]
+            e = error[sel]
+            theta_mean = self.mean[a].update(H, e)
             if squared_residual is None:
-                residual = error[sel] - H @ self.mean[a].theta
+                residual = e - H @ theta_mean
                 target = residual * residual  # (5-17), (5-18)
             else:
                 target = squared_residual[sel]
-            self.var[a].accumulate(H, target)
-        solve_all(self.var)
+            self.var[a].update(H, target)
         self.iterations += 1
         return self.profiles()
 
