@@ -1,10 +1,13 @@
 """Benchmark: closed-loop simulation speed (simulated seconds per wall second).
 
-Flies setup A with the local frameworks and prints the real-time ratio and the share of wall
-time spent in the dynamics + sensors (sim), the online estimator, the controller and the
-logger, plus the machine it ran on. Not a test: it asserts nothing.
+Flies setup A with the local frameworks, each twice in the same sitting: with the Python periods
+(``SimulatorSource.compiled = False``: the simulator's ``next_step`` and the runner's ``step``,
+the reference) and with the compiled closed loop (``uwb_ibe.fast_loop``, the default), and prints
+the real-time ratio of each, the speed-up, and the share of wall time spent in the dynamics +
+sensors (sim), the online estimator, the controller, the lap log and the compiled blocks, plus the
+machine it ran on. Not a test: it asserts nothing.
 
-    .venv/bin/python benchmarks/closed_loop.py [--laps 10] [--setup A] [--frameworks base,oracle,truth]
+    .venv/bin/python -m benchmarks.closed_loop [--laps 10] [--setup A] [--frameworks base,oracle,truth]
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ import sys
 
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly
+from uwb_ibe.sim_source import SimulatorSource
 
 
 def machine() -> str:
@@ -57,15 +61,22 @@ def main(argv=None):
     print(f"machine: {machine()}; a 10M-step Python loop takes {python_speed():.2f} s")
     print(f"setup {args.setup}, {args.laps} laps, seed {args.seed}, one process (one core)")
     fly(scenario, "base", 1, args.seed)  # warm-up: the compiled kernels built (first run) or loaded from cache
-    print(f"{'framework':10s} {'sim s':>8s} {'wall s':>8s} {'ratio':>7s}   share: sim  estimator  controller  logger  other")
+    print(f"{'framework':10s} {'periods':9s} {'sim s':>7s} {'wall s':>7s} {'ratio':>7s}   "
+          "share: sim  estimator  controller  logger  compiled  other")
     for fw in args.frameworks.split(","):
-        r = fly(scenario, fw, args.laps, args.seed)
-        t = r.timing
-        other = r.wall_time_s - sum(t.values())
-        share = [t["dynamics_and_sensors"], t["estimator"], t["controller"], t["logger"], other]
-        print(f"{fw:10s} {r.sim_time_s:8.1f} {r.wall_time_s:8.2f} {r.sim_time_s / r.wall_time_s:6.1f}x   "
-              + "  ".join(f"{100 * x / r.wall_time_s:4.0f}%" for x in share), flush=True)
-
+        ratios = []
+        for compiled in (False, True):
+            SimulatorSource.compiled = compiled
+            r = fly(scenario, fw, args.laps, args.seed)
+            t = r.timing
+            parts = [t["dynamics_and_sensors"], t["estimator"], t["controller"], t["logger"], t.get("compiled", 0.0)]
+            share = parts + [r.wall_time_s - sum(parts)]
+            ratios.append(r.sim_time_s / r.wall_time_s)
+            print(f"{fw:10s} {'compiled' if compiled else 'python':9s} {r.sim_time_s:7.1f} {r.wall_time_s:7.2f} "
+                  f"{ratios[-1]:6.1f}x   " + "  ".join(f"{100 * x / r.wall_time_s:4.0f}%" for x in share), flush=True)
+        print(f"{fw:10s} python -> compiled: {ratios[0]:.1f}x -> {ratios[1]:.1f}x real time "
+              f"({ratios[1] / ratios[0]:.1f} times faster)", flush=True)
+    SimulatorSource.compiled = True
 
 if __name__ == "__main__":
     sys.exit(main())

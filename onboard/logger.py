@@ -55,6 +55,28 @@ class IterationLogger:
         self._tv.append(v)
         self._tq.append(q)
 
+    def add_block(self, imu_time, accel, gyro, baro, ranges, range_anchor, estimates, truth):
+        """Many periods at once, as the ``add_*`` calls of each would add them: imu_time (n,) s,
+        accel, gyro (n, 3); baro (m, 2) time s, altitude m; ranges (r, 3) time s, range m, line of
+        sight (1/0) with range_anchor (r,); estimates (k, 17) time s, p (3), v (3), R (9, row
+        major), η m; truth (k, 10) p, v, q — or None."""
+        self.add_imu(imu_time, accel, gyro)
+        self._baro_t.extend(baro[:, 0].tolist())
+        self._baro.extend(baro[:, 1].tolist())
+        self._rt.extend(ranges[:, 0].tolist())
+        self._ra.extend(range_anchor.tolist())
+        self._r.extend(ranges[:, 1].tolist())
+        self._rlos.extend((ranges[:, 2] != 0.0).tolist())
+        self._et.extend(estimates[:, 0].tolist())
+        self._ep.extend(estimates[:, 1:4])
+        self._ev.extend(estimates[:, 4:7])
+        self._eR.extend(estimates[:, 7:16].reshape(-1, 3, 3))
+        self._eeta.extend(estimates[:, 16].tolist())
+        if truth is not None:
+            self._tp.extend(truth[:, 0:3])
+            self._tv.extend(truth[:, 3:6])
+            self._tq.extend(truth[:, 6:10])
+
     def __len__(self):
         return len(self._et)
 

@@ -13,7 +13,14 @@
 
 It takes its parts instead of building them: ``run(source, laps)`` with any sensor source
 (``onboard.sources``: the simulator through the CLI's wiring, a recorded flight, a real vehicle's
-drivers). Evaluation against ground truth is not the vehicle's job: ``on_lap_log`` hands each
+drivers). A source may also offer ``advance(runner, command, steps, lap_start)``: fly whole
+periods of this runner itself — its sensors and ``step``'s arithmetic, the state left in the
+runner's objects as ``step`` would leave it — returning after a lap's last period (finished or
+timed out) and after any period at which the sanity check (``_check_sane``, when the count of
+periods, ``steps`` before the call, reaches a multiple of DIVERGENCE_CHECK_STEPS) fails; it
+returns (periods, time s, last ControlCommand, lap finished, truth), or None where it cannot
+now; the runner then calls ``next_step`` and ``step`` as for any source. The simulator's compiled closed loop does
+(``uwb_ibe.fast_loop``; its test flies both ways and compares the flights bit for bit). Evaluation against ground truth is not the vehicle's job: ``on_lap_log`` hands each
 finished lap's log to whoever evaluates it.
 """
 from __future__ import annotations
@@ -345,7 +352,22 @@ class VehicleRunner:
         last_wall = wall0
         t = 0.0
         rows = result.iterations
+        advance = None if self.realtime else getattr(source, "advance", None)
         while len(rows) < laps:
+            if advance is not None and cmd is not None:
+                t_src = _time.perf_counter()
+                block = advance(self, cmd, steps, lap_start)
+                if block is not None:
+                    self.timing["compiled"] = self.timing.get("compiled", 0.0) + _time.perf_counter() - t_src
+                if block is not None and block[0]:
+                    k, t, cmd, finished, truth = block
+                    steps += k
+                    if steps % DIVERGENCE_CHECK_STEPS == 0:
+                        self._check_sane(len(rows) + 1, t, truth)
+                    if finished or t - lap_start > self.lap_timeout_s:
+                        self._end_lap(rows, t - lap_start, finished, on_lap_log, on_lap, sent_at, lap_worst)
+                        lap_start = t
+                    continue
             if self.realtime:
                 got = link.poll()
                 if got is not None:
@@ -437,7 +459,8 @@ class VehicleRunner:
         bad_truth = truth is not None and float(np.abs(truth[0]).max()) > MAX_DISTANCE_M
         why = ""
         if not (bad_estimate or bad_truth):
-            off_path = float(np.linalg.norm(p - self.path.position(self.estimator.eta)[0]))
+            dx, dy, dz = (p - self.path.position_at(self.estimator.eta)).tolist()
+            off_path = math.sqrt(dx * dx + dy * dy + dz * dz)
             far = self._far
             if off_path > MAX_PATH_DEVIATION_M:
                 why = f": the estimate is {off_path:.1f} m from the path"

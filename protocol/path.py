@@ -13,6 +13,7 @@ Conventions: positions in metres, (M, 3) arrays; η ∈ [0, L) in metres, L = ``
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from math import factorial
 
 import numpy as np
@@ -169,6 +170,15 @@ class ReferencePath:
         eta = np.atleast_1d(np.asarray(eta, dtype=np.float64))
         return self._eval(self._u_from_eta(eta), 0)
 
+    def position_at(self, eta: float) -> np.ndarray:
+        """σ at ONE path variable (m) → (3,) m: ``position`` on scalars, compiled
+        (``position_one``), the same arithmetic bit for bit (the runner's sanity check asks for
+        one point every 20 periods, where numpy's per-call cost is most of the answer)."""
+        out = np.empty(3)
+        position_one(self._ueta_coef, self._ueta_x, self._coef, self._u_breaks, self._u_period, self.length,
+                     float(eta), out)
+        return out
+
     def frame_at(self, eta: float) -> np.ndarray:
         """Frenet–Serret frame at one path variable, fast: (12,) = [t, n, b, κn] linearly
         interpolated between the two neighbouring samples (not renormalised: the samples are
@@ -316,6 +326,32 @@ class ReferencePath:
 
 
 @njit(cache=True)
+def _piece(breaks, x, n_pieces):
+    """``clip(searchsorted(breaks, x, side="right") − 1, 0, n_pieces − 1)`` of one x."""
+    i = np.searchsorted(breaks, x, side="right") - 1
+    return min(max(i, 0), n_pieces - 1)
+
+
+@njit(cache=True)
+def position_one(ueta_coef, ueta_x, coef, breaks, u_period, length, eta, out):
+    """``ReferencePath.position`` of one η (m) into out (3,) m: the chord parameter u(η) from
+    the cubic Hermite pieces ueta_coef (4, P') on ueta_x, then σ(u) from the quintic pieces coef
+    (6, P, 3) on breaks (Horner, as ``ReferencePath._eval``)."""
+    e = eta % length
+    j = _piece(ueta_x, e, ueta_coef.shape[1])
+    d = e - ueta_x[j]
+    u = ((ueta_coef[0, j] * d + ueta_coef[1, j]) * d + ueta_coef[2, j]) * d + ueta_coef[3, j]
+    u = u % u_period
+    i = _piece(breaks, u, coef.shape[1])
+    x = u - breaks[i]
+    for k in range(3):
+        acc = 0.0
+        for m in range(coef.shape[0] - 1, -1, -1):
+            acc = acc * x + coef[m, i, k]
+        out[k] = acc
+
+
+@njit(cache=True)
 def eval_quintic(coef, breaks, u, piece, out):
     """σ, σ', σ'' (out[0], out[1], out[2], each (M, 3)) of the quintic pieces coef (6, P, 3)
     (coefficients of x⁰…x⁵, x = u − breaks[piece]) at u (M,) in the pieces piece (M,), by Horner."""
@@ -374,6 +410,19 @@ def track_local(table, h, length, px, py, pz, eta_guess, out):
 
 
 @njit(cache=True)
+def _nearest_sample(padded_points, padded_sq, n, pad, lo, half, px, py, pz):
+    """Index (into the S samples) of the sample of least distance to (px, py, pz) among the
+    2 half + 1 padded samples from ``lo`` (distances as ‖g‖² − 2 p·g: the same order)."""
+    best, best_k = np.inf, 0
+    for k in range(2 * half + 1):
+        c = lo + k
+        d2 = padded_sq[c] - 2.0 * (px * padded_points[c, 0] + py * padded_points[c, 1] + pz * padded_points[c, 2])
+        if d2 < best:
+            best, best_k = d2, k
+    return (best_k + lo - pad) % n
+
+
+@njit(cache=True)
 def local_path_variable(padded_points, padded_sq, table, pad, half, step, length, points, eta_guess, out):
     """``ReferencePath.closest(points, eta_guess, window).eta`` for a scalar guess: for each point
     (M, 3) the sample of least distance within ±half samples of the guess's (searched in the
@@ -385,15 +434,35 @@ def local_path_variable(padded_points, padded_sq, table, pad, half, step, length
     lo = centre + pad - half
     for m in range(points.shape[0]):
         px, py, pz = points[m, 0], points[m, 1], points[m, 2]
-        best, best_k = np.inf, 0
-        for k in range(2 * half + 1):
-            c = lo + k
-            d2 = padded_sq[c] - 2.0 * (px * padded_points[c, 0] + py * padded_points[c, 1] + pz * padded_points[c, 2])
-            if d2 < best:
-                best, best_k = d2, k
-        i = (best_k + lo - pad) % n
+        i = _nearest_sample(padded_points, padded_sq, n, pad, lo, half, px, py, pz)
         rx, ry, rz = px - table[i, 0], py - table[i, 1], pz - table[i, 2]
         delta = (rx * table[i, 3] + ry * table[i, 4] + rz * table[i, 5]) / max(
             1.0 - (rx * table[i, 6] + ry * table[i, 7] + rz * table[i, 8]), 0.1)
         delta = min(max(delta, -step), step)
         out[m] = (table[i, 9] + delta) % length
+
+
+@njit(cache=True)
+def closest_local_one(padded_points, padded_sq, table, pad, half, step, length, px, py, pz, eta_guess, out):
+    """``ReferencePath.closest(point, eta_guess, window)`` of ONE point on scalars (the fallback
+    of ``track`` in the compiled closed loop, ``uwb_ibe.fast_loop``): the nearest sample within
+    ±half samples, one Newton step of the local model clipped to ±step; out (7,) = (η m,
+    p − foot (3,) m, unit tangent (3,)). The same arithmetic as ``closest`` but for the distance
+    sums (a loop here, a matrix product there: equal to rounding)."""
+    n = table.shape[0]
+    centre = int((eta_guess % length) / step) % n
+    i = _nearest_sample(padded_points, padded_sq, n, pad, centre + pad - half, half, px, py, pz)
+    gx, gy, gz = table[i, 0], table[i, 1], table[i, 2]
+    tx, ty, tz = table[i, 3], table[i, 4], table[i, 5]
+    kx, ky, kz = table[i, 6], table[i, 7], table[i, 8]
+    rx, ry, rz = px - gx, py - gy, pz - gz
+    delta = (rx * tx + ry * ty + rz * tz) / max(1.0 - (rx * kx + ry * ky + rz * kz), 0.1)
+    delta = min(max(delta, -step), step)
+    fx = gx + delta * (tx + 0.5 * delta * kx)
+    fy = gy + delta * (ty + 0.5 * delta * ky)
+    fz = gz + delta * (tz + 0.5 * delta * kz)
+    ux, uy, uz = tx + delta * kx, ty + delta * ky, tz + delta * kz
+    un = math.sqrt(ux * ux + uy * uy + uz * uz)
+    out[0] = (table[i, 9] + delta) % length
+    out[1], out[2], out[3] = px - fx, py - fy, pz - fz
+    out[4], out[5], out[6] = ux / un, uy / un, uz / un

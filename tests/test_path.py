@@ -311,3 +311,13 @@ def test_bad_waypoints_raise(make):
     ReferencePath(_square())  # the good one builds
     with pytest.raises(ValueError):
         ReferencePath(make(_square()))
+
+
+def test_position_at_is_position_bit_for_bit(path):
+    """The compiled one-point σ(η) of the runner's sanity check against ``position``: the same
+    numbers, including η outside [0, L) and at the seam."""
+    rng = np.random.default_rng(12)
+    eta = np.concatenate([rng.uniform(-2 * path.length, 3 * path.length, 500),
+                          [0.0, path.length, -1e-12, path.length - 1e-13]])
+    got = np.array([path.position_at(e) for e in eta])
+    assert np.array_equal(got, path.position(eta))

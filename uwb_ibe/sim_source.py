@@ -27,6 +27,10 @@ class SimulatorSource:
     that controls on the true state; it costs a few µs a period otherwise spent for nothing).
     """
 
+    #: fly whole blocks of periods compiled (``uwb_ibe.fast_loop``) where they can be; False: every
+    #: period through ``next_step`` and the runner's ``step`` (the reference the compiled loop is tested against)
+    compiled = True
+
     def __init__(self, world, realtime: bool = False, duration_s: float | None = None, truth_rotation: bool = False):
         self.world = world
         self.truth_rotation = bool(truth_rotation)
@@ -34,6 +38,22 @@ class SimulatorSource:
         self.duration_s = duration_s
         self._wall0 = None
         self._zero_rate = np.zeros(3)
+        self._fast = None
+
+    def advance(self, runner, command, steps: int, lap_start: float):
+        """The runner's periods compiled (``onboard.runner``'s source contract, ``uwb_ibe.fast_loop``):
+        None where they cannot be (``fast_loop.supported``), or in realtime."""
+        if not self.compiled or self.realtime:
+            return None
+        from uwb_ibe.fast_loop import LAP_FINISHED, FastLoop
+
+        if self._fast is None or self._fast.runner is not runner:
+            self._fast = FastLoop(self.world, runner)
+        block = self._fast.advance(command, steps, lap_start, self.duration_s)
+        if block is None:
+            return None
+        steps, t, command, status, truth = block
+        return steps, t, command, status == LAP_FINISHED, truth
 
     def next_step(self, command=None) -> SensorStep | None:
         world = self.world

@@ -1,0 +1,115 @@
+"""The compiled closed loop (uwb_ibe.fast_loop) against the Python periods it replaces
+(SimulatorSource.next_step + VehicleRunner.step, the reference): the same flight bit for bit —
+every lap log array and every metrics row — with and without θ, controlled on the estimate or on
+the truth, the two alternating block by block, and the same divergence with the same message."""
+import numpy as np
+import pytest
+
+import uwb_ibe.flight as flight
+from onboard.runner import FlightDiverged
+from protocol.path import ReferencePath, closest_local_one
+from sim.scenario import load_scenario
+from sim.world import World
+from uwb_ibe import fast_loop
+from uwb_ibe.sim_source import SimulatorSource
+
+SCENARIO = load_scenario("A")
+
+
+def _fly(monkeypatch, compiled, framework, laps, seed=0):
+    monkeypatch.setattr(SimulatorSource, "compiled", compiled)
+    return flight.fly(SCENARIO, framework, laps, seed, keep_logs=True)
+
+
+def _assert_same_flight(a, b):
+    assert len(a.logs) == len(b.logs) and a.iterations == b.iterations
+    for la, lb in zip(a.logs, b.logs):
+        assert la.keys() == lb.keys()
+        for key in la:
+            assert la[key].dtype == lb[key].dtype and np.array_equal(la[key], lb[key]), key
+    assert a.sim_time_s == b.sim_time_s
+
+
+@pytest.mark.parametrize("framework, laps", [("base", 2), ("oracle", 1), ("truth", 1)])
+def test_the_compiled_flight_is_the_python_flight_bit_for_bit(monkeypatch, framework, laps):
+    reference = _fly(monkeypatch, False, framework, laps)
+    compiled = _fly(monkeypatch, True, framework, laps)
+    assert compiled.timing["compiled"] > 0 and reference.timing.get("compiled", 0.0) == 0.0
+    _assert_same_flight(reference, compiled)
+
+
+def test_python_and_compiled_periods_alternate_without_a_trace(monkeypatch):
+    """Blocks of 1–37 compiled periods between Python periods: the state each leaves in the
+    objects is the state the other starts from."""
+    sizes = iter(np.random.default_rng(5).integers(1, 38, 10_000).tolist())
+    advance = fast_loop.FastLoop.advance
+    calls = {"compiled": 0, "refused": 0}
+
+    def every_other(self, command, steps, lap_start, duration_s, max_steps=fast_loop.BLOCK_STEPS):
+        if next(sizes) % 3 == 0:
+            calls["refused"] += 1
+            return None  # this period through next_step + step
+        calls["compiled"] += 1
+        return advance(self, command, steps, lap_start, duration_s, max_steps=next(sizes))
+
+    reference = _fly(monkeypatch, False, "oracle", 1, seed=2)
+    monkeypatch.setattr(fast_loop.FastLoop, "advance", every_other)
+    mixed = _fly(monkeypatch, True, "oracle", 1, seed=2)
+    assert calls["compiled"] > 30 and calls["refused"] > 30
+    _assert_same_flight(reference, mixed)
+
+
+@pytest.mark.parametrize("scale, reason, when", [(1.5, "50 of the last 50 ranges disagree", "t = 0.30 s"),
+                                                (3.0, "m from the path", "t = 0.10 s")])
+def test_a_diverging_flight_stops_at_the_same_period_with_the_same_message(monkeypatch, scale, reason, when):
+    """An estimator that believes the anchors are 1.5× (3×) as far from the origin as they are
+    fails the runner's innovation check (its path check) at the same period, compiled or not."""
+    make = flight.make_estimator
+
+    def misplaced(*args, **kw):
+        est = make(*args, **kw)
+        est.anchors = est.anchors * scale
+        return est
+
+    monkeypatch.setattr(flight, "make_estimator", misplaced)
+    messages = []
+    for compiled in (False, True):
+        monkeypatch.setattr(SimulatorSource, "compiled", compiled)
+        with pytest.raises(FlightDiverged, match=reason) as info:
+            flight.fly(SCENARIO, "base", 1, 0)
+        messages.append(str(info.value))
+    assert messages[0] == messages[1] and when in messages[0]
+
+
+def test_the_compiled_fallback_of_track_is_closest():
+    """``protocol.path.closest_local_one`` (the compiled loop's fallback of ``track``) against ``closest`` with a ±0.5
+    m window, on points near the path and guesses up to 0.45 m off."""
+    path = ReferencePath(SCENARIO.waypoints)
+    rng = np.random.default_rng(11)
+    eta = rng.uniform(0.0, path.length, 300)
+    pts = path.position(eta) + rng.uniform(-0.3, 0.3, (300, 3))
+    guess = eta + rng.uniform(-0.45, 0.45, 300)
+    half = min(int(np.ceil(0.5 / path._grid_step_eta)), path._pad)
+    out = np.empty(7)
+    for p, g in zip(pts, guess):
+        cp = path.closest(p, eta_guess=g, window=0.5)
+        closest_local_one(path._padded_points, path._padded_sq, path._grid_table, path._pad, half,
+                                    path._grid_step_eta, path.length, p[0], p[1], p[2], g, out)
+        assert abs(out[0] - cp.eta[0]) < 1e-12
+        np.testing.assert_allclose(out[1:4], cp.offset[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(out[4:7], cp.tangent[0], rtol=0, atol=1e-12)
+
+
+def test_what_the_compiled_loop_does_not_fly_is_said_and_flown_in_python(monkeypatch):
+    real = load_scenario("A-real")
+    path = ReferencePath(real.waypoints)
+    world = World(real, path, 0)
+    est = flight.make_estimator("base", path, real.anchor_positions, flight.estimator_config_for(real), world.position)
+    from onboard.runner import VehicleRunner
+    runner = VehicleRunner(path, est)
+    assert "error models" in fast_loop.supported(world, runner)
+    world_a = World(SCENARIO, ReferencePath(SCENARIO.waypoints), 0)
+    sbe = flight.make_estimator("sbe", path, SCENARIO.anchor_positions, flight.estimator_config_for(SCENARIO),
+                                world_a.position, **flight.SBE_SIM_TUNING)
+    assert "estimator" in fast_loop.supported(world_a, VehicleRunner(path, sbe, framework="sbe"))
+    assert fast_loop.supported(world_a, VehicleRunner(path, est)) == ""
