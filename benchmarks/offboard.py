@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from benchmarks.closed_loop import machine
+from benchmarks.closed_loop import machine, python_speed
 from offboard.frameworks import warm_up
 from offboard.session import Session
 from protocol.path import ReferencePath
@@ -36,7 +36,7 @@ def main(argv=None):
     sc = load_scenario("A")
     length = ReferencePath(sc.waypoints).length
     sc = dataclasses.replace(sc, reference_speed=length / args.lap_seconds)
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; a 10M-step Python loop takes {python_speed():.2f} s")
     print(f"setup A at {sc.reference_speed:.3f} m/s (a {args.lap_seconds:.0f} s lap), framework {args.framework}, "
           f"{args.laps} laps")
     res = fly(sc, "base", args.laps, args.seed, keep_logs=True)
