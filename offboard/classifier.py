@@ -51,7 +51,7 @@ from itertools import combinations
 from math import comb
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 __all__ = ["Classification", "classify_reliable", "subsequence_mid_times", "combination_table"]
 
@@ -304,7 +304,7 @@ def _problem_cost(px, py, pz, ax, ay, az, zk, j, wu, wb, yb):
     return wu * c + wb * (pz - yb) ** 2
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iterations, step_tol):
     """``_gauss_newton``'s iterations, one problem at a time (compiled): the same modified Newton
     step (its shift from the smallest eigenvalue, computed only where H − 1e-3·tr(N)·I is not
@@ -315,7 +315,7 @@ def _newton_kernel(ax, ay, az, zk, wu, wb, yb, px, py, pz, cost, last, iteration
     (one problem's data contiguous); px, py, pz (P,) the start, updated in place; cost, last (P,)
     out: the final cost and the last accepted step."""
     n = ax.shape[1]
-    for j in prange(ax.shape[0]):  # independent problems: the threads change no number
+    for j in range(ax.shape[0]):
         qx, qy, qz = px[j], py[j], pz[j]
         cj = _problem_cost(qx, qy, qz, ax, ay, az, zk, j, wu, wb[j], yb[j])
         moved = 0.0
