@@ -2,7 +2,8 @@
 
 Flies setup A with the local frameworks, each twice in the same sitting: with the Python periods
 (``SimulatorSource.compiled = False``: the simulator's ``next_step`` and the runner's ``step``,
-the reference) and with the compiled closed loop (``uwb_ibe.fast_loop``, the default), and prints
+the reference; and the SBE's numpy steps, ``SequentialBiasEstimator.compiled = False``) and with
+the compiled closed loop (``uwb_ibe.fast_loop``) and SBE kernels (the defaults), and prints
 the real-time ratio of each, the speed-up, and the share of wall time spent in the dynamics +
 sensors (sim), the online estimator, the controller, the lap log and the compiled blocks, plus the
 machine it ran on. Not a test: it asserts nothing.
@@ -18,6 +19,7 @@ import sys
 
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly
+from onboard.sbe import SequentialBiasEstimator
 from uwb_ibe.sim_source import SimulatorSource
 
 
@@ -60,13 +62,14 @@ def main(argv=None):
     scenario = load_scenario(args.setup)
     print(f"machine: {machine()}; a 10M-step Python loop takes {python_speed():.2f} s")
     print(f"setup {args.setup}, {args.laps} laps, seed {args.seed}, one process (one core)")
-    fly(scenario, "base", 1, args.seed)  # warm-up: the compiled kernels built (first run) or loaded from cache
+    for fw in args.frameworks.split(","):  # warm-up: the compiled kernels built (first run) or loaded from cache
+        fly(scenario, fw, 1, args.seed)
     print(f"{'framework':10s} {'periods':9s} {'sim s':>7s} {'wall s':>7s} {'ratio':>7s}   "
           "share: sim  estimator  controller  logger  compiled  other")
     for fw in args.frameworks.split(","):
         ratios = []
         for compiled in (False, True):
-            SimulatorSource.compiled = compiled
+            SimulatorSource.compiled = SequentialBiasEstimator.compiled = compiled
             r = fly(scenario, fw, args.laps, args.seed)
             t = r.timing
             parts = [t["dynamics_and_sensors"], t["estimator"], t["controller"], t["logger"], t.get("compiled", 0.0)]
@@ -76,7 +79,7 @@ def main(argv=None):
                   f"{ratios[-1]:6.1f}x   " + "  ".join(f"{100 * x / r.wall_time_s:4.0f}%" for x in share), flush=True)
         print(f"{fw:10s} python -> compiled: {ratios[0]:.1f}x -> {ratios[1]:.1f}x real time "
               f"({ratios[1] / ratios[0]:.1f} times faster)", flush=True)
-    SimulatorSource.compiled = True
+    SimulatorSource.compiled = SequentialBiasEstimator.compiled = True
 
 if __name__ == "__main__":
     sys.exit(main())

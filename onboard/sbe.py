@@ -52,11 +52,13 @@ sets are offered (``sigma_points``):
   is the marginal simplex (also checked by brute force in the tests). Its points lie at ≈ √k σ
   instead of up to √n σ.
 
-Performance (measured on this machine, one core, timeit loops of predict + one range update,
-A = 7): N_b = 11 (n = 86) predict ≈ 21 µs, predict + range update ≈ 105–115 µs, of which
-≈ 45 µs is ``ReferencePath.closest`` for the 15 sigma points' η; N_b = 3 ≈ 95 µs; N_b = 1
-≈ 47 µs (no path lookup: h(η) = 1). OnlineEstimator on the same loop: ≈ 52 µs. The barometer
-update on the full 86×86 P̃ costs ≈ 20 µs (50 Hz).
+Performance: ``predict`` and ``update_range`` are compiled (numba: ``augmented_predict``,
+``augmented_range_update``; the numpy code stays as ``_predict_reference`` and
+``_update_range_reference``, which tests/test_sbe.py checks the kernels against, step by step, and
+both against the brute force). ``python -m benchmarks.closed_loop --laps 3 --frameworks
+sbe,sbe-3,sbe-const`` printed 14.6 → 27.4 ×, 17.2 → 22.2 × and 14.8 → 28.6 × real time (numpy →
+compiled, this 2-core machine; the runner's Python periods are the rest); a one-lap ``sbe``
+flight's MAE of p, v and ξ moved by 7 × 10⁻¹³ (relative).
 """
 from __future__ import annotations
 
@@ -66,10 +68,14 @@ import numpy as np
 from filterpy.kalman import SimplexSigmaPoints
 from scipy.linalg import blas, lapack
 
-from onboard.estimator import EstimatorConfig, OnlineEstimator
-from protocol.bias import BiasProfiles, Fourier
+from numba import njit
 
-__all__ = ["SequentialBiasEstimator", "SBE_FRAMEWORKS", "make_sbe", "simplex_marginal_set"]
+from onboard.estimator import EstimatorConfig, OnlineEstimator, predict_state
+from protocol.bias import BiasProfiles, Fourier
+from protocol.path import local_path_variable
+
+__all__ = ["SequentialBiasEstimator", "SBE_FRAMEWORKS", "make_sbe", "simplex_marginal_set", "augmented_predict",
+           "augmented_range_update"]
 
 #: framework name → SequentialBiasEstimator keyword arguments (4-1-1, F-4; the registry entries are in protocol/frameworks.py)
 SBE_FRAMEWORKS = {
@@ -143,6 +149,9 @@ class SequentialBiasEstimator(OnlineEstimator):
     counters ``n_range_updates``, ``n_rejected``.
     """
 
+    #: predict and update_range compiled (numba); False: their numpy code, the reference
+    compiled = True
+
     def __init__(self, path, anchor_positions, config: EstimatorConfig | None = None,
                  position=None, velocity=None, attitude=None, eta: float | None = None, *,
                  n_basis: int = 11, uwb_noise: float = 0.08, bias_process_std: float = 4e-6,
@@ -181,6 +190,8 @@ class SequentialBiasEstimator(OnlineEstimator):
         s_idx = np.array([np.r_[0:3, 9 + a * nb: 9 + (a + 1) * nb] for a in range(A)])
         self._ss_flat = s_idx[:, :, None] * n + s_idx[:, None, :]
         self._s_buf = np.empty(k)
+        self._is_cos = np.ascontiguousarray(self.parametrization._is_cos, dtype=np.bool_)
+        self._half = min(int(np.ceil(self.eta_window / path._grid_step_eta)), path._pad)
         self.last_innovation = math.nan
         self.last_innovation_var = math.nan
         self.last_rejected = False
@@ -203,8 +214,21 @@ class SequentialBiasEstimator(OnlineEstimator):
     def predict(self, acc, gyro, dt: float):
         """(3-2) + (4-1) over dt (s): acc (3,) m/s² mean specific force (body), gyro (3,) rad/s.
 
-        The parent predicts (p, v, R) and P̃_xx (9, 9); F (the parent's ``_F`` of this step) then
-        propagates the cross block, P̃_xθ ← F P̃_xθ, and P̃_θθ gains Σbias on its diagonal."""
+        The parent's prediction of (p, v, R) and P̃_xx (9, 9) (``predict_state``); F (its
+        Jacobian of this step) then propagates the cross block, P̃_xθ ← F P̃_xθ, and P̃_θθ gains
+        Σbias on its diagonal (``augmented_predict``, compiled; ``compiled = False``: the numpy
+        code of ``_predict_reference``)."""
+        if not self.compiled:
+            return self._predict_reference(acc, gyro, dt)
+        Pt = self.P
+        p, v, R, Pxx = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((9, 9))
+        predict_state(self.p, self.v, self.R, np.ascontiguousarray(Pt[:9, :9]), np.asarray(acc, dtype=np.float64),
+                      np.asarray(gyro, dtype=np.float64), float(dt), self._process_noise(dt), self._F, p, v, R, Pxx)
+        self.p, self.v, self.R = p, v, R
+        augmented_predict(Pt, Pxx, self._F, self.bias_process_std ** 2)
+
+    def _predict_reference(self, acc, gyro, dt: float):
+        """``predict`` in numpy: the parent's ``predict`` on the 9 × 9 block, F P̃_xθ by BLAS."""
         Pt = self.P
         self.P = Pt[:9, :9]
         try:
@@ -236,7 +260,35 @@ class SequentialBiasEstimator(OnlineEstimator):
         """Simplex-UKF update (4-3)–(4-5), (3-9) with the range z (m) of anchor index ``anchor``.
 
         Returns the innovation z − ȳ (m), or NaN if the Mahalanobis gate rejected the range (the
-        state is then unchanged; ``last_innovation`` still holds z − ȳ)."""
+        state is then unchanged; ``last_innovation`` still holds z − ȳ). Compiled
+        (``augmented_range_update``); ``compiled = False``, or a P̃_ss that the kernel finds not
+        positive definite: the numpy code of ``_update_range_reference`` (which symmetrises and
+        retries)."""
+        if not self.compiled:
+            return self._update_range_reference(anchor, z)
+        a = int(anchor)
+        path = self.path
+        dx = np.empty(self.n_states)
+        status, innovation, P_y = augmented_range_update(
+            self.P, self.p, self.theta, a, self.n_basis, self._Zt, self._w, self.anchors[a], float(z),
+            self.uwb_noise ** 2, 0.0 if self.mahalanobis_gate is None else self.mahalanobis_gate,
+            self.parametrization._omega, self._is_cos, path._padded_points, path._padded_sq, path._grid_table,
+            path._pad, self._half, path._grid_step_eta, path.length, float(self.eta), dx)
+        if status == 2:
+            return self._update_range_reference(anchor, z)
+        self.last_innovation = innovation
+        self.last_innovation_var = P_y
+        if status == 1:
+            self.last_rejected = True
+            self.n_rejected += 1
+            return math.nan
+        self.last_rejected = False
+        self.n_range_updates += 1
+        self._apply(dx)
+        return innovation
+
+    def _update_range_reference(self, anchor: int, z: float) -> float:
+        """``update_range`` in numpy and LAPACK (dpotrf, dtrtrs, dger): the reference."""
         a = int(anchor)
         nb = self.n_basis
         P = self.P
@@ -289,6 +341,136 @@ class SequentialBiasEstimator(OnlineEstimator):
         # P̃ ← P̃ − K P̃_y Kᵀ, in place (rank-1 BLAS update on the F-ordered transpose view)
         self.P = blas.dger(-P_y, K, K, a=P.T, overwrite_a=1).T
         return innovation
+
+
+
+# ---------------------------------------------------------------------------------------- compiled
+@njit(cache=True)
+def augmented_predict(P, Pxx, F, bias_var):
+    """The augmented part of (4-1), in place on P̃ (n, n): P̃_xx ← Pxx (9, 9, the parent's
+    F P_xx Fᵀ + Q), P̃_xθ ← F P̃_xθ with F (9, 9) this step's Jacobian, P̃_θx ← its transpose,
+    and P̃_θθ += bias_var (Σbias, m² per step) on the diagonal."""
+    n = P.shape[0]
+    col = np.empty(9)
+    for i in range(9):
+        for j in range(9):
+            P[i, j] = Pxx[i, j]
+    for j in range(9, n):
+        for i in range(9):
+            acc = 0.0
+            for k in range(9):
+                acc += F[i, k] * P[k, j]
+            col[i] = acc
+        for i in range(9):
+            P[i, j] = col[i]
+            P[j, i] = col[i]
+        P[j, j] += bias_var
+
+
+@njit(cache=True)
+def augmented_range_update(P, p, theta, a, nb, Zt, w, anchor, z, uwb_var, gate, omega, is_cos,
+                           padded_points, padded_sq, table, pad, half, step, length, eta, dx):
+    """(4-2)–(4-5), (3-9) of ``SequentialBiasEstimator.update_range`` by the fast exact form of the
+    module doc, on scalars: the distinct sigma points s̄ + U z_j of s = (p, θ_a) (U upper
+    triangular, U Uᵀ = P̃_ss, by the Cholesky factor of the reversed P̃_ss), their η within the
+    window (``local_path_variable``), h = ‖p_a − p‖ + h(η)ᵀθ_a, the moments and the gain.
+
+    P (n, n) P̃, updated in place (P̃ − K P̃_y Kᵀ); p (3,) m; theta (A·N_b,) m; a the anchor,
+    nb N_b; Zt (k + 1, k) and w (k + 1,) the unit sigma set; anchor (3,) m; z m; uwb_var m²;
+    gate g or 0 (off); omega (N_b,) rad/m and is_cos (N_b,) the Fourier regressors (2-13); the
+    path's tables (``local_path_variable``), eta m the guess. dx (n,) ← K (z − ȳ).
+    Returns (status, z − ȳ, P̃_y): status 0 updated, 1 rejected by the gate (nothing changed),
+    2 P̃_ss not positive definite (nothing changed; the caller's reference path retries)."""
+    n = P.shape[0]
+    k = 3 + nb
+    lo = 9 + a * nb
+    idx = np.empty(k, dtype=np.int64)
+    for i in range(3):
+        idx[i] = i
+    for i in range(nb):
+        idx[3 + i] = lo + i
+    # L = chol(J P̃_ss J) (lower), U = J L J: M[i, j] = P̃_ss[k−1−i, k−1−j]
+    L = np.zeros((k, k))
+    for j in range(k):
+        s = P[idx[k - 1 - j], idx[k - 1 - j]]
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        if not s > 0.0:
+            return 2, 0.0, 0.0
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, k):
+            s = P[idx[k - 1 - i], idx[k - 1 - j]]
+            for m in range(j):
+                s -= L[i, m] * L[j, m]
+            L[i, j] = s / d
+    # sigma points s̄ + Zt U ᵀ, U[r, c] = L[k−1−r, k−1−c]
+    npts = Zt.shape[0]
+    sbar = np.empty(k)
+    for i in range(3):
+        sbar[i] = p[i]
+    for i in range(nb):
+        sbar[3 + i] = theta[a * nb + i]
+    pts = np.empty((npts, k))
+    for i in range(npts):
+        for r in range(k):
+            acc = 0.0
+            for c in range(r, k):  # U is upper triangular
+                acc += Zt[i, c] * L[k - 1 - r, k - 1 - c]
+            pts[i, r] = sbar[r] + acc
+    pos = np.ascontiguousarray(pts[:, :3])
+    y = np.empty(npts)
+    if nb == 1:
+        for i in range(npts):
+            d0, d1, d2 = anchor[0] - pos[i, 0], anchor[1] - pos[i, 1], anchor[2] - pos[i, 2]
+            y[i] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + pts[i, 3]
+    else:
+        etas = np.empty(npts)
+        local_path_variable(padded_points, padded_sq, table, pad, half, step, length, pos, eta, etas)
+        for i in range(npts):
+            b = 0.0
+            for j in range(nb):
+                phase = etas[i] * omega[j]
+                b += (math.cos(phase) if is_cos[j] else math.sin(phase)) * pts[i, 3 + j]
+            d0, d1, d2 = anchor[0] - pos[i, 0], anchor[1] - pos[i, 1], anchor[2] - pos[i, 2]
+            y[i] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + b
+    y_bar = 0.0
+    for i in range(npts):
+        y_bar += w[i] * y[i]
+    P_y = 0.0
+    wdy = np.empty(npts)
+    for i in range(npts):
+        wdy[i] = w[i] * (y[i] - y_bar)
+        P_y += wdy[i] * (y[i] - y_bar)
+    P_y += uwb_var
+    innovation = z - y_bar
+    if gate > 0.0 and innovation * innovation > gate * gate * P_y:
+        return 1, innovation, P_y
+    # a = Z wdy; Lᵀ (J v) = J a (back substitution); P̃_xy = P̃[:, s] v
+    av = np.empty(k)
+    for r in range(k):
+        acc = 0.0
+        for i in range(npts):
+            acc += Zt[i, r] * wdy[i]
+        av[r] = acc
+    u = np.empty(k)  # u = J v
+    for r in range(k - 1, -1, -1):
+        s = av[k - 1 - r]
+        for m in range(r + 1, k):
+            s -= L[m, r] * u[m]
+        u[r] = s / L[r, r]
+    K = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for c in range(k):
+            acc += P[i, idx[c]] * u[k - 1 - c]
+        K[i] = acc / P_y
+        dx[i] = K[i] * innovation
+    for i in range(n):
+        ki = P_y * K[i]
+        for j in range(n):
+            P[i, j] -= ki * K[j]
+    return 0, innovation, P_y
 
 
 def make_sbe(framework: str, path, anchors, config: EstimatorConfig | None = None, position=None,

@@ -157,9 +157,12 @@ def run_update(est, a, z):
 # ------------------------------------------------------------------ 1. range update vs brute force
 
 
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("mode,brute", [("augmented", brute_force_augmented), ("marginal", brute_force_marginal)])
 @pytest.mark.parametrize("nb,seed", [(1, 0), (3, 1), (11, 2), (11, 3)])
-def test_range_update_equals_full_state_brute_force(path, mode, brute, nb, seed):
+def test_range_update_equals_full_state_brute_force(path, mode, brute, nb, seed, compiled, monkeypatch):
+    """The compiled update and the numpy reference, each against the brute force."""
+    monkeypatch.setattr(SequentialBiasEstimator, "compiled", compiled)
     rng = np.random.default_rng(10 + seed)
     est = random_sbe(path, rng, nb, mode)
     a = int(rng.integers(0, len(ANCHORS)))
@@ -406,3 +409,37 @@ def test_make_sbe_frameworks(path):
         make_sbe("ribe", path, ANCHORS, None, p0)
     with pytest.raises(ValueError):
         SequentialBiasEstimator(path, ANCHORS, n_basis=4)  # Fourier needs an odd N_b
+
+
+@pytest.mark.parametrize("mode", ["augmented", "marginal"])
+@pytest.mark.parametrize("nb, gate", [(1, None), (1, 3.0), (3, None), (11, None), (11, 2.0)])
+def test_compiled_steps_follow_the_numpy_reference(path, mode, nb, gate):
+    """200 steps of predict, barometer and range updates (some gated) from the same random state,
+    compiled and numpy (``compiled = False``): the same states to rounding, the same rejections."""
+    rng = np.random.default_rng(40 + nb)
+    ests = []
+    for compiled in (True, False):
+        est = random_sbe(path, np.random.default_rng(7), nb, mode)
+        est.mahalanobis_gate = gate
+        est.compiled = compiled
+        ests.append(est)
+    rejected = 0
+    for step in range(200):
+        acc, gyro = rng.normal(0.0, 1.0, 3) + [0.0, 0.0, 9.81], rng.normal(0.0, 0.2, 3)
+        a = int(rng.integers(0, len(ANCHORS)))
+        z = float(np.linalg.norm(ANCHORS[a] - ests[0].p)) + rng.normal(0.0, 0.3) * (4.0 if step % 17 == 0 else 1.0)
+        altitude = float(ests[0].p[2]) + rng.normal(0.0, 0.1)
+        out = []
+        for est in ests:
+            est.predict(acc, gyro, 0.005)
+            if step % 4 == 0:
+                est.update_baro(altitude)
+            out.append(est.update_range(a, z))
+            est.eta = float(path.track(est.p, est.eta)[0])
+        c, r = ests
+        assert (math.isnan(out[0]) and math.isnan(out[1])) or abs(out[0] - out[1]) < 1e-9
+        rejected += int(c.last_rejected)
+        assert c.last_rejected == r.last_rejected and c.n_range_updates == r.n_range_updates
+        for key in ("p", "v", "R", "theta", "P"):
+            np.testing.assert_allclose(getattr(c, key), getattr(r, key), rtol=1e-9, atol=1e-12, err_msg=key)
+    assert (rejected > 0) == (gate is not None)
