@@ -261,9 +261,8 @@ class SequentialBiasEstimator(OnlineEstimator):
 
         Returns the innovation z − ȳ (m), or NaN if the Mahalanobis gate rejected the range (the
         state is then unchanged; ``last_innovation`` still holds z − ȳ). Compiled
-        (``augmented_range_update``); ``compiled = False``, or a P̃_ss that the kernel finds not
-        positive definite: the numpy code of ``_update_range_reference`` (which symmetrises and
-        retries)."""
+        (``augmented_range_update``); ``compiled = False``: the numpy code of
+        ``_update_range_reference``."""
         if not self.compiled:
             return self._update_range_reference(anchor, z)
         a = int(anchor)
@@ -275,7 +274,7 @@ class SequentialBiasEstimator(OnlineEstimator):
             self.parametrization._omega, self._is_cos, path._padded_points, path._padded_sq, path._grid_table,
             path._pad, self._half, path._grid_step_eta, path.length, float(self.eta), dx)
         if status == 2:
-            return self._update_range_reference(anchor, z)
+            raise np.linalg.LinAlgError(f"P̃_ss of anchor {a} is not positive definite")
         self.last_innovation = innovation
         self.last_innovation_var = P_y
         if status == 1:
@@ -368,6 +367,27 @@ def augmented_predict(P, Pxx, F, bias_var):
 
 
 @njit(cache=True)
+def _reversed_cholesky(P, idx, jitter, L):
+    """L (k, k) ← chol(J (P̃_ss + jitter I) J), lower, P̃_ss = P[idx][:, idx] (k = idx.size),
+    J the reversal: M[i, j] = P̃_ss[k−1−i, k−1−j]. False if a pivot is not positive."""
+    k = idx.shape[0]
+    for j in range(k):
+        s = P[idx[k - 1 - j], idx[k - 1 - j]] + jitter
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, k):
+            s = P[idx[k - 1 - i], idx[k - 1 - j]]
+            for m in range(j):
+                s -= L[i, m] * L[j, m]
+            L[i, j] = s / d
+    return True
+
+
+@njit(cache=True)
 def augmented_range_update(P, p, theta, a, nb, Zt, w, anchor, z, uwb_var, gate, omega, is_cos,
                            padded_points, padded_sq, table, pad, half, step, length, eta, dx):
     """(4-2)–(4-5), (3-9) of ``SequentialBiasEstimator.update_range`` by the fast exact form of the
@@ -379,8 +399,8 @@ def augmented_range_update(P, p, theta, a, nb, Zt, w, anchor, z, uwb_var, gate, 
     nb N_b; Zt (k + 1, k) and w (k + 1,) the unit sigma set; anchor (3,) m; z m; uwb_var m²;
     gate g or 0 (off); omega (N_b,) rad/m and is_cos (N_b,) the Fourier regressors (2-13); the
     path's tables (``local_path_variable``), eta m the guess. dx (n,) ← K (z − ȳ).
-    Returns (status, z − ȳ, P̃_y): status 0 updated, 1 rejected by the gate (nothing changed),
-    2 P̃_ss not positive definite (nothing changed; the caller's reference path retries)."""
+    Returns (status, z − ȳ, P̃_y): status 0 updated, 1 rejected by the gate (nothing changed
+    but P̃'s symmetry), 2 P̃_ss not positive definite even after the retry."""
     n = P.shape[0]
     k = 3 + nb
     lo = 9 + a * nb
@@ -389,21 +409,20 @@ def augmented_range_update(P, p, theta, a, nb, Zt, w, anchor, z, uwb_var, gate, 
         idx[i] = i
     for i in range(nb):
         idx[3 + i] = lo + i
-    # L = chol(J P̃_ss J) (lower), U = J L J: M[i, j] = P̃_ss[k−1−i, k−1−j]
+    # L = chol(J P̃_ss J) (lower), U = J L J; not positive definite (round-off): P̃ symmetrised and
+    # the factor retried with a tiny jitter, as the reference does
     L = np.zeros((k, k))
-    for j in range(k):
-        s = P[idx[k - 1 - j], idx[k - 1 - j]]
-        for m in range(j):
-            s -= L[j, m] * L[j, m]
-        if not s > 0.0:
+    if not _reversed_cholesky(P, idx, 0.0, L):
+        for i in range(n):
+            for j in range(i + 1, n):
+                sym = (P[i, j] + P[j, i]) * 0.5
+                P[i, j] = sym
+                P[j, i] = sym
+        trace = 0.0
+        for i in range(k):
+            trace += P[idx[i], idx[i]]
+        if not _reversed_cholesky(P, idx, 1e-12 * max(trace, 1e-300), L):
             return 2, 0.0, 0.0
-        d = math.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, k):
-            s = P[idx[k - 1 - i], idx[k - 1 - j]]
-            for m in range(j):
-                s -= L[i, m] * L[j, m]
-            L[i, j] = s / d
     # sigma points s̄ + Zt U ᵀ, U[r, c] = L[k−1−r, k−1−c]
     npts = Zt.shape[0]
     sbar = np.empty(k)

@@ -260,15 +260,25 @@ class ReferencePath:
         point: (3,) m; eta_guess: m, e.g. the previous step's η. Newton steps of the local model
         of :meth:`closest` from sample to sample (``track_local``, compiled: a vehicle moves
         < 1 cm per step, so one or two steps do); falls back to :meth:`closest` with a ±0.5 m
-        window if it has not settled within 4 steps.
+        window if it has not settled within 4 steps (``closest_one``).
         Returns (eta m, offset (3,) = p − σ(λ*) m, tangent (3,)).
         """
         out = np.empty(7)
         if track_local(self._grid_table, self._grid_step_eta, self.length, float(point[0]), float(point[1]),
                        float(point[2]), float(eta_guess), out):
             return float(out[0]), out[1:4], out[4:7]
-        cp = self.closest(point, eta_guess=float(eta_guess), window=0.5)
-        return float(cp.eta[0]), cp.offset[0], cp.tangent[0]
+        return self.closest_one(point, eta_guess, 0.5)
+
+    def closest_one(self, point, eta_guess: float, window: float = 0.5):
+        """``closest(point, eta_guess, window)`` of ONE point (3,) m, compiled
+        (``closest_local_one``): (eta m, offset p − foot (3,) m, unit tangent (3,)), equal to
+        ``closest``'s to rounding (its distances are a matrix product there)."""
+        out = np.empty(7)
+        half = min(int(np.ceil(window / self._grid_step_eta)), self._pad)
+        closest_local_one(self._padded_points, self._padded_sq, self._grid_table, self._pad, half,
+                          self._grid_step_eta, self.length, float(point[0]), float(point[1]), float(point[2]),
+                          float(eta_guess), out)
+        return float(out[0]), out[1:4], out[4:7]
 
     def path_variable_near(self, points, eta_guess: float, window: float = 0.5) -> np.ndarray:
         """η of a few positions (M, 3) m near one path variable: ``closest(points, eta_guess,

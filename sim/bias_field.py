@@ -15,8 +15,9 @@ mean range error (bias + antenna offset) and its variance, fitted piece-wise lin
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
-from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares
+from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares, profile_mean_and_variance
 from sim.nlos import LOS_TOLERANCE, line_of_sight, nlos_bias_and_std, segment_length_in_boxes, segment_lengths_one, field_bias_and_std_one
 
 __all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "true_profiles", "true_range_error_profile"]
@@ -82,6 +83,15 @@ class BiasField:
                 self._param = PiecewiseLinear(100, path.length)
             self._theta = np.stack([fit_least_squares(self._param, prof.eta, prof.bias[a])
                                     for a in range(scenario.n_anchors)])
+            # the arguments of ``along_path_terms``: θ rows (A, 2, N_b) (the mean, and zeros),
+            # the parametrization's kind, scale and frequencies, the field's std and LOS samples
+            fourier = self.mode == "match"
+            self.profile_tables = (
+                np.ascontiguousarray(np.stack([self._theta, np.zeros_like(self._theta)], axis=1)),
+                1 if fourier else 0, 0.0 if fourier else float(self._param._scale),
+                np.ascontiguousarray(self._param._omega if fourier else np.zeros(0), dtype=np.float64),
+                np.ascontiguousarray(prof.std, dtype=np.float64), np.ascontiguousarray(prof.los, dtype=np.bool_),
+                float(path.length))
 
     def move_obstacle(self, index: int, move_by) -> None:
         """Shift box ``index`` by ``move_by`` (3,) m (field mode)."""
@@ -118,12 +128,28 @@ class BiasField:
                                                self._kb, self._kn)
             los = std == 0.0 and bias == 0.0
         else:
-            e = np.array([eta % self._path_length])
-            bias = float(self._param.evaluate(e, self._theta[anchor])[0])
-            prof = self._profile
-            std = float(np.interp(e[0], prof.eta, prof.std[anchor], period=self._path_length))
-            los = bool(prof.los[anchor][int(e[0] / self._path_length * prof.eta.size) % prof.eta.size])
+            bias, std, los = along_path_terms(*self.profile_tables, int(anchor), float(eta))
         return bias + self._offset_list[anchor], std, los
+
+
+@njit(cache=True)
+def along_path_terms(theta, kind, scale, omega, std, los, length, anchor, eta):
+    """(bias m, std m, los) of ``match``/``mismatch`` at the true η (m): the fitted profile
+    (2-12)/(2-10) of θ rows theta (A, 2, N_b) (``protocol.bias.profile_mean_and_variance``, kind
+    1 Fourier with frequencies omega, 0 piece-wise linear with scale), the field's std (A, S) m
+    linearly interpolated between its S samples spaced L/S (periodic), and its line of sight
+    (A, S) at the sample η falls in. Compiled: the simulator asks at every range."""
+    e = eta % length
+    one = np.empty(1)
+    one[0] = e
+    mean, var = np.empty(1), np.empty(1)
+    profile_mean_and_variance(kind, theta[anchor], one, length, scale, omega, -np.inf, mean, var)
+    n = std.shape[1]
+    x = e * n / length
+    j = min(int(x), n - 1)
+    w = x - j
+    s = std[anchor, j] * (1.0 - w) + std[anchor, (j + 1) % n] * w
+    return mean[0], s, los[anchor, int(e / length * n) % n]
 
 
 def true_profiles(scenario, path, n_basis: int = 50, offsets=None) -> BiasProfiles:

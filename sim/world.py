@@ -221,7 +221,7 @@ class World:
     def _track_true_eta(self, p) -> None:
         """Update the true η, count the true laps and apply the environment changes that are due."""
         L = self.path.length
-        eta = float(self.path.closest(p, eta_guess=self._eta, window=0.5).eta[0])
+        eta = self.path.closest_one(p, self._eta, 0.5)[0]
         self._eta_unwrapped += (eta - self._eta + 0.5 * L) % L - 0.5 * L
         self._eta = eta
         self.true_laps = max(self.true_laps, int(np.floor(self._eta_unwrapped / L)))

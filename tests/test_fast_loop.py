@@ -1,13 +1,17 @@
 """The compiled closed loop (uwb_ibe.fast_loop) against the Python periods it replaces
 (SimulatorSource.next_step + VehicleRunner.step, the reference): the same flight bit for bit —
 every lap log array and every metrics row — with and without θ, controlled on the estimate or on
-the truth, the two alternating block by block, and the same divergence with the same message."""
+the truth, with the SBE's compiled steps (gated or not), the two alternating block by block, and
+the same divergence with the same message."""
+import dataclasses
+
 import numpy as np
 import pytest
 
 import uwb_ibe.flight as flight
 from onboard.runner import FlightDiverged
 from protocol.path import ReferencePath, closest_local_one
+from sim.bias_field import BiasField, along_path_terms
 from sim.scenario import load_scenario
 from sim.world import World
 from uwb_ibe import fast_loop
@@ -16,9 +20,9 @@ from uwb_ibe.sim_source import SimulatorSource
 SCENARIO = load_scenario("A")
 
 
-def _fly(monkeypatch, compiled, framework, laps, seed=0):
+def _fly(monkeypatch, compiled, framework, laps, seed=0, scenario=SCENARIO):
     monkeypatch.setattr(SimulatorSource, "compiled", compiled)
-    return flight.fly(SCENARIO, framework, laps, seed, keep_logs=True)
+    return flight.fly(scenario, framework, laps, seed, keep_logs=True)
 
 
 def _assert_same_flight(a, b):
@@ -30,12 +34,42 @@ def _assert_same_flight(a, b):
     assert a.sim_time_s == b.sim_time_s
 
 
-@pytest.mark.parametrize("framework, laps", [("base", 2), ("oracle", 1), ("truth", 1)])
+@pytest.mark.parametrize("framework, laps", [("base", 2), ("oracle", 1), ("truth", 1), ("sbe", 1), ("sbe-const-md", 1)])
 def test_the_compiled_flight_is_the_python_flight_bit_for_bit(monkeypatch, framework, laps):
     reference = _fly(monkeypatch, False, framework, laps)
     compiled = _fly(monkeypatch, True, framework, laps)
     assert compiled.timing["compiled"] > 0 and reference.timing.get("compiled", 0.0) == 0.0
     _assert_same_flight(reference, compiled)
+
+
+@pytest.mark.parametrize("framework, mode", [("base", "match"), ("sbe", "mismatch")])
+def test_the_thesis_profiles_fly_compiled_bit_for_bit(monkeypatch, framework, mode):
+    """The ``match``/``mismatch`` simulations (the SBE's Fig. 4-2): the fitted profile at the
+    true η, tracked from range to range, in the compiled loop as in the Python periods."""
+    scenario = dataclasses.replace(SCENARIO, bias_mode=mode, bias_noise=False)
+    reference = _fly(monkeypatch, False, framework, 1, scenario=scenario)
+    compiled = _fly(monkeypatch, True, framework, 1, scenario=scenario)
+    assert compiled.timing["compiled"] > 0
+    _assert_same_flight(reference, compiled)
+
+
+def test_the_along_path_terms_are_the_profile_and_the_interpolated_field():
+    """``sim.bias_field.along_path_terms`` (compiled) against numpy: the parametrization's
+    ``evaluate``, ``np.interp`` of the field's std and its LOS sample."""
+    path = ReferencePath(SCENARIO.waypoints)
+    rng = np.random.default_rng(13)
+    for mode in ("match", "mismatch"):
+        field = BiasField(dataclasses.replace(SCENARIO, bias_mode=mode), path)
+        prof = field._profile
+        for eta in np.concatenate([rng.uniform(-path.length, 2 * path.length, 200), prof.eta[:3]]):
+            for a in range(SCENARIO.n_anchors):
+                bias, std, los = along_path_terms(*field.profile_tables, a, float(eta))
+                e = eta % path.length
+                assert bias == pytest.approx(float(field._param.evaluate(np.array([e]), field._theta[a])[0]),
+                                             rel=1e-12, abs=1e-13)
+                assert std == pytest.approx(float(np.interp(e, prof.eta, prof.std[a], period=path.length)),
+                                            rel=1e-12, abs=1e-13)
+                assert los == bool(prof.los[a][int(e / path.length * prof.eta.size) % prof.eta.size])
 
 
 def test_python_and_compiled_periods_alternate_without_a_trace(monkeypatch):
@@ -108,8 +142,18 @@ def test_what_the_compiled_loop_does_not_fly_is_said_and_flown_in_python(monkeyp
     from onboard.runner import VehicleRunner
     runner = VehicleRunner(path, est)
     assert "error models" in fast_loop.supported(world, runner)
-    world_a = World(SCENARIO, ReferencePath(SCENARIO.waypoints), 0)
+    path = ReferencePath(SCENARIO.waypoints)
+    world_a = World(SCENARIO, path, 0)
+    est = flight.make_estimator("base", path, SCENARIO.anchor_positions, flight.estimator_config_for(SCENARIO),
+                                world_a.position)
+    assert "paths are two objects" in fast_loop.supported(World(SCENARIO, ReferencePath(SCENARIO.waypoints), 0),
+                                                         VehicleRunner(path, est))
     sbe = flight.make_estimator("sbe", path, SCENARIO.anchor_positions, flight.estimator_config_for(SCENARIO),
                                 world_a.position, **flight.SBE_SIM_TUNING)
-    assert "estimator" in fast_loop.supported(world_a, VehicleRunner(path, sbe, framework="sbe"))
+    assert fast_loop.supported(world_a, VehicleRunner(path, sbe, framework="sbe")) == ""
+    sbe.compiled = False  # the SBE's numpy reference steps fly as Python periods
+    assert "numpy reference" in fast_loop.supported(world_a, VehicleRunner(path, sbe, framework="sbe"))
+    robust = flight.make_estimator("robust", path, SCENARIO.anchor_positions, flight.estimator_config_for(SCENARIO),
+                                   world_a.position)
+    assert "estimator" in fast_loop.supported(world_a, VehicleRunner(path, robust, framework="robust"))
     assert fast_loop.supported(world_a, VehicleRunner(path, est)) == ""

@@ -7,7 +7,8 @@ SensorStep and the lap log's rows is not): a 200 Hz flight then runs at ~25× re
 ``advance_block`` runs up to ``max_steps`` periods of exactly that arithmetic — the same compiled
 kernels of ``sim`` (``quadcopter.integrate``, ``nlos.field_bias_and_std_one``), ``onboard``
 (``estimator.predict_state``, ``linear_height_update``, ``sigma_positions``,
-``unscented_update_from``, ``controller.control_law``, ``runner.imu_mean``) and ``protocol``
+``unscented_update_from``, the SBE's ``augmented_predict`` and ``augmented_range_update``,
+``controller.control_law``, ``runner.imu_mean``) and ``protocol``
 (``path.track_local``, ``path.local_path_variable``, ``bias.profile_mean_and_variance``), called
 in the same order on the same numbers — and writes the state back into the Python objects, so
 the two paths can alternate period by period and a flight is the same bit for bit
@@ -15,10 +16,11 @@ the two paths can alternate period by period and a flight is the same bit for bi
 
 It is the wiring's (it knows both the simulator and the vehicle), reached through the runner's
 source contract: ``SimulatorSource.advance`` (``onboard.runner``). ``supported`` says when it
-applies: the bias field of the thesis (``field`` mode, no moving obstacles, none of the
-realistic error models of ``sim.sensor_errors``), the online estimator of section 3-1 (with or
-without θ), the path-following controller, a lockstep or no link, a barometer not being zeroed.
-Anything else (SBE, robust, A-real's error models, realtime pacing) flies the Python periods.
+applies: none of the realistic error models of ``sim.sensor_errors``, the online estimator of section 3-1 (with or
+without θ) or the SBE of chapter 4 (its compiled steps), the path-following controller, a
+lockstep or no link, a barometer not being zeroed; the field of obstacles or the thesis's
+match/mismatch profiles. Anything else (robust, the SBE's numpy reference, moving obstacles,
+A-real's error models, realtime pacing) flies the Python periods.
 """
 from __future__ import annotations
 
@@ -30,11 +32,13 @@ from numba import njit
 from onboard.controller import PathFollowingController, control_law
 from onboard.estimator import (OnlineEstimator, _not_positive_definite, apply_correction, linear_height_update,
                                predict_state, sigma_positions, unscented_update_from)
+from onboard.sbe import SequentialBiasEstimator, augmented_predict, augmented_range_update
 from onboard.runner import (DIVERGENCE_CHECK_STEPS, INNOVATION_FAR_SHARE, INNOVATION_LIMIT_M, INNOVATION_WINDOW,
                             MAX_DISTANCE_M, MAX_PATH_DEVIATION_M, imu_mean)
 from protocol.bias import PiecewiseLinear, profile_mean_and_variance
 from protocol.path import closest_local_one, local_path_variable, position_one, track_local
 from protocol.rotation import quaternion_matrix_rows
+from sim.bias_field import along_path_terms
 from sim.nlos import field_bias_and_std_one
 from sim.quadcopter import integrate
 from sim.world import NORMALS_BLOCK
@@ -55,10 +59,16 @@ def supported(world, runner) -> str:
     bf = world.bias_field
     if world.uwb_errors is not None or world.imu_errors is not None:
         return "the realistic sensor error models are on"
-    if bf.mode != "field" or bf.has_random or world._changes:
-        return f"bias mode {bf.mode!r}, random NLOS error or moving obstacles"
-    if type(runner.estimator) is not OnlineEstimator:
-        return f"estimator {type(runner.estimator).__name__}"
+    if bf.has_random or world._changes:
+        return "random NLOS error or moving obstacles"
+    if world.path is not runner.path:
+        return "the world's and the vehicle's paths are two objects"
+    est = runner.estimator
+    if type(est) is SequentialBiasEstimator:
+        if not est.compiled:
+            return "the SBE's numpy reference steps"
+    elif type(est) is not OnlineEstimator:
+        return f"estimator {type(est).__name__}"
     if type(runner.controller) is not PathFollowingController:
         return f"controller {type(runner.controller).__name__}"
     if runner.realtime:
@@ -66,6 +76,19 @@ def supported(world, runner) -> str:
     if runner._baro_zero_left:
         return "the barometer is being zeroed"
     return ""
+
+
+@njit(cache=True)
+def _correct(p, v, R, theta, dx, augmented, p_new, v_new, R_new):
+    """The estimator's x ⊕ dx in place (``OnlineEstimator._apply``; augmented: also θ += dx[9:],
+    ``SequentialBiasEstimator._apply``)."""
+    apply_correction(p, v, R, dx, p_new, v_new, R_new)
+    p[:] = p_new
+    v[:] = v_new
+    R[:, :] = R_new
+    if augmented:
+        for i in range(theta.shape[0]):
+            theta[i] += dx[9 + i]
 
 
 @njit(cache=True)
@@ -103,7 +126,9 @@ def _sane(p, state, eta, far_ring, far_len, path_pieces, u_period, length, scrat
 
 @njit(cache=True)
 def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anchors, lower, upper, kb, kn, offsets,
-                  rs, ri, p, v, R, P, Q, F, est_anchors, last_acc, last_gyr, theta, omega,
+                  profile_theta, profile_kind, profile_scale, profile_omega, profile_std, profile_los,
+                  rs, ri, p, v, R, P, Q, F, est_anchors, last_acc, last_gyr, theta, omega, sbe_f, sbe_i, sbe_theta,
+                  sigma_t, sigma_w, sbe_omega, sbe_is_cos,
                   table, padded_points, padded_sq, frames, path_pieces, gains, integrators, cmd, far_ring,
                   log_imu_t, log_acc, log_gyr, log_baro, log_range, log_range_anchor,
                   log_est, log_truth, counts):
@@ -114,11 +139,14 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
 
     World: ws (float64) = [time s, control period s, IMU period s, drag 1/s, a_ω, a_T, next
     barometer time s, barometer period s, next range time s, range period s, barometer offset m,
-    its walk m per sample, σ_bar m, σ_uwb m, σ_acc, σ_gyr, vehicle time s, source duration s];
-    wi (int64) = [step index, IMU samples per period, next anchor, anchors, noise on, index of
-    the next normal]; state (14,) the plant (``sim.quadcopter.integrate``); normals (K,) the
-    thesis's stream; anchors (A, 3) m (the true ranges'); imu_dt (n,) s; field_anchors (A, 3),
-    lower, upper (B, 3) m, kb, kn (B,) the field's; offsets (A,) m.
+    its walk m per sample, σ_bar m, σ_uwb m, σ_acc, σ_gyr, vehicle time s, source duration s,
+    true η m, its unwrapped value m]; wi (int64) = [step index, IMU samples per period, next
+    anchor, anchors, noise on, index of the next normal, true laps]; state (14,) the plant
+    (``sim.quadcopter.integrate``); normals (K,) the thesis's stream; anchors (A, 3) m (the true
+    ranges'); imu_dt (n,) s; field_anchors (A, 3), lower, upper (B, 3) m, kb, kn (B,) the field's;
+    offsets (A,) m; profile_* the ``match``/``mismatch`` profiles at the true η
+    (``sim.bias_field.along_path_terms``; profile_kind −1: the field of obstacles, and the true η
+    is not tracked — ``World._track_true_eta``).
 
     Runner and estimator: rs = [η_prev, η unwrapped, estimator η, estimator barometer offset,
     Σuwb m², Σbar m², period s, controller η, lap start s, lap timeout s, L m, sample spacing m,
@@ -126,7 +154,11 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
     completed, skipped samples, anchors, control on truth, bias kind (−1: no θ, 0: piece-wise
     linear, 1: Fourier), pad, half window, the runner's periods flown, length and next slot of
     far_ring]; far_ring (INNOVATION_WINDOW,) int8 the runner's deque of ranges whose innovation
-    was beyond INNOVATION_LIMIT_M, as a ring; p, v, R, P, Q, F, est_anchors the estimator's; last_acc, last_gyr
+    was beyond INNOVATION_LIMIT_M, as a ring; p, v, R, P, Q, F, est_anchors the estimator's (P
+    (n, n): n > 9 is the SBE's augmented state, with sbe_f = [Σuwb m², gate (0: off), Σbias m²,
+    last innovation m, its variance m²], sbe_i = [N_b, half window, range updates, rejections,
+    last rejected], sbe_theta (A·N_b,) its θ (updated in place), sigma_t (k + 1, k), sigma_w
+    (k + 1,) its unit sigma set, sbe_omega, sbe_is_cos (N_b,) its regressors); last_acc, last_gyr
     (3,) the last good IMU reading; theta (A, 2, N_b), omega (N_b,); the path's tables (path_pieces: the
     u(η) and σ(u) pieces of ``position_one``); the controller's gains and integrators; cmd (10,) ← [thrust, ω_cmd (3), η, η̇, ξ₁, ξ₂, ξ̇₁, ξ̇₂]
     of the last period (read as the command of the first).
@@ -138,6 +170,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
     counts ← [periods flown, barometer rows, range rows, status]."""
     n_imu = wi[1]
     noise = wi[4] != 0
+    along_path = profile_kind >= 0
     n_anchor_world = wi[3]
     control_period = ws[1]
     length = rs[10]
@@ -150,8 +183,11 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
     rates = np.empty((n_imu, 3))
     acc = np.empty(3)
     gyr = np.empty(3)
-    p_new, v_new, R_new, P_new = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((9, 9))
-    dx = np.empty(9)
+    n_state = P.shape[0]
+    sbe = n_state > 9
+    p_new, v_new, R_new, P_new = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((n_state, n_state))
+    P9, P9_new = np.empty((9, 9)), np.empty((9, 9))
+    dx = np.empty(n_state)
     pos = np.empty(3)
     pts = np.empty((7, 3))
     chol = np.empty(6)
@@ -209,13 +245,23 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
             a = wi[2]
             wi[2] = (a + 1) % n_anchor_world
             pos[0], pos[1], pos[2] = state[0], state[1], state[2]
+            if along_path:  # World._track_true_eta: the true η, its laps
+                closest_local_one(padded_points, padded_sq, table, ri[5], ri[6], step_eta, length, pos[0], pos[1],
+                                  pos[2], ws[18], trk_truth)
+                ws[19] += (trk_truth[0] - ws[18] + 0.5 * length) % length - 0.5 * length
+                ws[18] = trk_truth[0]
+                wi[6] = max(wi[6], int(math.floor(ws[19] / length)))
             white = 0.0
             if noise:
                 i = wi[5]
                 wi[5] = i + 1
                 white = normals[i]
-            bias, std = field_bias_and_std_one(field_anchors[a], pos, lower, upper, kb, kn)
-            r_los = std == 0.0 and bias == 0.0
+            if along_path:
+                bias, std, r_los = along_path_terms(profile_theta, profile_kind, profile_scale, profile_omega,
+                                                    profile_std, profile_los, length, a, ws[18])
+            else:
+                bias, std = field_bias_and_std_one(field_anchors[a], pos, lower, upper, kb, kn)
+                r_los = std == 0.0 and bias == 0.0
             bias = bias + offsets[a]
             dx0, dy0, dz0 = anchors[a, 0] - state[0], anchors[a, 1] - state[1], anchors[a, 2] - state[2]
             true_range = math.sqrt(dx0 * dx0 + dy0 * dy0 + dz0 * dz0)
@@ -235,23 +281,48 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
             for c in range(3):
                 acc[c] = last_acc[c]
                 gyr[c] = last_gyr[c]
-        predict_state(p, v, R, P, acc, gyr, dt, Q, F, p_new, v_new, R_new, P_new)
+        if sbe:  # (3-2) on the 9 × 9 block, then (4-1)'s augmented part
+            P9[:, :] = P[:9, :9]
+            predict_state(p, v, R, P9, acc, gyr, dt, Q, F, p_new, v_new, R_new, P9_new)
+            augmented_predict(P, P9_new, F, sbe_f[2])
+        else:
+            predict_state(p, v, R, P, acc, gyr, dt, Q, F, p_new, v_new, R_new, P_new)
+            P[:, :] = P_new
         p[:] = p_new
         v[:] = v_new
         R[:, :] = R_new
-        P[:, :] = P_new
         if has_baro:
             if not math.isfinite(z_baro):
                 ri[1] += 1
             else:
                 linear_height_update(P, z_baro - rs[3] - p[2], rs[5], dx, P_new)
-                apply_correction(p, v, R, dx, p_new, v_new, R_new)
-                p[:] = p_new
-                v[:] = v_new
-                R[:, :] = R_new
+                _correct(p, v, R, sbe_theta, dx, sbe, p_new, v_new, R_new)
                 P[:, :] = P_new
         far = -1
-        if has_range:
+        if has_range and sbe:
+            if math.isfinite(r_value) and 0 <= r_anchor < ri[2]:
+                nb = sbe_i[0]
+                status_u, innovation, P_y = augmented_range_update(
+                    P, p, sbe_theta, r_anchor, nb, sigma_t, sigma_w, est_anchors[r_anchor], r_value, sbe_f[0],
+                    sbe_f[1], sbe_omega, sbe_is_cos, padded_points, padded_sq, table, ri[5], sbe_i[1], step_eta,
+                    length, rs[2], dx)
+                if status_u == 2:
+                    status = NOT_POSITIVE_DEFINITE
+                    break
+                sbe_f[3] = innovation
+                sbe_f[4] = P_y
+                if status_u == 1:  # rejected by the gate: the runner sees NaN
+                    sbe_i[4] = 1
+                    sbe_i[3] += 1
+                    far = 0
+                else:
+                    sbe_i[4] = 0
+                    sbe_i[2] += 1
+                    _correct(p, v, R, sbe_theta, dx, sbe, p_new, v_new, R_new)
+                    far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
+            else:
+                ri[1] += 1
+        elif has_range:
             if math.isfinite(r_value) and 0 <= r_anchor < ri[2]:
                 if not sigma_positions(p, P, pts, chol):
                     status = NOT_POSITIVE_DEFINITE
@@ -266,10 +337,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
                 else:
                     innovation, _ = unscented_update_from(P, pts, chol, est_anchors[r_anchor],
                                                           r_value, rs[4], _NO_BIAS, _NO_BIAS, False, dx, P_new)
-                apply_correction(p, v, R, dx, p_new, v_new, R_new)
-                p[:] = p_new
-                v[:] = v_new
-                R[:, :] = R_new
+                _correct(p, v, R, sbe_theta, dx, sbe, p_new, v_new, R_new)
                 P[:, :] = P_new
                 far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
             else:
@@ -348,6 +416,9 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
 
 
 _NO_THETA = np.zeros((0, 2, 0))
+_NO_PROFILE = (np.zeros((0, 2, 0)), -1, 0.0, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0), dtype=np.bool_))
+_NO_SBE = (np.zeros(5), np.zeros(5, dtype=np.int64),
+           (np.zeros(0), np.zeros((0, 0)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.bool_)))
 _NO_OMEGA = np.zeros(0)
 
 
@@ -365,6 +436,8 @@ class FastLoop:
         self._field = (np.ascontiguousarray(bf.anchors, dtype=np.float64), bf._lower, bf._upper, bf._kb, bf._kn,
                        np.asarray(bf._offset_list, dtype=np.float64))
         self._est_anchors = np.ascontiguousarray(est.anchors, dtype=np.float64)
+        # match/mismatch: the fitted profiles at the true η (``sim.bias_field.along_path_terms``)
+        self._profile = bf.profile_tables[:6] if bf.mode != "field" else _NO_PROFILE
         self._half = min(int(np.ceil(0.5 / path._grid_step_eta)), path._pad)
         self._path = (path._grid_table, path._padded_points, path._padded_sq, path._grid_frames)
         self._pieces = (path._ueta_coef, path._ueta_x, path._coef, path._u_breaks)
@@ -399,10 +472,11 @@ class FastLoop:
         veh = w.vehicle
         ws = np.array([w.time, period, veh_dt, drag, a_w, a_t, w._next_baro, baro_period, w._next_uwb, uwb_period,
                        w.baro_offset, baro_walk, baro_noise, uwb_noise, acc_std, gyr_std, veh.time,
-                       math.inf if duration_s is None else float(duration_s)])
+                       math.inf if duration_s is None else float(duration_s), w._eta, w._eta_unwrapped])
         wi = np.array([w._step_index, w.imu_per_step, w._next_anchor, w.scenario.n_anchors, int(w.noise),
-                       w._buffer_next], dtype=np.int64)
-        bias = est.bias
+                       w._buffer_next, w.true_laps], dtype=np.int64)
+        sbe = type(est) is SequentialBiasEstimator
+        bias = None if sbe else est.bias
         if bias is None:
             kind, theta, omega, floor, scale = -1, _NO_THETA, _NO_OMEGA, 0.0, 0.0
         else:
@@ -435,21 +509,35 @@ class FastLoop:
         log_range_anchor = np.empty(k, dtype=np.int64)
         log_est, log_truth = np.empty((k, 17)), np.empty((k, 10))
         counts = np.zeros(4, dtype=np.int64)
+        if sbe:
+            sbe_f = np.array([est.uwb_noise ** 2, 0.0 if est.mahalanobis_gate is None else est.mahalanobis_gate,
+                              est.bias_process_std ** 2, est.last_innovation, est.last_innovation_var])
+            sbe_i = np.array([est.n_basis, est._half, est.n_range_updates, est.n_rejected, int(est.last_rejected)],
+                             dtype=np.int64)
+            sbe_arrays = (est.theta, est._Zt, est._w, est.parametrization._omega, est._is_cos)
+        else:
+            sbe_f, sbe_i, sbe_arrays = _NO_SBE
         table, padded_points, padded_sq, frames = self._path
         field_anchors, lower, upper, kb, kn, offsets = self._field
         advance_block(max_steps, ws, wi, veh._state, w._buffer, self._anchors, w._imu_dt, field_anchors, lower, upper,
-                      kb, kn, offsets, rs, ri, p, v, R, P, Q, est._F, self._est_anchors, last_acc, last_gyr,
-                      theta, omega, table, padded_points, padded_sq, frames, self._pieces, ctl._gains,
+                      kb, kn, offsets, *self._profile, rs, ri, p, v, R, P, Q, est._F, self._est_anchors, last_acc, last_gyr,
+                      theta, omega, sbe_f, sbe_i, *sbe_arrays, table, padded_points, padded_sq, frames,
+                      self._pieces, ctl._gains,
                       ctl._integrators, cmd, far_ring,
                       log_imu_t, log_acc, log_gyr, log_baro, log_range, log_range_anchor, log_est,
                       log_truth, counts)
         steps, n_baro, n_range, status = (int(x) for x in counts)
         if status == NOT_POSITIVE_DEFINITE:
-            raise _not_positive_definite(P)
+            raise np.linalg.LinAlgError("P̃_ss of a range's anchor is not positive definite") if sbe \
+                else _not_positive_definite(P)
+        if sbe:
+            est.last_innovation, est.last_innovation_var = float(sbe_f[3]), float(sbe_f[4])
+            est.n_range_updates, est.n_rejected, est.last_rejected = int(sbe_i[2]), int(sbe_i[3]), bool(sbe_i[4])
         # the state back into the objects
         w.time, w._next_baro, w._next_uwb, w.baro_offset, veh.time = (float(ws[0]), float(ws[6]), float(ws[8]),
                                                                       float(ws[10]), float(ws[16]))
-        w._step_index, w._next_anchor, w._buffer_next = int(wi[0]), int(wi[2]), int(wi[5])
+        w._step_index, w._next_anchor, w._buffer_next, w.true_laps = int(wi[0]), int(wi[2]), int(wi[5]), int(wi[6])
+        w._eta, w._eta_unwrapped = float(ws[18]), float(ws[19])
         runner._eta_prev, runner._eta_unwrapped, est.eta, ctl.eta = (float(rs[0]), float(rs[1]), float(rs[2]),
                                                                       float(rs[7]))
         runner.laps_completed, runner.skipped_samples = int(ri[0]), int(ri[1])
