@@ -110,16 +110,10 @@ class BiasField:
         if not self.has_random:
             bias, std, los = self.bias_and_std(anchor, position, eta)
             return bias, std, None, los
-        L = self._segment(anchor, position)
-        bias, std = float(L @ self._kb), float(L @ self._kn)
-        los = not np.any(L >= LOS_TOLERANCE)
-        return bias + float(self.offsets[anchor]), std, L * self._kr, los
-
-    def _segment(self, anchor: int, position) -> np.ndarray:
-        """(B,) m of the anchor–position segment inside each obstacle (``segment_lengths_one``)."""
-        L = np.empty(self._lower.shape[0])
-        segment_lengths_one(self.anchors[anchor], np.asarray(position, dtype=np.float64), self._lower, self._upper, L)
-        return L
+        parts = np.empty(self._lower.shape[0])
+        bias, std, los = field_terms_one(self.anchors[anchor], np.asarray(position, dtype=np.float64), self._lower,
+                                         self._upper, self._kb, self._kn, self._kr, parts)
+        return bias + float(self.offsets[anchor]), std, parts, los
 
     def bias_and_std(self, anchor: int, position, eta: float):
         """(bias, std, los) for anchor index ``anchor`` at true ``position`` (3,) m, true η m."""
@@ -130,6 +124,25 @@ class BiasField:
         else:
             bias, std, los = along_path_terms(*self.profile_tables, int(anchor), float(eta))
         return bias + self._offset_list[anchor], std, los
+
+
+@njit(cache=True)
+def field_terms_one(start, end, lower, upper, bias_per_m, noise_per_m, random_per_m, parts):
+    """``BiasField.terms`` of one segment start (3,) → end (3,) m in field mode with random
+    NLOS error: (bias m, std m, line of sight) from the lengths L_b in the boxes (B, 3)
+    (``segment_lengths_one``), and parts (B,) ← σ_b = random_per_m[b] · L_b (compiled)."""
+    L = np.empty(lower.shape[0])
+    segment_lengths_one(start, end, lower, upper, L)
+    bias = 0.0
+    std = 0.0
+    los = True
+    for b in range(L.shape[0]):
+        bias += L[b] * bias_per_m[b]
+        std += L[b] * noise_per_m[b]
+        parts[b] = L[b] * random_per_m[b]
+        if L[b] >= LOS_TOLERANCE:
+            los = False
+    return bias, std, los
 
 
 @njit(cache=True)

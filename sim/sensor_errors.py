@@ -33,7 +33,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import lfilter, lfilter_zi
+from numba import njit
+from scipy.signal import lfilter_zi
 
 __all__ = ["tukey_gh", "tukey_gh_moments", "loss_transitions", "UwbErrors", "ImuErrors", "uwb_enabled",
            "imu_enabled", "los_noise_std"]
@@ -63,14 +64,34 @@ class _Shapes:
         self.tail = [float(h) for h in tail]
         # each shape's (μ, σ²), once, not at every range
         self.moments = [tukey_gh_moments(g, h) if (g or h) else None for g, h in zip(self.skew, self.tail)]
+        #: (B, 4) rows [g, h, μ, σ] for ``combine_shapes`` (μ = 0, σ = 1 where g = h = 0)
+        self.table = np.array([[g, h, *((m[0], math.sqrt(m[1])) if m is not None else (0.0, 1.0))]
+                               for g, h, m in zip(self.skew, self.tail, self.moments)], dtype=np.float64).reshape(-1, 4)
 
     def combine(self, parts, x: float) -> float:
         """Σ_b parts[b] · T_b(x), parts (B,) m (σ_r of each obstacle on this segment)."""
-        total = 0.0
-        for b, s in enumerate(parts):
-            if s > 0.0:
-                total += s * float(tukey_gh(x, self.skew[b], self.tail[b], self.moments[b]))
-        return total
+        return combine_shapes(self.table, np.asarray(parts, dtype=np.float64), float(x))
+
+
+@njit(cache=True)
+def tukey_gh_one(x, g, h, mean, std):
+    """``tukey_gh`` of one draw x on scalars, with the shape's (μ, σ) given (compiled)."""
+    core = math.expm1(g * x) / g if g != 0.0 else x
+    if h != 0.0:
+        core = core * math.exp(0.5 * h * x * x)
+    if g == 0.0 and h == 0.0:
+        return core
+    return (core - mean) / std
+
+
+@njit(cache=True)
+def combine_shapes(table, parts, x):
+    """Σ_b parts[b] · T_b(x) over the obstacles with parts[b] > 0; table (B, 4) [g, h, μ, σ]."""
+    total = 0.0
+    for b in range(parts.shape[0]):
+        if parts[b] > 0.0:
+            total += parts[b] * tukey_gh_one(x, table[b, 0], table[b, 1], table[b, 2], table[b, 3])
+    return total
 
 
 def tukey_gh_moments(g: float, h: float) -> tuple[float, float]:
@@ -135,47 +156,89 @@ class UwbErrors:
         else:
             self.offsets = np.zeros(A)
         self.nlos_state = rng.standard_normal(A)
-        self._last_position = [None] * A
-        self._ell = float(c.nlos_correlation_length)
+        #: the tag position at each anchor's last range (A, 3) m, and whether it had one
+        self.last_position = np.zeros((A, 3))
+        self.has_last = np.zeros(A, dtype=np.bool_)
         self._axis = np.asarray(c.orientation_axis, dtype=np.float64)
         self._p_lose, self._p_recover = loss_transitions(c.drop_probability, c.drop_burst_length)
-        self._losing = False
+        self.losing = False
+        #: the scalars of ``realistic_range_error``: [ℓ m, τ m, outlier rate, outlier scale m,
+        #: outlier negative share, orientation amplitude m]
+        self.constants = np.array([c.nlos_correlation_length, c.los_excess_mean, c.outlier_rate, c.outlier_scale,
+                                   c.outlier_negative_share, c.orientation_amplitude], dtype=np.float64)
+
+    @property
+    def loss_transitions(self) -> tuple[float, float]:
+        """(P(good → lost), P(lost → good)) of the loss chain."""
+        return self._p_lose, self._p_recover
 
     def dropped(self) -> bool:
         """Advance the loss chain by one range; True if this range is lost."""
         if not (self.noise and self._p_lose > 0):
             return False
-        u = self.rng.random()
-        self._losing = (u >= self._p_recover) if self._losing else (u < self._p_lose)
-        return self._losing
+        self.losing = loss_step(self.rng, self.losing, self._p_lose, self._p_recover)
+        return self.losing
 
     def error(self, anchor: int, position, rotation, random_parts) -> float:
         """The realistic part of one range error (m): offset + excess + non-repeatable NLOS +
         outlier + orientation, for the tag at ``position`` (3,) m with attitude ``rotation`` (3, 3)
         body → world (None without the orientation bias), and ``random_parts`` (B,) m, σ_r of each
-        obstacle on the segment (random_per_m[b] · L_b; None: none)."""
-        c = self.config
-        err = float(self.offsets[anchor])
-        if self.noise:
-            rng = self.rng
-            last = self._last_position[anchor]
-            if last is not None:  # advance the anchor's OU process by the distance travelled
-                step = float(np.linalg.norm(position - last))
-                rho = math.exp(-step / self._ell)
-                self.nlos_state[anchor] = rho * self.nlos_state[anchor] + math.sqrt(1.0 - rho * rho) * rng.standard_normal()
-            self._last_position[anchor] = np.array(position, dtype=np.float64)
-            if random_parts is not None:
-                err += self._shapes.combine(random_parts, float(self.nlos_state[anchor]))
-            if c.los_excess_mean > 0.0:
-                err += rng.exponential(c.los_excess_mean)
-            if c.outlier_rate > 0.0 and rng.random() < c.outlier_rate:
-                size = rng.exponential(c.outlier_scale)
-                err += -size if rng.random() < c.outlier_negative_share else size
-        if c.orientation_amplitude > 0.0:
-            d = self.anchors[anchor] - position
-            d_body = rotation.T @ d
-            err += c.orientation_amplitude * float(self._axis @ d_body) / float(np.sqrt(d @ d))
-        return err
+        obstacle on the segment (random_per_m[b] · L_b; None: none). Compiled:
+        ``realistic_range_error``."""
+        p = np.asarray(position, dtype=np.float64)
+        return realistic_range_error(self.rng, int(anchor), p[0], p[1], p[2],
+                                     _NO_ROTATION if rotation is None else np.ascontiguousarray(rotation, dtype=np.float64),
+                                     _NO_PARTS if random_parts is None else np.asarray(random_parts, dtype=np.float64),
+                                     random_parts is not None, self.noise, self.constants, self.offsets,
+                                     self.nlos_state, self.last_position, self.has_last, self._shapes.table,
+                                     self._axis, self.anchors)
+
+
+_NO_ROTATION = np.eye(3)
+_NO_PARTS = np.zeros(0)
+
+
+@njit(cache=True)
+def loss_step(rng, losing, p_lose, p_recover):
+    """One step of the Gilbert–Elliott chain from ``losing`` with one uniform draw of rng:
+    whether the next range is lost."""
+    u = rng.random()
+    return (u >= p_recover) if losing else (u < p_lose)
+
+
+@njit(cache=True)
+def realistic_range_error(rng, anchor, px, py, pz, rotation, parts, has_parts, noise, constants, offsets,
+                          nlos_state, last_position, has_last, shapes, axis, anchors):
+    """``UwbErrors.error`` on scalars (compiled; the simulator's compiled loop calls it too): the
+    offset, then (noise) the anchor's OU value advanced by the distance travelled since its last
+    range with one normal of rng, its g-and-h shapes over ``parts`` (B,) m (has_parts), the
+    exponential excess, the outlier (its uniform draws and size), then the orientation bias
+    A_o · (u · Rᵀd)/‖d‖ with rotation (3, 3) body → world. constants: ``UwbErrors.constants``;
+    nlos_state (A,), last_position (A, 3), has_last (A,) updated in place. Returns m."""
+    ell, excess, outlier_rate, outlier_scale, negative_share, amplitude = (
+        constants[0], constants[1], constants[2], constants[3], constants[4], constants[5])
+    err = offsets[anchor]
+    if noise:
+        if has_last[anchor]:
+            dx, dy, dz = px - last_position[anchor, 0], py - last_position[anchor, 1], pz - last_position[anchor, 2]
+            rho = math.exp(-math.sqrt(dx * dx + dy * dy + dz * dz) / ell)
+            nlos_state[anchor] = rho * nlos_state[anchor] + math.sqrt(1.0 - rho * rho) * rng.standard_normal()
+        last_position[anchor, 0], last_position[anchor, 1], last_position[anchor, 2] = px, py, pz
+        has_last[anchor] = True
+        if has_parts:
+            err += combine_shapes(shapes, parts, nlos_state[anchor])
+        if excess > 0.0:
+            err += rng.exponential(excess)
+        if outlier_rate > 0.0 and rng.random() < outlier_rate:
+            size = rng.exponential(outlier_scale)
+            err += -size if rng.random() < negative_share else size
+    if amplitude > 0.0:
+        d0, d1, d2 = anchors[anchor, 0] - px, anchors[anchor, 1] - py, anchors[anchor, 2] - pz
+        along = 0.0
+        for j in range(3):
+            along += axis[j] * (rotation[0, j] * d0 + rotation[1, j] * d1 + rotation[2, j] * d2)
+        err += amplitude * along / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return err
 
 
 class ImuErrors:
@@ -191,25 +254,63 @@ class ImuErrors:
         self.accel_bias = c.accel_bias_std * rng.standard_normal(3)
         self.gyro_bias = c.gyro_bias_std * rng.standard_normal(3)
         self._walk = c.accel_bias_walk > 0 or c.gyro_bias_walk > 0
-        if c.lowpass_cutoff > 0:
+        #: [accel walk, gyro walk, low-pass b₀, a₁, its unit steady state] (``imu_errors_apply``)
+        self.constants = np.zeros(5)
+        self.constants[0], self.constants[1] = c.accel_bias_walk, c.gyro_bias_walk
+        self.lowpass = c.lowpass_cutoff > 0
+        if self.lowpass:  # the first-order filter y_k = b₀ x_k − a₁ y_{k−1} (scipy's lfilter form)
             alpha = 1.0 - math.exp(-2.0 * math.pi * c.lowpass_cutoff / imu_rate)
-            self._b, self._a = np.array([alpha]), np.array([1.0, alpha - 1.0])
-            self._zi_unit = lfilter_zi(self._b, self._a)  # (1,) state for a unit steady input
-        else:
-            self._b = None
-        self._zi = None
+            b, a = np.array([alpha]), np.array([1.0, alpha - 1.0])
+            self.constants[2], self.constants[3] = alpha, alpha - 1.0
+            self.constants[4] = float(lfilter_zi(b, a)[0])  # the state for a unit steady input
+        #: the filter state (6,) of (accel, gyro), and whether it is started (steady state on the first sample)
+        self.filter_state = np.zeros(6)
+        self.filter_started = np.zeros(1, dtype=np.bool_)
+
+    @property
+    def walk(self) -> bool:
+        return self._walk
 
     def apply(self, accel, gyro, period: float):
         """The measured IMU samples over one control period of ``period`` s: ``accel`` (n, 3) m/s²
-        and ``gyro`` (n, 3) rad/s (true + white noise) plus the biases, then low-passed."""
-        c = self.config
-        if self._walk:
-            root = math.sqrt(period)
-            self.accel_bias = self.accel_bias + c.accel_bias_walk * root * self.rng.standard_normal(3)
-            self.gyro_bias = self.gyro_bias + c.gyro_bias_walk * root * self.rng.standard_normal(3)
-        x = np.hstack([accel + self.accel_bias, gyro + self.gyro_bias])  # (n, 6)
-        if self._b is not None:
-            if self._zi is None:  # start at steady state on the first sample
-                self._zi = self._zi_unit[:, None] * x[0][None, :]
-            x, self._zi = lfilter(self._b, self._a, x, axis=0, zi=self._zi)
-        return x[:, :3], x[:, 3:]
+        and ``gyro`` (n, 3) rad/s (true + white noise) plus the biases, then low-passed
+        (compiled: ``imu_errors_apply``)."""
+        accel_out, gyro_out = np.empty_like(accel), np.empty_like(gyro)
+        biases = np.concatenate([self.accel_bias, self.gyro_bias])
+        imu_errors_apply(self.rng, self._walk, self.lowpass, self.constants, float(period), biases,
+                         self.filter_state, self.filter_started, np.ascontiguousarray(accel, dtype=np.float64),
+                         np.ascontiguousarray(gyro, dtype=np.float64), accel_out, gyro_out)
+        self.accel_bias, self.gyro_bias = biases[:3], biases[3:]
+        return accel_out, gyro_out
+
+
+@njit(cache=True)
+def imu_errors_apply(rng, walk, lowpass, constants, period, biases, filter_state, filter_started, accel, gyro,
+                     accel_out, gyro_out):
+    """``ImuErrors.apply`` (compiled; the simulator's compiled loop calls it too): the bias
+    random walks (3 normals of rng for the accelerometer, then 3 for the gyro, scaled by walk·√period),
+    the biases (6,) added to accel, gyro (n, 3), then the low-pass from filter_state (6,)
+    (started at the first sample's steady state); biases, filter_state, filter_started updated
+    in place; the samples into accel_out, gyro_out (n, 3)."""
+    if walk:
+        root = math.sqrt(period)
+        for c in range(3):
+            biases[c] = biases[c] + constants[0] * root * rng.standard_normal()
+        for c in range(3):
+            biases[3 + c] = biases[3 + c] + constants[1] * root * rng.standard_normal()
+    b0, a1, unit = constants[2], constants[3], constants[4]
+    for k in range(accel.shape[0]):
+        for c in range(6):
+            x = accel[k, c] + biases[c] if c < 3 else gyro[k, c - 3] + biases[c]
+            if lowpass:
+                if not filter_started[0]:
+                    for j in range(6):
+                        filter_state[j] = unit * (accel[0, j] + biases[j] if j < 3 else gyro[0, j - 3] + biases[j])
+                    filter_started[0] = True
+                y = filter_state[c] + b0 * x
+                filter_state[c] = 0.0 * x - a1 * y
+                x = y
+            if c < 3:
+                accel_out[k, c] = x
+            else:
+                gyro_out[k, c - 3] = x

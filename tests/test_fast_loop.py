@@ -34,10 +34,15 @@ def _assert_same_flight(a, b):
     assert a.sim_time_s == b.sim_time_s
 
 
-@pytest.mark.parametrize("framework, laps", [("base", 2), ("oracle", 1), ("truth", 1), ("sbe", 1), ("sbe-const-md", 1)])
-def test_the_compiled_flight_is_the_python_flight_bit_for_bit(monkeypatch, framework, laps):
-    reference = _fly(monkeypatch, False, framework, laps)
-    compiled = _fly(monkeypatch, True, framework, laps)
+@pytest.mark.parametrize("setup, framework, laps", [("A", "base", 2), ("A", "oracle", 1), ("A", "truth", 1),
+                                                   ("A", "sbe", 1), ("A", "sbe-const-md", 1), ("A-real", "base", 2),
+                                                   ("B-real", "oracle", 1), ("A-real", "sbe-3", 1)])
+def test_the_compiled_flight_is_the_python_flight_bit_for_bit(monkeypatch, setup, framework, laps):
+    """A-real and B-real: the realistic error models (their own generators, drawn in the same
+    order), the barometer zeroed in Python periods first."""
+    scenario = SCENARIO if setup == "A" else load_scenario(setup)
+    reference = _fly(monkeypatch, False, framework, laps, scenario=scenario)
+    compiled = _fly(monkeypatch, True, framework, laps, scenario=scenario)
     assert compiled.timing["compiled"] > 0 and reference.timing.get("compiled", 0.0) == 0.0
     _assert_same_flight(reference, compiled)
 
@@ -135,13 +140,15 @@ def test_the_compiled_fallback_of_track_is_closest():
 
 
 def test_what_the_compiled_loop_does_not_fly_is_said_and_flown_in_python(monkeypatch):
-    real = load_scenario("A-real")
-    path = ReferencePath(real.waypoints)
-    world = World(real, path, 0)
-    est = flight.make_estimator("base", path, real.anchor_positions, flight.estimator_config_for(real), world.position)
     from onboard.runner import VehicleRunner
+    from sim.scenario import ObstacleChange
+
+    moving = dataclasses.replace(SCENARIO, changes=(ObstacleChange(after_lap=2, obstacle=0, move_by=np.array([0.5, 0.0, 0.0])),))
+    path = ReferencePath(moving.waypoints)
+    world = World(moving, path, 0)
+    est = flight.make_estimator("base", path, moving.anchor_positions, flight.estimator_config_for(moving), world.position)
     runner = VehicleRunner(path, est)
-    assert "error models" in fast_loop.supported(world, runner)
+    assert "moving obstacles" in fast_loop.supported(world, runner)
     path = ReferencePath(SCENARIO.waypoints)
     world_a = World(SCENARIO, path, 0)
     est = flight.make_estimator("base", path, SCENARIO.anchor_positions, flight.estimator_config_for(SCENARIO),

@@ -38,9 +38,10 @@ from onboard.runner import (DIVERGENCE_CHECK_STEPS, INNOVATION_FAR_SHARE, INNOVA
 from protocol.bias import PiecewiseLinear, profile_mean_and_variance
 from protocol.path import closest_local_one, local_path_variable, position_one, track_local
 from protocol.rotation import quaternion_matrix_rows
-from sim.bias_field import along_path_terms
+from sim.bias_field import along_path_terms, field_terms_one
 from sim.nlos import field_bias_and_std_one
 from sim.quadcopter import integrate
+from sim.sensor_errors import imu_errors_apply, loss_step, realistic_range_error
 from sim.world import NORMALS_BLOCK
 
 __all__ = ["supported", "advance_block", "FastLoop", "NORMALS_PER_PERIOD"]
@@ -56,11 +57,8 @@ BLOCK_STEPS = 2000  # periods at most in one call (10 s at 200 Hz)
 
 def supported(world, runner) -> str:
     """"" if ``advance_block`` can fly this world and runner now, else why not (for the log)."""
-    bf = world.bias_field
-    if world.uwb_errors is not None or world.imu_errors is not None:
-        return "the realistic sensor error models are on"
-    if bf.has_random or world._changes:
-        return "random NLOS error or moving obstacles"
+    if world._changes:
+        return "moving obstacles"
     if world.path is not runner.path:
         return "the world's and the vehicle's paths are two objects"
     est = runner.estimator
@@ -127,6 +125,9 @@ def _sane(p, state, eta, far_ring, far_len, path_pieces, u_period, length, scrat
 @njit(cache=True)
 def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anchors, lower, upper, kb, kn, offsets,
                   profile_theta, profile_kind, profile_scale, profile_omega, profile_std, profile_los,
+                  random_per_m, uwb_flags, uwb_rng, uwb_constants, uwb_offsets, nlos_state, last_position, has_last,
+                  shapes, orientation_axis, imu_flags, imu_rng, imu_constants, imu_biases, filter_state,
+                  filter_started,
                   rs, ri, p, v, R, P, Q, F, est_anchors, last_acc, last_gyr, theta, omega, sbe_f, sbe_i, sbe_theta,
                   sigma_t, sigma_w, sbe_omega, sbe_is_cos,
                   table, padded_points, padded_sq, frames, path_pieces, gains, integrators, cmd, far_ring,
@@ -171,6 +172,14 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
     n_imu = wi[1]
     noise = wi[4] != 0
     along_path = profile_kind >= 0
+    # the realistic error models (sim.sensor_errors): uwb_flags = [on, its noise, random NLOS
+    # parts, orientation bias, losing now, loss chain on]; imu_flags = [on, walk, low-pass]
+    uwb_on, uwb_noise, random_parts, orientation = uwb_flags[0] != 0, uwb_flags[1] != 0, uwb_flags[2] != 0, \
+        uwb_flags[3] != 0
+    imu_on = imu_flags[0] != 0
+    parts = np.empty(lower.shape[0])
+    forces_out = np.empty((n_imu, 3))
+    rates_out = np.empty((n_imu, 3))
     n_anchor_world = wi[3]
     control_period = ws[1]
     length = rs[10]
@@ -219,6 +228,11 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
         wi[0] += 1
         t = wi[0] * control_period
         ws[0] = t
+        if imu_on:
+            imu_errors_apply(imu_rng, imu_flags[1] != 0, imu_flags[2] != 0, imu_constants, control_period, imu_biases,
+                             filter_state, filter_started, forces, rates, forces_out, rates_out)
+            forces[:, :] = forces_out
+            rates[:, :] = rates_out
         for i in range(n_imu):
             log_imu_t[k * n_imu + i] = t0 + imu_dt[i]
             for c in range(3):
@@ -256,21 +270,38 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
                 i = wi[5]
                 wi[5] = i + 1
                 white = normals[i]
-            if along_path:
-                bias, std, r_los = along_path_terms(profile_theta, profile_kind, profile_scale, profile_omega,
-                                                    profile_std, profile_los, length, a, ws[18])
-            else:
-                bias, std = field_bias_and_std_one(field_anchors[a], pos, lower, upper, kb, kn)
-                r_los = std == 0.0 and bias == 0.0
-            bias = bias + offsets[a]
-            dx0, dy0, dz0 = anchors[a, 0] - state[0], anchors[a, 1] - state[1], anchors[a, 2] - state[2]
-            true_range = math.sqrt(dx0 * dx0 + dy0 * dy0 + dz0 * dz0)
-            err = bias
-            if noise:
-                err += math.hypot(ws[13], std) * white
-            r_anchor = a
-            r_value = true_range + err
-            has_range = True
+            dropped = False
+            if uwb_on and uwb_noise and uwb_flags[5] != 0:  # UwbErrors.dropped
+                dropped = loss_step(uwb_rng, uwb_flags[4] != 0, uwb_constants[6], uwb_constants[7])
+                uwb_flags[4] = 1 if dropped else 0
+            if not dropped:
+                if along_path:
+                    bias, std, r_los = along_path_terms(profile_theta, profile_kind, profile_scale, profile_omega,
+                                                        profile_std, profile_los, length, a, ws[18])
+                elif random_parts:
+                    bias, std, r_los = field_terms_one(field_anchors[a], pos, lower, upper, kb, kn, random_per_m,
+                                                       parts)
+                else:
+                    bias, std = field_bias_and_std_one(field_anchors[a], pos, lower, upper, kb, kn)
+                    r_los = std == 0.0 and bias == 0.0
+                bias = bias + offsets[a]
+                dx0, dy0, dz0 = anchors[a, 0] - state[0], anchors[a, 1] - state[1], anchors[a, 2] - state[2]
+                true_range = math.sqrt(dx0 * dx0 + dy0 * dy0 + dz0 * dz0)
+                err = bias
+                if noise:
+                    err += math.hypot(ws[13], std) * white
+                if uwb_on:
+                    if orientation:
+                        rows = _quat_rows(state[6], state[7], state[8], state[9])
+                        for i in range(3):
+                            for j in range(3):
+                                Rt[i, j] = rows[i][j]
+                    err += realistic_range_error(uwb_rng, a, pos[0], pos[1], pos[2], Rt, parts, random_parts,
+                                                 uwb_noise, uwb_constants, uwb_offsets, nlos_state, last_position,
+                                                 has_last, shapes, orientation_axis, anchors)
+                r_anchor = a
+                r_value = true_range + err
+                has_range = True
         # ---------------------------------------------------------------- VehicleRunner.step
         if imu_mean(forces, rates, acc, gyr):
             for c in range(3):
@@ -416,6 +447,10 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
 
 
 _NO_THETA = np.zeros((0, 2, 0))
+_NO_RNG = np.random.default_rng(0)  # stands for an error model's generator where there is none (never drawn)
+_NO_UWB = (_NO_RNG, np.zeros(8), np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=np.bool_),
+           np.zeros((0, 4)), np.zeros(3))
+_NO_IMU = (_NO_RNG, np.zeros(5), np.zeros(6), np.zeros(6), np.zeros(1, dtype=np.bool_))
 _NO_PROFILE = (np.zeros((0, 2, 0)), -1, 0.0, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0), dtype=np.bool_))
 _NO_SBE = (np.zeros(5), np.zeros(5, dtype=np.int64),
            (np.zeros(0), np.zeros((0, 0)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.bool_)))
@@ -519,8 +554,25 @@ class FastLoop:
             sbe_f, sbe_i, sbe_arrays = _NO_SBE
         table, padded_points, padded_sq, frames = self._path
         field_anchors, lower, upper, kb, kn, offsets = self._field
+        bf = w.bias_field
+        errors, imu = w.uwb_errors, w.imu_errors
+        if errors is not None:
+            uwb_flags = np.array([1, int(errors.noise), int(bf.has_random), int(w._orientation), int(errors.losing),
+                                  int(errors.loss_transitions[0] > 0)], dtype=np.int64)
+            uwb = (errors.rng, np.concatenate([errors.constants, errors.loss_transitions]), errors.offsets,
+                   errors.nlos_state, errors.last_position, errors.has_last, errors._shapes.table, errors._axis)
+        else:
+            uwb_flags = np.array([0, 0, int(bf.has_random), 0, 0, 0], dtype=np.int64)
+            uwb = _NO_UWB
+        if imu is not None:
+            imu_flags = np.array([1, int(imu.walk), int(imu.lowpass)], dtype=np.int64)
+            biases = np.concatenate([imu.accel_bias, imu.gyro_bias])
+            imu_args = (imu.rng, imu.constants, biases, imu.filter_state, imu.filter_started)
+        else:
+            imu_flags = np.zeros(3, dtype=np.int64)
+            imu_args = _NO_IMU
         advance_block(max_steps, ws, wi, veh._state, w._buffer, self._anchors, w._imu_dt, field_anchors, lower, upper,
-                      kb, kn, offsets, *self._profile, rs, ri, p, v, R, P, Q, est._F, self._est_anchors, last_acc, last_gyr,
+                      kb, kn, offsets, *self._profile, bf._kr, uwb_flags, *uwb, imu_flags, *imu_args, rs, ri, p, v, R, P, Q, est._F, self._est_anchors, last_acc, last_gyr,
                       theta, omega, sbe_f, sbe_i, *sbe_arrays, table, padded_points, padded_sq, frames,
                       self._pieces, ctl._gains,
                       ctl._integrators, cmd, far_ring,
@@ -538,6 +590,10 @@ class FastLoop:
                                                                       float(ws[10]), float(ws[16]))
         w._step_index, w._next_anchor, w._buffer_next, w.true_laps = int(wi[0]), int(wi[2]), int(wi[5]), int(wi[6])
         w._eta, w._eta_unwrapped = float(ws[18]), float(ws[19])
+        if errors is not None:
+            errors.losing = bool(uwb_flags[4])
+        if imu is not None:
+            imu.accel_bias, imu.gyro_bias = biases[:3].copy(), biases[3:].copy()
         runner._eta_prev, runner._eta_unwrapped, est.eta, ctl.eta = (float(rs[0]), float(rs[1]), float(rs[2]),
                                                                       float(rs[7]))
         runner.laps_completed, runner.skipped_samples = int(ri[0]), int(ri[1])
