@@ -45,11 +45,13 @@ RUN pip install -c constraints.txt . \
  && uwb-ibe --version
 
 # The compiled kernels (numba), built once here into a cache the service user owns (site-packages
-# is root's): one lap each of a framework without and one with a bias profile compiles the closed
-# loop's, the offboard warm-up the lap update's, so no container compiles at its first flight or lap.
+# is root's): one lap each of base and the oracle (without and with a bias profile), the SBE and
+# base on A-real (the realistic error models, and the periods flown in Python while the barometer
+# is zeroed) compiles the closed loop's, the offboard warm-up the lap update's, so no container
+# compiles at its first flight or lap.
 ENV NUMBA_CACHE_DIR=/var/cache/uwb-ibe/numba
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
- && python -c "from sim.scenario import load_scenario; from uwb_ibe.flight import fly; [fly(load_scenario('A'), f, 1, 0) for f in ('base', 'oracle')]" \
+ && python -c "from sim.scenario import load_scenario; from uwb_ibe.flight import fly; [fly(load_scenario(s), f, 1, 0) for s, f in (('A', 'base'), ('A', 'oracle'), ('A', 'sbe'), ('A-real', 'base'))]" \
  && python -c "from offboard.frameworks import warm_up; warm_up()" \
  && chown -R uwb:uwb /var/cache/uwb-ibe
 
