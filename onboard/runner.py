@@ -19,9 +19,12 @@ runner's objects as ``step`` would leave it — returning after a lap's last per
 timed out) and after any period at which the sanity check (``_check_sane``, when the count of
 periods, ``steps`` before the call, reaches a multiple of DIVERGENCE_CHECK_STEPS) fails; it
 returns (periods, time s, last ControlCommand, lap finished, truth), or None where it cannot
-now; the runner then calls ``next_step`` and ``step`` as for any source. The simulator's compiled closed loop does
-(``uwb_ibe.fast_loop``; its test flies both ways and compares the flights bit for bit). Evaluation against ground truth is not the vehicle's job: ``on_lap_log`` hands each
-finished lap's log to whoever evaluates it.
+now; the runner then calls ``next_step`` and ``step`` as for any source. The simulator's
+compiled closed loop does (``uwb_ibe.fast_loop``; its test flies both ways and compares the
+flights bit for bit).
+
+Evaluation against ground truth is not the vehicle's job: ``on_lap_log`` hands each finished
+lap's log to whoever evaluates it.
 """
 from __future__ import annotations
 
@@ -359,7 +362,7 @@ class VehicleRunner:
                 block = advance(self, cmd, steps, lap_start)
                 if block is not None:
                     self.timing["compiled"] = self.timing.get("compiled", 0.0) + _time.perf_counter() - t_src
-                if block is not None and block[0]:
+                if block is not None and block[0]:  # none flown (the source's end): next_step says so
                     k, t, cmd, finished, truth = block
                     steps += k
                     if steps % DIVERGENCE_CHECK_STEPS == 0:

@@ -191,7 +191,7 @@ class SequentialBiasEstimator(OnlineEstimator):
         self._ss_flat = s_idx[:, :, None] * n + s_idx[:, None, :]
         self._s_buf = np.empty(k)
         self._is_cos = np.ascontiguousarray(self.parametrization._is_cos, dtype=np.bool_)
-        self._half = min(int(np.ceil(self.eta_window / path._grid_step_eta)), path._pad)
+        self._half = path._half_window(self.eta_window)
         self.last_innovation = math.nan
         self.last_innovation_var = math.nan
         self.last_rejected = False
@@ -340,7 +340,6 @@ class SequentialBiasEstimator(OnlineEstimator):
         # P̃ ← P̃ − K P̃_y Kᵀ, in place (rank-1 BLAS update on the F-ordered transpose view)
         self.P = blas.dger(-P_y, K, K, a=P.T, overwrite_a=1).T
         return innovation
-
 
 
 # ---------------------------------------------------------------------------------------- compiled

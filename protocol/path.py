@@ -264,18 +264,21 @@ class ReferencePath:
         Returns (eta m, offset (3,) = p − σ(λ*) m, tangent (3,)).
         """
         out = np.empty(7)
-        if track_local(self._grid_table, self._grid_step_eta, self.length, float(point[0]), float(point[1]),
-                       float(point[2]), float(eta_guess), out):
-            return float(out[0]), out[1:4], out[4:7]
-        return self.closest_one(point, eta_guess, 0.5)
+        track_one(self._grid_table, self._padded_points, self._padded_sq, self._pad, self._half_window(0.5),
+                  self._grid_step_eta, self.length, float(point[0]), float(point[1]), float(point[2]),
+                  float(eta_guess), out)
+        return float(out[0]), out[1:4], out[4:7]
+
+    def _half_window(self, window: float) -> int:
+        """Samples on each side of a ±window m search (at most the padding)."""
+        return min(int(np.ceil(window / self._grid_step_eta)), self._pad)
 
     def closest_one(self, point, eta_guess: float, window: float = 0.5):
         """``closest(point, eta_guess, window)`` of ONE point (3,) m, compiled
         (``closest_local_one``): (eta m, offset p − foot (3,) m, unit tangent (3,)), equal to
         ``closest``'s to rounding (its distances are a matrix product there)."""
         out = np.empty(7)
-        half = min(int(np.ceil(window / self._grid_step_eta)), self._pad)
-        closest_local_one(self._padded_points, self._padded_sq, self._grid_table, self._pad, half,
+        closest_local_one(self._padded_points, self._padded_sq, self._grid_table, self._pad, self._half_window(window),
                           self._grid_step_eta, self.length, float(point[0]), float(point[1]), float(point[2]),
                           float(eta_guess), out)
         return float(out[0]), out[1:4], out[4:7]
@@ -285,7 +288,7 @@ class ReferencePath:
         window).eta`` (the nearest sample within ±window m, then the local Newton step), compiled
         (``local_path_variable``): the vehicle asks for the 7 sigma points of every range."""
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        half = min(int(np.ceil(window / self._grid_step_eta)), self._pad)
+        half = self._half_window(window)
         out = np.empty(p.shape[0])
         local_path_variable(self._padded_points, self._padded_sq, self._grid_table, self._pad, half,
                             self._grid_step_eta, self.length, p, float(eta_guess), out)
@@ -319,7 +322,7 @@ class ReferencePath:
         by all points, a slice of the padded sample table searched with one matrix product;
         (M,): a window per point)."""
         n = self._grid_points.shape[0]
-        half = min(int(np.ceil(window / self._grid_step_eta)), self._pad)
+        half = self._half_window(window)
         guess = np.asarray(eta_guess, dtype=np.float64)
         if guess.ndim == 0:
             centre = int((float(guess) % self.length) / self._grid_step_eta) % n
@@ -476,3 +479,11 @@ def closest_local_one(padded_points, padded_sq, table, pad, half, step, length, 
     out[0] = (table[i, 9] + delta) % length
     out[1], out[2], out[3] = px - fx, py - fy, pz - fz
     out[4], out[5], out[6] = ux / un, uy / un, uz / un
+
+
+@njit(cache=True)
+def track_one(table, padded_points, padded_sq, pad, half, step, length, px, py, pz, eta_guess, out):
+    """``ReferencePath.track`` on scalars into out (7,): ``track_local``, and where it has not
+    settled ``closest_local_one`` within ±half samples (the compiled closed loop calls it too)."""
+    if not track_local(table, step, length, px, py, pz, eta_guess, out):
+        closest_local_one(padded_points, padded_sq, table, pad, half, step, length, px, py, pz, eta_guess, out)

@@ -29,22 +29,21 @@ import math
 import numpy as np
 from numba import njit
 
-from onboard.controller import PathFollowingController, control_law
+from onboard.controller import ControlCommand, PathFollowingController, control_law
 from onboard.estimator import (OnlineEstimator, _not_positive_definite, apply_correction, linear_height_update,
                                predict_state, sigma_positions, unscented_update_from)
 from onboard.sbe import SequentialBiasEstimator, augmented_predict, augmented_range_update
 from onboard.runner import (DIVERGENCE_CHECK_STEPS, INNOVATION_FAR_SHARE, INNOVATION_LIMIT_M, INNOVATION_WINDOW,
                             MAX_DISTANCE_M, MAX_PATH_DEVIATION_M, imu_mean)
 from protocol.bias import PiecewiseLinear, profile_mean_and_variance
-from protocol.path import closest_local_one, local_path_variable, position_one, track_local
+from protocol.path import closest_local_one, local_path_variable, position_one, track_one
 from protocol.rotation import quaternion_matrix_rows
 from sim.bias_field import along_path_terms, field_terms_one
 from sim.nlos import field_bias_and_std_one
 from sim.quadcopter import integrate
 from sim.sensor_errors import imu_errors_apply, loss_step, realistic_range_error
-from sim.world import NORMALS_BLOCK
 
-__all__ = ["supported", "advance_block", "FastLoop", "NORMALS_PER_PERIOD"]
+__all__ = ["supported", "static_reason", "dynamic_reason", "advance_block", "FastLoop", "NORMALS_PER_PERIOD"]
 
 NORMALS_PER_PERIOD = 33  # at most: 6 per IMU sample (5), 2 for the barometer, 1 for the range
 _NO_BIAS = np.zeros(7)
@@ -57,8 +56,21 @@ BLOCK_STEPS = 2000  # periods at most in one call (10 s at 200 Hz)
 
 def supported(world, runner) -> str:
     """"" if ``advance_block`` can fly this world and runner now, else why not (for the log)."""
+    return static_reason(world, runner) or dynamic_reason(world, runner)
+
+
+def dynamic_reason(world, runner) -> str:
+    """The part of ``supported`` that changes during a flight: obstacles still to move, a
+    barometer still being zeroed."""
     if world._changes:
         return "moving obstacles"
+    if runner._baro_zero_left:
+        return "the barometer is being zeroed"
+    return ""
+
+
+def static_reason(world, runner) -> str:
+    """The part of ``supported`` fixed for a flight: the paths, estimator, controller, pacing."""
     if world.path is not runner.path:
         return "the world's and the vehicle's paths are two objects"
     est = runner.estimator
@@ -71,8 +83,6 @@ def supported(world, runner) -> str:
         return f"controller {type(runner.controller).__name__}"
     if runner.realtime:
         return "realtime pacing"
-    if runner._baro_zero_left:
-        return "the barometer is being zeroed"
     return ""
 
 
@@ -87,13 +97,6 @@ def _correct(p, v, R, theta, dx, augmented, p_new, v_new, R_new):
     if augmented:
         for i in range(theta.shape[0]):
             theta[i] += dx[9 + i]
-
-
-@njit(cache=True)
-def _track(table, padded_points, padded_sq, pad, half, step, length, px, py, pz, eta_guess, out):
-    """``ReferencePath.track`` of one point into out (7,)."""
-    if not track_local(table, step, length, px, py, pz, eta_guess, out):
-        closest_local_one(padded_points, padded_sq, table, pad, half, step, length, px, py, pz, eta_guess, out)
 
 
 @njit(cache=True)
@@ -373,7 +376,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
                 far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
             else:
                 ri[1] += 1
-        _track(table, padded_points, padded_sq, ri[5], ri[6], step_eta, length, p[0], p[1], p[2], rs[2], trk)
+        track_one(table, padded_points, padded_sq, ri[5], ri[6], step_eta, length, p[0], p[1], p[2], rs[2], trk)
         rs[2] = trk[0]
         # the controller
         if ri[3]:
@@ -381,7 +384,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
             for i in range(3):
                 for j in range(3):
                     Rt[i, j] = rows[i][j]
-            _track(table, padded_points, padded_sq, ri[5], ri[6], step_eta, length, state[0], state[1], state[2],
+            track_one(table, padded_points, padded_sq, ri[5], ri[6], step_eta, length, state[0], state[1], state[2],
                    rs[7], trk_truth)
             eta_c = trk_truth[0]
             offset[0], offset[1], offset[2] = trk_truth[1], trk_truth[2], trk_truth[3]
@@ -473,11 +476,13 @@ class FastLoop:
         self._est_anchors = np.ascontiguousarray(est.anchors, dtype=np.float64)
         # match/mismatch: the fitted profiles at the true η (``sim.bias_field.along_path_terms``)
         self._profile = bf.profile_tables[:6] if bf.mode != "field" else _NO_PROFILE
-        self._half = min(int(np.ceil(0.5 / path._grid_step_eta)), path._pad)
+        self._half = path._half_window(0.5)
         self._path = (path._grid_table, path._padded_points, path._padded_sq, path._grid_frames)
         self._pieces = (path._ueta_coef, path._ueta_x, path._coef, path._u_breaks)
         veh = world.vehicle
         s = world.scenario.sensors
+        #: why the flight can never be flown compiled ("" : it can, where ``dynamic_reason`` allows)
+        self.static_reason = static_reason(world, runner)
         self._world_constants = (world.control_period, veh.dt, veh.drag, veh._a_w, veh._a_t, world._baro_period,
                                  world._uwb_period, world._baro_walk, s.baro_noise, s.uwb_noise, world._acc_std,
                                  world._gyr_std)
@@ -494,10 +499,8 @@ class FastLoop:
         """Fly up to max_steps periods (see ``advance_block``) after the runner's ``steps``;
         returns (periods, time s, ControlCommand of the last, status, truth (p, v, q) of the
         last); None if the runner or world cannot be flown compiled now (``supported``)."""
-        from onboard.controller import ControlCommand
-
         w, runner = self.world, self.runner
-        if supported(w, runner):
+        if self.static_reason or dynamic_reason(w, runner):
             return None
         est, ctl = runner.estimator, runner.controller
         if w.noise:
@@ -572,12 +575,11 @@ class FastLoop:
             imu_flags = np.zeros(3, dtype=np.int64)
             imu_args = _NO_IMU
         advance_block(max_steps, ws, wi, veh._state, w._buffer, self._anchors, w._imu_dt, field_anchors, lower, upper,
-                      kb, kn, offsets, *self._profile, bf._kr, uwb_flags, *uwb, imu_flags, *imu_args, rs, ri, p, v, R, P, Q, est._F, self._est_anchors, last_acc, last_gyr,
-                      theta, omega, sbe_f, sbe_i, *sbe_arrays, table, padded_points, padded_sq, frames,
-                      self._pieces, ctl._gains,
-                      ctl._integrators, cmd, far_ring,
-                      log_imu_t, log_acc, log_gyr, log_baro, log_range, log_range_anchor, log_est,
-                      log_truth, counts)
+                      kb, kn, offsets, *self._profile, bf._kr, uwb_flags, *uwb, imu_flags, *imu_args,
+                      rs, ri, p, v, R, P, Q, est._F, self._est_anchors, last_acc, last_gyr, theta, omega,
+                      sbe_f, sbe_i, *sbe_arrays, table, padded_points, padded_sq, frames, self._pieces,
+                      ctl._gains, ctl._integrators, cmd, far_ring,
+                      log_imu_t, log_acc, log_gyr, log_baro, log_range, log_range_anchor, log_est, log_truth, counts)
         steps, n_baro, n_range, status = (int(x) for x in counts)
         if status == NOT_POSITIVE_DEFINITE:
             raise np.linalg.LinAlgError("P̃_ss of a range's anchor is not positive definite") if sbe \

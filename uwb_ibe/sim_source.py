@@ -13,6 +13,7 @@ import numpy as np
 
 from onboard.sources import SensorStep
 from protocol.rotation import STANDARD_GRAVITY
+from uwb_ibe.fast_loop import LAP_FINISHED, FastLoop
 
 __all__ = ["SimulatorSource", "HOVER_THRUST"]
 
@@ -45,10 +46,10 @@ class SimulatorSource:
         None where they cannot be (``fast_loop.supported``), or in realtime."""
         if not self.compiled or self.realtime:
             return None
-        from uwb_ibe.fast_loop import LAP_FINISHED, FastLoop
-
         if self._fast is None or self._fast.runner is not runner:
             self._fast = FastLoop(self.world, runner)
+        if self._fast.static_reason:  # never for this flight: no per-period cost beyond this test
+            return None
         block = self._fast.advance(command, steps, lap_start, self.duration_s)
         if block is None:
             return None
