@@ -97,6 +97,20 @@ def _banded_normal_equations(first, W, values, n):
     return band, rhs
 
 
+@njit(cache=True)
+def _combine(first, W, control, out):
+    """out[m] = Σ_j W[m, j] control[first[m] + j] (M, D): the spline's values from its basis
+    rows, summed over j in order (for D ≥ 2 the arithmetic of ``einsum("mj,mjd->md")`` over
+    the gathered points, bit for bit, without the (M, 4, D) gather)."""
+    for m in range(first.shape[0]):
+        i = first[m]
+        for d in range(control.shape[1]):
+            s = 0.0
+            for j in range(4):
+                s += W[m, j] * control[i + j, d]
+            out[m, d] = s
+
+
 class UniformCubicBSpline:
     """Uniform cubic B-spline basis on [t0, t1] with ``n_segments`` segments.
 
@@ -133,8 +147,15 @@ class UniformCubicBSpline:
         return solveh_banded(band, rhs, check_finite=False)
 
     def evaluate(self, control, t, order: int = 0) -> np.ndarray:
+        """Σ_j W[:, j] c[i + j] at t (M,): control (n_control, D) → (M, D), the value (order 0)
+        or its first or second time derivative."""
         i, W = self.basis(t, order)
-        return np.einsum("mj,mjd->md", W, control[i[:, None] + np.arange(4)])
+        control = np.ascontiguousarray(control, dtype=np.float64)
+        if control.ndim != 2 or control.shape[0] != self.n_control:
+            raise ValueError(f"control must have shape ({self.n_control}, D), got {control.shape}")
+        out = np.empty((i.shape[0], control.shape[1]))
+        _combine(i, W, control, out)
+        return out
 
 
 def average_imu(imu_time, accel, gyro, period: float):

@@ -188,6 +188,26 @@ def test_evaluate_matches_scipy_bspline():
         np.testing.assert_allclose(s.evaluate(c, t, order), ref(t, nu=order), rtol=1e-10, atol=1e-10)
 
 
+def test_evaluate_is_the_gathered_sum_bit_for_bit():
+    """The compiled evaluation sums the four basis terms in order: for 3 or 4 columns equal, bit
+    for bit, to einsum over the gathered control points (the arithmetic before it was compiled), and a
+    control array of the wrong shape is refused by name."""
+    rng = np.random.default_rng(12)
+    s = UniformCubicBSpline(0.0, 15.0, 0.5)
+    t = np.sort(rng.uniform(-0.5, 15.5, 3000))  # also outside [t0, t1]: the end segments extended
+    for d in (1, 3, 4):
+        c = rng.standard_normal((s.n_control, d))
+        for order in (0, 1, 2):
+            i, W = s.basis(t, order)
+            reference = np.einsum("mj,mjd->md", W, c[i[:, None] + np.arange(4)])
+            if d == 1:  # einsum reduces a single column in another order: equal to rounding
+                np.testing.assert_allclose(s.evaluate(c, t, order), reference, rtol=0, atol=1e-13)
+            else:  # positions (3) and quaternions (4), what the MAP evaluates
+                assert np.array_equal(s.evaluate(c, t, order), reference)
+    with pytest.raises(ValueError, match="control must have shape"):
+        s.evaluate(np.zeros((s.n_control - 1, 3)), t)
+
+
 def test_evaluate_derivatives_match_central_differences():
     rng = np.random.default_rng(3)
     s = UniformCubicBSpline(0.0, 7.5, 0.5)
