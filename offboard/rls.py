@@ -19,7 +19,7 @@ import numpy as np
 
 from protocol.bias import BiasProfiles
 
-__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight"]
+__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight", "solve_stacked"]
 
 
 def uniform_prior_weight(parametrization, n_samples: int) -> np.ndarray:
@@ -27,6 +27,16 @@ def uniform_prior_weight(parametrization, n_samples: int) -> np.ndarray:
     eta = (np.arange(n_samples) + 0.5) * (parametrization.path_length / n_samples)
     U = parametrization.regressors(eta)
     return U.T @ U
+
+
+def solve_stacked(filters) -> None:
+    """θ = Φ⁻¹ S + θ̄ (5-16) for every filter in one stacked LAPACK call (the per-matrix
+    arithmetic of ``np.linalg.solve``, bit for bit; one call instead of one per filter)."""
+    phi = np.stack([f.phi for f in filters])
+    s = np.stack([f.s for f in filters])[:, :, None]
+    theta = np.linalg.solve(phi, s)[:, :, 0]
+    for f, t in zip(filters, theta):
+        f.theta = t + f.prior_mean
 
 
 class RecursiveLeastSquares:
@@ -49,13 +59,18 @@ class RecursiveLeastSquares:
 
     def update(self, H, y) -> np.ndarray:
         """One lap: H (M, N_b), y (M,); returns the new θ (5-16)."""
+        self.accumulate(H, y)
+        self.theta = np.linalg.solve(self.phi, self.s) + self.prior_mean
+        return self.theta
+
+    def accumulate(self, H, y) -> None:
+        """Φ and S of one lap (5-14), (5-15), without solving for θ: ``solve_stacked`` then
+        solves many filters' systems in one call (what ``update`` does for one)."""
         H = np.asarray(H, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         lam = self.forgetting
         self.phi = lam * self.phi + H.T @ H
         self.s = lam * self.s + H.T @ (y - H @ self.prior_mean)
-        self.theta = np.linalg.solve(self.phi, self.s) + self.prior_mean
-        return self.theta
 
     def state(self) -> dict:
         return {"phi": self.phi.copy(), "s": self.s.copy(), "theta": self.theta.copy()}
@@ -118,17 +133,19 @@ class BiasProfileFilter:
         error = error[order]
         if squared_residual is not None:
             squared_residual = np.asarray(squared_residual, dtype=np.float64)[order]
-        for a in range(self.n_anchors):
-            sel = slice(bounds[a], bounds[a + 1])
+        rows = [slice(bounds[a], bounds[a + 1]) for a in range(self.n_anchors)]
+        for a, sel in enumerate(rows):
+            self.mean[a].accumulate(regressors[sel], error[sel])
+        solve_stacked(self.mean)   # every anchor's θ_b̄(j) first: the variance targets need it
+        for a, sel in enumerate(rows):
             H = regressors[sel]
-            e = error[sel]
-            theta_mean = self.mean[a].update(H, e)
             if squared_residual is None:
-                residual = e - H @ theta_mean
+                residual = error[sel] - H @ self.mean[a].theta
                 target = residual * residual  # (5-17), (5-18)
             else:
                 target = squared_residual[sel]
-            self.var[a].update(H, target)
+            self.var[a].accumulate(H, target)
+        solve_stacked(self.var)
         self.iterations += 1
         return self.profiles()
 

@@ -463,6 +463,32 @@ def test_anchors_are_independent():
     np.testing.assert_array_equal(ps.theta_mean[0], 0.0)
 
 
+@pytest.mark.parametrize("param", _parametrizations(), ids=lambda p: p.kind)
+def test_filter_stacked_solve_is_the_per_anchor_update_bit_for_bit(param):
+    """The filter solves all anchors' systems in one stacked call: the same θ, bit for bit, as one
+    ``RecursiveLeastSquares.update`` per anchor on that anchor's rows (mean first, then the
+    variance on the squared residuals of the new mean), lap after lap, with an anchor that has no
+    ranges in some laps."""
+    rng = np.random.default_rng(709)
+    n_anchors = 5
+    filt = BiasProfileFilter(param, n_anchors=n_anchors, forgetting=LAM, n_prior_samples=N_SUB)
+    W = uniform_prior_weight(param, N_SUB)
+    unit = filt._unit_coefficients()
+    mean = [RecursiveLeastSquares(W, 0.0, LAM) for _ in range(n_anchors)]
+    var = [RecursiveLeastSquares(W, PRIOR_VAR * unit, LAM) for _ in range(n_anchors)]
+    for lap in range(6):
+        a = rng.integers(0, n_anchors - (lap % 2), 1200)   # anchor 4 silent on odd laps
+        eta = rng.uniform(0, L, a.size)
+        e = 0.1 * np.sin(2 * np.pi * eta / L + a) + 0.03 * rng.standard_normal(a.size)
+        prof = filt.update(a, eta, e)
+        for k in range(n_anchors):
+            H = param.regressors(eta[a == k])
+            theta_mean = mean[k].update(H, e[a == k])
+            var[k].update(H, (e[a == k] - H @ theta_mean) ** 2)
+        assert np.array_equal(prof.theta_mean, np.stack([f.theta for f in mean]))
+        assert np.array_equal(prof.theta_var, np.stack([f.theta for f in var]))
+
+
 # ------------------------------------------------------------------ 8. state round trip
 
 
