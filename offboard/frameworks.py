@@ -5,9 +5,17 @@ Each pipeline maps (session, log) → ``RangeErrors``: for every range k its anc
 and diagnostics. The session feeds the errors to the RLS filter (``offboard.rls``).
 
 * ``mc`` — the thesis's motion-capture best case: p(t_k) is the log's ground truth.
-* ``ribe`` — chapter 6: the classifier (6-2)–(6-6) picks the reliable ranges, the spline MAP
-  estimator (6-7)–(6-9) fits the lap's trajectory to the IMU, the barometer and the reliable
-  ranges, and p(t_k) is that trajectory — for every range, reliable or not. No ground truth.
+* ``ribe-thesis`` — chapter 6 as written: the classifier (6-2)–(6-6) picks the reliable ranges,
+  the spline MAP estimator (6-7)–(6-9) fits the lap's trajectory to the IMU, the barometer and
+  the reliable ranges (least squares, an antenna offset per anchor started at zero), and p(t_k)
+  is that trajectory — for every range, reliable or not. No ground truth.
+* ``ribe`` — the same pipeline with this project's additions (``protocol.tuning.RibeTuning``,
+  each a key whose "off" value is the thesis's method): the classifier on ranges less the
+  learned antenna offsets, with motion compensation and a temporal vote; a second
+  classification on the first lap; the MAP with an attitude prior, the learned offsets as a
+  prior and a Huber loss after a least-squares start; a refinement that drops the reliable
+  ranges the MAP contradicts; the MAP's departure and conditioning checks; the held-out check
+  of the new θ (offboard.session).
 * ``ribe-var`` — the same errors; the vehicle uses only the variance profile (F-3).
 * ``ribe-const`` — the errors replaced by their mean per anchor, so the RLS filter learns a
   constant bias (F-4), with one variance per anchor (the thesis applies only the mean).
@@ -109,11 +117,12 @@ def _truth_at(log, times):
     return positions_at(times, log["est_time"], log["true_position"])
 
 
-#: Levenberg–Marquardt iterations of each stage of the Huber solve (IRLS converges linearly where
-#: many ranges sit on the loss's linear part: 10 left 1 of 12 measured laps of A-real/B-real
-#: unconverged, and an imported flight's first lap needed 13–16); the limit costs only laps that
-#: need it (most converge in 5–9)
-ROBUST_MAX_ITERATIONS = 30
+#: Levenberg–Marquardt iterations of every lap MAP solve. IRLS converges linearly where many
+#: ranges sit on the Huber loss's linear part: 10 left 1 of 12 measured laps of A-real/B-real
+#: unconverged, and an imported flight's first lap needed 13–16. Without the attitude prior
+#: (ribe-thesis) the least-squares MAP of a lap of A needs 8–15. The limit costs only laps that
+#: need it (most converge in 2–9).
+MAP_MAX_ITERATIONS = 30
 
 
 def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
@@ -130,7 +139,8 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
     else:
         learned = getattr(session, "antenna_offset", None)
         prior_std = float(getattr(tun, "offset_prior_std", 0.0)) if learned is not None else 0.0
-        prior_mean = learned
+        # without the prior the offsets start at zero every lap, as (6-9)'s initial guess
+        prior_mean = learned if prior_std > 0 else None
     problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
                          log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
                          accel_std=tun.accel_std, gyro_std=tun.gyro_std, uwb_std=tun.uwb_std,
@@ -146,13 +156,14 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
         # whole anchors as outliers and settles on a shifted trajectory (measured on A-real:
         # median error 0.19 m against 0.07 m from the least-squares start)
         first = solve_map(dataclasses.replace(problem, robust_scale=0.0), p, q, t, baro_offset=o_bar,
-                          knot_spacing=tun.knot_spacing, max_iterations=ROBUST_MAX_ITERATIONS, conditioning=False)
+                          knot_spacing=tun.knot_spacing, max_iterations=MAP_MAX_ITERATIONS, conditioning=False)
         t = log["est_time"]
         p, q, o_bar = first.position(t), first.quaternion(t), first.baro_offset
         initial = first.antenna_offset if not bias_control_points else first.bias_control.ravel()
         return solve_map(problem, p, q, t, baro_offset=o_bar, initial_bias=initial, knot_spacing=tun.knot_spacing,
-                         max_iterations=ROBUST_MAX_ITERATIONS)
-    return solve_map(problem, p, q, t, baro_offset=o_bar, knot_spacing=tun.knot_spacing)
+                         max_iterations=MAP_MAX_ITERATIONS)
+    return solve_map(problem, p, q, t, baro_offset=o_bar, knot_spacing=tun.knot_spacing,
+                     max_iterations=MAP_MAX_ITERATIONS)
 
 
 def _lap_imu(session, log):
@@ -239,17 +250,22 @@ def ribe_pipeline(session, log) -> RangeErrors:
     v_mid = positions_at(mid, log["est_time"], log["est_velocity"])
     order = np.argsort(log["range_time"], kind="stable")
 
+    # the additions of ribe (RibeTuning); ribe-thesis's tuning has none of these keys: all off
+    with_offsets = bool(getattr(tun, "classifier_offsets", 0))
+    if not getattr(tun, "motion_compensation", 0):
+        v_mid = None
+
     def classify(offsets, baro_offset):
         # the consistency test on ranges less the antenna offsets learned so far (an addition: real
         # offsets spread over ~0.3 m, six σ_uwb, and would make whole anchors look inconsistent)
-        ranges = log["range"] - offsets[log["range_anchor"]] if offsets is not None else log["range"]
+        ranges = log["range"] - offsets[log["range_anchor"]] if offsets is not None and with_offsets else log["range"]
         cls = classify_reliable(log["range_time"], log["range_anchor"], ranges, session.anchors, n_rel,
                                 baro_time=log["baro_time"], baro_altitude=log["baro_altitude"],
                                 baro_offset=baro_offset, uwb_std=tun.uwb_std, baro_std=tun.baro_std,
                                 initial_position=p_mid, velocity=v_mid, los=log.get("range_los"))
         rel = np.empty_like(cls.reliable)
-        rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(tun.vote_window),
-                                   float(tun.vote_threshold))
+        rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(getattr(tun, "vote_window", 0)),
+                                   float(getattr(tun, "vote_threshold", 1.0)))
         if rel.sum() < 4:
             raise LapRejected("the classifier found fewer than 4 reliable ranges")
         return cls, rel
@@ -260,7 +276,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
     imu = _lap_imu(session, log)
     result = _solve_lap_map(session, log, rel, imu)
     reclassified = False
-    if learned is None and tun.reclassify_first_lap and result.converged:
+    if learned is None and getattr(tun, "reclassify_first_lap", 0) and result.converged:
         # nothing learned yet (the session's first lap): classify once more with this MAP's offsets
         # and barometer offset, and solve again from its trajectory — the classifier ↔ MAP
         # iteration of the thesis's outlook, where it helps most (measured on B-real seed 2:
@@ -271,14 +287,15 @@ def ribe_pipeline(session, log) -> RangeErrors:
                                 baro_offset=result.baro_offset)
         reclassified = True
     dropped = 0
-    if tun.refine_threshold > 0 and result.converged:
+    refine_threshold = float(getattr(tun, "refine_threshold", 0.0))
+    if refine_threshold > 0 and result.converged:
         # refinement (an addition to the thesis): reliable ranges that the MAP trajectory — which the
         # IMU and the barometer also support — contradicts by more than refine_threshold × σ_uwb are
         # moved to the unreliable set, and the MAP is solved again from its own solution
         p_rel = result.position(log["range_time"])
         resid = (range_errors(session.anchors, log["range_anchor"], log["range"], p_rel)
                  - result.antenna_offset[log["range_anchor"]])
-        keep = rel & (np.abs(resid) <= tun.refine_threshold * tun.uwb_std)
+        keep = rel & (np.abs(resid) <= refine_threshold * tun.uwb_std)
         dropped = int(rel.sum() - keep.sum())
         if dropped and keep.sum() >= 4:
             rel = keep
@@ -359,5 +376,6 @@ def warm_up() -> None:
         np.tile(p, (5, 1)))
 
 
-PIPELINES = {"mc": mc_pipeline, "ribe": ribe_pipeline, "ribe-var": ribe_pipeline, "ribe-const": ribe_const_pipeline,
+PIPELINES = {"mc": mc_pipeline, "ribe-thesis": ribe_pipeline, "ribe": ribe_pipeline, "ribe-var": ribe_pipeline,
+             "ribe-const": ribe_const_pipeline,
              "ibe": ibe_pipeline}

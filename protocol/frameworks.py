@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.tuning import IbeTuning, RibeTuning, RlsTuning
+from protocol.tuning import IbeTuning, RibeThesisTuning, RibeTuning, RlsTuning
 
 __all__ = ["Framework", "FRAMEWORKS", "FRAMEWORK_NAMES", "ONBOARD", "OFFBOARD", "get_framework",
            "framework_names", "framework_table", "PROFILE_KINDS"]
@@ -90,8 +90,12 @@ _ALL = (
     Framework("robust", ONBOARD, "Geman-McClure M-estimation of the range update (common practice)"),
     Framework("mc", OFFBOARD, "the server learns θ from the true range errors (motion-capture best case)",
               applies=("mean", "variance"), ground_truth="position", thesis="5-2", tuning=RlsTuning),
-    Framework("ribe", OFFBOARD, "reliable iterative bias estimation: classifier, spline MAP, RLS",
-              applies=("mean", "variance"), thesis="chapter 6", tuning=RibeTuning),
+    Framework("ribe-thesis", OFFBOARD, "reliable iterative bias estimation as the thesis writes it: the plain "
+              "classifier, the least-squares spline MAP, RLS", applies=("mean", "variance"),
+              thesis="chapter 6, the paper", tuning=RibeThesisTuning),
+    Framework("ribe", OFFBOARD, "ribe-thesis with this project's additions (temporal vote, refinement, Huber "
+              "loss, learned offsets, ...)", applies=("mean", "variance"), thesis="chapter 6 + additions",
+              tuning=RibeTuning),
     Framework("ribe-var", OFFBOARD, "ribe, the vehicle applies only the variance profile",
               applies=("variance",), thesis="F-3", tuning=RibeTuning),
     Framework("ribe-const", OFFBOARD, "ribe with a constant bias mean and variance per anchor",

@@ -7,8 +7,11 @@ protocol/README.md's tuning table is generated from these classes (``tuning_tabl
 
 * ``RlsTuning`` — the RLS filters of every offboard framework (5-10)–(5-18), 5-1-1;
 * ``MapTuning`` — adds the vehicle's sensor noise and the spline MAP's settings (6-7)–(6-9);
-* ``RibeTuning`` — adds the reliable-range classifier (6-2)–(6-6) and this project's additions
-  (temporal vote, MAP refinement);
+* ``ClassifierTuning`` — adds the reliable-range classifier (6-2)–(6-6);
+* ``RibeThesisTuning`` — chapter 6 as written (``ribe-thesis``): the classifier's keys, with no
+  attitude prior and no held-out check by default (the thesis has neither);
+* ``RibeTuning`` — adds this project's additions to chapter 6 (temporal vote, MAP refinement,
+  Huber loss, learned offsets in the classifier and the MAP, ...), each with a value that turns it off;
 * ``IbeTuning`` — adds chapter 5's per-anchor bias trajectories.
 """
 from __future__ import annotations
@@ -16,7 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
-__all__ = ["TuningError", "RlsTuning", "MapTuning", "RibeTuning", "IbeTuning", "parse_tuning",
+__all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
+           "IbeTuning", "parse_tuning",
            "tuning_keys", "keys_taken", "tuning_table"]
 
 
@@ -29,6 +33,13 @@ def _key(default, unit: str, doc: str, *, low=None, high=None, low_open=False, z
     0 allowed besides if zero_ok: "0: off" keys whose other values need a floor)."""
     return field(default=default, metadata={"unit": unit, "doc": doc, "low": low, "high": high, "low_open": low_open,
                                             "zero_ok": zero_ok})
+
+
+def _default(cls, name: str, default):
+    """The key ``name`` of ``cls`` (its unit, doc and bounds) with another default: a framework
+    whose method lacks what the key adds (e.g. ``ribe-thesis``: no attitude prior)."""
+    (f,) = [f for f in fields(cls) if f.name == name]
+    return field(default=default, metadata=dict(f.metadata))
 
 
 @dataclass(frozen=True)
@@ -62,21 +73,41 @@ class MapTuning(RlsTuning):
 
 
 @dataclass(frozen=True)
-class RibeTuning(MapTuning):
-    """The reliable-range classifier (6-2)–(6-6) and the additions of ``ribe``."""
+class ClassifierTuning(MapTuning):
+    """The reliable-range classifier (6-2)–(6-6): what ``ribe`` and ``ribe-thesis`` share."""
 
     n_reliable: int = _key(0, "-", "N_rel, ranges kept per subsequence (0: A − 2, 5 of 7 as in 6-1-1)", low=0, high=16)
+    max_range_gap: float = _key(1.0, "s", "a longer gap between ranges makes the lap unusable", low=0.0, low_open=True,
+                                 high=120.0)
+
+
+@dataclass(frozen=True)
+class RibeThesisTuning(ClassifierTuning):
+    """Chapter 6 as written (``ribe-thesis``): the plain classifier, the least-squares MAP (6-9)
+    with free antenna offsets started at zero every lap, no attitude prior, no held-out check."""
+
+    holdout_share: float = _default(RlsTuning, "holdout_share", 0.0)
+    attitude_prior_std: float = _default(MapTuning, "attitude_prior_std", 0.0)
+
+
+@dataclass(frozen=True)
+class RibeTuning(ClassifierTuning):
+    """The additions of ``ribe`` to chapter 6; each key's "off" value is the thesis's method
+    (``ribe-thesis`` is ``ribe`` with all of them off)."""
+
     refine_threshold: float = _key(3.0, "σ_uwb", "drop reliable ranges the MAP contradicts by more than this (0: off)",
                                    low=0.0, high=1000.0)
     vote_window: int = _key(9, "-", "subsequences in the classifier's temporal vote (≤ 1: off)", low=0, high=100)
     vote_threshold: float = _key(0.3, "-", "an anchor excluded in at least this share of them is unreliable there",
                                  low=0.0, high=1.0)
-    max_range_gap: float = _key(1.0, "s", "a longer gap between ranges makes the lap unusable", low=0.0, low_open=True,
-                                 high=120.0)
     reclassify_first_lap: int = _key(1, "-", "on the session's first lap, classify again with the MAP's offsets "
                                      "and solve again (0: once, as the thesis)", low=0, high=1)
     offset_prior_std: float = _key(0.02, "m", "prior of the MAP's antenna offsets on the session's learned ones "
                                    "(0: free every lap, as the thesis)", low=0.0, high=10.0)
+    classifier_offsets: int = _key(1, "-", "classify the ranges less the antenna offsets learned so far "
+                                   "(0: the raw ranges, as the thesis)", low=0, high=1)
+    motion_compensation: int = _key(1, "-", "the classifier's position moves with the onboard velocity within a "
+                                    "subsequence (0: fixed, as the thesis)", low=0, high=1)
     huber_scale: float = _key(2.0, "σ_uwb", "Huber loss of the MAP's reliable ranges beyond this residual "
                               "(0: least squares, as the thesis)", low=0.0, high=1000.0)
     max_map_departure: float = _key(1.0, "m", "a lap whose MAP trajectory departs further from the onboard estimate "
@@ -168,13 +199,17 @@ def tuning_table(framework_tuning: dict) -> str:
     unit, default, bounds, the frameworks that take it, meaning."""
     takers: dict[str, list] = {}
     order: dict[str, object] = {}
+    defaults: dict[str, dict] = {}
     for name, cls in framework_tuning.items():
         for f in fields(cls):
             takers.setdefault(f.name, []).append(name)
             order.setdefault(f.name, f)
+            defaults.setdefault(f.name, {})[name] = f.default
     rows = ["| key | type | unit | default | bounds | frameworks | meaning |", "|---|---|---|---|---|---|---|"]
     for key, f in order.items():
         kind = "integer" if f.type == "int" else "number"
-        rows.append(f"| `{key}` | {kind} | {f.metadata['unit']} | {f.default:g} | {_bounds(f)} | "
+        # a key whose default differs between frameworks (ribe-thesis: no attitude prior): each named
+        other = "".join(f"; {fw}: {d:g}" for fw, d in defaults[key].items() if d != f.default)
+        rows.append(f"| `{key}` | {kind} | {f.metadata['unit']} | {f.default:g}{other} | {_bounds(f)} | "
                     f"{', '.join(takers[key])} | {f.metadata['doc']} |")
     return "\n".join(rows)

@@ -30,24 +30,47 @@ def test_claims_follow_the_numbers(tmp_path):
         "base A": [_doc("base A", flat(0.2))], "mc A": [_doc("mc A", flat(0.06))],
         "ribe A": [_doc("ribe A", flat(0.07))], "base B": [_doc("base B", flat(0.2))],
         "mc B": [_doc("mc B", flat(0.06))], "ribe B": [_doc("ribe B", flat(0.25))],   # ribe worse than base on B
+        "ribe-thesis A": [_doc("ribe-thesis A", flat(0.16))],                         # 20 % below base on A
+        "ribe-thesis B": [_doc("ribe-thesis B", flat(0.18))],
         "ribe-const A": [_doc("ribe-const A", flat(0.18))], "sbe-const A": [_doc("sbe-const A", flat(0.05))],
     }
     page = write_results(docs, tmp_path, 1, "test")
     claims = {c["claim"]: c["holds"] for c in json.loads((tmp_path / "claims.json").read_text())}
     assert claims["SBE in `match` converges over the run on A (no divergence, last laps below the first)"] is True
     assert claims["SBE in `mismatch` diverges on A (criterion: last 20 % of laps > 1.2 × best 10-lap average)"] is True
-    assert claims["RIBE improves on both setups (MAE ξ below base on A and B)"] is False
-    assert claims["RIBE reaches the paper's 26 % on A"] is True
+    assert claims["ribe (with the additions) improves on both setups (MAE ξ below base on A and B)"] is False
+    assert claims["RIBE as written (ribe-thesis) improves on both setups (MAE ξ below base on A and B)"] is True
+    assert claims["RIBE as written (ribe-thesis) reaches the paper's 26 % on A"] is False  # 20 %, though ribe's 65 %
     assert claims["Constant-bias variants improve less than RIBE on A"] is False  # sbe-const beats ribe here
     text = page.read_text()
     assert "## Fig. 4-2" in text and "## Fig. 6-2 and 6-3" in text and "## Claims" in text
     assert (tmp_path / "figures" / "fig6-3_ribe_A.png").stat().st_size > 10_000
 
 
+def test_ablation_table_follows_the_numbers(tmp_path):
+    """Each addition's row: ribe without it against ribe over the ablation runs' last third of laps
+    (30-lap rows against a 60-lap ribe run: laps 20–30 of both, as `_m` counts a last third), lost runs counted, not averaged."""
+    from uwb_ibe.results import ABLATION_SETUPS, RIBE_ADDITIONS
+
+    ribe = np.r_[np.full(30, 0.10), np.full(30, 0.05)]   # laps 20–30: 0.10 (not the 60-lap run's last third)
+    docs = {"ribe A": [_doc("ribe A", ribe)], "base A": [_doc("base A", np.full(60, 0.2))]}
+    for k, (name, _) in enumerate(RIBE_ADDITIONS):
+        lab = f"ribe without {name} A"
+        docs[lab] = [_doc(lab, np.full(30, 0.10 * (1 + 0.1 * k)), seed=0), _doc(lab, np.full(30, 0.9), seed=1)]
+        docs[lab][1]["diverged"] = "lost"
+    text = write_results(docs, tmp_path, 2, "test").read_text()
+    assert "## What ribe adds to chapter 6" in text and ABLATION_SETUPS[0] == "A"
+    rows = [line for line in text.splitlines() if line.startswith("| A | ")]
+    assert rows[0].startswith("| A | (nothing: ribe, laps 20–30) |") and "| 0.100 |" in rows[0]
+    for k, (name, _) in enumerate(RIBE_ADDITIONS):
+        (row,) = [r for r in rows if r.startswith(f"| A | {name} |")]
+        assert f"| {0.10 * (1 + 0.1 * k):.3f} | {10 * k:+.0f} % | 1 of 2 |" in row, row
+
+
 def test_every_thesis_figure_has_experiments():
     labels = {e.label for e in experiments()}
     for needed in ("sbe match A", "sbe mismatch A", "sbe real A", "sbe-3 real A", "sbe real B", "sbe-3 real B",
-                   "ibe Nc=6 A", "ibe Nc=8 B", "ribe A", "ribe B", "mc A", "base B", "ribe-var A", "ribe-const A",
+                   "ibe Nc=6 A", "ibe Nc=8 B", "ribe A", "ribe B", "ribe-thesis A", "ribe-thesis B", "mc A", "base B", "ribe-var A", "ribe-const A",
                    "sbe-const A", "sbe-const-md A", "robust A", "oracle B"):
         assert needed in labels
     assert all(e.laps >= 30 for e in experiments())

@@ -150,3 +150,80 @@ def test_ribe_over_the_link_learns():
     assert rows[0]["offboard"]["status"] == "updated" and not rows[0].get("degraded")
     assert rows[0]["offboard"]["reliable_precision"] > 0.9
     assert rows[1]["mae_p"] < 0.7 * base.iterations[1]["mae_p"]
+
+
+# ---------------------------------------------------------------- ribe-thesis: chapter 6 as written
+def test_ribe_thesis_is_the_classifier_then_one_least_squares_map(laps):
+    """ribe-thesis composed by hand from the primitives, lap by lap: the classifier (6-2)–(6-6) on
+    the raw ranges with the session's barometer offset and no motion compensation, every range it
+    picks reliable (no vote, no refinement); one least-squares MAP (6-9) on those ranges, no
+    attitude prior, the antenna offsets free and started at zero; the errors (2-2) of every range
+    from its trajectory; the RLS filter fed all of them (no held-out share). θ and o_bar equal."""
+    from offboard.classifier import classify_reliable, subsequence_mid_times
+    from offboard.frameworks import MAP_MAX_ITERATIONS, range_errors
+    from offboard.rls import BiasProfileFilter
+    from offboard.spline_map import MapProblem, average_imu, solve_map
+
+    sc, logs = laps
+    hello = hello_body(sc, "ribe-thesis")
+    session = Session("v", hello)
+    tun = session.tuning
+    rls = None
+    for j, log in enumerate(logs, 1):
+        baro_offset = session.baro_offset if j > 1 else float(
+            np.mean(log["baro_altitude"] - np.interp(log["baro_time"], log["est_time"], log["est_position"][:, 2])))
+        upd = session.process(_lap_body(log, j))
+        assert upd["status"] == "updated"
+        mid = subsequence_mid_times(log["range_time"], 7)
+        cls = classify_reliable(log["range_time"], log["range_anchor"], log["range"], sc.anchor_positions, 5,
+                                baro_time=log["baro_time"], baro_altitude=log["baro_altitude"],
+                                baro_offset=baro_offset, uwb_std=0.05, baro_std=0.44,
+                                initial_position=positions_at(mid, log["est_time"], log["est_position"]))
+        rel = cls.reliable
+        assert np.array_equal(session.last_errors.reliable, rel)
+        problem = MapProblem(*average_imu(log["imu_time"], log["accel"], log["gyro"], 0.02),
+                             log["range_time"][rel], log["range_anchor"][rel], log["range"][rel], log["baro_time"],
+                             log["baro_altitude"], sc.anchor_positions, accel_std=3.4, gyro_std=0.14, uwb_std=0.05,
+                             baro_std=0.44)
+        result = solve_map(problem, log["est_position"], log["est_quaternion"], log["est_time"],
+                           baro_offset=baro_offset, knot_spacing=0.5, max_iterations=MAP_MAX_ITERATIONS)
+        assert result.converged
+        p = result.position(log["range_time"])
+        np.testing.assert_allclose(session.last_errors.trajectory.position(log["range_time"]), p, rtol=0, atol=1e-12)
+        e = range_errors(sc.anchor_positions, log["range_anchor"], log["range"], p)
+        if rls is None:
+            n_sub = int(np.median(np.bincount(log["range_anchor"], minlength=7)))
+            rls = BiasProfileFilter(session.parametrization, 7, forgetting=tun.forgetting,
+                                    prior_variance=tun.prior_variance, n_prior_samples=n_sub)
+        prof = rls.update(log["range_anchor"], session.path.closest(p).eta, e)
+        np.testing.assert_allclose(upd["theta_mean"], prof.theta_mean, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(upd["theta_var"], prof.theta_var, rtol=0, atol=1e-9)
+        assert upd["baro_offset"] == pytest.approx(result.baro_offset, abs=1e-12)
+
+
+def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
+    """Each addition of ribe has an "off" value that is the thesis's method: ribe with all of them
+    off gives ribe-thesis's θ, bit for bit (the departure and conditioning checks, which can only
+    keep a lap, set out of reach)."""
+    from protocol.tuning import RibeThesisTuning, RibeTuning, tuning_keys
+
+    sc, logs = laps
+    off = {"refine_threshold": 0, "vote_window": 0, "reclassify_first_lap": 0, "offset_prior_std": 0,
+           "huber_scale": 0, "classifier_offsets": 0, "motion_compensation": 0, "attitude_prior_std": 0,
+           "holdout_share": 0, "max_map_departure": 1000, "max_translation_std": 1000}
+    # every key ribe has beyond ribe-thesis is one of them (a new addition must get its "off" here)
+    assert set(tuning_keys(RibeTuning)) - set(tuning_keys(RibeThesisTuning)) | {"attitude_prior_std", "holdout_share"} \
+        == set(off) | {"vote_threshold"}
+    hello = hello_body(sc, "ribe")
+    hello["tuning"].update(off)
+    ribe, thesis = Session("a", hello), Session("b", hello_body(sc, "ribe-thesis"))
+    for j, log in enumerate(logs, 1):
+        a, b = ribe.process(_lap_body(log, j)), thesis.process(_lap_body(log, j))
+        assert a["status"] == b["status"] == "updated"
+        assert np.array_equal(a["theta_mean"], b["theta_mean"]) and np.array_equal(a["theta_var"], b["theta_var"])
+        assert a["baro_offset"] == b["baro_offset"]
+    # and with the defaults, the additions act: another θ
+    default = Session("c", hello_body(sc, "ribe"))
+    for j, log in enumerate(logs, 1):
+        c = default.process(_lap_body(log, j))
+    assert not np.allclose(c["theta_mean"], b["theta_mean"], atol=1e-3)

@@ -52,20 +52,54 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
     ]
     # Fig. 6-2/6-3 with the comparison experiments, F-3, F-4, and the baselines, on A and B
     for s in ("A", "B"):
-        for fw in ("base", "mc", "ribe", "oracle", "robust", "truth"):
-            out.append(E(f"{fw} {s}", s, fw, n(60 if s == "A" and fw in ("base", "ribe") else 30)))
+        for fw in ("base", "mc", "ribe-thesis", "ribe", "oracle", "robust", "truth"):
+            out.append(E(f"{fw} {s}", s, fw, n(60 if s == "A" and fw in ("base", "ribe", "ribe-thesis") else 30)))
     for fw in ("ribe-var", "ribe-const", "sbe-const", "sbe-const-md"):
         out.append(E(f"{fw} A", "A", fw, n(30)))
     # the realistic arena (sim/README.md "Realistic errors"): measured, not tuned
     for s in REALISTIC_SETUPS:
         for fw in REALISTIC_FRAMEWORKS:
             out.append(E(f"{fw} {s}", s, fw, n(30)))
+    # what each addition of ribe buys: ribe with that one addition off (its thesis value)
+    for s in ABLATION_SETUPS:
+        for name, off in RIBE_ADDITIONS:
+            out.append(E(f"ribe without {name} {s}", s, "ribe", n(30), (), off))
     return out
 
 
 #: the realistic section's setups and frameworks
 REALISTIC_SETUPS = ("A-real", "B-real")
-REALISTIC_FRAMEWORKS = ("base", "robust", "mc", "ribe", "ibe", "oracle")
+REALISTIC_FRAMEWORKS = ("base", "robust", "mc", "ribe-thesis", "ribe", "ibe", "oracle")
+
+#: the additions of ``ribe`` to chapter 6 (protocol.tuning.RibeTuning), each as the tuning that
+#: turns it off (the thesis's method), and the setups on which each is measured
+RIBE_ADDITIONS = (
+    ("vote", (("vote_window", 0),)),
+    ("refinement", (("refine_threshold", 0),)),
+    ("reclassification", (("reclassify_first_lap", 0),)),
+    ("classifier offsets", (("classifier_offsets", 0),)),
+    ("motion compensation", (("motion_compensation", 0),)),
+    ("offset prior", (("offset_prior_std", 0),)),
+    ("Huber loss", (("huber_scale", 0),)),
+    ("attitude prior", (("attitude_prior_std", 0),)),
+    ("held-out check", (("holdout_share", 0),)),
+    ("MAP checks", (("max_map_departure", 1000), ("max_translation_std", 1000))),
+)
+#: one line per addition: what it does (the page's table)
+RIBE_ADDITION_TEXT = {
+    "vote": "temporal vote: a range stays reliable only if its anchor was excluded in < 30 % of the 9 nearest "
+            "subsequences",
+    "refinement": "reliable ranges the MAP contradicts by > 3 σ_uwb dropped, the MAP solved again",
+    "reclassification": "first lap: classified again with its MAP's offsets and barometer offset, solved again",
+    "classifier offsets": "the classifier tests the ranges less the antenna offsets learned so far",
+    "motion compensation": "the classifier's position moves with the onboard velocity within a subsequence",
+    "offset prior": "the MAP's antenna offsets held (std 2 cm) near the learned ones, started from them",
+    "Huber loss": "the MAP's reliable ranges under a Huber loss (2 σ_uwb) after a least-squares start",
+    "attitude prior": "the MAP's attitude held (0.01 rad) near the onboard estimate",
+    "held-out check": "a θ that predicts 20 % held-out ranges worse than the current one is not pushed",
+    "MAP checks": "a lap whose MAP departs > 1 m from the onboard estimate or leaves a shift > 0.1 m std is kept",
+}
+ABLATION_SETUPS = ("A", "A-real")
 
 
 def experiment_key(exp: Experiment) -> dict:
@@ -220,11 +254,55 @@ def _realistic_section(docs: dict, figure) -> list[str]:
     flown = {lab: _kept(docs, lab) for s in REALISTIC_SETUPS for fw in REALISTIC_FRAMEWORKS
              if (lab := f"{fw} {s}") in docs and _kept(docs, lab)}
     for s in REALISTIC_SETUPS:
-        labels = [f"{fw} {s}" for fw in ("ribe", "ibe", "robust", "oracle", "base", "mc") if f"{fw} {s}" in flown]
+        labels = [f"{fw} {s}" for fw in ("ribe-thesis", "ribe", "ibe", "robust", "oracle", "base", "mc")
+                  if f"{fw} {s}" in flown]
         lines.append(f"![realistic {s}]({figure(f'realistic_{s}', labels, docs=flown, title=f'realistic arena, {s}')})")
     lines += ["", "The paper measured RIBE 26 % below base in a real arena; the numbers above are this "
               "simulator's, with the reason for each difference in the notes below.", ""]
     return lines
+
+
+def _ablation_section(docs: dict) -> list[str]:
+    """What each addition of ribe buys: ribe with that one addition off against ribe, over the
+    ablation runs' last third of laps (the same laps of the ribe and base runs)."""
+    rows = []
+    for s in ABLATION_SETUPS:
+        labels = [f"ribe without {name} {s}" for name, _ in RIBE_ADDITIONS]
+        if not all(lab in docs for lab in labels + [f"ribe {s}", f"base {s}"]):
+            continue
+        for lab in labels + [f"ribe {s}", f"base {s}", f"ribe-thesis {s}"]:
+            if lab in docs and not _kept(docs, lab):
+                return []  # a run lost the vehicle everywhere: no mean to compare (the table would lie)
+        n = min(len(d["iterations"]) for lab in labels for d in docs[lab])
+        lo = max(1, n - n // 3)
+
+        def m(lab, key="mae_xi"):
+            return _m({lab: _kept(docs, lab)}, lab, key, lo, n)
+
+        ribe = m(f"ribe {s}")
+        rows.append((s, None, ribe, m(f"base {s}"), lo, n))
+        for name, _ in RIBE_ADDITIONS:
+            lab = f"ribe without {name} {s}"
+            lost = len(docs[lab]) - len(_kept(docs, lab))
+            rows.append((s, name, m(lab), ribe, lost, len(docs[lab])))
+        if f"ribe-thesis {s}" in docs:
+            rows.append((s, "all (ribe-thesis)", m(f"ribe-thesis {s}"), ribe, 0, len(docs[f"ribe-thesis {s}"])))
+    if not rows:
+        return []
+    lines = ["## What ribe adds to chapter 6", "",
+             "`ribe` is `ribe-thesis` with the additions below (`protocol.tuning.RibeTuning`; each is a tuning "
+             "key whose off value is the thesis's method). Each row flies `ribe` with that one addition off: "
+             "MAE ξ over the rows' laps, and how much higher it is than with every addition on (positive: the "
+             "addition helps). 'all' is `ribe-thesis`.", "",
+             "| setup | without | what it does | MAE ξ (m) | ξ above ribe | runs that lost the vehicle |",
+             "|---|---|---|---|---|---|"]
+    for s, name, value, ref, a, b in rows:
+        if name is None:
+            lines.append(f"| {s} | (nothing: ribe, laps {a}–{b}) | | {value:.3f} | base {ref:.3f} m | |")
+            continue
+        what = RIBE_ADDITION_TEXT.get(name, "every addition off")
+        lines.append(f"| {s} | {name} | {what} | {value:.3f} | {100 * (value / ref - 1):+.0f} % | {a} of {b} |")
+    return lines + [""]
 
 
 def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
@@ -299,25 +377,32 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
                   "MAE ξ 26 % below the base case (best case, mc: 56 %), ξ̇ at the mc level.", "",
                   "| setup | framework | MAE p (m) | MAE ξ (m) | MAE ξ̇ (m/s) | ξ below base | ξ̇ below base |", "|---|---|---|---|---|---|---|"]
         for s in "AB":
-            for fw in ("truth", "base", "mc", "ribe", "oracle", "robust"):
+            for fw in ("truth", "base", "mc", "ribe-thesis", "ribe", "oracle", "robust"):
                 lab = f"{fw} {s}"
                 if lab in docs:
                     lines.append(f"| {s} | {fw} | {_m(docs, lab, 'mae_p'):.3f} | {_m(docs, lab, 'mae_xi'):.3f} | "
                                  f"{_m(docs, lab, 'mae_xi_dot'):.3f} | {_gain(docs, lab, f'base {s}'):.0f} % | "
                                  f"{_gain(docs, lab, f'base {s}', 'mae_xi_dot'):.0f} % |")
-        lines += ["", f"![RIBE A]({figure('fig6-3_ribe_A', ['ribe A', 'robust A', 'oracle A', 'base A', 'mc A'], title='RIBE, setup A')})",
-                  f"![RIBE B]({figure('fig6-2_ribe_B', ['ribe B', 'robust B', 'oracle B', 'base B', 'mc B'], title='RIBE, setup B')})", ""]
-        ga, gb = _gain(docs, "ribe A", "base A"), _gain(docs, "ribe B", "base B")
-        claim("RIBE improves on both setups (MAE ξ below base on A and B)", ga > 0 and gb > 0,
-              f"A {ga:.0f} %, B {gb:.0f} %")
-        claim("RIBE reaches the paper's 26 % on A", ga >= 26, f"{ga:.0f} % (mc {_gain(docs, 'mc A', 'base A'):.0f} %)")
-        xr, xm = _m(docs, "ribe A", "mae_xi_dot"), _m(docs, "mc A", "mae_xi_dot")
-        claim("RIBE's ξ̇ is at the mc level on A (within 10 %)", abs(xr / xm - 1) <= 0.1, f"{xr:.3f} vs {xm:.3f} m/s")
-        if "ribe A" in docs and len(docs["ribe A"][0]["iterations"]) >= 50:
-            early = _m(docs, "ribe A", "mae_xi", 10, 15)
-            late = _m(docs, "ribe A", "mae_xi", 40, 50)
-            claim("RIBE does not diverge on A (laps 40–50 within 10 % of laps 10–15)", late <= 1.1 * early,
-                  f"MAE ξ {early:.3f} → {late:.3f} m")
+        lines += ["", "`ribe-thesis` is chapter 6 as written; `ribe` adds this project's additions (next section). "
+                  "The paper's 26 % is compared to `ribe-thesis`.", "",
+                  f"![RIBE A]({figure('fig6-3_ribe_A', ['ribe-thesis A', 'ribe A', 'robust A', 'oracle A', 'base A', 'mc A'], title='RIBE, setup A')})",
+                  f"![RIBE B]({figure('fig6-2_ribe_B', ['ribe-thesis B', 'ribe B', 'robust B', 'oracle B', 'base B', 'mc B'], title='RIBE, setup B')})", ""]
+        for fw, name in (("ribe-thesis", "RIBE as written (ribe-thesis)"), ("ribe", "ribe (with the additions)")):
+            if not all(f"{fw} {s}" in docs for s in "AB"):
+                continue
+            ga, gb = _gain(docs, f"{fw} A", "base A"), _gain(docs, f"{fw} B", "base B")
+            claim(f"{name} improves on both setups (MAE ξ below base on A and B)", ga > 0 and gb > 0,
+                  f"A {ga:.0f} %, B {gb:.0f} %")
+            if fw == "ribe-thesis":
+                claim(f"{name} reaches the paper's 26 % on A", ga >= 26,
+                      f"{ga:.0f} % (ribe {_gain(docs, 'ribe A', 'base A'):.0f} %, mc {_gain(docs, 'mc A', 'base A'):.0f} %)")
+            xr, xm = _m(docs, f"{fw} A", "mae_xi_dot"), _m(docs, "mc A", "mae_xi_dot")
+            claim(f"{name}: ξ̇ at the mc level on A (within 10 %)", abs(xr / xm - 1) <= 0.1, f"{xr:.3f} vs {xm:.3f} m/s")
+            if len(docs[f"{fw} A"][0]["iterations"]) >= 50:
+                early = _m(docs, f"{fw} A", "mae_xi", 10, 15)
+                late = _m(docs, f"{fw} A", "mae_xi", 40, 50)
+                claim(f"{name} does not diverge on A (laps 40–50 within 10 % of laps 10–15)", late <= 1.1 * early,
+                      f"MAE ξ {early:.3f} → {late:.3f} m")
     # F-3, F-4
     if {"ribe-var A", "ribe A", "base A"} <= docs.keys():
         lines += ["## F-3 — variance only", "",
@@ -348,6 +433,7 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
         claim("RIBE beats the robust M-estimation baseline on A (MAE ξ)",
               _m(docs, "ribe A", "mae_xi") < _m(docs, "robust A", "mae_xi"),
               f"ribe {_m(docs, 'ribe A', 'mae_xi'):.3f} m, robust {_m(docs, 'robust A', 'mae_xi'):.3f} m")
+    lines += _ablation_section(docs)
     lines += _realistic_section(docs, figure)
     lines += ["## Claims", "", "| claim | holds | numbers |", "|---|---|---|"]
     for text, holds, numbers, _ in claims:
