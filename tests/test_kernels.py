@@ -253,19 +253,40 @@ GOLDEN_METRICS = Path(__file__).parent / "golden" / "flight_metrics.json"
 #: results by ~1e-16 per operation and a lap's metrics by up to ~1e-9 relative
 METRICS_RTOL = 1e-7
 
+#: OpenBLAS picks its kernels by CPU (DYNAMIC_ARCH), and they sum in different orders: on an AMD
+#: EPYC (Haswell kernels) A-real/oracle's lap moved by 4.6e-4 from the golden numbers (a 1e-16
+#: difference crosses one of the flight's discrete decisions), with Prescott's or Sandybridge's
+#: kernels it is the golden to 1e-13. The golden flights run with the generic x86-64 kernels.
+_GOLDEN_ENV = {"OPENBLAS_CORETYPE": "Prescott"}
+
+_FLY_GOLDEN = """
+import json, sys
+from sim.scenario import load_scenario
+from uwb_ibe.flight import fly
+golden = json.load(open(sys.argv[1]))
+print(json.dumps({key: fly(load_scenario(key.split("/")[0]), key.split("/")[1], len(rows), 0).iterations
+                  for key, rows in golden.items()}, default=float))
+"""
+
 
 def test_every_local_framework_flies_the_laps_it_flew_before_compilation():
     """One lap of every framework that flies without a server, on A, A-real and B (seed 0),
     against the metrics the uncompiled code (commit b8089ed, before the kernels) gave: the
     ``mae_*`` fields of ``fly(load_scenario(setup), framework, 1, 0).iterations`` for each key
-    ``setup/framework`` of tests/golden/flight_metrics.json."""
-    from uwb_ibe.flight import fly
+    ``setup/framework`` of tests/golden/flight_metrics.json — flown in a process with OpenBLAS's
+    generic kernels (``_GOLDEN_ENV``), so that the comparison does not depend on the CPU."""
+    import os
+    import subprocess
+    import sys
 
     golden = json.loads(GOLDEN_METRICS.read_text())
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", _FLY_GOLDEN, str(GOLDEN_METRICS)], cwd=root, check=True,
+                         capture_output=True, text=True, env={**os.environ, **_GOLDEN_ENV, "PYTHONPATH": str(root)})
+    flights = json.loads(out.stdout.strip().splitlines()[-1])
     worst = 0.0
     for key, rows in golden.items():
-        setup, framework = key.split("/")
-        flown = fly(load_scenario(setup), framework, len(rows), 0).iterations
+        flown = flights[key]
         for old, new in zip(rows, flown):
             for name, value in old.items():
                 worst = max(worst, abs(new[name] - value) / abs(value))
