@@ -30,13 +30,13 @@ BARO_OFFSET = 0.7     # m
 N_C = 6               # IBE's bias control points per anchor
 
 
-def _trajectory(t):
+def _trajectory(t, wobble=0.2):
     """Position (N, 3), acceleration (N, 3), quaternion (N, 4), body rate (N, 3) of the circle
-    (height wobbling 0.2 m twice a lap), yaw along the velocity."""
+    (height wobbling ``wobble`` m twice a lap), yaw along the velocity."""
     a = OMEGA * t
-    p = CENTRE + np.column_stack([RADIUS * np.cos(a), RADIUS * np.sin(a), 0.2 * np.sin(2 * a)])
+    p = CENTRE + np.column_stack([RADIUS * np.cos(a), RADIUS * np.sin(a), wobble * np.sin(2 * a)])
     acc = np.column_stack([-RADIUS * OMEGA ** 2 * np.cos(a), -RADIUS * OMEGA ** 2 * np.sin(a),
-                           -0.2 * 4 * OMEGA ** 2 * np.sin(2 * a)])
+                           -wobble * 4 * OMEGA ** 2 * np.sin(2 * a)])
     yaw = a + np.pi / 2
     q = np.column_stack([np.cos(yaw / 2), np.zeros_like(t), np.zeros_like(t), np.sin(yaw / 2)])
     rate = np.column_stack([np.zeros_like(t), np.zeros_like(t), np.full_like(t, OMEGA)])
@@ -49,18 +49,18 @@ def _bias_knots():
     return dt * np.arange(-3, N_C + 1)
 
 
-def _lap(noise=None, rng=None, bias_control=None, hover=False, **stds):
+def _lap(noise=None, rng=None, bias_control=None, hover=False, anchors=ANCHORS, wobble=0.2, **stds):
     """(problem kwargs, truth dict): IMU 100 Hz, ranges 200 Hz round robin, barometer 25 Hz.
     noise: dict of stds added (accel, gyro, uwb, baro), else noise-free."""
     t_imu = np.linspace(0.0, LAP, int(LAP * 100) + 1)
     t_rng = np.arange(0.0, LAP, 0.005)
-    anchor = np.arange(t_rng.size) % len(ANCHORS)
+    anchor = np.arange(t_rng.size) % len(anchors)
     t_bar = np.linspace(0.0, LAP, int(LAP * 25) + 1)
     if hover:
         traj = lambda t: (np.tile(CENTRE, (t.size, 1)), np.zeros((t.size, 3)),
                           np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1)), np.zeros((t.size, 3)))
     else:
-        traj = _trajectory
+        traj = lambda t: _trajectory(t, wobble)
     p, acc, q, rate = traj(t_imu)
     yaw = 2 * np.arctan2(q[:, 3], q[:, 0])
     f_world = acc + np.array([0.0, 0.0, 9.81])
@@ -68,7 +68,7 @@ def _lap(noise=None, rng=None, bias_control=None, hover=False, **stds):
                              -np.sin(yaw) * f_world[:, 0] + np.cos(yaw) * f_world[:, 1], f_world[:, 2]])
     gyro = rate.copy()
     p_r = traj(t_rng)[0]
-    z = np.linalg.norm(ANCHORS[anchor] - p_r, axis=1)
+    z = np.linalg.norm(anchors[anchor] - p_r, axis=1)
     if bias_control is not None:
         if bias_control.shape[1] == 1:
             z = z + bias_control[anchor, 0]
@@ -80,7 +80,7 @@ def _lap(noise=None, rng=None, bias_control=None, hover=False, **stds):
         gyro = gyro + noise["gyro"] * rng.standard_normal(gyro.shape)
         z = z + noise["uwb"] * rng.standard_normal(z.shape)
         baro = baro + noise["baro"] * rng.standard_normal(baro.shape)
-    problem = MapProblem(t_imu, accel, gyro, np.ones(t_imu.size), t_rng, anchor, z, t_bar, baro, ANCHORS,
+    problem = MapProblem(t_imu, accel, gyro, np.ones(t_imu.size), t_rng, anchor, z, t_bar, baro, anchors,
                          **{"accel_std": 0.5, "gyro_std": 0.05, "uwb_std": 0.05, "baro_std": 0.3, **stds})
     return problem, {"time": t_imu, "position": p, "quaternion": q}
 
@@ -235,3 +235,35 @@ def test_predicted_stds_are_quadratic_forms_of_the_covariance(bias_control):
             h[j] = 1e-6
             g[j] = (e(x[: 3 * K] + h) - e(x[: 3 * K] - h)) / 2e-6
         assert got[k] == pytest.approx(np.sqrt(g @ C[: 3 * K, : 3 * K] @ g), rel=1e-6)
+
+
+@pytest.mark.parametrize("accel_std", [1e4, 0.05])
+def test_appendix_e_constant_bias_with_the_anchor_at_the_centre(accel_std):
+    """Appendix E's trivial case: a circle of radius R_c, one anchor at its centre (at the flight's
+    height), a constant bias: z = R_c − r + θ (E-10), so the radius and the bias trade one for the
+    other — not observable. Here the direction v (the position control points scaled radially by s,
+    the offset by −s·R_c) leaves ranges and barometer unchanged (up to the spline's 1e-4 m
+    approximation of the circle). The thesis's model takes the accelerations as inputs; with an
+    accelerometer that says nothing (σ = 1e4 m/s²) the radius along v has a predicted std of
+    hundreds of metres: undetermined, as the thesis finds. Our MAP also sees the centripetal
+    acceleration (R_c − r)ω²: with σ = 0.05 m/s², vᵀFv = N (s R_c ω²)² / σ² (N IMU samples), as the
+    Fisher information holds, and the radius is determined to σ / (ω² √N) = 7 mm."""
+    centre_anchor = np.array([CENTRE])
+    problem, truth = _lap(bias_control=np.full((1, 1), 0.2), anchors=centre_anchor, wobble=0.0, accel_std=accel_std)
+    spline = map_spline(problem, truth["time"])
+    x = _truth_x(problem, spline, truth, np.array([0.2]))
+    F = fisher_information(problem, spline, x)
+    K = spline.n_control
+    s = 1e-3
+    v = np.zeros_like(x)
+    cp = x[: 3 * K].reshape(K, 3)
+    v[: 3 * K] = (s * np.column_stack([cp[:, 0] - CENTRE[0], cp[:, 1] - CENTRE[1], 0 * cp[:, 2]])).ravel()
+    v[parameter_blocks(problem, spline)["range_bias"]] = -s * RADIUS
+    information = v @ F @ v
+    radius_std = RADIUS * s / np.sqrt(information)        # along v, all else held
+    n = problem.imu_time.size
+    if accel_std > 1:
+        assert radius_std > 100.0
+    else:
+        assert information == pytest.approx(n * (s * RADIUS * OMEGA ** 2) ** 2 / accel_std ** 2, rel=1e-3)
+        assert radius_std == pytest.approx(accel_std / (OMEGA ** 2 * np.sqrt(n)), rel=1e-3)

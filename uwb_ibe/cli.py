@@ -793,6 +793,79 @@ def calibrate(setup, laps, seed, json_out, logs):
         sys.exit(1)
 
 
+@main.group()
+def analyse():
+    """Analyses of a set-up (no flight learns anything)."""
+
+
+@analyse.command("observability")
+@click.option("--setup", default="A", show_default=True, help="Scenario name or TOML file.")
+@click.option("--framework", "frameworks", default="ibe,ribe", show_default=True, metavar="NAMES",
+              help="Comma-separated lap MAPs to analyse: ibe (a bias trajectory per anchor), ribe or ribe-thesis "
+                   "(one offset per anchor, the line-of-sight ranges).")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed of the analysed lap.")
+@click.option("--lap", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Which lap of a base flight is analysed (lap 1 starts off the path).")
+@click.option("--candidates", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="A file of candidate layouts, one per line: 'add X Y Z' (an extra anchor) or 'move K X Y Z'; "
+                   "each is ranked by the worst-determined shift of the trajectory it leaves.")
+@click.option("--validate-seeds", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Also check the predicted spread of θ after one lap against the spread over this many seeds "
+                   "(0: no check; 8 takes ~1 min per framework).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("observability-out"),
+              show_default=True, help="Directory for observability.md, observability.json and the plots.")
+def analyse_observability(setup, frameworks, seed, lap, candidates, validate_seeds, out):
+    """Local observability of a lap's MAP on a set-up (appendix E's question).
+
+    Flies one lap of `base`, sets the framework's lap MAP up on it and, at the truth, computes the
+    Fisher information: its weakest directions and what they move, the Cramér–Rao std of a common
+    shift of the trajectory, per anchor along the path the predicted std of its range bias and of
+    the range errors the RLS learns from, how much of the true range errors the bias model cannot
+    represent, and where the MAP's optimum lies (solved from the truth). Writes a table, a JSON
+    file and one plot per framework.
+    """
+    from uwb_ibe.observability import (FRAMEWORKS as ANALYSED, analyse as analyse_lap, lap_model, rank_candidates,
+                                       read_candidates, validate_theta_spread, write_report)
+    from uwb_ibe.flight import fly
+
+    names = [f.strip() for f in frameworks.split(",") if f.strip()]
+    bad = [f for f in names if f not in ANALYSED]
+    if bad or not names:
+        raise click.BadParameter(f"{', '.join(bad) or 'nothing'}: the lap MAPs analysed are {', '.join(ANALYSED)}",
+                                 param_hint="--framework")
+    layouts = None
+    if candidates is not None:
+        try:
+            layouts = read_candidates(candidates)
+        except ValueError as exc:
+            raise click.ClickException(str(exc)) from None
+    scenario = _load_scenario(setup)
+    click.echo(f"flying lap {lap} of base on {scenario.name} (seed {seed})", err=True)
+    lap_log = fly(scenario, "base", lap, seed, keep_logs=True).logs[lap - 1]
+    results, ranked, validation = {}, None, {}
+    for fw in names:
+        click.echo(f"{fw}: Fisher information at the truth, and the MAP's optimum", err=True)
+        r = analyse_lap(lap_model(scenario, fw, log=lap_log))
+        results[(scenario.name, fw)] = r
+        click.echo(f"  {fw}: shift std x {r['shift_std'][0]:.3f} y {r['shift_std'][1]:.3f} z {r['shift_std'][2]:.3f} m; "
+                   f"optimum {r['optimum']['position_error_median']:.3f} m from the truth (median), the onboard "
+                   f"estimate {r['onboard_position_error_median']:.3f} m")
+        if validate_seeds:
+            click.echo(f"{fw}: θ after one lap over {validate_seeds} seeds", err=True)
+            try:
+                validation[(scenario.name, fw)] = validate_theta_spread(scenario, fw, validate_seeds, lap)
+            except ValueError as exc:
+                raise click.ClickException(str(exc)) from None
+    if layouts:
+        click.echo(f"ranking {len(layouts)} candidate layouts ({names[0]})", err=True)
+        try:
+            ranked = rank_candidates(scenario, names[0], layouts, log=lap_log)
+        except ValueError as exc:
+            raise click.ClickException(str(exc)) from None
+    files = write_report(results, out, ranked, validation or None)
+    click.echo("wrote " + ", ".join(str(f) for f in files))
+
+
 @main.command()
 @click.argument("directory", type=click.Path(path_type=Path))
 @click.option("--laps", type=click.IntRange(min=1), default=2, show_default=True,
