@@ -35,7 +35,7 @@ from offboard.map_jacobians import CompiledProblem
 from offboard.spline_map import MapProblem, UniformCubicBSpline, _Assembler
 
 __all__ = ["map_spline", "truth_parameters", "fisher_information", "covariance", "Direction",
-           "weakest_directions", "range_bias_std", "range_error_std", "parameter_blocks"]
+           "weakest_directions", "range_bias_std", "range_error_std", "parameter_blocks", "bias_width"]
 
 
 def map_spline(problem: MapProblem, initial_time, knot_spacing: float = 0.5) -> UniformCubicBSpline:
@@ -52,10 +52,17 @@ def _assembler(problem: MapProblem, spline: UniformCubicBSpline, x) -> _Assemble
     return asm
 
 
+def bias_width(problem: MapProblem) -> int:
+    """L, the range-bias parameters per anchor: 1 (offsets), N_c (bias trajectories) or N_b (regressors)."""
+    if problem.bias_regressors is not None:
+        return int(np.shape(problem.bias_regressors)[1])
+    return int(problem.bias_control_points or 1)
+
+
 def parameter_blocks(problem: MapProblem, spline: UniformCubicBSpline) -> dict:
     """{name: slice} of x: ``position`` (3K), ``quaternion`` (4K), ``range_bias`` (A·L), ``baro_offset`` (1)."""
     K, A = spline.n_control, problem.anchors.shape[0]
-    L = problem.bias_control_points or 1
+    L = bias_width(problem)
     return {"position": slice(0, 3 * K), "quaternion": slice(3 * K, 7 * K),
             "range_bias": slice(7 * K, 7 * K + A * L), "baro_offset": slice(7 * K + A * L, 7 * K + A * L + 1)}
 
@@ -70,7 +77,7 @@ def truth_parameters(problem: MapProblem, spline: UniformCubicBSpline, time, pos
     cp = spline.fit(np.asarray(time, dtype=np.float64), np.asarray(position, dtype=np.float64))
     cq = spline.fit(np.asarray(time, dtype=np.float64), q)
     cq /= np.linalg.norm(cq, axis=1, keepdims=True)
-    n_bias = problem.anchors.shape[0] * (problem.bias_control_points or 1)
+    n_bias = problem.anchors.shape[0] * bias_width(problem)
     bias = np.zeros(n_bias) if range_bias is None else np.asarray(range_bias, dtype=np.float64).reshape(n_bias)
     return np.concatenate([cp.ravel(), cq.ravel(), bias, [float(baro_offset)]])
 
@@ -158,13 +165,21 @@ def weakest_directions(F, problem: MapProblem, spline: UniformCubicBSpline, x, c
     return out
 
 
-def range_bias_std(C, problem: MapProblem, spline: UniformCubicBSpline, time) -> np.ndarray:
+def range_bias_std(C, problem: MapProblem, spline: UniformCubicBSpline, time, regressors=None) -> np.ndarray:
     """(A, T) m: the predicted std of each anchor's range bias at ``time`` (T,) s from the
-    covariance C (n, n): b_a(t) (IBE's bias trajectory) or the constant o_a (RIBE)."""
-    A, L = problem.anchors.shape[0], problem.bias_control_points or 1
+    covariance C (n, n): b_a(t) (IBE's bias trajectory), the constant o_a (RIBE), or — for a
+    problem with ``bias_regressors`` — h(t)ᵀθ_a with ``regressors`` (T, N_b) the rows at those times."""
+    A, L = problem.anchors.shape[0], bias_width(problem)
     o = 7 * spline.n_control
     time = np.asarray(time, dtype=np.float64)
     out = np.empty((A, time.size))
+    if problem.bias_regressors is not None:
+        if regressors is None or np.shape(regressors) != (time.size, L):
+            raise ValueError(f"a problem with bias regressors needs their rows at the {time.size} times: ({time.size}, {L})")
+        for a in range(A):
+            block = C[o + a * L: o + (a + 1) * L, o + a * L: o + (a + 1) * L]
+            out[a] = np.sqrt(np.maximum(np.einsum("tj,jk,tk->t", regressors, block, regressors), 0.0))
+        return out
     if L == 1:
         out[:] = np.sqrt(np.diag(C)[o: o + A])[:, None]
         return out

@@ -241,6 +241,10 @@ class MapProblem:
     over the lap (IBE, (5-5)). range_bias_prior_std (m): optional prior on those parameters,
     centred on ``range_bias_prior_mean`` ((A·L,) m; zeros if None) — RIBE holds its antenna
     offsets near the previous lap's this way (an addition: the thesis frees them every lap).
+    bias_regressors (Nr, N_b): instead, the range bias of range k is h_kᵀθ_a, one parameter vector
+    θ_a (N_b,) per anchor and given regressor rows h_k (e.g. the SBE's Fourier profile of the path
+    variable, (2-12), at each range's η): the batch form of chapter 4's augmented state over a lap
+    (``offboard.observability`` uses it; bias_control_points must be 0).
     robust_scale k (dimensionless, in units of the range's σ; 0: least squares as in (6-9)): the
     Huber loss ρ(r) = ½r² for |r| ≤ k, k|r| − ½k² beyond, on the whitened range residuals r
     (an addition: NLOS ranges the classifier let through pull the trajectory linearly, not
@@ -267,6 +271,7 @@ class MapProblem:
     bias_control_points: int = 0
     range_bias_prior_mean: np.ndarray | None = None
     robust_scale: float = 0.0
+    bias_regressors: np.ndarray | None = None
 
 
 @dataclass
@@ -337,6 +342,13 @@ class _Assembler:
         self.L = problem.bias_control_points if problem.bias_control_points else 1
         if problem.bias_control_points and problem.bias_control_points < 4:
             raise ValueError("bias_control_points must be 0 (offsets) or at least 4 (a cubic B-spline)")
+        regressors = problem.bias_regressors
+        if regressors is not None:
+            regressors = np.asarray(regressors, dtype=np.float64)
+            if problem.bias_control_points or regressors.ndim != 2 or regressors.shape[0] != len(problem.range_time):
+                raise ValueError(f"bias_regressors must have shape (Nr, N_b) = ({len(problem.range_time)}, N_b) and "
+                                 f"bias_control_points 0, got {regressors.shape} and {problem.bias_control_points}")
+            self.L = regressors.shape[1]
         self.n = 7 * self.K + self.A * self.L + 1
         self.o_uwb = 7 * self.K
         self.o_bar = 7 * self.K + self.A * self.L
@@ -354,7 +366,10 @@ class _Assembler:
         i, w0 = spline.basis(P.range_time, 0)
         self.rng_i = i
         self.rng_anchor = np.asarray(P.range_anchor, dtype=np.int64)
-        if self.L == 1:
+        if regressors is not None:
+            wb = regressors
+            self.rng_bias_idx = self.rng_anchor[:, None] * self.L + np.arange(self.L)
+        elif self.L == 1:
             wb = np.ones((len(i), 1))
             self.rng_bias_idx = self.rng_anchor[:, None]
         else:
@@ -441,7 +456,7 @@ class _Assembler:
         J_imu = torch.cat([J_imu_p.reshape(-1, 6, 12), J_imu_q.reshape(-1, 6, 16)], dim=2) * imu_scale[:, :, None]
         (J_rp, J_ro), r_rng = _J_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)
         r_rng = r_rng[:, 0]
-        J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, 4 if self.L > 1 else 1)], dim=1)
+        J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, self.rng[1].shape[1])], dim=1)
         (J_bp, J_bo), r_bar = _J_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)
         r_bar = r_bar[:, 0]
         J_bar = torch.cat([J_bp.reshape(-1, 4), J_bo.reshape(-1, 1)], dim=1)

@@ -39,8 +39,8 @@ def test_bad_input_gets_one_clear_message(tmp_path):
     bad.write_text("add 1 2\n")
     with pytest.raises(ValueError, match=r"c.txt:1: expected 'add X Y Z' or 'move K X Y Z'"):
         read_candidates(bad)
-    r = CliRunner().invoke(main, ["analyse", "observability", "--framework", "sbe", "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2 and "the lap MAPs analysed are ibe, ribe, ribe-thesis" in r.output
+    r = CliRunner().invoke(main, ["analyse", "observability", "--framework", "mc", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "the lap MAPs analysed are ibe, ribe, ribe-thesis, sbe" in r.output
     r = CliRunner().invoke(main, ["analyse", "observability", "--candidates", str(bad), "--out", str(tmp_path / "o")])
     assert r.exit_code == 1 and "expected 'add X Y Z'" in r.output
 
@@ -76,3 +76,16 @@ def test_the_map_optimum_of_ibe_lies_far_outside_its_bound_on_a():
     assert ribe["worst_shift_std"] < 0.02
     assert np.linalg.norm(ribe["optimum"]["shift"]) < 3 * ribe["worst_shift_std"]
     assert ribe["optimum"]["position_error_median"] < 0.5 * ribe["onboard_position_error_median"]
+
+
+def test_sbe_lap_information_fewer_parameters_determine_more():
+    """The SBE's augmented state over one lap (a Fourier profile of η per anchor, batch form): with
+    N_b = 11 coefficients the common shift is far less determined than with N_b = 3, and with a
+    constant bias (N_b = 1) it is determined to ~1–2 cm; the predicted bias std follows (A)."""
+    sc = load_scenario("A")
+    log = fly(sc, "base", 2, 0, keep_logs=True).logs[1]
+    worst = {fw: analyse(lap_model(sc, fw, log=log), solve=False) for fw in ("sbe", "sbe-3", "sbe-const")}
+    assert worst["sbe"]["worst_shift_std"] > 3 * worst["sbe-3"]["worst_shift_std"] > 3 * worst["sbe-const"]["worst_shift_std"]
+    assert worst["sbe-const"]["worst_shift_std"] < 0.03
+    med = {fw: np.median([a["bias_std_median"] for a in r["anchors"]]) for fw, r in worst.items()}
+    assert med["sbe"] > med["sbe-3"] > med["sbe-const"]

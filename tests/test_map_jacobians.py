@@ -150,3 +150,32 @@ def test_compiled_classifier_iterations_equal_the_numpy_ones():
     np.testing.assert_array_equal(a.reliable, b.reliable)
     assert a.diagnostics["n_unconverged"] == b.diagnostics["n_unconverged"]
     assert np.mean(~a.reliable[nlos]) > 0.5           # the case is not trivial: most NLOS ranges are excluded
+
+
+def test_normal_equations_with_bias_regressors_equal_autodiffs():
+    """The regressor form of the range bias (h_kᵀθ_a per range, the SBE's profile in batch form):
+    compiled JᵀJ, Jᵀr and cost against autodiff's, with random regressor rows (N_b = 5)."""
+    from tests.test_spline_map import make_problem, true_position, true_quaternion
+
+    rng = np.random.default_rng(41)
+    P = make_problem(3.0, rng=rng)
+    P.attitude_prior_std = 0.02
+    P.bias_regressors = rng.standard_normal((len(P.range_time), 5))
+    s = sm.UniformCubicBSpline(0.0, 3.0, 0.5)
+    t = np.arange(3001) / 1000.0
+    cp = s.fit(t, true_position(t)) + 0.01 * rng.standard_normal((s.n_control, 3))
+    cq = s.fit(t, true_quaternion(t))
+    asm = sm._Assembler(s, P)
+    assert asm.L == 5
+    asm.cq0 = torch.as_tensor(cq / np.linalg.norm(cq, axis=1, keepdims=True))
+    x = np.concatenate([cp.ravel(), cq.ravel(), 0.05 * rng.standard_normal(len(ANCHORS) * 5), [0.3]])
+    r, J = asm.linearize(torch.as_tensor(x))
+    order = solver_order(asm.K, asm.n)
+    H_ref, g_ref = (J.T @ J)[np.ix_(order, order)], (J.T @ r)[order]
+    H, g, cost = CompiledProblem(asm).normal_equations(x)
+    assert np.abs(H - H_ref).max() <= 1e-12 * np.abs(H_ref).max()
+    assert np.abs(g - g_ref).max() <= 1e-12 * np.abs(g_ref).max()
+    assert cost == pytest.approx(asm.cost(torch.as_tensor(x)), rel=1e-12)
+    with pytest.raises(ValueError, match="bias_regressors must have shape"):
+        P.bias_regressors = P.bias_regressors[1:]
+        sm._Assembler(s, P)

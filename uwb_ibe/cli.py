@@ -802,7 +802,8 @@ def analyse():
 @click.option("--setup", default="A", show_default=True, help="Scenario name or TOML file.")
 @click.option("--framework", "frameworks", default="ibe,ribe", show_default=True, metavar="NAMES",
               help="Comma-separated lap MAPs to analyse: ibe (a bias trajectory per anchor), ribe or ribe-thesis "
-                   "(one offset per anchor, the line-of-sight ranges).")
+                   "(one offset per anchor, the line-of-sight ranges), sbe, sbe-3 or sbe-const (the SBE's augmented "
+                   "state over one lap in batch form: a Fourier profile of η per anchor).")
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed of the analysed lap.")
 @click.option("--lap", type=click.IntRange(min=1), default=2, show_default=True,
               help="Which lap of a base flight is analysed (lap 1 starts off the path).")

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from offboard.frameworks import MAP_MAX_ITERATIONS, positions_at
-from offboard.observability import (covariance, fisher_information, map_spline, parameter_blocks, range_bias_std,
-                                    range_error_std, truth_parameters, weakest_directions)
+from offboard.observability import (bias_width, covariance, fisher_information, map_spline, parameter_blocks,
+                                    range_bias_std, range_error_std, truth_parameters, weakest_directions)
 from offboard.rls import uniform_prior_weight
 from offboard.spline_map import MapProblem, UniformCubicBSpline, average_imu, solve_map
 from protocol.bias import make_parametrization
@@ -46,8 +46,9 @@ log = logging.getLogger(__name__)
 __all__ = ["FRAMEWORKS", "LapModel", "lap_model", "analyse", "rank_candidates", "read_candidates",
            "validate_theta_spread", "write_report"]
 
-#: the frameworks whose lap MAP can be analysed
-FRAMEWORKS = ("ibe", "ribe", "ribe-thesis")
+#: the frameworks whose lap MAP can be analysed; an SBE's as the batch form of its augmented state
+#: over the lap (the information its filter gathers in a lap: a Fourier profile of η per anchor)
+FRAMEWORKS = ("ibe", "ribe", "ribe-thesis", "sbe", "sbe-3", "sbe-const")
 
 
 @dataclass
@@ -63,13 +64,24 @@ class LapModel:
     selected: np.ndarray
     true_error: np.ndarray
     path: ReferencePath
+    regressors: np.ndarray | None = None     # (Nr, N_b) the SBE's profile rows at every range's true η
 
 
 def _tuning(scenario, framework):
+    """The framework's server tuning (an SBE: ribe's noise settings, its own σ_uwb of 4-1-1)."""
     from uwb_ibe.flight import hello_body
 
     if framework not in FRAMEWORKS:
         raise ValueError(f"observability is analysed for the lap MAP of {', '.join(FRAMEWORKS)}, not {framework!r}")
+    if framework.startswith("sbe"):
+        import inspect
+
+        from onboard.sbe import SequentialBiasEstimator
+
+        hello = hello_body(scenario, "ribe")
+        tuning = parse_tuning(get_framework("ribe").tuning, hello["tuning"])
+        uwb = inspect.signature(SequentialBiasEstimator).parameters["uwb_noise"].default
+        return dataclasses.replace(tuning, uwb_std=float(uwb), attitude_prior_std=0.0)
     hello = hello_body(scenario, framework)
     return parse_tuning(get_framework(framework).tuning, hello["tuning"])
 
@@ -92,17 +104,31 @@ def lap_model(scenario, framework: str = "ibe", seed: int = 0, lap: int = 2, anc
         los = np.ones(ranges.size, bool)
     true_error = ranges - np.linalg.norm(anchor_positions[log["range_anchor"]] - p_range, axis=1)
     bias_points = int(getattr(tuning, "bias_control_points", 0))
-    selected = np.ones(ranges.size, bool) if bias_points else los
+    path = ReferencePath(scenario.waypoints)
+    regressors = None
+    if framework.startswith("sbe"):
+        from onboard.sbe import SBE_FRAMEWORKS
+
+        fourier = make_parametrization("fourier", SBE_FRAMEWORKS[framework]["n_basis"], path.length)
+        regressors = fourier.regressors(path.closest(p_range).eta)
+    selected = np.ones(ranges.size, bool) if bias_points or regressors is not None else los
     period = float(tuning.imu_period) or float(np.median(np.diff(t_est)))
     imu = average_imu(log["imu_time"], log["accel"], log["gyro"], period)
     problem = MapProblem(*imu, log["range_time"][selected], log["range_anchor"][selected], ranges[selected],
                          log["baro_time"], log["baro_altitude"], anchor_positions, accel_std=tuning.accel_std,
                          gyro_std=tuning.gyro_std, uwb_std=tuning.uwb_std, baro_std=tuning.baro_std,
-                         attitude_prior_std=tuning.attitude_prior_std, bias_control_points=bias_points)
+                         attitude_prior_std=tuning.attitude_prior_std, bias_control_points=bias_points,
+                         bias_regressors=regressors)
     spline = map_spline(problem, t_est, tuning.knot_spacing)
     A = anchor_positions.shape[0]
     t_sel, a_sel, e_sel = log["range_time"][selected], log["range_anchor"][selected], true_error[selected]
-    if bias_points:
+    if regressors is not None:
+        bias = np.zeros((A, regressors.shape[1]))
+        for a in range(A):
+            m = a_sel == a
+            if m.any():
+                bias[a] = np.linalg.lstsq(regressors[m], e_sel[m], rcond=None)[0]
+    elif bias_points:
         bias_spline = _bias_spline(spline, bias_points)
         bias = np.zeros((A, bias_points))
         for a in range(A):
@@ -113,7 +139,7 @@ def lap_model(scenario, framework: str = "ibe", seed: int = 0, lap: int = 2, anc
         bias = np.array([e_sel[a_sel == a].mean() if np.any(a_sel == a) else 0.0 for a in range(A)])
     baro_offset = float(np.mean(log["baro_altitude"] - np.interp(log["baro_time"], t_est, log["true_position"][:, 2])))
     x = truth_parameters(problem, spline, t_est, log["true_position"], log["true_quaternion"], baro_offset, bias.ravel())
-    return LapModel(problem, spline, x, log, tuning, selected, true_error, ReferencePath(scenario.waypoints))
+    return LapModel(problem, spline, x, log, tuning, selected, true_error, path, regressors)
 
 
 def _bias_spline(spline, bias_points):
@@ -154,11 +180,12 @@ def analyse(model: LapModel, n_directions: int = 5, solve: bool = True) -> dict:
     p_true = positions_at(t_all, model.log["est_time"], model.log["true_position"])
     eta_all = model.path.closest(p_true).eta
     error_std = range_error_std(C, P, spline, x, t_all, a_all)
-    bias_std = range_bias_std(C, P, spline, t_all)                       # (A, Nr) at every range time
-    L = P.bias_control_points or 1
-    fitted = np.empty(t_sel.size)
+    bias_std = range_bias_std(C, P, spline, t_all, model.regressors)     # (A, Nr) at every range time
+    L = bias_width(P)
     bias = x[blocks["range_bias"]].reshape(A, L)
-    if L == 1:
+    if model.regressors is not None:
+        fitted = np.einsum("mj,mj->m", model.regressors[model.selected], bias[a_sel])
+    elif L == 1:
         fitted = bias[a_sel, 0]
     else:
         bs = _bias_spline(spline, L)
@@ -175,7 +202,9 @@ def analyse(model: LapModel, n_directions: int = 5, solve: bool = True) -> dict:
             "bias_std_max": float(np.max(bias_std[a, own])) if own.any() else float("nan"),
             "range_error_std_median": float(np.median(error_std[own])) if own.any() else float("nan"),
             "mismatch_rms": float(np.sqrt(np.mean(mismatch[sel] ** 2))) if sel.any() else float("nan")})
-    out = {"framework_model": "bias trajectories" if L > 1 else "offsets", "n_parameters": int(x.size),
+    kind = ("a Fourier profile of η" if model.regressors is not None else
+            "bias trajectories" if L > 1 else "offsets")
+    out = {"framework_model": kind, "n_parameters": int(x.size),
            "shift_std": shift_std.tolist(), "baro_offset_std": float(np.sqrt(C[-1, -1])),
            "worst_shift_std": worst_shift_std(C, model),
            "weakest": [{"information": d.information, "translation": d.translation.tolist(), "yaw": d.yaw,
