@@ -84,3 +84,23 @@ def test_lap_log_holds_every_measurement(setup_a):
     assert log["true_position"].shape == log["est_position"].shape == (n_steps, 3)
     assert log["range_los"].dtype == bool and (~log["range_los"]).any()
     assert np.allclose(np.linalg.norm(log["est_quaternion"], axis=1), 1.0)
+
+
+def test_sbe_tuning_of_a_flight():
+    """fly's sbe_tuning replaces the SBE's P̃0 and Σbias: the defaults given explicitly fly the same
+    lap bit for bit, other values another lap; a key the SBE does not take, a bad value, or onboard
+    tuning for a framework without any is refused by name."""
+    from uwb_ibe.flight import SBE_SIM_TUNING
+
+    sc = load_scenario("A")
+    default = fly(sc, "sbe", 1, 0).iterations[0]
+    same = fly(sc, "sbe", 1, 0, sbe_tuning=dict(SBE_SIM_TUNING)).iterations[0]
+    other = fly(sc, "sbe", 1, 0, sbe_tuning={"initial_bias_std": 0.2, "bias_process_std": 1e-4}).iterations[0]
+    assert default["mae_p"] == same["mae_p"] and default["mae_xi"] == same["mae_xi"]
+    assert other["mae_p"] != default["mae_p"]
+    with pytest.raises(ValueError, match="SBE tuning key 'gain' is not taken"):
+        fly(sc, "sbe", 1, 0, sbe_tuning={"gain": 1.0})
+    with pytest.raises(ValueError, match="initial_bias_std must be a positive number"):
+        fly(sc, "sbe", 1, 0, sbe_tuning={"initial_bias_std": 0.0})
+    with pytest.raises(ValueError, match="framework base takes no onboard tuning"):
+        fly(sc, "base", 1, 0, sbe_tuning={"initial_bias_std": 0.1})

@@ -64,7 +64,7 @@ def test_ablation_table_follows_the_numbers(tmp_path):
     assert rows[0].startswith("| A | (nothing: ribe, laps 20–30) |") and "| 0.100 |" in rows[0]
     for k, (name, _) in enumerate(RIBE_ADDITIONS):
         (row,) = [r for r in rows if r.startswith(f"| A | {name} |")]
-        assert f"| {0.10 * (1 + 0.1 * k):.3f} | {10 * k:+.0f} % | 1 of 2 |" in row, row
+        assert f"| {0.10 * (1 + 0.1 * k):.3f} | {10 * k:+.0f} % | {10 * k:+.0f} | 1 of 2 |" in row, row
 
 
 def test_every_thesis_figure_has_experiments():
@@ -150,3 +150,15 @@ def test_a_run_that_loses_the_vehicle_is_recorded_and_shown_as_lost():
     assert "| 0/1 | — |" in row and "seed 2: lap 4 at t" in row
     row = next(ln for ln in lines if ln.startswith("| A-real | base"))
     assert "| 1/1 |" in row and "| 0 % | 0 % |" in row
+
+
+def test_every_sbe_family_flies_its_own_tuning():
+    """SBE_FAMILY_TUNING covers exactly the SBE experiments of the page, and each of them carries
+    its family's P̃0 and Σbias as its tuning (what ``fly_run`` hands the SBE)."""
+    from onboard.sbe import SBE_FRAMEWORKS
+    from uwb_ibe.results import SBE_FAMILY_TUNING
+
+    sbe = [e for e in experiments() if e.framework in SBE_FRAMEWORKS]
+    assert {e.label for e in sbe} == set(SBE_FAMILY_TUNING)
+    for e in sbe:
+        assert dict(e.tuning) == SBE_FAMILY_TUNING[e.label]

@@ -43,8 +43,9 @@ def local_server():
 def fly_run(setup: str, framework: str, seed: int, iterations: int, timeout_s: float = 60.0,
              variant: tuple = (), tuning: tuple = (), label: str | None = None) -> tuple:
     """Fly one run: (its metrics document, the learned θ as arrays for theta.npz or None).
-    variant: (field, value) replacements of the Scenario; tuning: (key, value) server tuning
-    overrides; label: stored in the document. A flight that lost the vehicle (FlightDiverged)
+    variant: (field, value) replacements of the Scenario; tuning: (key, value) overrides of the
+    framework's tuning — the server's (``hello.tuning``) for a framework that learns offboard, the
+    SBE's P̃0 and Σbias (``flight.sbe_options``) for an SBE; label: stored in the document. A flight that lost the vehicle (FlightDiverged)
     gives the laps before it and ``diverged``: where it was lost. A pure function of its
     arguments (writes nothing): the unit of work of a campaign (``uwb_ibe.campaign``)."""
     import dataclasses
@@ -65,8 +66,9 @@ def fly_run(setup: str, framework: str, seed: int, iterations: int, timeout_s: f
             hello["tuning"].update(dict(tuning))
             link = LinkClient(endpoint, f"{label or setup + '-' + framework}-{seed}", hello, timeout_s=timeout_s)
             stack.callback(link.close)
+        onboard_tuning = None if FRAMEWORKS[framework].needs_server else dict(tuning)
         try:
-            result = fly(scenario, framework, iterations, seed, link=link)
+            result = fly(scenario, framework, iterations, seed, link=link, sbe_tuning=onboard_tuning)
         except FlightDiverged as exc:  # a lost vehicle is a result: its laps so far, and where
             result, lost = FlightResult(iterations=exc.iterations), str(exc)
         else:

@@ -28,7 +28,8 @@ from sim.sensor_errors import los_noise_std
 from sim.world import CONTROL_RATE, World
 from uwb_ibe.sim_source import SimulatorSource
 
-__all__ = ["FlightResult", "fly", "hello_body", "FlightDiverged", "estimator_config_for"]
+__all__ = ["FlightResult", "fly", "hello_body", "FlightDiverged", "estimator_config_for", "sbe_options",
+           "SBE_TUNING_KEYS"]
 
 # The thesis's SBE values Σbias = (4e-6)², P̃0 = 0.001² are for its real flights; "in simulation
 # Σbias and P̃0 are tuned accordingly" (4-1-1). Here:
@@ -84,8 +85,32 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
             "parametrization": parametrization, "n_basis": int(n_basis), "tuning": tuning}
 
 
+#: the SBE's settings a run may change (``fly``'s ``sbe_tuning``; the thesis tunes both per simulation)
+SBE_TUNING_KEYS = tuple(SBE_SIM_TUNING)
+
+
+def sbe_options(framework: str, sbe_tuning=None) -> dict:
+    """The SBE options of a flight: ``SBE_SIM_TUNING`` with ``sbe_tuning``'s (key → value)
+    replacements; {} for a framework that is not an SBE. ValueError naming a key it does not take
+    or a value that is not a positive number (0 allowed for ``bias_process_std``)."""
+    sbe_tuning = dict(sbe_tuning or {})
+    if framework not in SBE_FRAMEWORKS:
+        if sbe_tuning:
+            raise ValueError(f"framework {framework} takes no onboard tuning (got {', '.join(sbe_tuning)}); "
+                             f"the SBE frameworks take {', '.join(SBE_TUNING_KEYS)}")
+        return {}
+    for key, value in sbe_tuning.items():
+        if key not in SBE_TUNING_KEYS:
+            raise ValueError(f"SBE tuning key {key!r} is not taken (it takes: {', '.join(SBE_TUNING_KEYS)})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 \
+                or (value == 0 and key == "initial_bias_std"):
+            raise ValueError(f"SBE tuning {key} must be a {'positive' if key == 'initial_bias_std' else 'non-negative'} "
+                             f"number, got {value!r}")
+    return {**SBE_SIM_TUNING, **{k: float(v) for k, v in sbe_tuning.items()}}
+
+
 def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_lap=None,
-        keep_logs: bool = False, save_logs=None, initial_bias=None) -> FlightResult:
+        keep_logs: bool = False, save_logs=None, initial_bias=None, sbe_tuning=None) -> FlightResult:
     """Fly ``iterations`` laps of ``scenario`` with ``framework`` in the simulator.
 
     link: an ``onboard.link.LinkClient`` for the frameworks that learn offboard (``lockstep``:
@@ -98,11 +123,12 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         on-disk format, protocol.logfiles, that ``uwb-ibe offboard replay`` reads).
     initial_bias: BiasProfiles to fly with from the start instead of the oracle's true profile
         (applied as the framework applies profiles: give it to ``oracle`` to fly a chosen θ).
+    sbe_tuning: the SBE's P̃0 and Σbias for this flight (``sbe_options``), else ``SBE_SIM_TUNING``.
     """
     entry = get_framework(framework)
+    options = sbe_options(framework, sbe_tuning)
     path = ReferencePath(scenario.waypoints)
     world = World(scenario, path, seed)
-    options = SBE_SIM_TUNING if framework in SBE_FRAMEWORKS else {}
     estimator = make_estimator(framework, path, scenario.anchor_positions, estimator_config_for(scenario),
                                world.position, **options)
     controller = PathFollowingController(path, ControllerConfig(reference_speed=scenario.reference_speed),

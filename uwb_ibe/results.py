@@ -56,6 +56,9 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
             out.append(E(f"{fw} {s}", s, fw, n(60 if s == "A" and fw in ("base", "ribe", "ribe-thesis") else 30)))
     for fw in ("ribe-var", "ribe-const", "sbe-const", "sbe-const-md"):
         out.append(E(f"{fw} A", "A", fw, n(30)))
+    # every SBE family flies its own P̃0 and Σbias (SBE_FAMILY_TUNING), as the thesis tuned each
+    out = [E(e.label, e.setup, e.framework, e.laps, e.variant, tuple(SBE_FAMILY_TUNING[e.label].items()))
+           if e.label in SBE_FAMILY_TUNING else e for e in out]
     # the realistic arena (sim/README.md "Realistic errors"): measured, not tuned
     for s in REALISTIC_SETUPS:
         for fw in REALISTIC_FRAMEWORKS:
@@ -66,6 +69,20 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
             out.append(E(f"ribe without {name} {s}", s, "ribe", n(30), (), off))
     return out
 
+
+#: √P̃0 and √Σbias (m, m per √step) of each SBE family on the page: the thesis tuned them per
+#: simulation (4-1-1); chosen by ``python -m benchmarks.sbe_tuning`` (a grid flown on a seed the
+#: page does not use, the lowest mean MAE p over the run; docs/benchmarks.md has its table)
+SBE_FAMILY_TUNING = {
+    "sbe match A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe mismatch A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe real A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe-3 real A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe real B": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe-3 real B": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe-const A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe-const-md A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+}
 
 #: the realistic section's setups and frameworks
 REALISTIC_SETUPS = ("A-real", "B-real")
@@ -279,29 +296,38 @@ def _ablation_section(docs: dict) -> list[str]:
         def m(lab, key="mae_xi"):
             return _m({lab: _kept(docs, lab)}, lab, key, lo, n)
 
+        def per_seed(lab):
+            """The change against ribe seed by seed (the same seed flies the same noise), in %."""
+            ref = {d["seed"]: _m({"r": [d]}, "r", "mae_xi", lo, n) for d in _kept(docs, f"ribe {s}")}
+            return "/".join(f"{100 * (_m({'r': [d]}, 'r', 'mae_xi', lo, n) / ref[d['seed']] - 1):+.0f}"
+                            for d in _kept(docs, lab) if d["seed"] in ref)
+
         ribe = m(f"ribe {s}")
-        rows.append((s, None, ribe, m(f"base {s}"), lo, n))
+        rows.append((s, None, ribe, m(f"base {s}"), lo, n, ""))
         for name, _ in RIBE_ADDITIONS:
             lab = f"ribe without {name} {s}"
             lost = len(docs[lab]) - len(_kept(docs, lab))
-            rows.append((s, name, m(lab), ribe, lost, len(docs[lab])))
+            rows.append((s, name, m(lab), ribe, lost, len(docs[lab]), per_seed(lab)))
         if f"ribe-thesis {s}" in docs:
-            rows.append((s, "all (ribe-thesis)", m(f"ribe-thesis {s}"), ribe, 0, len(docs[f"ribe-thesis {s}"])))
+            lab = f"ribe-thesis {s}"
+            rows.append((s, "all (ribe-thesis)", m(lab), ribe, len(docs[lab]) - len(_kept(docs, lab)), len(docs[lab]),
+                         per_seed(lab)))
     if not rows:
         return []
     lines = ["## What ribe adds to chapter 6", "",
              "`ribe` is `ribe-thesis` with the additions below (`protocol.tuning.RibeTuning`; each is a tuning "
              "key whose off value is the thesis's method). Each row flies `ribe` with that one addition off: "
              "MAE ξ over the rows' laps, and how much higher it is than with every addition on (positive: the "
-             "addition helps). 'all' is `ribe-thesis`.", "",
-             "| setup | without | what it does | MAE ξ (m) | ξ above ribe | runs that lost the vehicle |",
-             "|---|---|---|---|---|---|"]
-    for s, name, value, ref, a, b in rows:
+             "addition helps), over the seeds and seed by seed. 'all' is `ribe-thesis` (over the same laps of its "
+             "longer runs).", "",
+             "| setup | without | what it does | MAE ξ (m) | ξ above ribe | per seed (%) | runs that lost the vehicle |",
+             "|---|---|---|---|---|---|---|"]
+    for s, name, value, ref, a, b, seeds in rows:
         if name is None:
-            lines.append(f"| {s} | (nothing: ribe, laps {a}–{b}) | | {value:.3f} | base {ref:.3f} m | |")
+            lines.append(f"| {s} | (nothing: ribe, laps {a}–{b}) | | {value:.3f} | base {ref:.3f} m | | |")
             continue
         what = RIBE_ADDITION_TEXT.get(name, "every addition off")
-        lines.append(f"| {s} | {name} | {what} | {value:.3f} | {100 * (value / ref - 1):+.0f} % | {a} of {b} |")
+        lines.append(f"| {s} | {name} | {what} | {value:.3f} | {100 * (value / ref - 1):+.0f} % | {seeds} | {a} of {b} |")
     return lines + [""]
 
 
