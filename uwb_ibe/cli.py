@@ -851,7 +851,9 @@ def analyse_observability(setup, frameworks, seed, lap, candidates, validate_see
         click.echo(f"  {fw}: shift std x {r['shift_std'][0]:.3f} y {r['shift_std'][1]:.3f} z {r['shift_std'][2]:.3f} m; "
                    f"optimum {r['optimum']['position_error_median']:.3f} m from the truth (median), the onboard "
                    f"estimate {r['onboard_position_error_median']:.3f} m")
-        if validate_seeds:
+        if validate_seeds and fw.startswith("sbe"):
+            click.echo(f"{fw}: no θ spread check (it runs the server's lap update; an SBE learns onboard)", err=True)
+        elif validate_seeds:
             click.echo(f"{fw}: θ after one lap over {validate_seeds} seeds", err=True)
             try:
                 validation[(scenario.name, fw)] = validate_theta_spread(scenario, fw, validate_seeds, lap)
@@ -863,7 +865,10 @@ def analyse_observability(setup, frameworks, seed, lap, candidates, validate_see
             ranked = rank_candidates(scenario, names[0], layouts, log=lap_log)
         except ValueError as exc:
             raise click.ClickException(str(exc)) from None
-    files = write_report(results, out, ranked, validation or None)
+    command = (f"uwb-ibe analyse observability --setup {setup} --framework {','.join(names)} --seed {seed} --lap {lap}"
+               + (f" --candidates {candidates.name}" if candidates else "")
+               + (f" --validate-seeds {validate_seeds}" if validate_seeds else "") + f" --out {out}")
+    files = write_report(results, out, ranked, validation or None, command)
     click.echo("wrote " + ", ".join(str(f) for f in files))
 
 
