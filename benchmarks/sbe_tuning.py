@@ -24,8 +24,8 @@ from benchmarks.closed_loop import machine
 from uwb_ibe.campaign import cluster_client, run_jobs
 from uwb_ibe.results import SBE_FAMILY_TUNING, Experiment, _run, experiments
 
-#: the grid, m: √P̃0 (the thesis's real-flight value 0.001 and larger) × √Σbias per step
-INITIAL_BIAS_STD = (0.001, 0.01, 0.05, 0.2)
+#: the grid, m: √P̃0 (the thesis's real-flight value 0.001, one below it, larger ones) × √Σbias per step
+INITIAL_BIAS_STD = (0.0003, 0.001, 0.01, 0.05, 0.2)
 BIAS_PROCESS_STD = (0.0, 1e-6, 1e-5, 1e-4)
 
 

@@ -74,14 +74,14 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
 #: simulation (4-1-1); chosen by ``python -m benchmarks.sbe_tuning`` (a grid flown on a seed the
 #: page does not use, the lowest mean MAE p over the run; docs/benchmarks.md has its table)
 SBE_FAMILY_TUNING = {
-    "sbe match A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
-    "sbe mismatch A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
-    "sbe real A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
-    "sbe-3 real A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
-    "sbe real B": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
-    "sbe-3 real B": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
-    "sbe-const A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
-    "sbe-const-md A": {"initial_bias_std": 0.05, "bias_process_std": 1e-5},
+    "sbe match A": {"initial_bias_std": 0.2, "bias_process_std": 1e-4},
+    "sbe mismatch A": {"initial_bias_std": 0.001, "bias_process_std": 1e-5},
+    "sbe real A": {"initial_bias_std": 0.001, "bias_process_std": 1e-6},
+    "sbe-3 real A": {"initial_bias_std": 0.001, "bias_process_std": 1e-6},
+    "sbe real B": {"initial_bias_std": 0.001, "bias_process_std": 1e-6},
+    "sbe-3 real B": {"initial_bias_std": 0.001, "bias_process_std": 0.0},
+    "sbe-const A": {"initial_bias_std": 0.001, "bias_process_std": 1e-6},
+    "sbe-const-md A": {"initial_bias_std": 0.0003, "bias_process_std": 0.0},
 }
 
 #: the realistic section's setups and frameworks
@@ -362,13 +362,18 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
         lines += ["## Fig. 4-2 — SBE (chapter 4)", "",
                   "Thesis: in `match` the SBE's position error falls and stays stable over 150 laps; in "
                   "`mismatch` it improves for ~40 laps, then diverges; in the real simulation it diverges "
-                  "on A (N_b 11 and 3) and on B with N_b 11, and only N_b 3 on B holds.", "",
-                  "| run | MAE p first laps (m) | MAE p last laps (m) | MAE ξ last (m) | diverges |", "|---|---|---|---|---|"]
+                  "on A (N_b 11 and 3) and on B with N_b 11, and only N_b 3 on B holds. The thesis tuned Σbias "
+                  "and P̃0 per simulation; here each family flies the pair `python -m benchmarks.sbe_tuning` chose "
+                  "on another seed (docs/benchmarks.md).", "",
+                  "| run | √P̃0, √Σbias (m) | MAE p first laps (m) | MAE p last laps (m) | MAE ξ last (m) | diverges |",
+                  "|---|---|---|---|---|---|"]
         for lab in ("sbe match A", "base match A", "sbe mismatch A", "base mismatch A", "sbe real A",
                     "sbe-3 real A", "sbe real B", "sbe-3 real B"):
             if lab in docs:
                 c = _curve(docs, lab, "mae_p")
-                lines.append(f"| {lab} | {c[:k].mean():.3f} | {c[-k:].mean():.3f} | {_m(docs, lab, 'mae_xi'):.3f} | "
+                tun = SBE_FAMILY_TUNING.get(lab)
+                tun = f"{tun['initial_bias_std']:g}, {tun['bias_process_std']:g}" if tun else "-"
+                lines.append(f"| {lab} | {tun} | {c[:k].mean():.3f} | {c[-k:].mean():.3f} | {_m(docs, lab, 'mae_xi'):.3f} | "
                              f"{'yes' if _diverges(c) else 'no'} |")
         lines += ["", f"![SBE]({figure('fig4-2_sbe', ['sbe match A', 'sbe mismatch A', 'base match A'], bands=('base match A',), title='SBE, setup A, match and mismatch')})", ""]
         claim("SBE in `match` converges over the run on A (no divergence, last laps below the first)",
@@ -377,6 +382,15 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
         claim("SBE in `mismatch` diverges on A (criterion: last 20 % of laps > 1.2 × best 10-lap average)",
               _diverges(cx), f"MAE p best {np.convolve(cx, np.ones(10) / 10, 'valid').min() if len(cx) >= 10 else cx.min():.3f}, "
                              f"last {cx[-max(1, len(cx) // 5):].mean():.3f} m")
+        real = ("sbe real A", "sbe-3 real A", "sbe real B")
+        if all(lab in docs for lab in real + ("sbe-3 real B",)):
+            claim("SBE in the real simulation diverges on A (N_b 11 and 3) and on B with N_b 11",
+                  all(_diverges(_curve(docs, lab, "mae_p")) for lab in real),
+                  ", ".join(f"{lab.replace(' real', '')}: {'diverges' if _diverges(_curve(docs, lab, 'mae_p')) else 'holds'}"
+                            for lab in real))
+            c3 = _curve(docs, "sbe-3 real B", "mae_p")
+            claim("SBE with N_b = 3 on B holds in the real simulation (no divergence)", not _diverges(c3),
+                  f"MAE p {c3[:k].mean():.3f} → {c3[-k:].mean():.3f} m over {len(c3)} laps")
     # Fig. 5-2
     if all(f"ibe Nc={c} {s}" in docs for c in (6, 8) for s in "AB"):
         lines += ["## Fig. 5-2 — IBE (chapter 5)", "",
