@@ -178,7 +178,8 @@ def range_bias_std(C, problem: MapProblem, spline: UniformCubicBSpline, time, re
             raise ValueError(f"a problem with bias regressors needs their rows at the {time.size} times: ({time.size}, {L})")
         for a in range(A):
             block = C[o + a * L: o + (a + 1) * L, o + a * L: o + (a + 1) * L]
-            out[a] = np.sqrt(np.maximum(np.einsum("tj,jk,tk->t", regressors, block, regressors), 0.0))
+            out[a] = _std(np.einsum("tj,jk,tk->t", regressors, np.nan_to_num(block, posinf=0.0), regressors),
+                          np.all(np.isfinite(block)))
         return out
     if L == 1:
         out[:] = np.sqrt(np.diag(C)[o: o + A])[:, None]
@@ -188,8 +189,15 @@ def range_bias_std(C, problem: MapProblem, spline: UniformCubicBSpline, time, re
     for a in range(A):
         cols = o + a * L + i[:, None] + np.arange(4)                   # (T, 4)
         block = C[cols[:, :, None], cols[:, None, :]]                  # (T, 4, 4)
-        out[a] = np.sqrt(np.maximum(np.einsum("tj,tjk,tk->t", W, block, W), 0.0))
+        finite = np.all(np.isfinite(block), axis=(1, 2))
+        out[a] = _std(np.einsum("tj,tjk,tk->t", W, np.nan_to_num(block, posinf=0.0), W), finite)
     return out
+
+
+def _std(variance, finite) -> np.ndarray:
+    """sqrt of a variance (clipped at 0), inf where the covariance it came from is not finite
+    (an undetermined direction; 0·inf would give nan)."""
+    return np.where(finite, np.sqrt(np.maximum(variance, 0.0)), np.inf)
 
 
 def range_error_std(C, problem: MapProblem, spline: UniformCubicBSpline, x, time, anchor) -> np.ndarray:
@@ -208,4 +216,5 @@ def range_error_std(C, problem: MapProblem, spline: UniformCubicBSpline, x, time
     cols = cols.reshape(len(time), 12)
     g = g.reshape(len(time), 12)
     block = C[cols[:, :, None], cols[:, None, :]]                       # (M, 12, 12)
-    return np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", g, block, g), 0.0))
+    finite = np.all(np.isfinite(block), axis=(1, 2))
+    return _std(np.einsum("mi,mij,mj->m", g, np.nan_to_num(block, posinf=0.0), g), finite)

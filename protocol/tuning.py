@@ -208,8 +208,11 @@ def tuning_table(framework_tuning: dict) -> str:
     rows = ["| key | type | unit | default | bounds | frameworks | meaning |", "|---|---|---|---|---|---|---|"]
     for key, f in order.items():
         kind = "integer" if f.type == "int" else "number"
-        # a key whose default differs between frameworks (ribe-thesis: no attitude prior): each named
-        other = "".join(f"; {fw}: {d:g}" for fw, d in defaults[key].items() if d != f.default)
-        rows.append(f"| `{key}` | {kind} | {f.metadata['unit']} | {f.default:g}{other} | {_bounds(f)} | "
+        # a key whose default differs between frameworks (ribe-thesis: no attitude prior): the most
+        # common default, then each framework that has another
+        values = list(defaults[key].values())
+        common = max(values, key=values.count)
+        other = "".join(f"; {fw}: {d:g}" for fw, d in defaults[key].items() if d != common)
+        rows.append(f"| `{key}` | {kind} | {f.metadata['unit']} | {common:g}{other} | {_bounds(f)} | "
                     f"{', '.join(takers[key])} | {f.metadata['doc']} |")
     return "\n".join(rows)

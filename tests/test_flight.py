@@ -104,3 +104,15 @@ def test_sbe_tuning_of_a_flight():
         fly(sc, "sbe", 1, 0, sbe_tuning={"initial_bias_std": 0.0})
     with pytest.raises(ValueError, match="framework base takes no onboard tuning"):
         fly(sc, "base", 1, 0, sbe_tuning={"initial_bias_std": 0.1})
+
+
+def test_a_compare_run_hands_an_sbe_its_tuning():
+    """compare.fly_run's tuning reaches an SBE flight (what results' per-family tuning relies on):
+    the same lap as fly(..., sbe_tuning=) with those values, another than the default's."""
+    from uwb_ibe.compare import fly_run
+
+    tuning = (("initial_bias_std", 0.2), ("bias_process_std", 1e-4))
+    doc, _ = fly_run("A", "sbe", 0, 1, tuning=tuning)
+    direct = fly(load_scenario("A"), "sbe", 1, 0, sbe_tuning=dict(tuning)).iterations[0]
+    default, _ = fly_run("A", "sbe", 0, 1)
+    assert doc["iterations"][0]["mae_p"] == direct["mae_p"] != default["iterations"][0]["mae_p"]

@@ -190,8 +190,16 @@ def test_hovering_with_free_offsets_leaves_shift_and_yaw_undetermined():
     assert weak[4].information > 1e-9
     shift = np.array([d.translation for d in weak[:4]])
     assert np.linalg.matrix_rank(shift, tol=1e-3) == 3                  # x, y and z shifts
+    # and the yaw: the undetermined space holds the attitude's rotation about the vertical, the
+    # direction (0, 0, 0, 1) of every quaternion control point (q = (1, 0, 0, 0) hovering)
+    K = spline.n_control
+    yaw = np.zeros(x.size)
+    yaw[3 * K + 3: 7 * K: 4] = 1.0 / np.sqrt(K)
+    basis = np.array([d.vector for d in weak[:4]])
+    assert np.linalg.norm(basis.T @ np.linalg.lstsq(basis.T, yaw, rcond=None)[0] - yaw) < 1e-3   # (unit vector)
     C = covariance(F)
     assert np.all(np.isinf(range_bias_std(C, problem, spline, [1.0])))
+    assert np.all(np.isinf(range_error_std(C, problem, spline, x, [1.0, 5.0], [0, 3])))   # inf, not nan
     # flying the circle: every direction determined
     problem, truth = _lap(bias_control=np.zeros((len(ANCHORS), 1)))
     spline = map_spline(problem, truth["time"])

@@ -56,8 +56,8 @@ def test_ablation_table_follows_the_numbers(tmp_path):
     docs = {"ribe A": [_doc("ribe A", ribe)], "base A": [_doc("base A", np.full(60, 0.2))]}
     for k, (name, _) in enumerate(RIBE_ADDITIONS):
         lab = f"ribe without {name} A"
-        docs[lab] = [_doc(lab, np.full(30, 0.10 * (1 + 0.1 * k)), seed=0), _doc(lab, np.full(30, 0.9), seed=1)]
-        docs[lab][1]["diverged"] = "lost"
+        docs[lab] = [_doc(lab, np.full(30, 0.10 * (1 + 0.1 * k)), seed=0), _doc(lab, np.full(6, 0.9), seed=1)]
+        docs[lab][1]["diverged"] = "lost"   # lost at lap 6: it neither averages in nor shortens the window
     text = write_results(docs, tmp_path, 2, "test").read_text()
     assert "## What ribe adds to chapter 6" in text and ABLATION_SETUPS[0] == "A"
     rows = [line for line in text.splitlines() if line.startswith("| A | ")]

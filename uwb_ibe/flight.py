@@ -9,6 +9,7 @@ and the estimator's noise model taken from the scenario.
 """
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -102,7 +103,7 @@ def sbe_options(framework: str, sbe_tuning=None) -> dict:
     for key, value in sbe_tuning.items():
         if key not in SBE_TUNING_KEYS:
             raise ValueError(f"SBE tuning key {key!r} is not taken (it takes: {', '.join(SBE_TUNING_KEYS)})")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 \
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) or value < 0 \
                 or (value == 0 and key == "initial_bias_std"):
             raise ValueError(f"SBE tuning {key} must be a {'positive' if key == 'initial_bias_std' else 'non-negative'} "
                              f"number, got {value!r}")

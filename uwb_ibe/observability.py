@@ -155,6 +155,17 @@ def _shift_rows(model):
     return rows
 
 
+def _quadratic_std(rows, C) -> np.ndarray:
+    """sqrt(rᵀCr) per row r of rows (R, n); inf where C is infinite on the parameters a row touches
+    (an undetermined direction: 0·inf would give nan)."""
+    out = np.empty(rows.shape[0])
+    for k, r in enumerate(rows):
+        used = r != 0
+        block = C[np.ix_(used, used)]
+        out[k] = np.inf if not np.all(np.isfinite(block)) else np.sqrt(max(float(r[used] @ block @ r[used]), 0.0))
+    return out
+
+
 def worst_shift_std(C, model) -> float:
     """The std (m) of the worst-determined common shift of the trajectory: the square root of the
     largest eigenvalue of its 3×3 covariance."""
@@ -172,7 +183,7 @@ def analyse(model: LapModel, n_directions: int = 5, solve: bool = True) -> dict:
     C = covariance(F)
     rows = _shift_rows(model)
     blocks = parameter_blocks(P, spline)
-    shift_std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", rows, C, rows), 0.0))
+    shift_std = _quadratic_std(rows, C)
     weak = weakest_directions(F, P, spline, x, count=n_directions)
     A = P.anchors.shape[0]
     t_all, a_all = model.log["range_time"], model.log["range_anchor"]
@@ -338,7 +349,7 @@ def validate_theta_spread(scenario, framework="ibe", seeds=8, lap=2) -> dict:
         for k in range(scenario.anchor_positions.shape[0]):
             m = a == k
             Hk, Gk = H[m], G[m]
-            Phi = W + Hk.T @ Hk
+            Phi = session.tuning.forgetting * W + Hk.T @ Hk                 # Φ(1) = λ̄ Φ(0) + HᵀH (5-15)
             B = np.linalg.solve(Phi, Hk.T)                                   # (N_b, M)
             cov = B @ (Gk @ Cpp @ Gk.T + np.diag(noise[m])) @ B.T
             per_anchor.append(np.sqrt(np.maximum(np.diag(cov), 0.0)))

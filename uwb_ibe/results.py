@@ -287,10 +287,9 @@ def _ablation_section(docs: dict) -> list[str]:
         labels = [f"ribe without {name} {s}" for name, _ in RIBE_ADDITIONS]
         if not all(lab in docs for lab in labels + [f"ribe {s}", f"base {s}"]):
             continue
-        for lab in labels + [f"ribe {s}", f"base {s}", f"ribe-thesis {s}"]:
-            if lab in docs and not _kept(docs, lab):
-                return []  # a run lost the vehicle everywhere: no mean to compare (the table would lie)
-        n = min(len(d["iterations"]) for lab in labels for d in docs[lab])
+        if any(lab in docs and not _kept(docs, lab) for lab in labels + [f"ribe {s}", f"base {s}", f"ribe-thesis {s}"]):
+            continue  # every run of a row lost the vehicle: no mean to compare on this setup
+        n = min(len(d["iterations"]) for lab in labels for d in _kept(docs, lab))   # lost runs are shorter
         lo = max(1, n - n // 3)
 
         def m(lab, key="mae_xi"):
