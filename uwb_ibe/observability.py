@@ -89,7 +89,11 @@ def _tuning(scenario, framework):
 def lap_model(scenario, framework: str = "ibe", seed: int = 0, lap: int = 2, anchors=None, log=None) -> LapModel:
     """The framework's lap MAP at the truth of lap ``lap`` of a ``base`` flight (seed ``seed``).
     anchors (A, 3): other anchor positions for the same ranges' times (a candidate layout: their
-    ranges taken as geometric, line of sight). log: a lap log to use instead of flying one."""
+    ranges taken as geometric, line of sight). log: a lap log to use instead of flying one.
+
+    The MAP of a session's first lap: RIBE's prior on learned offsets and IBE's optional
+    ``bias_prior_std`` (0 by default) are not in it, nor is the Huber loss (at the truth the
+    line-of-sight ranges sit on its quadratic part). The attitude prior is, as the tuning has it."""
     from uwb_ibe.flight import fly
 
     tuning = _tuning(scenario, framework)
