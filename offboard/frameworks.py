@@ -247,13 +247,12 @@ def ribe_pipeline(session, log) -> RangeErrors:
     if mid.size == 0:
         raise LapRejected(f"the lap has fewer ranges ({log['range'].size}) than one subsequence of {A}")
     p_mid = positions_at(mid, log["est_time"], log["est_position"])
-    v_mid = positions_at(mid, log["est_time"], log["est_velocity"])
+    # motion compensation (an addition of ribe; ribe-thesis's tuning has no such key: off)
+    v_mid = positions_at(mid, log["est_time"], log["est_velocity"]) if getattr(tun, "motion_compensation", 0) else None
     order = np.argsort(log["range_time"], kind="stable")
 
     # the additions of ribe (RibeTuning); ribe-thesis's tuning has none of these keys: all off
     with_offsets = bool(getattr(tun, "classifier_offsets", 0))
-    if not getattr(tun, "motion_compensation", 0):
-        v_mid = None
 
     def classify(offsets, baro_offset):
         # the consistency test on ranges less the antenna offsets learned so far (an addition: real

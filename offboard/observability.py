@@ -14,7 +14,7 @@ determine (no solver can), and the predicted covariance F⁻¹ says how far the 
 expected to wander along the weak ones. An estimate that spreads more than F⁻¹ over noise draws
 points at the solver, not at the problem (tests/test_observability.py checks the MAP against it).
 
-* ``map_spline`` — the lap's position/quaternion spline as ``solve_map`` makes it;
+* ``map_spline`` — the lap's position/quaternion spline as ``solve_map`` makes it (``lap_spline``);
 * ``truth_parameters`` — x from sampled trajectories (and a range bias, if known);
 * ``fisher_information`` — F (n, n) in x's own order;
 * ``weakest_directions`` — the smallest eigenvalues of F (scaled to unit parameter blocks) and what
@@ -32,17 +32,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from offboard.map_jacobians import CompiledProblem
-from offboard.spline_map import MapProblem, UniformCubicBSpline, _Assembler
+from offboard.spline_map import MapProblem, UniformCubicBSpline, _Assembler, bias_trajectory_spline, lap_spline
 
 __all__ = ["map_spline", "truth_parameters", "fisher_information", "covariance", "Direction",
-           "weakest_directions", "range_bias_std", "range_error_std", "parameter_blocks", "bias_width"]
+           "weakest_directions", "range_bias_std", "range_error_std", "range_error_gradient", "parameter_blocks",
+           "bias_width"]
 
 
-def map_spline(problem: MapProblem, initial_time, knot_spacing: float = 0.5) -> UniformCubicBSpline:
-    """The position/quaternion spline ``solve_map`` builds for ``problem`` started from estimates
-    at ``initial_time`` (its interval spans every measurement and estimate time)."""
-    t_all = np.concatenate([problem.imu_time, problem.range_time, problem.baro_time, np.asarray(initial_time)])
-    return UniformCubicBSpline(float(t_all.min()), float(t_all.max()), knot_spacing)
+#: the position/quaternion spline ``solve_map`` builds for a problem (``spline_map.lap_spline``)
+map_spline = lap_spline
 
 
 def _assembler(problem: MapProblem, spline: UniformCubicBSpline, x) -> _Assembler:
@@ -184,8 +182,7 @@ def range_bias_std(C, problem: MapProblem, spline: UniformCubicBSpline, time, re
     if L == 1:
         out[:] = np.sqrt(np.diag(C)[o: o + A])[:, None]
         return out
-    asm = _Assembler(spline, problem)
-    i, W = asm.bias_spline.basis(time)
+    i, W = bias_trajectory_spline(spline, L).basis(time)
     for a in range(A):
         cols = o + a * L + i[:, None] + np.arange(4)                   # (T, 4)
         block = C[cols[:, :, None], cols[:, None, :]]                  # (T, 4, 4)
@@ -200,21 +197,27 @@ def _std(variance, finite) -> np.ndarray:
     return np.where(finite, np.sqrt(np.maximum(variance, 0.0)), np.inf)
 
 
-def range_error_std(C, problem: MapProblem, spline: UniformCubicBSpline, x, time, anchor) -> np.ndarray:
-    """(M,) m: the predicted std of the range error e_k = z_k − ‖p_a − p̂(t_k)‖ (2-2) at ``time``
-    (M,) s for ``anchor`` (M,) int, from the trajectory's uncertainty alone (the position block of
-    C): δe = u_kᵀ δp(t_k), u_k the unit vector from the vehicle to the anchor."""
+def range_error_gradient(problem: MapProblem, spline: UniformCubicBSpline, x, time, anchor):
+    """(g (M, 12), cols (M, 12)): the range errors e_k = z_k − ‖p_a − p(t_k)‖ (2-2) at ``time``
+    (M,) s for ``anchor`` (M,) int against the position control points: ∂e_k/∂x[cols[k]] = g[k]
+    (the 4 control points of t_k's segment, 3 coordinates each), g = w_j u_k with u_k the unit
+    vector from the vehicle to the anchor (δe = u_kᵀ δp(t_k))."""
     K = spline.n_control
     time = np.asarray(time, dtype=np.float64)
     anchor = np.asarray(anchor, dtype=np.int64)
     i, W = spline.basis(time)
-    p = spline.evaluate(np.asarray(x[: 3 * K]).reshape(K, 3), time)
-    u = problem.anchors[anchor] - p
+    u = problem.anchors[anchor] - spline.evaluate(np.asarray(x[: 3 * K]).reshape(K, 3), time)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    g = W[:, :, None] * u[:, None, :]                                   # (M, 4, 3): ∂e/∂c_p of the 4 points
-    cols = 3 * (i[:, None, None] + np.arange(4)[None, :, None]) + np.arange(3)[None, None, :]
-    cols = cols.reshape(len(time), 12)
-    g = g.reshape(len(time), 12)
+    g = (W[:, :, None] * u[:, None, :]).reshape(len(time), 12)
+    cols = (3 * (i[:, None, None] + np.arange(4)[None, :, None]) + np.arange(3)[None, None, :]).reshape(len(time), 12)
+    return g, cols
+
+
+def range_error_std(C, problem: MapProblem, spline: UniformCubicBSpline, x, time, anchor) -> np.ndarray:
+    """(M,) m: the predicted std of the range error e_k = z_k − ‖p_a − p̂(t_k)‖ (2-2) at ``time``
+    (M,) s for ``anchor`` (M,) int, from the trajectory's uncertainty alone (the position block of
+    C): δe = u_kᵀ δp(t_k), u_k the unit vector from the vehicle to the anchor."""
+    g, cols = range_error_gradient(problem, spline, x, time, anchor)
     block = C[cols[:, :, None], cols[:, None, :]]                       # (M, 12, 12)
     finite = np.all(np.isfinite(block), axis=(1, 2))
     return _std(np.einsum("mi,mij,mj->m", g, np.nan_to_num(block, posinf=0.0), g), finite)

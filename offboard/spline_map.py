@@ -158,6 +158,22 @@ class UniformCubicBSpline:
         return out
 
 
+def bias_trajectory_spline(spline: UniformCubicBSpline, bias_control_points: int) -> UniformCubicBSpline:
+    """IBE's bias-trajectory spline b_a(t) (5-5): ``bias_control_points`` N_c control points
+    uniformly over the interval of the trajectory's ``spline`` (N_c − 3 segments)."""
+    span = spline.n_segments * spline.dt
+    return UniformCubicBSpline(spline.t0, spline.t0 + span, span / (bias_control_points - 3))
+
+
+def shift_rows(n_control: int, n: int) -> np.ndarray:
+    """(3, n) rows that take x = [c_p (3K), ...] to the mean of each position coordinate's control
+    points: the common shift of the trajectory (K = ``n_control``)."""
+    rows = np.zeros((3, n))
+    for c in range(3):
+        rows[c, c: 3 * n_control: 3] = 1.0 / n_control
+    return rows
+
+
 def average_imu(imu_time, accel, gyro, period: float):
     """IMU samples averaged over consecutive windows of ``period`` s: (time (N,), accel (N, 3),
     gyro (N, 3), samples per window (N,)). Windows with no sample are dropped."""
@@ -373,8 +389,7 @@ class _Assembler:
             wb = np.ones((len(i), 1))
             self.rng_bias_idx = self.rng_anchor[:, None]
         else:
-            self.bias_spline = UniformCubicBSpline(spline.t0, spline.t0 + spline.n_segments * spline.dt,
-                                                   spline.n_segments * spline.dt / (self.L - 3))
+            self.bias_spline = bias_trajectory_spline(spline, self.L)
             ib, wb = self.bias_spline.basis(P.range_time, 0)
             self.rng_bias_idx = self.rng_anchor[:, None] * self.L + ib[:, None] + np.arange(4)
         self.rng = (w0, f64(wb), f64(P.anchors[self.rng_anchor]), f64(P.range))
@@ -488,6 +503,13 @@ class _Assembler:
         return r, J
 
 
+def lap_spline(problem: MapProblem, initial_time, knot_spacing: float = 0.5) -> UniformCubicBSpline:
+    """The position/quaternion spline of ``problem``'s lap MAP started from estimates at
+    ``initial_time``: its interval spans every measurement and estimate time."""
+    t_all = np.concatenate([problem.imu_time, problem.range_time, problem.baro_time, np.asarray(initial_time)])
+    return UniformCubicBSpline(float(t_all.min()), float(t_all.max()), knot_spacing)
+
+
 def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial_time, *,
               baro_offset: float = 0.0, initial_bias=None, knot_spacing: float = 0.5, max_iterations: int = 10,
               tolerance: float = 1e-3, position_tolerance: float = 1e-6, trace: list | None = None,
@@ -506,8 +528,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     if jacobian not in ("analytic", "autodiff"):
         raise ValueError(f"jacobian must be 'analytic' or 'autodiff', got {jacobian!r}")
     wall0 = time.perf_counter()
-    t_all = np.concatenate([problem.imu_time, problem.range_time, problem.baro_time, initial_time])
-    spline = UniformCubicBSpline(float(t_all.min()), float(t_all.max()), knot_spacing)
+    spline = lap_spline(problem, initial_time, knot_spacing)
     q0 = np.array(initial_quaternion, dtype=np.float64)
     # consistent quaternion signs along the lap (q and −q are the same attitude)
     flips = np.cumprod(np.where(np.sum(q0[1:] * q0[:-1], axis=1) < 0, -1.0, 1.0))
@@ -590,8 +611,7 @@ def _conditioning(H, asm, order) -> dict:
     K, A = asm.K, asm.A
     # the directions: the mean of each position coordinate's control points, the offsets, o_bar
     rows = np.zeros((3 + A + 1, asm.n))
-    for c in range(3):
-        rows[c, c: 3 * K: 3] = 1.0 / K
+    rows[:3] = shift_rows(K, asm.n)
     if asm.L == 1:
         rows[3 + np.arange(A), asm.o_uwb + np.arange(A)] = 1.0
     rows[-1, asm.o_bar] = 1.0

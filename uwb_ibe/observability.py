@@ -33,9 +33,11 @@ import numpy as np
 
 from offboard.frameworks import MAP_MAX_ITERATIONS, positions_at
 from offboard.observability import (bias_width, covariance, fisher_information, map_spline, parameter_blocks,
-                                    range_bias_std, range_error_std, truth_parameters, weakest_directions)
+                                    range_bias_std, range_error_gradient, range_error_std, truth_parameters,
+                                    weakest_directions)
 from offboard.rls import uniform_prior_weight
-from offboard.spline_map import MapProblem, UniformCubicBSpline, average_imu, solve_map
+from offboard.spline_map import (MapProblem, UniformCubicBSpline, average_imu, bias_trajectory_spline, shift_rows,
+                                 solve_map)
 from protocol.bias import make_parametrization
 from protocol.frameworks import get_framework
 from protocol.path import ReferencePath
@@ -133,7 +135,7 @@ def lap_model(scenario, framework: str = "ibe", seed: int = 0, lap: int = 2, anc
             if m.any():
                 bias[a] = np.linalg.lstsq(regressors[m], e_sel[m], rcond=None)[0]
     elif bias_points:
-        bias_spline = _bias_spline(spline, bias_points)
+        bias_spline = bias_trajectory_spline(spline, bias_points)
         bias = np.zeros((A, bias_points))
         for a in range(A):
             m = a_sel == a
@@ -146,17 +148,8 @@ def lap_model(scenario, framework: str = "ibe", seed: int = 0, lap: int = 2, anc
     return LapModel(problem, spline, x, log, tuning, selected, true_error, path, regressors)
 
 
-def _bias_spline(spline, bias_points):
-    span = spline.n_segments * spline.dt
-    return UniformCubicBSpline(spline.t0, spline.t0 + span, span / (bias_points - 3))
-
-
 def _shift_rows(model):
-    K = model.spline.n_control
-    rows = np.zeros((3, model.x.size))
-    for c in range(3):
-        rows[c, c: 3 * K: 3] = 1.0 / K
-    return rows
+    return shift_rows(model.spline.n_control, model.x.size)
 
 
 def _quadratic_std(rows, C) -> np.ndarray:
@@ -203,7 +196,7 @@ def analyse(model: LapModel, n_directions: int = 5, solve: bool = True) -> dict:
     elif L == 1:
         fitted = bias[a_sel, 0]
     else:
-        bs = _bias_spline(spline, L)
+        bs = bias_trajectory_spline(spline, L)
         i, W = bs.basis(t_sel)
         fitted = np.einsum("mj,mj->m", W, bias[a_sel[:, None], i[:, None] + np.arange(4)])
     mismatch = model.true_error[model.selected] - fitted
@@ -341,12 +334,9 @@ def validate_theta_spread(scenario, framework="ibe", seeds=8, lap=2) -> dict:
         W = uniform_prior_weight(par, session.tuning.n_prior_samples or counted)
         # the trajectory part: δe_k = g_kᵀ δc_p, g_k (3K,) sparse
         K = model.spline.n_control
-        i, Wb = model.spline.basis(t)
-        u = model.problem.anchors[a] - model.spline.evaluate(model.x[: 3 * K].reshape(K, 3), t)
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        g, cols = range_error_gradient(model.problem, model.spline, model.x, t, a)
         G = np.zeros((t.size, 3 * K))
-        cols = 3 * (i[:, None, None] + np.arange(4)[None, :, None]) + np.arange(3)[None, None, :]
-        np.put_along_axis(G, cols.reshape(t.size, 12), (Wb[:, :, None] * u[:, None, :]).reshape(t.size, 12), axis=1)
+        np.put_along_axis(G, cols, g, axis=1)
         Cpp = C[: 3 * K, : 3 * K]
         noise = _local_variance(eta, a, model.true_error, path.length)
         per_anchor = []
