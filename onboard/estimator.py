@@ -5,6 +5,13 @@ attitude R (3, 3) body → world carried as a nominal rotation with a 3-vector e
 frame, R_true = R · exp([[δ]]×) (the error-state form of the thesis's reference [18]). The filter
 covariance P (9, 9) is over (δp, δv, δ). The gyro is used directly as the angular velocity.
 
+Not in the thesis: with ``EstimatorConfig.gyro_bias_std`` > 0 the state also carries the
+gyroscope's bias b_g (3,) rad/s (the angular velocity is gyro − b_g) and P is (12, 12) over
+(δp, δv, δ, δb_g), the usual extension of an inertial filter. A real MEMS gyroscope keeps a
+residual bias after its turn-on calibration; the thesis's filter turns it into a steady tilt
+error that the controller flies (onboard/README.md gives the numbers). Off by default: the
+thesis's set-ups (A, B) have no gyro bias and fly the nine-state filter.
+
 * ``predict``: (3-2) discretised over one estimator step with the IMU samples of that step
   averaged; Q from Σacc, Σgyr scaled for the averaging (appendix C's values are per sample).
 * ``update_baro``: linear Kalman update with (3-3), the altitude corrected by the barometer
@@ -14,6 +21,7 @@ covariance P (9, 9) is over (δp, δv, δ). The gyro is used directly as the ang
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -26,7 +34,8 @@ GRAVITY = np.array(_G)  # m/s², world frame (z up)
 GRAVITY_Z = float(_G[2])
 _I3 = np.eye(3)
 
-__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update"]
+__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "CONFIG_TUNING_KEYS", "ONBOARD_ONLY_TUNING_KEYS",
+           "config_with_tuning"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +51,9 @@ class EstimatorConfig:
     0.01 m/√s (~8 cm a minute, the simulator's default drift): with 0 a vehicle that once took a
     server's offset would trust it forever and stop following the barometer's real drift
     (measured on a 10-lap A-real replay: laps 7–10 median error 0.19–0.31 m against 0.10–0.16 m).
+    gyro_bias_std: rad/s, the prior std of the gyroscope-bias state on each axis (its initial
+    estimate is 0); 0 (the default): no such state, the thesis's nine-state filter.
+    gyro_bias_walk: rad/s/√s, the random walk of that bias (0: a constant bias).
     """
 
     accel_noise: float = 3.4
@@ -53,6 +65,41 @@ class EstimatorConfig:
     initial_velocity_std: float = 0.1
     initial_attitude_std: float = 0.05
     baro_drift: float = 0.01
+    gyro_bias_std: float = 0.0
+    gyro_bias_walk: float = 0.0
+
+    def __post_init__(self):
+        for name in ("gyro_bias_std", "gyro_bias_walk"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"EstimatorConfig.{name} must be finite and >= 0, got {value!r}")
+
+
+#: the tuning keys (a hello's ``tuning``, a tuning file, ``--set``) that are the estimator's noise
+#: model → the EstimatorConfig field each sets. The first four are also the offboard MAP's
+#: (protocol.tuning.MapTuning); the gyro-bias keys are the vehicle's alone (no server takes them).
+CONFIG_TUNING_KEYS = {"accel_std": "accel_noise", "gyro_std": "gyro_noise", "uwb_std": "uwb_noise",
+                      "baro_std": "baro_noise", "gyro_bias_std": "gyro_bias_std", "gyro_bias_walk": "gyro_bias_walk"}
+#: of those, the keys of the vehicle's filter alone (no server takes them; 0 is allowed: the
+#: state is off); the others must be > 0
+ONBOARD_ONLY_TUNING_KEYS = ("gyro_bias_std", "gyro_bias_walk")
+
+
+def config_with_tuning(config: EstimatorConfig, tuning: dict) -> EstimatorConfig:
+    """``config`` with the values of ``tuning``'s CONFIG_TUNING_KEYS (other keys are ignored).
+    ValueError naming the key for a value that is not a finite number > 0 (≥ 0 for
+    ONBOARD_ONLY_TUNING_KEYS)."""
+    changes = {}
+    for key, field_name in CONFIG_TUNING_KEYS.items():
+        if key not in tuning:
+            continue
+        value = tuning[key]
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if not ok or value < 0 or (value == 0 and key not in ONBOARD_ONLY_TUNING_KEYS):
+            raise ValueError(f"tuning.{key} must be a {'non-negative' if key in ONBOARD_ONLY_TUNING_KEYS else 'positive'} "
+                             f"number, got {value!r}")
+        changes[field_name] = float(value)
+    return dataclasses.replace(config, **changes) if changes else config
 
 
 def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
@@ -228,7 +275,9 @@ class OnlineEstimator:
     config : EstimatorConfig.
     position, velocity : (3,) initial estimate; attitude : (3, 3) initial R.
 
-    Explicit state: ``p``, ``v``, ``R``, ``P``, ``eta`` (last path variable, m), ``bias``
+    Explicit state: ``p``, ``v``, ``R``, ``gyro_bias`` ((3,) rad/s; zeros and not estimated when
+    the config has no gyro-bias state), ``P`` (n, n) with n = ``n_states`` (9, or 12 with the
+    gyro bias), ``eta`` (last path variable, m), ``bias``
     (a protocol.bias.BiasProfiles or None: no bias; a framework that applies only the variance
     or only the mean gets the other profile zeroed, ``onboard.link.profiles_from_update``),
     ``baro_offset`` (m).
@@ -243,8 +292,11 @@ class OnlineEstimator:
         self.p = np.array(position if position is not None else path.position(0.0)[0], dtype=np.float64)
         self.v = np.array(velocity if velocity is not None else np.zeros(3), dtype=np.float64)
         self.R = np.array(attitude if attitude is not None else np.eye(3), dtype=np.float64)
+        self.gyro_bias = np.zeros(3)
+        self.estimates_gyro_bias = c.gyro_bias_std > 0.0
+        n = self.n_states = self._n_filter = 12 if self.estimates_gyro_bias else 9
         self.P = np.diag([c.initial_position_std ** 2] * 3 + [c.initial_velocity_std ** 2] * 3
-                         + [c.initial_attitude_std ** 2] * 3)
+                         + [c.initial_attitude_std ** 2] * 3 + [c.gyro_bias_std ** 2] * (n - 9))
         self.eta = float(eta) if eta is not None else float(path.path_variable(self.p)[0])
         self.bias = None
         self.baro_offset = 0.0
@@ -252,28 +304,38 @@ class OnlineEstimator:
         self._gyr_var = c.gyro_noise ** 2 / c.imu_samples_per_step
         self._uwb_var = c.uwb_noise ** 2
         self._baro_var = c.baro_noise ** 2
+        self._gyro_walk_var = c.gyro_bias_walk ** 2
         self._q_dt = None
-        self._F = np.eye(9)
+        self._F = np.eye(n)
 
     # -------------------------------------------------------------- prediction (3-2)
     def predict(self, acc, gyro, dt: float):
         """EKF prediction over dt (s) with the step's mean specific force acc (3,) m/s² (body) and
-        mean body rate gyro (3,) rad/s (compiled: ``predict_state``)."""
+        mean body rate gyro (3,) rad/s (compiled: ``predict_state``); with a gyro-bias state the
+        rate is gyro − ``gyro_bias``."""
         # new arrays, never written in place: the lap log keeps references to the old ones
-        p, v, R, P = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((9, 9))
+        n = self._n_filter
+        p, v, R, P = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((n, n))
+        rate = np.asarray(gyro, dtype=np.float64)
+        if self.estimates_gyro_bias:
+            rate = rate - self.gyro_bias
         predict_state(self.p, self.v, self.R, self.P, np.asarray(acc, dtype=np.float64),
-                      np.asarray(gyro, dtype=np.float64), float(dt), self._process_noise(dt), self._F, p, v, R, P)
+                      rate, float(dt), self._process_noise(dt), self._F, p, v, R, P)
         self.p, self.v, self.R, self.P = p, v, R, P
 
     def _process_noise(self, dt: float) -> np.ndarray:
-        """Q (9, 9) of one step: acceleration noise into p (½dt²) and v (dt), gyro into δ (dt)."""
+        """Q (n, n) of one step: acceleration noise into p (½dt²) and v (dt), gyro into δ (dt),
+        and with a gyro-bias state its random walk into b_g (dt)."""
         if dt != self._q_dt:
             qa = self._acc_var
-            Q = np.zeros((9, 9))
+            n = self._n_filter
+            Q = np.zeros((n, n))
             Q[0:3, 0:3] = (0.25 * dt ** 4 * qa) * _I3
             Q[0:3, 3:6] = Q[3:6, 0:3] = (0.5 * dt ** 3 * qa) * _I3
             Q[3:6, 3:6] = (dt * dt * qa) * _I3
             Q[6:9, 6:9] = (dt * dt * self._gyr_var) * _I3
+            if n > 9:
+                Q[9:12, 9:12] = (dt * self._gyro_walk_var) * _I3
             self._q, self._q_dt = Q, dt
         return self._q
 
@@ -304,10 +366,13 @@ class OnlineEstimator:
         return innovation
 
     def _apply(self, dx):
-        """x ⊕ dx: p += dx[0:3], v += dx[3:6], R ← R exp([[dx[6:9]]]×) (new arrays)."""
+        """x ⊕ dx: p += dx[0:3], v += dx[3:6], R ← R exp([[dx[6:9]]]×) (new arrays); with a
+        gyro-bias state b_g += dx[9:12]."""
         p, v, R = np.empty(3), np.empty(3), np.empty((3, 3))
         apply_correction(self.p, self.v, self.R, np.asarray(dx, dtype=np.float64), p, v, R)
         self.p, self.v, self.R = p, v, R
+        if self.estimates_gyro_bias:
+            self.gyro_bias = self.gyro_bias + dx[9:12]
 
 
 @njit(cache=True)
@@ -333,8 +398,11 @@ def apply_correction(p, v, R, dx, p_out, v_out, R_out):
 @njit(cache=True)
 def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
     """(3-2) over dt (s): p (3,) m, v (3,) m/s, R (3, 3) with the mean specific force acc (3,)
-    m/s² (body) and rate gyro (3,) rad/s → p_out, v_out, R_out; the Jacobian F (9, 9) of
-    (δp, δv, δ) written into F (callers such as the SBE use it), and P_out = F P Fᵀ + Q (9, 9)."""
+    m/s² (body) and rate gyro (3,) rad/s → p_out, v_out, R_out; the Jacobian F (n, n) of
+    (δp, δv, δ) written into F (callers such as the SBE use it), and P_out = F P Fᵀ + Q (n, n).
+    n = P's size: 9, or 12 with a gyro-bias error δb_g (indices 9:12; gyro is then the corrected
+    rate, and δ̇ = −[[ω]]× δ − δb_g gives F[6:9, 9:12] = −dt I to first order)."""
+    n = P.shape[0]
     G = GRAVITY_Z
     aw = np.empty(3)
     for i in range(3):
@@ -354,8 +422,8 @@ def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
         Ra[i, 1] = -r0 * az + r2 * ax
         Ra[i, 2] = r0 * ay - r1 * ax
     _rotate(R, dR, R_out)
-    for i in range(9):
-        for j in range(9):
+    for i in range(n):
+        for j in range(n):
             F[i, j] = 1.0 if i == j else 0.0
     for i in range(3):
         F[i, 3 + i] = dt
@@ -363,16 +431,18 @@ def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
             F[i, 6 + j] = (-0.5 * dt * dt) * Ra[i, j]
             F[3 + i, 6 + j] = -dt * Ra[i, j]
             F[6 + i, 6 + j] = dR[j, i]  # exp(−[[ω dt]]×)
-    FP = np.empty((9, 9))
-    for i in range(9):
-        for j in range(9):
+        if n > 9:
+            F[6 + i, 9 + i] = -dt
+    FP = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
             acc_ = 0.0
-            for k in range(9):
+            for k in range(n):
                 acc_ += F[i, k] * P[k, j]
             FP[i, j] = acc_
-    for i in range(9):
-        for j in range(9):
+    for i in range(n):
+        for j in range(n):
             acc_ = 0.0
-            for k in range(9):
+            for k in range(n):
                 acc_ += FP[i, k] * F[j, k]
             P_out[i, j] = acc_ + Q[i, j]

@@ -62,6 +62,7 @@ flight's MAE of p, v and ξ moved by 7 × 10⁻¹³ (relative).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -130,7 +131,8 @@ class SequentialBiasEstimator(OnlineEstimator):
     path : protocol.path.ReferencePath (η of sigma points, L for the Fourier series).
     anchor_positions : (A, 3) m.
     config : EstimatorConfig — IMU and barometer noise, P0 of (p, v, δ). Its ``uwb_noise`` is NOT
-        used: the SBE has its own Σuwb (``uwb_noise``), 0.08 m in the thesis (4-1-1).
+        used: the SBE has its own Σuwb (``uwb_noise``), 0.08 m in the thesis (4-1-1). Nor is its
+        gyro-bias state: the SBE augments the thesis's nine-state filter, as chapter 4 does.
     position, velocity, attitude, eta : initial estimate as OnlineEstimator.
     n_basis : N_b, odd (truncated Fourier series (2-12), N_b = 2C + 1); 11, 3 or 1 (constant).
     uwb_noise : √Σuwb, m (default 0.08).
@@ -157,6 +159,8 @@ class SequentialBiasEstimator(OnlineEstimator):
                  n_basis: int = 11, uwb_noise: float = 0.08, bias_process_std: float = 4e-6,
                  initial_bias_std: float = 0.001, mahalanobis_gate: float | None = None,
                  sigma_points: str = "augmented", eta_window: float = 1.0):
+        if config is not None and config.gyro_bias_std > 0.0:  # chapter 4 augments the nine-state filter
+            config = dataclasses.replace(config, gyro_bias_std=0.0, gyro_bias_walk=0.0)
         super().__init__(path, anchor_positions, config, position, velocity, attitude, eta)
         self.parametrization = Fourier(n_basis, path.length)
         nb = self.n_basis = self.parametrization.n_basis

@@ -412,6 +412,80 @@ def test_covariance_propagation_matches_finite_difference_jacobian(path):
         np.testing.assert_allclose(est.R, R_n, atol=1e-14)
 
 
+def test_the_gyro_bias_state_propagates_as_its_finite_difference_jacobian(path):
+    """With a gyro-bias state (n = 12): F of (δp, δv, δ) against central differences of the
+    nominal step in (δp, δv, δ, δb_g), b_g entering as gyro − b_g; δ's column of δb_g is −dt I to
+    first order (the exact −dt J_r(ω dt) differs by ~½|ω|dt relative); b_g is constant over the
+    step; P_out = F P Fᵀ + Q with Q's bias block the walk's dt·σ_w² I."""
+    rng = np.random.default_rng(12)
+    cfg = EstimatorConfig(gyro_bias_std=0.01, gyro_bias_walk=0.002)
+    est = OnlineEstimator(path, ANCHORS, cfg, position=np.array([1.0, 0.5, 1.4]),
+                          velocity=np.array([0.6, -0.3, 0.1]), attitude=exp_so3([0.3, 0.2, -0.8]))
+    assert est.P.shape == (12, 12) and np.allclose(np.diag(est.P)[9:], 0.01 ** 2)
+    est.gyro_bias = np.array([0.02, -0.01, 0.03])
+    est.P = random_spd(rng, np.r_[STDS9, [0.01] * 3])
+    dt, f, w = 0.005, np.array([0.8, -0.5, 9.5]), np.array([0.3, -0.7, 0.4])
+    state = (est.p.copy(), est.v.copy(), est.R.copy(), est.gyro_bias.copy())
+
+    def step(err):
+        p, v, R, b = state
+        e = OnlineEstimator(path, ANCHORS, cfg, position=p + err[:3], velocity=v + err[3:6],
+                            attitude=R @ exp_so3(err[6:9]), eta=0.0)
+        e.gyro_bias = b + err[9:12]
+        e.predict(f, w, dt)
+        return e
+
+    nominal = step(np.zeros(12))
+    F_fd = np.zeros((12, 12))
+    h = 1e-6
+    for j in range(12):
+        cols = []
+        for sgn in (+1, -1):
+            err = np.zeros(12)
+            err[j] = sgn * h
+            e = step(err)
+            cols.append(np.concatenate([e.p - nominal.p, e.v - nominal.v, log_so3(nominal.R.T @ e.R),
+                                        e.gyro_bias - nominal.gyro_bias]))
+        F_fd[:, j] = (cols[0] - cols[1]) / (2 * h)
+    P0 = est.P.copy()
+    est.predict(f, w, dt)
+    F = est._F
+    np.testing.assert_allclose(F[:9, :9], F_fd[:9, :9], atol=1e-7)
+    np.testing.assert_allclose(F[6:9, 9:12], F_fd[6:9, 9:12], atol=np.linalg.norm(w - state[3]) * dt * dt)
+    np.testing.assert_allclose(F_fd[6:9, 9:12], -dt * np.eye(3), atol=0.01 * dt)
+    np.testing.assert_allclose(F_fd[:6, 9:12], 0.0, atol=1e-9)   # p and v use the attitude before the step
+    np.testing.assert_allclose(F[9:12], F_fd[9:12], atol=1e-12)  # b_g is constant over the step
+    Q = np.zeros((12, 12))
+    Q[:9, :9] = _q_reference(cfg, dt)
+    Q[9:, 9:] = dt * 0.002 ** 2 * np.eye(3)
+    np.testing.assert_allclose(est.P, F @ P0 @ F.T + Q, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(est.R, nominal.R, atol=1e-15)
+
+
+def test_a_range_update_corrects_the_gyro_bias_through_its_correlation(path):
+    """The unscented update with n = 12 moves b_g by K[9:12] · innovation, K = P_xy / P_y: a
+    bias correlated with the position gets its share, as the linear Kalman gain says (the range
+    model depends on the position only, so brute force over the 24 sigma points is the UKF's)."""
+    rng = np.random.default_rng(4)
+    cfg = EstimatorConfig(gyro_bias_std=0.01)
+    est = OnlineEstimator(path, ANCHORS, cfg, position=np.array([1.0, 0.5, 1.4]))
+    est.P = random_spd(rng, np.r_[STDS9, [0.01] * 3])
+    P0, p0, b0 = est.P.copy(), est.p.copy(), est.gyro_bias.copy()
+    z = np.linalg.norm(ANCHORS[2] - p0) + 0.07
+    innovation = est.update_range(2, z)
+    n = 12
+    L = np.linalg.cholesky(n * P0)
+    pts = np.concatenate([L.T, -L.T])   # (2n, n) offsets
+    y = np.linalg.norm(ANCHORS[2] - (p0 + pts[:, :3]), axis=1)
+    y_bar = y.mean()
+    P_y = ((y - y_bar) ** 2).mean() + cfg.uwb_noise ** 2
+    P_xy = (pts * (y - y_bar)[:, None]).mean(0)
+    K = P_xy / P_y
+    np.testing.assert_allclose(innovation, z - y_bar, atol=1e-12)
+    np.testing.assert_allclose(est.gyro_bias, b0 + K[9:12] * (z - y_bar), atol=1e-14)
+    np.testing.assert_allclose(est.P, P0 - np.outer(K, K) * P_y, atol=1e-14)
+
+
 def test_process_noise_matches_monte_carlo_of_averaged_imu_noise(path):
     """Q of one step against Monte Carlo: 5 iid IMU samples N(0, σ²) per axis averaged, pushed
     through the step; the resulting error-state covariance (e.g. var δv = σ²/5 · dt²)."""

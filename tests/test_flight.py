@@ -116,3 +116,54 @@ def test_a_compare_run_hands_an_sbe_its_tuning():
     direct = fly(load_scenario("A"), "sbe", 1, 0, sbe_tuning=dict(tuning)).iterations[0]
     default, _ = fly_run("A", "sbe", 0, 1)
     assert doc["iterations"][0]["mae_p"] == direct["mae_p"] != default["iterations"][0]["mae_p"]
+
+
+def _steady_tilt_error(log) -> float:
+    """The steady part of a lap's tilt error (rad): the norm of the lap's mean of the estimate's
+    body z axis less the truth's (its noise averages out; a bias the filter leaves does not)."""
+    from protocol.rotation import matrix_from_quat
+
+    ze = np.array([matrix_from_quat(q)[:, 2] for q in log["est_quaternion"][::10]])
+    zt = np.array([matrix_from_quat(q)[:, 2] for q in log["true_quaternion"][::10]])
+    return float(np.linalg.norm((ze - zt).mean(0)))
+
+
+def test_the_gyro_bias_state_finds_the_simulators_bias_and_levels_the_estimate(monkeypatch):
+    """B-real (a gyroscope turn-on bias of 0.003 rad/s std per axis and a random walk), base, 3
+    seeds × 5 laps: the estimator's gyro bias at the end against the simulator's at that moment
+    (rms error under half the bias's rms; measured 0.40), and the steady tilt error of laps 2–5
+    against the thesis's nine-state filter flown on the same seeds (at most 0.6 of it; measured
+    0.49: the nine-state filter holds ~1° of steady tilt on seed 2)."""
+    import uwb_ibe.flight as flight
+    from onboard.runner import VehicleRunner
+
+    held = {}
+
+    class World(flight.World):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            held["world"] = self
+
+    runner_init = VehicleRunner.__init__
+
+    def init(self, path, estimator, *a, **k):
+        held["estimator"] = estimator
+        runner_init(self, path, estimator, *a, **k)
+
+    monkeypatch.setattr(flight, "World", World)
+    monkeypatch.setattr(VehicleRunner, "__init__", init)
+    sc = load_scenario("B-real")
+    errors, biases, tilt, tilt_nine = [], [], [], []
+    for seed in (0, 1, 2):
+        r = fly(sc, "base", 5, seed, keep_logs=True)
+        assert held["estimator"].P.shape == (12, 12)
+        errors.append(held["estimator"].gyro_bias - held["world"].imu_errors.gyro_bias)
+        biases.append(held["world"].imu_errors.gyro_bias)
+        tilt += [_steady_tilt_error(log) for log in r.logs[1:]]
+        nine = fly(sc, "base", 5, seed, keep_logs=True,
+                   estimator_config=flight.estimator_config_for(sc, gyro_bias=False))
+        assert held["estimator"].P.shape == (9, 9)
+        tilt_nine += [_steady_tilt_error(log) for log in nine.logs[1:]]
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
+    assert rms(errors) < 0.5 * rms(biases), (rms(errors), rms(biases))
+    assert np.mean(tilt) < 0.6 * np.mean(tilt_nine), (np.mean(tilt), np.mean(tilt_nine))

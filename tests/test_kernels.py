@@ -262,10 +262,13 @@ _GOLDEN_ENV = {"OPENBLAS_CORETYPE": "Prescott"}
 _FLY_GOLDEN = """
 import json, sys
 from sim.scenario import load_scenario
-from uwb_ibe.flight import fly
+from uwb_ibe.flight import estimator_config_for, fly
 golden = json.load(open(sys.argv[1]))
-print(json.dumps({key: fly(load_scenario(key.split("/")[0]), key.split("/")[1], len(rows), 0).iterations
-                  for key, rows in golden.items()}, default=float))
+scenarios = {key: load_scenario(key.split("/")[0]) for key in golden}
+# the nine-state filter of b8089ed: no gyro-bias state
+print(json.dumps({key: fly(sc, key.split("/")[1], len(golden[key]), 0,
+                           estimator_config=estimator_config_for(sc, gyro_bias=False)).iterations
+                  for key, sc in scenarios.items()}, default=float))
 """
 
 
@@ -274,7 +277,10 @@ def test_every_local_framework_flies_the_laps_it_flew_before_compilation():
     against the metrics the uncompiled code (commit b8089ed, before the kernels) gave: the
     ``mae_*`` fields of ``fly(load_scenario(setup), framework, 1, 0).iterations`` for each key
     ``setup/framework`` of tests/golden/flight_metrics.json — flown in a process with OpenBLAS's
-    generic kernels (``_GOLDEN_ENV``), so that the comparison does not depend on the CPU."""
+    generic kernels (``_GOLDEN_ENV``), so that the comparison does not depend on the CPU — and
+    with the nine-state filter of that commit (A-real's gyro-bias state came later; it is
+    checked against the Python periods in tests/test_fast_loop.py and on its own in
+    tests/test_estimator.py)."""
     import os
     import subprocess
     import sys

@@ -215,12 +215,13 @@ def test_prior_weight_is_counted_on_the_first_lap():
 def test_the_first_lap_classified_again_with_its_maps_offsets_is_more_reliable(real_lap):
     """Nothing learned yet: the classifier's first pass tests ranges that carry offsets of up to
     −0.6 m; classified again with the first MAP's offsets, the reliable set holds more truly
-    line-of-sight ranges (the simulator's LOS flags as the reference) and the MAP is closer to
-    the truth."""
+    line-of-sight ranges (the simulator's LOS flags as the reference). The MAP is not always
+    closer to the truth for it: over the first laps of seeds 0–5, with the vehicle's gyro-bias
+    state, the median MAP error went 0.096 → 0.064 m on B-real but 0.113 → 0.123 m on A-real
+    (with the nine-state filter 0.109 → 0.079 m), so only the precision is asserted."""
     sc, log = real_lap
     once = ribe_pipeline(_session(sc, baro_offset=log["baro_offset"], reclassify_first_lap=0), log)
     twice = ribe_pipeline(_session(sc, baro_offset=log["baro_offset"]), log)
     assert twice.diagnostics["reclassified"] and not once.diagnostics["reclassified"]
     assert twice.diagnostics["reliable_precision"] > once.diagnostics["reliable_precision"] + 0.05, (
         once.diagnostics["reliable_precision"], twice.diagnostics["reliable_precision"])
-    assert twice.diagnostics["map_position_error_median"] < once.diagnostics["map_position_error_median"]

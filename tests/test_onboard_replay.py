@@ -56,7 +56,12 @@ def test_in_process_and_server_routes_learn_the_same(tmp_path):
             remote = replay_flight(tmp_path, "ribe", link=link)
         finally:
             link.close()
-    assert [r["offboard"]["status"] for r in remote["iterations"]] == ["updated"] * 3
+    statuses = [r["offboard"]["status"] for r in remote["iterations"]]
+    assert statuses == [r["offboard"]["status"] for r in local["iterations"]]
+    # the recording's three laps learn; a replayed estimate may cross the lap line again in the
+    # recording's last period: that partial lap has no ranges, is not completed and is kept
+    assert statuses[:3] == ["updated"] * 3
+    assert all(r.get("completed") is False and r["n_range"] == 0 for r in remote["iterations"][3:])
     np.testing.assert_allclose([r["mae_p"] for r in remote["iterations"]], [r["mae_p"] for r in local["iterations"]],
                                rtol=0, atol=1e-9)
 

@@ -19,6 +19,7 @@ from sim.scenario import parse_scenario
 from sim.sensor_errors import los_noise_std
 from uwb_ibe.cli import _tuning_overrides, main
 from uwb_ibe.flight import fly
+from onboard.estimator import ONBOARD_ONLY_TUNING_KEYS
 from uwb_ibe.onboard_replay import check_tuning, estimator_config_from_hello, replay_flight
 from uwb_ibe.tune import TUNED_KEYS, RecordedSteps, innovation_likelihood, tune_flight, write_tuning_file
 
@@ -232,12 +233,13 @@ def test_every_profile_is_taken_by_every_framework(recording, tmp_path):
     assert {"ribe", "ribe-var", "ribe-const", "ibe"} <= set(map_frameworks)
     for f in _profiles():
         values = _tuning_overrides(f, ())
-        assert set(values) == set(TUNED_KEYS), f.name
+        shared = {k: v for k, v in values.items() if k not in ONBOARD_ONLY_TUNING_KEYS}
+        assert set(shared) == set(TUNED_KEYS), f.name
         for fw in replayable:
             assert check_tuning(fw, values) == values
         for fw in map_frameworks:
-            parsed = parse_tuning(FRAMEWORKS[fw].tuning, values)
-            assert all(getattr(parsed, k) == v for k, v in values.items())
+            parsed = parse_tuning(FRAMEWORKS[fw].tuning, shared)
+            assert all(getattr(parsed, k) == v for k, v in shared.items())
         res = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "base", "--tuning", str(f),
                                         "--out", str(tmp_path / f.stem / "on"), "--quiet"])
         assert res.exit_code == 0, res.output

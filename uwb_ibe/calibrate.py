@@ -5,7 +5,8 @@ statistic of ``sim.calibration`` from them, then flies the two behaviour rows on
 ``robust`` (Geman–McClure with the thesis's settings) against ``base``, and ``base`` with the
 true constant offsets and variances applied (each anchor's mean range error and its variance
 above the estimator's own σ_uwb², measured against the truth on the base flight, flown as the
-``oracle`` framework's θ), plus the means alone for reference. ``format_table`` prints it beside
+``oracle`` framework's θ), plus the means alone for reference. Every flight flies the thesis's
+nine-state filter (no gyro-bias state), as the real flight's numbers were measured. ``format_table`` prints it beside
 the real column and the accepted band (``uwb-ibe calibrate``).
 """
 from __future__ import annotations
@@ -52,19 +53,22 @@ def calibrate(scenario, laps: int = 20, seed: int = 0, progress=None) -> dict:
     """The calibration report of ``scenario`` (see module doc): {"stats", "values", "checks",
     "mae_p"} with checks {row: (values, holds)} for every row of sim.calibration.REAL_ARENA."""
     say = progress or (lambda text: None)
+    # the real flight's behaviour rows were measured with the thesis's nine-state filter re-run
+    # over its recorded sensors: the simulated ones fly the same filter
+    nine = {"estimator_config": estimator_config_for(scenario, gyro_bias=False)}
     say(f"flying base, {laps} laps")
-    base = fly(scenario, "base", laps, seed, keep_logs=True)
+    base = fly(scenario, "base", laps, seed, keep_logs=True, **nine)
     stats = flight_statistics(base.logs, scenario.anchor_positions)
     values = rows(stats)
     mae, notes = {"base": _mae_p(base)}, []
     say("flying robust")
-    mae["robust"] = _fly_mae(scenario, "robust", laps, seed, notes, "robust")
+    mae["robust"] = _fly_mae(scenario, "robust", laps, seed, notes, "robust", **nine)
     say("flying base with the true constant offsets and variances")
     mae["constant"] = _fly_mae(scenario, "oracle", laps, seed, notes, "constant offsets and variances",
-                               initial_bias=constant_truth(base.logs, scenario))
+                               initial_bias=constant_truth(base.logs, scenario), **nine)
     say("flying base with the true constant offsets alone")
     mae["constant_mean"] = _fly_mae(scenario, "oracle", laps, seed, notes, "constant offsets alone",
-                                    initial_bias=constant_truth(base.logs, scenario, with_variance=False))
+                                    initial_bias=constant_truth(base.logs, scenario, with_variance=False), **nine)
     values["robust_vs_base"] = [100.0 * (mae["robust"] / mae["base"] - 1.0)]
     values["const_vs_base"] = [100.0 * (mae["constant"] / mae["base"] - 1.0)]
     return {"stats": stats, "values": values, "checks": check(values), "mae_p": mae, "notes": notes,

@@ -525,7 +525,11 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
             if not hello_path.exists():
                 raise click.ClickException(f"no {hello_path}: give --hello FILE or --anchors/--waypoints CSV files")
             hello = read_message(hello_path, "hello")["body"]
-        overrides = _tuning_overrides(tuning_file, settings)
+        from onboard.estimator import ONBOARD_ONLY_TUNING_KEYS
+
+        # the vehicle's filter alone (a profile's gyro-bias keys): nothing the server takes
+        overrides = {k: v for k, v in _tuning_overrides(tuning_file, settings).items()
+                     if k not in ONBOARD_ONLY_TUNING_KEYS}
         if overrides:
             from protocol.frameworks import get_framework
             from protocol.tuning import TuningError, keys_taken, parse_tuning
@@ -939,9 +943,6 @@ def _vector(text: str | None, what: str, n: int = 3):
     return np.array(values)
 
 
-_NOISE_KEYS = {"accel_std": "accel_noise", "gyro_std": "gyro_noise", "uwb_std": "uwb_noise", "baro_std": "baro_noise"}
-
-
 @main.group("import")
 def import_group():
     """Import a recorded flight into the on-disk lap-log format (protocol/README.md §8)."""
@@ -967,7 +968,8 @@ def _import_options(f):
         click.option("--truth-in-logs", is_flag=True, help="Also put the ground truth into the lap logs (true_*)."),
         click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
                      help="The vehicle's noise model: accel_std (m/s² per sample), gyro_std (rad/s), uwb_std (m), "
-                          "baro_std (m) [default: the thesis's 3.4, 0.14, 0.05, 0.44]."),
+                          "baro_std (m) [default: the thesis's 3.4, 0.14, 0.05, 0.44]; gyro_bias_std (rad/s) and "
+                          "gyro_bias_walk (rad/s/√s) of the estimator's gyro-bias state [default: 0, no such state]."),
     ]
     for option in reversed(options):
         f = option(f)
@@ -977,18 +979,18 @@ def _import_options(f):
 def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, airborne_above, start_position,
                truth_in_logs, settings):
     """Read a Recording with ``read(tag_offset)`` and import it (uwb_ibe.importing)."""
-    import dataclasses
-
-    from onboard.estimator import EstimatorConfig
+    from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig, config_with_tuning
     from uwb_ibe.importing import RecordingError, import_recording
 
-    config = EstimatorConfig()
-    for key, x in _tuning_overrides(None, settings).items():
-        if key not in _NOISE_KEYS:
-            raise click.BadParameter(f"unknown key {key!r} (allowed: {', '.join(_NOISE_KEYS)})", param_hint="--set")
-        if not (np.isfinite(x) and x > 0):
-            raise click.BadParameter(f"{key} must be a positive number, got {x!r}", param_hint="--set")
-        config = dataclasses.replace(config, **{_NOISE_KEYS[key]: float(x)})
+    overrides = _tuning_overrides(None, settings)
+    for key in overrides:
+        if key not in CONFIG_TUNING_KEYS:
+            raise click.BadParameter(f"unknown key {key!r} (allowed: {', '.join(CONFIG_TUNING_KEYS)})",
+                                     param_hint="--set")
+    try:
+        config = config_with_tuning(EstimatorConfig(), overrides)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--set") from None
     if (gate is None) == (lap_times is None):
         raise click.UsageError("give exactly one of --gate X,Y,Z and --lap-times T0,T1,...")
     times = None

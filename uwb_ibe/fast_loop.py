@@ -88,8 +88,9 @@ def static_reason(world, runner) -> str:
 
 @njit(cache=True)
 def _correct(p, v, R, theta, dx, augmented, p_new, v_new, R_new):
-    """The estimator's x ⊕ dx in place (``OnlineEstimator._apply``; augmented: also θ += dx[9:],
-    ``SequentialBiasEstimator._apply``)."""
+    """The estimator's x ⊕ dx in place (``OnlineEstimator._apply``; augmented: also the state
+    after the first nine, θ += dx[9:] of ``SequentialBiasEstimator._apply`` or the gyro bias
+    b_g += dx[9:12] of ``OnlineEstimator._apply``)."""
     apply_correction(p, v, R, dx, p_new, v_new, R_new)
     p[:] = p_new
     v[:] = v_new
@@ -132,7 +133,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
                   shapes, orientation_axis, imu_flags, imu_rng, imu_constants, imu_biases, filter_state,
                   filter_started,
                   rs, ri, p, v, R, P, Q, F, est_anchors, last_acc, last_gyr, theta, omega, sbe_f, sbe_i, sbe_theta,
-                  sigma_t, sigma_w, sbe_omega, sbe_is_cos,
+                  sigma_t, sigma_w, sbe_omega, sbe_is_cos, gyro_bias,
                   table, padded_points, padded_sq, frames, path_pieces, gains, integrators, cmd, far_ring,
                   log_imu_t, log_acc, log_gyr, log_baro, log_range, log_range_anchor,
                   log_est, log_truth, counts):
@@ -162,7 +163,9 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
     (n, n): n > 9 is the SBE's augmented state, with sbe_f = [Σuwb m², gate (0: off), Σbias m²,
     last innovation m, its variance m²], sbe_i = [N_b, half window, range updates, rejections,
     last rejected], sbe_theta (A·N_b,) its θ (updated in place), sigma_t (k + 1, k), sigma_w
-    (k + 1,) its unit sigma set, sbe_omega, sbe_is_cos (N_b,) its regressors); last_acc, last_gyr
+    (k + 1,) its unit sigma set, sbe_omega, sbe_is_cos (N_b,) its regressors; P (12, 12) without
+    the SBE: the online estimator with its gyro-bias state, gyro_bias (3,) rad/s, updated in
+    place); last_acc, last_gyr
     (3,) the last good IMU reading; theta (A, 2, N_b), omega (N_b,); the path's tables (path_pieces: the
     u(η) and σ(u) pieces of ``position_one``); the controller's gains and integrators; cmd (10,) ← [thrust, ω_cmd (3), η, η̇, ξ₁, ξ₂, ξ̇₁, ξ̇₂]
     of the last period (read as the command of the first).
@@ -196,7 +199,11 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
     acc = np.empty(3)
     gyr = np.empty(3)
     n_state = P.shape[0]
-    sbe = n_state > 9
+    sbe = sbe_i[0] > 0  # N_b: 0 without the SBE
+    has_gyro_bias = not sbe and n_state == 12
+    extra = sbe_theta if sbe else gyro_bias  # the state after the first nine (``_correct``)
+    augmented = sbe or has_gyro_bias
+    rate = np.empty(3)
     p_new, v_new, R_new, P_new = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((n_state, n_state))
     P9, P9_new = np.empty((9, 9)), np.empty((9, 9))
     dx = np.empty(n_state)
@@ -320,7 +327,9 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
             predict_state(p, v, R, P9, acc, gyr, dt, Q, F, p_new, v_new, R_new, P9_new)
             augmented_predict(P, P9_new, F, sbe_f[2])
         else:
-            predict_state(p, v, R, P, acc, gyr, dt, Q, F, p_new, v_new, R_new, P_new)
+            for c in range(3):
+                rate[c] = gyr[c] - gyro_bias[c] if has_gyro_bias else gyr[c]
+            predict_state(p, v, R, P, acc, rate, dt, Q, F, p_new, v_new, R_new, P_new)
             P[:, :] = P_new
         p[:] = p_new
         v[:] = v_new
@@ -330,7 +339,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
                 ri[1] += 1
             else:
                 linear_height_update(P, z_baro - rs[3] - p[2], rs[5], dx, P_new)
-                _correct(p, v, R, sbe_theta, dx, sbe, p_new, v_new, R_new)
+                _correct(p, v, R, extra, dx, augmented, p_new, v_new, R_new)
                 P[:, :] = P_new
         far = -1
         if has_range and sbe:
@@ -352,7 +361,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
                 else:
                     sbe_i[4] = 0
                     sbe_i[2] += 1
-                    _correct(p, v, R, sbe_theta, dx, sbe, p_new, v_new, R_new)
+                    _correct(p, v, R, extra, dx, augmented, p_new, v_new, R_new)
                     far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
             else:
                 ri[1] += 1
@@ -371,7 +380,7 @@ def advance_block(max_steps, ws, wi, state, normals, anchors, imu_dt, field_anch
                 else:
                     innovation, _ = unscented_update_from(P, pts, chol, est_anchors[r_anchor],
                                                           r_value, rs[4], _NO_BIAS, _NO_BIAS, False, dx, P_new)
-                _correct(p, v, R, sbe_theta, dx, sbe, p_new, v_new, R_new)
+                _correct(p, v, R, extra, dx, augmented, p_new, v_new, R_new)
                 P[:, :] = P_new
                 far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
             else:
@@ -535,6 +544,7 @@ class FastLoop:
                        kind, path._pad, self._half, steps, len(far), len(far) % INNOVATION_WINDOW], dtype=np.int64)
         # fresh arrays: the lap log keeps references to the estimator's old ones
         p, v, R, P = est.p.copy(), est.v.copy(), est.R.copy(), est.P.copy()
+        gyro_bias = est.gyro_bias.copy()
         Q = est._process_noise(runner.dt)
         last_acc, last_gyr = runner._last_imu[0].copy(), runner._last_imu[1].copy()
         cmd = np.empty(10)
@@ -577,7 +587,7 @@ class FastLoop:
         advance_block(max_steps, ws, wi, veh._state, w._buffer, self._anchors, w._imu_dt, field_anchors, lower, upper,
                       kb, kn, offsets, *self._profile, bf._kr, uwb_flags, *uwb, imu_flags, *imu_args,
                       rs, ri, p, v, R, P, Q, est._F, self._est_anchors, last_acc, last_gyr, theta, omega,
-                      sbe_f, sbe_i, *sbe_arrays, table, padded_points, padded_sq, frames, self._pieces,
+                      sbe_f, sbe_i, *sbe_arrays, gyro_bias, table, padded_points, padded_sq, frames, self._pieces,
                       ctl._gains, ctl._integrators, cmd, far_ring,
                       log_imu_t, log_acc, log_gyr, log_baro, log_range, log_range_anchor, log_est, log_truth, counts)
         steps, n_baro, n_range, status = (int(x) for x in counts)
@@ -600,6 +610,8 @@ class FastLoop:
                                                                       float(rs[7]))
         runner.laps_completed, runner.skipped_samples = int(ri[0]), int(ri[1])
         est.p, est.v, est.R, est.P = p, v, R, P
+        if not sbe:
+            est.gyro_bias = gyro_bias
         runner._last_imu = (last_acc, last_gyr)
         if steps == 0:
             return steps, w.time, command, status, None

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimator import EstimatorConfig
+from onboard.estimator import CONFIG_TUNING_KEYS, ONBOARD_ONLY_TUNING_KEYS, EstimatorConfig
 from onboard.estimators import make_estimator
 from onboard.runner import FlightDiverged, VehicleRunner
 from onboard.sbe import SBE_FRAMEWORKS
@@ -56,16 +56,20 @@ class FlightResult:
 BARO_ZERO_SAMPLES = 10                         # readings a vehicle with zero_barometer averages (0.2 s at 50 Hz)
 
 
-def estimator_config_for(scenario) -> EstimatorConfig:
+def estimator_config_for(scenario, gyro_bias: bool = True) -> EstimatorConfig:
     """The estimator's noise model from the scenario's sensor model: the IMU's per-sample white
     noise (from its density where given), the barometer's noise and the LOS range noise std
     √(σ_uwb² + τ²) (appendix C values in A and B), and the barometer's drift. The barometer offset
     stays the thesis's: fixed onboard, learned offboard. The realistic model's range biases, outliers and NLOS errors are
-    what the frameworks are there to learn; they are not given to the estimator."""
+    what the frameworks are there to learn; they are not given to the estimator. The gyroscope's
+    turn-on bias std and walk become the estimator's gyro-bias state (none where the scenario has
+    no bias, as A and B); gyro_bias=False: the thesis's nine-state filter whatever the scenario."""
     s = scenario.sensors
     return EstimatorConfig(accel_noise=s.accel_noise, gyro_noise=s.gyro_noise,
                            imu_samples_per_step=int(round(s.imu_rate / CONTROL_RATE)),
-                           baro_noise=s.baro_noise, uwb_noise=los_noise_std(s), baro_drift=s.baro_drift)
+                           baro_noise=s.baro_noise, uwb_noise=los_noise_std(s), baro_drift=s.baro_drift,
+                           gyro_bias_std=s.imu.gyro_bias_std if gyro_bias else 0.0,
+                           gyro_bias_walk=s.imu.gyro_bias_walk if gyro_bias else 0.0)
 
 
 def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str = "piecewise_linear") -> dict:
@@ -79,7 +83,7 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     ranges_per_s = s.uwb_rate * (1.0 - s.uwb.drop_probability) / scenario.n_anchors
     vehicle = {"n_prior_samples": max(1, int(round(lap_time * ranges_per_s))),
                "accel_std": s.accel_noise, "gyro_std": s.gyro_noise, "uwb_std": los_noise_std(s),
-               "baro_std": s.baro_noise}
+               "baro_std": s.baro_noise, "gyro_bias_std": s.imu.gyro_bias_std, "gyro_bias_walk": s.imu.gyro_bias_walk}
     tuning = keys_taken(get_framework(framework).tuning, vehicle)
     return {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),
@@ -111,7 +115,8 @@ def sbe_options(framework: str, sbe_tuning=None) -> dict:
 
 
 def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_lap=None,
-        keep_logs: bool = False, save_logs=None, initial_bias=None, sbe_tuning=None) -> FlightResult:
+        keep_logs: bool = False, save_logs=None, initial_bias=None, sbe_tuning=None,
+        estimator_config: EstimatorConfig | None = None) -> FlightResult:
     """Fly ``iterations`` laps of ``scenario`` with ``framework`` in the simulator.
 
     link: an ``onboard.link.LinkClient`` for the frameworks that learn offboard (``lockstep``:
@@ -125,19 +130,24 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     initial_bias: BiasProfiles to fly with from the start instead of the oracle's true profile
         (applied as the framework applies profiles: give it to ``oracle`` to fly a chosen θ).
     sbe_tuning: the SBE's P̃0 and Σbias for this flight (``sbe_options``), else ``SBE_SIM_TUNING``.
+    estimator_config: the vehicle's EstimatorConfig instead of ``estimator_config_for(scenario)``.
     """
     entry = get_framework(framework)
     options = sbe_options(framework, sbe_tuning)
     path = ReferencePath(scenario.waypoints)
     world = World(scenario, path, seed)
-    estimator = make_estimator(framework, path, scenario.anchor_positions, estimator_config_for(scenario),
-                               world.position, **options)
+    config = estimator_config if estimator_config is not None else estimator_config_for(scenario)
+    estimator = make_estimator(framework, path, scenario.anchor_positions, config, world.position, **options)
     controller = PathFollowingController(path, ControllerConfig(reference_speed=scenario.reference_speed),
                                          eta=estimator.eta)
     writer = None
     if save_logs is not None:
         writer = LapLogWriter(save_logs)
-        writer.hello(hello_body(scenario, framework))
+        # the recording's hello also keeps the vehicle's keys that no server takes (its
+        # gyro-bias state), so that a replay flies the filter that flew
+        body = hello_body(scenario, framework)
+        body["tuning"].update({k: getattr(config, CONFIG_TUNING_KEYS[k]) for k in ONBOARD_ONLY_TUNING_KEYS})
+        writer.hello(body)
     if initial_bias is None and entry.ground_truth == "bias":
         initial_bias = true_profiles(scenario, path, ORACLE_N_BASIS, offsets=world.range_offsets)
     runner = VehicleRunner(path, estimator, controller, framework=framework, link=link, writer=writer,

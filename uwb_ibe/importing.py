@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.estimator import EstimatorConfig
+from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig
 from onboard.estimators import make_estimator
 from onboard.runner import VehicleRunner
 from onboard.sources import RecordedSource
@@ -271,7 +271,7 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     {laps, waypoints, boundaries, initial_position}. Laps by ``gate`` (3,) m (passes within
     ``gate_radius`` m) or ``lap_times`` (K,) s (boundaries). ``config``: the vehicle's noise model
     (EstimatorConfig; default the thesis's), used for the onboard estimate and written into the
-    hello's tuning (accel_std, gyro_std, uwb_std, baro_std) for the commands that read it.
+    hello's tuning (``onboard.estimator.CONFIG_TUNING_KEYS``) for the commands that read it.
     ``start_position`` (3,) m: where the vehicle stood when the estimate starts (a take-off pad),
     instead of the multilateration of the first ranges — which the ranges' own offsets bias, and
     with it the barometer's zero (the first readings minus the start height)."""
@@ -347,8 +347,8 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
                              minlength=rec.anchors.shape[0])
     writer.hello({"framework": "base", "anchors": rec.anchors, "waypoints": wp, "parametrization": "piecewise_linear",
                   "n_basis": int(n_basis),
-                  "tuning": {"n_prior_samples": max(1, int(np.median(per_anchor))), "accel_std": config.accel_noise,
-                             "gyro_std": config.gyro_noise, "uwb_std": config.uwb_noise, "baro_std": config.baro_noise}})
+                  "tuning": {"n_prior_samples": max(1, int(np.median(per_anchor))),
+                             **{key: getattr(config, name) for key, name in CONFIG_TUNING_KEYS.items()}}})
     truth_t, truth_p, truth_v, truth_q = [], [], [], []
     velocity = np.gradient(rec.truth[1], rec.truth[0], axis=0) if rec.truth is not None else None
     for j, (t0, t1) in enumerate(zip(bounds[:-1], bounds[1:]), 1):

@@ -15,13 +15,14 @@ the noise model of the recording's hello (its tuning: ``accel_std``, ``gyro_std`
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
 import numpy as np
 
 from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimator import EstimatorConfig
+from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig, config_with_tuning
 from onboard.estimators import make_estimator
 from onboard.runner import VehicleRunner
 from onboard.sources import RecordedSource, read_recorded_flight
@@ -58,19 +59,15 @@ class InProcessLink:
 
 
 def estimator_config_from_hello(hello: dict, logs) -> EstimatorConfig:
-    """The estimator's noise model from a recording's hello tuning (defaults where a key is
-    absent) and the IMU samples per estimator period counted in its first lap."""
-    tuning = hello.get("tuning") or {}
+    """The estimator's noise model from a recording's hello tuning (``onboard.estimator.
+    config_with_tuning``; defaults where a key is absent) and the IMU samples per estimator period
+    counted in its first lap."""
     d = EstimatorConfig()
     first = logs[0]
     est_t, imu_t = np.asarray(first["est_time"]), np.asarray(first["imu_time"])
     per_period = np.diff(np.searchsorted(imu_t, est_t, side="right"))
     n = int(round(float(np.median(per_period)))) if per_period.size else d.imu_samples_per_step
-    return EstimatorConfig(accel_noise=float(tuning.get("accel_std", d.accel_noise)),
-                           gyro_noise=float(tuning.get("gyro_std", d.gyro_noise)),
-                           imu_samples_per_step=max(1, n),
-                           baro_noise=float(tuning.get("baro_std", d.baro_noise)),
-                           uwb_noise=float(tuning.get("uwb_std", d.uwb_noise)))
+    return config_with_tuning(dataclasses.replace(d, imu_samples_per_step=max(1, n)), hello.get("tuning") or {})
 
 
 def _lap_errors(row, log):
@@ -110,7 +107,7 @@ def replay_hello(hello: dict, framework: str) -> dict:
 
 
 #: the tuning keys that describe the vehicle itself (its estimator's noise model), taken by every framework
-VEHICLE_KEYS = ("accel_std", "gyro_std", "uwb_std", "baro_std", "n_prior_samples")
+VEHICLE_KEYS = (*CONFIG_TUNING_KEYS, "n_prior_samples")
 
 
 def check_tuning(framework: str, overrides: dict) -> dict:
@@ -126,6 +123,10 @@ def check_tuning(framework: str, overrides: dict) -> dict:
     parse_tuning(MapTuning, {k: v for k, v in overrides.items() if k in tuning_keys(MapTuning)})
     if cls is not None:
         parse_tuning(cls, {k: v for k, v in overrides.items() if k in tuning_keys(cls)})
+    try:
+        config_with_tuning(EstimatorConfig(), overrides)
+    except ValueError as exc:
+        raise TuningError(str(exc)) from None
     return dict(overrides)
 
 
