@@ -70,20 +70,34 @@ def test_gate_passes_on_a_circle_in_one_direction():
     assert len(got) == 4 and np.all(np.diff(got) > 5.0)
 
 
-def _assert_replays_like_own(directory, own_replays):
-    """The replays of an import against those of the flight's own --save-logs. base (no
-    learning): every lap's MAE p within 10 % (it is within 0.1 %). ribe: lap 1 (before any θ)
-    within 10 %, and over laps 2– it learns on the import as on the own logs (mean MAE p below
-    base's). ribe's later laps are not compared one by one: the import's first lap starts at the
-    gate a few ms after the flight's (one range of ~750), and RIBE's loop amplifies that into
-    θ(1) and on (laps 2–6 of this flight 7–20 % apart, other seeds up to 80 %, before and after
-    the gyro-bias state) — issue 11's "within 10 %" does not hold lap by lap for ribe."""
+def _assert_replays_like_own(directory, own_replays, cut: str):
+    """The replays of an import against those of the flight's own --save-logs.
+
+    cut "lap-times" (laps cut at the flight's own lap ends): base and ribe, every lap's MAE p
+    within 10 % (issue 11; measured within 0.1 % and 7.5 %, and equal to 1e-3 with the flight's
+    own n_prior_samples: the import counts it on the lap, 108 against the simulator's nominal 102).
+
+    cut "gate" (laps cut where the truth passes the start): base every lap within 10 %; ribe lap 1
+    (before any θ) within 10 %, and over laps 2– it learns on the import as on the own logs (mean
+    MAE p below base's). Its later laps are not compared one by one: the gate opens lap 1 a few
+    ms after the flight's lap (one range of ~750 left out), and RIBE's loop amplifies that through
+    θ(1) (laps 2–6 of this flight 7–20 % apart, other seeds up to 80 %)."""
     got = {fw: [r["mae_p"] for r in replay_flight(directory, fw)["iterations"]][:len(own)]
            for fw, own in own_replays.items()}
     np.testing.assert_allclose(got["base"], own_replays["base"], rtol=0.10)
+    if cut == "lap-times":
+        np.testing.assert_allclose(got["ribe"], own_replays["ribe"], rtol=0.10)
+        return
     np.testing.assert_allclose(got["ribe"][0], own_replays["ribe"][0], rtol=0.10)
     for runs in (got, own_replays):
         assert np.mean(runs["ribe"][1:]) < np.mean(runs["base"][1:])
+
+
+def _own_lap_times(d) -> str:
+    """The --lap-times of the flight's own laps: its first period's start and every lap's end."""
+    _, laps = read_recorded_flight(d / "logs")
+    t = [laps[0]["est_time"][0] - 0.005] + [lap["est_time"][-1] for lap in laps]
+    return ",".join(f"{x:.6f}" for x in t)
 
 
 @pytest.fixture(scope="module")
@@ -109,17 +123,23 @@ def _noise_settings(sc) -> list:
     return [x for key, name in CONFIG_TUNING_KEYS.items() for x in ("--set", f"{key}={getattr(c, name)}")]
 
 
-def _import(sc, d, out, *extra):
+def _split(sc, d, cut: str) -> list:
+    """The lap-splitting options of an import of the flight: --gate at the start, or --lap-times."""
     start = ",".join(str(x) for x in sc.waypoints[0] + sc.vehicle.start_offset)
-    return CliRunner().invoke(main, ["import", "csv", str(d / "csv"), "--out", str(out), "--gate", start,
+    return ["--gate", start] if cut == "gate" else ["--lap-times", _own_lap_times(d)]
+
+
+def _import(sc, d, out, *extra, cut="gate"):
+    start = ",".join(str(x) for x in sc.waypoints[0] + sc.vehicle.start_offset)
+    return CliRunner().invoke(main, ["import", "csv", str(d / "csv"), "--out", str(out), *_split(sc, d, cut),
                                      "--start-position", start, *_noise_settings(sc), *extra])
 
 
 def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, own_replays, tmp_path):
-    """Imported (its own waypoints, start and noise model given) and replayed with base and with
-    ribe, the flight replays as its --save-logs do (``_assert_replays_like_own``; the import cuts
-    laps at the gate, a few ms from the vehicle's own lap ends; ribe's θ(1) depends on where its
-    first MAP starts, which is why the session seeds the barometer offset from the lap itself)."""
+    """Imported (its own waypoints, start and noise model given; cut at the gate, and at the
+    flight's own lap times) and replayed with base and with ribe, the flight replays as its
+    --save-logs do (``_assert_replays_like_own``; ribe's θ(1) depends on where its first MAP
+    starts, which is why the session seeds the barometer offset from the lap itself)."""
     sc, d = csv_flight
     np.savetxt(tmp_path / "wp.csv", sc.waypoints, delimiter=",")
     res = _import(sc, d, tmp_path / "imp", "--waypoints", str(tmp_path / "wp.csv"))
@@ -127,7 +147,10 @@ def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, own_repl
     assert "6 laps, 7 anchors, ground truth" in res.output
     hello, laps = read_recorded_flight(tmp_path / "imp")
     assert len(laps) == 6 and "true_position" not in laps[0]   # the truth is in the side file only
-    _assert_replays_like_own(tmp_path / "imp", own_replays)
+    _assert_replays_like_own(tmp_path / "imp", own_replays, "gate")
+    res = _import(sc, d, tmp_path / "imp-times", "--waypoints", str(tmp_path / "wp.csv"), cut="lap-times")
+    assert res.exit_code == 0, res.output
+    _assert_replays_like_own(tmp_path / "imp-times", own_replays, "lap-times")
     # the ground truth of the side file is the flight's, at the estimator times
     with np.load(tmp_path / "imp" / "groundtruth.npz") as gt:
         _, flown = read_recorded_flight(d / "logs")
@@ -218,17 +241,20 @@ def test_usdlog_encoder_and_decoder_agree():
 
 
 def test_a_crazyflie_flight_imports_and_replays_like_its_own_logs(csv_flight, own_replays, tmp_path):
-    """A simulated A-real flight written by our encoder (two files), imported and replayed with
-    base and ribe as the flight's own --save-logs replay (``_assert_replays_like_own``)."""
+    """A simulated A-real flight written by our encoder (two files), imported (cut at the gate,
+    and at the flight's own lap times) and replayed with base and ribe as the flight's own
+    --save-logs replay (``_assert_replays_like_own``)."""
     sc, d = csv_flight
     paths = export_crazyflie(d / "logs", tmp_path / "cf")
     np.savetxt(tmp_path / "wp.csv", sc.waypoints, delimiter=",")
     start = ",".join(str(x) for x in sc.waypoints[0] + sc.vehicle.start_offset)
-    res = CliRunner().invoke(main, ["import", "crazyflie", *map(str, paths), "--anchors", str(tmp_path / "cf" / "anchors.csv"),
-                                    "--out", str(tmp_path / "imp"), "--gate", start, "--start-position", start,
-                                    "--waypoints", str(tmp_path / "wp.csv"), *_noise_settings(sc)])
-    assert res.exit_code == 0, res.output
-    _assert_replays_like_own(tmp_path / "imp", own_replays)
+    for cut in ("gate", "lap-times"):
+        res = CliRunner().invoke(main, ["import", "crazyflie", *map(str, paths), "--anchors",
+                                        str(tmp_path / "cf" / "anchors.csv"), "--out", str(tmp_path / cut),
+                                        *_split(sc, d, cut), "--start-position", start,
+                                        "--waypoints", str(tmp_path / "wp.csv"), *_noise_settings(sc)])
+        assert res.exit_code == 0, res.output
+        _assert_replays_like_own(tmp_path / cut, own_replays, cut)
 
 
 def _corrupt(kind, data):
