@@ -12,7 +12,7 @@ first (``uwb_ibe.compare.run_one``, one process per ``--workers``), then it prin
 
     .venv/bin/python -m benchmarks.real_arena --runs real-arena-runs [--workers 2] [--laps 30]
 
-Not a test: it prints (a full campaign takes ~20 minutes on 2 cores).
+Not a test: it prints (flying all 18 runs takes under a minute on 2 cores).
 """
 from __future__ import annotations
 

@@ -223,6 +223,27 @@ def map_plausibility(session, log, result) -> dict:
     return diag
 
 
+def identified_offsets(offsets, n_reliable, min_ranges: int, learned=None) -> np.ndarray:
+    """The antenna offsets (A,) m a session learns from a lap's MAP ``offsets`` (A,) m: an anchor
+    with fewer than ``min_ranges`` reliable ranges (``n_reliable`` (A,)) has no offset the lap
+    determines (one range fits any offset exactly) and keeps its ``learned`` one, or without one
+    the median of the identified anchors' offsets (anchors of one kind share most of their delay).
+    No anchor identified: the ``learned`` offsets, or without them ``offsets``; min_ranges 0:
+    ``offsets`` unchanged."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    weak = np.asarray(n_reliable) < min_ranges
+    if not weak.any():
+        return offsets.copy()
+    if weak.all():
+        return offsets.copy() if learned is None else np.asarray(learned, dtype=np.float64).copy()
+    out = offsets.copy()
+    if learned is not None:
+        out[weak] = np.asarray(learned, dtype=np.float64)[weak]
+    else:
+        out[weak] = float(np.median(offsets[~weak]))
+    return out
+
+
 def ribe_pipeline(session, log) -> RangeErrors:
     """Classifier → spline MAP on the reliable ranges → range errors of all ranges (chapter 6)."""
     import time
@@ -270,6 +291,13 @@ def ribe_pipeline(session, log) -> RangeErrors:
         return cls, rel
 
     learned = getattr(session, "antenna_offset", None)
+    min_offset_ranges = int(getattr(tun, "min_offset_ranges", 0))
+
+    def offsets_of(result, reliable):
+        """The offsets this lap's MAP determines, for the classifier and the session."""
+        n = np.bincount(log["range_anchor"][reliable], minlength=A)
+        return identified_offsets(result.antenna_offset, n, min_offset_ranges, learned)
+
     cls, rel = classify(learned, session.baro_offset)
     t1 = time.perf_counter()
     imu = _lap_imu(session, log)
@@ -280,7 +308,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
         # and barometer offset, and solve again from its trajectory — the classifier ↔ MAP
         # iteration of the thesis's outlook, where it helps most (measured on B-real seed 2:
         # lap 1's reliable precision 0.79, the next laps' 0.91–0.96 with learned offsets)
-        cls, rel = classify(result.antenna_offset, result.baro_offset)
+        cls, rel = classify(offsets_of(result, rel), result.baro_offset)
         t_est = log["est_time"]
         result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
                                 baro_offset=result.baro_offset)
@@ -313,12 +341,16 @@ def ribe_pipeline(session, log) -> RangeErrors:
         diag["reliable_precision"] = float(np.mean(los[rel]))  # after the refinement
         diag["reliable_recall"] = float(np.mean(rel[los])) if los.any() else float("nan")
     diag.update(map_diag)
-    for a, o in enumerate(result.antenna_offset):
-        diag[f"antenna_offset_{a}"] = float(o)
+    offsets = offsets_of(result, rel)
+    n_rel = np.bincount(log["range_anchor"][rel], minlength=A)
+    weak = n_rel < min_offset_ranges
+    diag["offsets_held"] = int(weak.sum()) if (not weak.all() or learned is not None) else 0
+    for a, o in enumerate(offsets):
+        diag[f"antenna_offset_{a}"] = float(o)  # what the session learns (identified_offsets)
     # (the classifier's own verdict, before the vote and the refinement, is in diagnostics as classifier_*)
     return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag,
                        {"classifier": t1 - t0, "map": t2 - t1, "errors": t3 - t2}, trajectory=result, reliable=rel,
-                       antenna_offset=result.antenna_offset.copy(), baro_offset_std=result.baro_offset_std)
+                       antenna_offset=offsets, baro_offset_std=result.baro_offset_std)
 
 
 def ibe_pipeline(session, log) -> RangeErrors:

@@ -23,19 +23,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from protocol.rotation import GRAVITY as _G, so3_exp_into
+from protocol.tuning import VEHICLE_FILTER_KEYS
 
 GRAVITY = np.array(_G)  # m/s², world frame (z up)
 GRAVITY_Z = float(_G[2])
 _I3 = np.eye(3)
 
-__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "CONFIG_TUNING_KEYS", "ONBOARD_ONLY_TUNING_KEYS",
-           "config_with_tuning"]
+__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "CONFIG_TUNING_KEYS", "config_with_tuning"]
 
 
 @dataclass(frozen=True)
@@ -52,8 +53,8 @@ class EstimatorConfig:
     server's offset would trust it forever and stop following the barometer's real drift
     (measured on a 10-lap A-real replay: laps 7–10 median error 0.19–0.31 m against 0.10–0.16 m).
     gyro_bias_std: rad/s, the prior std of the gyroscope-bias state on each axis (its initial
-    estimate is 0); 0 (the default): no such state, the thesis's nine-state filter.
-    gyro_bias_walk: rad/s/√s, the random walk of that bias (0: a constant bias).
+    estimate is 0). gyro_bias_walk: rad/s/√s, the random walk of that bias. Both 0 (the
+    default): no such state, the thesis's nine-state filter; either above 0 adds it.
     """
 
     accel_noise: float = 3.4
@@ -71,7 +72,8 @@ class EstimatorConfig:
     def __post_init__(self):
         for name in ("gyro_bias_std", "gyro_bias_walk"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value)
+                                                                                     and value >= 0.0):
                 raise ValueError(f"EstimatorConfig.{name} must be finite and >= 0, got {value!r}")
 
 
@@ -80,23 +82,22 @@ class EstimatorConfig:
 #: (protocol.tuning.MapTuning); the gyro-bias keys are the vehicle's alone (no server takes them).
 CONFIG_TUNING_KEYS = {"accel_std": "accel_noise", "gyro_std": "gyro_noise", "uwb_std": "uwb_noise",
                       "baro_std": "baro_noise", "gyro_bias_std": "gyro_bias_std", "gyro_bias_walk": "gyro_bias_walk"}
-#: of those, the keys of the vehicle's filter alone (no server takes them; 0 is allowed: the
-#: state is off); the others must be > 0
-ONBOARD_ONLY_TUNING_KEYS = ("gyro_bias_std", "gyro_bias_walk")
+#: of those, protocol.tuning.VEHICLE_FILTER_KEYS are the vehicle's filter alone (no server takes
+#: them) and may be 0 (the state is off); the others must be > 0
 
 
 def config_with_tuning(config: EstimatorConfig, tuning: dict) -> EstimatorConfig:
     """``config`` with the values of ``tuning``'s CONFIG_TUNING_KEYS (other keys are ignored).
     ValueError naming the key for a value that is not a finite number > 0 (≥ 0 for
-    ONBOARD_ONLY_TUNING_KEYS)."""
+    VEHICLE_FILTER_KEYS)."""
     changes = {}
     for key, field_name in CONFIG_TUNING_KEYS.items():
         if key not in tuning:
             continue
         value = tuning[key]
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-        if not ok or value < 0 or (value == 0 and key not in ONBOARD_ONLY_TUNING_KEYS):
-            raise ValueError(f"tuning.{key} must be a {'non-negative' if key in ONBOARD_ONLY_TUNING_KEYS else 'positive'} "
+        ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
+        if not ok or value < 0 or (value == 0 and key not in VEHICLE_FILTER_KEYS):
+            raise ValueError(f"tuning.{key} must be a {'non-negative' if key in VEHICLE_FILTER_KEYS else 'positive'} "
                              f"number, got {value!r}")
         changes[field_name] = float(value)
     return dataclasses.replace(config, **changes) if changes else config
@@ -293,7 +294,7 @@ class OnlineEstimator:
         self.v = np.array(velocity if velocity is not None else np.zeros(3), dtype=np.float64)
         self.R = np.array(attitude if attitude is not None else np.eye(3), dtype=np.float64)
         self.gyro_bias = np.zeros(3)
-        self.estimates_gyro_bias = c.gyro_bias_std > 0.0
+        self.estimates_gyro_bias = c.gyro_bias_std > 0.0 or c.gyro_bias_walk > 0.0
         n = self.n_states = self._n_filter = 12 if self.estimates_gyro_bias else 9
         self.P = np.diag([c.initial_position_std ** 2] * 3 + [c.initial_velocity_std ** 2] * 3
                          + [c.initial_attitude_std ** 2] * 3 + [c.gyro_bias_std ** 2] * (n - 9))

@@ -104,6 +104,9 @@ class RibeTuning(ClassifierTuning):
                                      "and solve again (0: once, as the thesis)", low=0, high=1)
     offset_prior_std: float = _key(0.02, "m", "prior of the MAP's antenna offsets on the session's learned ones "
                                    "(0: free every lap, as the thesis)", low=0.0, high=10.0)
+    min_offset_ranges: int = _key(10, "-", "an anchor's MAP offset is learned only from a lap with this many of its "
+                                  "ranges reliable, else its last learned one is kept (first lap: the median of the "
+                                  "identified anchors' MAP offsets) (0: every lap's MAP offset)", low=0, high=10_000)
     classifier_offsets: int = _key(1, "-", "classify the ranges less the antenna offsets learned so far "
                                    "(0: the raw ranges, as the thesis)", low=0, high=1)
     motion_compensation: int = _key(1, "-", "the classifier's position moves with the onboard velocity within a "
@@ -167,8 +170,15 @@ def _coerce(cls_name: str, f, value):
     return value
 
 
+#: keys of a ``hello.tuning`` that describe the vehicle's own filter (its gyroscope-bias state,
+#: onboard/estimator.py): no server framework takes them, every one accepts and ignores them (a
+#: recording's hello carries them so that a replay flies the filter that flew)
+VEHICLE_FILTER_KEYS = ("gyro_bias_std", "gyro_bias_walk")
+
+
 def parse_tuning(cls, mapping: dict | None):
-    """A ``cls`` instance from a ``hello.tuning`` map (absent keys take their defaults).
+    """A ``cls`` instance from a ``hello.tuning`` map (absent keys take their defaults; the
+    vehicle's VEHICLE_FILTER_KEYS are ignored).
 
     Raises TuningError naming the key for an unknown key, a value of the wrong type (a boolean or
     a string for a number, a fraction for a whole number), a non-finite value or one out of bounds.
@@ -176,6 +186,7 @@ def parse_tuning(cls, mapping: dict | None):
     mapping = mapping or {}
     if not isinstance(mapping, dict):
         raise TuningError(f"tuning must be a map, got {type(mapping).__name__}")
+    mapping = {k: v for k, v in mapping.items() if k not in VEHICLE_FILTER_KEYS}
     known = {f.name: f for f in fields(cls)}
     unknown = [str(k) for k in mapping if k not in known]
     if unknown:

@@ -238,3 +238,35 @@ def test_a_session_starts_from_the_vehicles_barometer_offset(simulated_lap):
     # once a lap is learned, the session's own estimate is kept (the next log's value is not used)
     session.process({**lap, "iteration": 2, "baro_offset": 0.0})
     assert session.baro_offset == pytest.approx(true_offset, abs=0.15)
+
+
+def test_every_framework_accepts_and_ignores_the_vehicles_filter_keys(tmp_path):
+    """A recording's hello carries the vehicle's gyro-bias keys (protocol.tuning.VEHICLE_FILTER_KEYS):
+    every server framework's session takes such a hello with the same tuning as without them,
+    an unknown key next to them is still refused, and a recorded ribe flight replays offboard."""
+    from click.testing import CliRunner
+
+    from protocol.frameworks import FRAMEWORKS, OFFBOARD
+    from protocol.logfiles import LapLogWriter, lap_files, read_message
+    from protocol.messages import ProtocolError
+    from uwb_ibe.cli import main
+
+    sc = load_scenario("A-real")
+    extra = {"gyro_bias_std": 0.003, "gyro_bias_walk": 0.0002}
+    for name, entry in FRAMEWORKS.items():
+        if entry.runs != OFFBOARD:
+            continue
+        hello = hello_body(sc, name)
+        with_keys = {**hello, "tuning": {**hello["tuning"], **extra}}
+        assert Session("v", with_keys).tuning == Session("v", hello).tuning, name
+        with pytest.raises(ProtocolError, match="not_a_key"):
+            Session("v", {**hello, "tuning": {**with_keys["tuning"], "not_a_key": 1.0}})
+    fly(sc, "base", 1, 0, save_logs=tmp_path / "base")
+    hello = read_message(tmp_path / "base" / "hello.msgpack", "hello")["body"]
+    assert set(extra) <= set(hello["tuning"])
+    writer = LapLogWriter(tmp_path / "ribe")   # the same flight as a ribe recording would hold it
+    writer.hello({**hello_body(sc, "ribe"), "tuning": {**hello_body(sc, "ribe")["tuning"], **extra}})
+    (tmp_path / "ribe" / "lap_0001.msgpack").write_bytes((tmp_path / "base" / "lap_0001.msgpack").read_bytes())
+    res = CliRunner().invoke(main, ["offboard", "replay", *map(str, lap_files(tmp_path / "ribe")),
+                                    "--out", str(tmp_path / "out")])
+    assert res.exit_code == 0 and "1 laps" in res.output, res.output

@@ -212,6 +212,49 @@ def test_prior_weight_is_counted_on_the_first_lap():
     np.testing.assert_allclose(auto.filter.mean[0].prior_weight, reference.mean[0].prior_weight)
 
 
+def test_an_offset_the_lap_does_not_determine_is_not_learned():
+    """identified_offsets: an anchor with fewer reliable ranges than the limit keeps its learned
+    offset, or without one takes the median of the identified anchors'; none identified: the
+    learned offsets, or without them the MAP's; a limit of 0: the MAP's offsets as they are."""
+    from offboard.frameworks import identified_offsets
+
+    offsets = np.array([-0.2, -0.3, 0.9, -0.25])
+    counts = np.array([40, 30, 1, 25])
+    np.testing.assert_array_equal(identified_offsets(offsets, counts, 10), [-0.2, -0.3, -0.25, -0.25])
+    np.testing.assert_array_equal(identified_offsets(offsets, counts, 10, learned=np.array([0, 0, -0.4, 0])),
+                                  [-0.2, -0.3, -0.4, -0.25])
+    np.testing.assert_array_equal(identified_offsets(offsets, counts, 0), offsets)
+    np.testing.assert_array_equal(identified_offsets(offsets, np.zeros(4), 10), offsets)
+    learned = np.array([-0.1, -0.2, -0.3, -0.4])   # no anchor identified: what was learned stays
+    np.testing.assert_array_equal(identified_offsets(offsets, np.zeros(4), 10, learned=learned), learned)
+
+
+def test_a_first_lap_does_not_lock_an_obstructed_anchor_out_with_its_one_range_offset():
+    """B-real seed 2, lap 1: the partition hides anchor 3 all the way. Classified again with the
+    first MAP's offsets, one of its 136 ranges stays reliable, and the MAP fits that range's +1 m
+    NLOS error as the anchor's offset; learned, it would make every later range of the anchor look
+    inconsistent (on the 30-lap run it stayed at +0.98 m to the last lap). With
+    ``min_offset_ranges`` the session learns the median of the other anchors' offsets, within
+    0.1 m of the scenario's offset (the simulator's, an independent reference), and the other
+    anchors' offsets are the MAP's."""
+    from protocol.path import ReferencePath
+    from sim.world import World
+
+    sc = load_scenario("B-real")
+    log = fly(sc, "base", 1, seed=2, keep_logs=True).logs[0]
+    log = {"iteration": 1, "baro_offset": lap_baro_offset(log), **log}
+    truth = World(sc, ReferencePath(sc.waypoints), 2).range_offsets + sc.sensors.uwb.los_excess_mean
+    free = ribe_pipeline(_session(sc, baro_offset=log["baro_offset"], min_offset_ranges=0), log)
+    held = ribe_pipeline(_session(sc, baro_offset=log["baro_offset"]), log)
+    n3 = int(np.sum(free.reliable[log["range_anchor"] == 3]))
+    assert n3 < 10 and abs(free.antenna_offset[3] - truth[3]) > 0.5, (n3, free.antenna_offset[3], truth[3])
+    assert held.diagnostics["offsets_held"] == 1
+    others = np.arange(sc.n_anchors) != 3
+    assert held.antenna_offset[3] == np.median(held.antenna_offset[others])
+    assert abs(held.antenna_offset[3] - truth[3]) < 0.1
+    np.testing.assert_allclose(held.antenna_offset[others], free.antenna_offset[others], atol=0.05)
+
+
 def test_the_first_lap_classified_again_with_its_maps_offsets_is_more_reliable(real_lap):
     """Nothing learned yet: the classifier's first pass tests ranges that carry offsets of up to
     −0.6 m; classified again with the first MAP's offsets, the reliable set holds more truly

@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from offboard.frameworks import PIPELINES
 from offboard.session import Session
-from onboard.estimator import ONBOARD_ONLY_TUNING_KEYS
+from protocol.tuning import VEHICLE_FILTER_KEYS
 from onboard.estimators import ONBOARD_ESTIMATORS, make_estimator
 from protocol.docgen import blocks, render
 from protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS, OFFBOARD, ONBOARD, Framework, framework_names
@@ -163,7 +163,7 @@ def test_every_framework_the_cli_accepts_flies_one_lap_and_saves_its_logs(tmp_pa
             hello = read_message(logs / "hello.msgpack", "hello")["body"]
             assert hello["framework"] == name
             assert set(hello["tuning"]) <= set(tuning_keys(FRAMEWORKS[name].tuning or RibeTuning)) | set(
-                ONBOARD_ONLY_TUNING_KEYS)
+                VEHICLE_FILTER_KEYS)
             laps = lap_files(logs)
             assert [p.name for p in laps] == ["lap_0001.msgpack"]
             lap = read_message(laps[0], "iteration_log")["body"]

@@ -19,7 +19,7 @@ from sim.scenario import parse_scenario
 from sim.sensor_errors import los_noise_std
 from uwb_ibe.cli import _tuning_overrides, main
 from uwb_ibe.flight import fly
-from onboard.estimator import ONBOARD_ONLY_TUNING_KEYS
+from protocol.tuning import VEHICLE_FILTER_KEYS
 from uwb_ibe.onboard_replay import check_tuning, estimator_config_from_hello, replay_flight
 from uwb_ibe.tune import TUNED_KEYS, RecordedSteps, innovation_likelihood, tune_flight, write_tuning_file
 
@@ -233,7 +233,7 @@ def test_every_profile_is_taken_by_every_framework(recording, tmp_path):
     assert {"ribe", "ribe-var", "ribe-const", "ibe"} <= set(map_frameworks)
     for f in _profiles():
         values = _tuning_overrides(f, ())
-        shared = {k: v for k, v in values.items() if k not in ONBOARD_ONLY_TUNING_KEYS}
+        shared = {k: v for k, v in values.items() if k not in VEHICLE_FILTER_KEYS}
         assert set(shared) == set(TUNED_KEYS), f.name
         for fw in replayable:
             assert check_tuning(fw, values) == values

@@ -525,11 +525,7 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
             if not hello_path.exists():
                 raise click.ClickException(f"no {hello_path}: give --hello FILE or --anchors/--waypoints CSV files")
             hello = read_message(hello_path, "hello")["body"]
-        from onboard.estimator import ONBOARD_ONLY_TUNING_KEYS
-
-        # the vehicle's filter alone (a profile's gyro-bias keys): nothing the server takes
-        overrides = {k: v for k, v in _tuning_overrides(tuning_file, settings).items()
-                     if k not in ONBOARD_ONLY_TUNING_KEYS}
+        overrides = _tuning_overrides(tuning_file, settings)
         if overrides:
             from protocol.frameworks import get_framework
             from protocol.tuning import TuningError, keys_taken, parse_tuning

@@ -15,14 +15,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimator import CONFIG_TUNING_KEYS, ONBOARD_ONLY_TUNING_KEYS, EstimatorConfig
+from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig
 from onboard.estimators import make_estimator
 from onboard.runner import FlightDiverged, VehicleRunner
 from onboard.sbe import SBE_FRAMEWORKS
 from protocol.frameworks import get_framework
 from protocol.logfiles import LapLogWriter
 from protocol.path import ReferencePath
-from protocol.tuning import keys_taken
+from protocol.tuning import VEHICLE_FILTER_KEYS, keys_taken
 from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
 from sim.sensor_errors import los_noise_std
@@ -146,7 +146,7 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         # the recording's hello also keeps the vehicle's keys that no server takes (its
         # gyro-bias state), so that a replay flies the filter that flew
         body = hello_body(scenario, framework)
-        body["tuning"].update({k: getattr(config, CONFIG_TUNING_KEYS[k]) for k in ONBOARD_ONLY_TUNING_KEYS})
+        body["tuning"].update({k: getattr(estimator.config, CONFIG_TUNING_KEYS[k]) for k in VEHICLE_FILTER_KEYS})
         writer.hello(body)
     if initial_bias is None and entry.ground_truth == "bias":
         initial_bias = true_profiles(scenario, path, ORACLE_N_BASIS, offsets=world.range_offsets)

@@ -10,8 +10,8 @@ logs (``true_position``, ``true_velocity``: a simulated flight, or motion captur
 logs) or in an import's side file ``groundtruth.npz``, every lap gets the MAE and the median of its position error and the MAE of its velocity.
 
 The estimator starts from the recording's first onboard estimate and its barometer offset, with
-the noise model of the recording's hello (its tuning: ``accel_std``, ``gyro_std``, ``uwb_std``,
-``baro_std``) — nothing from the truth.
+the noise model of the recording's hello (its tuning: ``onboard.estimator.CONFIG_TUNING_KEYS``,
+the four noise keys and the gyro-bias state's) — nothing from the truth.
 """
 from __future__ import annotations
 
