@@ -74,14 +74,14 @@ def _assert_replays_like_own(directory, own_replays, cut: str):
     """The replays of an import against those of the flight's own --save-logs.
 
     cut "lap-times" (laps cut at the flight's own lap ends): base and ribe, every lap's MAE p
-    within 10 % (issue 11; measured within 0.1 % and 7.5 %, and equal to 1e-3 with the flight's
-    own n_prior_samples: the import counts it on the lap, 108 against the simulator's nominal 102).
+    within 10 % (issue 11; measured within 0.0 % and 0.3 %; other seeds' ribe within 7 %: the
+    import counts n_prior_samples on the lap, 108 against the simulator's nominal 102).
 
     cut "gate" (laps cut where the truth passes the start): base every lap within 10 %; ribe lap 1
     (before any θ) within 10 %, and over laps 2– it learns on the import as on the own logs (mean
     MAE p below base's). Its later laps are not compared one by one: the gate opens lap 1 a few
     ms after the flight's lap (one range of ~750 left out), and RIBE's loop amplifies that through
-    θ(1) (laps 2–6 of this flight 7–20 % apart, other seeds up to 80 %)."""
+    θ(1) (laps 2–6 of this flight up to 18.5 % apart; other seeds alike)."""
     got = {fw: [r["mae_p"] for r in replay_flight(directory, fw)["iterations"]][:len(own)]
            for fw, own in own_replays.items()}
     np.testing.assert_allclose(got["base"], own_replays["base"], rtol=0.10)
