@@ -315,7 +315,8 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
 @click.option("--out", type=OutputDir(), default=Path("replay-out"), show_default=True,
               help="Directory for metrics.json.")
 @_tuning_options("Replace a tuning key of the recording's hello: the vehicle's noise model (accel_std, gyro_std, "
-                  "uwb_std, baro_std, n_prior_samples) or the framework's (protocol/README.md lists them).")
+                  "uwb_std, baro_std, n_prior_samples; gyro_bias_std, gyro_bias_walk: its gyro-bias state) or the "
+                  "framework's (protocol/README.md lists them).")
 @click.option("--quiet", is_flag=True, help="No per-lap progress lines on stderr.")
 def onboard_replay(directory, framework, server, timeout, vehicle_id, out, settings, tuning_file, quiet):
     """Re-fly a recorded flight's laps with learning: what it would have given.
