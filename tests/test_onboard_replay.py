@@ -79,8 +79,8 @@ def test_cli_replay_writes_metrics_and_rejects_what_it_cannot_do(recording, tmp_
 
 
 def test_tuning_overrides_reach_the_estimator_and_bad_keys_are_refused(recording, tmp_path):
-    """--set accel_std=… replays as a recording whose hello says so; unknown or out-of-range keys
-    get one line naming the key."""
+    """--set accel_std=… replays as a recording whose hello says so, and the gyro-bias keys reach
+    the estimator too; unknown or out-of-range keys get one line naming the key."""
     import shutil
 
     from protocol.logfiles import read_message, write_message
@@ -96,8 +96,13 @@ def test_tuning_overrides_reach_the_estimator_and_bad_keys_are_refused(recording
     default = replay_flight(d, "base")["iterations"]
     assert [r["mae_p"] for r in by_option] == [r["mae_p"] for r in by_file]
     assert abs(by_option[4]["mae_p"] - default[4]["mae_p"]) > 1e-4
+    # the gyro-bias state: the recording's own (the simulator's A-real values) against none
+    assert hello["tuning"]["gyro_bias_std"] > 0
+    nine = replay_flight(d, "base", tuning={"gyro_bias_std": 0.0, "gyro_bias_walk": 0.0})["iterations"]
+    assert abs(nine[4]["mae_p"] - default[4]["mae_p"]) > 1e-4
     for setting, needle in (("knot_spacing=0.3", "tuning.knot_spacing is not a key of base"),
-                            ("accel_std=-1", "tuning.accel_std must be >= 0.0001 m/s^2"), ("accel_std=x", "must be a number")):
+                            ("accel_std=-1", "tuning.accel_std must be >= 0.0001 m/s^2"), ("accel_std=x", "must be a number"),
+                            ("gyro_bias_std=-1", "tuning.gyro_bias_std must be a non-negative number")):
         res = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "base", "--set", setting,
                                         "--out", str(tmp_path / "o")])
         assert res.exit_code != 0 and needle in res.output and not (tmp_path / "o").exists(), res.output
