@@ -294,9 +294,10 @@ def ribe_pipeline(session, log) -> RangeErrors:
     min_offset_ranges = int(getattr(tun, "min_offset_ranges", 0))
 
     def offsets_of(result, reliable):
-        """The offsets this lap's MAP determines, for the classifier and the session."""
+        """The offsets this lap's MAP determines, for the classifier and the session, and the
+        reliable ranges per anchor (A,) they were judged on."""
         n = np.bincount(log["range_anchor"][reliable], minlength=A)
-        return identified_offsets(result.antenna_offset, n, min_offset_ranges, learned)
+        return identified_offsets(result.antenna_offset, n, min_offset_ranges, learned), n
 
     cls, rel = classify(learned, session.baro_offset)
     t1 = time.perf_counter()
@@ -308,7 +309,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
         # and barometer offset, and solve again from its trajectory — the classifier ↔ MAP
         # iteration of the thesis's outlook, where it helps most (measured on B-real seed 2:
         # lap 1's reliable precision 0.79, the next laps' 0.91–0.96 with learned offsets)
-        cls, rel = classify(offsets_of(result, rel), result.baro_offset)
+        cls, rel = classify(offsets_of(result, rel)[0], result.baro_offset)
         t_est = log["est_time"]
         result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
                                 baro_offset=result.baro_offset)
@@ -341,8 +342,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
         diag["reliable_precision"] = float(np.mean(los[rel]))  # after the refinement
         diag["reliable_recall"] = float(np.mean(rel[los])) if los.any() else float("nan")
     diag.update(map_diag)
-    offsets = offsets_of(result, rel)
-    n_rel = np.bincount(log["range_anchor"][rel], minlength=A)
+    offsets, n_rel = offsets_of(result, rel)
     weak = n_rel < min_offset_ranges
     diag["offsets_held"] = int(weak.sum()) if (not weak.all() or learned is not None) else 0
     for a, o in enumerate(offsets):

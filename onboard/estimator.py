@@ -76,14 +76,18 @@ class EstimatorConfig:
                                                                                      and value >= 0.0):
                 raise ValueError(f"EstimatorConfig.{name} must be finite and >= 0, got {value!r}")
 
+    @property
+    def has_gyro_bias_state(self) -> bool:
+        """Whether the filter carries the gyroscope's bias (either gyro-bias setting above 0)."""
+        return self.gyro_bias_std > 0.0 or self.gyro_bias_walk > 0.0
+
 
 #: the tuning keys (a hello's ``tuning``, a tuning file, ``--set``) that are the estimator's noise
 #: model → the EstimatorConfig field each sets. The first four are also the offboard MAP's
-#: (protocol.tuning.MapTuning); the gyro-bias keys are the vehicle's alone (no server takes them).
+#: (protocol.tuning.MapTuning) and must be > 0; the gyro-bias keys, protocol.tuning.
+#: VEHICLE_FILTER_KEYS, are the vehicle's alone (no server takes them) and may be 0 (no state).
 CONFIG_TUNING_KEYS = {"accel_std": "accel_noise", "gyro_std": "gyro_noise", "uwb_std": "uwb_noise",
                       "baro_std": "baro_noise", "gyro_bias_std": "gyro_bias_std", "gyro_bias_walk": "gyro_bias_walk"}
-#: of those, protocol.tuning.VEHICLE_FILTER_KEYS are the vehicle's filter alone (no server takes
-#: them) and may be 0 (the state is off); the others must be > 0
 
 
 def config_with_tuning(config: EstimatorConfig, tuning: dict) -> EstimatorConfig:
@@ -294,7 +298,7 @@ class OnlineEstimator:
         self.v = np.array(velocity if velocity is not None else np.zeros(3), dtype=np.float64)
         self.R = np.array(attitude if attitude is not None else np.eye(3), dtype=np.float64)
         self.gyro_bias = np.zeros(3)
-        self.estimates_gyro_bias = c.gyro_bias_std > 0.0 or c.gyro_bias_walk > 0.0
+        self.estimates_gyro_bias = c.has_gyro_bias_state
         n = self.n_states = self._n_filter = 12 if self.estimates_gyro_bias else 9
         self.P = np.diag([c.initial_position_std ** 2] * 3 + [c.initial_velocity_std ** 2] * 3
                          + [c.initial_attitude_std ** 2] * 3 + [c.gyro_bias_std ** 2] * (n - 9))

@@ -159,8 +159,7 @@ class SequentialBiasEstimator(OnlineEstimator):
                  n_basis: int = 11, uwb_noise: float = 0.08, bias_process_std: float = 4e-6,
                  initial_bias_std: float = 0.001, mahalanobis_gate: float | None = None,
                  sigma_points: str = "augmented", eta_window: float = 1.0):
-        if config is not None and (config.gyro_bias_std > 0.0 or config.gyro_bias_walk > 0.0):
-            # chapter 4 augments the nine-state filter
+        if config is not None and config.has_gyro_bias_state:  # chapter 4 augments the nine-state filter
             config = dataclasses.replace(config, gyro_bias_std=0.0, gyro_bias_walk=0.0)
         super().__init__(path, anchor_positions, config, position, velocity, attitude, eta)
         self.parametrization = Fourier(n_basis, path.length)

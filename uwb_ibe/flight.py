@@ -83,7 +83,7 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     ranges_per_s = s.uwb_rate * (1.0 - s.uwb.drop_probability) / scenario.n_anchors
     vehicle = {"n_prior_samples": max(1, int(round(lap_time * ranges_per_s))),
                "accel_std": s.accel_noise, "gyro_std": s.gyro_noise, "uwb_std": los_noise_std(s),
-               "baro_std": s.baro_noise, "gyro_bias_std": s.imu.gyro_bias_std, "gyro_bias_walk": s.imu.gyro_bias_walk}
+               "baro_std": s.baro_noise}
     tuning = keys_taken(get_framework(framework).tuning, vehicle)
     return {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),

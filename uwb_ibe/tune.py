@@ -45,8 +45,6 @@ TUNED_KEYS = ("accel_std", "gyro_std", "uwb_std", "baro_std")
 BOUNDS = {"accel_std": (0.01, 50.0), "gyro_std": (1e-4, 5.0), "uwb_std": (1e-3, 2.0), "baro_std": (1e-3, 10.0)}
 
 _UNITS = {"accel_std": "m/s²", "gyro_std": "rad/s", "uwb_std": "m", "baro_std": "m"}
-_CONFIG_FIELD = {"accel_std": "accel_noise", "gyro_std": "gyro_noise", "uwb_std": "uwb_noise",
-                 "baro_std": "baro_noise"}
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -153,11 +151,11 @@ def innovation_likelihood(steps: RecordedSteps, settings: dict, laps: int | None
 
 def _recording_settings(hello: dict) -> dict:
     """The recording's noise model: its hello tuning, the estimator's defaults where absent."""
-    from onboard.estimator import EstimatorConfig
+    from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig
 
     d = EstimatorConfig()
     tuning = hello.get("tuning") or {}
-    return {k: float(tuning.get(k, getattr(d, _CONFIG_FIELD[k]))) for k in TUNED_KEYS}
+    return {k: float(tuning.get(k, getattr(d, CONFIG_TUNING_KEYS[k]))) for k in TUNED_KEYS}
 
 
 @dataclass
