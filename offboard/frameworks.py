@@ -147,7 +147,9 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
                          baro_std=tun.baro_std, attitude_prior_std=tun.attitude_prior_std,
                          bias_control_points=bias_control_points, range_bias_prior_std=prior_std,
                          range_bias_prior_mean=prior_mean,
-                         robust_scale=0.0 if bias_control_points else float(getattr(tun, "huber_scale", 0.0)))
+                         robust_scale=0.0 if bias_control_points else float(getattr(tun, "huber_scale", 0.0)),
+                         offset_deviation_std=0.0 if bias_control_points else float(getattr(tun, "offset_deviation_std", 0.0)),
+                         baro_offset_prior_std=float(getattr(tun, "baro_offset_prior_std", 0.0)))
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     o_bar = session.baro_offset if baro_offset is None else baro_offset
     if problem.robust_scale > 0:

@@ -411,6 +411,17 @@ class CompiledProblem:
         self._pos[self.order] = np.arange(asm.n)
         self._no_H = np.empty((0, 0))
         self._no_g = np.empty(0)
+        # the quadratic priors on the dense parameters [range bias, o_bar] (spline_map.arrow_prior_rows)
+        S, self._arrow_mean = asm.arrow_rows, asm.arrow_mean
+        self._arrow_start = asm.o_uwb
+        self._arrow_info = S.T @ S if S.shape[0] else None
+        self._arrow_pos = self._pos[asm.o_uwb:]
+
+    def _arrow_cost(self, x) -> float:
+        if self._arrow_info is None:
+            return 0.0
+        d = x[self._arrow_start:] - self._arrow_mean
+        return 0.5 * float(d @ self._arrow_info @ d)
 
     def residuals(self, x):
         """Whitened residuals at x (n,): imu (Ni, 6), range (Nr,), baro (Nz,) — before any Huber weight."""
@@ -425,16 +436,21 @@ class CompiledProblem:
 
     def cost(self, x) -> float:
         """½‖r‖² at x (n,), the ranges' terms through the Huber loss."""
-        return float(_evaluate(np.ascontiguousarray(x, dtype=np.float64), *self._args, self._pos, self._no_H,
-                               self._no_g, False))
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        return float(_evaluate(x, *self._args, self._pos, self._no_H, self._no_g, False)) + self._arrow_cost(x)
 
     def normal_equations(self, x):
         """(H (n, n), g (n,), cost) of the Gauss–Newton (IRLS) linearisation at x (n,), rows and
         columns in ``self.order`` (H = (JᵀWJ)[order][:, order], g = (JᵀWr)[order])."""
         H = np.zeros((self.n, self.n))
         g = np.zeros(self.n)
-        cost = _evaluate(np.ascontiguousarray(x, dtype=np.float64), *self._args, self._pos, H, g, True)
-        return H, g, float(cost)
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        cost = _evaluate(x, *self._args, self._pos, H, g, True)
+        if self._arrow_info is not None:
+            i = self._arrow_pos
+            H[np.ix_(i, i)] += self._arrow_info
+            g[i] += self._arrow_info @ (x[self._arrow_start:] - self._arrow_mean)
+        return H, g, float(cost) + self._arrow_cost(x)
 
 
 # ---------------------------------------------------------------------- the normal equations' solve

@@ -45,7 +45,7 @@ from torch.func import jacfwd, vmap
 from offboard.map_jacobians import CompiledProblem, solve_arrow, solver_order
 from protocol.rotation import GRAVITY, quaternion_matrix_rows
 
-__all__ = ["UniformCubicBSpline", "MapProblem", "MapResult", "solve_map", "average_imu", "huber_cost", "huber_weight"]
+__all__ = ["UniformCubicBSpline", "MapProblem", "arrow_prior_rows", "MapResult", "solve_map", "average_imu", "huber_cost", "huber_weight"]
 
 # Levenberg–Marquardt (solve_map): the damping μ scales diag(JᵀJ) (Marquardt's scaling)
 LM_INITIAL_DAMPING = 1e-2      # μ at the first iteration
@@ -288,6 +288,36 @@ class MapProblem:
     range_bias_prior_mean: np.ndarray | None = None
     robust_scale: float = 0.0
     bias_regressors: np.ndarray | None = None
+    offset_deviation_std: float = 0.0
+    baro_offset_prior_std: float = 0.0
+    baro_offset_prior_mean: float = 0.0
+
+
+def arrow_prior_rows(problem: MapProblem, n_bias: int):
+    """The square-root rows S ((R, n_bias + 1)) and mean m ((n_bias + 1,)) of the MAP's quadratic
+    priors on its dense parameters x_s = [range bias (n_bias), o_bar]: cost ½‖S(x_s − m)‖².
+
+    * offset_deviation_std σ_d (RIBE's antenna offsets, n_bias = A): ½‖(I − 11ᵀ/A) o‖²/σ_d² — the
+      offsets as the hardware has them, a common antenna delay (free) plus per-anchor deviations
+      of scale σ_d. It makes a common shift δ of the lap observable where free offsets would take
+      it (o_a + u_a·δ): the shift moves each anchor's offset by its own u_a·δ, not by a common one.
+    * baro_offset_prior_std σ (m): ½(o_bar − baro_offset_prior_mean)²/σ² — a height sensor whose
+      offset is known (an absolute one, e.g. a time-of-flight height above the floor: mean 0).
+    Zero rows when both are 0 (off)."""
+    rows, n = [], n_bias + 1
+    if problem.offset_deviation_std > 0:
+        if problem.bias_control_points or problem.bias_regressors is not None:
+            raise ValueError("offset_deviation_std needs one antenna offset per anchor (bias_control_points 0)")
+        S = np.zeros((n_bias, n))
+        S[:, :n_bias] = (np.eye(n_bias) - 1.0 / n_bias) / problem.offset_deviation_std
+        rows.append(S)
+    if problem.baro_offset_prior_std > 0:
+        S = np.zeros((1, n))
+        S[0, -1] = 1.0 / problem.baro_offset_prior_std
+        rows.append(S)
+    mean = np.zeros(n)
+    mean[-1] = problem.baro_offset_prior_mean
+    return (np.vstack(rows) if rows else np.zeros((0, n))), mean
 
 
 @dataclass
@@ -406,6 +436,7 @@ class _Assembler:
         self.offset_prior_mean = (np.zeros(self.A * self.L) if P.range_bias_prior_mean is None
                                   else np.asarray(P.range_bias_prior_mean, dtype=np.float64).reshape(self.A * self.L))
         self.robust_scale = float(P.robust_scale)
+        self.arrow_rows, self.arrow_mean = arrow_prior_rows(P, self.A * self.L)
         # column index tables
         j4 = np.arange(4)
         self.imu_cols = np.concatenate([
@@ -451,7 +482,8 @@ class _Assembler:
         r_bar = _F_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)[:, 0]
         r_norm = _F_NORM(cq, self.cq0, self.norm_w, self.prior_w).reshape(-1)
         r_off = (torch.as_tensor(x)[self.o_uwb: self.o_bar] - torch.as_tensor(self.offset_prior_mean)) * self.offset_prior_w
-        r_norm = torch.cat([r_norm, r_off])
+        r_arrow = torch.as_tensor(self.arrow_rows) @ (torch.as_tensor(x)[self.o_uwb:] - torch.as_tensor(self.arrow_mean))
+        r_norm = torch.cat([r_norm, r_off, r_arrow])
         return r_imu, r_rng, r_bar, r_norm
 
     def cost(self, x) -> float:
@@ -479,7 +511,8 @@ class _Assembler:
         J_norm = J_norm.reshape(-1, 4)
         r_norm = r_norm.reshape(-1)
         n_imu, n_rng, n_bar = r_imu.numel(), r_rng.numel(), r_bar.numel()
-        m = n_imu + n_rng + n_bar + 5 * self.K + self.A * self.L
+        n_arrow = self.arrow_rows.shape[0]
+        m = n_imu + n_rng + n_bar + 5 * self.K + self.A * self.L + n_arrow
         J = np.zeros((m, self.n))
         rows = np.arange(n_imu).reshape(-1, 6)
         J[rows[:, :, None], self.imu_cols[:, None, :]] = J_imu.numpy()
@@ -493,13 +526,16 @@ class _Assembler:
         # zero-mean prior on the range-bias parameters (range_bias_prior_std): linear
         J[o + np.arange(self.A * self.L), self.o_uwb + np.arange(self.A * self.L)] = self.offset_prior_w
         r_off = (torch.as_tensor(x)[self.o_uwb: self.o_bar].numpy() - self.offset_prior_mean) * self.offset_prior_w
+        o += self.A * self.L
+        J[o: o + n_arrow, self.o_uwb:] = self.arrow_rows
+        r_arrow = self.arrow_rows @ (torch.as_tensor(x)[self.o_uwb:].numpy() - self.arrow_mean)
         r_rng = r_rng.numpy()
         if self.robust_scale > 0:
             # IRLS: the Huber loss as least squares with weights w(r) at the current residuals
             root_w = np.sqrt(huber_weight(r_rng, self.robust_scale))
             r_rng = r_rng * root_w
             J[n_imu: n_imu + n_rng] *= root_w[:, None]
-        r = np.concatenate([r_imu.reshape(-1).numpy(), r_rng, r_bar.numpy(), r_norm.numpy(), r_off])
+        r = np.concatenate([r_imu.reshape(-1).numpy(), r_rng, r_bar.numpy(), r_norm.numpy(), r_off, r_arrow])
         return r, J
 
 

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass, field, fields
 
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
-           "IbeTuning", "parse_tuning",
+           "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "HARDWARE_KEYS",
            "tuning_keys", "keys_taken", "tuning_table"]
 
 
@@ -118,6 +118,12 @@ class RibeTuning(ClassifierTuning):
     max_translation_std: float = _key(0.1, "m", "a lap whose MAP leaves a common shift of the trajectory less certain "
                                       "than this is kept (ill-conditioned)", low=0.0, low_open=True,
                                       high=1000.0)
+    offset_deviation_std: float = _key(0.0, "m", "σ_d: the antenna offsets as a common delay (free) plus per-anchor "
+                                       "deviations of this scale (0: free per anchor, as the thesis)", low=0.0,
+                                       high=10.0)
+    baro_offset_prior_std: float = _key(0.0, "m", "prior std of the height sensor's offset about 0: an absolute "
+                                        "height sensor (a time-of-flight height above the floor) (0: free, as the "
+                                        "thesis's barometer)", low=0.0, high=100.0)
 
 
 @dataclass(frozen=True)
@@ -175,10 +181,16 @@ def _coerce(cls_name: str, f, value):
 #: recording's hello carries them so that a replay flies the filter that flew)
 VEHICLE_FILTER_KEYS = ("gyro_bias_std", "gyro_bias_walk")
 
+#: keys of a ``hello.tuning`` that describe the hardware — the anchors' antenna offsets
+#: (``offset_deviation_std``) and an absolute height sensor (``baro_offset_prior_std``) — rather
+#: than a method: the frameworks that use them take them (``RibeTuning``), every other one accepts
+#: and ignores them, so that one vehicle profile serves every framework
+HARDWARE_KEYS = ("offset_deviation_std", "baro_offset_prior_std")
+
 
 def parse_tuning(cls, mapping: dict | None):
     """A ``cls`` instance from a ``hello.tuning`` map (absent keys take their defaults; the
-    vehicle's VEHICLE_FILTER_KEYS are ignored).
+    vehicle's VEHICLE_FILTER_KEYS, and the HARDWARE_KEYS ``cls`` does not take, are ignored).
 
     Raises TuningError naming the key for an unknown key, a value of the wrong type (a boolean or
     a string for a number, a fraction for a whole number), a non-finite value or one out of bounds.
@@ -186,8 +198,9 @@ def parse_tuning(cls, mapping: dict | None):
     mapping = mapping or {}
     if not isinstance(mapping, dict):
         raise TuningError(f"tuning must be a map, got {type(mapping).__name__}")
-    mapping = {k: v for k, v in mapping.items() if k not in VEHICLE_FILTER_KEYS}
     known = {f.name: f for f in fields(cls)}
+    mapping = {k: v for k, v in mapping.items()
+               if k not in VEHICLE_FILTER_KEYS and not (k in HARDWARE_KEYS and k not in known)}
     unknown = [str(k) for k in mapping if k not in known]
     if unknown:
         raise TuningError(f"tuning key(s) {', '.join(sorted(unknown))} are not taken by this framework "

@@ -165,7 +165,7 @@ BAD = [
     ("uwb.csv", lambda t: t.split("\n", 1)[0] + "\n", "no ranges"),
     ("uwb.csv", lambda t: t.replace(f",{ID0 + 3},", ",99,", 1), "anchor id 99 is not in"),
     ("imu.csv", lambda t: t.replace("\n", "\n0.5,nan,0,9.8,0,0,0\n", 1), "non-finite value"),
-    ("baro.csv", None, "baro.csv: missing"),
+    ("imu.csv", None, "imu.csv: missing"),
     ("anchors.csv", lambda t: t.split("\n")[0] + "\n" + "\n".join(t.split("\n")[1:4]) + "\n", "at least 4 are needed"),
     ("imu.csv", lambda t: t[: len(t) // 2] + "0.1,2,x\n", "cannot read"),
 ]
@@ -293,3 +293,142 @@ def test_bad_crazyflie_logs_get_one_line_and_nothing_is_written(tmp_path, kind, 
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0] and str(tmp_path / "log00") in lines[0], res.output
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------ what real flights have
+def test_drop_repeats_keeps_what_a_loop_over_the_stream_keeps():
+    """drop_repeats against a plain loop: a sample is stale when it equals its stream's previous
+    one in every column (per key, when given)."""
+    from uwb_ibe.importing import drop_repeats
+
+    rng = np.random.default_rng(4)
+    values = rng.integers(0, 3, (400, 2)).astype(float)       # many exact repeats
+    key = rng.integers(0, 4, 400)
+    last, expected = {}, []
+    for v, k in zip(values, key):
+        expected.append(k not in last or bool(np.any(v != last[k])))
+        last[k] = v
+    np.testing.assert_array_equal(drop_repeats(values, key=key), expected)
+    plain = [True] + [bool(np.any(values[i] != values[i - 1])) for i in range(1, 400)]
+    np.testing.assert_array_equal(drop_repeats(values), plain)
+
+
+def _real_sensor_csv(d: Path, out: Path, rng, height: str) -> np.ndarray:
+    """The flight's CSV as a real Crazyflie logs it: the IMU at a 50 Hz log rate, each sensor's
+    values repeated where the log ran faster than the sensor (a ToF height at 25 Hz logged at
+    50 Hz), no barometer, ground truth with positions only, a byte-order mark on one file.
+    ``height``: "flowdeck" (flowdeck.csv), "height" (height.csv) or "none". Returns the height
+    samples written (time, value) without their repeats."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("uwb.csv", "anchors.csv"):
+        (out / name).write_text((d / "csv" / name).read_text())
+    imu = np.loadtxt(d / "csv" / "imu.csv", delimiter=",", skiprows=1)
+    np.savetxt(out / "imu.csv", imu[::20], delimiter=",", header=HEADERS["imu.csv"], comments="", fmt="%.17g")
+    (out / "imu.csv").write_text("\ufeff" + (out / "imu.csv").read_text())
+    truth = np.loadtxt(d / "csv" / "groundtruth.csv", delimiter=",", skiprows=1)
+    np.savetxt(out / "groundtruth.csv", truth[:, :4], delimiter=",", header="time_s,x_m,y_m,z_m", comments="",
+               fmt="%.17g")
+    t = np.arange(truth[0, 0], truth[-1, 0], 0.04)
+    z = np.round(np.interp(t, truth[:, 0], truth[:, 3]) + 0.01 * rng.standard_normal(t.size), 3)
+    logged_t = np.arange(truth[0, 0], truth[-1, 0], 0.02)
+    logged = z[np.minimum(np.searchsorted(t, logged_t, side="right") - 1, t.size - 1)]
+    if height == "flowdeck":
+        np.savetxt(out / "flowdeck.csv", np.column_stack([logged_t, 0 * logged_t, 0 * logged_t, logged]), delimiter=",",
+                   header="time_s,flow_x,flow_y,zrange_m", comments="", fmt="%.17g")
+    elif height == "height":
+        np.savetxt(out / "height.csv", np.column_stack([logged_t, logged]), delimiter=",", header="time_s,height_m",
+                   comments="", fmt="%.17g")
+    keep = np.concatenate([[True], logged[1:] != logged[:-1]])
+    return np.column_stack([logged_t[keep], logged[keep]])
+
+
+def _position_error(directory) -> float:
+    """The base replay's median over the laps of their median position error, m."""
+    run = replay_flight(directory, "base")
+    assert len(run["iterations"]) >= 5
+    return float(np.median([r["median_p"] for r in run["iterations"]]))
+
+
+def test_a_flight_with_real_sensors_imports_and_replays(csv_flight, tmp_path):
+    """A flight as real Crazyflie logs are (``_real_sensor_csv``): the flow deck's absolute height
+    is the height channel with offset 0 (the lap logs' baro_offset, the hello's
+    baro_offset_prior_std), its stale repeats dropped; a flight without any height sensor imports
+    too (ranges alone). Positions-only ground truth: the replay's position errors, no `truth`
+    framework (it flies on the true attitude), no --tag-offset."""
+    from uwb_ibe.importing import ABSOLUTE_HEIGHT_OFFSET_STD
+
+    sc, d = csv_flight
+    start = ",".join(str(x) for x in sc.waypoints[0] + sc.vehicle.start_offset)
+    errors = {}
+    for height in ("flowdeck", "height", "none"):
+        src = tmp_path / f"csv-{height}"
+        written = _real_sensor_csv(d, src, np.random.default_rng(1), height)
+        res = CliRunner().invoke(main, ["import", "csv", str(src), "--out", str(tmp_path / height), "--gate", start,
+                                        "--set", "baro_std=0.02", "--set", "accel_std=0.5", "--set", "gyro_std=0.05"])
+        assert res.exit_code == 0, res.output
+        hello, laps = read_recorded_flight(tmp_path / height)
+        if height == "none":
+            assert all(lap["baro_time"].size == 0 for lap in laps) and "baro_offset_prior_std" not in hello["tuning"]
+        else:
+            assert hello["tuning"]["baro_offset_prior_std"] == ABSOLUTE_HEIGHT_OFFSET_STD
+            assert all(lap["baro_offset"] == 0.0 for lap in laps)
+            got = np.concatenate([lap["baro_time"] for lap in laps])
+            k = np.searchsorted(written[:, 0], got)
+            np.testing.assert_allclose(written[k, 0], got, atol=1e-9)     # every one written, none repeated
+            np.testing.assert_array_equal(np.concatenate([lap["baro_altitude"] for lap in laps]), written[k, 1])
+        errors[height] = _position_error(tmp_path / height)
+    assert errors["flowdeck"] == errors["height"]
+    assert errors["flowdeck"] < 0.5 * errors["none"]   # measured 0.13 m against 0.41 m with ranges alone
+    with pytest.raises(ValueError, match="positions only"):
+        replay_flight(tmp_path / "flowdeck", "truth")
+    res = CliRunner().invoke(main, ["import", "csv", str(tmp_path / "csv-flowdeck"), "--out", str(tmp_path / "o"),
+                                    "--gate", start, "--tag-offset", "0.01,0,0"])
+    assert res.exit_code != 0 and "positions only" in res.output
+
+
+def test_a_zero_quaternion_in_the_ground_truth_is_named(csv_flight, tmp_path):
+    sc, d = csv_flight
+    bad = tmp_path / "csv"
+    bad.mkdir()
+    for f in (d / "csv").iterdir():
+        (bad / f.name).write_text(f.read_text())
+    lines = (bad / "groundtruth.csv").read_text().split("\n")
+    cols = lines[5].split(",")
+    lines[5] = ",".join(cols[:4] + ["0", "0", "0", "0"])
+    (bad / "groundtruth.csv").write_text("\n".join(lines))
+    res = CliRunner().invoke(main, ["import", "csv", str(bad), "--out", str(tmp_path / "o"), "--gate", "3,0,1.5"])
+    assert res.exit_code != 0 and "line 6: the quaternion qw,qx,qy,qz is not a rotation" in res.output, res.output
+
+
+def test_a_crazyflie_log_with_a_fixed_rate_imu_and_the_flow_deck():
+    """A log whose IMU is a fixed-rate log block (acc.x/y/z in g, gyro.x/y/z in deg/s) and whose
+    height is the flow deck's range.zrange (mm), without estBarometer: the Recording holds the
+    IMU in SI units, the height in m as an absolute height, each without its stale repeats."""
+    from uwb_ibe.crazyflie import encode_usdlog, recording_from_events, decode_usdlog
+    from uwb_ibe.importing import without_repeats
+
+    types = {"fixedFrequency": (1, [("acc.x", "f"), ("acc.y", "f"), ("acc.z", "f"), ("gyro.x", "f"), ("gyro.y", "f"),
+                                    ("gyro.z", "f"), ("range.zrange", "H")]),
+             "estDistance": (4, [("distance.id", "B"), ("distance.distance", "f")])}
+    rng = np.random.default_rng(2)
+    records, zr = [], []
+    for k in range(40):
+        acc = (0.01 * k, -0.02, 1.0) if k != 7 else (0.01 * 6, -0.02, 1.0)   # sample 7 repeats sample 6's IMU
+        if k == 7:
+            acc, gyr = records[-2][2][:3], records[-2][2][3:6]
+        else:
+            gyr = tuple(rng.normal(0, 5, 3))
+        z = 500 + 10 * (k // 2)                                               # the ToF at half the log rate
+        zr.append(z)
+        records.append(("fixedFrequency", 0.02 * k, (*acc, *gyr, z)))
+        records.append(("estDistance", 0.02 * k + 0.01, (k % 4, 2.0 + 0.001 * k)))
+    records.sort(key=lambda r: r[1])
+    ev = decode_usdlog(encode_usdlog(types, records))
+    rec = without_repeats(recording_from_events(ev, np.eye(4, 3), np.arange(4), "log"))
+    assert rec.height_absolute
+    np.testing.assert_allclose(rec.baro_altitude, np.unique(zr) / 1000.0)
+    assert rec.imu_time.size == 39 and 0.14 not in np.round(rec.imu_time, 6)
+    block = [r[2] for r in records if r[0] == "fixedFrequency"]
+    np.testing.assert_allclose(rec.accel[0], np.float32(block[0][:3]) * 9.81, rtol=1e-6)
+    np.testing.assert_allclose(rec.gyro[1], np.deg2rad(np.float32(block[1][3:6])), rtol=1e-6)
+    assert rec.range.size == 40

@@ -25,13 +25,15 @@ def _assembler(bias_control_points, robust_scale, outliers=0.0):
     return near_solution(bias_control_points, robust_scale, outliers=outliers, bias_jitter=0.01)
 
 
-CASES = [(0, 0.0, 0.0), (0, 2.0, 0.3), (6, 0.0, 0.0), (6, 2.0, 0.3)]
-IDS = ["offsets-ls", "offsets-huber-nlos", "trajectories-ls", "trajectories-huber-nlos"]
+CASES = [(0, 0.0, 0.0, False), (0, 2.0, 0.3, False), (6, 0.0, 0.0, False), (6, 2.0, 0.3, False),
+         (0, 2.0, 0.3, True)]
+IDS = ["offsets-ls", "offsets-huber-nlos", "trajectories-ls", "trajectories-huber-nlos", "offsets-hardware-priors"]
 
 
-@pytest.mark.parametrize("bias_cp, huber, outliers", CASES, ids=IDS)
-def test_normal_equations_equal_autodiffs(bias_cp, huber, outliers):
-    asm, x = _assembler(bias_cp, huber, outliers=outliers)
+@pytest.mark.parametrize("bias_cp, huber, outliers, hardware", CASES, ids=IDS)
+def test_normal_equations_equal_autodiffs(bias_cp, huber, outliers, hardware):
+    asm, x = (_assembler(bias_cp, huber, outliers=outliers) if not hardware else
+              near_solution(bias_cp, huber, outliers=outliers, bias_jitter=0.01, hardware_priors=True))
     r, J = asm.linearize(torch.as_tensor(x))          # rows already carry the IRLS weights √w
     order = solver_order(asm.K, asm.n)
     H_ref, g_ref = (J.T @ J)[np.ix_(order, order)], (J.T @ r)[order]

@@ -210,7 +210,8 @@ def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
     sc, logs = laps
     off = {"refine_threshold": 0, "vote_window": 0, "reclassify_first_lap": 0, "offset_prior_std": 0,
            "huber_scale": 0, "classifier_offsets": 0, "motion_compensation": 0, "attitude_prior_std": 0,
-           "holdout_share": 0, "max_map_departure": 1000, "max_translation_std": 1000, "min_offset_ranges": 0}
+           "holdout_share": 0, "max_map_departure": 1000, "max_translation_std": 1000, "min_offset_ranges": 0,
+           "offset_deviation_std": 0, "baro_offset_prior_std": 0}
     # every key ribe has beyond ribe-thesis is one of them (a new addition must get its "off" here)
     assert set(tuning_keys(RibeTuning)) - set(tuning_keys(RibeThesisTuning)) | {"attitude_prior_std", "holdout_share"} \
         == set(off) | {"vote_threshold"}

@@ -17,6 +17,8 @@ References are independent of the code under test:
 Conventions (module doc): q = (w, x, y, z) Hamilton, body → world; g = (0, 0, −9.81) m/s².
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -348,16 +350,22 @@ def test_range_baro_and_norm_residuals():
 
 
 # ---------------------------------------------------------------------- 3. Jacobian
-def near_solution(bias_control_points, robust_scale=0.0, outliers=0.0, bias_jitter=0.005, seed=7):
+def near_solution(bias_control_points, robust_scale=0.0, outliers=0.0, bias_jitter=0.005, seed=7,
+                  hardware_priors=False):
     """(assembler, x): a 3 s problem with noisy data, both priors active, at x = truth fit +
     perturbation; range biases as one offset per anchor (bias_control_points 0, RIBE) or as
     bias trajectories (IBE); outliers > 0 adds NLOS-like positive errors of 0.5–1.5 × outliers m
-    to every 7th range (for the Huber loss, robust_scale)."""
+    to every 7th range (for the Huber loss, robust_scale); hardware_priors: also the offsets'
+    deviation prior and the height offset's prior (``arrow_prior_rows``)."""
     rng = np.random.default_rng(seed)
     t_end = 3.0
     P = make_problem(t_end, rng=rng)
     P.attitude_prior_std = 0.02
     P.range_bias_prior_std = 0.05
+    if hardware_priors:
+        P.offset_deviation_std = 0.03
+        P.baro_offset_prior_std = 0.02
+        P.baro_offset_prior_mean = 0.25
     P.bias_control_points = bias_control_points
     P.robust_scale = robust_scale
     if outliers:
@@ -544,3 +552,72 @@ def test_noisy_lap_map_error_small_and_below_initial_guess():
     # IMU averages with σ/√count)
     for k, v in res.rms.items():
         assert 0.85 < v < 1.15, (k, v)
+
+
+def test_the_hardware_priors_cost_what_their_formula_says():
+    """arrow_prior_rows against the formulas written out: ½Σ_a (o_a − ō)²/σ_d² for the deviation
+    prior (ō the mean offset) and ½(o_bar − m)²/σ² for the height offset; their gradient against
+    central finite differences of the assembler's cost."""
+    asm, x = near_solution(0, hardware_priors=True)
+    plain, _ = near_solution(0)
+    o, o_bar = x[asm.o_uwb: asm.o_bar], x[asm.o_bar]
+    expected = 0.5 * np.sum((o - o.mean()) ** 2) / 0.03 ** 2 + 0.5 * (o_bar - 0.25) ** 2 / 0.02 ** 2
+    assert asm.cost(torch.as_tensor(x)) - plain.cost(torch.as_tensor(x)) == pytest.approx(expected, rel=1e-10)
+    r, J = asm.linearize(torch.as_tensor(x))
+    grad = J.T @ r
+    for i in list(range(asm.o_uwb, asm.n)):
+        h = 1e-6
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        fd = (asm.cost(torch.as_tensor(xp)) - asm.cost(torch.as_tensor(xm))) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-6)
+    with pytest.raises(ValueError, match="one antenna offset per anchor"):
+        sm.arrow_prior_rows(dataclasses.replace(asm_problem(asm), bias_control_points=6), 7 * 6)
+
+
+def asm_problem(asm):
+    """A MapProblem with the deviation prior on (for the error case of arrow_prior_rows)."""
+    P = make_problem(1.0)
+    P.offset_deviation_std = 0.03
+    return P
+
+
+def test_the_deviation_prior_determines_a_shift_that_free_offsets_cannot():
+    """A small hover (0.3 m across) at the centre of the 10 m anchor box: each anchor's direction
+    hardly changes, so with free offsets a common shift of the lap trades against them (o_a +
+    u_a·δ): its Cramér–Rao std is several cm however many ranges come. Offsets held as a common
+    delay plus 3 cm deviations (offset_deviation_std) bring it under 2 cm; the MAP's solution
+    from a start shifted by 0.3 m then lands within 2 cm of the truth, where with free offsets it
+    stays near the shifted start (the cost is nearly flat along the shift)."""
+    rng = np.random.default_rng(3)
+    t_end = 6.0
+    offsets = -0.28 + 0.01 * rng.standard_normal(len(ANCHORS))
+    t_imu = np.arange(int(t_end * 1000) + 1) / 1000.0
+
+    def small_loop(t):
+        w = 2 * np.pi / t_end
+        return np.stack([0.15 * np.cos(w * t), 0.15 * np.sin(w * t), 1.0 + 0.0 * t], axis=1)
+
+    w = 2 * np.pi / t_end
+    acc_world = np.stack([-0.15 * w * w * np.cos(w * t_imu), -0.15 * w * w * np.sin(w * t_imu), 0 * t_imu], axis=1)
+    accel = acc_world + [0.0, 0.0, 9.81] + 0.02 * rng.standard_normal(acc_world.shape)
+    gyro = 0.002 * rng.standard_normal((t_imu.size, 3))
+    t_avg, a_avg, g_avg, count = sm.average_imu(t_imu, accel, gyro, IMU_PERIOD)
+    t_rng = np.arange(int(t_end * 200)) / 200.0
+    ra = np.arange(t_rng.size) % len(ANCHORS)
+    z = (np.linalg.norm(ANCHORS[ra] - small_loop(t_rng), axis=1) + offsets[ra]
+         + 0.02 * rng.standard_normal(t_rng.size))
+    t_bar = np.arange(int(t_end * 50)) / 50.0
+    P = sm.MapProblem(t_avg, a_avg, g_avg, count, t_rng, ra, z, t_bar, small_loop(t_bar)[:, 2], ANCHORS,
+                      accel_std=0.05, gyro_std=0.005, uwb_std=0.02, baro_std=0.01, attitude_prior_std=0.01,
+                      baro_offset_prior_std=0.005)
+    te = np.arange(int(t_end * 200)) / 200.0
+    start = small_loop(te) + [0.3, 0.0, 0.0]
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (te.size, 1))
+    free = sm.solve_map(P, start, q, te, max_iterations=30)
+    held = sm.solve_map(dataclasses.replace(P, offset_deviation_std=0.03), start, q, te, max_iterations=30)
+    err = lambda res: float(np.median(np.linalg.norm(res.position(te) - small_loop(te), axis=1)))
+    assert free.translation_std[:2].max() > 0.04 > 0.02 > held.translation_std[:2].max()
+    assert err(held) < 0.02 < 0.2 < err(free)
+    assert held.antenna_offset.mean() == pytest.approx(offsets.mean(), abs=0.03)

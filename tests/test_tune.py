@@ -19,7 +19,7 @@ from sim.scenario import parse_scenario
 from sim.sensor_errors import los_noise_std
 from uwb_ibe.cli import _tuning_overrides, main
 from uwb_ibe.flight import fly
-from protocol.tuning import VEHICLE_FILTER_KEYS
+from protocol.tuning import HARDWARE_KEYS, VEHICLE_FILTER_KEYS
 from uwb_ibe.onboard_replay import check_tuning, estimator_config_from_hello, replay_flight
 from uwb_ibe.tune import TUNED_KEYS, RecordedSteps, innovation_likelihood, tune_flight, write_tuning_file
 
@@ -233,8 +233,12 @@ def test_every_profile_is_taken_by_every_framework(recording, tmp_path):
     assert {"ribe", "ribe-var", "ribe-const", "ibe"} <= set(map_frameworks)
     for f in _profiles():
         values = _tuning_overrides(f, ())
-        shared = {k: v for k, v in values.items() if k not in VEHICLE_FILTER_KEYS}
+        shared = {k: v for k, v in values.items() if k not in VEHICLE_FILTER_KEYS and k not in HARDWARE_KEYS}
         assert set(shared) == set(TUNED_KEYS), f.name
+        hardware = {k: v for k, v in values.items() if k in HARDWARE_KEYS}
+        ribe = parse_tuning(FRAMEWORKS["ribe"].tuning, {**shared, **hardware})   # ribe takes them,
+        assert all(getattr(ribe, k) == v for k, v in hardware.items())
+        parse_tuning(FRAMEWORKS["mc"].tuning, hardware)                         # the others ignore them
         for fw in replayable:
             assert check_tuning(fw, values) == values
         for fw in map_frameworks:

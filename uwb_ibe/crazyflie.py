@@ -13,8 +13,9 @@ Bitcraze's ``tools/usdlog``), little-endian throughout:
 ``decode_usdlog(data)`` → {event name: {variable: (N,) array, "timestamp": (N,) s}};
 ``encode_usdlog`` writes the same format (for test fixtures and converters). ``recording_from_events``
 reads the estimator's event triggers: ``estAcceleration`` (acc.x/y/z, g), ``estGyroscope``
-(gyro.x/y/z, deg/s), ``estBarometer`` (baro.asl, m), ``estDistance`` (id, distance m) and, as
-ground truth, ``estPose`` (x, y, z m, qx, qy, qz, qw).
+(gyro.x/y/z, deg/s) — or a fixed-rate log block with both —, ``estDistance`` (id, distance m), the
+height channel — the flow deck's ``range.zrange`` (mm, absolute) or ``estBarometer`` (baro.asl, m),
+neither needed — and, as ground truth, ``estPose`` (x, y, z m, qx, qy, qz, qw).
 """
 from __future__ import annotations
 
@@ -118,39 +119,67 @@ def _column(ev: dict, suffix: str, event: str, where: str) -> np.ndarray:
     raise RecordingError(f"{where}: event {event} has no variable *{suffix} (it has {', '.join(k for k in ev if k != 'timestamp')})")
 
 
+def _event_with(events: dict, suffixes) -> str | None:
+    """The name of the first event type that has a variable ending in each of ``suffixes``."""
+    for name, ev in events.items():
+        if all(any(k == sfx or k.endswith("." + sfx) for k in ev) for sfx in suffixes):
+            return name
+    return None
+
+
 def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndarray, where: str) -> Recording:
-    """A Recording from decoded events (see the module doc); anchors (A, 3) m with their ids (A,)."""
-    for need in ("estAcceleration", "estGyroscope", "estBarometer"):
-        if need not in events:
-            raise RecordingError(f"{where}: no {need} events")
+    """A Recording from decoded events (see the module doc); anchors (A, 3) m with their ids (A,).
+
+    The IMU: the ``estAcceleration`` and ``estGyroscope`` events, else one log block with acc.x/y/z
+    and gyro.x/y/z (a fixed-rate log: the IMU at the log's rate). The height channel: a variable
+    ``range.zrange`` (mm, the flow deck's time-of-flight height above the floor: an absolute height)
+    where the log has one, else ``estBarometer``'s asl, else none."""
     if "estDistance" not in events:
         raise RecordingError(f"{where}: no ranges (no estDistance events)")
-    acc, gyr, baro, dist = (events[k] for k in ("estAcceleration", "estGyroscope", "estBarometer", "estDistance"))
+    if "estAcceleration" in events and "estGyroscope" in events:
+        acc, gyr = events["estAcceleration"], events["estGyroscope"]
+        acc_name, gyr_name = "estAcceleration", "estGyroscope"
+    else:
+        block = _event_with(events, ("acc.x", "acc.y", "acc.z", "gyro.x", "gyro.y", "gyro.z"))
+        if block is None:
+            raise RecordingError(f"{where}: no IMU (no estAcceleration and estGyroscope events, and no log block "
+                                 "with acc.x/y/z and gyro.x/y/z)")
+        acc = gyr = events[block]
+        acc_name = gyr_name = block
+    dist = events["estDistance"]
     t_imu = acc["timestamp"]
-    accel = STANDARD_GRAVITY * np.stack([_column(acc, c, "estAcceleration", where) for c in "xyz"], axis=1)
-    g = np.stack([_column(gyr, c, "estGyroscope", where) for c in "xyz"], axis=1)
+    accel = STANDARD_GRAVITY * np.stack([_column(acc, "acc." + c if acc is gyr else c, acc_name, where) for c in "xyz"], axis=1)
+    g = np.stack([_column(gyr, "gyro." + c if acc is gyr else c, gyr_name, where) for c in "xyz"], axis=1)
     gyro = np.deg2rad(np.stack([np.interp(t_imu, gyr["timestamp"], g[:, k]) for k in range(3)], axis=1))
     ids = _column(dist, "id", "estDistance", where).astype(np.int64)
     index = {int(i): k for k, i in enumerate(anchor_ids)}
     unknown = sorted(set(ids.tolist()) - set(index))
     if unknown:
         raise RecordingError(f"{where}: anchor id {unknown[0]} is not in the anchors file")
+    zrange = _event_with(events, ("zrange",))
+    if zrange is not None:
+        z_time, z, absolute = events[zrange]["timestamp"], _column(events[zrange], "zrange", zrange, where) / 1000.0, True
+    elif "estBarometer" in events:
+        baro = events["estBarometer"]
+        z_time, z, absolute = baro["timestamp"], _column(baro, "asl", "estBarometer", where), False
+    else:
+        z_time, z, absolute = np.zeros(0), np.zeros(0), False
     truth = None
     if "estPose" in events:
         pose = events["estPose"]
         q = np.stack([_column(pose, c, "estPose", where) for c in ("qw", "qx", "qy", "qz")], axis=1)
         p = np.stack([_column(pose, c, "estPose", where) for c in "xyz"], axis=1)
         truth = (pose["timestamp"], p, q / np.linalg.norm(q, axis=1, keepdims=True))
-    return Recording(t_imu, accel, gyro, baro["timestamp"], _column(baro, "asl", "estBarometer", where),
+    return Recording(t_imu, accel, gyro, np.asarray(z_time, dtype=np.float64), np.asarray(z, dtype=np.float64),
                      dist["timestamp"], np.array([index[int(i)] for i in ids], dtype=np.int64),
                      _column(dist, "distance", "estDistance", where), np.asarray(anchors, dtype=np.float64),
-                     np.asarray(anchor_ids), truth)
+                     np.asarray(anchor_ids), truth, height_absolute=absolute)
 
 
 def read_crazyflie_logs(paths, anchors_csv, tag_offset=(0.0, 0.0, 0.0)) -> Recording:
     """A Recording from one or more event-log files (their events merged in time order) and an
     anchors CSV (id,x_m,y_m,z_m); ``tag_offset`` moves the ground truth to the tag."""
-    from uwb_ibe.importing import _read_table, check_anchor_ids, with_tag_offset
+    from uwb_ibe.importing import _read_table, check_anchor_ids, with_tag_offset, without_repeats
 
     merged: dict = {}
     for path in paths:
@@ -171,4 +200,4 @@ def read_crazyflie_logs(paths, anchors_csv, tag_offset=(0.0, 0.0, 0.0)) -> Recor
         events[name] = {k: v[order] for k, v in cols.items()}
     table = _read_table(Path(anchors_csv), layout="anchors.csv")
     rec = recording_from_events(events, table[:, 1:4], check_anchor_ids(table[:, 0], anchors_csv), str(paths[0]))
-    return with_tag_offset(rec, tag_offset)
+    return with_tag_offset(without_repeats(rec), tag_offset)

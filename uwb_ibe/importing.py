@@ -39,7 +39,8 @@ from protocol.rotation import matrix_from_quat
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 
 __all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "multilaterate", "attitude_from_accel",
-           "gate_passes", "average_loop", "import_recording", "GROUNDTRUTH_FILE", "CSV_COLUMNS"]
+           "gate_passes", "average_loop", "import_recording", "GROUNDTRUTH_FILE", "CSV_COLUMNS",
+           "drop_repeats", "without_repeats", "ABSOLUTE_HEIGHT_OFFSET_STD"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +52,8 @@ CSV_COLUMNS = {
     "imu.csv": ("time_s", "ax_mps2", "ay_mps2", "az_mps2", "gx_radps", "gy_radps", "gz_radps"),
     "uwb.csv": ("time_s", "anchor_id", "range_m"),
     "baro.csv": ("time_s", "altitude_m"),
+    "height.csv": ("time_s", "height_m"),
+    "flowdeck.csv": ("time_s", "flow_x", "flow_y", "zrange_m"),
     "groundtruth.csv": ("time_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz"),
     "anchors.csv": ("id", "x_m", "y_m", "z_m"),
 }
@@ -78,24 +81,32 @@ class Recording:
     anchors: np.ndarray
     anchor_ids: np.ndarray
     truth: tuple | None = None
+    height_absolute: bool = False
+    truth_attitude: bool = True
 
 
-def _read_table(path: Path, required: bool = True, layout: str | None = None):
+def _read_table(path: Path, required: bool = True, layout: str | None = None, alternatives: dict | None = None):
     """The columns of a CSV file with the documented header of ``layout`` (default: the file's
     name), as float64 arrays (None if absent and not required); sorted by time when the first
-    column is time_s."""
+    column is time_s. ``alternatives``: {name: columns} of other headers the file may have; the
+    columns read are then returned with the header's name, (name, data)."""
     cols = CSV_COLUMNS[layout or path.name]
     if not path.exists():
         if required:
-            raise RecordingError(f"{path}: missing (a CSV flight needs {', '.join(k for k in CSV_COLUMNS if k in ('imu.csv', 'uwb.csv', 'baro.csv'))})")
+            raise RecordingError(f"{path}: missing (a CSV flight needs {', '.join(('imu.csv', 'uwb.csv'))})")
         return None
     try:
-        with open(path, encoding="utf-8") as fh:
+        with open(path, encoding="utf-8-sig") as fh:
             header = fh.readline().strip()
         got = tuple(h.strip() for h in header.split(","))
+        which = None
+        if alternatives and got in alternatives.values():
+            which = next(k for k, v in alternatives.items() if v == got)
+            cols = got
         if got != cols:
-            raise RecordingError(f"{path}: header must be {','.join(cols)}, got {header[:80]!r}")
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
+            also = "".join(f" or {','.join(v)}" for v in (alternatives or {}).values())
+            raise RecordingError(f"{path}: header must be {','.join(cols)}{also}, got {header[:80]!r}")
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64, encoding="utf-8-sig")
     except RecordingError:
         raise
     except (OSError, ValueError, UnicodeDecodeError) as exc:
@@ -109,22 +120,52 @@ def _read_table(path: Path, required: bool = True, layout: str | None = None):
         raise RecordingError(f"{path}: line {row} holds a non-finite value (NaN or inf)")
     if cols[0] == "time_s" and data.shape[0]:
         data = data[np.argsort(data[:, 0], kind="stable")]
-    return data
+    return (which, data) if alternatives else data
+
+
+#: ground truth with positions only: groundtruth.csv may have just these columns
+POSITION_ONLY_TRUTH = ("time_s", "x_m", "y_m", "z_m")
+
+
+def drop_repeats(values, key=None) -> np.ndarray:
+    """(N,) bool: the samples to keep of a logged stream, values (N, D) in time order — False for
+    a sample equal in every column to the stream's previous one (a logger that writes at a fixed
+    rate repeats its last sample until a new one arrives: a stale copy, not a measurement).
+    ``key`` (N,) splits the stream (e.g. ranges per anchor: a repeat is one of the same anchor)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v.reshape(v.shape[0], -1) if v.size else np.zeros((v.shape[0], 1))
+    keep = np.ones(v.shape[0], dtype=bool)
+    if key is None:
+        keep[1:] = np.any(v[1:] != v[:-1], axis=1)
+        return keep
+    key = np.asarray(key)
+    for k in np.unique(key):
+        idx = np.flatnonzero(key == k)
+        keep[idx[1:]] = np.any(v[idx[1:]] != v[idx[:-1]], axis=1)
+    return keep
 
 
 def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> Recording:
     """A Recording from the CSV layout in ``directory`` (``CSV_COLUMNS``; anchors from
     ``anchors_csv`` or ``directory/anchors.csv``); ``tag_offset`` (3,) m: the tag in the body frame,
-    added to the ground-truth position as R·offset."""
+    added to the ground-truth position as R·offset.
+
+    The height channel: ``height.csv`` or ``flowdeck.csv`` (its ``zrange_m``), an absolute height
+    above the floor, where the flight has one, else ``baro.csv``, else none. Stale log samples are
+    dropped (``without_repeats``). ``groundtruth.csv`` may have positions only (``time_s,x_m,y_m,
+    z_m``), and a quaternion column that is the identity throughout is taken as no attitude."""
     d = Path(directory)
     if not d.is_dir():
         raise RecordingError(f"{d}: not a directory")
     imu = _read_table(d / "imu.csv")
     uwb = _read_table(d / "uwb.csv")
-    baro = _read_table(d / "baro.csv")
+    baro = _read_table(d / "baro.csv", required=False)
+    height = _read_table(d / "height.csv", required=False)
+    flow = _read_table(d / "flowdeck.csv", required=False)
     apath = Path(anchors_csv) if anchors_csv is not None else d / "anchors.csv"
     anchors = _read_table(apath, layout="anchors.csv")
-    truth = _read_table(d / "groundtruth.csv", required=False)
+    truth = _read_table(d / "groundtruth.csv", required=False,
+                        alternatives={"full": CSV_COLUMNS["groundtruth.csv"], "position": POSITION_ONLY_TRUTH})
     if uwb.shape[0] == 0:
         raise RecordingError(f"{d / 'uwb.csv'}: no ranges")
     if imu.shape[0] < 2:
@@ -135,13 +176,54 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
     if unknown:
         raise RecordingError(f"{d / 'uwb.csv'}: anchor id {unknown[0]} is not in {apath}"
                              + (f" (nor {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
-    tr = None
-    if truth is not None and truth.shape[0] >= 2:
-        tr = (truth[:, 0], truth[:, 1:4], truth[:, 4:8] / np.linalg.norm(truth[:, 4:8], axis=1, keepdims=True))
-    rec = Recording(imu[:, 0], imu[:, 1:4], imu[:, 4:7], baro[:, 0], baro[:, 1], uwb[:, 0],
+    absolute = height is not None or flow is not None
+    if height is not None:
+        z = height
+    elif flow is not None:
+        z = flow[:, [0, 3]]
+    else:
+        z = baro if baro is not None else np.zeros((0, 2))
+    tr, attitude = None, True
+    if truth is not None and truth[1].shape[0] >= 2:
+        which, truth = truth
+        if which == "position":
+            q = np.tile([1.0, 0.0, 0.0, 0.0], (truth.shape[0], 1))
+        else:
+            q = truth[:, 4:8]
+            norm = np.linalg.norm(q, axis=1, keepdims=True)
+            if not np.all(norm > 0.5):
+                row = int(np.flatnonzero(norm[:, 0] <= 0.5)[0]) + 2
+                raise RecordingError(f"{d / 'groundtruth.csv'}: line {row}: the quaternion qw,qx,qy,qz is not a "
+                                     f"rotation (norm {norm[row - 2, 0]:.3g})")
+            q = q / norm
+        # a quaternion column that is exactly the identity throughout is a placeholder: no attitude
+        attitude = which == "full" and not np.all(q == [1.0, 0.0, 0.0, 0.0])
+        tr = (truth[:, 0], truth[:, 1:4], q)
+    if not attitude and np.any(np.asarray(tag_offset, dtype=np.float64) != 0):
+        raise RecordingError(f"{d / 'groundtruth.csv'}: positions only (no attitude), so a --tag-offset in the "
+                             "body frame cannot be applied")
+    rec = Recording(imu[:, 0], imu[:, 1:4], imu[:, 4:7], z[:, 0], z[:, 1], uwb[:, 0],
                     np.array([index[int(i)] for i in uwb[:, 1]], dtype=np.int64), uwb[:, 2],
-                    anchors[:, 1:4], ids, tr)
-    return with_tag_offset(rec, tag_offset)
+                    anchors[:, 1:4], ids, tr, height_absolute=absolute, truth_attitude=attitude)
+    return with_tag_offset(without_repeats(rec), tag_offset)
+
+
+def without_repeats(rec: Recording) -> Recording:
+    """``rec`` without its stale log samples (``drop_repeats``: IMU samples, ranges per anchor,
+    heights), and without an absolute height's readings ≤ 0 (a rangefinder's "no return")."""
+    imu = drop_repeats(np.hstack([rec.accel, rec.gyro]))
+    rng = drop_repeats(rec.range, key=rec.range_anchor)
+    z = drop_repeats(rec.baro_altitude)
+    if rec.height_absolute:
+        z &= rec.baro_altitude > 0.0
+    dropped = int((~imu).sum() + (~rng).sum() + (~z).sum())
+    if dropped:
+        logger.info("dropped %d repeated or invalid log samples (IMU %d, ranges %d, height %d)", dropped,
+                    int((~imu).sum()), int((~rng).sum()), int((~z).sum()))
+    return dataclasses.replace(rec, imu_time=rec.imu_time[imu], accel=rec.accel[imu], gyro=rec.gyro[imu],
+                               baro_time=rec.baro_time[z], baro_altitude=rec.baro_altitude[z],
+                               range_time=rec.range_time[rng], range_anchor=rec.range_anchor[rng],
+                               range=rec.range[rng])
 
 
 def check_anchor_ids(ids, where) -> np.ndarray:
@@ -193,6 +275,10 @@ def attitude_from_accel(accel) -> np.ndarray:
 
 
 GATE_RADIUS = 1.0            # m: a pass of the gate comes within this distance of it
+#: m, the std of an absolute height sensor's offset (its mounting height on the body, known to a
+#: couple of centimetres): the MAP's prior on the height channel's offset about 0
+#: (``baro_offset_prior_std`` in the hello's tuning)
+ABSOLUTE_HEIGHT_OFFSET_STD = 0.02
 
 
 def gate_passes(time, position, gate, radius: float = GATE_RADIUS) -> np.ndarray:
@@ -282,7 +368,9 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     t_end = min(rec.imu_time[-1], rec.range_time[-1])
     if airborne_above is not None:
         if rec.truth is None:
-            base = np.median(rec.baro_altitude[rec.baro_time < rec.baro_time[0] + 1.0])
+            if rec.baro_time.size == 0:
+                raise RecordingError("--airborne-above needs ground truth or a height sensor (the flight has neither)")
+            base = 0.0 if rec.height_absolute else np.median(rec.baro_altitude[rec.baro_time < rec.baro_time[0] + 1.0])
             up = rec.baro_time[rec.baro_altitude - base > airborne_above]
         else:
             up = rec.truth[0][rec.truth[1][:, 2] > airborne_above]
@@ -315,7 +403,8 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     est = make_estimator("base", path, rec.anchors, config, p0)
     est.R = attitude_from_accel(f0)
     zb = flight["baro_altitude"][:10]
-    est.baro_offset = float(zb.mean() - p0[2]) if zb.size else 0.0
+    # a barometer's offset: its first readings less the start height; an absolute height has none
+    est.baro_offset = float(zb.mean() - p0[2]) if zb.size and not rec.height_absolute else 0.0
     runner = VehicleRunner(path, est, framework="base", control_period=1.0 / ESTIMATOR_RATE)
     pieces = []
     runner.run(RecordedSource([flight]), 10 ** 9, on_lap_log=lambda row, log: pieces.append(log))
@@ -348,6 +437,7 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
     writer.hello({"framework": "base", "anchors": rec.anchors, "waypoints": wp, "parametrization": "piecewise_linear",
                   "n_basis": int(n_basis),
                   "tuning": {"n_prior_samples": max(1, int(np.median(per_anchor))),
+                             **({"baro_offset_prior_std": ABSOLUTE_HEIGHT_OFFSET_STD} if rec.height_absolute else {}),
                              **{key: getattr(config, name) for key, name in CONFIG_TUNING_KEYS.items()}}})
     truth_t, truth_p, truth_v, truth_q = [], [], [], []
     velocity = np.gradient(rec.truth[1], rec.truth[0], axis=0) if rec.truth is not None else None
@@ -364,5 +454,6 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
         writer.lap({"iteration": j, "baro_offset": float(est.baro_offset), **lap})
     if rec.truth is not None:
         np.savez(out / GROUNDTRUTH_FILE, time=np.concatenate(truth_t), position=np.concatenate(truth_p),
-                 velocity=np.concatenate(truth_v), quaternion=np.concatenate(truth_q))
+                 velocity=np.concatenate(truth_v), quaternion=np.concatenate(truth_q),
+                 attitude=np.array(bool(rec.truth_attitude)))
     return {"laps": int(bounds.size - 1)}

@@ -83,12 +83,15 @@ def _lap_errors(row, log):
 
 def _attach_side_truth(directory, logs) -> None:
     """Give laps without ``true_*`` the ground truth of the side file ``groundtruth.npz`` (an
-    import's; time, position, velocity, quaternion), interpolated at their est_time."""
+    import's; time, position, velocity, quaternion), interpolated at their est_time. Returns
+    False where that truth has positions only (the file's ``attitude``; its quaternion is then
+    a placeholder), else True."""
     f = Path(directory) / GROUNDTRUTH_FILE
     if not f.exists() or all("true_position" in g for g in logs):
-        return
+        return True
     with np.load(f) as gt:
         t, p, v, q = gt["time"], gt["position"], gt["velocity"], gt["quaternion"]
+        attitude = bool(gt["attitude"]) if "attitude" in gt.files else True
     for log in logs:
         if "true_position" in log:
             continue
@@ -98,6 +101,7 @@ def _attach_side_truth(directory, logs) -> None:
         log["true_position"] = np.stack([np.interp(te, t, p[:, k]) for k in range(3)], axis=1)
         log["true_velocity"] = np.stack([np.interp(te, t, v[:, k]) for k in range(3)], axis=1)
         log["true_quaternion"] = q[np.clip(np.searchsorted(t, te - 1e-9), 0, t.size - 1)]
+    return attitude
 
 
 def replay_hello(hello: dict, framework: str) -> dict:
@@ -111,16 +115,18 @@ VEHICLE_KEYS = (*CONFIG_TUNING_KEYS, "n_prior_samples")
 
 
 def check_tuning(framework: str, overrides: dict) -> dict:
-    """``overrides`` validated for replaying with ``framework``: the vehicle's keys (VEHICLE_KEYS)
-    and the framework's own (protocol.tuning); TuningError (one line, naming the key) otherwise."""
-    from protocol.tuning import MapTuning, TuningError, parse_tuning, tuning_keys
+    """``overrides`` validated for replaying with ``framework``: the vehicle's keys (VEHICLE_KEYS),
+    the hardware's (protocol.tuning.HARDWARE_KEYS: every framework accepts them) and the
+    framework's own (protocol.tuning); TuningError (one line, naming the key) otherwise."""
+    from protocol.tuning import HARDWARE_KEYS, MapTuning, RibeTuning, TuningError, parse_tuning, tuning_keys
 
     cls = get_framework(framework).tuning
-    allowed = set(VEHICLE_KEYS) | (set(tuning_keys(cls)) if cls is not None else set())
+    allowed = set(VEHICLE_KEYS) | set(HARDWARE_KEYS) | (set(tuning_keys(cls)) if cls is not None else set())
     unknown = sorted(set(overrides) - allowed)
     if unknown:
         raise TuningError(f"tuning.{unknown[0]} is not a key of {framework} (allowed: {', '.join(sorted(allowed))})")
     parse_tuning(MapTuning, {k: v for k, v in overrides.items() if k in tuning_keys(MapTuning)})
+    parse_tuning(RibeTuning, {k: v for k, v in overrides.items() if k in HARDWARE_KEYS})
     if cls is not None:
         parse_tuning(cls, {k: v for k, v in overrides.items() if k in tuning_keys(cls)})
     try:
@@ -146,12 +152,15 @@ def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | Non
     hello, logs = read_recorded_flight(directory)
     if tuning:
         hello = {**hello, "tuning": {**(hello.get("tuning") or {}), **check_tuning(framework, tuning)}}
-    _attach_side_truth(directory, logs)
+    attitude = _attach_side_truth(directory, logs)
     entry = get_framework(framework)
     if entry.ground_truth == "bias":
         raise ValueError(f"framework {framework} needs the simulator's true bias profile; a recording has none")
     if entry.ground_truth == "state" and "true_position" not in logs[0]:
         raise ValueError(f"framework {framework} controls on the true state: the recording has no ground truth")
+    if entry.ground_truth == "state" and not attitude:
+        raise ValueError(f"framework {framework} controls on the true state: the recording's ground truth has "
+                         "positions only (no attitude)")
     path = ReferencePath(np.asarray(hello["waypoints"], dtype=np.float64))
     anchors = np.asarray(hello["anchors"], dtype=np.float64)
     config = estimator_config_from_hello(hello, logs)
