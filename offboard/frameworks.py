@@ -225,13 +225,16 @@ def map_plausibility(session, log, result) -> dict:
     return diag
 
 
-def identified_offsets(offsets, n_reliable, min_ranges: int, learned=None) -> np.ndarray:
+def identified_offsets(offsets, n_reliable, min_ranges: int, learned=None, common: bool = False) -> np.ndarray:
     """The antenna offsets (A,) m a session learns from a lap's MAP ``offsets`` (A,) m: an anchor
     with fewer than ``min_ranges`` reliable ranges (``n_reliable`` (A,)) has no offset the lap
     determines (one range fits any offset exactly) and keeps its ``learned`` one, or without one
     the median of the identified anchors' offsets (anchors of one kind share most of their delay).
-    No anchor identified: the ``learned`` offsets, or without them ``offsets``; min_ranges 0:
-    ``offsets`` unchanged."""
+    ``common``: the offsets are a common delay plus small deviations (``offset_deviation_std``),
+    so an unidentified anchor always takes this lap's median of the identified ones — never a
+    stale learned offset, which would make the anchor look inconsistent to the next classifier and
+    keep it unidentified lap after lap. No anchor identified: the ``learned`` offsets, or without
+    them ``offsets``; min_ranges 0: ``offsets`` unchanged."""
     offsets = np.asarray(offsets, dtype=np.float64)
     weak = np.asarray(n_reliable) < min_ranges
     if not weak.any():
@@ -239,7 +242,7 @@ def identified_offsets(offsets, n_reliable, min_ranges: int, learned=None) -> np
     if weak.all():
         return offsets.copy() if learned is None else np.asarray(learned, dtype=np.float64).copy()
     out = offsets.copy()
-    if learned is not None:
+    if learned is not None and not common:
         out[weak] = np.asarray(learned, dtype=np.float64)[weak]
     else:
         out[weak] = float(np.median(offsets[~weak]))
@@ -299,7 +302,8 @@ def ribe_pipeline(session, log) -> RangeErrors:
         """The offsets this lap's MAP determines, for the classifier and the session, and the
         reliable ranges per anchor (A,) they were judged on."""
         n = np.bincount(log["range_anchor"][reliable], minlength=A)
-        return identified_offsets(result.antenna_offset, n, min_offset_ranges, learned), n
+        return identified_offsets(result.antenna_offset, n, min_offset_ranges, learned,
+                                  common=float(getattr(tun, "offset_deviation_std", 0.0)) > 0), n
 
     cls, rel = classify(learned, session.baro_offset)
     t1 = time.perf_counter()

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass, field, fields
 
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
-           "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "HARDWARE_KEYS",
+           "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "HARDWARE_KEYS", "ABSOLUTE_HEIGHT_OFFSET_STD",
            "tuning_keys", "keys_taken", "tuning_table"]
 
 
@@ -186,6 +186,10 @@ VEHICLE_FILTER_KEYS = ("gyro_bias_std", "gyro_bias_walk")
 #: than a method: the frameworks that use them take them (``RibeTuning``), every other one accepts
 #: and ignores them, so that one vehicle profile serves every framework
 HARDWARE_KEYS = ("offset_deviation_std", "baro_offset_prior_std")
+
+#: m, the ``baro_offset_prior_std`` of an absolute height sensor: its mounting height on the body,
+#: known to a couple of centimetres
+ABSOLUTE_HEIGHT_OFFSET_STD = 0.02
 
 
 def parse_tuning(cls, mapping: dict | None):

@@ -243,6 +243,11 @@ class VehicleConfig:
         start_offset: (3,) initial position relative to the path's first waypoint, m.
         zero_barometer: the vehicle zeroes its barometer at the start (its onboard offset is the
             first readings minus its initial height) instead of starting from o_bar = 0.
+        anchor_offset_deviation: m, the scale of the anchors' offsets about their common delay
+            that the vehicle's profile declares (its hello's ``offset_deviation_std``: anchors of
+            one kind); 0: none declared (free offsets).
+        absolute_height: the height sensor is an absolute one (a time-of-flight height above the
+            floor: offset known to be 0), declared in the hello (``baro_offset_prior_std``).
     """
 
     rate_time_constant: float = 0.03
@@ -250,6 +255,8 @@ class VehicleConfig:
     drag: float = 0.1
     start_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     zero_barometer: bool = False
+    anchor_offset_deviation: float = 0.0
+    absolute_height: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "start_offset", _readonly(self.start_offset).reshape(3))
@@ -468,7 +475,8 @@ _SENSOR_SIGNED = ("baro_initial_offset",)
 _SENSOR_KEYS = ("imu_rate", "accel_noise", "gyro_noise", "baro_rate", "baro_noise", "baro_drift",
                 "baro_initial_offset", "uwb_rate", "uwb_noise")
 _SENSOR_TABLES = ("uwb", "imu")
-_VEHICLE_KEYS = ("rate_time_constant", "thrust_time_constant", "drag", "start_offset", "zero_barometer")
+_VEHICLE_KEYS = ("rate_time_constant", "thrust_time_constant", "drag", "start_offset", "zero_barometer",
+                 "anchor_offset_deviation", "absolute_height")
 
 assert set(_SENSOR_KEYS) == set(_SENSOR_RATES + _SENSOR_NONNEGATIVE + _SENSOR_SIGNED)
 
@@ -676,6 +684,9 @@ def _parse_vehicle(ctx: _Ctx, doc: dict) -> VehicleConfig:
             ctx.vec3(ctx.get(vehicle, "start_offset", "vehicle.", [0.0, 0.0, 0.0]), "vehicle.start_offset")
         ),
         zero_barometer=ctx.boolean(ctx.get(vehicle, "zero_barometer", "vehicle.", False), "vehicle.zero_barometer"),
+        anchor_offset_deviation=ctx.number(ctx.get(vehicle, "anchor_offset_deviation", "vehicle.", 0.0),
+                                           "vehicle.anchor_offset_deviation", nonnegative=True),
+        absolute_height=ctx.boolean(ctx.get(vehicle, "absolute_height", "vehicle.", False), "vehicle.absolute_height"),
     )
 
 

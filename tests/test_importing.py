@@ -22,6 +22,7 @@ HEADERS = {"imu.csv": "time_s,ax_mps2,ay_mps2,az_mps2,gx_radps,gy_radps,gz_radps
            "baro.csv": "time_s,altitude_m", "groundtruth.csv": "time_s,x_m,y_m,z_m,qw,qx,qy,qz",
            "anchors.csv": "id,x_m,y_m,z_m"}
 ID0 = 20  # the CSV's anchor ids are 20, 21, ... (not the indices)
+PROFILE = Path(__file__).resolve().parent.parent / "profiles" / "crazyflie-loco-flowdeck.toml"
 
 
 def export_csv(recording: Path, out: Path) -> None:
@@ -364,9 +365,12 @@ def test_a_flight_with_real_sensors_imports_and_replays(csv_flight, tmp_path):
         src = tmp_path / f"csv-{height}"
         written = _real_sensor_csv(d, src, np.random.default_rng(1), height)
         res = CliRunner().invoke(main, ["import", "csv", str(src), "--out", str(tmp_path / height), "--gate", start,
-                                        "--set", "baro_std=0.02", "--set", "accel_std=0.5", "--set", "gyro_std=0.05"])
+                                        "--tuning", str(PROFILE), "--set", "baro_std=0.02", "--set", "gyro_bias_std=0"])
         assert res.exit_code == 0, res.output
         hello, laps = read_recorded_flight(tmp_path / height)
+        # the profile's noise model and hardware description go into the hello, --set over the file
+        assert (hello["tuning"]["accel_std"], hello["tuning"]["baro_std"]) == (0.5, 0.02)
+        assert hello["tuning"]["offset_deviation_std"] == 0.03 and hello["tuning"]["gyro_bias_std"] == 0
         if height == "none":
             assert all(lap["baro_time"].size == 0 for lap in laps) and "baro_offset_prior_std" not in hello["tuning"]
         else:
@@ -384,6 +388,10 @@ def test_a_flight_with_real_sensors_imports_and_replays(csv_flight, tmp_path):
     res = CliRunner().invoke(main, ["import", "csv", str(tmp_path / "csv-flowdeck"), "--out", str(tmp_path / "o"),
                                     "--gate", start, "--tag-offset", "0.01,0,0"])
     assert res.exit_code != 0 and "positions only" in res.output
+    for bad, needle in (("huber_scale=2", "unknown key 'huber_scale'"), ("offset_deviation_std=-1", "offset_deviation_std")):
+        res = CliRunner().invoke(main, ["import", "csv", str(tmp_path / "csv-flowdeck"), "--out", str(tmp_path / "o"),
+                                        "--gate", start, "--set", bad])
+        assert res.exit_code != 0 and needle in res.output and not (tmp_path / "o").exists(), res.output
 
 
 def test_a_zero_quaternion_in_the_ground_truth_is_named(csv_flight, tmp_path):

@@ -227,6 +227,42 @@ def test_an_offset_the_lap_does_not_determine_is_not_learned():
     np.testing.assert_array_equal(identified_offsets(offsets, np.zeros(4), 10), offsets)
     learned = np.array([-0.1, -0.2, -0.3, -0.4])   # no anchor identified: what was learned stays
     np.testing.assert_array_equal(identified_offsets(offsets, np.zeros(4), 10, learned=learned), learned)
+    # offsets that are a common delay plus small deviations: an unidentified anchor takes this
+    # lap's median of the identified ones, not a stale learned offset
+    np.testing.assert_array_equal(identified_offsets(offsets, counts, 10, learned=np.array([0, 0, -0.4, 0]), common=True),
+                                  [-0.2, -0.3, -0.25, -0.25])
+
+
+def test_a_stale_offset_does_not_lock_an_anchor_out_where_offsets_share_a_delay(monkeypatch):
+    """C-real seed 0 (a small loop in a large anchor box, offsets a common delay of −0.28 m plus a
+    few cm), an 8-lap base flight's laps given to a ribe session: the first lap identifies
+    anchor 4 from too few ranges. Held at the first lap's median (−0.08 m), its offset made it
+    look 0.2 m inconsistent to every later classifier: on laps 3–8, 1 % of its ranges reliable,
+    though every one is line of sight. Re-seeded each lap from the identified anchors' median
+    (``identified_offsets(common=True)``, on with offset_deviation_std), its offset comes to the
+    common delay and the anchor back into the set (23 %)."""
+    import offboard.frameworks as fw
+    from uwb_ibe.flight import fly, hello_body
+
+    sc = load_scenario("C-real")
+    logs = fly(sc, "base", 8, 0, keep_logs=True).logs
+    held = fw.identified_offsets
+    shares = {}
+    for rule in ("held", "common"):
+        if rule == "held":   # weak anchors keep their learned offset, whatever the offset model
+            monkeypatch.setattr(fw, "identified_offsets", lambda *a, common=False, **k: held(*a, **k))
+        else:
+            monkeypatch.setattr(fw, "identified_offsets", held)
+        session = Session("v", hello_body(sc, "ribe"))
+        reliable = total = 0
+        for j, log in enumerate(logs, 1):
+            session.process({"iteration": j, "baro_offset": float(log.get("baro_offset", 0.0)), **log})
+            if j >= 3:
+                sel = log["range_anchor"] == 4
+                reliable += int(session.last_errors.reliable[sel].sum())
+                total += int(sel.sum())
+        shares[rule] = reliable / total
+    assert shares["held"] < 0.05 < 0.15 < shares["common"], shares
 
 
 def test_a_first_lap_does_not_lock_an_obstructed_anchor_out_with_its_one_range_offset():

@@ -962,11 +962,17 @@ def _import_options(f):
                      help="Use only the time the vehicle is above Z m (ground truth, else the barometer above its start)."),
         click.option("--start-position", default=None, metavar="X,Y,Z",
                      help="Where the vehicle stood at the start, m [default: multilateration of the first ranges]."),
-        click.option("--truth-in-logs", is_flag=True, help="Also put the ground truth into the lap logs (true_*)."),
+        click.option("--truth-in-logs", is_flag=True, help="Also put the ground truth into the lap logs (true_*), and "
+                     "line-of-sight labels of the ranges from it (range_los: the classifier's precision and recall)."),
         click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
                      help="The vehicle's noise model: accel_std (m/s² per sample), gyro_std (rad/s), uwb_std (m), "
                           "baro_std (m) [default: the thesis's 3.4, 0.14, 0.05, 0.44]; gyro_bias_std (rad/s) and "
-                          "gyro_bias_walk (rad/s/√s) of the estimator's gyro-bias state [default: 0, no such state]."),
+                          "gyro_bias_walk (rad/s/√s) of the estimator's gyro-bias state [default: 0, no such state]; "
+                          "the hardware's offset_deviation_std (m: the anchors' offsets a common delay plus "
+                          "deviations of this scale) [default: 0, free offsets]. All go into the recording's hello, "
+                          "which the replays read."),
+        click.option("--tuning", "tuning_file", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+                     help="A vehicle profile (profiles/): a TOML file of KEY = VALUE lines, as --set (--set wins)."),
     ]
     for option in reversed(options):
         f = option(f)
@@ -974,20 +980,24 @@ def _import_options(f):
 
 
 def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, airborne_above, start_position,
-               truth_in_logs, settings):
+               truth_in_logs, settings, tuning_file):
     """Read a Recording with ``read(tag_offset)`` and import it (uwb_ibe.importing)."""
     from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig, config_with_tuning
+    from protocol.tuning import HARDWARE_KEYS, RibeTuning, TuningError, parse_tuning
     from uwb_ibe.importing import RecordingError, import_recording
 
-    overrides = _tuning_overrides(None, settings)
+    overrides = _tuning_overrides(tuning_file, settings)
+    allowed = (*CONFIG_TUNING_KEYS, "offset_deviation_std")
     for key in overrides:
-        if key not in CONFIG_TUNING_KEYS:
-            raise click.BadParameter(f"unknown key {key!r} (allowed: {', '.join(CONFIG_TUNING_KEYS)})",
-                                     param_hint="--set")
+        if key not in allowed:
+            raise click.BadParameter(f"unknown key {key!r} (allowed: {', '.join(allowed)})",
+                                     param_hint="--set/--tuning")
+    hardware = {k: v for k, v in overrides.items() if k in HARDWARE_KEYS}
     try:
-        config = config_with_tuning(EstimatorConfig(), overrides)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--set") from None
+        config = config_with_tuning(EstimatorConfig(), {k: v for k, v in overrides.items() if k not in HARDWARE_KEYS})
+        parse_tuning(RibeTuning, hardware)
+    except (ValueError, TuningError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--set/--tuning") from None
     if (gate is None) == (lap_times is None):
         raise click.UsageError("give exactly one of --gate X,Y,Z and --lap-times T0,T1,...")
     times = None
@@ -1005,6 +1015,7 @@ def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, a
         rec = read(_vector(tag_offset, "--tag-offset") if tag_offset else (0.0, 0.0, 0.0))
         summary = import_recording(rec, out, gate=_vector(gate, "--gate"), lap_times=times, waypoints=wp,
                                    airborne_above=airborne_above, truth_in_logs=truth_in_logs, config=config,
+                                   hardware=hardware,
                                    gate_radius=gate_radius, start_position=_vector(start_position, "--start-position"))
     except (RecordingError, ValueError, OSError) as exc:
         raise click.ClickException(" ".join(str(exc).split())) from None

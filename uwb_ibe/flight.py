@@ -22,7 +22,7 @@ from onboard.sbe import SBE_FRAMEWORKS
 from protocol.frameworks import get_framework
 from protocol.logfiles import LapLogWriter
 from protocol.path import ReferencePath
-from protocol.tuning import VEHICLE_FILTER_KEYS, keys_taken
+from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_FILTER_KEYS, keys_taken
 from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
 from sim.sensor_errors import los_noise_std
@@ -84,6 +84,11 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     vehicle = {"n_prior_samples": max(1, int(round(lap_time * ranges_per_s))),
                "accel_std": s.accel_noise, "gyro_std": s.gyro_noise, "uwb_std": los_noise_std(s),
                "baro_std": s.baro_noise}
+    # what the vehicle's profile says of the hardware (protocol.tuning.HARDWARE_KEYS)
+    if scenario.vehicle.anchor_offset_deviation > 0:
+        vehicle["offset_deviation_std"] = scenario.vehicle.anchor_offset_deviation
+    if scenario.vehicle.absolute_height:
+        vehicle["baro_offset_prior_std"] = ABSOLUTE_HEIGHT_OFFSET_STD
     tuning = keys_taken(get_framework(framework).tuning, vehicle)
     return {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),

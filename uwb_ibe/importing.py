@@ -36,11 +36,12 @@ from onboard.sources import RecordedSource
 from protocol.logfiles import LapLogWriter
 from protocol.path import ReferencePath
 from protocol.rotation import matrix_from_quat
+from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 
 __all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "multilaterate", "attitude_from_accel",
            "gate_passes", "average_loop", "import_recording", "GROUNDTRUTH_FILE", "CSV_COLUMNS",
-           "drop_repeats", "without_repeats", "ABSOLUTE_HEIGHT_OFFSET_STD"]
+           "drop_repeats", "without_repeats", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE"]
 
 logger = logging.getLogger(__name__)
 
@@ -275,10 +276,7 @@ def attitude_from_accel(accel) -> np.ndarray:
 
 
 GATE_RADIUS = 1.0            # m: a pass of the gate comes within this distance of it
-#: m, the std of an absolute height sensor's offset (its mounting height on the body, known to a
-#: couple of centimetres): the MAP's prior on the height channel's offset about 0
-#: (``baro_offset_prior_std`` in the hello's tuning)
-ABSOLUTE_HEIGHT_OFFSET_STD = 0.02
+
 
 
 def gate_passes(time, position, gate, radius: float = GATE_RADIUS) -> np.ndarray:
@@ -322,6 +320,25 @@ def average_loop(time, position, boundaries, n: int = N_WAYPOINTS) -> np.ndarray
     return np.mean(loops, axis=0)
 
 
+#: m: a range is labelled line of sight (``los_labels``) when its true error is within this of its
+#: anchor's constant offset (2 σ_uwb of a line-of-sight range)
+LOS_LABEL_TOLERANCE = 0.1
+
+
+def los_labels(anchors, range_anchor, ranges, true_position):
+    """Line-of-sight labels of real ranges from the ground truth, and the anchors' constant
+    offsets they are judged by: e_k = z_k − ‖p_a − p_true(t_k)‖ (2-2); the constant offset c_a of
+    anchor a (its antenna delay and line-of-sight excess) is the median of its e_k, and range k is
+    labelled line of sight where |e_k − c_a| ≤ LOS_LABEL_TOLERANCE. anchors (A, 3) m,
+    range_anchor (Nr,), ranges (Nr,) m, true_position (Nr, 3) m → (labels (Nr,) bool, c (A,) m;
+    nan for an anchor without ranges)."""
+    anchors = np.asarray(anchors, dtype=np.float64)
+    e = np.asarray(ranges) - np.linalg.norm(anchors[range_anchor] - true_position, axis=1)
+    c = np.array([np.median(e[range_anchor == a]) if np.any(range_anchor == a) else np.nan
+                  for a in range(anchors.shape[0])])
+    return np.abs(e - c[range_anchor]) <= LOS_LABEL_TOLERANCE, c
+
+
 # ------------------------------------------------------------------------------ the import
 def _flight_log(rec: Recording, t0: float, t1: float) -> dict:
     """One iteration_log-like dict of all samples in (t0, t1], est_time on the estimator grid."""
@@ -352,7 +369,7 @@ def _truth_at(rec: Recording, t, velocity):
 def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoints=None,
                      airborne_above: float | None = None, truth_in_logs: bool = False,
                      config: EstimatorConfig | None = None, n_basis: int = 50,
-                     gate_radius: float = GATE_RADIUS, start_position=None) -> dict:
+                     gate_radius: float = GATE_RADIUS, start_position=None, hardware: dict | None = None) -> dict:
     """Write ``rec`` as a recorded flight in ``out`` (see the module doc); returns a summary
     {laps, waypoints, boundaries, initial_position}. Laps by ``gate`` (3,) m (passes within
     ``gate_radius`` m) or ``lap_times`` (K,) s (boundaries). ``config``: the vehicle's noise model
@@ -360,7 +377,9 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     hello's tuning (``onboard.estimator.CONFIG_TUNING_KEYS``) for the commands that read it.
     ``start_position`` (3,) m: where the vehicle stood when the estimate starts (a take-off pad),
     instead of the multilateration of the first ranges — which the ranges' own offsets bias, and
-    with it the barometer's zero (the first readings minus the start height)."""
+    with it the barometer's zero (the first readings minus the start height). ``hardware``: keys of
+    ``protocol.tuning.HARDWARE_KEYS`` the vehicle's profile gives (e.g. ``offset_deviation_std``),
+    written into the hello's tuning with the noise model."""
     config = config or EstimatorConfig()
     if gate is None and lap_times is None:
         raise RecordingError("give the lap boundaries: a gate point (--gate x,y,z) or lap times (--lap-times)")
@@ -419,7 +438,8 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     final.parent.mkdir(parents=True, exist_ok=True)
     out = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))  # renamed when complete
     try:
-        summary = _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_q, est_eta, truth_in_logs)
+        summary = _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_q, est_eta, truth_in_logs,
+                         dict(hardware or {}))
         if final.exists():
             final.rmdir()
         os.replace(out, final)
@@ -429,7 +449,8 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     return {**summary, "waypoints": wp, "boundaries": bounds, "initial_position": p0}
 
 
-def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_q, est_eta, truth_in_logs) -> dict:
+def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_q, est_eta, truth_in_logs,
+           hardware) -> dict:
     """The files of an import (see import_recording), into the directory ``out``."""
     writer = LapLogWriter(out)
     per_anchor = np.bincount(rec.range_anchor[(rec.range_time > bounds[0]) & (rec.range_time <= bounds[1])],
@@ -438,9 +459,14 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
                   "n_basis": int(n_basis),
                   "tuning": {"n_prior_samples": max(1, int(np.median(per_anchor))),
                              **({"baro_offset_prior_std": ABSOLUTE_HEIGHT_OFFSET_STD} if rec.height_absolute else {}),
+                             **hardware,
                              **{key: getattr(config, name) for key, name in CONFIG_TUNING_KEYS.items()}}})
     truth_t, truth_p, truth_v, truth_q = [], [], [], []
     velocity = np.gradient(rec.truth[1], rec.truth[0], axis=0) if rec.truth is not None else None
+    in_laps = (rec.range_time > bounds[0]) & (rec.range_time <= bounds[-1])
+    los = (los_labels(rec.anchors, rec.range_anchor[in_laps], rec.range[in_laps],
+                      _truth_at(rec, rec.range_time[in_laps], velocity)[0])[0]
+           if rec.truth is not None and truth_in_logs else None)
     for j, (t0, t1) in enumerate(zip(bounds[:-1], bounds[1:]), 1):
         lap = _flight_log(rec, t0, t1)
         m = (est_t > t0) & (est_t <= t1)
@@ -450,7 +476,8 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
             p, v, q = _truth_at(rec, est_t[m], velocity)
             truth_t.append(est_t[m]), truth_p.append(p), truth_v.append(v), truth_q.append(q)
             if truth_in_logs:
-                lap.update(true_position=p, true_velocity=v, true_quaternion=q)
+                lap.update(true_position=p, true_velocity=v, true_quaternion=q,
+                           range_los=los[(rec.range_time[in_laps] > t0) & (rec.range_time[in_laps] <= t1)])
         writer.lap({"iteration": j, "baro_offset": float(est.baro_offset), **lap})
     if rec.truth is not None:
         np.savez(out / GROUNDTRUTH_FILE, time=np.concatenate(truth_t), position=np.concatenate(truth_p),

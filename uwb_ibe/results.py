@@ -63,6 +63,11 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
     for s in REALISTIC_SETUPS:
         for fw in REALISTIC_FRAMEWORKS:
             out.append(E(f"{fw} {s}", s, fw, n(30)))
+    # a small loop in a large anchor box (C-real), ribe with and without what the vehicle's
+    # profile says of the hardware (the offsets' common delay, the absolute height)
+    for fw in SMALL_LOOP_FRAMEWORKS:
+        out.append(E(f"{fw} {SMALL_LOOP_SETUP}", SMALL_LOOP_SETUP, fw, n(30)))
+    out.append(E(f"{FREE_OFFSETS} {SMALL_LOOP_SETUP}", SMALL_LOOP_SETUP, "ribe", n(30), (), FREE_OFFSETS_TUNING))
     # what each addition of ribe buys: ribe with that one addition off (its thesis value)
     for s in ABLATION_SETUPS:
         for name, off in RIBE_ADDITIONS:
@@ -83,6 +88,12 @@ SBE_FAMILY_TUNING = {
     "sbe-const A": {"initial_bias_std": 0.001, "bias_process_std": 1e-6},
     "sbe-const-md A": {"initial_bias_std": 0.0003, "bias_process_std": 0.0},
 }
+
+#: the small-loop section: its setup, frameworks, and ribe without the hardware's offset model
+SMALL_LOOP_SETUP = "C-real"
+SMALL_LOOP_FRAMEWORKS = ("base", "robust", "mc", "ribe-thesis", "ribe")
+FREE_OFFSETS = "ribe, free offsets"
+FREE_OFFSETS_TUNING = (("offset_deviation_std", 0.0), ("baro_offset_prior_std", 0.0))
 
 #: the realistic section's setups and frameworks
 REALISTIC_SETUPS = ("A-real", "B-real")
@@ -281,6 +292,36 @@ def _realistic_section(docs: dict, figure) -> list[str]:
     return lines
 
 
+def _small_loop_section(docs: dict, figure) -> list[str]:
+    """C-real: a small loop in a large anchor box, ribe with and without the hardware's offset model."""
+    s = SMALL_LOOP_SETUP
+    labels = [f"{fw} {s}" for fw in SMALL_LOOP_FRAMEWORKS] + [f"{FREE_OFFSETS} {s}"]
+    if not all(lab in docs for lab in labels):
+        return []
+    base = _m({"b": _kept(docs, f"base {s}")}, "b", "mae_xi")
+    lines = [f"## A small loop in a large anchor box ({s})", "",
+             "The geometry of the real flights below: a 1 m circle in the middle of an 8-anchor box "
+             "(sim/scenarios/C-real.toml), anchors of one kind (offsets a common −0.28 m delay with a few cm of "
+             "spread), four anchors obstructed on much of the lap, an absolute height sensor. Each anchor's "
+             "direction hardly changes over a lap, so free per-anchor offsets take a common shift of the lap. "
+             f"`{FREE_OFFSETS}` is ribe without what the vehicle's hello says of the hardware "
+             "(`offset_deviation_std` and `baro_offset_prior_std` 0: the offsets free per anchor, the height offset "
+             "free), as ribe was before it had them.", "",
+             "| framework | runs flown | MAE p (m) | MAE ξ (m) | ξ below base | worst lap ξ (m) |", "|---|---|---|---|---|---|"]
+    for lab in labels:
+        runs, kept = docs[lab], _kept(docs, lab)
+        if not kept:
+            lines.append(f"| {lab.rsplit(' ', 1)[0]} | 0/{len(runs)} | — | — | — | — |")
+            continue
+        m = {k: _m({lab: kept}, lab, k) for k in ("mae_p", "mae_xi")}
+        worst = max(r["mae_xi"] for d in kept for r in d["iterations"])
+        lines.append(f"| {lab.rsplit(' ', 1)[0]} | {len(kept)}/{len(runs)} | {m['mae_p']:.3f} | {m['mae_xi']:.3f} | "
+                     f"{100 * (1 - m['mae_xi'] / base):.0f} % | {worst:.3f} |")
+    flown = {lab: _kept(docs, lab) for lab in labels if _kept(docs, lab)}
+    lines += ["", f"![small loop]({figure('small_loop_C-real', list(flown), docs=flown, title='small loop, C-real')})", ""]
+    return lines
+
+
 def _ablation_section(docs: dict) -> list[str]:
     """What each addition of ribe buys: ribe with that one addition off against ribe, over the
     ablation runs' last third of laps (the same laps of the ribe and base runs)."""
@@ -330,6 +371,62 @@ def _ablation_section(docs: dict) -> list[str]:
         what = RIBE_ADDITION_TEXT.get(name, "every addition off")
         lines.append(f"| {s} | {name} | {what} | {value:.3f} | {100 * (value / ref - 1):+.0f} % | {seeds} | {a} of {b} |")
     return lines + [""]
+
+
+#: the real-flight benchmark's summary the page reads (``python -m benchmarks.real_flights FLIGHTS
+#: --runs R``, then copied as OUT/real_flights.json)
+REAL_FLIGHTS_SUMMARY = "real_flights.json"
+
+#: where the real flights the page reports come from (their public source; the data is not here)
+REAL_FLIGHTS_SOURCE = ("three Crazyflie flights of the repository `msorocky/AER1513_Project` (commit d848bfa, "
+                       "files `data/circle_xy.mat`, `data/circle_xy_fast.mat`, `data/sine_xyz.mat`; a University of "
+                       "Toronto AER1513 course project): a circle of r ≈ 1 m, the same circle faster and the circle with "
+                       "a vertical sine, ~10 laps each, UWB two-way ranging to 8 Loco anchors, the flow deck, Vicon "
+                       "positions; converted to the CSV layout of docs/importing.md")
+
+
+def real_flights_section(summary_path: Path) -> list[str]:
+    """The "Real flights" section from the real-flight benchmark's summary (``uwb_ibe.real_flights``),
+    empty where there is none."""
+    if not Path(summary_path).exists():
+        return []
+    summary = json.loads(Path(summary_path).read_text())
+    f = lambda x, fmt=".3f": "-" if x is None else format(x, fmt)  # noqa: E731
+    pct = lambda x: "-" if x is None else f"{100 * x:+.0f} %"  # noqa: E731
+    lines = ["## Real flights", "",
+             f"Real flights replayed with every framework (`uwb-ibe onboard replay`: the recorded sensors "
+             f"re-estimated with θ(j − 1), open loop), from {REAL_FLIGHTS_SOURCE}. Generated by "
+             f"`{summary['command']}` (on {summary.get('machine', '?')}); one vehicle profile for every framework "
+             "(`profiles/crazyflie-loco-flowdeck.toml`). MAE p on laps ≥ 3 against the Vicon positions, its change "
+             "against base, the worst 3-lap window after lap 2 against base's same laps, the MAP's median position "
+             "error on laps ≥ 3, the learned antenna offsets against the truth's constant offsets (each anchor's "
+             "median true range error): the error of their common part, the rms of the per-anchor deviations and the "
+             "size of the shift δ of the lap that best explains them (their error fitted as c + u_a·δ, u_a each "
+             "anchor's direction to the flight's centre: offsets that took a shift of the lap); `ribe-free` is ribe "
+             "without the profile's hardware keys (free offsets per anchor, a free height offset), as ribe was "
+             "before it had them; "
+             "the classifier's precision and recall against labels from the truth (a range within 0.1 m of its "
+             "anchor's constant offset). `const-truth` is the vehicle given the truth's constant θ (each anchor's "
+             "mean true range error and its variance) from lap 2 on: what a constant bias per anchor gives at best.",
+             ""]
+    for rep in summary["flights"]:
+        lines += [f"**{rep['flight']}**: the truth's constant offsets (m) "
+                  + ", ".join(f"{c:+.3f}" for c in rep["truth_constant_offsets"])
+                  + f" (mean range error {rep['truth_mean_error']:+.3f} m); the share of each anchor's ranges in "
+                  "line of sight " + ", ".join(f"{x:.2f}" for x in rep.get("los_share", [])), "",
+                  "| framework | MAE p laps ≥ 3 (m) | vs base | worst 3-lap window / base | MAP error (m) | "
+                  "common offset error (m) | deviations rms (m) | as a shift of the lap (m) | precision | recall |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for fw, row in rep["frameworks"].items():
+            if "error" in row:
+                lines.append(f"| {fw} | failed: {row['error']} | | | | | | | | |")
+                continue
+            lines.append(f"| {fw} | {f(row.get('mae_p'))} | {pct(row.get('vs_base'))} | "
+                         f"{f(row.get('worst_window_vs_base'), '.2f')} | {f(row.get('map_error_median'))} | "
+                         f"{f(row.get('common_offset_error'), '+.3f')} | {f(row.get('deviation_rms'))} | "
+                         f"{f(row.get('offset_shift'))} | {f(row.get('precision'), '.2f')} | {f(row.get('recall'), '.2f')} |")
+        lines.append("")
+    return lines
 
 
 def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
@@ -476,6 +573,8 @@ def write_results(docs: dict, out: Path, seeds: int, command: str) -> Path:
               f"ribe {_m(docs, 'ribe A', 'mae_xi'):.3f} m, robust {_m(docs, 'robust A', 'mae_xi'):.3f} m")
     lines += _ablation_section(docs)
     lines += _realistic_section(docs, figure)
+    lines += _small_loop_section(docs, figure)
+    lines += real_flights_section(out / REAL_FLIGHTS_SUMMARY)
     lines += ["## Claims", "", "| claim | holds | numbers |", "|---|---|---|"]
     for text, holds, numbers, _ in claims:
         lines.append(f"| {text} | {'**holds**' if holds else '**does not hold**'} | {numbers} |")

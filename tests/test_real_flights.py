@@ -1,0 +1,184 @@
+"""Real flights as test cases (uwb_ibe.real_flights, benchmarks/real_flights.py).
+
+The measures against independent references (no real data needed): the report's MAE, its change
+against base and its worst window against plain loops over synthetic runs; the fixed-θ link's
+profile, evaluated along the path, against the constant it was given; the labels and the
+constant offsets against a hand-made set of ranges.
+
+Tests marked ``realdata`` replay real Crazyflie flights read from the folder that the environment
+variable UWB_IBE_REALDATA names (``.ci/run`` sets it where the project's shared real data is;
+elsewhere they are skipped): the three flights of ``aer1513/`` (repository msorocky/AER1513_Project,
+circle, fast circle and vertical sine, ~10 laps each, Vicon ground truth), each imported and
+replayed with every framework of the benchmark under profiles/crazyflie-loco-flowdeck.toml.
+"""
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uwb_ibe import real_flights as rf
+
+ROOT = Path(__file__).resolve().parent.parent
+PROFILE = ROOT / "profiles" / "crazyflie-loco-flowdeck.toml"
+
+
+def _doc(maes, offboard=None):
+    return {"iterations": [{"iteration": j + 1, "mae_p": m, **({"offboard": offboard[j]} if offboard else {})}
+                           for j, m in enumerate(maes)]}
+
+
+def test_the_report_measures_what_plain_loops_measure():
+    rng = np.random.default_rng(0)
+    base, ribe = rng.uniform(0.1, 0.3, 10), rng.uniform(0.05, 0.2, 10)
+    c = np.array([-0.3, -0.25, -0.28, -0.1])
+    learned = c + np.array([0.02, -0.01, 0.03, 0.0]) + 0.05
+    off = [{"antenna_offset_%d" % a: float(learned[a]) for a in range(4)} | {"map_position_error_median": 0.1 + 0.01 * j,
+           "reliable_precision": 0.8, "reliable_recall": 0.6, "status": "updated"} for j in range(10)]
+    rep = rf.flight_report("f", {"base": _doc(base), "ribe": _doc(ribe, off)},
+                           {"constant": c, "mean_error": -0.2})
+    row = rep["frameworks"]["ribe"]
+    k0 = rf.FIRST_SCORED_LAP - 1
+    assert row["mae_p"] == pytest.approx(np.mean(ribe[k0:]))
+    assert row["vs_base"] == pytest.approx(1 - np.mean(ribe[k0:]) / np.mean(base[k0:]))
+    worst = max(np.mean(ribe[k:k + 3]) / np.mean(base[k:k + 3]) for k in range(k0, 8))
+    assert row["worst_window_vs_base"] == pytest.approx(worst)
+    assert row["map_error_median"] == pytest.approx(np.median([0.1 + 0.01 * j for j in range(k0, 10)]))
+    assert row["common_offset_error"] == pytest.approx(np.mean(learned) - np.mean(c))
+    dev = (learned - learned.mean()) - (c - c.mean())
+    assert row["deviation_rms"] == pytest.approx(np.sqrt(np.mean(dev ** 2)))
+    assert (row["precision"], row["recall"], row["laps_updated"]) == pytest.approx((0.8, 0.6, 10))
+    assert "offset_shift" not in row     # no anchor directions given
+    assert rep["frameworks"]["base"]["vs_base"] == pytest.approx(0.0)
+
+
+def test_offset_shift_recovers_a_shift_of_the_lap():
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(8, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    delta = np.array([0.1, -0.05, 0.02])
+    rest = 0.005 * rng.normal(size=8)
+    c, got, rms = rf.offset_shift(-0.02 + u @ delta + rest, u)
+    X = np.hstack([np.ones((8, 1)), u])
+    sol = np.linalg.solve(X.T @ X, X.T @ (-0.02 + u @ delta + rest))   # the normal equations
+    assert c == pytest.approx(sol[0]) and np.allclose(got, sol[1:]) and np.allclose(got, delta, atol=0.02)
+    assert rms < 0.006
+
+
+def test_the_fixed_theta_link_gives_each_anchor_its_constant_along_the_path():
+    from onboard.link import profiles_from_update
+
+    mean, var = np.array([-0.3, 0.1, 0.0]), np.array([0.01, 0.04, 0.0025])
+    for param in ("piecewise_linear", "fourier"):
+        link = rf.ConstantThetaLink({"parametrization": param, "n_basis": 11 if param == "fourier" else 50}, mean, var)
+        body = link.end_of_lap(4, {}, 0.25)
+        assert body["iteration"] == 4 and body["baro_offset"] == 0.25 and body["status"] == "updated"
+        if param == "fourier":
+            continue   # not a partition of unity: the link is for the recording's piece-wise linear basis
+        prof = profiles_from_update(body, 12.0)
+        eta = np.linspace(0.0, 12.0, 97)
+        for a in range(3):
+            np.testing.assert_allclose(prof.mean(a, eta), mean[a], atol=1e-12)
+            np.testing.assert_allclose(prof.variance(a, eta), var[a], atol=1e-12)
+
+
+def test_los_labels_and_constant_offsets_on_a_hand_made_set():
+    from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels
+
+    anchors = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    p = np.tile([1.0, 0.0, 0.0], (9, 1))
+    a = np.array([0, 0, 0, 0, 1, 1, 1, 1, 1])
+    err = np.array([-0.3, -0.32, -0.28, 0.2, 0.1, 0.12, 0.11, 0.1, 0.11 + LOS_LABEL_TOLERANCE + 0.01])
+    ranges = np.linalg.norm(anchors[a] - p, axis=1) + err
+    labels, c = los_labels(anchors, a, ranges, p)
+    np.testing.assert_allclose(c, [-0.29, 0.11])
+    np.testing.assert_array_equal(labels, [True, True, True, False, True, True, True, True, False])
+
+
+def test_auto_gate_is_the_take_off_point_at_the_flying_height():
+    t = np.arange(0, 20, 0.01)
+    z = np.clip(t - 1.0, 0.05, 1.0)
+    p = np.stack([1.0 + 0 * t, 0.02 + 0 * t, z], axis=1)
+    p[t > 3, 0] = np.cos(t[t > 3] - 3)
+    p[t > 3, 1] = np.sin(t[t > 3] - 3)
+    np.testing.assert_allclose(rf.auto_gate(t, p, 0.3), [1.0, 0.02, 1.0], atol=1e-9)
+    with pytest.raises(ValueError, match="never above"):
+        rf.auto_gate(t, p, 5.0)
+
+
+# ------------------------------------------------------------------------------ the real flights
+def _realdata() -> Path:
+    root = os.environ.get("UWB_IBE_REALDATA")
+    if not root:
+        pytest.skip("UWB_IBE_REALDATA is not set (the folder of real flights; .ci/run sets it where it exists)")
+    d = Path(root) / "aer1513"
+    if not d.is_dir():
+        pytest.skip(f"{d}: not a folder (UWB_IBE_REALDATA must hold aer1513/)")
+    return d
+
+
+@pytest.fixture(scope="module")
+def real_flights(tmp_path_factory):
+    """{flight: report} of the three aer1513 flights, imported (gate 1,0,1, radius 0.7, above
+    0.3 m: where they take off and start their laps) and replayed with every framework."""
+    import tomllib
+
+    from onboard.estimator import EstimatorConfig, config_with_tuning
+
+    src = _realdata()
+    tuning = tomllib.loads(PROFILE.read_text())
+    work = tmp_path_factory.mktemp("real")
+    options = rf.ImportOptions(gate=(1.0, 0.0, 1.0), gate_radius=0.7, airborne_above=0.3)
+    reports = {}
+    for flight in rf.find_flights(src):
+        logs = work / flight.name
+        rf.import_flight(flight, logs, options, config_with_tuning(EstimatorConfig(), tuning),
+                         {"offset_deviation_std": tuning["offset_deviation_std"]})
+        runs = rf.replay_all(logs, tuning, workers=2)
+        reports[flight.name] = rf.flight_report(flight.name, runs, rf.truth_offsets(logs))
+    assert set(reports) == {"circle_xy", "circle_xy_fast", "sine_xyz"}
+    return reports
+
+
+@pytest.mark.realdata
+def test_every_framework_replays_every_real_flight(real_flights):
+    for name, rep in real_flights.items():
+        for fw, row in rep["frameworks"].items():
+            assert "error" not in row, (name, fw, row)
+            assert row["laps"] >= 9 and np.isfinite(row["mae_p"]), (name, fw)
+
+
+@pytest.mark.realdata
+def test_ribe_learns_on_every_real_flight(real_flights):
+    """What holds on the three flights, with one vehicle profile for every framework
+    (profiles/crazyflie-loco-flowdeck.toml; base with it is 0.15–0.17 m on laps ≥ 3, against
+    0.23–0.25 m with the thesis's noise): ribe's MAE p on laps ≥ 3 is ≥ 15 % below base's
+    (measured 19–25 %), every 3-lap window after lap 2 is better than base's (≤ 0.86 of it), the
+    MAP's median position error is < 0.14 m (0.11–0.13), the learned common antenna offset is
+    within 3 cm of the truth's (≤ 2 cm) and the per-anchor deviations within 12 cm rms (5–11 cm).
+    mc, learning from the true errors, stays ahead (55–75 % below base): the gap left to a learner
+    without ground truth. ribe without the hardware's offset model is worse than base. The issue's acceptance (≥ 35 %, a MAP error < 0.10 m, deviations within
+    5 cm) is not met; docs/results_notes.md says why."""
+    for name, rep in real_flights.items():
+        ribe, mc = rep["frameworks"]["ribe"], rep["frameworks"]["mc"]
+        assert ribe["vs_base"] >= 0.15, (name, ribe["vs_base"])
+        assert ribe["worst_window_vs_base"] < 1.0, (name, ribe["worst_window_vs_base"])
+        assert ribe["map_error_median"] < 0.14, (name, ribe["map_error_median"])
+        assert abs(ribe["common_offset_error"]) < 0.03 and ribe["deviation_rms"] < 0.12, (name, ribe)
+        assert mc["vs_base"] >= 0.5 > ribe["vs_base"], (name, mc["vs_base"])
+        # without the hardware's offset model (free offsets, a free height offset) ribe is worse
+        # than base (measured 19–40 % worse): what the model buys
+        assert rep["frameworks"]["ribe-free"]["vs_base"] < 0 < ribe["vs_base"], name
+
+
+def test_the_results_page_section_shows_every_flight_and_framework(tmp_path):
+    from uwb_ibe.results import real_flights_section
+
+    assert real_flights_section(tmp_path / "none.json") == []
+    rep = rf.flight_report("circle", {"base": _doc([0.2] * 6), "ribe": _doc([0.2, 0.15, 0.1, 0.1, 0.1, 0.1])},
+                           {"constant": np.zeros(4), "mean_error": -0.25})
+    rep["frameworks"]["mc"] = {"error": "ValueError: no truth"}
+    rf.write_summary([rep], tmp_path / "s.json", {"command": "python -m benchmarks.real_flights X --runs R"})
+    text = "\n".join(real_flights_section(tmp_path / "s.json"))
+    assert "## Real flights" in text and "msorocky/AER1513_Project" in text and "**circle**" in text
+    assert "| ribe | 0.100 | +50 % | 0.50 |" in text and "| mc | failed: ValueError: no truth" in text
