@@ -168,3 +168,21 @@ def test_every_framework_the_cli_accepts_flies_one_lap_and_saves_its_logs(tmp_pa
             assert [p.name for p in laps] == ["lap_0001.msgpack"]
             lap = read_message(laps[0], "iteration_log")["body"]
             assert lap["iteration"] == 1 and lap["range"].size > 1000
+
+
+def test_the_hardware_keys_are_taken_by_ribe_and_ignored_by_the_others():
+    """offset_deviation_std and baro_offset_prior_std describe the hardware: ribe takes them (with
+    their bounds), every other framework's tuning accepts and ignores them; any other unknown
+    key is still refused."""
+    from protocol.tuning import HARDWARE_KEYS, IbeTuning, RibeThesisTuning, RlsTuning, TuningError
+
+    hardware = {"offset_deviation_std": 0.03, "baro_offset_prior_std": 0.02}
+    assert set(hardware) == set(HARDWARE_KEYS)
+    t = parse_tuning(RibeTuning, hardware)
+    assert (t.offset_deviation_std, t.baro_offset_prior_std) == (0.03, 0.02)
+    for cls in (RibeThesisTuning, IbeTuning, RlsTuning):
+        assert parse_tuning(cls, hardware) == cls()
+    with pytest.raises(TuningError, match="offset_deviation_std"):
+        parse_tuning(RibeTuning, {"offset_deviation_std": -1.0})
+    with pytest.raises(TuningError, match="not taken"):
+        parse_tuning(RibeThesisTuning, {**hardware, "huber_scale": 2.0})
