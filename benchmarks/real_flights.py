@@ -38,16 +38,6 @@ from uwb_ibe import real_flights as rf
 DEFAULT_TUNING = Path(__file__).resolve().parent.parent / "profiles" / "crazyflie-loco-flowdeck.toml"
 
 
-def _tuning(path, settings) -> dict:
-    import tomllib
-
-    out = tomllib.loads(Path(path).read_text(encoding="utf-8")) if path else {}
-    for item in settings:
-        key, _, value = item.partition("=")
-        out[key.strip()] = float(value)
-    return out
-
-
 def _machine() -> str:
     """The CPU's model name and core count (Linux), else the architecture."""
     try:
@@ -98,7 +88,9 @@ def main(argv=None) -> int:
     flights = rf.find_flights(args.flights)
     if not flights:
         ap.error(f"{args.flights}: no flight (a folder with uwb.csv, imu.csv and groundtruth.csv)")
-    tuning = _tuning(args.tuning, args.settings)
+    from uwb_ibe.cli import _tuning_overrides   # the CLI's reading of --tuning FILE and --set KEY=VALUE
+
+    tuning = _tuning_overrides(args.tuning, args.settings)
     frameworks = tuple(args.frameworks.split(","))
     options = rf.ImportOptions(gate=tuple(float(x) for x in args.gate.split(",")) if args.gate else None,
                                gate_radius=args.gate_radius, airborne_above=args.airborne_above)

@@ -121,12 +121,11 @@ def _realdata() -> Path:
 def real_flights(tmp_path_factory):
     """{flight: report} of the three aer1513 flights, imported (gate 1,0,1, radius 0.7, above
     0.3 m: where they take off and start their laps) and replayed with every framework."""
-    import tomllib
-
     from onboard.estimator import EstimatorConfig, config_with_tuning
+    from uwb_ibe.cli import _tuning_overrides
 
     src = _realdata()
-    tuning = tomllib.loads(PROFILE.read_text())
+    tuning = _tuning_overrides(PROFILE, ())
     work = tmp_path_factory.mktemp("real")
     options = rf.ImportOptions(gate=(1.0, 0.0, 1.0), gate_radius=0.7, airborne_above=0.3)
     reports = {}

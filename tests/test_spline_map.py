@@ -573,14 +573,8 @@ def test_the_hardware_priors_cost_what_their_formula_says():
         fd = (asm.cost(torch.as_tensor(xp)) - asm.cost(torch.as_tensor(xm))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-6)
     with pytest.raises(ValueError, match="one antenna offset per anchor"):
-        sm.arrow_prior_rows(dataclasses.replace(asm_problem(asm), bias_control_points=6), 7 * 6)
-
-
-def asm_problem(asm):
-    """A MapProblem with the deviation prior on (for the error case of arrow_prior_rows)."""
-    P = make_problem(1.0)
-    P.offset_deviation_std = 0.03
-    return P
+        sm.arrow_prior_rows(dataclasses.replace(make_problem(1.0), offset_deviation_std=0.03, bias_control_points=6),
+                            len(ANCHORS) * 6)
 
 
 def test_the_deviation_prior_determines_a_shift_that_free_offsets_cannot():

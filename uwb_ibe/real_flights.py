@@ -25,7 +25,6 @@ results`` turns into the results page's "Real flights" section.
 from __future__ import annotations
 
 import json
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,8 +32,6 @@ import numpy as np
 
 __all__ = ["FRAMEWORKS", "VARIANTS", "offset_shift", "FIRST_SCORED_LAP", "find_flights", "auto_gate", "import_flight", "replay_all",
            "flight_report", "truth_offsets", "const_reference", "ConstantThetaLink", "ImportOptions", "write_summary"]
-
-logger = logging.getLogger(__name__)
 
 #: the frameworks replayed on every flight (base first: the others are judged against it);
 #: "ribe-free" is ribe without what the profile says of the hardware (VARIANTS)
