@@ -19,7 +19,7 @@ height) within ``--gate-radius`` and above ``--airborne-above``. One tuning (a v
 ``--set KEY=VALUE``) serves every framework: its noise model is the vehicle's for base as for the
 learners. Imports and replays already under ``--runs`` are reused (delete them to redo). The
 summary (``--runs``/summary.json) is what ``uwb-ibe results --real-flights FILE`` puts on the
-results page. Not a test: it prints (three 10-lap flights take about 3 minutes on 2 cores).
+results page. Not a test: it prints (its time: docs/benchmarks.md).
 """
 from __future__ import annotations
 
