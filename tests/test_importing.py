@@ -385,6 +385,11 @@ def test_a_flight_with_real_sensors_imports_and_replays(csv_flight, tmp_path):
     assert errors["flowdeck"] < 0.5 * errors["none"]   # measured 0.13 m against 0.41 m with ranges alone
     with pytest.raises(ValueError, match="positions only"):
         replay_flight(tmp_path / "flowdeck", "truth")
+    res = CliRunner().invoke(main, ["import", "csv", str(tmp_path / "csv-flowdeck"), "--out", str(tmp_path / "in-logs"),
+                                    "--gate", start, "--truth-in-logs"])
+    assert res.exit_code == 0, res.output
+    with pytest.raises(ValueError, match="positions only"):     # with the truth in the laps too
+        replay_flight(tmp_path / "in-logs", "truth")
     res = CliRunner().invoke(main, ["import", "csv", str(tmp_path / "csv-flowdeck"), "--out", str(tmp_path / "o"),
                                     "--gate", start, "--tag-offset", "0.01,0,0"])
     assert res.exit_code != 0 and "positions only" in res.output

@@ -87,11 +87,13 @@ def _attach_side_truth(directory, logs) -> None:
     False where that truth has positions only (the file's ``attitude``; its quaternion is then
     a placeholder), else True."""
     f = Path(directory) / GROUNDTRUTH_FILE
-    if not f.exists() or all("true_position" in g for g in logs):
+    if not f.exists():
         return True
     with np.load(f) as gt:
-        t, p, v, q = gt["time"], gt["position"], gt["velocity"], gt["quaternion"]
         attitude = bool(gt["attitude"]) if "attitude" in gt.files else True
+        if all("true_position" in g for g in logs):   # the laps carry it (--truth-in-logs)
+            return attitude
+        t, p, v, q = gt["time"], gt["position"], gt["velocity"], gt["quaternion"]
     for log in logs:
         if "true_position" in log:
             continue
