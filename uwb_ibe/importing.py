@@ -94,7 +94,7 @@ def _read_table(path: Path, required: bool = True, layout: str | None = None, al
     cols = CSV_COLUMNS[layout or path.name]
     if not path.exists():
         if required:
-            raise RecordingError(f"{path}: missing (a CSV flight needs {', '.join(('imu.csv', 'uwb.csv'))})")
+            raise RecordingError(f"{path}: missing (a CSV flight needs imu.csv and uwb.csv)")
         return None
     try:
         with open(path, encoding="utf-8-sig") as fh:
@@ -278,7 +278,6 @@ def attitude_from_accel(accel) -> np.ndarray:
 GATE_RADIUS = 1.0            # m: a pass of the gate comes within this distance of it
 
 
-
 def gate_passes(time, position, gate, radius: float = GATE_RADIUS) -> np.ndarray:
     """Times (s) at which the trajectory (Nt,) s, (Nt, 3) m passes closest to ``gate`` (3,) m within
     ``radius`` m, in the direction most passes take (a pass's direction: the displacement over
@@ -332,8 +331,10 @@ def los_labels(anchors, range_anchor, ranges, true_position):
     labelled line of sight where |e_k − c_a| ≤ LOS_LABEL_TOLERANCE. anchors (A, 3) m,
     range_anchor (Nr,), ranges (Nr,) m, true_position (Nr, 3) m → (labels (Nr,) bool, c (A,) m;
     nan for an anchor without ranges)."""
+    from offboard.frameworks import range_errors
+
     anchors = np.asarray(anchors, dtype=np.float64)
-    e = np.asarray(ranges) - np.linalg.norm(anchors[range_anchor] - true_position, axis=1)
+    e = range_errors(anchors, range_anchor, np.asarray(ranges), true_position)
     c = np.array([np.median(e[range_anchor == a]) if np.any(range_anchor == a) else np.nan
                   for a in range(anchors.shape[0])])
     return np.abs(e - c[range_anchor]) <= LOS_LABEL_TOLERANCE, c

@@ -89,46 +89,46 @@ def import_flight(source, out, options: ImportOptions = ImportOptions(), config=
     return {**summary, "gate": gate}
 
 
+def _vehicle_keys(tuning: dict) -> dict:
+    """The keys of ``tuning`` that describe the vehicle and the hardware, which every framework's
+    replay accepts (``onboard_replay.VEHICLE_KEYS``, ``protocol.tuning.HARDWARE_KEYS``)."""
+    from protocol.tuning import HARDWARE_KEYS
+    from uwb_ibe.onboard_replay import VEHICLE_KEYS
+
+    return {k: v for k, v in tuning.items() if k in VEHICLE_KEYS or k in HARDWARE_KEYS}
+
+
 def _replay(job):
+    """(name, the replay's metrics document), or (name, {"error": ...}) where it fails: a
+    framework that fails is a finding, not the end of the run."""
     from uwb_ibe.onboard_replay import replay_flight
 
     directory, name, tuning = job
-    return name, replay_flight(directory, VARIANTS.get(name, (name,))[0], tuning=tuning)
+    try:
+        return name, replay_flight(directory, VARIANTS.get(name, (name,))[0], tuning=tuning)
+    except Exception as exc:
+        return name, {"error": f"{type(exc).__name__}: {exc}"}
 
 
 def replay_all(directory, tuning: dict, frameworks=FRAMEWORKS, workers: int = 1) -> dict:
     """{framework: replay metrics document} of the recorded flight ``directory``, each replayed
     with ``tuning`` (the keys each framework takes: ``protocol.tuning.keys_taken``; the vehicle's
     and the hardware's for every one). A framework whose replay fails is reported with its error."""
-    from uwb_ibe.onboard_replay import VEHICLE_KEYS
     from protocol.frameworks import get_framework
-    from protocol.tuning import HARDWARE_KEYS, keys_taken
+    from protocol.tuning import keys_taken
 
     jobs = []
     for name in frameworks:
         fw, extra = VARIANTS.get(name, (name, {}))
         cls = get_framework(fw).tuning
         own = keys_taken(cls, tuning) if cls is not None else {}
-        jobs.append((str(directory), name, {**{k: v for k, v in tuning.items() if k in VEHICLE_KEYS or k in HARDWARE_KEYS},
-                                            **own, **extra}))
-    out = {}
+        jobs.append((str(directory), name, {**_vehicle_keys(tuning), **own, **extra}))
     if workers > 1:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {job[1]: pool.submit(_replay, job) for job in jobs}
-            for fw, fut in futures.items():
-                try:
-                    out[fw] = fut.result()[1]
-                except Exception as exc:  # a framework that crashes is a finding, not the end of the run
-                    out[fw] = {"error": f"{type(exc).__name__}: {exc}"}
-        return out
-    for job in jobs:
-        try:
-            out[job[1]] = _replay(job)[1]
-        except Exception as exc:
-            out[job[1]] = {"error": f"{type(exc).__name__}: {exc}"}
-    return out
+            return dict(pool.map(_replay, jobs))
+    return dict(map(_replay, jobs))
 
 
 class ConstantThetaLink:
@@ -160,13 +160,11 @@ def const_reference(directory, tuning: dict, truth: dict) -> dict:
     mean true range error and its variance, from the first lap's end on) — what a constant bias
     per anchor can give at best, beside mc's profiles learned from the true errors."""
     from onboard.sources import read_recorded_flight
-    from uwb_ibe.onboard_replay import VEHICLE_KEYS, replay_flight
-    from protocol.tuning import HARDWARE_KEYS
+    from uwb_ibe.onboard_replay import replay_flight
 
     hello, _ = read_recorded_flight(directory)
     link = ConstantThetaLink(hello, truth["mean"], truth["var"])
-    keys = {k: v for k, v in tuning.items() if k in VEHICLE_KEYS or k in HARDWARE_KEYS}
-    return replay_flight(directory, "mc", link=link, tuning=keys)
+    return replay_flight(directory, "mc", link=link, tuning=_vehicle_keys(tuning))
 
 
 def truth_offsets(directory) -> dict:
@@ -174,6 +172,7 @@ def truth_offsets(directory) -> dict:
     anchor (``importing.los_labels``: the median true range error, m), the mean true range error
     over all ranges, and per anchor the mean and variance of the true errors (the constant θ a
     truth-learned constant bias would give)."""
+    from offboard.frameworks import positions_at, range_errors
     from onboard.sources import read_recorded_flight
     from uwb_ibe.importing import los_labels
 
@@ -181,10 +180,10 @@ def truth_offsets(directory) -> dict:
     anchors = np.asarray(hello["anchors"], dtype=np.float64)
     cat = lambda k: np.concatenate([lap[k] for lap in laps])  # noqa: E731
     t, a, r = cat("range_time"), cat("range_anchor").astype(np.int64), cat("range")
-    est_t, true_p = cat("est_time"), cat("true_position")
-    p = np.stack([np.interp(t, est_t, true_p[:, k]) for k in range(3)], axis=1)
+    true_p = cat("true_position")
+    p = positions_at(t, cat("est_time"), true_p)
     los, c = los_labels(anchors, a, r, p)
-    e = r - np.linalg.norm(anchors[a] - p, axis=1)
+    e = range_errors(anchors, a, r, p)
     A = anchors.shape[0]
     centre = true_p.mean(axis=0)
     d = centre - anchors
