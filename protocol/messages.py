@@ -113,7 +113,7 @@ _LOG_FIELDS = {
     "true_position": _a("float", ("Ne", 3), "m", "ground truth at est_time (simulation, motion capture)", required=False),
     "true_velocity": _a("float", ("Ne", 3), "m/s", "ground truth at est_time", required=False),
     "true_quaternion": _a("float", ("Ne", 4), "-", "ground truth at est_time", required=False),
-    "range_los": _a("bool", ("Nr",), "-", "line-of-sight truth of each range (simulation)", required=False),
+    "range_los": _a("bool", ("Nr",), "-", "line-of-sight truth of each range (simulation; an import's labels from its ground truth)", required=False),
 }
 
 _THETA_FIELDS = {
