@@ -1,5 +1,5 @@
 """Property-based fuzzing at volume against one `uwb-ibe offboard serve` process while a vehicle
-flies RIBE laps against it (issue "hardening", acceptance): ``--messages`` Hypothesis-generated
+flies RIBE laps against it (the hardening acceptance): ``--messages`` Hypothesis-generated
 messages of every type (tests/fuzzing.py: valid envelopes with mutated bodies, boundary values,
 type confusion), each of which must get exactly one reply of the protocol within 10 s; a
 heartbeat every 20 ms from another process throughout (so the fuzzer's and the vehicle's Python

@@ -1,4 +1,4 @@
-"""Load benchmark: K simulated vehicles against one ``uwb-ibe offboard serve`` (issue "speed and scale").
+"""Load benchmark: K simulated vehicles against one ``uwb-ibe offboard serve``.
 
 Records a few laps of setup A flown at the speed that makes a lap last ``--lap-seconds`` (the
 thesis's 15 s), then, for every K of ``--vehicles`` and every W of ``--workers``, starts a server

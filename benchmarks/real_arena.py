@@ -1,5 +1,5 @@
 """The realistic-arena acceptance figures: base, robust and ribe on A-real and B-real, 3 seeds ×
-30 laps (sim/scenarios, issue "real flights"). Runs that are missing under ``--runs`` are flown
+30 laps (sim/scenarios). Runs that are missing under ``--runs`` are flown
 first (``uwb_ibe.compare.run_one``, one process per ``--workers``), then it prints, per setup:
 
 * MAE ξ over laps 10–30 against base (pooled over the seeds, and per seed);

@@ -50,8 +50,7 @@ class EstimatorConfig:
     barometer's offset is expected to wander (a random walk); the vehicle uses it to judge how
     well its own offset still holds (``onboard.runner.VehicleRunner.apply_update``). Default
     0.01 m/√s (~8 cm a minute, the simulator's default drift): with 0 a vehicle that once took a
-    server's offset would trust it forever and stop following the barometer's real drift
-    (measured on a 10-lap A-real replay: laps 7–10 median error 0.19–0.31 m against 0.10–0.16 m).
+    server's offset would trust it forever and stop following the barometer's real drift.
     gyro_bias_std: rad/s, the prior std of the gyroscope-bias state on each axis (its initial
     estimate is 0). gyro_bias_walk: rad/s/√s, the random walk of that bias. Both 0 (the
     default): no such state, the thesis's nine-state filter; either above 0 adds it.

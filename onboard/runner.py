@@ -332,8 +332,8 @@ class VehicleRunner:
         if self.realtime:
             # real-time hygiene: everything alive now (modules, the scenario, the server's test
             # scaffolding...) moves to the collector's permanent generation, so a full collection
-            # during the flight traverses only the flight's own objects (measured: 35–40 ms pauses
-            # of the 200 Hz loop otherwise)
+            # during the flight traverses only the flight's own objects, not the tens-of-ms pause
+            # of a full collection in a 5 ms period
             gc.freeze()
         try:
             return self._run(source, laps, on_lap, on_lap_log, result)

@@ -107,7 +107,7 @@ def _load(path, secret: bool):
 
 class _AuthLog:
     """The log pyzmq's authenticator writes to, with its refusals raised from debug to one
-    warning per client key (the server used to log nothing when a vehicle's key was refused)."""
+    warning per client key, so that a refused vehicle is visible in the server's log."""
 
     def __init__(self, logger):
         self.logger = logger
@@ -138,8 +138,8 @@ def server_curve(directory, context=None):
     (authenticator, (server_public, server_secret)) for ``ServerTransport(curve=...)``.
 
     CurveKeyError if the server secret is unreadable or readable by others, or if any ``.key``
-    file in authorized/ is not a public key (one bad file used to leave a server that said
-    ``listening`` and accepted nobody), or if authorized/ holds none."""
+    file in authorized/ is not a public key (a server that says ``listening`` must accept the
+    keys it was given), or if authorized/ holds none."""
     import logging
     from pathlib import Path
 

@@ -1,4 +1,4 @@
-"""The command line against what a user may type (issue "hardening", items 13, 14, 18): every
+"""The command line against what a user may type: every
 mistake is one line and a non-zero exit before anything runs, never a traceback, and outputs
 are checked before the work that would fill them."""
 import json
@@ -9,7 +9,7 @@ import pytest
 from tests.util import EXE
 
 
-# ---------------------------------------------------------------- issue "hardening", items 14 and 18
+# ---------------------------------------------------------------- laps given to replay, options
 @pytest.fixture(scope="module")
 def two_flights(tmp_path_factory):
     """The lap files of two short flights (3 and 2 laps), read only by the tests."""
@@ -25,9 +25,9 @@ def two_flights(tmp_path_factory):
 
 
 def test_replay_refuses_mixed_duplicated_or_corrupt_laps_before_writing_anything(tmp_path, two_flights):
-    """Laps of two flights mixed used to be reported `updated` 5 times with 2 never processed;
-    a file given twice was `updated` twice; a corrupt 3rd lap aborted without laps 1–2's
-    diagnostics. Now each is one line, exit 1, and nothing is written."""
+    """Laps of two flights mixed, a file given twice, a corrupt 3rd lap: each is one line,
+    exit 1, and nothing is written (no lap reported `updated` that was never processed, no
+    diagnostics of laps 1–2 lost)."""
     a, b = two_flights
     cases = {
         "mixed": ([*sorted(a.glob("lap_*.msgpack")), *sorted(b.glob("lap_*.msgpack"))], "both hold lap 1"),
@@ -93,7 +93,7 @@ def test_replay_refuses_a_bad_csv_hello_with_one_line(tmp_path, two_flights, row
     (["import", "csv", ".", "--out", "x", "--airborne-above", "nan"], "not a finite number"),
 ])
 def test_a_mistyped_option_is_one_line_before_anything_runs(tmp_path, args, needle):
-    """Item 18: each of these used to end in a traceback (or, for the port, bind another one)."""
+    """Each of these is one line, not a traceback (and the port is not silently another one)."""
     from click.testing import CliRunner
 
     from uwb_ibe.cli import main
@@ -120,7 +120,7 @@ def test_results_page_only_needs_runs(tmp_path):
     ["keys", "generate", "{bad}"],
 ])
 def test_an_output_that_cannot_be_made_is_refused_before_the_work(tmp_path, command):
-    """Item 13: an --out under a regular file used to be found after the whole flight."""
+    """An --out under a regular file is refused before the flight, not found after it."""
     from click.testing import CliRunner
 
     from uwb_ibe.cli import main
@@ -133,7 +133,7 @@ def test_an_output_that_cannot_be_made_is_refused_before_the_work(tmp_path, comm
 
 
 def test_save_logs_refuses_an_old_flights_directory(tmp_path, two_flights):
-    """Item 14: --save-logs into an old flight's directory left its stale laps beside the new."""
+    """--save-logs into an old flight's directory is refused: its stale laps would sit beside the new."""
     from click.testing import CliRunner
 
     from uwb_ibe.cli import main

@@ -107,7 +107,7 @@ def test_public_bind_without_curve_warns(tmp_path):
         proc.wait(timeout=10)
 
 
-# ---------------------------------------------------------------- issue "hardening", item 16
+# ---------------------------------------------------------------- keys and their files
 def test_keys_generate_refuses_a_directory_that_holds_keys(tmp_path):
     keys = tmp_path / "keys"
     first = subprocess.run([EXE, "keys", "generate", str(keys)], capture_output=True, text=True, timeout=60)
@@ -140,8 +140,8 @@ def test_key_files_get_their_modes_whatever_the_umask(tmp_path):
     (lambda k: (k / "authorized" / "vehicle.key").unlink(), "holds no vehicle public key"),
 ])
 def test_the_server_refuses_unusable_keys_at_start(tmp_path, spoil, needle):
-    """One junk .key used to leave a server that said `listening` and accepted nobody; a 0644
-    server secret was taken silently."""
+    """One junk .key must not leave a server that says `listening` and accepts nobody; a 0644
+    server secret is refused, not taken silently."""
     keys = tmp_path / "keys"
     generate_keys(keys)
     spoil(keys)
@@ -173,7 +173,7 @@ def test_a_refused_key_is_said_on_both_sides(tmp_path):
 
 
 def test_under_curve_a_session_belongs_to_the_key_that_opened_it(tmp_path):
-    """Item 8: any holder of an accepted key could use another vehicle's session. Two accepted
+    """No holder of an accepted key can use another vehicle's session. Two accepted
     keys; the second, with the first's vehicle id and token, gets no_session."""
     import threading
 

@@ -51,8 +51,8 @@ def test_same_seed_same_flight_and_other_seed_differs(setup_a):
 
 
 def test_oracle_beats_base(setup_a):
-    """The true bias profile in the estimator must cut the position error (the issue asks 40 %
-    over the whole run; two laps of one seed must already show most of it)."""
+    """The true bias profile in the estimator must cut the position error (40 % over the whole
+    run is the requirement; two laps of one seed must already show most of it)."""
     base = fly(setup_a, "base", 2, seed=5).iterations[1]
     oracle = fly(setup_a, "oracle", 2, seed=5).iterations[1]
     assert oracle["mae_p"] < 0.6 * base["mae_p"]

@@ -1,5 +1,5 @@
 """Property-based fuzzing (Hypothesis) of every message type against a running server with a
-vehicle flying, and of the vehicle against replies it cannot use (issue "hardening"): every
+vehicle flying, and of the vehicle against replies it cannot use: every
 frame gets exactly one reply of the protocol, heartbeats stay answered within a bound while laps
 are solved, the server's memory stays bounded, and the flight is unchanged; a vehicle fed
 mutated welcomes and updates always completes its flight. benchmarks/fuzz_server.py runs the

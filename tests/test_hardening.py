@@ -1,5 +1,4 @@
-"""Laps the protocol allows that used to crash the pipeline as `internal` (issue "hardening",
-item 9): a stream out of time order is sorted (the result equals the sorted lap's bit for bit),
+"""Laps the protocol allows that the pipeline must take, not answer as `internal`: a stream out of time order is sorted (the result equals the sorted lap's bit for bit),
 a lap without IMU or barometer samples is kept with its reason."""
 import numpy as np
 import pytest
@@ -58,8 +57,8 @@ def test_a_lap_without_a_stream_the_map_needs_is_kept_with_the_reason(lap, frame
 
 # ---------------------------------------------------------------- items 19 and 20
 def test_unknown_envelope_keys_of_mixed_types_are_bad_envelope():
-    """msgpack allows bytes and str keys side by side; sorting them for the reason used to raise
-    TypeError, answered `internal`."""
+    """msgpack allows bytes and str keys side by side; naming them in the reason must not sort
+    them (a TypeError, answered `internal`)."""
     from protocol.codec import decode, encode
     from protocol.messages import ProtocolError, validate
     from tests.protocol_examples import examples

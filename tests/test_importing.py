@@ -75,8 +75,8 @@ def _assert_replays_like_own(directory, own_replays, cut: str):
     """The replays of an import against those of the flight's own --save-logs.
 
     cut "lap-times" (laps cut at the flight's own lap ends): base and ribe, every lap's MAE p
-    within 10 % (issue 11; measured within 0.0 % and 0.3 %; other seeds' ribe within 7 %: the
-    import counts n_prior_samples on the lap, 108 against the simulator's nominal 102).
+    within 10 % (the import counts n_prior_samples on the lap, which can differ a little from the
+    simulator's nominal count).
 
     cut "gate" (laps cut where the truth passes the start): base every lap within 10 %; ribe lap 1
     (before any θ) within 10 %, and over laps 2– it learns on the import as on the own logs (mean

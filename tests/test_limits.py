@@ -1,6 +1,6 @@
 """The protocol's limits (protocol/limits.py, protocol/README.md §4 "Limits"): every bound
 refused with bad_field naming the field, at the bound accepted, and refused before the server
-allocates anything that grows with the value (issue "hardening", item 5 and item 10)."""
+allocates anything that grows with the value."""
 import tracemalloc
 
 import numpy as np
@@ -130,7 +130,7 @@ def test_a_lap_with_too_many_map_knots_is_refused_before_solving():
 
 def test_an_implausible_jump_of_the_lap_index_is_refused():
     """A session that has learned lap 1 takes lap 1 + MAX_ITERATION_JUMP and refuses one more
-    (a lap index of 1e9 used to make every later θ stale)."""
+    (a lap index of 1e9 would make every later θ stale)."""
     srv = OffboardServer("tcp://127.0.0.1:*")
     try:
         hello = _hello(framework="mc", tuning={"n_prior_samples": 10})

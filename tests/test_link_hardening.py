@@ -1,4 +1,4 @@
-"""The vehicle's link against a server that refuses (issue "hardening", items 4, 7 and 9): a
+"""The vehicle's link against a server that refuses: a
 new flight with the same vehicle id gets a new session; a refused re-hello mid-flight and laps
 the server fails are degraded laps, never a lost flight; a lap refused as it is goes once, one
 that failed is re-sent with a backoff."""
@@ -53,8 +53,8 @@ def serving():
 
 
 def test_a_second_flight_with_the_same_id_gets_a_new_session(serving):
-    """Item 4: the second flight used to resume the first's session: its laps 1–2 were taken as
-    re-sends (never learned, each waiting the full timeout) and lap 1 flew with the old θ."""
+    """The second flight does not resume the first's session: there its laps 1–2 would be taken
+    as re-sends (never learned, each waiting the full timeout) and lap 1 would fly the old θ."""
     srv = serving()
     sc = load_scenario("A")
     first = LinkClient(srv.endpoint, "same-id", hello_body(sc, "mc"), timeout_s=20.0)
@@ -71,8 +71,8 @@ def test_a_second_flight_with_the_same_id_gets_a_new_session(serving):
 
 
 def test_a_busy_re_hello_mid_flight_is_a_degraded_lap_not_a_lost_flight(serving, caplog):
-    """Item 7: the server forgets the session after lap 1 and is full when the vehicle says hello
-    again; the flight used to end with ConnectionRefusedError and no metrics."""
+    """The server forgets the session after lap 1 and is full when the vehicle says hello
+    again; the flight goes on (no ConnectionRefusedError) and writes its metrics."""
     state = {"hellos": 0}
 
     def script(msg):
@@ -100,8 +100,8 @@ def test_a_busy_re_hello_mid_flight_is_a_degraded_lap_not_a_lost_flight(serving,
 
 @pytest.mark.parametrize("code, most", [("bad_field", 1), ("internal", 4)])
 def test_a_refused_lap_is_not_re_sent_in_a_tight_loop(serving, code, most):
-    """Item 9: a lap the server failed was re-sent every ~50 ms (155 internal errors in 16 s).
-    Now a lap refused as it is (bad_field) goes once; busy/internal back off 0.5, 1, 2 … s."""
+    """A lap refused as it is (bad_field) goes once; busy/internal back off 0.5, 1, 2 … s, never
+    a re-send every few tens of ms."""
     srv = serving(script=lambda msg: (code, "refused for the test") if msg["type"] == "iteration_log" else None)
     sc = load_scenario("A")
     link = LinkClient(srv.endpoint, "refused", hello_body(sc, "mc"), timeout_s=3.0, resend_s=0.3)
@@ -113,8 +113,8 @@ def test_a_refused_lap_is_not_re_sent_in_a_tight_loop(serving, code, most):
 
 
 def test_a_hello_refused_at_the_start_flies_on_and_writes_every_lap(serving, tmp_path):
-    """A server that refuses the flight's first hello (unsupported here): the flight used to end
-    with one line and no metrics; now it flies without θ, its laps degraded, metrics written."""
+    """A server that refuses the flight's first hello (unsupported here): the flight flies
+    without θ, its laps degraded, and writes its metrics."""
     import json
 
     from click.testing import CliRunner

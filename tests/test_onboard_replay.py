@@ -38,7 +38,7 @@ def test_replaying_base_reproduces_the_flight(recording):
 
 
 def test_ribe_replay_beats_base_on_the_recording(recording):
-    """The acceptance of issue 11 on a recorded A-real flight: laps 3–10 median position error of
+    """On a recorded A-real flight: laps 3–10 median position error of
     the ribe replay below the base replay's."""
     d, _ = recording
     medians = {fw: np.median([r["median_p"] for r in replay_flight(d, fw)["iterations"][2:10]]) for fw in ("base", "ribe")}

@@ -80,9 +80,9 @@ def _state_blob(**changes):
     (_state_blob(token="other"), "holds the state of session 'other'"),
 ])
 def test_a_bad_stored_session_is_refused_at_start(tmp_path, blob, needle):
-    """Issue "hardening" item 15: a stored session is checked field by field (an iteration of
-    -5, a NaN barometer offset or a last_update of "garbage" used to load and then make the
-    welcome protocol-invalid); the server and the CLI refuse it with one line."""
+    """A stored session is checked field by field (an iteration of -5, a NaN barometer offset or
+    a last_update of "garbage" would load and then make the welcome protocol-invalid); the server
+    and the CLI refuse it with one line."""
     _write_row(tmp_path, "t", blob)
     with pytest.raises(StateError, match=needle):
         OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path)
@@ -100,8 +100,8 @@ def test_an_earlier_versions_state_files_are_refused_with_one_line(tmp_path):
 
 
 def test_two_servers_on_one_state_dir(tmp_path):
-    """Issue "hardening" item 6: the second server is refused at start (both used to start and
-    overwrite each other's sessions); once the first is gone the directory is free again."""
+    """The second server is refused at start (two would overwrite each other's sessions); once
+    the first is gone the directory is free again."""
     first = start_server("--bind", "tcp://127.0.0.1:*", "--state-dir", tmp_path)
     try:
         assert first.endpoint is not None
@@ -115,7 +115,7 @@ def test_two_servers_on_one_state_dir(tmp_path):
 
 
 def test_a_state_dir_that_cannot_be_made_is_refused_at_start(tmp_path):
-    """Item 15: an uncreatable --state-dir used to be accepted, then every lap failed."""
+    """An uncreatable --state-dir is refused at start, not found when the first lap fails."""
     (tmp_path / "file").write_text("not a directory")
     res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--state-dir",
                           str(tmp_path / "file" / "state")], capture_output=True, text=True, timeout=60)
@@ -123,9 +123,9 @@ def test_a_state_dir_that_cannot_be_made_is_refused_at_start(tmp_path):
 
 
 def test_only_sessions_that_learned_are_stored_and_idle_ones_expire(tmp_path):
-    """Item 11: a hello alone, or laps that were all kept, store nothing (squatted sessions used to
-    be persisted, so after a restart new vehicles got busy); a session idle past the expiry is
-    forgotten, in memory and on disk."""
+    """A hello alone, or laps that were all kept, store nothing (squatted sessions, persisted,
+    would make the server busy for new vehicles after a restart); a session idle past the expiry
+    is forgotten, in memory and on disk."""
     from protocol.messages import make_message
     from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
@@ -211,7 +211,7 @@ def test_two_kills_during_a_ribe_flight_change_nothing(tmp_path):
 
 def test_ids_that_differ_only_outside_the_safe_characters_never_share_stored_state(tmp_path):
     """fleet/a, fleet_a, fleet a, drone-α, drone-β, Drone and drone: one stored session each,
-    each loads back as itself (issue "hardening" item 2; sessions are rows keyed by token)."""
+    each loads back as itself (sessions are rows keyed by token)."""
     hello = hello_body(load_scenario("A"), "mc")
     ids = ["fleet/a", "fleet_a", "fleet a", "drone-α", "drone-β", "Drone", "drone"]
     store = SessionStore(tmp_path)

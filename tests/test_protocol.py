@@ -301,7 +301,7 @@ def test_hello_again_resumes_the_session(server):
 
 
 def test_a_lap_needs_its_sessions_token(server):
-    """Issue "hardening" item 8: a lap under another vehicle's id, or with a wrong token, is
+    """A lap under another vehicle's id, or with a wrong token, is
     no_session and changes nothing (any peer could reset or freeze another vehicle's session)."""
     victim, spoofer = _raw_client(server.endpoint), _raw_client(server.endpoint)
     token = _ask(victim, _hello("victim"))["body"]["session"]

@@ -276,7 +276,7 @@ MALFORMED = {
                          "vehicle.start_offset must be a list of 3 numbers"),
     "obstacle name not string": (_replace('name = "box"', "name = 7"), "obstacles[0].name must be a string"),
     "overflowing float": (_replace("drag = 0.1", "drag = 1e400"), "vehicle.drag must be a finite number"),
-    # values that validated but broke the flight (issue "hardening", item 12)
+    # values of the right type that would break the flight
     "zero uwb noise": (_replace("uwb_noise = 0.05", "uwb_noise = 0"), "sensors.uwb_noise must be at least 0.0001 m"),
     "zero baro noise": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nbaro_noise = 0"),
                         "sensors.baro_noise must be at least"),

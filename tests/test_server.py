@@ -43,7 +43,7 @@ def _learn_one_lap(srv, vehicle, token):
 
 def test_same_hello_resumes_changed_geometry_starts_a_new_session(server):
     """A hello that resumes its session with another framework, geometry, parametrization or
-    tuning gets a new session (issue "hardening" item 10: a changed tuning used to be ignored)."""
+    tuning gets a new session (a changed tuning is never ignored)."""
     welcome = _ask(server, _hello("v"))["body"]
     assert welcome["iteration"] == 0
     _learn_one_lap(server, "v", welcome["session"])
@@ -81,8 +81,8 @@ def test_busy_when_full_but_known_vehicles_still_served(server):
 
 
 def test_the_error_reply_never_carries_an_invalid_vehicle_id(server):
-    """Issue "hardening" item 17: a request with an empty or over-long vehicle id used to get an
-    error reply with that id copied in, which the vehicle's own validation then refused."""
+    """A request with an empty or over-long vehicle id gets an error reply without that id
+    copied in, which the vehicle's own validation would refuse."""
     for vehicle in ("", "x" * 129):
         reply = _ask(server, encode(make_message("hello", vehicle, 1, {})))
         assert reply["body"]["code"] == "bad_envelope" and reply["vehicle"] == "?"

@@ -215,7 +215,7 @@ def test_profiles_hold_the_documented_values():
     assert thesis == {"accel_std": c.accel_noise, "gyro_std": c.gyro_noise, "uwb_std": c.uwb_noise,
                       "baro_std": c.baro_noise}
     small = _tuning_overrides(PROFILES / "small-quadcopter.toml", ())
-    assert (small["accel_std"], small["gyro_std"]) == (0.5, 0.05)  # issue 11's real Crazyflie-class flight
+    assert (small["accel_std"], small["gyro_std"]) == (0.5, 0.05)  # a real Crazyflie-class flight's calibration
     readme = (PROFILES / "README.md").read_text(encoding="utf-8")
     for f in _profiles():
         assert f"`{f.name}`" in readme
