@@ -12,6 +12,7 @@ from uwb_ibe.flight import fly
 from uwb_ibe.observability import analyse, lap_model, rank_candidates, read_candidates, validate_theta_spread
 
 
+@pytest.mark.slow
 def test_cli_writes_tables_plots_and_a_ranking(tmp_path):
     cand = tmp_path / "candidates.txt"
     cand.write_text("# two ideas\nadd 0 0 2.5\nmove 1 4 4 0.3   # anchor 1 to the middle\n")
@@ -53,6 +54,7 @@ def test_move_out_of_range_is_refused():
 
 
 @pytest.mark.parametrize("setup", ["A", "B"])
+@pytest.mark.slow
 def test_ribe_theta_spread_over_seeds_is_the_predicted_one(setup):
     """θ after one lap of RIBE, 6 seeds: per anchor, the empirical std over seeds (median over the
     knots) within a factor of 2 of the std predicted from the lap MAP's Fisher information and

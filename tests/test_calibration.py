@@ -94,6 +94,7 @@ def test_flight_statistics_recover_known_sensor_errors():
     assert flight_statistics(white, anchors)["accel_noise_rho"] == pytest.approx(0.0, abs=0.03)
 
 
+@pytest.mark.slow
 def test_constant_truth_is_each_anchors_mean_and_excess_variance():
     sc = load_scenario("A")
     anchors = sc.anchor_positions
@@ -110,6 +111,7 @@ def test_constant_truth_is_each_anchors_mean_and_excess_variance():
 
 
 @pytest.mark.parametrize("setup", ["A-real", "B-real"])
+@pytest.mark.slow
 def test_shipped_realistic_scenarios_fall_inside_the_real_arena(setup):
     """The acceptance of the calibration: every row of the table inside its band (seed 0)."""
     report = calibrate(load_scenario(setup), laps=20, seed=0)

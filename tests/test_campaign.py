@@ -22,6 +22,7 @@ def _deterministic(doc):
             "iterations": rows, "offboard": offboard}
 
 
+@pytest.mark.slow
 def test_a_campaign_on_two_local_workers_equals_the_serial_runs(tmp_path):
     arrived = []
     docs = run_many("A", ["base", "mc"], [0, 1], 2, out=tmp_path, workers=2,
@@ -55,6 +56,7 @@ def test_a_failing_job_is_one_error_naming_it_and_the_results_before_it_stay():
     assert got[5] == 25 and got[6] == 36 and 3 not in got
 
 
+@pytest.mark.slow
 def test_an_unreachable_scheduler_is_one_line(tmp_path):
     from tests.util import free_port
 

@@ -126,6 +126,7 @@ def _scipy_reference(lap, n_sub, p_init, vel, n_rel=5):
 
 
 @pytest.mark.parametrize("motion", [False, True])
+@pytest.mark.slow
 def test_every_combination_matches_scipy(motion):
     lap = _lap(3)
     keep = ~((lap["tb"] > 3.0) & (lap["tb"] < 3.2))   # a gap: subsequences without barometer

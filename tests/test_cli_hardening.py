@@ -24,6 +24,7 @@ def two_flights(tmp_path_factory):
     return a, b
 
 
+@pytest.mark.slow
 def test_replay_refuses_mixed_duplicated_or_corrupt_laps_before_writing_anything(tmp_path, two_flights):
     """Laps of two flights mixed, a file given twice, a corrupt 3rd lap: each is one line,
     exit 1, and nothing is written (no lap reported `updated` that was never processed, no
@@ -47,6 +48,7 @@ def test_replay_refuses_mixed_duplicated_or_corrupt_laps_before_writing_anything
         assert not out.exists() or not any(out.iterdir()), name
 
 
+@pytest.mark.slow
 def test_replay_takes_laps_in_lap_order_and_writes_as_it_goes(tmp_path, two_flights):
     from offboard.replay import replay
     from protocol.logfiles import read_message

@@ -74,6 +74,7 @@ def test_only_accepted_keys_get_replies(tmp_path):
         proc.wait(timeout=10)
 
 
+@pytest.mark.slow
 def test_vehicle_with_wrong_server_key_gets_nothing(tmp_path):
     keys, other = tmp_path / "k", tmp_path / "o"
     generate_keys(keys)
@@ -97,6 +98,7 @@ def test_missing_key_files_are_a_clear_error(tmp_path):
     assert res.returncode != 0 and "server.key_secret" in res.stderr and "Traceback" not in res.stderr
 
 
+@pytest.mark.slow
 def test_public_bind_without_curve_warns(tmp_path):
     proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", "tcp://0.0.0.0:*"], stderr=subprocess.PIPE, text=True)
     try:

@@ -315,6 +315,7 @@ def test_services_share_a_private_network_and_publish_no_port(compose, services)
         assert svc.get("network_mode") is None
 
 
+@pytest.mark.slow
 def test_healthcheck_probe_tells_a_listening_server_from_none(services):
     """Runs the compose file's health check here, against a real `uwb-ibe offboard serve`."""
     test = services["offboard"]["healthcheck"]["test"]

@@ -115,6 +115,7 @@ def pwl_reference(theta, length, eta):
 @pytest.mark.parametrize("n", [3, 6, 9])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("with_bias", [False, True])
+@pytest.mark.slow
 def test_ukf_matches_brute_force(n, seed, with_bias):
     rng = np.random.default_rng(100 + seed)
     P = random_spd(rng, STDS9[:n])
@@ -486,6 +487,7 @@ def test_a_range_update_corrects_the_gyro_bias_through_its_correlation(path):
     np.testing.assert_allclose(est.P, P0 - np.outer(K, K) * P_y, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_process_noise_matches_monte_carlo_of_averaged_imu_noise(path):
     """Q of one step against Monte Carlo: 5 iid IMU samples N(0, σ²) per axis averaged, pushed
     through the step; the resulting error-state covariance (e.g. var δv = σ²/5 · dt²)."""

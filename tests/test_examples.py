@@ -23,11 +23,13 @@ def test_every_example_is_listed_and_tested():
     assert all(f"`{s}`" in readme for s in scripts)
 
 
+@pytest.mark.slow
 def test_fly_simulator(tmp_path):
     out = _run("fly_simulator.py", "--laps", "1", cwd=tmp_path)
     assert "lap 1:" in out and "MAE ξ" in out
 
 
+@pytest.mark.slow
 def test_replay_offboard(tmp_path):
     out = _run("replay_offboard.py", "--laps", "1", "--framework", "mc", "--out", "r", cwd=tmp_path)
     assert "lap 1: updated" in out

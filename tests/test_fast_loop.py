@@ -37,6 +37,7 @@ def _assert_same_flight(a, b):
 @pytest.mark.parametrize("setup, framework, laps", [("A", "base", 2), ("A", "oracle", 1), ("A", "truth", 1),
                                                    ("A", "sbe", 1), ("A", "sbe-const-md", 1), ("A-real", "base", 2),
                                                    ("B-real", "oracle", 1), ("A-real", "sbe-3", 1)])
+@pytest.mark.slow
 def test_the_compiled_flight_is_the_python_flight_bit_for_bit(monkeypatch, setup, framework, laps):
     """A-real and B-real: the realistic error models (their own generators, drawn in the same
     order), the barometer zeroed in Python periods first."""
@@ -48,6 +49,7 @@ def test_the_compiled_flight_is_the_python_flight_bit_for_bit(monkeypatch, setup
 
 
 @pytest.mark.parametrize("framework, mode", [("base", "match"), ("sbe", "mismatch")])
+@pytest.mark.slow
 def test_the_thesis_profiles_fly_compiled_bit_for_bit(monkeypatch, framework, mode):
     """The ``match``/``mismatch`` simulations (the SBE's Fig. 4-2): the fitted profile at the
     true η, tracked from range to range, in the compiled loop as in the Python periods."""
@@ -58,6 +60,7 @@ def test_the_thesis_profiles_fly_compiled_bit_for_bit(monkeypatch, framework, mo
     _assert_same_flight(reference, compiled)
 
 
+@pytest.mark.slow
 def test_the_along_path_terms_are_the_profile_and_the_interpolated_field():
     """``sim.bias_field.along_path_terms`` (compiled) against numpy: the parametrization's
     ``evaluate``, ``np.interp`` of the field's std and its LOS sample."""
@@ -77,6 +80,7 @@ def test_the_along_path_terms_are_the_profile_and_the_interpolated_field():
                 assert los == bool(prof.los[a][int(e / path.length * prof.eta.size) % prof.eta.size])
 
 
+@pytest.mark.slow
 def test_python_and_compiled_periods_alternate_without_a_trace(monkeypatch):
     """Blocks of 1–37 compiled periods between Python periods: the state each leaves in the
     objects is the state the other starts from."""

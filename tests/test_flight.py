@@ -50,6 +50,7 @@ def test_same_seed_same_flight_and_other_seed_differs(setup_a):
     assert a[0]["mae_p"] != c[0]["mae_p"]
 
 
+@pytest.mark.slow
 def test_oracle_beats_base(setup_a):
     """The true bias profile in the estimator must cut the position error (40 % over the whole
     run is the requirement; two laps of one seed must already show most of it)."""
@@ -128,6 +129,7 @@ def _steady_tilt_error(log) -> float:
     return float(np.linalg.norm((ze - zt).mean(0)))
 
 
+@pytest.mark.slow
 def test_the_gyro_bias_state_finds_the_simulators_bias_and_levels_the_estimate(monkeypatch):
     """B-real (a gyroscope turn-on bias of 0.003 rad/s std per axis and a random walk), base, 3
     seeds × 5 laps: the estimator's gyro bias at the end against the simulator's at that moment

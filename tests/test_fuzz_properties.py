@@ -156,6 +156,7 @@ class MutatingServer(threading.Thread):
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.slow
 def test_the_vehicle_always_completes_its_flight_on_mutated_replies(tmp_path, mode):
     """≥ 10,000 mutated welcomes and updates: the flight ends with every lap and its
     metrics.json (realtime at the sim's pace: fewer laps, the same replies)."""

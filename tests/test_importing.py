@@ -136,6 +136,7 @@ def _import(sc, d, out, *extra, cut="gate"):
                                      "--start-position", start, *_noise_settings(sc), *extra])
 
 
+@pytest.mark.slow
 def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, own_replays, tmp_path):
     """Imported (its own waypoints, start and noise model given; cut at the gate, and at the
     flight's own lap times) and replayed with base and with ribe, the flight replays as its
@@ -241,6 +242,7 @@ def test_usdlog_encoder_and_decoder_agree():
         assert ev["estBarometer"]["baro.asl"][0] == 190.5
 
 
+@pytest.mark.slow
 def test_a_crazyflie_flight_imports_and_replays_like_its_own_logs(csv_flight, own_replays, tmp_path):
     """A simulated A-real flight written by our encoder (two files), imported (cut at the gate,
     and at the flight's own lap times) and replayed with base and ribe as the flight's own
@@ -350,6 +352,7 @@ def _position_error(directory) -> float:
     return float(np.median([r["median_p"] for r in run["iterations"]]))
 
 
+@pytest.mark.slow
 def test_a_flight_with_real_sensors_imports_and_replays(csv_flight, tmp_path):
     """A flight as real Crazyflie logs are (``_real_sensor_csv``): the flow deck's absolute height
     is the height channel with offset 0 (the lap logs' baro_offset, the hello's

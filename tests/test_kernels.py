@@ -259,6 +259,22 @@ METRICS_RTOL = 1e-7
 #: kernels it is the golden to 1e-13. The golden flights run with the generic x86-64 kernels.
 _GOLDEN_ENV = {"OPENBLAS_CORETYPE": "Prescott"}
 
+
+def _golden_pin_applies() -> str:
+    """"" where ``_GOLDEN_ENV`` selects the kernels the golden numbers were made with (numpy on an
+    OpenBLAS built with DYNAMIC_ARCH, on x86-64), else why it does not: another BLAS, or OpenBLAS
+    for one CPU, ignores OPENBLAS_CORETYPE and sums in its own order."""
+    import platform
+
+    blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+    if "openblas" not in str(blas.get("name", "")).lower():
+        return f"numpy's BLAS is {blas.get('name')!r}, not OpenBLAS: OPENBLAS_CORETYPE does not apply"
+    if "DYNAMIC_ARCH" not in str(blas.get("openblas configuration", "")):
+        return "numpy's OpenBLAS is built for one CPU (no DYNAMIC_ARCH): OPENBLAS_CORETYPE does not apply"
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return f"the golden kernels are x86-64's (Prescott), this machine is {platform.machine()}"
+    return ""
+
 _FLY_GOLDEN = """
 import json, sys
 from sim.scenario import load_scenario
@@ -272,6 +288,8 @@ print(json.dumps({key: fly(sc, key.split("/")[1], len(golden[key]), 0,
 """
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(bool(_golden_pin_applies()), reason=_golden_pin_applies() or "the pin applies")
 def test_every_local_framework_flies_the_laps_it_flew_before_compilation():
     """One lap of every framework that flies without a server, on A, A-real and B (seed 0),
     against the metrics the uncompiled code (commit b8089ed, before the kernels) gave: the

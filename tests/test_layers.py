@@ -35,6 +35,7 @@ def test_the_import_finder_sees_imports_inside_functions():
 
 
 @pytest.mark.parametrize("package", sorted(ALLOWED))
+@pytest.mark.slow
 def test_package_imports_only_what_its_layer_allows(package):
     files = sorted((ROOT / package).rglob("*.py"))
     assert files

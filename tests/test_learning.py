@@ -233,6 +233,7 @@ def test_an_offset_the_lap_does_not_determine_is_not_learned():
                                   [-0.2, -0.3, -0.25, -0.25])
 
 
+@pytest.mark.slow
 def test_a_stale_offset_does_not_lock_an_anchor_out_where_offsets_share_a_delay(monkeypatch):
     """C-real seed 0 (a small loop in a large anchor box, offsets a common delay of −0.28 m plus a
     few cm), an 8-lap base flight's laps given to a ribe session: the first lap identifies

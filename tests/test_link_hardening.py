@@ -70,6 +70,7 @@ def test_a_second_flight_with_the_same_id_gets_a_new_session(serving):
     assert srv.sessions[second.token].iteration == 2 and srv.sessions[first.token].iteration == 2
 
 
+@pytest.mark.slow
 def test_a_busy_re_hello_mid_flight_is_a_degraded_lap_not_a_lost_flight(serving, caplog):
     """The server forgets the session after lap 1 and is full when the vehicle says hello
     again; the flight goes on (no ConnectionRefusedError) and writes its metrics."""
@@ -99,6 +100,7 @@ def test_a_busy_re_hello_mid_flight_is_a_degraded_lap_not_a_lost_flight(serving,
 
 
 @pytest.mark.parametrize("code, most", [("bad_field", 1), ("internal", 4)])
+@pytest.mark.slow
 def test_a_refused_lap_is_not_re_sent_in_a_tight_loop(serving, code, most):
     """A lap refused as it is (bad_field) goes once; busy/internal back off 0.5, 1, 2 … s, never
     a re-send every few tens of ms."""

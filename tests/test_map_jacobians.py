@@ -31,6 +31,7 @@ IDS = ["offsets-ls", "offsets-huber-nlos", "trajectories-ls", "trajectories-hube
 
 
 @pytest.mark.parametrize("bias_cp, huber, outliers, hardware", CASES, ids=IDS)
+@pytest.mark.slow
 def test_normal_equations_equal_autodiffs(bias_cp, huber, outliers, hardware):
     asm, x = (_assembler(bias_cp, huber, outliers=outliers) if not hardware else
               near_solution(bias_cp, huber, outliers=outliers, bias_jitter=0.01, hardware_priors=True))

@@ -26,6 +26,7 @@ def no_warnings():
         yield
 
 
+@pytest.mark.slow
 def test_random_segments_match_brute_force(no_warnings):
     rng = np.random.default_rng(12345)
     M, B = 150, 6

@@ -134,6 +134,7 @@ def test_ibe_map_recovers_trajectory_and_bias_from_noise_free_data(bias_control)
     assert abs(result.baro_offset - BARO_OFFSET) < 2e-3
 
 
+@pytest.mark.slow
 def test_ibe_map_spread_over_noise_draws_is_the_cramer_rao_bound(bias_control):
     """With noise (σ as the problem assumes), IBE's MAP estimates over 40 draws spread as the
     Fisher information at the truth predicts: the std of the mean position shift (x, y, z), of

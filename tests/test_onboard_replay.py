@@ -24,6 +24,7 @@ def recording(tmp_path_factory):
     return d, flight
 
 
+@pytest.mark.slow
 def test_replaying_base_reproduces_the_flight(recording):
     """Same sensors, same estimator: every lap's boundaries and range count; the position error of
     lap 1 to 5 mm (the replay starts from the recording's first estimate, one period late, with
@@ -37,6 +38,7 @@ def test_replaying_base_reproduces_the_flight(recording):
                                rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_ribe_replay_beats_base_on_the_recording(recording):
     """On a recorded A-real flight: laps 3–10 median position error of
     the ribe replay below the base replay's."""
@@ -45,6 +47,7 @@ def test_ribe_replay_beats_base_on_the_recording(recording):
     assert medians["ribe"] < medians["base"], medians
 
 
+@pytest.mark.slow
 def test_in_process_and_server_routes_learn_the_same(tmp_path):
     sc = load_scenario("A-real")
     fly(sc, "base", 3, 1, save_logs=tmp_path)
@@ -78,6 +81,7 @@ def test_cli_replay_writes_metrics_and_rejects_what_it_cannot_do(recording, tmp_
     assert oracle.exit_code != 0 and "is not one of" in oracle.output
 
 
+@pytest.mark.slow
 def test_tuning_overrides_reach_the_estimator_and_bad_keys_are_refused(recording, tmp_path):
     """--set accel_std=… replays as a recording whose hello says so, and the gyro-bias keys reach
     the estimator too; unknown or out-of-range keys get one line naming the key."""

@@ -79,6 +79,7 @@ def _state_blob(**changes):
     (_state_blob(hello={"framework": "mc"}), "hello"),
     (_state_blob(token="other"), "holds the state of session 'other'"),
 ])
+@pytest.mark.slow
 def test_a_bad_stored_session_is_refused_at_start(tmp_path, blob, needle):
     """A stored session is checked field by field (an iteration of -5, a NaN barometer offset or
     a last_update of "garbage" would load and then make the welcome protocol-invalid); the server
@@ -91,6 +92,7 @@ def test_a_bad_stored_session_is_refused_at_start(tmp_path, blob, needle):
     assert res.returncode != 0 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
 
 
+@pytest.mark.slow
 def test_an_earlier_versions_state_files_are_refused_with_one_line(tmp_path):
     (tmp_path / "v.state").write_bytes(encode({"format": "uwb-ibe/session-state/1", "protocol_version": 1}))
     res = subprocess.run([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--state-dir", str(tmp_path)],
@@ -99,6 +101,7 @@ def test_an_earlier_versions_state_files_are_refused_with_one_line(tmp_path):
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
+@pytest.mark.slow
 def test_two_servers_on_one_state_dir(tmp_path):
     """The second server is refused at start (two would overwrite each other's sessions); once
     the first is gone the directory is free again."""

@@ -140,6 +140,7 @@ def real_flights(tmp_path_factory):
 
 
 @pytest.mark.realdata
+@pytest.mark.slow
 def test_every_framework_replays_every_real_flight(real_flights):
     for name, rep in real_flights.items():
         for fw, row in rep["frameworks"].items():

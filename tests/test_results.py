@@ -21,6 +21,7 @@ def test_divergence_criterion():
     assert not _diverges(np.full(150, 0.2) + 0.01 * np.sin(laps))   # flat with wiggles
 
 
+@pytest.mark.slow
 def test_claims_follow_the_numbers(tmp_path):
     laps = np.arange(60)
     flat = lambda v: np.full(60, v)
@@ -76,6 +77,7 @@ def test_every_thesis_figure_has_experiments():
     assert all(e.laps >= 30 for e in experiments())
 
 
+@pytest.mark.slow
 def test_results_resume_reuses_only_runs_with_the_same_key(tmp_path, monkeypatch):
     """run_experiments flies what is missing, reuses a finished run with the same experiment key
     (label, setup, framework, laps, variant, tuning) and flies again one with another key (a
@@ -132,6 +134,7 @@ def _a_real_unflyable_after(lap: int, bias_per_m: float = 0.5):
     return (("obstacles", obstacles), ("changes", sc.changes + (ObstacleChange(lap, len(o.names), -park),)))
 
 
+@pytest.mark.slow
 def test_a_run_that_loses_the_vehicle_is_recorded_and_shown_as_lost():
     """robust on A-real, seed 2, with every range 50 % long from lap 4 on (an enclosure moved
     over the arena after lap 3: a flight no estimator survives) loses the vehicle in lap 4:

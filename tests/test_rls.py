@@ -99,6 +99,7 @@ def test_no_forgetting_batch_with_scalar_prior_mean():
 
 @pytest.mark.parametrize("param", _parametrizations(), ids=lambda p: p.kind)
 @pytest.mark.parametrize("lam", [0.9, 0.6])
+@pytest.mark.slow
 def test_forgetting_equals_weighted_batch_solution(param, lam):
     """Unrolling (5-15): Φ(j) = λ̄ʲ Π₀⁻¹ + Σᵢ λ̄^(j−i) HᵢᵀHᵢ,  S(j) = Σᵢ λ̄^(j−i) Hᵢᵀ(eᵢ − Hᵢθ̄),
     i.e. θ(j) minimises λ̄ʲ‖U(θ−θ̄)‖² + Σᵢ λ̄^(j−i)‖eᵢ − Hᵢθ‖²."""
@@ -306,6 +307,7 @@ def test_filter_mean_profile_recovers_known_bias():
     np.testing.assert_array_equal(filt.profiles().theta_var, prof.theta_var)
 
 
+@pytest.mark.slow
 def test_filter_matches_independent_batch_reference():
     """Every lap the filter's mean θ is the weighted batch solution of (5-14) and its variance θ is
     the weighted batch solution of (5-17) on r = (e − Hθ_b̄(j))² of each lap (5-18) (with θ_b̄(j)
@@ -336,6 +338,7 @@ def test_filter_matches_independent_batch_reference():
 # ------------------------------------------------------------------ 5. variance profile recovery
 
 
+@pytest.mark.slow
 def test_filter_variance_profile_recovers_known_variance():
     """errors = b(η) + N(0, σ²(η)), σ = 0.02 m on [0, L/2) and 0.2 m on [L/2, L); 8000 samples per
     lap, 40 laps, λ̄ = 0.9 (the prior has decayed to λ̄⁴⁰ ≈ 1.5 %·N_sub/8000 of one lap: negligible).
@@ -493,6 +496,7 @@ def test_filter_stacked_solve_is_the_per_anchor_update_bit_for_bit(param):
 
 
 @pytest.mark.parametrize("param", _parametrizations(), ids=lambda p: p.kind)
+@pytest.mark.slow
 def test_state_round_trip_continues_identically(param):
     rng = np.random.default_rng(808)
     laps = []

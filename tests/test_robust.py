@@ -362,6 +362,7 @@ def test_lost_estimate_with_one_agreeing_anchor_windowed_recovers_consecutive_ne
     assert err_w < 0.3 * err_c
 
 
+@pytest.mark.slow
 def test_lost_hovering_estimate_windowed_recovers_in_every_direction(path):
     """The same 2 m error with a hover IMU of small noise in seven directions: without a
     recovery the estimate runs away (> 5 m: its velocity is never corrected); the consecutive

@@ -45,6 +45,7 @@ def _same_estimates(original_logs, replayed_logs, atol):
             np.testing.assert_array_equal(b[key], a[key])
 
 
+@pytest.mark.slow
 def test_replaying_recorded_sensors_reproduces_the_onboard_estimates(tmp_path):
     sc = load_scenario("A")
     flown = fly(sc, "base", 2, seed=3, keep_logs=True, save_logs=tmp_path)
@@ -67,6 +68,7 @@ def test_replaying_recorded_sensors_reproduces_the_onboard_estimates(tmp_path):
     assert np.abs(other[0]["est_position"] - flown.logs[0]["est_position"]).max() > 1e-4
 
 
+@pytest.mark.slow
 def test_replay_of_a_learning_flight_with_its_recorded_theta(tmp_path):
     from onboard.link import LinkClient
     from uwb_ibe.compare import local_server

@@ -160,6 +160,7 @@ def run_update(est, a, z):
 @pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("mode,brute", [("augmented", brute_force_augmented), ("marginal", brute_force_marginal)])
 @pytest.mark.parametrize("nb,seed", [(1, 0), (3, 1), (11, 2), (11, 3)])
+@pytest.mark.slow
 def test_range_update_equals_full_state_brute_force(path, mode, brute, nb, seed, compiled, monkeypatch):
     """The compiled update and the numpy reference, each against the brute force."""
     monkeypatch.setattr(SequentialBiasEstimator, "compiled", compiled)
@@ -413,6 +414,7 @@ def test_make_sbe_frameworks(path):
 
 @pytest.mark.parametrize("mode", ["augmented", "marginal"])
 @pytest.mark.parametrize("nb, gate", [(1, None), (1, 3.0), (3, None), (11, None), (11, 2.0)])
+@pytest.mark.slow
 def test_compiled_steps_follow_the_numpy_reference(path, mode, nb, gate):
     """200 steps of predict, barometer and range updates (some gated) from the same random state,
     compiled and numpy (``compiled = False``): the same states to rounding, the same rejections."""

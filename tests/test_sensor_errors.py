@@ -31,6 +31,7 @@ def test_tukey_gh_is_standardised_and_its_moments_match_monte_carlo(g, h):
 
 
 @pytest.mark.parametrize("drop,burst", [(0.1, 1.0), (0.2, 3.0)])
+@pytest.mark.slow
 def test_loss_chain_has_the_stated_share_and_burst_length(drop, burst):
     c = UwbErrorConfig(drop_probability=drop, drop_burst_length=burst)
     err = UwbErrors(c, np.zeros((4, 3)), Obstacles(), np.random.default_rng(1))
@@ -77,6 +78,7 @@ def test_orientation_bias_follows_the_anchor_direction_in_the_body_frame():
     assert err.error(0, p, yaw90, None) == pytest.approx(0.0, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_excess_and_outliers_have_the_stated_sizes():
     c = UwbErrorConfig(los_excess_mean=0.04, outlier_rate=0.02, outlier_scale=0.5, outlier_negative_share=0.25)
     err = UwbErrors(c, np.array([[5.0, 0, 0]]), Obstacles(), np.random.default_rng(3))
@@ -87,6 +89,7 @@ def test_excess_and_outliers_have_the_stated_sizes():
     assert np.median(e[~big]) == pytest.approx(0.04 * math.log(2), rel=0.05)
 
 
+@pytest.mark.slow
 def test_imu_biases_walk_and_low_pass():
     c = ImuErrorConfig(accel_bias_std=0.1, gyro_bias_std=0.01, accel_bias_walk=0.02, lowpass_cutoff=40.0)
     starts = np.array([ImuErrors(c, 1000.0, np.random.default_rng(k)).accel_bias for k in range(3000)])

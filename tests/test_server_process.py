@@ -23,6 +23,7 @@ def _start_server():
     return proc, line.split("listening on ", 1)[1].strip()
 
 
+@pytest.mark.slow
 def test_malformed_frames_then_a_full_flight(tmp_path):
     proc, endpoint = _start_server()
     try:
@@ -58,6 +59,7 @@ def test_fly_mc_without_server_option_is_a_clear_error():
     assert res.returncode != 0 and "--server" in res.stderr and "Traceback" not in res.stderr
 
 
+@pytest.mark.slow
 def test_bind_failure_is_a_clear_error():
     proc, endpoint = _start_server()
     try:
@@ -81,6 +83,7 @@ def _children(pid) -> list:
     return out
 
 
+@pytest.mark.slow
 def test_a_killed_servers_lap_workers_exit():
     """SIGKILL leaves the server no chance to shut its pool down: its lap workers notice their
     parent is gone and exit (before the fix they slept for ever, ~380 MB each)."""

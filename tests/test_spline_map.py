@@ -427,6 +427,7 @@ def test_assembled_range_and_baro_residuals_match_formulas(assembler_near_soluti
     np.testing.assert_allclose(r_bar, (P.baro_altitude - z - x[-1]) / NOISE["baro"], rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_jacobian_matches_central_differences(assembler_near_solution):
     asm, x = assembler_near_solution
     _, J = asm.linearize(torch.as_tensor(x))
@@ -447,6 +448,7 @@ def test_jacobian_matches_central_differences(assembler_near_solution):
     assert asm.o_bar == 7 * K + A * asm.L
 
 
+@pytest.mark.slow
 def test_gradient_matches_cost_differences(assembler_near_solution):
     asm, x = assembler_near_solution
     r, J = asm.linearize(torch.as_tensor(x))

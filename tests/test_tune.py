@@ -75,6 +75,7 @@ def tuned(recording):
     return tune_flight(d, laps=2, start=WRONG_START, max_evals=120)
 
 
+@pytest.mark.slow
 def test_tuned_settings_move_to_the_simulators_noise(recording, tuned):
     """From 5× too large, uwb_std lands within a factor of 1.5 of the simulator's LOS noise and
     accel_std nearer its truth than it started; the settings that started right stay near it."""
@@ -177,6 +178,7 @@ def test_the_written_file_round_trips_through_the_tuning_reader(recording, tuned
     assert [r["median_p"] for r in rows[2:]] == pytest.approx([row["median_p_after"] for row in tuned.later], rel=1e-4)
 
 
+@pytest.mark.slow
 def test_cli_tune_writes_the_file_and_rejects_what_it_cannot_tune(recording, tmp_path):
     d, _ = recording
     out = tmp_path / "sub" / "t.toml"
@@ -223,6 +225,7 @@ def test_profiles_hold_the_documented_values():
             assert f"`{k}`" in readme and f"{v:g}" in readme, (f.name, k)
 
 
+@pytest.mark.slow
 def test_every_profile_is_taken_by_every_framework(recording, tmp_path):
     """Each profile is accepted by onboard replay's tuning check for every framework it replays,
     by the MAP frameworks' tuning class (offboard replay --tuning), and runs on the CLI both ways."""

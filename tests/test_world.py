@@ -334,6 +334,7 @@ def fourier_regressors(eta, n_basis, length):
     ("mismatch", periodic_hat_regressors, 100),
     ("match", fourier_regressors, 11),
 ])
+@pytest.mark.slow
 def test_profile_modes_follow_the_fitted_along_path_profile(scenario_a, path, mode, regressors, n_basis):
     sc = dataclasses.replace(scenario_a, bias_mode=mode, bias_noise=False)
     prof = along_path_profile(sc, path)
