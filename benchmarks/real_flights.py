@@ -88,9 +88,9 @@ def main(argv=None) -> int:
     flights = rf.find_flights(args.flights)
     if not flights:
         ap.error(f"{args.flights}: no flight (a folder with uwb.csv, imu.csv and groundtruth.csv)")
-    from uwb_ibe.cli import _tuning_overrides   # the CLI's reading of --tuning FILE and --set KEY=VALUE
+    from uwb_ibe.tuning_files import tuning_overrides   # as the CLI reads --tuning FILE and --set KEY=VALUE
 
-    tuning = _tuning_overrides(args.tuning, args.settings)
+    tuning = tuning_overrides(args.tuning, args.settings)
     frameworks = tuple(args.frameworks.split(","))
     options = rf.ImportOptions(gate=tuple(float(x) for x in args.gate.split(",")) if args.gate else None,
                                gate_radius=args.gate_radius, airborne_above=args.airborne_above)

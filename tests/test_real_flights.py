@@ -122,10 +122,10 @@ def real_flights(tmp_path_factory):
     """{flight: report} of the three aer1513 flights, imported (gate 1,0,1, radius 0.7, above
     0.3 m: where they take off and start their laps) and replayed with every framework."""
     from onboard.estimator import EstimatorConfig, config_with_tuning
-    from uwb_ibe.cli import _tuning_overrides
+    from uwb_ibe.tuning_files import tuning_overrides
 
     src = _realdata()
-    tuning = _tuning_overrides(PROFILE, ())
+    tuning = tuning_overrides(PROFILE, ())
     work = tmp_path_factory.mktemp("real")
     options = rf.ImportOptions(gate=(1.0, 0.0, 1.0), gate_radius=0.7, airborne_above=0.3)
     reports = {}

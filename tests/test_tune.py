@@ -17,11 +17,12 @@ from protocol.path import ReferencePath
 from protocol.tuning import MapTuning, parse_tuning
 from sim.scenario import parse_scenario
 from sim.sensor_errors import los_noise_std
-from uwb_ibe.cli import _tuning_overrides, main
+from uwb_ibe.cli import main
 from uwb_ibe.flight import fly
 from protocol.tuning import HARDWARE_KEYS, VEHICLE_FILTER_KEYS
 from uwb_ibe.onboard_replay import check_tuning, estimator_config_from_hello, replay_flight
 from uwb_ibe.tune import TUNED_KEYS, RecordedSteps, innovation_likelihood, tune_flight, write_tuning_file
+from uwb_ibe.tuning_files import tuning_overrides
 
 PROFILES = Path(__file__).resolve().parent.parent / "profiles"
 
@@ -166,7 +167,7 @@ def test_the_written_file_round_trips_through_the_tuning_reader(recording, tuned
     write_tuning_file(f, tuned)
     text = f.read_text(encoding="utf-8")
     assert text.startswith("# uwb-ibe tune") and "laps 1–2" in text
-    read = _tuning_overrides(f, ())
+    read = tuning_overrides(f, ())
     assert set(read) == set(TUNED_KEYS)
     for k in TUNED_KEYS:
         assert read[k] == pytest.approx(tuned.after[k], rel=1e-5)
@@ -184,7 +185,7 @@ def test_cli_tune_writes_the_file_and_rejects_what_it_cannot_tune(recording, tmp
                                     "--out", str(out), "--quiet"])
     assert res.exit_code == 0, res.output
     assert "| uwb_std | m | 0.25 |" in res.output and "(not fitted)" in res.output and f"wrote {out}" in res.output
-    read = _tuning_overrides(out, ())
+    read = tuning_overrides(out, ())
     assert 0.035 < read["uwb_std"] < 0.075 and read["accel_std"] == pytest.approx(0.5, rel=1e-5)
     (tmp_path / "empty").mkdir()
     cases = [([str(tmp_path / "empty")], "no lap_NNNN.msgpack"),
@@ -209,17 +210,17 @@ def _profiles():
 
 
 def test_profiles_hold_the_documented_values():
-    thesis = _tuning_overrides(PROFILES / "thesis.toml", ())
+    thesis = tuning_overrides(PROFILES / "thesis.toml", ())
     d, c = MapTuning(), EstimatorConfig()
     assert thesis == {"accel_std": d.accel_std, "gyro_std": d.gyro_std, "uwb_std": d.uwb_std, "baro_std": d.baro_std}
     assert thesis == {"accel_std": c.accel_noise, "gyro_std": c.gyro_noise, "uwb_std": c.uwb_noise,
                       "baro_std": c.baro_noise}
-    small = _tuning_overrides(PROFILES / "small-quadcopter.toml", ())
+    small = tuning_overrides(PROFILES / "small-quadcopter.toml", ())
     assert (small["accel_std"], small["gyro_std"]) == (0.5, 0.05)  # issue 11's real Crazyflie-class flight
     readme = (PROFILES / "README.md").read_text(encoding="utf-8")
     for f in _profiles():
         assert f"`{f.name}`" in readme
-        for k, v in _tuning_overrides(f, ()).items():
+        for k, v in tuning_overrides(f, ()).items():
             assert f"`{k}`" in readme and f"{v:g}" in readme, (f.name, k)
 
 
@@ -232,7 +233,7 @@ def test_every_profile_is_taken_by_every_framework(recording, tmp_path):
                       and FRAMEWORKS[n].tuning is not None and issubclass(FRAMEWORKS[n].tuning, MapTuning)]
     assert {"ribe", "ribe-var", "ribe-const", "ibe"} <= set(map_frameworks)
     for f in _profiles():
-        values = _tuning_overrides(f, ())
+        values = tuning_overrides(f, ())
         shared = {k: v for k, v in values.items() if k not in VEHICLE_FILTER_KEYS and k not in HARDWARE_KEYS}
         assert set(shared) == set(TUNED_KEYS), f.name
         hardware = {k: v for k, v in values.items() if k in HARDWARE_KEYS}
