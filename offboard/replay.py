@@ -24,7 +24,7 @@ from protocol.logfiles import read_message
 from protocol.messages import make_message, validate
 from protocol.tuning import keys_taken
 
-__all__ = ["replay", "hello_from_files", "lap_order", "OUTPUTS"]
+__all__ = ["replay", "hello_from_files", "hello_with_tuning", "lap_order", "OUTPUTS"]
 
 
 def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 50,
@@ -40,6 +40,23 @@ def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 
             raise ValueError(f"{path}: {key} must have 3 columns (x, y, z), got shape {arr.shape}")
         body[key] = arr.astype(np.float64)
     return body
+
+
+def hello_with_tuning(hello: dict, framework: str, overrides: dict) -> dict:
+    """``hello`` with the tuning keys ``overrides`` over those of its tuning that ``framework``
+    takes (``protocol.tuning.keys_taken``); ``hello`` itself where there are none. TuningError,
+    its message ending in "(framework NAME)", for a key or value the framework's tuning class
+    refuses."""
+    if not overrides:
+        return hello
+    from protocol.tuning import TuningError, parse_tuning
+
+    cls = get_framework(framework).tuning
+    try:
+        parse_tuning(cls, overrides)
+    except TuningError as exc:
+        raise TuningError(f"{exc} (framework {framework})") from None
+    return {**hello, "tuning": {**keys_taken(cls, hello.get("tuning")), **overrides}}
 
 
 #: what a replay writes into its output directory (an earlier replay's are replaced)

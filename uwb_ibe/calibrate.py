@@ -18,7 +18,8 @@ from protocol.path import ReferencePath
 from sim.calibration import REAL_ARENA, check, flight_statistics, range_error_sample, rows
 from uwb_ibe.flight import FlightDiverged, estimator_config_for, fly
 
-__all__ = ["calibrate", "recorded_report", "constant_truth", "format_table"]
+__all__ = ["calibrate", "recorded_report", "recorded_flight_report", "constant_truth", "format_table",
+           "report_document", "all_rows_hold"]
 
 
 def constant_truth(logs, scenario, with_variance: bool = True) -> BiasProfiles:
@@ -85,6 +86,16 @@ def recorded_report(logs, anchor_positions, name: str) -> dict:
             "laps": len(logs), "seed": None, "setup": name}
 
 
+def recorded_flight_report(directory) -> dict:
+    """``recorded_report`` of the recorded flight in ``directory`` (the on-disk format:
+    hello.msgpack with the anchors, lap_NNNN.msgpack with ``true_position``), named by the
+    directory. ValueError or KeyError for a recording that cannot be read or has no ground truth."""
+    from onboard.sources import read_recorded_flight
+
+    hello, logs = read_recorded_flight(directory)
+    return recorded_report(logs, np.asarray(hello["anchors"], dtype=np.float64), str(directory))
+
+
 def _fmt(values, percent: bool) -> str:
     if not values:
         return "— (no such anchor)"
@@ -119,3 +130,15 @@ def format_table(report: dict) -> str:
     n_ok = sum(h for _, h in report["checks"].values())
     lines.append(f"{n_ok} of {len(report['checks'])} rows inside the accepted bands.")
     return "\n".join(lines)
+
+
+def report_document(report: dict, laps: int, seed: int) -> dict:
+    """The report as a JSON document: setup, the ``laps`` and ``seed`` asked for, mae_p, notes,
+    every statistic, and per row its values and whether it holds."""
+    return {"setup": report["setup"], "laps": laps, "seed": seed, "mae_p": report["mae_p"], "notes": report["notes"],
+            "stats": report["stats"], "rows": {k: {"values": v, "holds": h} for k, (v, h) in report["checks"].items()}}
+
+
+def all_rows_hold(report: dict) -> bool:
+    """Whether every row of the report is inside its accepted band."""
+    return all(h for _, h in report["checks"].values())

@@ -18,7 +18,8 @@ import numpy as np
 from protocol.frameworks import FRAMEWORKS
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
-__all__ = ["local_server", "fly_run", "write_run", "run_one", "run_many", "summarise", "write_summary", "METRIC_KEYS"]
+__all__ = ["local_server", "fly_run", "write_run", "run_one", "run_many", "summarise", "write_summary",
+           "learned_profiles", "write_plots", "METRIC_KEYS"]
 
 METRIC_KEYS = ("mae_p", "mae_v", "mae_xi", "mae_xi_dot")
 
@@ -175,3 +176,42 @@ def write_summary(rows: list[dict], out: Path) -> str:
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
     return text
+
+
+def learned_profiles(out, frameworks) -> dict:
+    """{framework: BiasProfiles} of the θ each of ``frameworks`` learned on seed 0, read from
+    OUT/<framework>/seed0/theta.npz (``write_run``); a framework without that file is left out."""
+    from protocol.bias import BiasProfiles, make_parametrization
+
+    learned = {}
+    for fw in frameworks:
+        f = Path(out) / fw / "seed0" / "theta.npz"
+        if f.exists():
+            z = np.load(f)
+            param = make_parametrization(str(z["kind"]), int(z["n_basis"]), float(z["path_length"]))
+            learned[fw] = BiasProfiles(param, z["theta_mean"], z["theta_var"], float(z["variance_floor"]))
+    return learned
+
+
+def write_plots(docs: dict, scenario, frameworks, seeds: int, iterations: int, out) -> list:
+    """The plots of a compare run: OUT/laps.png (``uwb_ibe.plots.plot_compare`` of ``docs``,
+    {(framework, seed): metrics document}, over ``seeds`` seeds) and, where any of ``frameworks``
+    learned a θ on seed 0 (``learned_profiles``), OUT/profiles.png: those profiles against the
+    true range-error profile of ``scenario`` after ``iterations`` laps. Returns the names of the
+    files written, in that order."""
+    from uwb_ibe.plots import plot_compare
+
+    out = Path(out)
+    plot_compare(docs, out / "laps.png", title=f"setup {scenario.name}, {seeds} seed(s)")
+    written = ["laps.png"]
+    learned = learned_profiles(out, frameworks)
+    if learned:
+        from protocol.path import ReferencePath
+        from sim.bias_field import true_range_error_profile
+        from uwb_ibe.plots import plot_profiles
+
+        truth = true_range_error_profile(scenario, ReferencePath(scenario.waypoints))
+        plot_profiles(truth, learned, out / "profiles.png",
+                      title=f"setup {scenario.name}: learned bias profiles after {iterations} laps (seed 0)")
+        written.append("profiles.png")
+    return written

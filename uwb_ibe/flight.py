@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numbers
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -27,10 +28,11 @@ from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
 from sim.sensor_errors import los_noise_std
 from sim.world import CONTROL_RATE, World
+from uwb_ibe.metrics import metrics_document, write_json_atomic
 from uwb_ibe.sim_source import SimulatorSource
 
-__all__ = ["FlightResult", "fly", "hello_body", "FlightDiverged", "estimator_config_for", "sbe_options",
-           "SBE_TUNING_KEYS"]
+__all__ = ["FlightResult", "fly", "fly_to_dir", "hello_body", "FlightDiverged", "estimator_config_for",
+           "sbe_options", "SBE_TUNING_KEYS"]
 
 # The thesis's SBE values Σbias = (4e-6)², P̃0 = 0.001² are for its real flights; "in simulation
 # Σbias and P̃0 are tuned accordingly" (4-1-1). Here:
@@ -180,3 +182,39 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     result.timing = {"dynamics_and_sensors": run.timing["source"],
                      **{k: v for k, v in run.timing.items() if k != "source"}}
     return result
+
+
+def fly_to_dir(scenario, framework: str, iterations: int, seed: int, out=None, *, server: str | None = None,
+               mode: str = "lockstep", timeout_s: float = 30.0, vehicle_id: str | None = None, save_logs=None,
+               curve_keys=None, on_lap=None) -> dict:
+    """Fly ``iterations`` laps of ``scenario`` with ``framework`` (``fly``) and return the run's
+    metrics document (``uwb_ibe.metrics.metrics_document``), also written to OUT/metrics.json
+    where ``out`` is given (the directory is made if missing).
+
+    A framework that learns offboard talks to the server at ``server`` (a ZeroMQ endpoint; the
+    caller checks that there is one) as ``vehicle_id`` [default: SETUP-FRAMEWORK-seedSEED], in
+    ``mode`` (lockstep or realtime; ``timeout_s``: the seconds a lap's end waits for θ and the
+    hello for the welcome), over CURVE with the vehicle key pair and the server's public key in
+    the directory ``curve_keys`` (``protocol.transport.generate_keys``) where given.
+    on_lap(row) gets each lap's metrics row as it ends; save_logs: as ``fly``.
+    ``protocol.transport.CurveKeyError`` for keys that cannot be used; ``FlightDiverged`` when
+    the vehicle is lost.
+    """
+    link = None
+    if get_framework(framework).needs_server:
+        from onboard.link import LinkClient
+        from protocol.transport import client_curve
+
+        curve = client_curve(curve_keys) if curve_keys is not None else None
+        vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
+        link = LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout_s, mode=mode, curve=curve)
+    try:
+        result = fly(scenario, framework, iterations, seed, on_lap=on_lap, link=link, save_logs=save_logs)
+    finally:
+        if link is not None:
+            link.close()
+    doc = metrics_document(framework, scenario.name, seed, result)
+    if out is not None:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(out) / "metrics.json", doc)
+    return doc

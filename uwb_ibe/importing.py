@@ -40,7 +40,7 @@ from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 
 __all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "multilaterate", "attitude_from_accel",
-           "gate_passes", "average_loop", "import_recording", "GROUNDTRUTH_FILE", "CSV_COLUMNS",
+           "gate_passes", "average_loop", "read_waypoints", "import_recording", "GROUNDTRUTH_FILE", "CSV_COLUMNS",
            "drop_repeats", "without_repeats", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE"]
 
 logger = logging.getLogger(__name__)
@@ -300,6 +300,15 @@ def gate_passes(time, position, gate, radius: float = GATE_RADIUS) -> np.ndarray
     if dist[0] < radius and (not passes or passes[0] > t[0] + 1.0):
         passes.insert(0, t[0])
     return np.array(passes)
+
+
+def read_waypoints(path) -> np.ndarray:
+    """A path's waypoints, (W, 3) m, from the CSV file ``path`` of x,y,z rows ('#' starts a comment):
+    RecordingError unless it has 3 columns; ValueError or OSError where it cannot be read."""
+    wp = np.loadtxt(path, delimiter=",", ndmin=2, comments="#")
+    if wp.shape[1] != 3:
+        raise RecordingError(f"{path}: waypoints must have 3 columns x,y,z")
+    return wp
 
 
 def average_loop(time, position, boundaries, n: int = N_WAYPOINTS) -> np.ndarray:

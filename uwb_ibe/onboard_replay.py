@@ -32,7 +32,8 @@ from protocol.tuning import keys_taken
 
 GROUNDTRUTH_FILE = "groundtruth.npz"   # the side file of an import (uwb_ibe.importing)
 
-__all__ = ["InProcessLink", "replay_flight", "replay_hello", "estimator_config_from_hello", "REPLAY_SCHEMA"]
+__all__ = ["InProcessLink", "replay_flight", "replay_with_server", "replay_hello", "check_tuning",
+           "estimator_config_from_hello", "REPLAY_SCHEMA"]
 
 logger = logging.getLogger(__name__)
 
@@ -188,3 +189,32 @@ def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | Non
             "setup": hello.get("setup"), "recorded_framework": hello.get("framework"),
             "iterations": run.iterations, "replayed_s": round(float(run.sim_time_s), 6),
             "wall_time_s": round(float(run.wall_time_s), 3)}
+
+
+def replay_with_server(directory, framework: str, *, server: str | None = None, timeout_s: float = 30.0,
+                       vehicle_id: str | None = None, tuning: dict | None = None, on_lap=None) -> dict:
+    """``replay_flight`` of the recorded flight in ``directory`` with ``framework``, against the
+    server at ``server`` (a ZeroMQ endpoint; ``timeout_s``: the seconds each lap waits for θ)
+    where one is given and the framework learns offboard, else in-process; returns its metrics
+    document.
+
+    vehicle_id: the session's vehicle id [default: replay-FRAMEWORK]; tuning: keys over the
+    recording's hello tuning, checked first (``check_tuning``: TuningError); on_lap(row): each
+    replayed lap's row. ValueError or KeyError for a recording that cannot be replayed so
+    (``replay_flight``); ``onboard.runner.FlightDiverged`` when the estimate diverges.
+    """
+    tuning = tuning or {}
+    check_tuning(framework, tuning)
+    vid = vehicle_id or f"replay-{framework}"
+    link = None
+    try:
+        if server is not None and get_framework(framework).needs_server:
+            from onboard.link import LinkClient
+
+            hello, _ = read_recorded_flight(directory)
+            hello = {**hello, "tuning": {**(hello.get("tuning") or {}), **tuning}}
+            link = LinkClient(server, vid, replay_hello(hello, framework), timeout_s=timeout_s)
+        return replay_flight(directory, framework, link=link, vehicle_id=vid, on_lap=on_lap, tuning=tuning)
+    finally:
+        if link is not None:
+            link.close()

@@ -35,7 +35,7 @@ from onboard.estimator import OnlineEstimator, unscented_range_update
 from onboard.sources import RecordedSource, read_recorded_flight
 from protocol.path import ReferencePath
 
-__all__ = ["TUNED_KEYS", "BOUNDS", "TuneError", "RecordedSteps", "innovation_likelihood", "tune_flight",
+__all__ = ["TUNED_KEYS", "BOUNDS", "TuneError", "RecordedSteps", "innovation_likelihood", "check_start", "tune_flight",
            "format_report", "tuning_file_text", "write_tuning_file"]
 
 #: the keys tune fits: the vehicle's noise model (protocol.tuning.MapTuning, onboard EstimatorConfig)
@@ -50,6 +50,19 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 class TuneError(ValueError):
     """A recording tune cannot work on (too few laps, nothing to fit, the start diverges)."""
+
+
+def check_start(start: dict) -> dict:
+    """``start`` checked as the noise settings a tune starts from: TUNED_KEYS only, each within
+    ``protocol.tuning.MapTuning``'s bounds. TuneError for another key, TuningError for a value
+    out of bounds (both name the key)."""
+    from protocol.tuning import MapTuning, parse_tuning
+
+    other = sorted(set(start) - set(TUNED_KEYS))
+    if other:
+        raise TuneError(f"tuning.{other[0]} is not a noise setting tune starts from (allowed: {', '.join(TUNED_KEYS)})")
+    parse_tuning(MapTuning, start)
+    return dict(start)
 
 
 class _ScoredEstimator(OnlineEstimator):
