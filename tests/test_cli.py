@@ -90,6 +90,42 @@ def test_every_command_and_option_has_help():
                 assert (param.help or "").strip(), f"{' '.join(path)} {param.opts[0]} has no help text"
 
 
+#: every top-level command and group of ``uwb-ibe``, written out: one dropped from registration fails
+TOP_LEVEL_COMMANDS = {"onboard", "offboard", "keys", "demo", "compare", "results", "calibrate", "analyse", "tune",
+                      "import"}
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _listed(module: str, *path: str) -> set:
+    """The command names in the Commands: section of ``python -m MODULE PATH... --help``, run in a
+    process of its own from the repository root (as the package is started, not as a test imports it)."""
+    import os
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
+    proc = subprocess.run([sys.executable, "-m", module, *path, "--help"], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Commands:\n" in proc.stdout, proc.stdout
+    section = proc.stdout.split("Commands:\n", 1)[1]
+    return {line.split()[0] for line in section.splitlines() if line.startswith("  ") and line[2:3] != " "}
+
+
+def test_every_command_is_registered_and_listed_by_help():
+    """The top-level commands are exactly the expected ones; `python -m uwb_ibe --help` and
+    `python -m uwb_ibe.cli --help` list every one of them, and each group's --help lists every
+    subcommand the group has."""
+    import click
+
+    assert set(main.commands) == TOP_LEVEL_COMMANDS
+    assert _listed("uwb_ibe") == set(main.commands)
+    assert _listed("uwb_ibe.cli") == set(main.commands)
+    groups = {name: cmd for name, cmd in main.commands.items() if isinstance(cmd, click.Group)}
+    assert set(groups) == {"onboard", "offboard", "keys", "analyse", "import"}
+    for name, group in groups.items():
+        assert group.commands, name
+        assert _listed("uwb_ibe", name) == set(group.commands), name
+
+
 @pytest.mark.parametrize("flag, level", [("-q", "WARNING"), ("-v", "DEBUG"), (None, "INFO")])
 def test_verbosity_flags_set_the_log_level(flag, level):
     import logging
