@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from uwb_ibe.api import single_threaded_blas
 
 
 def _window(text):
@@ -21,6 +22,7 @@ def _window(text):
 
 
 def main(argv=None):
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("directory", type=Path)
     ap.add_argument("--early", type=_window, default=(10, 15))

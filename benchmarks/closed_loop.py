@@ -21,6 +21,7 @@ from sim.scenario import load_scenario
 from uwb_ibe.flight import fly
 from onboard.sbe import SequentialBiasEstimator
 from uwb_ibe.sim_source import SimulatorSource
+from uwb_ibe.api import single_threaded_blas
 
 
 def machine() -> str:
@@ -53,6 +54,7 @@ def python_speed() -> float:
 
 
 def main(argv=None):
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--laps", type=int, default=10)
     ap.add_argument("--setup", default="A")

@@ -14,6 +14,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+from uwb_ibe.api import single_threaded_blas
 
 FRAMEWORKS = ("truth", "base", "oracle")
 
@@ -27,6 +28,7 @@ def _run(job):
 
 
 def main(argv=None):
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--laps", type=int, default=20)
     ap.add_argument("--seeds", type=int, default=3)

@@ -22,6 +22,7 @@ import threading
 import time
 
 import numpy as np
+from uwb_ibe.api import single_threaded_blas
 
 
 def _watch(endpoint, stop, out):
@@ -34,6 +35,7 @@ def _watch(endpoint, stop, out):
 
 
 def main(argv=None) -> int:
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--messages", type=int, default=100_000)
     ap.add_argument("--laps", type=int, default=4)

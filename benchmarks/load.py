@@ -22,6 +22,7 @@ import threading
 import time
 
 import numpy as np
+from uwb_ibe.api import single_threaded_blas
 
 
 def record(lap_seconds: float, laps: int, framework: str):
@@ -88,6 +89,7 @@ def run(K, W, hello, logs, period, laps):
 
 
 def main(argv=None) -> int:
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vehicles", default="1,4,16,64")
     ap.add_argument("--workers", default="1,2")

@@ -24,9 +24,11 @@ from offboard.session import Session
 from protocol.path import ReferencePath
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
+from uwb_ibe.api import single_threaded_blas
 
 
 def main(argv=None):
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--laps", type=int, default=4)
     ap.add_argument("--lap-seconds", type=float, default=15.0)

@@ -23,6 +23,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from uwb_ibe.api import single_threaded_blas
 
 SETUPS = ("A-real", "B-real")
 FRAMEWORKS = ("base", "robust", "ribe")
@@ -57,6 +58,7 @@ def true_offsets(setup: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def main(argv=None) -> int:
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=Path, required=True, help="directory of the runs (reused where present)")
     ap.add_argument("--workers", type=int, default=1)

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from uwb_ibe import real_flights as rf
+from uwb_ibe.api import single_threaded_blas
 
 DEFAULT_TUNING = Path(__file__).resolve().parent.parent / "profiles" / "crazyflie-loco-flowdeck.toml"
 
@@ -71,6 +72,7 @@ def print_report(rep: dict) -> None:
 
 
 def main(argv=None) -> int:
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("flights", type=Path, help="a folder of CSV flights (or one flight)")
     ap.add_argument("--runs", type=Path, required=True, help="working folder: imports, replays, summary.json")

@@ -23,6 +23,7 @@ import numpy as np
 from benchmarks.closed_loop import machine
 from uwb_ibe.campaign import cluster_client, run_jobs
 from uwb_ibe.results import SBE_FAMILY_TUNING, Experiment, _run, experiments
+from uwb_ibe.api import single_threaded_blas
 
 #: the grid, m: √P̃0 (the thesis's real-flight value 0.001, one below it, larger ones) × √Σbias per step
 INITIAL_BIAS_STD = (0.0003, 0.001, 0.01, 0.05, 0.2)
@@ -37,6 +38,7 @@ def score(doc) -> float:
 
 
 def main(argv=None):
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--workers", type=int, default=None)

@@ -23,9 +23,11 @@ from protocol.messages import make_message
 from protocol.transport import ClientTransport, ServerTransport
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
+from uwb_ibe.api import single_threaded_blas
 
 
 def main(argv=None):
+    single_threaded_blas()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args(argv)

@@ -1,19 +1,15 @@
 """Record a simulated flight to disk, then run the server's pipeline over the recorded laps.
 
 The recorded flight is the on-disk lap-log format (protocol/README.md, section 8) that a real
-vehicle writes too; `offboard.replay.replay` runs one server session over it without a socket
-and writes θ, the range errors, the MAP trajectories and the diagnostics per lap.
+vehicle writes too; ``uwb_ibe.replay_offboard`` runs one server session over it without a
+socket and writes θ, the range errors, the MAP trajectories and the diagnostics per lap.
 
     python examples/replay_offboard.py [--laps 2] [--framework ribe] [--out replay-example]
 """
 import argparse
 from pathlib import Path
 
-from offboard.replay import replay
-from onboard.sources import read_recorded_flight
-from protocol.logfiles import lap_files
-from sim.scenario import load_scenario
-from uwb_ibe.flight import fly
+import uwb_ibe
 
 
 def main(argv=None):
@@ -24,11 +20,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     logs = args.out / "logs"
-    fly(load_scenario("A"), "base", args.laps, seed=0, save_logs=logs)   # the recording
-    hello, laps = read_recorded_flight(logs)
-    print(f"recorded {len(laps)} laps: {sum(lap['range'].size for lap in laps)} ranges to "
-          f"{hello['anchors'].shape[0]} anchors")
-    for s in replay(hello, lap_files(logs), args.out / "replay", framework=args.framework):
+    flight = uwb_ibe.fly("A", "base", args.laps, seed=0, save_logs=logs)   # the recording
+    print(f"recorded {len(flight.iterations)} laps: {sum(r['n_range'] for r in flight.iterations)} ranges")
+    for s in uwb_ibe.replay_offboard(logs, args.framework, args.out / "replay"):
         d = s["diagnostics"]
         extra = f", MAP median error {d['map_position_error_median']:.3f} m" if "map_position_error_median" in d else ""
         print(f"lap {s['iteration']}: {s['status']}{extra}, {s['timings'].get('total', 0.0):.2f} s")

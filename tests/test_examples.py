@@ -41,3 +41,16 @@ def test_plot_profiles(tmp_path):
     out = _run("plot_profiles.py", "--laps", "2", "--out", "p.png", cwd=tmp_path)
     assert "lap 2: MAE ξ" in out
     assert (tmp_path / "p.png").stat().st_size > 10_000
+
+
+def test_the_examples_use_only_the_library_api():
+    """Each example imports the standard library and ``uwb_ibe`` itself, nothing deeper."""
+    import ast
+
+    for script in (ROOT / "examples").glob("*.py"):
+        for node in ast.walk(ast.parse(script.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) else [])
+            for name in names:
+                top = name.split(".")[0]
+                assert name == "uwb_ibe" or top in sys.stdlib_module_names, (script.name, name)

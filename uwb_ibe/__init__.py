@@ -1,11 +1,19 @@
-"""uwb-ibe: the CLI and the closed-loop runner (wires ``sim`` to ``onboard``).
+"""uwb-ibe: the library API (``uwb_ibe.api``: docs/api.md), the CLI and the closed-loop wiring
+of ``sim`` to ``onboard``. The API's names load on first use, so ``import uwb_ibe`` is cheap and
+imports nothing of numpy, the simulator or the server until one is called."""
+from __future__ import annotations
 
-BLAS runs single-threaded in our processes unless the user says otherwise: the estimators'
-matrices are small (≤ 100 × 100), compare/results run one process per core, and a multi-threaded
-BLAS call that waits for a busy second core costs milliseconds per 200 Hz step (measured: SBE on
-setup B at 2× real time instead of ~15×). Must run before numpy is imported.
-"""
-import os
+__all__ = ["load_scenario", "fly", "replay", "replay_offboard", "import_csv", "import_crazyflie", "local_server",
+           "compare", "analyse_observability", "plot_profiles", "single_threaded_blas"]
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+
+def __getattr__(name: str):
+    if name in __all__:
+        from uwb_ibe import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'uwb_ibe' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)

@@ -38,6 +38,9 @@ def cluster_client(scheduler: str | None = None, workers: int | None = None):
     closed (with its cluster) on exit."""
     from distributed import Client, LocalCluster
 
+    from uwb_ibe.api import single_threaded_blas
+
+    single_threaded_blas()  # here, and in the local workers: they inherit its environment
     if scheduler is not None:
         try:
             client = Client(scheduler, timeout="10s")

@@ -52,8 +52,10 @@ def fly_run(setup: str, framework: str, seed: int, iterations: int, timeout_s: f
     import dataclasses
 
     from sim.scenario import load_scenario
+    from uwb_ibe.api import single_threaded_blas
     from uwb_ibe.flight import FlightDiverged, FlightResult, fly, hello_body
 
+    single_threaded_blas()  # a campaign's unit of work: on a remote Dask worker as well
     scenario = load_scenario(setup)
     if variant:
         scenario = dataclasses.replace(scenario, **dict(variant))

@@ -27,31 +27,38 @@ def main(verbose, quiet_logs):
     path-following controller; ranges to UWB anchors are biased where obstacles block the line of
     sight. See the README for the frameworks and the quick start.
     """
+    from uwb_ibe.api import single_threaded_blas
+
+    single_threaded_blas()
     level = logging.WARNING if quiet_logs else (logging.DEBUG if verbose else logging.INFO)
     _configure_logging(level)
+
+
+class _Format(logging.Formatter):
+    """The message alone at info, with the level name in front of it otherwise."""
+
+    def format(self, record):
+        text = record.getMessage()
+        return text if record.levelno == logging.INFO else f"{record.levelname.lower()}: {text}"
+
+
+class _Stderr(logging.StreamHandler):
+    """A handler that writes to whatever sys.stderr is now (click's test runner swaps it)."""
+
+    def emit(self, record):
+        self.stream = sys.stderr
+        super().emit(record)
 
 
 def _configure_logging(level: int) -> None:
     """Log records of our packages to stderr, one line each (message only at info, with the level
     name above it); third-party libraries log at warning and above."""
-
-    class _Format(logging.Formatter):
-        def format(self, record):
-            text = record.getMessage()
-            return text if record.levelno == logging.INFO else f"{record.levelname.lower()}: {text}"
-
-    class _Stderr(logging.StreamHandler):
-        def emit(self, record):  # whatever sys.stderr is now (click's test runner swaps it)
-            self.stream = sys.stderr
-            super().emit(record)
-
     handler = _Stderr()
     handler.setFormatter(_Format())
     root = logging.getLogger()
     for old in list(root.handlers):
-        if getattr(old, "_uwb_ibe", False):
+        if isinstance(old, _Stderr):
             root.removeHandler(old)
-    handler._uwb_ibe = True
     root.addHandler(handler)
     root.setLevel(logging.WARNING)
     for name in ("protocol", "onboard", "offboard", "sim", "uwb_ibe"):
