@@ -21,18 +21,31 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from protocol.path import frame_into
+from protocol.path import frame_into, track_one
 from protocol.rotation import STANDARD_GRAVITY
 
 G = STANDARD_GRAVITY  # m/s²
 MIN_PATH_SPEED_DIVISOR = 0.2   # lower bound of 1 − κn·ξ in η̇ = t·v / (1 − κn·ξ): at most 5× the tangential speed
 MIN_VERTICAL_ACCEL = 0.1       # m/s², the least upward thrust component the tilt limit is computed from
 
-__all__ = ["ControllerConfig", "PathFollowingController", "ControlCommand"]
+__all__ = ["ControllerConfig", "PathFollowingController", "ControlCommand", "ControllerArrays", "command_into"]
+
+
+class ControllerArrays(NamedTuple):
+    """The controller as ``command_into`` takes it (``PathFollowingController.compiled_arrays``):
+    gains (12,) (``control_law``), integrators (3,) (its own array, updated in place), eta (1,)
+    its last η m (a copy: ``load_compiled_arrays`` takes it back), half: the samples of the ±0.5
+    m search of ``track_one``."""
+
+    gains: np.ndarray
+    integrators: np.ndarray
+    eta: np.ndarray
+    half: int
 
 
 @dataclass(frozen=True)
@@ -86,6 +99,14 @@ class PathFollowingController:
         """Zero the integrators."""
         self._integrators = np.zeros(3)  # ∫ξ₁ dt, ∫ξ₂ dt (m·s), ∫(η̇_ref − η̇) dt (m)
 
+    def compiled_arrays(self) -> ControllerArrays:
+        """The controller as ``command_into`` takes it (``ControllerArrays``)."""
+        return ControllerArrays(self._gains, self._integrators, np.array([self.eta]), self.path.half_window(0.5))
+
+    def load_compiled_arrays(self, arrays: ControllerArrays) -> None:
+        """Take back the η of ``compiled_arrays`` after the compiled periods."""
+        self.eta = float(arrays.eta[0])
+
     def command(self, p, v, R, dt: float, track=None) -> ControlCommand:
         """One step: p (3,) m, v (3,) m/s, R (3, 3) body → world, dt s (integration period).
 
@@ -97,9 +118,10 @@ class PathFollowingController:
         self.eta = eta
         out = np.empty(6)
         body_rate = np.empty(3)
+        tables = path.compiled_tables()
         control_law(self._gains, self._integrators, eta, np.asarray(track[1], dtype=np.float64),
                     np.asarray(v, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
-                    path._grid_frames, path._grid_step_eta, path.length, float(dt), out, body_rate)
+                    tables.frames, tables.step, tables.length, float(dt), out, body_rate)
         thrust, eta_dot, xi1, xi2, xd1, xd2 = out.tolist()
         return ControlCommand(thrust=thrust, body_rate=body_rate, eta=eta, eta_dot=eta_dot,
                               xi=(xi1, xi2), xi_dot=(xd1, xd2))
@@ -116,7 +138,7 @@ def control_law(gains, integrators, eta, offset, v, R, frames, step, length, dt,
     """The PFC of the module doc at path variable η (m) with the transversal offset
     p − σ(λ*) (3,) m, velocity v (3,) m/s and attitude R (3, 3).
 
-    gains (12,): ``PathFollowingController._gains`` (the config's values in field order).
+    gains (12,): ``ControllerArrays.gains`` (the config's values in field order).
     integrators (3,): ∫ξ₁, ∫ξ₂ (m·s), ∫(η̇_ref − η̇) (m), updated in place. frames, step, length:
     the path's frame table (``ReferencePath.frame_at``). out (6,) ← (thrust m/s², η̇ m/s, ξ₁, ξ₂
     m, ξ̇₁, ξ̇₂ m/s); body_rate (3,) ← ω_cmd rad/s."""
@@ -191,3 +213,25 @@ def control_law(gains, integrators, eta, offset, v, R, frames, step, length, dt,
     out[0] = max(thrust, 0.0)
     out[1] = eta_dot
     out[2], out[3], out[4], out[5] = xi1, xi2, xd1, xd2
+
+
+@njit(cache=True)
+def command_into(ctl, path, position, v, R, dt, track, tracked, cmd):
+    """``PathFollowingController.command`` compiled, on ``ControllerArrays`` (updated in place):
+    the closest point of position (3,) m near the last η (``track_one``) unless tracked (track
+    (7,) then holds it), the control law with v (3,) m/s, R (3, 3), dt s on the path's tables;
+    cmd (10,) ← [thrust m/s², ω_cmd (3,) rad/s, η m, η̇ m/s, ξ₁, ξ₂ m, ξ̇₁, ξ̇₂ m/s]."""
+    if not tracked:
+        track_one(path.table, path.padded_points, path.padded_sq, path.pad, ctl.half, path.step, path.length,
+                  position[0], position[1], position[2], ctl.eta[0], track)
+    eta = track[0]
+    ctl.eta[0] = eta
+    offset = np.empty(3)
+    offset[0], offset[1], offset[2] = track[1], track[2], track[3]
+    out = np.empty(6)
+    body_rate = np.empty(3)
+    control_law(ctl.gains, ctl.integrators, eta, offset, v, R, path.frames, path.step, path.length, dt, out, body_rate)
+    cmd[0] = out[0]
+    cmd[1], cmd[2], cmd[3] = body_rate[0], body_rate[1], body_rate[2]
+    cmd[4] = eta
+    cmd[5], cmd[6], cmd[7], cmd[8], cmd[9] = out[1], out[2], out[3], out[4], out[5]

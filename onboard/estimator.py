@@ -25,10 +25,13 @@ import dataclasses
 import math
 import numbers
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
+from protocol.bias import NO_BIAS_TABLES, BiasTables, profile_mean_and_variance
+from protocol.path import PathTables, local_path_variable
 from protocol.rotation import GRAVITY as _G, so3_exp_into
 from protocol.tuning import VEHICLE_FILTER_KEYS
 
@@ -36,7 +39,9 @@ GRAVITY = np.array(_G)  # m/s², world frame (z up)
 GRAVITY_Z = float(_G[2])
 _I3 = np.eye(3)
 
-__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "CONFIG_TUNING_KEYS", "config_with_tuning"]
+__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "CONFIG_TUNING_KEYS", "config_with_tuning",
+           "FilterArrays", "FilterWork", "filter_work", "online_predict", "filter_height_update",
+           "online_range_update", "correct_state"]
 
 
 @dataclass(frozen=True)
@@ -132,12 +137,12 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
                                                        np.asarray(anchor, dtype=np.float64), float(z),
                                                        float(noise_var), dx, P_post)
         if not ok:
-            raise _not_positive_definite(P)
+            raise not_positive_definite(P)
         return dx, P_post, innovation, P_y
     pts = np.empty((7, 3))
     chol = np.empty(6)
     if not sigma_positions(np.asarray(x_p, dtype=np.float64), P, pts, chol):
-        raise _not_positive_definite(P)
+        raise not_positive_definite(P)
     if bias_at is not None:
         b_mean, b_var = bias_at(pts)
         b_mean = np.asarray(b_mean, dtype=np.float64)
@@ -263,10 +268,77 @@ def unscented_update_from(P, pts, chol, anchor, z, noise_var, b_mean, b_var, wit
     return innovation, P_y
 
 
-def _not_positive_definite(P) -> np.linalg.LinAlgError:
+def not_positive_definite(P) -> np.linalg.LinAlgError:
+    """The error of a range update whose P (n, n) has lost the positive definiteness of its position block."""
     return np.linalg.LinAlgError(
         "the position covariance P[:3, :3] is not positive definite "
         f"(diagonal {np.diag(P)[:3].tolist()} m²): the estimator has lost its uncertainty model")
+
+
+class FilterWork(NamedTuple):
+    """Scratch of the compiled filter periods (``filter_work``): p, v (3,), R (3, 3), P (n, n),
+    P9 and P9_new (9, 9), dx (n,), the sigma positions pts (7, 3), their factor chol (6,), their
+    η, b̄ and σ² (7,) each."""
+
+    p: np.ndarray
+    v: np.ndarray
+    R: np.ndarray
+    P: np.ndarray
+    P9: np.ndarray
+    P9_new: np.ndarray
+    dx: np.ndarray
+    pts: np.ndarray
+    chol: np.ndarray
+    eta7: np.ndarray
+    b_mean: np.ndarray
+    b_var: np.ndarray
+
+
+def filter_work(n: int) -> FilterWork:
+    """Fresh scratch for a filter of n states."""
+    return FilterWork(np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((n, n)), np.empty((9, 9)),
+                      np.empty((9, 9)), np.empty(n), np.empty((7, 3)), np.empty(6), np.empty(7), np.empty(7),
+                      np.empty(7))
+
+
+class FilterArrays(NamedTuple):
+    """An estimator as the compiled filter periods take it (``OnlineEstimator.compiled_arrays``;
+    the same type for the SBE, ``onboard.sbe``): its state p (3,) m, v (3,) m/s, R (3, 3), P
+    (n, n), extra (n − 9,) the states after the first nine (the gyro bias rad/s, or the SBE's θ
+    m), f (4,) [η m, barometer offset m, last innovation m, its variance m²], i (3,) [range
+    updates, rejections, last rejected] (the SBE's counters); Q (n, n) the process noise of one
+    period, F (n, n) the Jacobian's scratch, anchors (A, 3) m; c (4,) [Σuwb m², Σbar m², the
+    Mahalanobis gate (0: none), Σbias m² per step]; augmented: n > 9; sbe: the SBE's steps
+    (``sbe_predict``, ``sbe_range_update``); bias: the profiles (``BiasTables``, kind −1: none);
+    nb N_b, half the samples of the sigma points' η window, Zt (k + 1, k), w (k + 1,), omega,
+    is_cos (N_b,): the SBE's sigma set and regressors (empty otherwise); path: its tables;
+    work: ``FilterWork``."""
+
+    p: np.ndarray
+    v: np.ndarray
+    R: np.ndarray
+    P: np.ndarray
+    extra: np.ndarray
+    f: np.ndarray
+    i: np.ndarray
+    Q: np.ndarray
+    F: np.ndarray
+    anchors: np.ndarray
+    c: np.ndarray
+    augmented: bool
+    sbe: bool
+    bias: BiasTables
+    nb: int
+    half: int
+    Zt: np.ndarray
+    w: np.ndarray
+    omega: np.ndarray
+    is_cos: np.ndarray
+    path: PathTables
+    work: FilterWork
+
+
+_NO_SIGMA_SET = (np.zeros((0, 0)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.bool_))
 
 
 class OnlineEstimator:
@@ -372,11 +444,36 @@ class OnlineEstimator:
     def _apply(self, dx):
         """x ⊕ dx: p += dx[0:3], v += dx[3:6], R ← R exp([[dx[6:9]]]×) (new arrays); with a
         gyro-bias state b_g += dx[9:12]."""
+        self._apply_nine(dx)
+        if self.estimates_gyro_bias:
+            self.gyro_bias = self.gyro_bias + dx[9:12]
+
+    def _apply_nine(self, dx):
+        """The correction of (p, v, R) by dx[:9] (new arrays)."""
         p, v, R = np.empty(3), np.empty(3), np.empty((3, 3))
         apply_correction(self.p, self.v, self.R, np.asarray(dx, dtype=np.float64), p, v, R)
         self.p, self.v, self.R = p, v, R
+
+    # -------------------------------------------------------------- compiled periods
+    def compiled_arrays(self, dt: float, path_tables: PathTables) -> FilterArrays:
+        """The estimator as the compiled filter periods take it (``FilterArrays``) for periods of
+        dt s: copies of its state (``load_compiled_arrays`` takes them back; the lap log keeps
+        references to the old arrays), its constants, the path's tables."""
+        n = self._n_filter
+        bias = self.bias.compiled_tables() if self.bias is not None else NO_BIAS_TABLES
+        return FilterArrays(self.p.copy(), self.v.copy(), self.R.copy(), self.P.copy(),
+                            self.gyro_bias.copy() if self.estimates_gyro_bias else np.zeros(0),
+                            np.array([self.eta, self.baro_offset, 0.0, 0.0]), np.zeros(3, dtype=np.int64),
+                            self._process_noise(dt), self._F, np.ascontiguousarray(self.anchors, dtype=np.float64),
+                            np.array([self._uwb_var, self._baro_var, 0.0, 0.0]), n > 9, False, bias, 0,
+                            self.path.half_window(0.5), *_NO_SIGMA_SET, path_tables, filter_work(n))
+
+    def load_compiled_arrays(self, arrays: FilterArrays) -> None:
+        """Take back the state of ``compiled_arrays`` after the compiled periods."""
+        self.p, self.v, self.R, self.P = arrays.p, arrays.v, arrays.R, arrays.P
+        self.eta = float(arrays.f[0])
         if self.estimates_gyro_bias:
-            self.gyro_bias = self.gyro_bias + dx[9:12]
+            self.gyro_bias = arrays.extra
 
 
 @njit(cache=True)
@@ -450,3 +547,68 @@ def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
             for k in range(n):
                 acc_ += FP[i, k] * F[j, k]
             P_out[i, j] = acc_ + Q[i, j]
+
+
+@njit(cache=True)
+def correct_state(est, dx):
+    """x ⊕ dx (n,) in place on ``FilterArrays``: ``apply_correction`` of (p, v, R), and the states
+    after the first nine (the gyro bias, the SBE's θ) += dx[9:]."""
+    work = est.work
+    apply_correction(est.p, est.v, est.R, dx, work.p, work.v, work.R)
+    est.p[:] = work.p
+    est.v[:] = work.v
+    est.R[:, :] = work.R
+    if est.augmented:
+        for i in range(est.extra.shape[0]):
+            est.extra[i] += dx[9 + i]
+
+
+@njit(cache=True)
+def online_predict(est, acc, gyr, dt):
+    """``OnlineEstimator.predict`` in place on ``FilterArrays``: (3-2) over dt s with the mean
+    specific force acc (3,) m/s² and rate gyr (3,) rad/s (less the gyro bias, where estimated)."""
+    work = est.work
+    rate = np.empty(3)
+    for c in range(3):
+        rate[c] = gyr[c] - est.extra[c] if est.augmented else gyr[c]
+    predict_state(est.p, est.v, est.R, est.P, acc, rate, dt, est.Q, est.F, work.p, work.v, work.R, work.P)
+    est.P[:, :] = work.P
+    est.p[:] = work.p
+    est.v[:] = work.v
+    est.R[:, :] = work.R
+
+
+@njit(cache=True)
+def filter_height_update(est, altitude):
+    """``update_baro`` in place on ``FilterArrays`` (either estimator): (3-3) with the altitude m
+    less the barometer offset."""
+    work = est.work
+    linear_height_update(est.P, altitude - est.f[1] - est.p[2], est.c[1], work.dx, work.P)
+    correct_state(est, work.dx)
+    est.P[:, :] = work.P
+
+
+@njit(cache=True)
+def online_range_update(est, anchor, z):
+    """``OnlineEstimator.update_range`` in place on ``FilterArrays``: (3-5)–(3-9) with the range z
+    m of anchor index ``anchor``, the profiles' b̄ and σ² at the sigma points' η (within ±0.5 m
+    of the estimator's). Returns (ok, z − ȳ): ok False where n P₁₁ is not positive definite
+    (nothing changed)."""
+    work = est.work
+    if not sigma_positions(est.p, est.P, work.pts, work.chol):
+        return False, 0.0
+    bias = est.bias
+    if bias.kind >= 0:
+        path = est.path
+        local_path_variable(path.padded_points, path.padded_sq, path.table, path.pad, est.half, path.step,
+                            path.length, work.pts, est.f[0], work.eta7)
+        profile_mean_and_variance(bias.kind, bias.theta[anchor], work.eta7, path.length, bias.scale, bias.omega,
+                                  bias.floor, work.b_mean, work.b_var)
+        innovation, _ = unscented_update_from(est.P, work.pts, work.chol, est.anchors[anchor], z, est.c[0],
+                                              work.b_mean, work.b_var, True, work.dx, work.P)
+    else:
+        innovation, _ = unscented_update_from(est.P, work.pts, work.chol, est.anchors[anchor], z, est.c[0],
+                                              _NO_BIAS, _NO_BIAS, False, work.dx, work.P)
+    correct_state(est, work.dx)
+    est.P[:, :] = work.P
+    return True, innovation

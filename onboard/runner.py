@@ -16,12 +16,15 @@ It takes its parts instead of building them: ``run(source, laps)`` with any sens
 drivers). A source may also offer ``advance(runner, command, steps, lap_start)``: fly whole
 periods of this runner itself — its sensors and ``step``'s arithmetic, the state left in the
 runner's objects as ``step`` would leave it — returning after a lap's last period (finished or
-timed out) and after any period at which the sanity check (``_check_sane``, when the count of
+timed out) and after any period at which the sanity check (``sanity_code``, when the count of
 periods, ``steps`` before the call, reaches a multiple of DIVERGENCE_CHECK_STEPS) fails; it
 returns (periods, time s, last ControlCommand, lap finished, truth), or None where it cannot
 now; the runner then calls ``next_step`` and ``step`` as for any source. The simulator's
 compiled closed loop does (``uwb_ibe.fast_loop``; its test flies both ways and compares the
-flights bit for bit).
+flights bit for bit): it chains ``runner_period``, this runner's period compiled on
+``RunnerArrays`` (``compiled_arrays``), with the estimator's and controller's kernels; lap
+detection (``lap_step``) and the sanity check (``sanity_code``) are the same kernels in ``step``
+and ``run``.
 
 Evaluation against ground truth is not the vehicle's job: ``on_lap_log`` hands each finished
 lap's log to whoever evaluates it.
@@ -34,17 +37,22 @@ from collections import deque
 import math
 import time as _time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from onboard.controller import PathFollowingController
+from onboard.controller import PathFollowingController, command_into
+from onboard.estimator import filter_height_update, online_predict, online_range_update
+from onboard.sbe import sbe_predict, sbe_range_update
 from onboard.link import mask_profiles, profiles_from_update
 from onboard.logger import IterationLogger
 from protocol.frameworks import get_framework
-from protocol.rotation import matrix_from_quat
+from protocol.path import position_one, track_one
+from protocol.rotation import matrix_from_quat, quaternion_matrix_into
 
-__all__ = ["VehicleRunner", "RunResult", "FlightDiverged", "DEFAULT_CONTROL_PERIOD"]
+__all__ = ["VehicleRunner", "RunResult", "FlightDiverged", "DEFAULT_CONTROL_PERIOD", "RunnerArrays", "runner_period",
+           "lap_step", "sanity_code"]
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +64,36 @@ INNOVATION_LIMIT_M = 1.0               # m: an innovation beyond this disagrees 
 INNOVATION_FAR_SHARE = 0.9             # share of the window's ranges that disagree: the estimate is lost
 MAX_DISTANCE_M = 100.0                 # m from the origin: a vehicle (or estimate) further out has left the arena
 LAP_TIMEOUT_FACTOR = 3.0               # a lap longer than this × L / η̇_ref is ended as not completed
+
+# what ``runner_period`` says of a period
+PERIOD_DONE, LAP_FINISHED, LAP_TIMED_OUT, NOT_POSITIVE_DEFINITE, NOT_SANE = 0, 1, 2, 4, 5
+# ``sanity_code``: sane, the estimate or the truth out of the arena, the estimate off the path, the ranges disagree
+SANE, OUT_OF_ARENA, OFF_PATH, RANGES_DISAGREE = 0, 1, 2, 3
+
+
+class RunnerArrays(NamedTuple):
+    """The runner as ``runner_period`` takes it (``VehicleRunner.compiled_arrays``): f (5,) [η of
+    the last period m, its unwrapped value m, period s, lap start s, lap timeout s]; i (7,) int64
+    [laps completed, skipped samples, anchors, control on the truth (1/0), periods flown, ranges
+    in far_ring, its next slot]; far_ring (INNOVATION_WINDOW,) int8 the last ranges whose
+    innovation was beyond INNOVATION_LIMIT_M (a ring); last_acc, last_gyr (3,) the last good IMU
+    mean; cmd (10,) the last command (``command_into``); half: the samples of the estimator η's
+    ±0.5 m search; acc, gyr, pos, vel (3,), rot (3, 3), track, track_truth (7,): scratch."""
+
+    f: np.ndarray
+    i: np.ndarray
+    far_ring: np.ndarray
+    last_acc: np.ndarray
+    last_gyr: np.ndarray
+    cmd: np.ndarray
+    half: int
+    acc: np.ndarray
+    gyr: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    rot: np.ndarray
+    track: np.ndarray
+    track_truth: np.ndarray
 
 
 class FlightDiverged(RuntimeError):
@@ -92,6 +130,124 @@ def imu_mean(accel, gyro, acc, gyr):
         gyr[k] = g / n
     total = acc[0] + acc[1] + acc[2] + gyr[0] + gyr[1] + gyr[2]
     return math.isfinite(total)
+
+
+@njit(cache=True)
+def lap_step(eta_prev, eta_unwrapped, laps, eta, length):
+    """Lap detection on the unwrapped controller η: the step from eta_prev to eta (m) wrapped into
+    [−L/2, L/2) added to eta_unwrapped; a lap is finished when ⌊η_unwrapped / L⌋ passes laps.
+    Returns (η, η unwrapped, laps, finished)."""
+    d = (eta - eta_prev + 0.5 * length) % length - 0.5 * length
+    eta_unwrapped += d
+    finished = math.floor(eta_unwrapped / length) > laps
+    if finished:
+        laps += 1
+    return eta, eta_unwrapped, laps, finished
+
+
+@njit(cache=True)
+def sanity_code(p, truth, has_truth, eta, far, n_far, path):
+    """The runner's sanity check: ``OUT_OF_ARENA`` if the estimate p (3,) m is non-finite or
+    beyond MAX_DISTANCE_M, or the truth (3,) m (has_truth) is beyond it; ``OFF_PATH`` if p is
+    more than MAX_PATH_DEVIATION_M from σ(η) (``PathTables`` path); ``RANGES_DISAGREE`` if the
+    INNOVATION_WINDOW last ranges are all in (n_far of them in far (W,) int8) and at least
+    INNOVATION_FAR_SHARE of them disagreed; else ``SANE``. Returns (code, the distance from the
+    path m, the ranges that disagreed)."""
+    if not math.isfinite(p[0] + p[1] + p[2]) or max(abs(p[0]), abs(p[1]), abs(p[2])) > MAX_DISTANCE_M:
+        return OUT_OF_ARENA, 0.0, 0
+    if has_truth:
+        tx, ty, tz = abs(truth[0]), abs(truth[1]), abs(truth[2])
+        if not (math.isnan(tx) or math.isnan(ty) or math.isnan(tz)) and max(tx, ty, tz) > MAX_DISTANCE_M:
+            return OUT_OF_ARENA, 0.0, 0
+    foot = np.empty(3)
+    position_one(path.ueta_coef, path.ueta_x, path.coef, path.breaks, path.u_period, path.length, eta, foot)
+    dx, dy, dz = p[0] - foot[0], p[1] - foot[1], p[2] - foot[2]
+    off_path = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if off_path > MAX_PATH_DEVIATION_M:
+        return OFF_PATH, off_path, 0
+    total = 0
+    for k in range(n_far):
+        total += far[k]
+    if n_far == INNOVATION_WINDOW and total >= INNOVATION_FAR_SHARE * INNOVATION_WINDOW:
+        return RANGES_DISAGREE, off_path, total
+    return SANE, off_path, total
+
+
+@njit(cache=True)
+def runner_period(runner, est, ctl, path, sensors, truth, t):
+    """``VehicleRunner.step`` of one period compiled, and the checks ``run`` makes after it, on
+    ``RunnerArrays`` runner, the estimator's ``FilterArrays`` est, the controller's
+    ``ControllerArrays`` ctl (all updated in place), the path's tables: the IMU mean (or the last
+    good one), the prediction, the barometer and range updates of the period's samples
+    (``world.SensorOutput``: sensors.f), η of the estimate, the command on the estimate or on
+    the truth (14,) (the plant's state), the ring of disagreeing ranges, lap detection at time
+    t s, the sanity check at every DIVERGENCE_CHECK_STEPS-th period, the lap's timeout. Returns
+    ``PERIOD_DONE``, ``LAP_FINISHED``, ``LAP_TIMED_OUT``, ``NOT_SANE`` (the period flown) or
+    ``NOT_POSITIVE_DEFINITE`` (a range update failed: the period not finished)."""
+    rf, ri = runner.f, runner.i
+    acc, gyr = runner.acc, runner.gyr
+    if imu_mean(sensors.accel, sensors.gyro, acc, gyr):
+        runner.last_acc[:] = acc
+        runner.last_gyr[:] = gyr
+    else:
+        ri[1] += 1
+        acc[:] = runner.last_acc
+        gyr[:] = runner.last_gyr
+    dt = rf[2]
+    if est.sbe:  # (3-2) on the 9 × 9 block, then (4-1)'s augmented part
+        sbe_predict(est, acc, gyr, dt)
+    else:
+        online_predict(est, acc, gyr, dt)
+    o = sensors.f
+    if o[0] != 0.0:
+        if not math.isfinite(o[1]):
+            ri[1] += 1
+        else:
+            filter_height_update(est, o[1])
+    far = -1
+    if o[2] != 0.0:
+        a, z = int(o[3]), o[4]
+        if math.isfinite(z) and 0 <= a < ri[2]:
+            if est.sbe:
+                status, innovation = sbe_range_update(est, a, z)
+                if status == 2:
+                    return NOT_POSITIVE_DEFINITE
+                far = 0 if status == 1 else (1 if abs(innovation) > INNOVATION_LIMIT_M else 0)  # rejected: NaN
+            else:
+                ok, innovation = online_range_update(est, a, z)
+                if not ok:
+                    return NOT_POSITIVE_DEFINITE
+                far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
+        else:
+            ri[1] += 1
+    track = runner.track
+    track_one(path.table, path.padded_points, path.padded_sq, path.pad, runner.half, path.step, path.length, est.p[0],
+              est.p[1], est.p[2], est.f[0], track)
+    est.f[0] = track[0]
+    if ri[3]:
+        quaternion_matrix_into(truth[6], truth[7], truth[8], truth[9], runner.rot)
+        for c in range(3):
+            runner.pos[c] = truth[c]
+            runner.vel[c] = truth[3 + c]
+        command_into(ctl, path, runner.pos, runner.vel, runner.rot, dt, runner.track_truth, False, runner.cmd)
+    else:
+        command_into(ctl, path, est.p, est.v, est.R, dt, track, True, runner.cmd)
+    if far >= 0:
+        runner.far_ring[ri[6]] = far
+        ri[6] = (ri[6] + 1) % INNOVATION_WINDOW
+        ri[5] = min(ri[5] + 1, INNOVATION_WINDOW)
+    ri[4] += 1
+    rf[0], rf[1], ri[0], finished = lap_step(rf[0], rf[1], ri[0], runner.cmd[4], path.length)
+    if ri[4] % DIVERGENCE_CHECK_STEPS == 0:
+        for c in range(3):
+            runner.pos[c] = truth[c]
+        if sanity_code(est.p, runner.pos, True, est.f[0], runner.far_ring, ri[5], path)[0] != SANE:
+            return NOT_SANE
+    if finished:
+        return LAP_FINISHED
+    if t - rf[3] > rf[4]:
+        return LAP_TIMED_OUT
+    return PERIOD_DONE
 
 
 def offboard_summary(body: dict) -> dict:
@@ -226,14 +382,8 @@ class VehicleRunner:
         timing["estimator"] += t1 - t0
         timing["controller"] += t2 - t1
         timing["logger"] += _time.perf_counter() - t2
-        # lap detection on the unwrapped controller η
-        L = self.path.length
-        d = (cmd.eta - self._eta_prev + 0.5 * L) % L - 0.5 * L
-        self._eta_prev = cmd.eta
-        self._eta_unwrapped += d
-        finished = math.floor(self._eta_unwrapped / L) > self.laps_completed
-        if finished:
-            self.laps_completed += 1
+        self._eta_prev, self._eta_unwrapped, self.laps_completed, finished = lap_step(
+            self._eta_prev, self._eta_unwrapped, self.laps_completed, cmd.eta, self.path.length)
         return cmd, finished
 
     def _zero_barometer(self, altitude: float) -> None:
@@ -247,6 +397,44 @@ class VehicleRunner:
             self._baro_offset_set_at = self._now
             logger.info("barometer zeroed: offset %.3f m from %d readings", self.estimator.baro_offset,
                         len(self._baro_zero_readings))
+
+    # ------------------------------------------------------------------ compiled periods
+    @property
+    def zeroing_barometer(self) -> bool:
+        """Whether the barometer is still being zeroed (``baro_zero_samples`` readings to come)."""
+        return bool(self._baro_zero_left)
+
+    def compiled_arrays(self, command, steps: int, lap_start: float) -> RunnerArrays:
+        """The runner as ``runner_period`` takes it (``RunnerArrays``), after ``steps`` periods of
+        a lap started at lap_start s, its last command the ControlCommand ``command``: copies
+        (``load_compiled_arrays`` takes them back)."""
+        far = self._far
+        ring = np.zeros(INNOVATION_WINDOW, dtype=np.int8)
+        ring[:len(far)] = list(far)
+        cmd = np.empty(10)
+        cmd[0] = command.thrust
+        cmd[1:4] = command.body_rate
+        return RunnerArrays(np.array([self._eta_prev, self._eta_unwrapped, self.dt, lap_start, self.lap_timeout_s]),
+                            np.array([self.laps_completed, self.skipped_samples, self._n_anchors,
+                                      int(self.control_on_truth), steps, len(far), len(far) % INNOVATION_WINDOW],
+                                     dtype=np.int64),
+                            ring, self._last_imu[0].copy(), self._last_imu[1].copy(), cmd, self.path.half_window(0.5),
+                            np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(7),
+                            np.empty(7))
+
+    def load_compiled_arrays(self, arrays: RunnerArrays, flown: int, t: float) -> None:
+        """Take back the state of ``compiled_arrays`` after ``flown`` compiled periods, the last
+        ending at t s."""
+        f, i = arrays.f, arrays.i
+        self._eta_prev, self._eta_unwrapped = float(f[0]), float(f[1])
+        self.laps_completed, self.skipped_samples = int(i[0]), int(i[1])
+        self._last_imu = (arrays.last_acc, arrays.last_gyr)
+        if flown:
+            self._now = t
+            n_far, head = int(i[5]), int(i[6])
+            ring = arrays.far_ring
+            self._far.clear()
+            self._far.extend((ring[:n_far] if n_far < INNOVATION_WINDOW else np.roll(ring, -head)).astype(bool).tolist())
 
     # ------------------------------------------------------------------ θ
     def own_baro_offset_std(self) -> float:
@@ -458,19 +646,21 @@ class VehicleRunner:
         INNOVATION_FAR_SHARE of the last INNOVATION_WINDOW ranges disagree with it by more than
         INNOVATION_LIMIT_M (the vehicle is lost although every number is finite)."""
         p = self.estimator.p
-        bad_estimate = not math.isfinite(float(p.sum())) or float(np.abs(p).max()) > MAX_DISTANCE_M
-        bad_truth = truth is not None and float(np.abs(truth[0]).max()) > MAX_DISTANCE_M
+        far = self._far
+        code, off_path, n_far = sanity_code(
+            np.asarray(p, dtype=np.float64), _NO_TRUTH if truth is None else np.asarray(truth[0], dtype=np.float64),
+            truth is not None, float(self.estimator.eta), np.array(far, dtype=np.int8), len(far),
+            self.path.compiled_tables())
+        if code == SANE:
+            return
         why = ""
-        if not (bad_estimate or bad_truth):
-            dx, dy, dz = (p - self.path.position_at(self.estimator.eta)).tolist()
-            off_path = math.sqrt(dx * dx + dy * dy + dz * dz)
-            far = self._far
-            if off_path > MAX_PATH_DEVIATION_M:
-                why = f": the estimate is {off_path:.1f} m from the path"
-            elif len(far) == far.maxlen and sum(far) >= INNOVATION_FAR_SHARE * far.maxlen:
-                why = (f": {sum(far)} of the last {far.maxlen} ranges disagree with the estimate by more than "
-                       f"{INNOVATION_LIMIT_M:g} m")
-            else:
-                return
+        if code == OFF_PATH:
+            why = f": the estimate is {off_path:.1f} m from the path"
+        elif code == RANGES_DISAGREE:
+            why = (f": {n_far} of the last {far.maxlen} ranges disagree with the estimate by more than "
+                   f"{INNOVATION_LIMIT_M:g} m")
         where = f", true position {np.round(truth[0], 2).tolist()}" if truth is not None else ""
         raise FlightDiverged(f"lap {lap} at t = {t:.2f} s{why}{where}, estimate {np.round(p, 2).tolist()}")
+
+
+_NO_TRUTH = np.zeros(3)

@@ -71,12 +71,13 @@ from scipy.linalg import blas, lapack
 
 from numba import njit
 
-from onboard.estimator import EstimatorConfig, OnlineEstimator, predict_state
-from protocol.bias import BiasProfiles, Fourier
-from protocol.path import local_path_variable
+from onboard.estimator import (EstimatorConfig, FilterArrays, OnlineEstimator, correct_state, filter_work,
+                               predict_state)
+from protocol.bias import NO_BIAS_TABLES, BiasProfiles, Fourier
+from protocol.path import PathTables, local_path_variable
 
 __all__ = ["SequentialBiasEstimator", "SBE_FRAMEWORKS", "make_sbe", "simplex_marginal_set", "augmented_predict",
-           "augmented_range_update"]
+           "augmented_range_update", "sbe_predict", "sbe_range_update"]
 
 #: framework name → SequentialBiasEstimator keyword arguments (4-1-1, F-4; the registry entries are in protocol/frameworks.py)
 SBE_FRAMEWORKS = {
@@ -194,8 +195,11 @@ class SequentialBiasEstimator(OnlineEstimator):
         s_idx = np.array([np.r_[0:3, 9 + a * nb: 9 + (a + 1) * nb] for a in range(A)])
         self._ss_flat = s_idx[:, :, None] * n + s_idx[:, None, :]
         self._s_buf = np.empty(k)
-        self._is_cos = np.ascontiguousarray(self.parametrization._is_cos, dtype=np.bool_)
-        self._half = path._half_window(self.eta_window)
+        self._is_cos = np.ascontiguousarray(self.parametrization.is_cos, dtype=np.bool_)
+        self._half = path.half_window(self.eta_window)
+        #: (N_b, Zt, w, omega, is_cos): the sigma set and regressors as ``augmented_range_update`` takes them
+        self._sigma_set = (nb, self._Zt, self._w, np.ascontiguousarray(self.parametrization.omega, dtype=np.float64),
+                           self._is_cos)
         self.last_innovation = math.nan
         self.last_innovation_var = math.nan
         self.last_rejected = False
@@ -251,8 +255,31 @@ class SequentialBiasEstimator(OnlineEstimator):
     # -------------------------------------------------------------- state correction
     def _apply(self, dx):
         """x̃ ⊕ dx, dx (n,): the parent's (p, v, R) correction and θ += dx[9:]."""
-        super()._apply(dx)
+        self._apply_nine(dx)
         self.theta += dx[9:]
+
+    # -------------------------------------------------------------- compiled periods
+    def compiled_arrays(self, dt: float, path_tables: PathTables) -> FilterArrays:
+        """The SBE as the compiled filter periods take it (``FilterArrays`` with sbe set): copies
+        of (p, v, R, P̃) and its scalars (``load_compiled_arrays`` takes them back), θ its own
+        array (updated in place, as ``_apply`` does), its constants and sigma set."""
+        nb, Zt, w, omega, is_cos = self._sigma_set
+        return FilterArrays(self.p.copy(), self.v.copy(), self.R.copy(), self.P.copy(), self.theta,
+                            np.array([self.eta, self.baro_offset, self.last_innovation, self.last_innovation_var]),
+                            np.array([self.n_range_updates, self.n_rejected, int(self.last_rejected)], dtype=np.int64),
+                            self._process_noise(dt), self._F, np.ascontiguousarray(self.anchors, dtype=np.float64),
+                            np.array([self.uwb_noise ** 2, self._baro_var,
+                                      0.0 if self.mahalanobis_gate is None else self.mahalanobis_gate,
+                                      self.bias_process_std ** 2]), True, True, NO_BIAS_TABLES, nb, self._half, Zt, w,
+                            omega, is_cos, path_tables, filter_work(self.n_states))
+
+    def load_compiled_arrays(self, arrays: FilterArrays) -> None:
+        """Take back the state of ``compiled_arrays`` after the compiled periods."""
+        self.p, self.v, self.R, self.P = arrays.p, arrays.v, arrays.R, arrays.P
+        self.eta = float(arrays.f[0])
+        self.last_innovation, self.last_innovation_var = float(arrays.f[2]), float(arrays.f[3])
+        self.n_range_updates, self.n_rejected = int(arrays.i[0]), int(arrays.i[1])
+        self.last_rejected = bool(arrays.i[2])
 
     # -------------------------------------------------------------- range (4-2)–(4-5), (3-9)
     def _sigma_eta(self, pos) -> np.ndarray:
@@ -273,10 +300,9 @@ class SequentialBiasEstimator(OnlineEstimator):
         path = self.path
         dx = np.empty(self.n_states)
         status, innovation, P_y = augmented_range_update(
-            self.P, self.p, self.theta, a, self.n_basis, self._Zt, self._w, self.anchors[a], float(z),
-            self.uwb_noise ** 2, 0.0 if self.mahalanobis_gate is None else self.mahalanobis_gate,
-            self.parametrization._omega, self._is_cos, path._padded_points, path._padded_sq, path._grid_table,
-            path._pad, self._half, path._grid_step_eta, path.length, float(self.eta), dx)
+            self.P, self.p, self.theta, a, self._sigma_set, self.anchors[a], float(z),
+            (self.uwb_noise ** 2, 0.0 if self.mahalanobis_gate is None else self.mahalanobis_gate),
+            path.compiled_tables(), self._half, float(self.eta), dx)
         if status == 2:
             raise np.linalg.LinAlgError(f"P̃_ss of anchor {a} is not positive definite")
         self.last_innovation = innovation
@@ -391,19 +417,21 @@ def _reversed_cholesky(P, idx, jitter, L):
 
 
 @njit(cache=True)
-def augmented_range_update(P, p, theta, a, nb, Zt, w, anchor, z, uwb_var, gate, omega, is_cos,
-                           padded_points, padded_sq, table, pad, half, step, length, eta, dx):
+def augmented_range_update(P, p, theta, a, sigma_set, anchor, z, noise, path, half, eta, dx):
     """(4-2)–(4-5), (3-9) of ``SequentialBiasEstimator.update_range`` by the fast exact form of the
     module doc, on scalars: the distinct sigma points s̄ + U z_j of s = (p, θ_a) (U upper
     triangular, U Uᵀ = P̃_ss, by the Cholesky factor of the reversed P̃_ss), their η within the
     window (``local_path_variable``), h = ‖p_a − p‖ + h(η)ᵀθ_a, the moments and the gain.
 
-    P (n, n) P̃, updated in place (P̃ − K P̃_y Kᵀ); p (3,) m; theta (A·N_b,) m; a the anchor,
-    nb N_b; Zt (k + 1, k) and w (k + 1,) the unit sigma set; anchor (3,) m; z m; uwb_var m²;
-    gate g or 0 (off); omega (N_b,) rad/m and is_cos (N_b,) the Fourier regressors (2-13); the
-    path's tables (``local_path_variable``), eta m the guess. dx (n,) ← K (z − ȳ).
+    P (n, n) P̃, updated in place (P̃ − K P̃_y Kᵀ); p (3,) m; theta (A·N_b,) m; a the anchor;
+    sigma_set (N_b, Zt (k + 1, k), w (k + 1,), omega (N_b,) rad/m, is_cos (N_b,)): the unit sigma
+    set and the Fourier regressors (2-13); anchor (3,) m; z m; noise (Σuwb m², gate g or 0: off);
+    path: ``PathTables``, half: the samples of the η window (``local_path_variable``), eta m the
+    guess. dx (n,) ← K (z − ȳ).
     Returns (status, z − ȳ, P̃_y): status 0 updated, 1 rejected by the gate (nothing changed
     but P̃'s symmetry), 2 P̃_ss not positive definite even after the retry."""
+    nb, Zt, w, omega, is_cos = sigma_set
+    uwb_var, gate = noise
     n = P.shape[0]
     k = 3 + nb
     lo = 9 + a * nb
@@ -448,7 +476,8 @@ def augmented_range_update(P, p, theta, a, nb, Zt, w, anchor, z, uwb_var, gate, 
             y[i] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + pts[i, 3]
     else:
         etas = np.empty(npts)
-        local_path_variable(padded_points, padded_sq, table, pad, half, step, length, pos, eta, etas)
+        local_path_variable(path.padded_points, path.padded_sq, path.table, path.pad, half, path.step, path.length,
+                            pos, eta, etas)
         for i in range(npts):
             b = 0.0
             for j in range(nb):
@@ -493,6 +522,42 @@ def augmented_range_update(P, p, theta, a, nb, Zt, w, anchor, z, uwb_var, gate, 
         for j in range(n):
             P[i, j] -= ki * K[j]
     return 0, innovation, P_y
+
+
+@njit(cache=True)
+def sbe_predict(est, acc, gyr, dt):
+    """``SequentialBiasEstimator.predict`` in place on ``FilterArrays``: (3-2) on the 9 × 9 block,
+    then (4-1)'s augmented part with Σbias."""
+    work = est.work
+    work.P9[:, :] = est.P[:9, :9]
+    predict_state(est.p, est.v, est.R, work.P9, acc, gyr, dt, est.Q, est.F, work.p, work.v, work.R, work.P9_new)
+    augmented_predict(est.P, work.P9_new, est.F, est.c[3])
+    est.p[:] = work.p
+    est.v[:] = work.v
+    est.R[:, :] = work.R
+
+
+@njit(cache=True)
+def sbe_range_update(est, anchor, z):
+    """``SequentialBiasEstimator.update_range`` in place on ``FilterArrays``. Returns (status,
+    z − ȳ): status 0 updated, 1 rejected by the gate, 2 P̃_ss not positive definite."""
+    work = est.work
+    status, innovation, P_y = augmented_range_update(est.P, est.p, est.extra, anchor,
+                                                     (est.nb, est.Zt, est.w, est.omega, est.is_cos),
+                                                     est.anchors[anchor], z, (est.c[0], est.c[2]), est.path, est.half,
+                                                     est.f[0], work.dx)
+    if status == 2:
+        return status, innovation
+    est.f[2] = innovation
+    est.f[3] = P_y
+    if status == 1:
+        est.i[2] = 1
+        est.i[1] += 1
+    else:
+        est.i[2] = 0
+        est.i[0] += 1
+        correct_state(est, work.dx)
+    return status, innovation
 
 
 def make_sbe(framework: str, path, anchors, config: EstimatorConfig | None = None, position=None,

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import operator
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -27,6 +28,8 @@ __all__ = [
     "make_parametrization",
     "fit_least_squares",
     "BiasProfiles",
+    "BiasTables",
+    "NO_BIAS_TABLES",
     "KINDS",
 ]
 
@@ -116,6 +119,15 @@ class PiecewiseLinear(_Parametrization):
         self.path_length = length
         self._scale = n / length
 
+    @property
+    def scale(self) -> float:
+        """N_b / L, knots per metre."""
+        return self._scale
+
+    def compiled_terms(self) -> tuple:
+        """(kind 0, scale 1/m, no frequencies): the parametrization as ``profile_mean_and_variance`` takes it."""
+        return 0, self._scale, _NO_OMEGA
+
     def _active(self, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Active knot indices ``i0, i1`` (M,) int and weight ``w`` (M,) of knot ``i1`` (2-10)."""
         u = np.mod(eta, self.path_length) * self._scale
@@ -180,6 +192,20 @@ class Fourier(_Parametrization):
         i = np.arange(1, n + 1)
         self._omega = 2.0 * np.pi * (i // 2) / length  # rad / metre, (N_b,)
         self._is_cos = (i % 2) == 1
+
+    @property
+    def omega(self) -> np.ndarray:
+        """(N_b,) angular frequency of each regressor, rad/m (never written)."""
+        return self._omega
+
+    @property
+    def is_cos(self) -> np.ndarray:
+        """(N_b,) bool: whether each regressor is a cosine (else a sine)."""
+        return self._is_cos
+
+    def compiled_terms(self) -> tuple:
+        """(kind 1, no scale, omega (N_b,) rad/m): the parametrization as ``profile_mean_and_variance`` takes it."""
+        return 1, 0.0, self._omega
 
     def regressors(self, eta) -> np.ndarray:
         """Regressor matrix (2-13): eta (M,) metres -> H (M, N_b)."""
@@ -272,6 +298,23 @@ def fit_least_squares(parametrization, eta, values, ridge: float = 1e-9) -> np.n
     return np.linalg.lstsq(h, values, rcond=None)[0]
 
 
+class BiasTables(NamedTuple):
+    """Bias profiles as the compiled kernels take them (``BiasProfiles.compiled_tables``): kind
+    (−1: no profile, 0: piece-wise linear, 1: Fourier, as ``profile_mean_and_variance``), theta
+    (A, 2, N_b) the mean [m] and variance [m²] parameters, scale 1/m and omega (N_b,) rad/m of
+    the parametrization, the variance floor m²."""
+
+    kind: int
+    theta: np.ndarray
+    scale: float
+    omega: np.ndarray
+    floor: float
+
+
+#: the tables of no profile (an estimator flying without θ)
+NO_BIAS_TABLES = BiasTables(-1, np.zeros((0, 2, 0)), 0.0, np.zeros(0), 0.0)
+
+
 class BiasProfiles:
     """Per-anchor bias mean and variance profiles (2-7) in regressor form (2-8).
 
@@ -357,11 +400,16 @@ class BiasProfiles:
         row = self._row(anchor)
         p = self.parametrization
         mean, var = np.empty(eta.shape[0]), np.empty(eta.shape[0])
-        if p.kind == PiecewiseLinear.kind:
-            profile_mean_and_variance(0, row, eta, p.path_length, p._scale, _NO_OMEGA, self.variance_floor, mean, var)
-        else:
-            profile_mean_and_variance(1, row, eta, p.path_length, 0.0, p._omega, self.variance_floor, mean, var)
+        kind, scale, omega = p.compiled_terms()
+        profile_mean_and_variance(kind, row, eta, p.path_length, scale, omega, self.variance_floor, mean, var)
         return mean, var
+
+    def compiled_tables(self) -> BiasTables:
+        """The profiles as the compiled kernels take them (``BiasTables``; theta is this object's
+        own (A, 2, N_b) array, never written)."""
+        kind, scale, omega = self.parametrization.compiled_terms()
+        return BiasTables(kind, self._theta, float(scale), np.ascontiguousarray(omega, dtype=np.float64),
+                          float(self.variance_floor))
 
     def to_dict(self) -> dict:
         """Plain-type snapshot: ``{"kind", "n_basis", "path_length", "theta_mean", "theta_var",

@@ -15,14 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 import math
 from math import factorial
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 from scipy.interpolate import CubicHermiteSpline, make_interp_spline
 from scipy.spatial import cKDTree
 
-__all__ = ["ReferencePath", "ClosestPoint", "frame_into", "track_local"]
-
+__all__ = ["ReferencePath", "ClosestPoint", "PathTables", "frame_into", "track_local"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,30 @@ def _piecewise_coefficients(spline, breaks: np.ndarray) -> np.ndarray:
     """
     k = spline.k
     return np.stack([spline(breaks[:-1], nu=m) / factorial(m) for m in range(k + 1)])
+
+
+class PathTables(NamedTuple):
+    """The path's constant tables as the compiled kernels take them (``ReferencePath.compiled_tables``).
+
+    table (S, 10): the samples' rows [σ_i m, t_i, κn_i 1/m, η_i m], spaced ``step`` m in η;
+    padded_points (S + 2 pad, 3) m and padded_sq (S + 2 pad,) m²: the samples and their squared
+    norms padded by ``pad`` samples at both ends (a local window is a slice); frames (S, 12):
+    [t, n, b, κn] per sample; length: L m; ueta_coef (4, P'), ueta_x (P' + 1,): the cubic
+    Hermite pieces of u(η); coef (6, P, 3), breaks (P + 1,): the quintic pieces of σ(u);
+    u_period: the chord parameter's period."""
+
+    table: np.ndarray
+    padded_points: np.ndarray
+    padded_sq: np.ndarray
+    pad: int
+    step: float
+    length: float
+    frames: np.ndarray
+    ueta_coef: np.ndarray
+    ueta_x: np.ndarray
+    coef: np.ndarray
+    breaks: np.ndarray
+    u_period: float
 
 
 class ReferencePath:
@@ -119,6 +143,13 @@ class ReferencePath:
         self._padded_points = self._grid_points[pad_idx]
         self._padded_sq = self._grid_sq[pad_idx]
         self._tree = None  # cKDTree of the samples, for the global search (_coarse_global)
+        self._tables = PathTables(self._grid_table, self._padded_points, self._padded_sq, self._pad,
+                                  self._grid_step_eta, self.length, self._grid_frames, self._ueta_coef, self._ueta_x,
+                                  self._coef, self._u_breaks, self._u_period)
+
+    def compiled_tables(self) -> PathTables:
+        """The constant tables of the compiled kernels (``PathTables``; never written)."""
+        return self._tables
 
     # ------------------------------------------------------------------ low-level evaluation
     def _eval(self, u, nu: int = 0) -> np.ndarray:
@@ -264,12 +295,12 @@ class ReferencePath:
         Returns (eta m, offset (3,) = p − σ(λ*) m, tangent (3,)).
         """
         out = np.empty(7)
-        track_one(self._grid_table, self._padded_points, self._padded_sq, self._pad, self._half_window(0.5),
+        track_one(self._grid_table, self._padded_points, self._padded_sq, self._pad, self.half_window(0.5),
                   self._grid_step_eta, self.length, float(point[0]), float(point[1]), float(point[2]),
                   float(eta_guess), out)
         return float(out[0]), out[1:4], out[4:7]
 
-    def _half_window(self, window: float) -> int:
+    def half_window(self, window: float) -> int:
         """Samples on each side of a ±window m search (at most the padding)."""
         return min(int(np.ceil(window / self._grid_step_eta)), self._pad)
 
@@ -278,7 +309,7 @@ class ReferencePath:
         (``closest_local_one``): (eta m, offset p − foot (3,) m, unit tangent (3,)), equal to
         ``closest``'s to rounding (its distances are a matrix product there)."""
         out = np.empty(7)
-        closest_local_one(self._padded_points, self._padded_sq, self._grid_table, self._pad, self._half_window(window),
+        closest_local_one(self._padded_points, self._padded_sq, self._grid_table, self._pad, self.half_window(window),
                           self._grid_step_eta, self.length, float(point[0]), float(point[1]), float(point[2]),
                           float(eta_guess), out)
         return float(out[0]), out[1:4], out[4:7]
@@ -288,7 +319,7 @@ class ReferencePath:
         window).eta`` (the nearest sample within ±window m, then the local Newton step), compiled
         (``local_path_variable``): the vehicle asks for the 7 sigma points of every range."""
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        half = self._half_window(window)
+        half = self.half_window(window)
         out = np.empty(p.shape[0])
         local_path_variable(self._padded_points, self._padded_sq, self._grid_table, self._pad, half,
                             self._grid_step_eta, self.length, p, float(eta_guess), out)
@@ -322,7 +353,7 @@ class ReferencePath:
         by all points, a slice of the padded sample table searched with one matrix product;
         (M,): a window per point)."""
         n = self._grid_points.shape[0]
-        half = self._half_window(window)
+        half = self.half_window(window)
         guess = np.asarray(eta_guess, dtype=np.float64)
         if guess.ndim == 0:
             centre = int((float(guess) % self.length) / self._grid_step_eta) % n
@@ -347,9 +378,9 @@ def _piece(breaks, x, n_pieces):
 
 @njit(cache=True)
 def position_one(ueta_coef, ueta_x, coef, breaks, u_period, length, eta, out):
-    """``ReferencePath.position`` of one η (m) into out (3,) m: the chord parameter u(η) from
+    """σ at one η (m) into out (3,) m: the chord parameter u(η) from
     the cubic Hermite pieces ueta_coef (4, P') on ueta_x, then σ(u) from the quintic pieces coef
-    (6, P, 3) on breaks (Horner, as ``ReferencePath._eval``)."""
+    (6, P, 3) on breaks (Horner, as ``ReferencePath.position``)."""
     e = eta % length
     j = _piece(ueta_x, e, ueta_coef.shape[1])
     d = e - ueta_x[j]

@@ -95,6 +95,18 @@ def quaternion_matrix_rows(w, x, y, z):
             (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)))
 
 
+_rows_compiled = njit(cache=True)(quaternion_matrix_rows)
+
+
+@njit(cache=True)
+def quaternion_matrix_into(w, x, y, z, out):
+    """``quaternion_matrix_rows`` of a unit quaternion (w, x, y, z) into out (3, 3) (compiled)."""
+    rows = _rows_compiled(w, x, y, z)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = rows[i][j]
+
+
 def matrix_from_quat(q) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of quaternions q (..., 4) (w, x, y, z); q is normalised first."""
     q = np.asarray(q, dtype=np.float64)

@@ -14,13 +14,42 @@ mean range error (bias + antenna offset) and its variance, fitted piece-wise lin
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares, profile_mean_and_variance
 from sim.nlos import LOS_TOLERANCE, line_of_sight, nlos_bias_and_std, segment_length_in_boxes, segment_lengths_one, field_bias_and_std_one
 
-__all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "true_profiles", "true_range_error_profile"]
+__all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "FieldTables", "range_terms", "true_profiles",
+           "true_range_error_profile"]
+
+
+class FieldTables(NamedTuple):
+    """The bias field as the compiled kernels take it (``BiasField.compiled_tables``; ``range_terms``):
+    anchors (A, 3) m; the boxes lower, upper (B, 3) m and their bias, noise and random std per
+    metre kb, kn, kr (B,); offsets (A,) m, the antenna offsets; has_random: the non-repeatable
+    NLOS error is on; along_path: ``match``/``mismatch`` (the fitted profile at the true η
+    instead of the boxes), with length L m and the profile's theta (A, 2, N_b), kind, scale,
+    omega, std (A, S) m, los (A, S) of ``along_path_terms`` (empty in field mode)."""
+
+    anchors: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    kb: np.ndarray
+    kn: np.ndarray
+    kr: np.ndarray
+    offsets: np.ndarray
+    has_random: bool
+    along_path: bool
+    length: float
+    theta: np.ndarray
+    kind: int
+    scale: float
+    omega: np.ndarray
+    std: np.ndarray
+    los: np.ndarray
 
 
 class AlongPathProfile:
@@ -74,6 +103,7 @@ class BiasField:
         self.has_random = bool(np.any(self._kr))
         self._offset_list = [float(x) for x in np.asarray(self.offsets, dtype=np.float64)]
         self._path_length = path.length
+        self._tables = None  # compiled_tables, built on first use
         if self.mode != "field":
             prof = along_path_profile(scenario, path)
             self._profile = prof
@@ -83,13 +113,14 @@ class BiasField:
                 self._param = PiecewiseLinear(100, path.length)
             self._theta = np.stack([fit_least_squares(self._param, prof.eta, prof.bias[a])
                                     for a in range(scenario.n_anchors)])
+            kind, scale, omega = self._param.compiled_terms()
             # the arguments of ``along_path_terms``: θ rows (A, 2, N_b) (the mean, and zeros),
             # the parametrization's kind, scale and frequencies, the field's std and LOS samples
             fourier = self.mode == "match"
             self.profile_tables = (
                 np.ascontiguousarray(np.stack([self._theta, np.zeros_like(self._theta)], axis=1)),
-                1 if fourier else 0, 0.0 if fourier else float(self._param._scale),
-                np.ascontiguousarray(self._param._omega if fourier else np.zeros(0), dtype=np.float64),
+                kind, 0.0 if fourier else float(scale),
+                np.ascontiguousarray(omega if fourier else np.zeros(0), dtype=np.float64),
                 np.ascontiguousarray(prof.std, dtype=np.float64), np.ascontiguousarray(prof.los, dtype=np.bool_),
                 float(path.length))
 
@@ -101,6 +132,18 @@ class BiasField:
         lower[index] += move_by
         upper[index] += move_by
         self._lower, self._upper = lower, upper
+        self._tables = None
+
+    def compiled_tables(self) -> FieldTables:
+        """The field as the compiled kernels take it (``FieldTables``, never written; rebuilt
+        after ``move_obstacle``)."""
+        if self._tables is None:
+            along = self.mode != "field"
+            theta, kind, scale, omega, std, los, _ = self.profile_tables if along else _NO_PROFILE
+            self._tables = FieldTables(self.anchors, self._lower, self._upper, self._kb, self._kn, self._kr,
+                                       np.asarray(self._offset_list, dtype=np.float64), self.has_random, along,
+                                       float(self._path_length), theta, kind, scale, omega, std, los)
+        return self._tables
 
     def terms(self, anchor: int, position, eta: float):
         """(bias m, std m, random parts, los bool) for anchor index ``anchor`` at true ``position``
@@ -124,6 +167,27 @@ class BiasField:
         else:
             bias, std, los = along_path_terms(*self.profile_tables, int(anchor), float(eta))
         return bias + self._offset_list[anchor], std, los
+
+
+_NO_PROFILE = (np.zeros((0, 2, 0)), -1, 0.0, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0), dtype=np.bool_), 0.0)
+
+
+@njit(cache=True)
+def range_terms(field, anchor, position, eta, parts):
+    """``BiasField.terms`` compiled: (bias m with the antenna offset, std m, line of sight) of
+    anchor index ``anchor`` for the tag at position (3,) m, true η m (along the path only);
+    field: ``FieldTables``; parts (B,) ← σ_b m of each box where the random NLOS error is on."""
+    if field.along_path:
+        bias, std, los = along_path_terms(field.theta, field.kind, field.scale, field.omega, field.std, field.los,
+                                          field.length, anchor, eta)
+    elif field.has_random:
+        bias, std, los = field_terms_one(field.anchors[anchor], position, field.lower, field.upper, field.kb,
+                                         field.kn, field.kr, parts)
+    else:
+        bias, std = field_bias_and_std_one(field.anchors[anchor], position, field.lower, field.upper, field.kb,
+                                           field.kn)
+        los = std == 0.0 and bias == 0.0
+    return bias + field.offsets[anchor], std, los
 
 
 @njit(cache=True)

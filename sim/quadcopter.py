@@ -15,6 +15,7 @@ measures the specific force in the body frame, f = Rᵀ(v̇ − g) = T e₃ − 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -23,7 +24,15 @@ from protocol.rotation import GRAVITY as _G, STANDARD_GRAVITY, quaternion_matrix
 
 GRAVITY = np.array(_G)
 
-__all__ = ["Quadcopter", "GRAVITY"]
+__all__ = ["Quadcopter", "GRAVITY", "VehicleState", "integrate"]
+
+
+class VehicleState(NamedTuple):
+    """The plant's mutable state (``Quadcopter.state_arrays``): x (14,) the state ``integrate``
+    advances (its docstring), clock (1,) the vehicle's time s."""
+
+    x: np.ndarray
+    clock: np.ndarray
 
 
 class Quadcopter:
@@ -48,6 +57,28 @@ class Quadcopter:
         self._state[6] = 1.0
         self._state[13] = STANDARD_GRAVITY
         self.time = 0.0
+        # a plain tuple: numba's dispatch types a NamedTuple argument in Python, tens of µs a call
+        self._constants = (self.dt, self.drag, self._a_w, self._a_t)
+
+    @property
+    def state(self) -> np.ndarray:
+        """The (14,) state ``integrate`` advances (the live array: read it, do not write it)."""
+        return self._state
+
+    def compiled_tables(self) -> tuple:
+        """The constants of ``integrate``: (dt s, drag 1/s, a_w, a_t)."""
+        return self._constants
+
+    def state_arrays(self) -> VehicleState:
+        """The state for the compiled kernels: x is this vehicle's own state array (written in
+        place), clock a copy of the time (``load_state_arrays`` takes it back)."""
+        return VehicleState(self._state, np.array([self.time]))
+
+    def load_state_arrays(self, state: VehicleState) -> None:
+        """Take back the state of ``state_arrays`` after the kernels have advanced it."""
+        if state.x is not self._state:
+            self._state[:] = state.x
+        self.time = float(state.clock[0])
 
     @property
     def p(self) -> np.ndarray:
@@ -111,26 +142,29 @@ class Quadcopter:
         state = self._state
         forces = np.empty((n, 3))
         rates = np.empty((n, 3))
-        normals, start, acc_std, gyr_std = imu_noise if imu_noise is not None else (_NO_NOISE, -1, 0.0, 0.0)
-        integrate(state, float(thrust_cmd), float(rate_cmd[0]), float(rate_cmd[1]), float(rate_cmd[2]), n,
-                  self.dt, self.drag, self._a_w, self._a_t, forces, rates, normals, start, acc_std, gyr_std)
+        integrate(state, (float(thrust_cmd), float(rate_cmd[0]), float(rate_cmd[1]), float(rate_cmd[2])), n,
+                  self._constants, forces, rates, imu_noise if imu_noise is not None else _NO_NOISE)
         self.time += n * self.dt
         return forces, rates
 
 
-_NO_NOISE = np.zeros(0)
+_NO_NOISE = (np.zeros(0), -1, 0.0, 0.0)
 
 
 @njit(cache=True)
-def integrate(state, thrust_cmd, cx, cy, cz, n, dt, drag, a_w, a_t, forces, rates, normals, start, acc_std, gyr_std):
+def integrate(state, command, n, plant, forces, rates, noise):
     """Integrate the plant (module doc) over n periods of dt with constant commands, in place.
 
     state (14,): p (3,) m, v (3,) m/s, unit quaternion q (w, x, y, z), ω (3,) rad/s, T m/s².
-    thrust_cmd m/s², (cx, cy, cz) ω_cmd rad/s; drag d 1/s; a_w = exp(−dt/τ_ω), a_t = exp(−dt/τ_T).
-    forces, rates: (n, 3) outputs, the specific force T e₃ − d Rᵀ v (m/s², body) and ω (rad/s)
-    at the end of each period; if start >= 0, white noise from normals (K,) added to them
+    command (T_cmd m/s², ω_cmd (3 scalars) rad/s); plant: (dt s, drag d 1/s, a_w = exp(−dt/τ_ω),
+    a_t = exp(−dt/τ_T)) (``Quadcopter.compiled_tables``). forces, rates: (n, 3) outputs, the specific force
+    T e₃ − d Rᵀ v (m/s², body) and ω (rad/s) at the end of each period; noise (normals (K,),
+    start, σ_acc, σ_gyr): if start >= 0, white noise from normals added to them
     (``Quadcopter.step``). Compiled by numba; ``integrate.py_func`` is the same code in Python.
     """
+    thrust_cmd, cx, cy, cz = command
+    dt, drag, a_w, a_t = plant
+    normals, start, acc_std, gyr_std = noise
     g = -STANDARD_GRAVITY
     px, py, pz = state[0], state[1], state[2]
     vx, vy, vz = state[3], state[4], state[5]

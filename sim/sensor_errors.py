@@ -31,13 +31,50 @@ a density: the per-sample std is density·√rate, so a rate change does not cha
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 from scipy.signal import lfilter_zi
 
 __all__ = ["tukey_gh", "tukey_gh_moments", "loss_transitions", "UwbErrors", "ImuErrors", "uwb_enabled",
-           "imu_enabled", "los_noise_std"]
+           "imu_enabled", "los_noise_std", "UwbModel", "ImuModel", "NO_UWB_MODEL", "NO_IMU_MODEL", "NO_RNG", "realistic_range_error",
+           "imu_errors_apply", "loss_step"]
+
+
+class UwbModel(NamedTuple):
+    """One flight's UWB error model as the compiled kernels take it (``UwbErrors.state_arrays``;
+    its generator goes beside it: a generator inside a tuple costs numba's dispatch ~100 µs): noise (the random per-range parts on); losing (1,) bool, the loss chain's
+    state; constants (6,) = ``UwbErrors.constants``; loss (2,) = ``loss_transitions``; offsets
+    (A,) m; nlos_state (A,) the OU values; last_position (A, 3) m and has_last (A,) the tag at
+    each anchor's last range; shapes (B, 4) [g, h, μ, σ] of each obstacle's g-and-h; axis (3,)
+    the antenna axis (body); anchors (A, 3) m. The arrays are the model's own, updated in place."""
+
+    noise: bool
+    losing: np.ndarray
+    constants: np.ndarray
+    loss: np.ndarray
+    offsets: np.ndarray
+    nlos_state: np.ndarray
+    last_position: np.ndarray
+    has_last: np.ndarray
+    shapes: np.ndarray
+    axis: np.ndarray
+    anchors: np.ndarray
+
+
+class ImuModel(NamedTuple):
+    """The IMU error model as ``imu_errors_apply`` takes it (``ImuErrors.state_arrays``; its
+    generator goes beside it): walk, lowpass: whether the biases walk and the outputs are low-passed; constants
+    (5,) = ``ImuErrors.constants``; biases (6,) [accelerometer m/s², gyro rad/s]; filter_state
+    (6,) and filter_started (1,) the low-pass's state. Updated in place."""
+
+    walk: bool
+    lowpass: bool
+    constants: np.ndarray
+    biases: np.ndarray
+    filter_state: np.ndarray
+    filter_started: np.ndarray
 
 
 def tukey_gh(x, g, h, moments=None):
@@ -161,11 +198,29 @@ class UwbErrors:
         self.has_last = np.zeros(A, dtype=np.bool_)
         self._axis = np.asarray(c.orientation_axis, dtype=np.float64)
         self._p_lose, self._p_recover = loss_transitions(c.drop_probability, c.drop_burst_length)
-        self.losing = False
+        self._losing = np.zeros(1, dtype=np.bool_)
         #: the scalars of ``realistic_range_error``: [ℓ m, τ m, outlier rate, outlier scale m,
         #: outlier negative share, orientation amplitude m]
         self.constants = np.array([c.nlos_correlation_length, c.los_excess_mean, c.outlier_rate, c.outlier_scale,
                                    c.outlier_negative_share, c.orientation_amplitude], dtype=np.float64)
+        self._model = UwbModel(self.noise, self._losing, self.constants,
+                               np.array([self._p_lose, self._p_recover], dtype=np.float64), self.offsets,
+                               self.nlos_state, self.last_position, self.has_last,
+                               np.ascontiguousarray(self._shapes.table), self._axis, np.ascontiguousarray(self.anchors))
+
+    def state_arrays(self) -> UwbModel:
+        """The model as the compiled kernels take it (``UwbModel``): this object's own arrays,
+        updated in place by them (nothing to load back)."""
+        return self._model
+
+    @property
+    def losing(self) -> bool:
+        """Whether the loss chain is in its lost state."""
+        return bool(self._losing[0])
+
+    @losing.setter
+    def losing(self, value: bool) -> None:
+        self._losing[0] = bool(value)
 
     @property
     def loss_transitions(self) -> tuple[float, float]:
@@ -185,13 +240,12 @@ class UwbErrors:
         body → world (None without the orientation bias), and ``random_parts`` (B,) m, σ_r of each
         obstacle on the segment (random_per_m[b] · L_b; None: none). Compiled:
         ``realistic_range_error``."""
-        p = np.asarray(position, dtype=np.float64)
-        return realistic_range_error(self.rng, int(anchor), p[0], p[1], p[2],
-                                     _NO_ROTATION if rotation is None else np.ascontiguousarray(rotation, dtype=np.float64),
-                                     _NO_PARTS if random_parts is None else np.asarray(random_parts, dtype=np.float64),
-                                     random_parts is not None, self.noise, self.constants, self.offsets,
-                                     self.nlos_state, self.last_position, self.has_last, self._shapes.table,
-                                     self._axis, self.anchors)
+        m = self._model
+        return _range_error_of_arrays(self.rng, int(anchor), np.asarray(position, dtype=np.float64),
+                                      _NO_ROTATION if rotation is None else np.ascontiguousarray(rotation, dtype=np.float64),
+                                      _NO_PARTS if random_parts is None else np.asarray(random_parts, dtype=np.float64),
+                                      random_parts is not None, m.noise, m.losing, m.constants, m.loss, m.offsets,
+                                      m.nlos_state, m.last_position, m.has_last, (m.shapes, m.axis, m.anchors))
 
 
 _NO_ROTATION = np.eye(3)
@@ -207,14 +261,28 @@ def loss_step(rng, losing, p_lose, p_recover):
 
 
 @njit(cache=True)
-def realistic_range_error(rng, anchor, px, py, pz, rotation, parts, has_parts, noise, constants, offsets,
-                          nlos_state, last_position, has_last, shapes, axis, anchors):
-    """``UwbErrors.error`` on scalars (compiled; the simulator's compiled loop calls it too): the
-    offset, then (noise) the anchor's OU value advanced by the distance travelled since its last
-    range with one normal of rng, its g-and-h shapes over ``parts`` (B,) m (has_parts), the
-    exponential excess, the outlier (its uniform draws and size), then the orientation bias
-    A_o · (u · Rᵀd)/‖d‖ with rotation (3, 3) body → world. constants: ``UwbErrors.constants``;
-    nlos_state (A,), last_position (A, 3), has_last (A,) updated in place. Returns m."""
+def _range_error_of_arrays(rng, anchor, position, rotation, parts, has_parts, noise, losing, constants, loss, offsets,
+                           nlos_state, last_position, has_last, tables):
+    """``realistic_range_error`` of the model's fields given one by one (numba's dispatch types a
+    NamedTuple argument in Python, tens of µs a call: ``UwbErrors.error`` is called per range)."""
+    shapes, axis, anchors = tables
+    return realistic_range_error(rng, UwbModel(noise, losing, constants, loss, offsets, nlos_state, last_position,
+                                               has_last, shapes, axis, anchors), anchor, position, rotation, parts,
+                                 has_parts)
+
+
+@njit(cache=True)
+def realistic_range_error(rng, model, anchor, position, rotation, parts, has_parts):
+    """``UwbErrors.error`` (compiled; the simulator's world kernel calls it too) of the tag at
+    position (3,) m: the offset, then (noise) the anchor's OU value advanced by the distance
+    travelled since its last range with one normal of rng (the model's generator), its g-and-h shapes
+    over ``parts`` (B,) m (has_parts), the exponential excess, the outlier (its uniform draws and
+    size), then the orientation bias A_o · (u · Rᵀd)/‖d‖ with rotation (3, 3) body → world.
+    model: ``UwbModel`` (its OU values and last positions updated in place). Returns m."""
+    noise, constants, offsets = model.noise, model.constants, model.offsets
+    nlos_state, last_position, has_last = model.nlos_state, model.last_position, model.has_last
+    shapes, axis, anchors = model.shapes, model.axis, model.anchors
+    px, py, pz = position[0], position[1], position[2]
     ell, excess, outlier_rate, outlier_scale, negative_share, amplitude = (
         constants[0], constants[1], constants[2], constants[3], constants[4], constants[5])
     err = offsets[anchor]
@@ -267,6 +335,16 @@ class ImuErrors:
         self.filter_state = np.zeros(6)
         self.filter_started = np.zeros(1, dtype=np.bool_)
 
+    def state_arrays(self) -> ImuModel:
+        """The model as ``imu_errors_apply`` takes it (``ImuModel``), with a fresh copy of the
+        biases (``load_state_arrays`` takes them back; the filter's arrays are this object's own)."""
+        return ImuModel(self._walk, self.lowpass, self.constants,
+                        np.concatenate([self.accel_bias, self.gyro_bias]), self.filter_state, self.filter_started)
+
+    def load_state_arrays(self, model: ImuModel) -> None:
+        """Take back the biases of ``state_arrays`` after the kernels have advanced them."""
+        self.accel_bias, self.gyro_bias = model.biases[:3].copy(), model.biases[3:].copy()
+
     @property
     def walk(self) -> bool:
         return self._walk
@@ -277,21 +355,31 @@ class ImuErrors:
         (compiled: ``imu_errors_apply``)."""
         accel_out, gyro_out = np.empty_like(accel), np.empty_like(gyro)
         biases = np.concatenate([self.accel_bias, self.gyro_bias])
-        imu_errors_apply(self.rng, self._walk, self.lowpass, self.constants, float(period), biases,
-                         self.filter_state, self.filter_started, np.ascontiguousarray(accel, dtype=np.float64),
-                         np.ascontiguousarray(gyro, dtype=np.float64), accel_out, gyro_out)
+        _imu_errors_of_arrays(self.rng, self._walk, self.lowpass, self.constants, float(period), biases,
+                              self.filter_state, self.filter_started, np.ascontiguousarray(accel, dtype=np.float64),
+                              np.ascontiguousarray(gyro, dtype=np.float64), accel_out, gyro_out)
         self.accel_bias, self.gyro_bias = biases[:3], biases[3:]
         return accel_out, gyro_out
 
 
 @njit(cache=True)
-def imu_errors_apply(rng, walk, lowpass, constants, period, biases, filter_state, filter_started, accel, gyro,
-                     accel_out, gyro_out):
-    """``ImuErrors.apply`` (compiled; the simulator's compiled loop calls it too): the bias
-    random walks (3 normals of rng for the accelerometer, then 3 for the gyro, scaled by walk·√period),
-    the biases (6,) added to accel, gyro (n, 3), then the low-pass from filter_state (6,)
-    (started at the first sample's steady state); biases, filter_state, filter_started updated
-    in place; the samples into accel_out, gyro_out (n, 3)."""
+def _imu_errors_of_arrays(rng, walk, lowpass, constants, period, biases, filter_state, filter_started, accel, gyro,
+                          accel_out, gyro_out):
+    """``imu_errors_apply`` of the model's fields given one by one (numba's dispatch types a
+    NamedTuple argument in Python, tens of µs a call: ``ImuErrors.apply`` is called per period)."""
+    imu_errors_apply(rng, ImuModel(walk, lowpass, constants, biases, filter_state, filter_started), period, accel,
+                     gyro, accel_out, gyro_out)
+
+
+@njit(cache=True)
+def imu_errors_apply(rng, model, period, accel, gyro, accel_out, gyro_out):
+    """``ImuErrors.apply`` (compiled; the simulator's world kernel calls it too): the bias
+    random walks (3 normals of rng, the model's generator, for the accelerometer, then 3 for the gyro,
+    scaled by walk·√period s), the biases added to accel, gyro (n, 3), then the low-pass from its
+    state (started at the first sample's steady state); model: ``ImuModel``, updated in place;
+    the samples into accel_out, gyro_out (n, 3)."""
+    walk, lowpass, constants = model.walk, model.lowpass, model.constants
+    biases, filter_state, filter_started = model.biases, model.filter_state, model.filter_started
     if walk:
         root = math.sqrt(period)
         for c in range(3):
@@ -314,3 +402,13 @@ def imu_errors_apply(rng, walk, lowpass, constants, period, biases, filter_state
                 accel_out[k, c] = x
             else:
                 gyro_out[k, c - 3] = x
+
+
+#: stands for a model's generator where there is none (never drawn from)
+NO_RNG = np.random.default_rng(0)
+#: the model of a flight without the realistic UWB errors (never used)
+NO_UWB_MODEL = UwbModel(False, np.zeros(1, dtype=np.bool_), np.zeros(6), np.zeros(2), np.zeros(0),
+                        np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=np.bool_), np.zeros((0, 4)), np.zeros(3),
+                        np.zeros((0, 3)))
+#: the model of a flight without the IMU errors (never applied)
+NO_IMU_MODEL = ImuModel(False, False, np.zeros(5), np.zeros(6), np.zeros(6), np.zeros(1, dtype=np.bool_))

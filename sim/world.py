@@ -22,17 +22,204 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
-from sim.bias_field import BiasField
-from sim.quadcopter import Quadcopter
-from sim.sensor_errors import ImuErrors, UwbErrors, imu_enabled, uwb_enabled
+from protocol.path import PathTables, closest_local_one
+from protocol.rotation import quaternion_matrix_into
+from sim.bias_field import BiasField, FieldTables, range_terms
+from sim.quadcopter import Quadcopter, VehicleState, integrate
+from sim.sensor_errors import (NO_IMU_MODEL, NO_RNG, NO_UWB_MODEL, ImuErrors, ImuModel, UwbErrors, UwbModel,
+                               imu_enabled, imu_errors_apply, loss_step, realistic_range_error, uwb_enabled)
 
-__all__ = ["World", "Measurements", "RangeMeasurement", "CONTROL_RATE"]
+__all__ = ["World", "Measurements", "RangeMeasurement", "CONTROL_RATE", "WorldTables", "WorldState", "WorldArrays",
+           "SensorOutput", "world_period", "sensor_output"]
 
 CONTROL_RATE = 200.0
-NORMALS_BLOCK = 4096  # standard normals of the thesis's stream drawn at once (World._normals)
+NORMALS_BLOCK = 4096  # standard normals of the thesis's stream drawn at once (World.normals_ahead)
+
+
+class WorldTables(NamedTuple):
+    """The world's constants as ``world_period`` takes them (``World.compiled_tables``): the
+    control, barometer and range periods s; the barometer offset's walk m per sample; σ_bar,
+    σ_uwb m; σ_acc, σ_gyr per IMU sample (0 without noise); IMU samples per period; anchors A;
+    half: samples on each side of the true η's ±0.5 m search; whether the thesis's noise is on,
+    the orientation bias is on, the true η is tracked (``match``/``mismatch``), the realistic
+    UWB and IMU models are on; imu_dt (n,) s the IMU samples' times in a period; anchors (A, 3) m."""
+
+    control_period: float
+    baro_period: float
+    uwb_period: float
+    baro_walk: float
+    baro_noise: float
+    uwb_noise: float
+    acc_std: float
+    gyr_std: float
+    imu_per_step: int
+    n_anchors: int
+    half: int
+    noise: bool
+    orientation: bool
+    tracks_true_eta: bool
+    uwb_on: bool
+    imu_on: bool
+    imu_dt: np.ndarray
+    anchors: np.ndarray
+
+
+class WorldState(NamedTuple):
+    """The world's own mutable state (``World.state_arrays``): f (6,) [time s, next barometer
+    time s, next range time s, barometer offset m, true η m, its unwrapped value m]; i (4,)
+    int64 [periods stepped, next anchor, index of the next normal in the buffer, true laps]."""
+
+    f: np.ndarray
+    i: np.ndarray
+
+
+class WorldArrays(NamedTuple):
+    """Everything ``world_period`` reads and writes (``World.compiled_arrays``): the world's
+    tables and state, the vehicle's state and constants, the buffer of the thesis's normals
+    (K,), the bias field, the realistic UWB and IMU models (their generators go beside: a
+    generator inside a tuple costs numba's dispatch ~100 µs), the path's tables."""
+
+    tables: WorldTables
+    state: WorldState
+    vehicle: VehicleState
+    plant: tuple
+    normals: np.ndarray
+    field: FieldTables
+    uwb: UwbModel
+    imu: ImuModel
+    path: PathTables
+
+
+class SensorOutput(NamedTuple):
+    """What ``world_period`` gives of one period (``sensor_output``): accel (n, 3) m/s² and gyro
+    (n, 3) rad/s the IMU samples, imu_time (n,) s their times; f (7,) [barometer due (1/0),
+    altitude m, range due (1/0), anchor, range m, line of sight (1/0), range error m]; the rest
+    is scratch: raw_accel, raw_gyro (n, 3), parts (B,), pos (3,), rot (3, 3), track (7,)."""
+
+    accel: np.ndarray
+    gyro: np.ndarray
+    imu_time: np.ndarray
+    f: np.ndarray
+    raw_accel: np.ndarray
+    raw_gyro: np.ndarray
+    parts: np.ndarray
+    pos: np.ndarray
+    rot: np.ndarray
+    track: np.ndarray
+
+
+def sensor_output(n_imu: int, n_boxes: int) -> SensorOutput:
+    """A fresh ``SensorOutput`` for n_imu samples a period and n_boxes obstacles."""
+    return SensorOutput(np.empty((n_imu, 3)), np.empty((n_imu, 3)), np.empty(n_imu), np.zeros(7),
+                        np.empty((n_imu, 3)), np.empty((n_imu, 3)), np.empty(n_boxes), np.empty(3), np.empty((3, 3)),
+                        np.empty(7))
+
+
+@njit(cache=True)
+def world_period(world, uwb_rng, imu_rng, command, out):
+    """``World.step`` of one control period compiled, on ``WorldArrays`` (updated in place) with
+    the command (T_cmd m/s², ω_cmd (3 scalars) rad/s): the plant over the period's IMU samples
+    with their white noise, the IMU model, the barometer when due, the range when due (the true
+    η first, where tracked; then ``range_measurement``); into out (``SensorOutput``). The
+    thesis's normals are taken from the buffer, which must hold 6 n + 3 of them ahead
+    (``World.normals_ahead``); uwb_rng, imu_rng: the models' generators."""
+    tables, f, i, x = world.tables, world.state.f, world.state.i, world.vehicle.x
+    n = tables.imu_per_step
+    start = -1
+    if tables.noise:
+        start = i[2]
+        i[2] = start + 6 * n
+    integrate(x, command, n, world.plant, out.raw_accel, out.raw_gyro,
+              (world.normals, start, tables.acc_std, tables.gyr_std))
+    world.vehicle.clock[0] += n * world.plant[0]
+    t0 = f[0]
+    i[0] += 1
+    t = i[0] * tables.control_period
+    f[0] = t
+    if tables.imu_on:
+        imu_errors_apply(imu_rng, world.imu, tables.control_period, out.raw_accel, out.raw_gyro, out.accel, out.gyro)
+    else:
+        out.accel[:, :] = out.raw_accel
+        out.gyro[:, :] = out.raw_gyro
+    for k in range(n):
+        out.imu_time[k] = t0 + tables.imu_dt[k]
+    o = out.f
+    o[0] = 0.0
+    o[2] = 0.0
+    if t + 1e-9 >= f[1]:
+        f[1] += tables.baro_period
+        if tables.noise:
+            k = i[2]
+            i[2] = k + 2
+            f[3] += tables.baro_walk * world.normals[k]
+            o[1] = x[2] + f[3] + tables.baro_noise * world.normals[k + 1]
+        else:
+            o[1] = x[2] + f[3]
+        o[0] = 1.0
+    if t + 1e-9 >= f[2]:
+        f[2] += tables.uwb_period
+        a = i[1]
+        i[1] = (a + 1) % tables.n_anchors
+        pos = out.pos
+        pos[0], pos[1], pos[2] = x[0], x[1], x[2]
+        if tables.tracks_true_eta:
+            track_true_eta(world, pos, out.track)
+        range_measurement(world, uwb_rng, a, out)
+
+
+@njit(cache=True)
+def track_true_eta(world, pos, track):
+    """The true η of the tag at pos (3,) m near the last one (±0.5 m), its unwrapped value and
+    the true laps, in the world's state (as ``World.step`` tracks them, without the environment
+    changes); track (7,) scratch."""
+    path, f, i = world.path, world.state.f, world.state.i
+    L = path.length
+    closest_local_one(path.padded_points, path.padded_sq, path.table, path.pad, world.tables.half, path.step, L,
+                      pos[0], pos[1], pos[2], f[4], track)
+    f[5] += (track[0] - f[4] + 0.5 * L) % L - 0.5 * L
+    f[4] = track[0]
+    i[3] = max(i[3], int(math.floor(f[5] / L)))
+
+
+@njit(cache=True)
+def range_measurement(world, uwb_rng, a, out):
+    """The range of anchor a for the tag at out.pos (3,) m: its white normal (drawn for a lost
+    range too), the loss chain, the bias field's terms, σ = hypot(σ_uwb, std) of the white
+    noise, the realistic UWB error; into out.f[2:7] (nothing due where lost)."""
+    tables, x, uwb = world.tables, world.vehicle.x, world.uwb
+    white = 0.0
+    if tables.noise:
+        k = world.state.i[2]
+        world.state.i[2] = k + 1
+        white = world.normals[k]
+    if tables.uwb_on and uwb.noise and uwb.loss[0] > 0:  # UwbErrors.dropped
+        dropped = loss_step(uwb_rng, uwb.losing[0], uwb.loss[0], uwb.loss[1])
+        uwb.losing[0] = dropped
+        if dropped:
+            return
+    pos = out.pos
+    bias, std, los = range_terms(world.field, a, pos, world.state.f[4], out.parts)
+    anchors = tables.anchors
+    dx, dy, dz = anchors[a, 0] - x[0], anchors[a, 1] - x[1], anchors[a, 2] - x[2]
+    true_range = math.sqrt(dx * dx + dy * dy + dz * dz)
+    err = bias
+    if tables.noise:
+        err += math.hypot(tables.uwb_noise, std) * white
+    if tables.uwb_on:
+        if tables.orientation:
+            quaternion_matrix_into(x[6], x[7], x[8], x[9], out.rot)
+        err += realistic_range_error(uwb_rng, uwb, a, pos, out.rot, out.parts, world.field.has_random)
+    o = out.f
+    o[2] = 1.0
+    o[3] = a
+    o[4] = true_range + err
+    o[5] = 1.0 if los else 0.0
+    o[6] = err
 
 
 @dataclass
@@ -147,6 +334,62 @@ class World:
         """η of the true position at the last range (tracked in match/mismatch modes only), m."""
         return self._eta
 
+    # ----------------------------------------------------------------- compiled periods
+    @property
+    def changes_pending(self) -> bool:
+        """Whether environment changes are still to come (the compiled periods do not apply them)."""
+        return bool(self._changes)
+
+    def compiled_tables(self) -> WorldTables:
+        """The world's constants as ``world_period`` takes them (``WorldTables``)."""
+        s = self.scenario.sensors
+        return WorldTables(self.control_period, self._baro_period, self._uwb_period, self._baro_walk,
+                           float(s.baro_noise), float(s.uwb_noise), float(self._acc_std), float(self._gyr_std),
+                           self.imu_per_step, self.scenario.n_anchors, self.path.half_window(0.5), self.noise,
+                           self._orientation, self.bias_field.mode != "field", self.uwb_errors is not None,
+                           self.imu_errors is not None, self._imu_dt,
+                           np.ascontiguousarray(self.scenario.anchor_positions, dtype=np.float64))
+
+    def state_arrays(self) -> WorldState:
+        """A copy of the world's own state (``WorldState``); ``load_state_arrays`` takes it back."""
+        return WorldState(np.array([self.time, self._next_baro, self._next_uwb, self.baro_offset, self._eta,
+                                    self._eta_unwrapped]),
+                          np.array([self._step_index, self._next_anchor, self._buffer_next, self.true_laps],
+                                   dtype=np.int64))
+
+    def load_state_arrays(self, state: WorldState) -> None:
+        """Take back the state of ``state_arrays`` after the compiled periods."""
+        f, i = state.f.tolist(), state.i.tolist()
+        self.time, self._next_baro, self._next_uwb, self.baro_offset, self._eta, self._eta_unwrapped = f
+        self._step_index, self._next_anchor, self._buffer_next, self.true_laps = i
+
+    def normals_ahead(self, k: int) -> np.ndarray:
+        """The buffer of the thesis's normals with at least k of them after the next one (the
+        same stream, whatever the blocks it is drawn in: see ``_normals``)."""
+        if self._buffer.shape[0] - self._buffer_next < k:
+            self._normals(k)
+            self._buffer_next -= k  # _normals took them: give them back, the kernels take them
+        return self._buffer
+
+    def compiled_arrays(self, tables: WorldTables, normals_ahead: int) -> tuple:
+        """(``WorldArrays``, UWB model's generator, IMU model's generator) for ``world_period``,
+        the state a copy (``load_compiled_arrays`` takes it back), with at least normals_ahead
+        of the thesis's normals in the buffer (where the noise is on)."""
+        buffer = self.normals_ahead(normals_ahead) if self.noise else self._buffer
+        uwb, imu = self.uwb_errors, self.imu_errors
+        arrays = WorldArrays(tables, self.state_arrays(), self.vehicle.state_arrays(), self.vehicle.compiled_tables(),
+                             buffer, self.bias_field.compiled_tables(),
+                             uwb.state_arrays() if uwb is not None else NO_UWB_MODEL,
+                             imu.state_arrays() if imu is not None else NO_IMU_MODEL, self.path.compiled_tables())
+        return arrays, (uwb.rng if uwb is not None else NO_RNG), (imu.rng if imu is not None else NO_RNG)
+
+    def load_compiled_arrays(self, arrays: WorldArrays) -> None:
+        """Take back the state of ``compiled_arrays`` after the compiled periods."""
+        self.load_state_arrays(arrays.state)
+        self.vehicle.load_state_arrays(arrays.vehicle)
+        if self.imu_errors is not None:
+            self.imu_errors.load_state_arrays(arrays.imu)
+
     # ----------------------------------------------------------------- stepping
     def _normals(self, k: int) -> int:
         """Index of the next k standard normals of the thesis's stream in ``self._buffer``.
@@ -181,7 +424,7 @@ class World:
         t = self.time
         baro = None
         s = self.scenario.sensors
-        state = self.vehicle._state
+        state = self.vehicle.state
         if t + 1e-9 >= self._next_baro:
             self._next_baro += self._baro_period
             if noise:

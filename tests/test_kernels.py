@@ -35,7 +35,7 @@ def test_integrate_compiled_equals_its_python_and_adds_the_noise_it_is_given():
     outs = []
     for fn, start in ((integrate, -1), (integrate.py_func, -1), (integrate, 5), (integrate.py_func, 5)):
         st, f, r = state0.copy(), np.empty((8, 3)), np.empty((8, 3))
-        fn(st, 11.0, 0.4, -0.2, 0.3, 8, 1e-3, 0.1, 0.97, 0.96, f, r, normals, start, 0.5, 0.02)
+        fn(st, (11.0, 0.4, -0.2, 0.3), 8, (1e-3, 0.1, 0.97, 0.96), f, r, (normals, start, 0.5, 0.02))
         outs.append((st, f, r))
     for a, b in ((0, 1), (2, 3)):
         for x, y in zip(outs[a], outs[b]):
