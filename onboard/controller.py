@@ -215,7 +215,7 @@ def control_law(gains, integrators, eta, offset, v, R, frames, step, length, dt,
     out[2], out[3], out[4], out[5] = xi1, xi2, xd1, xd2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def command_into(ctl, path, position, v, R, dt, track, tracked, cmd):
     """``PathFollowingController.command`` compiled, on ``ControllerArrays`` (updated in place):
     the closest point of position (3,) m near the last η (``track_one``) unless tracked (track

@@ -549,7 +549,7 @@ def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
             P_out[i, j] = acc_ + Q[i, j]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def correct_state(est, dx):
     """x ⊕ dx (n,) in place on ``FilterArrays``: ``apply_correction`` of (p, v, R), and the states
     after the first nine (the gyro bias, the SBE's θ) += dx[9:]."""
@@ -559,18 +559,20 @@ def correct_state(est, dx):
     est.v[:] = work.v
     est.R[:, :] = work.R
     if est.augmented:
-        for i in range(est.extra.shape[0]):
-            est.extra[i] += dx[9 + i]
+        extra = est.extra
+        for i in range(extra.shape[0]):
+            extra[i] += dx[9 + i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def online_predict(est, acc, gyr, dt):
     """``OnlineEstimator.predict`` in place on ``FilterArrays``: (3-2) over dt s with the mean
     specific force acc (3,) m/s² and rate gyr (3,) rad/s (less the gyro bias, where estimated)."""
     work = est.work
     rate = np.empty(3)
+    extra = est.extra
     for c in range(3):
-        rate[c] = gyr[c] - est.extra[c] if est.augmented else gyr[c]
+        rate[c] = gyr[c] - extra[c] if est.augmented else gyr[c]
     predict_state(est.p, est.v, est.R, est.P, acc, rate, dt, est.Q, est.F, work.p, work.v, work.R, work.P)
     est.P[:, :] = work.P
     est.p[:] = work.p
@@ -578,7 +580,7 @@ def online_predict(est, acc, gyr, dt):
     est.R[:, :] = work.R
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def filter_height_update(est, altitude):
     """``update_baro`` in place on ``FilterArrays`` (either estimator): (3-3) with the altitude m
     less the barometer offset."""
@@ -588,7 +590,7 @@ def filter_height_update(est, altitude):
     est.P[:, :] = work.P
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def online_range_update(est, anchor, z):
     """``OnlineEstimator.update_range`` in place on ``FilterArrays``: (3-5)–(3-9) with the range z
     m of anchor index ``anchor``, the profiles' b̄ and σ² at the sigma points' η (within ±0.5 m

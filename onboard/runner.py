@@ -132,7 +132,7 @@ def imu_mean(accel, gyro, acc, gyr):
     return math.isfinite(total)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lap_step(eta_prev, eta_unwrapped, laps, eta, length):
     """Lap detection on the unwrapped controller η: the step from eta_prev to eta (m) wrapped into
     [−L/2, L/2) added to eta_unwrapped; a lap is finished when ⌊η_unwrapped / L⌋ passes laps.
@@ -145,7 +145,7 @@ def lap_step(eta_prev, eta_unwrapped, laps, eta, length):
     return eta, eta_unwrapped, laps, finished
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sanity_code(p, truth, has_truth, eta, far, n_far, path):
     """The runner's sanity check: ``OUT_OF_ARENA`` if the estimate p (3,) m is non-finite or
     beyond MAX_DISTANCE_M, or the truth (3,) m (has_truth) is beyond it; ``OFF_PATH`` if p is
@@ -173,7 +173,7 @@ def sanity_code(p, truth, has_truth, eta, far, n_far, path):
     return SANE, off_path, total
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def runner_period(runner, est, ctl, path, sensors, truth, t):
     """``VehicleRunner.step`` of one period compiled, and the checks ``run`` makes after it, on
     ``RunnerArrays`` runner, the estimator's ``FilterArrays`` est, the controller's
@@ -224,12 +224,14 @@ def runner_period(runner, est, ctl, path, sensors, truth, t):
     track_one(path.table, path.padded_points, path.padded_sq, path.pad, runner.half, path.step, path.length, est.p[0],
               est.p[1], est.p[2], est.f[0], track)
     est.f[0] = track[0]
+    pos = runner.pos
     if ri[3]:
         quaternion_matrix_into(truth[6], truth[7], truth[8], truth[9], runner.rot)
+        vel = runner.vel
         for c in range(3):
-            runner.pos[c] = truth[c]
-            runner.vel[c] = truth[3 + c]
-        command_into(ctl, path, runner.pos, runner.vel, runner.rot, dt, runner.track_truth, False, runner.cmd)
+            pos[c] = truth[c]
+            vel[c] = truth[3 + c]
+        command_into(ctl, path, pos, vel, runner.rot, dt, runner.track_truth, False, runner.cmd)
     else:
         command_into(ctl, path, est.p, est.v, est.R, dt, track, True, runner.cmd)
     if far >= 0:
@@ -240,8 +242,8 @@ def runner_period(runner, est, ctl, path, sensors, truth, t):
     rf[0], rf[1], ri[0], finished = lap_step(rf[0], rf[1], ri[0], runner.cmd[4], path.length)
     if ri[4] % DIVERGENCE_CHECK_STEPS == 0:
         for c in range(3):
-            runner.pos[c] = truth[c]
-        if sanity_code(est.p, runner.pos, True, est.f[0], runner.far_ring, ri[5], path)[0] != SANE:
+            pos[c] = truth[c]
+        if sanity_code(est.p, pos, True, est.f[0], runner.far_ring, ri[5], path)[0] != SANE:
             return NOT_SANE
     if finished:
         return LAP_FINISHED

@@ -524,7 +524,7 @@ def augmented_range_update(P, p, theta, a, sigma_set, anchor, z, noise, path, ha
     return 0, innovation, P_y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sbe_predict(est, acc, gyr, dt):
     """``SequentialBiasEstimator.predict`` in place on ``FilterArrays``: (3-2) on the 9 × 9 block,
     then (4-1)'s augmented part with Σbias."""
@@ -537,7 +537,7 @@ def sbe_predict(est, acc, gyr, dt):
     est.R[:, :] = work.R
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sbe_range_update(est, anchor, z):
     """``SequentialBiasEstimator.update_range`` in place on ``FilterArrays``. Returns (status,
     z − ȳ): status 0 updated, 1 rejected by the gate, 2 P̃_ss not positive definite."""

@@ -172,7 +172,7 @@ class BiasField:
 _NO_PROFILE = (np.zeros((0, 2, 0)), -1, 0.0, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0), dtype=np.bool_), 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def range_terms(field, anchor, position, eta, parts):
     """``BiasField.terms`` compiled: (bias m with the antenna offset, std m, line of sight) of
     anchor index ``anchor`` for the tag at position (3,) m, true η m (along the path only);

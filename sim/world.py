@@ -120,7 +120,7 @@ def sensor_output(n_imu: int, n_boxes: int) -> SensorOutput:
                         np.empty(7))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def world_period(world, uwb_rng, imu_rng, command, out):
     """``World.step`` of one control period compiled, on ``WorldArrays`` (updated in place) with
     the command (T_cmd m/s², ω_cmd (3 scalars) rad/s): the plant over the period's IMU samples
@@ -146,8 +146,9 @@ def world_period(world, uwb_rng, imu_rng, command, out):
     else:
         out.accel[:, :] = out.raw_accel
         out.gyro[:, :] = out.raw_gyro
+    imu_time, imu_dt = out.imu_time, tables.imu_dt
     for k in range(n):
-        out.imu_time[k] = t0 + tables.imu_dt[k]
+        imu_time[k] = t0 + imu_dt[k]
     o = out.f
     o[0] = 0.0
     o[2] = 0.0
@@ -172,7 +173,7 @@ def world_period(world, uwb_rng, imu_rng, command, out):
         range_measurement(world, uwb_rng, a, out)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def track_true_eta(world, pos, track):
     """The true η of the tag at pos (3,) m near the last one (±0.5 m), its unwrapped value and
     the true laps, in the world's state (as ``World.step`` tracks them, without the environment
@@ -186,7 +187,7 @@ def track_true_eta(world, pos, track):
     i[3] = max(i[3], int(math.floor(f[5] / L)))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def range_measurement(world, uwb_rng, a, out):
     """The range of anchor a for the tag at out.pos (3,) m: its white normal (drawn for a lost
     range too), the loss chain, the bias field's terms, σ = hypot(σ_uwb, std) of the white

@@ -108,49 +108,55 @@ def advance_block(max_steps, duration, world, uwb_rng, imu_rng, runner, est, ctl
     times out a lap or fails the runner's sanity check, in one whose range update fails
     (``NOT_POSITIVE_DEFINITE``), or before one the source would not give (its duration s
     reached). sensors: the world's ``SensorOutput``; log: ``LapLog`` (its counts written)."""
+    # the leaves read every period taken out of the tuples once (each read of a tuple's field
+    # counts references to the arrays it holds)
     n = world.tables.imu_per_step
     x = world.vehicle.x
+    time_ = world.state.f
+    path = world.path
     cmd = runner.cmd
+    imu_time, accel, gyro, o = sensors.imu_time, sensors.accel, sensors.gyro, sensors.f
+    log_imu_t, log_acc, log_gyr, log_baro, log_ranges = log.imu_t, log.acc, log.gyr, log.baro, log.ranges
+    log_anchor, log_est, log_truth = log.range_anchor, log.est, log.truth
+    p, v, R = est.p, est.v, est.R
     n_baro = 0
     n_range = 0
     status = STEPS_DONE
     k = 0
     while k < max_steps:
-        if world.state.f[0] >= duration:
+        if time_[0] >= duration:
             status = SOURCE_ENDED
             break
         world_period(world, uwb_rng, imu_rng, (cmd[0], cmd[1], cmd[2], cmd[3]), sensors)
-        t = world.state.f[0]
+        t = time_[0]
         for i in range(n):
-            log.imu_t[k * n + i] = sensors.imu_time[i]
+            log_imu_t[k * n + i] = imu_time[i]
             for c in range(3):
-                log.acc[k * n + i, c] = sensors.accel[i, c]
-                log.gyr[k * n + i, c] = sensors.gyro[i, c]
-        status = runner_period(runner, est, ctl, world.path, sensors, x, t)
+                log_acc[k * n + i, c] = accel[i, c]
+                log_gyr[k * n + i, c] = gyro[i, c]
+        status = runner_period(runner, est, ctl, path, sensors, x, t)
         if status == NOT_POSITIVE_DEFINITE:
             break
-        o = sensors.f
         if o[0] != 0.0:
-            log.baro[n_baro, 0] = t
-            log.baro[n_baro, 1] = o[1]
+            log_baro[n_baro, 0] = t
+            log_baro[n_baro, 1] = o[1]
             n_baro += 1
         if o[2] != 0.0:
-            log.ranges[n_range, 0] = t
-            log.ranges[n_range, 1] = o[4]
-            log.ranges[n_range, 2] = o[5]
-            log.range_anchor[n_range] = int(o[3])
+            log_ranges[n_range, 0] = t
+            log_ranges[n_range, 1] = o[4]
+            log_ranges[n_range, 2] = o[5]
+            log_anchor[n_range] = int(o[3])
             n_range += 1
-        row = log.est[k]
-        row[0] = t
+        log_est[k, 0] = t
         for c in range(3):
-            row[1 + c] = est.p[c]
-            row[4 + c] = est.v[c]
+            log_est[k, 1 + c] = p[c]
+            log_est[k, 4 + c] = v[c]
         for i in range(3):
             for j in range(3):
-                row[7 + 3 * i + j] = est.R[i, j]
-        row[16] = cmd[4]
+                log_est[k, 7 + 3 * i + j] = R[i, j]
+        log_est[k, 16] = cmd[4]
         for c in range(10):
-            log.truth[k, c] = x[c]
+            log_truth[k, c] = x[c]
         k += 1
         if status != PERIOD_DONE:
             break
