@@ -31,6 +31,10 @@ def test_every_api_name_resolves_and_an_unknown_one_is_an_attribute_error():
         assert name in dir(uwb_ibe)
     with pytest.raises(AttributeError, match="no attribute 'flyy'"):
         uwb_ibe.flyy  # noqa: B018
+    # a submodule of that name would replace the function once imported (import sets the attribute)
+    import pkgutil
+
+    assert not set(uwb_ibe.__all__) & {m.name for m in pkgutil.iter_modules(uwb_ibe.__path__)}
 
 
 def test_importing_the_package_loads_nothing_heavy():

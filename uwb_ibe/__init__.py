@@ -4,7 +4,7 @@ imports nothing of numpy, the simulator or the server until one is called."""
 from __future__ import annotations
 
 __all__ = ["load_scenario", "fly", "replay", "replay_offboard", "import_csv", "import_crazyflie", "local_server",
-           "compare", "analyse_observability", "plot_profiles", "single_threaded_blas"]
+           "compare_frameworks", "analyse_observability", "plot_profiles", "single_threaded_blas"]
 
 
 def __getattr__(name: str):

@@ -14,7 +14,7 @@ multi-threaded BLAS call that waits for a busy core costs milliseconds of a 5 ms
   they were flown (θ, range errors, MAP trajectories and diagnostics per lap, on disk);
 * ``import_csv`` / ``import_crazyflie`` — a real flight's logs into that recorded format;
 * ``local_server()`` — a loopback offboard server in this process, for ``fly``'s ``server``;
-* ``compare(setup, frameworks, seeds, laps)`` — every framework × seed on a Dask cluster;
+* ``compare_frameworks(setup, frameworks, seeds, laps)`` — every framework × seed on a Dask cluster;
 * ``analyse_observability(scenario, framework)`` — what one lap's data determine (Fisher
   information, the MAP's optimum);
 * ``plot_profiles(scenario, learned, out)`` — learned profiles against the simulator's truth.
@@ -30,7 +30,7 @@ import os
 from pathlib import Path
 
 __all__ = ["load_scenario", "fly", "replay", "replay_offboard", "import_csv", "import_crazyflie", "local_server",
-           "compare", "analyse_observability", "plot_profiles", "single_threaded_blas"]
+           "compare_frameworks", "analyse_observability", "plot_profiles", "single_threaded_blas"]
 
 _THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -176,7 +176,7 @@ def local_server():
 
 
 @_entry_point
-def compare(setup: str, frameworks=("base", "mc"), seeds: int = 3, laps: int = 15, *, out=None,
+def compare_frameworks(setup: str, frameworks=("base", "mc"), seeds: int = 3, laps: int = 15, *, out=None,
             workers: int | None = None, scheduler: str | None = None, progress=None) -> dict:
     """Fly every framework × seed 0..seeds−1 of ``setup`` for ``laps`` laps on Dask (a local
     cluster of ``workers`` processes, or the scheduler at ``scheduler``); returns
