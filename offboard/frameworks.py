@@ -26,10 +26,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["RangeErrors", "LapRejected", "PIPELINES", "positions_at", "range_errors"]
+__all__ = ["RangeErrors", "LapRejected", "LapPipeline", "PIPELINES", "positions_at", "range_errors"]
 
 
 class LapRejected(ValueError):
@@ -61,6 +62,16 @@ class RangeErrors:
     antenna_offset: np.ndarray | None = None
     squared_residual: np.ndarray | None = None
     baro_offset_std: float = float("nan")  # m, the std of baro_offset (nan: not known)
+
+
+@runtime_checkable
+class LapPipeline(Protocol):
+    """What the server runs on one lap (every value of ``PIPELINES``): ``session`` the vehicle's
+    ``offboard.session.Session`` (its ``tuning``, ``anchors``, ``path``, learned offsets), ``log``
+    the lap's iteration_log body (protocol/README.md) → the lap's ``RangeErrors``; LapRejected
+    when the lap cannot be used."""
+
+    def __call__(self, session, log) -> RangeErrors: ...
 
 
 def positions_at(times, sample_times, positions) -> np.ndarray:

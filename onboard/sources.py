@@ -25,12 +25,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from protocol.logfiles import HELLO_FILE, WELCOME_FILE, lap_files, read_message, update_file
 
-__all__ = ["SensorStep", "RecordedSource", "RecordedLink", "read_recorded_flight"]
+__all__ = ["SensorSource", "SensorStep", "RecordedSource", "RecordedLink", "read_recorded_flight"]
 
 
 @dataclass(slots=True)
@@ -53,6 +54,18 @@ class SensorStep:
     ranges: list = field(default_factory=list)
     dt: float | None = None
     truth: tuple | None = None
+
+
+@runtime_checkable
+class SensorSource(Protocol):
+    """What the vehicle runner reads (the module doc's contract): the simulator
+    (``uwb_ibe.sim_source.SimulatorSource``), a recording (``RecordedSource``) or a real
+    vehicle's drivers. ``initial_position`` is optional: the runner starts the estimate at the
+    source's (3,) m position where it has one."""
+
+    def next_step(self, command) -> SensorStep | None:
+        """The samples of the next estimator period after ``command`` (a ControlCommand, None
+        before the first); None ends the flight."""
 
 
 def read_recorded_flight(directory) -> tuple:

@@ -98,3 +98,18 @@ def test_replay_and_replay_offboard_read_what_fly_recorded(tmp_path):
     for j in (1, 2):
         a, b = (np.load(tmp_path / d / f"theta_{j:04d}.npz") for d in "ab")
         assert np.array_equal(a["theta_mean"], b["theta_mean"])
+
+
+def test_the_sources_and_pipelines_are_the_protocols_outside_code_implements():
+    from offboard.frameworks import PIPELINES, LapPipeline
+    from onboard.sources import RecordedSource, SensorSource
+    from uwb_ibe.sim_source import SimulatorSource
+
+    assert all(isinstance(p, LapPipeline) for p in PIPELINES.values())
+    assert issubclass(RecordedSource, SensorSource) and issubclass(SimulatorSource, SensorSource)
+
+    class NoSteps:  # a source written outside: one method
+        def next_step(self, command):
+            return None
+
+    assert isinstance(NoSteps(), SensorSource) and not isinstance(object(), SensorSource)
