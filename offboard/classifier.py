@@ -33,15 +33,11 @@ Gauss–Newton normal equations J^T W J, the exact Hessian (J^T W J minus the ra
 term), shifted to positive definite where it is not, a Levenberg term 1e-9·trace(J^T W J) for
 safety, one ``np.linalg.solve`` on the stack, and a vectorised backtracking line search; at most
 ``iterations`` iterations, problems freeze once their step is below 1e-12 m. The exact-Hessian
-step is a measured necessity, not a nicety: plain Gauss–Newton had 40 % of a lap's problems
-unconverged after 6 iterations (see ``_gauss_newton``). Memory is bounded by solving blocks of
+step is needed: plain Gauss–Newton converges slowly on the problems whose chosen ranges nearly
+agree and leaves many unconverged after a few iterations (see ``_gauss_newton``). Memory is bounded by solving blocks of
 subsequences (one block for A = 7; several only for large C(A, N_rel)). The loops are over
-iterations, line-search scales and blocks, never over subsequences or combinations.
-
-Performance (measured on the development machine, 2 shared CPU cores, numpy 2.4, CPU only): a
-lap of 2300 ranges (11.5 s at 200 Hz round robin, A = 7, 50 Hz barometer: 328 subsequences ×
-21 combinations = 6888 problems, 6 iterations) takes ≈ 37 ms per call (median of 50; 35–40 ms
-with or without motion compensation and with the linear or an onboard start; max ≈ 70 ms).
+iterations, line-search scales and blocks, never over subsequences or combinations. Its time
+per lap is in docs/benchmarks.md (``benchmarks/offboard.py``).
 """
 from __future__ import annotations
 

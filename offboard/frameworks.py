@@ -128,11 +128,10 @@ def _truth_at(log, times):
     return positions_at(times, log["est_time"], log["true_position"])
 
 
-#: Levenberg–Marquardt iterations of every lap MAP solve. IRLS converges linearly where many
-#: ranges sit on the Huber loss's linear part: 10 left 1 of 12 measured laps of A-real/B-real
-#: unconverged, and an imported flight's first lap needed 13–16. Without the attitude prior
-#: (ribe-thesis) the least-squares MAP of a lap of A needs 8–15. The limit costs only laps that
-#: need it (most converge in 2–9).
+#: Levenberg–Marquardt iterations of every lap MAP solve: IRLS converges linearly where many
+#: ranges sit on the Huber loss's linear part, and without the attitude prior (ribe-thesis) the
+#: least-squares MAP needs more than with it; most laps converge in a few, and the limit costs
+#: only the laps that need it.
 MAP_MAX_ITERATIONS = 30
 
 
@@ -166,8 +165,7 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
     if problem.robust_scale > 0:
         # least squares first, then the Huber loss from its solution: started far from the
         # optimum (offsets of 6 σ_uwb, a barometer offset still to find) the Huber loss treats
-        # whole anchors as outliers and settles on a shifted trajectory (measured on A-real:
-        # median error 0.19 m against 0.07 m from the least-squares start)
+        # whole anchors as outliers and settles on a shifted trajectory
         first = solve_map(dataclasses.replace(problem, robust_scale=0.0), p, q, t, baro_offset=o_bar,
                           knot_spacing=tun.knot_spacing, max_iterations=MAP_MAX_ITERATIONS, conditioning=False)
         t = log["est_time"]
@@ -324,8 +322,8 @@ def ribe_pipeline(session, log) -> RangeErrors:
     if learned is None and getattr(tun, "reclassify_first_lap", 0) and result.converged:
         # nothing learned yet (the session's first lap): classify once more with this MAP's offsets
         # and barometer offset, and solve again from its trajectory — the classifier ↔ MAP
-        # iteration of the thesis's outlook, where it helps most (measured on B-real seed 2:
-        # lap 1's reliable precision 0.79, the next laps' 0.91–0.96 with learned offsets)
+        # iteration of the thesis's outlook, where it helps most: the later laps' classifier has
+        # learned offsets, the first lap's has none
         cls, rel = classify(offsets_of(result, rel)[0], result.baro_offset)
         t_est = log["est_time"]
         result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),

@@ -11,10 +11,10 @@ more than two standard errors of the paired per-range differences — a differen
 can detect, not noise.
 
 Only the mean is checked, so frameworks whose vehicle applies only the variance (``ribe-var``)
-are not. A likelihood check of the variance as well was tried and refused RIBE's first laps on
-the thesis's setups: the RLS starts the variance at the conservative prior θ̄_σ² = 0.15² m² with
-the weight of one lap's ranges (5-1-1), so after one lap a line-of-sight range is given several
-times σ_uwb², which a likelihood scores as worse than no θ although the flights gain from it.
+are not. A likelihood check of the variance would refuse RIBE's first laps: the RLS starts the
+variance at the conservative prior θ̄_σ² = 0.15² m² with the weight of one lap's ranges (5-1-1),
+so after one lap a line-of-sight range is given several times σ_uwb², which a likelihood scores
+as worse than no θ although the flights gain from it.
 
 What it cannot detect: the errors come from the lap's MAP trajectory, so a MAP that is wrong as
 a whole (shifted, with the shift in the offsets) produces held-out errors that agree with the

@@ -525,8 +525,8 @@ def solver_order(K: int, n: int) -> np.ndarray:
 def solve_arrow(M, b, K: int, add_diagonal=None):
     """x with M x = b for M (n, n) symmetric positive definite in ``solver_order`` (its first 7K
     rows and columns banded with half-bandwidth ``BANDWIDTH``, the rest dense), b (n,) or (n, r).
-    A banded-plus-arrow Cholesky: O(7K·27² + 7K·27·m + m³) for m = n − 7K arrow rows, ~0.1–0.3 ms
-    here against ~2 ms for LAPACK's dense LU of n ≈ 240. add_diagonal (n,): solve (M + diag(it)) x
+    A banded-plus-arrow Cholesky: O(7K·27² + 7K·27·m + m³) for m = n − 7K arrow rows, against
+    O(n³) for a dense LU (docs/benchmarks.md has both timed). add_diagonal (n,): solve (M + diag(it)) x
     = b instead (Levenberg–Marquardt's damping) without forming that matrix. Where a pivot is not
     positive it falls back to ``np.linalg.solve`` (its result, or its LinAlgError)."""
     b = np.asarray(b, dtype=np.float64)

@@ -248,9 +248,9 @@ class Session:
             # nothing learned yet: start from the lap's own barometer offset — the mean of the
             # barometer less the onboard height, the offset the onboard trajectory the MAP starts
             # from agrees with (a barometer reads altitude above sea level; the thesis's o_bar
-            # starts at 0) — else the vehicle's (the log's baro_offset). Measured: started from
-            # the vehicle's zeroing instead, one flight's first-lap MAP settled 0.2 m away in one
-            # offset, and its CSV import (a few ms of lap boundary apart) did not.
+            # starts at 0) — else the vehicle's (the log's baro_offset). From the vehicle's zeroing
+            # instead, a first-lap MAP can settle in another local optimum of its offsets, and a
+            # lap boundary a few ms apart can decide which.
             seed = lap_baro_offset(log)
             if np.isfinite(seed):
                 self.baro_offset = seed

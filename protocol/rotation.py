@@ -21,7 +21,7 @@ GRAVITY = (0.0, 0.0, -STANDARD_GRAVITY)        # g in the world frame (z up), m/
 
 
 def cross(a, b) -> np.ndarray:
-    """a × b for (3,) vectors (numpy's cross costs ~40 µs per call; this ~2 µs)."""
+    """a × b for (3,) vectors (written out: numpy's cross has a large per-call overhead for one pair)."""
     a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
     b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
