@@ -22,9 +22,10 @@ spline segment (plus an offset). The Jacobians come from ``offboard.map_jacobian
 by hand, compiled, accumulated straight into JᵀJ and Jᵀr — or, with ``jacobian="autodiff"``,
 from the PyTorch functions of this module with ``torch.func.vmap(torch.func.jacfwd(...))``
 (forward mode, vectorised over residuals), assembled into a dense J: the reference the analytic
-ones are tested against. With the control points interleaved (``map_jacobians.solver_order``),
-JᵀJ is banded plus a dense arrow (offsets, o_bar), and the damped normal equations
-(JᵀJ + μ diag JᵀJ) δ = −Jᵀr are solved by a banded-plus-arrow Cholesky. Convergence:
+ones are tested against (torch is imported only there, on first use). With the control
+points interleaved (``map_jacobians.solver_order``), JᵀJ is banded plus a dense arrow (offsets,
+o_bar), and the damped normal equations (JᵀJ + μ diag JᵀJ) δ = −Jᵀr are solved by a
+banded-plus-arrow Cholesky. Convergence:
 an accepted step that lowers the cost by less than ``tolerance`` (relative, 1e-3 by default: on
 a 15 s lap the positions then move by well under a millimetre), or a step whose largest
 position change is below 1e-6 m, or no descending step left. A solve that hits
@@ -33,14 +34,14 @@ position change is below 1e-6 m, or no descending step left. A solve that hits
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
-import torch
 from numba import njit
-from torch.func import jacfwd, vmap
 
 from offboard.map_jacobians import CompiledProblem, solve_arrow, solver_order
 from protocol.rotation import GRAVITY, quaternion_matrix_rows
@@ -190,12 +191,16 @@ def average_imu(imu_time, accel, gyro, period: float):
 # ---------------------------------------------------------------------- residual functions (torch)
 def _quat_rotate_transpose(q, v):
     """Rᵀ(q) v for a unit quaternion q (4,) (body → world), v (3,)."""
+    import torch
+
     R = torch.stack([torch.stack(row) for row in quaternion_matrix_rows(q[0], q[1], q[2], q[3])])
     return R.T @ v
 
 
 def _imu_residual(cp, cq, w0, w1, w2, acc, gyr, inv_acc, inv_gyr):
     """(5-7), (5-8) for one averaged IMU sample: cp (4, 3), cq (4, 4) local control points."""
+    import torch
+
     g = torch.tensor(GRAVITY, dtype=cp.dtype)
     p_dd = w2 @ cp
     q = w0 @ cq
@@ -212,6 +217,8 @@ def _range_residual(cp, bias, w0, wb, anchor, z, inv_std):
     """(6-8) / (5-5): cp (4, 3) local control points; bias (L,) the range-bias parameters this
     range touches with weights wb (L,): RIBE's antenna offset o_a (L = 1, wb = 1) or IBE's 4
     local control points of the anchor's bias trajectory b_a(t)."""
+    import torch
+
     d = anchor - w0 @ cp
     return ((z - torch.sqrt(d @ d) - wb @ bias) * inv_std).reshape(1)
 
@@ -223,6 +230,8 @@ def _baro_residual(cpz, offset, w0, z, inv_std):
 
 def _norm_residual(c, c0, weight, prior):
     """‖c‖² = 1 (weight) and, if prior > 0, c ≈ c0 (the start) with std 1/prior, per control point."""
+    import torch
+
     return torch.cat([((c @ c - 1.0) * weight).reshape(1), (c - c0) * prior])
 
 
@@ -234,14 +243,24 @@ def _with_value(f):
     return g
 
 
-_J_IMU = vmap(jacfwd(_with_value(_imu_residual), argnums=(0, 1), has_aux=True), in_dims=(0, 0, 0, 0, 0, 0, 0, None, None))
-_F_IMU = vmap(_imu_residual, in_dims=(0, 0, 0, 0, 0, 0, 0, None, None))
-_J_RANGE = vmap(jacfwd(_with_value(_range_residual), argnums=(0, 1), has_aux=True), in_dims=(0, 0, 0, 0, 0, 0, None))
-_F_RANGE = vmap(_range_residual, in_dims=(0, 0, 0, 0, 0, 0, None))
-_J_BARO = vmap(jacfwd(_with_value(_baro_residual), argnums=(0, 1), has_aux=True), in_dims=(0, None, 0, 0, None))
-_F_BARO = vmap(_baro_residual, in_dims=(0, None, 0, 0, None))
-_J_NORM = vmap(jacfwd(_with_value(_norm_residual), has_aux=True), in_dims=(0, 0, None, None))
-_F_NORM = vmap(_norm_residual, in_dims=(0, 0, None, None))
+@functools.cache
+def _batched() -> SimpleNamespace:
+    """The residual functions vectorised over residuals (``F_IMU``, ``F_RANGE``, ``F_BARO``,
+    ``F_NORM``) and their forward-mode Jacobians with the values (``J_IMU`` … ``J_NORM``), made
+    (and torch imported) on the first call."""
+    from torch.func import jacfwd, vmap
+
+    return SimpleNamespace(
+        J_IMU=vmap(jacfwd(_with_value(_imu_residual), argnums=(0, 1), has_aux=True),
+                   in_dims=(0, 0, 0, 0, 0, 0, 0, None, None)),
+        F_IMU=vmap(_imu_residual, in_dims=(0, 0, 0, 0, 0, 0, 0, None, None)),
+        J_RANGE=vmap(jacfwd(_with_value(_range_residual), argnums=(0, 1), has_aux=True),
+                     in_dims=(0, 0, 0, 0, 0, 0, None)),
+        F_RANGE=vmap(_range_residual, in_dims=(0, 0, 0, 0, 0, 0, None)),
+        J_BARO=vmap(jacfwd(_with_value(_baro_residual), argnums=(0, 1), has_aux=True), in_dims=(0, None, 0, 0, None)),
+        F_BARO=vmap(_baro_residual, in_dims=(0, None, 0, 0, None)),
+        J_NORM=vmap(jacfwd(_with_value(_norm_residual), has_aux=True), in_dims=(0, 0, None, None)),
+        F_NORM=vmap(_norm_residual, in_dims=(0, 0, None, None)))
 
 
 # ---------------------------------------------------------------------- the problem
@@ -451,6 +470,8 @@ class _Assembler:
 
     def _tensors(self):
         """The data as torch tensors (imu, imu_scale, rng, bar), made on the first autodiff call."""
+        import torch
+
         if not hasattr(self, "_torch_data"):
             tt = lambda a: torch.as_tensor(a)
             self._torch_data = (tuple(tt(a) for a in self.imu), tt(self.imu_scale), tuple(tt(a) for a in self.rng),
@@ -458,12 +479,16 @@ class _Assembler:
         return self._torch_data
 
     def _split(self, x):
+        import torch
+
         x = torch.as_tensor(x)
         cp = x[: 3 * self.K].reshape(self.K, 3)
         cq = x[3 * self.K: 7 * self.K].reshape(self.K, 4)
         return cp, cq, x[self.o_uwb: self.o_bar], x[self.o_bar]
 
     def _local(self, x):
+        import torch
+
         cp, cq, o_uwb, o_bar = self._split(x)
         if not hasattr(self, "_idx"):
             j4 = torch.arange(4)
@@ -474,13 +499,16 @@ class _Assembler:
 
     def residuals(self, x):
         """Whitened residual blocks (imu (Ni, 6), range (Nr,), baro (Nz,), norm (K,))."""
+        import torch
+
+        f = _batched()
         cpi, cqi, cpr, o_r, cpb, o_b, cq = self._local(x)
         imu, imu_scale, rng, bar = self._tensors()
         w0, w1, w2, acc, gyr = imu
-        r_imu = _F_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0) * imu_scale
-        r_rng = _F_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)[:, 0]
-        r_bar = _F_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)[:, 0]
-        r_norm = _F_NORM(cq, self.cq0, self.norm_w, self.prior_w).reshape(-1)
+        r_imu = f.F_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0) * imu_scale
+        r_rng = f.F_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)[:, 0]
+        r_bar = f.F_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)[:, 0]
+        r_norm = f.F_NORM(cq, torch.as_tensor(self.cq0), self.norm_w, self.prior_w).reshape(-1)
         r_off = (torch.as_tensor(x)[self.o_uwb: self.o_bar] - torch.as_tensor(self.offset_prior_mean)) * self.offset_prior_w
         r_arrow = torch.as_tensor(self.arrow_rows) @ (torch.as_tensor(x)[self.o_uwb:] - torch.as_tensor(self.arrow_mean))
         r_norm = torch.cat([r_norm, r_off, r_arrow])
@@ -495,19 +523,22 @@ class _Assembler:
 
     def linearize(self, x):
         """r (m,) and the dense Jacobian J (m, n) assembled from the local Jacobians."""
+        import torch
+
+        f = _batched()
         cpi, cqi, cpr, o_r, cpb, o_b, cq = self._local(x)
         imu, imu_scale, rng, bar = self._tensors()
         w0, w1, w2, acc, gyr = imu
-        (J_imu_p, J_imu_q), r_imu = _J_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0)
+        (J_imu_p, J_imu_q), r_imu = f.J_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0)
         r_imu = r_imu * imu_scale
         J_imu = torch.cat([J_imu_p.reshape(-1, 6, 12), J_imu_q.reshape(-1, 6, 16)], dim=2) * imu_scale[:, :, None]
-        (J_rp, J_ro), r_rng = _J_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)
+        (J_rp, J_ro), r_rng = f.J_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)
         r_rng = r_rng[:, 0]
         J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, self.rng[1].shape[1])], dim=1)
-        (J_bp, J_bo), r_bar = _J_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)
+        (J_bp, J_bo), r_bar = f.J_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)
         r_bar = r_bar[:, 0]
         J_bar = torch.cat([J_bp.reshape(-1, 4), J_bo.reshape(-1, 1)], dim=1)
-        J_norm, r_norm = _J_NORM(cq, self.cq0, self.norm_w, self.prior_w)  # (K, 5, 4), (K, 5)
+        J_norm, r_norm = f.J_NORM(cq, torch.as_tensor(self.cq0), self.norm_w, self.prior_w)  # (K, 5, 4), (K, 5)
         J_norm = J_norm.reshape(-1, 4)
         r_norm = r_norm.reshape(-1)
         n_imu, n_rng, n_bar = r_imu.numel(), r_rng.numel(), r_bar.numel()
@@ -573,7 +604,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     cq = spline.fit(initial_time, q0)
     cq /= np.linalg.norm(cq, axis=1, keepdims=True)
     asm = _Assembler(spline, problem)
-    asm.cq0 = torch.as_tensor(cq.copy())
+    asm.cq0 = cq.copy()
     bias0 = asm.offset_prior_mean if initial_bias is None else np.asarray(initial_bias, dtype=np.float64).reshape(-1)
     x = np.concatenate([cp.ravel(), cq.ravel(), bias0, [baro_offset]])
     # the normal equations in the solver's order (control points interleaved: banded plus an arrow)
@@ -582,10 +613,10 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
         compiled = CompiledProblem(asm)
         cost_at, normal_equations = compiled.cost, lambda x: compiled.normal_equations(x)[:2]
     else:
-        cost_at = lambda x: asm.cost(torch.as_tensor(x))
+        cost_at = asm.cost
 
         def normal_equations(x):
-            r, J = asm.linearize(torch.as_tensor(x))
+            r, J = asm.linearize(x)
             J = J[:, order]
             return J.T @ J, J.T @ r
     cost = cost_at(x)
@@ -625,7 +656,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     if jacobian == "analytic":
         r_imu, r_rng, r_bar = compiled.residuals(x)
     else:
-        r_imu, r_rng, r_bar, _ = (t.numpy() for t in asm.residuals(torch.as_tensor(x)))
+        r_imu, r_rng, r_bar, _ = (t.numpy() for t in asm.residuals(x))
     rms = {"accel": float(np.sqrt(np.mean(r_imu[:, :3] ** 2))) if r_imu.size else 0.0,
            "gyro": float(np.sqrt(np.mean(r_imu[:, 3:] ** 2))) if r_imu.size else 0.0,
            "range": float(np.sqrt(np.mean(r_rng ** 2))) if r_rng.size else 0.0,

@@ -1,0 +1,47 @@
+"""What a process loads, each check in a fresh interpreter: torch only where the MAP's autodiff
+reference runs, never on the vehicle's path (``onboard fly``, ``onboard replay``) nor on the
+server's (``offboard serve`` up to listening, and the lap workers' warm-up)."""
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).parent.parent
+
+VEHICLE_MODULES = sorted(
+    [f"{p.parent.name}.{p.stem}" for package in ("onboard", "protocol") for p in (ROOT / package).glob("*.py")
+     if p.stem != "__init__"]
+    + ["uwb_ibe.flight", "uwb_ibe.sim_source", "uwb_ibe.fast_loop", "uwb_ibe.onboard_replay"])
+
+
+def loaded_after(code: str, *modules: str) -> set:
+    """The names of ``modules`` in sys.modules after a fresh interpreter (in the repository's root)
+    has run ``code``."""
+    probe = f"{code}\nimport sys\nprint(' '.join(m for m in {list(modules)!r} if m in sys.modules))"
+    res = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return set(res.stdout.split())
+
+
+def test_the_probe_sees_torch_where_the_autodiff_reference_runs():
+    assert loaded_after("import offboard.spline_map", "torch") == set()
+    assert loaded_after("import offboard.spline_map as sm\nsm._batched()", "torch") == {"torch"}
+
+
+def test_the_vehicles_path_never_imports_torch(tmp_path):
+    assert "onboard.runner" in VEHICLE_MODULES and "protocol.messages" in VEHICLE_MODULES
+    imports = "\n".join(f"import {m}" for m in VEHICLE_MODULES)
+    assert loaded_after(imports, "torch") == set()
+    fly = (f"{imports}\nfrom click.testing import CliRunner\nfrom uwb_ibe.cli import main\n"
+           f"res = CliRunner().invoke(main, ['onboard', 'fly', '--framework', 'base', '--iterations', '1', "
+           f"'--out', {str(tmp_path)!r}, '--quiet'])\nassert res.exit_code == 0, res.output")
+    assert loaded_after(fly, "torch") == set()
+    assert (tmp_path / "metrics.json").is_file()
+
+
+def test_the_servers_start_up_and_its_workers_warm_up_never_import_torch():
+    serve = ("import uwb_ibe.cli, zmq\nfrom offboard.server import OffboardServer\nfrom offboard.state import StateError\n"
+             "from offboard.workers import default_workers\n"
+             "from protocol.transport import CurveKeyError, is_loopback_endpoint, server_curve\n"
+             "OffboardServer('tcp://127.0.0.1:*', workers=0).close()")
+    assert loaded_after(serve, "torch") == set()
+    assert loaded_after("from offboard import frameworks\nframeworks.warm_up()", "torch") == set()
