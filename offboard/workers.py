@@ -4,8 +4,9 @@ The server's socket loop keeps every session; a lap is solved in a process of a
 ``concurrent.futures.ProcessPoolExecutor`` from the session's state (``Session.to_state``) and
 the lap's body, and comes back as the session's new state and the ``bias_update`` body
 (``solve_lap``). Laps of one session are solved one at a time, in order (the server queues the
-next until the last is back); laps of different sessions run side by side. The workers import
-the pipeline (and run its compiled kernels once) when the pool starts, so a vehicle never waits for that.
+next until the last is back); laps of different sessions run side by side. The workers start
+with the pool and, while the server already listens, import the pipeline and run its compiled
+kernels once: a lap sent meanwhile waits until a worker is warm, and none pays for loading them.
 """
 from __future__ import annotations
 
@@ -40,23 +41,24 @@ def solve_lap(state: dict, log: dict) -> tuple[dict, dict]:
 PARENT_CHECK_SECONDS = 1.0
 
 
-def _exit_with_parent(parent: int) -> None:
-    """Exit this worker once its parent (the server) is gone: a server killed with SIGKILL cannot
-    shut its pool down, and its workers would otherwise wait on the call queue for ever."""
-    import time
-
-    while os.getppid() == parent:
-        time.sleep(PARENT_CHECK_SECONDS)
+def _exit_with_parent(parent: int, stop) -> None:
+    """Exit this worker once its parent (the server) is gone or sets ``stop`` (a
+    multiprocessing Event): a server killed with SIGKILL cannot shut its pool down, and its
+    workers would otherwise wait on the call queue for ever; a server that stops does not wait
+    for a worker still warming up or solving a lap whose reply it would not send."""
+    while os.getppid() == parent and not stop.wait(PARENT_CHECK_SECONDS):
+        pass
     os._exit(0)
 
 
-def _warm() -> None:
-    """Worker initializer: watch the server process (``_exit_with_parent``), import the pipeline
-    and run its compiled kernels once (``offboard.frameworks.warm_up``), so the first lap a
-    vehicle sends does not pay for loading them."""
+def _warm(parent: int, stop) -> None:
+    """Worker initializer: watch the server process ``parent`` and its ``stop``
+    (``_exit_with_parent``: a server gone before this worker started is noticed too), import the
+    pipeline and run its compiled kernels once (``offboard.frameworks.warm_up``), so the first
+    lap a vehicle sends does not pay for loading them."""
     import threading
 
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True, name="parent-watch").start()
+    threading.Thread(target=_exit_with_parent, args=(parent, stop), daemon=True, name="parent-watch").start()
     try:
         from offboard import frameworks
 
@@ -66,9 +68,6 @@ def _warm() -> None:
 
 
 def _ready() -> int:
-    import time
-
-    time.sleep(0.05)  # long enough for the other workers to take the other calls
     return os.getpid()
 
 
@@ -80,16 +79,19 @@ class LapPool:
 
         self.workers = int(workers)
         # spawn: a fork of a process holding ZeroMQ sockets and threads is not safe
-        self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_warm)
-        # start them now and wait until they are warm: the server listens only then, so no lap a
-        # vehicle sends waits for a worker's start-up
-        from concurrent.futures import wait
-
-        wait([self.executor.submit(_ready) for _ in range(self.workers)])
+        context = multiprocessing.get_context("spawn")
+        self.stop = context.Event()
+        self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=context, initializer=_warm,
+                                            initargs=(os.getpid(), self.stop))
+        # one call each starts every worker now (a pool starts one per call it cannot give an idle
+        # worker); they warm up in the background
+        for _ in range(self.workers):
+            self.executor.submit(_ready)
 
     def submit(self, state: dict, log: dict):
         return self.executor.submit(solve_lap, state, log)
 
     def close(self) -> None:
+        """Stop the workers at once (``_exit_with_parent``) and wait until they are gone."""
+        self.stop.set()
         self.executor.shutdown(wait=True, cancel_futures=True)

@@ -105,3 +105,26 @@ def test_a_killed_servers_lap_workers_exit():
     for w in alive:
         os.kill(w, signal.SIGKILL)
     assert not alive, f"lap workers {alive} outlived their server"
+
+
+def test_a_server_stopped_while_its_workers_warm_up_exits_cleanly_and_takes_them_along():
+    """The server listens before its lap workers are warm; SIGTERM in those first seconds stops
+    it as later (exit 0, its counters), its workers with it."""
+    if not Path("/proc/self/stat").exists():
+        pytest.skip("needs /proc")
+    proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--workers", "2"],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+        assert line.startswith("listening on "), line
+        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        assert len(workers) == 2
+        proc.terminate()
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and "stopped (0 frames" in err and "Traceback" not in err
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()
+                and Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
