@@ -4,19 +4,27 @@ Every frame gets exactly one reply (or none if the peer is gone): ``welcome`` fo
 ``bias_update`` for ``iteration_log``, ``heartbeat`` for ``heartbeat``, and ``error`` (a code and a
 reason) for anything that does not fit. Nothing a peer sends can stop the server: a bad frame is
 answered and forgotten, a failing pipeline is an ``internal`` error for that message only.
+
+Binding needs none of the lap pipeline (``offboard.session`` and the numba and scipy it brings):
+it is imported where a session is first made, and by ``serve`` as it starts, so a server
+listens before paying for it.
 """
 from __future__ import annotations
 
 import collections
+import importlib
 import logging
 import threading
 import time
+from typing import TYPE_CHECKING
 
-from offboard.session import Session
 from offboard.state import SessionStore, StateError
 from protocol.codec import CodecError, decode, encode
 from protocol.messages import ProtocolError, make_message, validate
 from protocol.transport import DEFAULT_MAX_MESSAGE, ServerTransport
+
+if TYPE_CHECKING:
+    from offboard.session import Session
 
 __all__ = ["OffboardServer", "DEFAULT_SESSION_EXPIRY_S"]
 
@@ -67,6 +75,8 @@ class OffboardServer:
             # refuse to start on a locked, unwritable or corrupt state directory before binding
             self.store = SessionStore(state_dir)
             try:
+                from offboard.session import Session
+
                 for token, state in self.store.load().items():
                     try:
                         self.sessions[token] = Session.from_state(state)
@@ -178,6 +188,8 @@ class OffboardServer:
                 logger.info("session %r: hello with another framework, geometry or tuning: a new session", vehicle)
                 session = None
             if session is None:
+                from offboard.session import Session
+
                 new = Session(vehicle, body, owner=peer)  # validates the tuning before making room
                 self._make_room(vehicle, peer)
                 session = self.sessions[new.token] = new
@@ -283,6 +295,8 @@ class OffboardServer:
                 continue
             session = self.sessions.get(token)
             if session is not None:
+                from offboard.session import Session
+
                 updated = Session.from_state(state)
                 updated.last_seen, updated.seq = session.last_seen, session.seq
                 self.sessions[token] = session = updated
@@ -308,7 +322,9 @@ class OffboardServer:
 
     # ------------------------------------------------------------------ socket loop
     def serve(self, stop: threading.Event | None = None, poll_ms: int = 100):
-        """Receive and answer until ``stop`` is set (forever if None)."""
+        """Receive and answer until ``stop`` is set (forever if None), the lap pipeline imported
+        first (the socket is bound: what arrives meanwhile waits in it)."""
+        importlib.import_module("offboard.session")
         stop = stop or threading.Event()
         while not stop.is_set():
             got = self.transport.recv(IN_FLIGHT_POLL_MS if self._inflight else poll_ms)

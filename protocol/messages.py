@@ -16,14 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.bias import KINDS
 from protocol.frameworks import FRAMEWORK_NAMES
 from protocol.limits import (MAX_ANCHORS, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES, MAX_ITERATION,
                              MAX_LAP_DURATION_S, MAX_MAP_ENTRIES, MAX_N_BASIS, MAX_RANGES, MAX_STRING,
                              MAX_WAYPOINTS, MIN_ANCHORS)
 
-#: the bias parametrizations a θ may use (protocol.bias.KINDS)
-PARAMETRIZATIONS = tuple(KINDS)
+#: the bias parametrizations a θ may use: the kinds of protocol.bias.KINDS (named here, so that
+#: reading and checking messages does not load protocol.bias and its numba kernel)
+PARAMETRIZATIONS = ("piecewise_linear", "fourier")
 
 __all__ = [
     "PROTOCOL_VERSION", "MESSAGE_TYPES", "ERROR_CODES", "FRAMEWORKS", "ProtocolError", "Field",

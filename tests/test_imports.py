@@ -1,6 +1,7 @@
 """What a process loads, each check in a fresh interpreter: torch only where the MAP's autodiff
 reference runs, never on the vehicle's path (``onboard fly``, ``onboard replay``) nor on the
-server's (``offboard serve`` up to listening, and the lap workers' warm-up)."""
+server's (the lap workers' warm-up); and ``offboard serve`` binds before it loads the lap
+pipeline (numba, scipy)."""
 import subprocess
 import sys
 from pathlib import Path
@@ -38,10 +39,12 @@ def test_the_vehicles_path_never_imports_torch(tmp_path):
     assert (tmp_path / "metrics.json").is_file()
 
 
-def test_the_servers_start_up_and_its_workers_warm_up_never_import_torch():
+def test_the_server_listens_before_loading_the_lap_pipeline_and_its_workers_load_no_torch():
+    """What `offboard serve` runs up to its `listening` line (uwb_ibe/cli.py's offboard_serve),
+    then what a lap worker runs at its start."""
     serve = ("import uwb_ibe.cli, zmq\nfrom offboard.server import OffboardServer\nfrom offboard.state import StateError\n"
-             "from offboard.workers import default_workers\n"
+             "from offboard.workers import LapPool, default_workers\n"
              "from protocol.transport import CurveKeyError, is_loopback_endpoint, server_curve\n"
              "OffboardServer('tcp://127.0.0.1:*', workers=0).close()")
-    assert loaded_after(serve, "torch") == set()
+    assert loaded_after(serve, "torch", "numba", "scipy", "offboard.session") == set()
     assert loaded_after("from offboard import frameworks\nframeworks.warm_up()", "torch") == set()

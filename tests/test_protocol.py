@@ -41,6 +41,13 @@ def test_readme_tables_match_the_schemas():
     assert f'"version": {PROTOCOL_VERSION}' in text
 
 
+def test_the_schemas_parametrizations_are_the_kinds_of_protocol_bias():
+    from protocol.bias import KINDS
+    from protocol.messages import PARAMETRIZATIONS
+
+    assert PARAMETRIZATIONS == tuple(KINDS)
+
+
 def test_every_type_has_an_example():
     assert set(examples()) == set(SCHEMAS)
 
