@@ -83,19 +83,34 @@ def _children(pid) -> list:
     return out
 
 
-@pytest.mark.slow
-def test_a_killed_servers_lap_workers_exit():
-    """SIGKILL leaves the server no chance to shut its pool down: its lap workers notice their
-    parent is gone and exit (before the fix they slept for ever, ~380 MB each)."""
+def _serve_with_two_workers():
+    """`offboard serve --workers 2` on a free port, once it says it listens (skips without /proc)."""
     if not Path("/proc/self/stat").exists():
         pytest.skip("needs /proc")
     proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--workers", "2"],
                             stderr=subprocess.PIPE, text=True)
+    line = proc.stderr.readline()
+    if not line.startswith("listening on "):
+        proc.kill()
+        proc.wait()
+        pytest.fail(f"the server did not start: {line}")
+    return proc
+
+
+def _lap_workers(proc) -> list:
+    """The pids of the server's two lap worker processes."""
+    workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+    assert len(workers) == 2
+    return workers
+
+
+@pytest.mark.slow
+def test_a_killed_servers_lap_workers_exit():
+    """SIGKILL leaves the server no chance to shut its pool down: its lap workers notice their
+    parent is gone and exit (they would otherwise sleep for ever, holding their memory)."""
+    proc = _serve_with_two_workers()
     try:
-        line = proc.stderr.readline()
-        assert line.startswith("listening on "), line
-        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
-        assert len(workers) == 2
+        workers = _lap_workers(proc)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
@@ -113,15 +128,9 @@ def test_a_killed_servers_lap_workers_exit():
 def test_a_server_stopped_while_its_workers_warm_up_exits_cleanly_and_takes_them_along():
     """The server listens before its lap workers are warm; SIGTERM in those first seconds stops
     it as later (exit 0, its counters), its workers with it."""
-    if not Path("/proc/self/stat").exists():
-        pytest.skip("needs /proc")
-    proc = subprocess.Popen([EXE, "offboard", "serve", "--bind", "tcp://127.0.0.1:*", "--workers", "2"],
-                            stderr=subprocess.PIPE, text=True)
+    proc = _serve_with_two_workers()
     try:
-        line = proc.stderr.readline()
-        assert line.startswith("listening on "), line
-        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
-        assert len(workers) == 2
+        workers = _lap_workers(proc)
         proc.terminate()
         _, err = proc.communicate(timeout=60)
     finally:
