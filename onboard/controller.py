@@ -40,12 +40,15 @@ class ControllerArrays(NamedTuple):
     """The controller as ``command_into`` takes it (``PathFollowingController.compiled_arrays``):
     gains (12,) (``control_law``), integrators (3,) (its own array, updated in place), eta (1,)
     its last η m (a copy: ``load_compiled_arrays`` takes it back), half: the samples of the ±0.5
-    m search of ``track_one``."""
+    m search of ``track_one``; offset (3,), out (6,), body_rate (3,): scratch."""
 
     gains: np.ndarray
     integrators: np.ndarray
     eta: np.ndarray
     half: int
+    offset: np.ndarray
+    out: np.ndarray
+    body_rate: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -101,7 +104,8 @@ class PathFollowingController:
 
     def compiled_arrays(self) -> ControllerArrays:
         """The controller as ``command_into`` takes it (``ControllerArrays``)."""
-        return ControllerArrays(self._gains, self._integrators, np.array([self.eta]), self.path.half_window(0.5))
+        return ControllerArrays(self._gains, self._integrators, np.array([self.eta]), self.path.half_window(0.5),
+                                np.empty(3), np.empty(6), np.empty(3))
 
     def load_compiled_arrays(self, arrays: ControllerArrays) -> None:
         """Take back the η of ``compiled_arrays`` after the compiled periods."""
@@ -221,16 +225,18 @@ def command_into(ctl, path, position, v, R, dt, track, tracked, cmd):
     the closest point of position (3,) m near the last η (``track_one``) unless tracked (track
     (7,) then holds it), the control law with v (3,) m/s, R (3, 3), dt s on the path's tables;
     cmd (10,) ← [thrust m/s², ω_cmd (3,) rad/s, η m, η̇ m/s, ξ₁, ξ₂ m, ξ̇₁, ξ̇₂ m/s]."""
+    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    gains, integrators, last_eta, half, offset, out, body_rate = (ctl.gains, ctl.integrators, ctl.eta, ctl.half,
+                                                                  ctl.offset, ctl.out, ctl.body_rate)
+    table, padded_points, padded_sq, pad, step, length, frames = (path.table, path.padded_points, path.padded_sq,
+                                                                  path.pad, path.step, path.length, path.frames)
     if not tracked:
-        track_one(path.table, path.padded_points, path.padded_sq, path.pad, ctl.half, path.step, path.length,
-                  position[0], position[1], position[2], ctl.eta[0], track)
+        track_one(table, padded_points, padded_sq, pad, half, step, length, position[0], position[1], position[2],
+                  last_eta[0], track)
     eta = track[0]
-    ctl.eta[0] = eta
-    offset = np.empty(3)
+    last_eta[0] = eta
     offset[0], offset[1], offset[2] = track[1], track[2], track[3]
-    out = np.empty(6)
-    body_rate = np.empty(3)
-    control_law(ctl.gains, ctl.integrators, eta, offset, v, R, path.frames, path.step, path.length, dt, out, body_rate)
+    control_law(gains, integrators, eta, offset, v, R, frames, step, length, dt, out, body_rate)
     cmd[0] = out[0]
     cmd[1], cmd[2], cmd[3] = body_rate[0], body_rate[1], body_rate[2]
     cmd[4] = eta

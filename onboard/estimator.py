@@ -278,7 +278,7 @@ def not_positive_definite(P) -> np.linalg.LinAlgError:
 class FilterWork(NamedTuple):
     """Scratch of the compiled filter periods (``filter_work``): p, v (3,), R (3, 3), P (n, n),
     P9 and P9_new (9, 9), dx (n,), the sigma positions pts (7, 3), their factor chol (6,), their
-    η, b̄ and σ² (7,) each."""
+    η, b̄ and σ² (7,) each, rate (3,)."""
 
     p: np.ndarray
     v: np.ndarray
@@ -292,13 +292,14 @@ class FilterWork(NamedTuple):
     eta7: np.ndarray
     b_mean: np.ndarray
     b_var: np.ndarray
+    rate: np.ndarray
 
 
 def filter_work(n: int) -> FilterWork:
     """Fresh scratch for a filter of n states."""
     return FilterWork(np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((n, n)), np.empty((9, 9)),
                       np.empty((9, 9)), np.empty(n), np.empty((7, 3)), np.empty(6), np.empty(7), np.empty(7),
-                      np.empty(7))
+                      np.empty(7), np.empty(3))
 
 
 class FilterArrays(NamedTuple):
@@ -553,41 +554,59 @@ def predict_state(p, v, R, P, acc, gyro, dt, Q, F, p_out, v_out, R_out, P_out):
 def correct_state(est, dx):
     """x ⊕ dx (n,) in place on ``FilterArrays``: ``apply_correction`` of (p, v, R), and the states
     after the first nine (the gyro bias, the SBE's θ) += dx[9:]."""
-    work = est.work
-    apply_correction(est.p, est.v, est.R, dx, work.p, work.v, work.R)
-    est.p[:] = work.p
-    est.v[:] = work.v
-    est.R[:, :] = work.R
-    if est.augmented:
-        extra = est.extra
+    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    correct_leaves(est.p, est.v, est.R, est.extra, est.augmented, dx, est.work.p, est.work.v, est.work.R)
+
+
+@njit(cache=True)
+def correct_leaves(p, v, R, extra, augmented, dx, wp, wv, wR):
+    """``correct_state`` on the arrays of ``FilterArrays`` (p, v, R, extra, augmented) and of its
+    ``FilterWork`` (p, v, R: scratch)."""
+    apply_correction(p, v, R, dx, wp, wv, wR)
+    for k in range(3):
+        p[k] = wp[k]
+        v[k] = wv[k]
+        for j in range(3):
+            R[k, j] = wR[k, j]
+    if augmented:
         for i in range(extra.shape[0]):
             extra[i] += dx[9 + i]
+
+
+@njit(cache=True)
+def _copy_square(src, dst):
+    """dst[:, :] = src (n, n) each."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
 
 
 @njit(cache=True, inline="always")
 def online_predict(est, acc, gyr, dt):
     """``OnlineEstimator.predict`` in place on ``FilterArrays``: (3-2) over dt s with the mean
     specific force acc (3,) m/s² and rate gyr (3,) rad/s (less the gyro bias, where estimated)."""
-    work = est.work
-    rate = np.empty(3)
-    extra = est.extra
+    p, v, R, P, extra, Q, F, augmented = est.p, est.v, est.R, est.P, est.extra, est.Q, est.F, est.augmented
+    wp, wv, wR, wP, rate = est.work.p, est.work.v, est.work.R, est.work.P, est.work.rate
     for c in range(3):
-        rate[c] = gyr[c] - extra[c] if est.augmented else gyr[c]
-    predict_state(est.p, est.v, est.R, est.P, acc, rate, dt, est.Q, est.F, work.p, work.v, work.R, work.P)
-    est.P[:, :] = work.P
-    est.p[:] = work.p
-    est.v[:] = work.v
-    est.R[:, :] = work.R
+        rate[c] = gyr[c] - extra[c] if augmented else gyr[c]
+    predict_state(p, v, R, P, acc, rate, dt, Q, F, wp, wv, wR, wP)
+    _copy_square(wP, P)
+    for k in range(3):
+        p[k] = wp[k]
+        v[k] = wv[k]
+        for j in range(3):
+            R[k, j] = wR[k, j]
 
 
 @njit(cache=True, inline="always")
 def filter_height_update(est, altitude):
     """``update_baro`` in place on ``FilterArrays`` (either estimator): (3-3) with the altitude m
     less the barometer offset."""
-    work = est.work
-    linear_height_update(est.P, altitude - est.f[1] - est.p[2], est.c[1], work.dx, work.P)
-    correct_state(est, work.dx)
-    est.P[:, :] = work.P
+    p, v, R, P, extra, f, c, augmented = est.p, est.v, est.R, est.P, est.extra, est.f, est.c, est.augmented
+    dx, wp, wv, wR, wP = est.work.dx, est.work.p, est.work.v, est.work.R, est.work.P
+    linear_height_update(P, altitude - f[1] - p[2], c[1], dx, wP)
+    correct_leaves(p, v, R, extra, augmented, dx, wp, wv, wR)
+    _copy_square(wP, P)
 
 
 @njit(cache=True, inline="always")
@@ -596,21 +615,20 @@ def online_range_update(est, anchor, z):
     m of anchor index ``anchor``, the profiles' b̄ and σ² at the sigma points' η (within ±0.5 m
     of the estimator's). Returns (ok, z − ȳ): ok False where n P₁₁ is not positive definite
     (nothing changed)."""
-    work = est.work
-    if not sigma_positions(est.p, est.P, work.pts, work.chol):
+    p, v, R, P, extra, f, c, augmented = est.p, est.v, est.R, est.P, est.extra, est.f, est.c, est.augmented
+    anchor_p, bias, half, path = est.anchors[anchor], est.bias, est.half, est.path
+    pts, chol, eta7, b_mean, b_var = est.work.pts, est.work.chol, est.work.eta7, est.work.b_mean, est.work.b_var
+    dx, wp, wv, wR, wP = est.work.dx, est.work.p, est.work.v, est.work.R, est.work.P
+    if not sigma_positions(p, P, pts, chol):
         return False, 0.0
-    bias = est.bias
     if bias.kind >= 0:
-        path = est.path
-        local_path_variable(path.padded_points, path.padded_sq, path.table, path.pad, est.half, path.step,
-                            path.length, work.pts, est.f[0], work.eta7)
-        profile_mean_and_variance(bias.kind, bias.theta[anchor], work.eta7, path.length, bias.scale, bias.omega,
-                                  bias.floor, work.b_mean, work.b_var)
-        innovation, _ = unscented_update_from(est.P, work.pts, work.chol, est.anchors[anchor], z, est.c[0],
-                                              work.b_mean, work.b_var, True, work.dx, work.P)
+        local_path_variable(path.padded_points, path.padded_sq, path.table, path.pad, half, path.step,
+                            path.length, pts, f[0], eta7)
+        profile_mean_and_variance(bias.kind, bias.theta[anchor], eta7, path.length, bias.scale, bias.omega,
+                                  bias.floor, b_mean, b_var)
+        innovation, _ = unscented_update_from(P, pts, chol, anchor_p, z, c[0], b_mean, b_var, True, dx, wP)
     else:
-        innovation, _ = unscented_update_from(est.P, work.pts, work.chol, est.anchors[anchor], z, est.c[0],
-                                              _NO_BIAS, _NO_BIAS, False, work.dx, work.P)
-    correct_state(est, work.dx)
-    est.P[:, :] = work.P
+        innovation, _ = unscented_update_from(P, pts, chol, anchor_p, z, c[0], _NO_BIAS, _NO_BIAS, False, dx, wP)
+    correct_leaves(p, v, R, extra, augmented, dx, wp, wv, wR)
+    _copy_square(wP, P)
     return True, innovation

@@ -184,21 +184,30 @@ def runner_period(runner, est, ctl, path, sensors, truth, t):
     t s, the sanity check at every DIVERGENCE_CHECK_STEPS-th period, the lap's timeout. Returns
     ``PERIOD_DONE``, ``LAP_FINISHED``, ``LAP_TIMED_OUT``, ``NOT_SANE`` (the period flown) or
     ``NOT_POSITIVE_DEFINITE`` (a range update failed: the period not finished)."""
-    rf, ri = runner.f, runner.i
-    acc, gyr = runner.acc, runner.gyr
-    if imu_mean(sensors.accel, sensors.gyro, acc, gyr):
-        runner.last_acc[:] = acc
-        runner.last_gyr[:] = gyr
+    # the fields taken out first and the tuples not read again (see sim.world.world_period), the
+    # estimator's apart: its kernels take it
+    rf, ri, far_ring, last_acc, last_gyr, cmd, half = (runner.f, runner.i, runner.far_ring, runner.last_acc,
+                                                       runner.last_gyr, runner.cmd, runner.half)
+    acc, gyr, pos, vel, rot, track, track_truth = (runner.acc, runner.gyr, runner.pos, runner.vel, runner.rot,
+                                                   runner.track, runner.track_truth)
+    accel, gyro, o = sensors.accel, sensors.gyro, sensors.f
+    p, v, R, ef, sbe = est.p, est.v, est.R, est.f, est.sbe
+    table, padded_points, padded_sq, pad, step, length = (path.table, path.padded_points, path.padded_sq, path.pad,
+                                                          path.step, path.length)
+    if imu_mean(accel, gyro, acc, gyr):
+        for c in range(3):
+            last_acc[c] = acc[c]
+            last_gyr[c] = gyr[c]
     else:
         ri[1] += 1
-        acc[:] = runner.last_acc
-        gyr[:] = runner.last_gyr
+        for c in range(3):
+            acc[c] = last_acc[c]
+            gyr[c] = last_gyr[c]
     dt = rf[2]
-    if est.sbe:  # (3-2) on the 9 × 9 block, then (4-1)'s augmented part
+    if sbe:  # (3-2) on the 9 × 9 block, then (4-1)'s augmented part
         sbe_predict(est, acc, gyr, dt)
     else:
         online_predict(est, acc, gyr, dt)
-    o = sensors.f
     if o[0] != 0.0:
         if not math.isfinite(o[1]):
             ri[1] += 1
@@ -208,7 +217,7 @@ def runner_period(runner, est, ctl, path, sensors, truth, t):
     if o[2] != 0.0:
         a, z = int(o[3]), o[4]
         if math.isfinite(z) and 0 <= a < ri[2]:
-            if est.sbe:
+            if sbe:
                 status, innovation = sbe_range_update(est, a, z)
                 if status == 2:
                     return NOT_POSITIVE_DEFINITE
@@ -220,30 +229,26 @@ def runner_period(runner, est, ctl, path, sensors, truth, t):
                 far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
         else:
             ri[1] += 1
-    track = runner.track
-    track_one(path.table, path.padded_points, path.padded_sq, path.pad, runner.half, path.step, path.length, est.p[0],
-              est.p[1], est.p[2], est.f[0], track)
-    est.f[0] = track[0]
-    pos = runner.pos
+    track_one(table, padded_points, padded_sq, pad, half, step, length, p[0], p[1], p[2], ef[0], track)
+    ef[0] = track[0]
     if ri[3]:
-        quaternion_matrix_into(truth[6], truth[7], truth[8], truth[9], runner.rot)
-        vel = runner.vel
+        quaternion_matrix_into(truth[6], truth[7], truth[8], truth[9], rot)
         for c in range(3):
             pos[c] = truth[c]
             vel[c] = truth[3 + c]
-        command_into(ctl, path, pos, vel, runner.rot, dt, runner.track_truth, False, runner.cmd)
+        command_into(ctl, path, pos, vel, rot, dt, track_truth, False, cmd)
     else:
-        command_into(ctl, path, est.p, est.v, est.R, dt, track, True, runner.cmd)
+        command_into(ctl, path, p, v, R, dt, track, True, cmd)
     if far >= 0:
-        runner.far_ring[ri[6]] = far
+        far_ring[ri[6]] = far
         ri[6] = (ri[6] + 1) % INNOVATION_WINDOW
         ri[5] = min(ri[5] + 1, INNOVATION_WINDOW)
     ri[4] += 1
-    rf[0], rf[1], ri[0], finished = lap_step(rf[0], rf[1], ri[0], runner.cmd[4], path.length)
+    rf[0], rf[1], ri[0], finished = lap_step(rf[0], rf[1], ri[0], cmd[4], length)
     if ri[4] % DIVERGENCE_CHECK_STEPS == 0:
         for c in range(3):
             pos[c] = truth[c]
-        if sanity_code(est.p, pos, True, est.f[0], runner.far_ring, ri[5], path)[0] != SANE:
+        if sanity_code(p, pos, True, ef[0], far_ring, ri[5], path)[0] != SANE:
             return NOT_SANE
     if finished:
         return LAP_FINISHED

@@ -71,7 +71,7 @@ from scipy.linalg import blas, lapack
 
 from numba import njit
 
-from onboard.estimator import (EstimatorConfig, FilterArrays, OnlineEstimator, correct_state, filter_work,
+from onboard.estimator import (EstimatorConfig, FilterArrays, OnlineEstimator, correct_leaves, filter_work,
                                predict_state)
 from protocol.bias import NO_BIAS_TABLES, BiasProfiles, Fourier
 from protocol.path import PathTables, local_path_variable
@@ -528,35 +528,42 @@ def augmented_range_update(P, p, theta, a, sigma_set, anchor, z, noise, path, ha
 def sbe_predict(est, acc, gyr, dt):
     """``SequentialBiasEstimator.predict`` in place on ``FilterArrays``: (3-2) on the 9 × 9 block,
     then (4-1)'s augmented part with Σbias."""
-    work = est.work
-    work.P9[:, :] = est.P[:9, :9]
-    predict_state(est.p, est.v, est.R, work.P9, acc, gyr, dt, est.Q, est.F, work.p, work.v, work.R, work.P9_new)
-    augmented_predict(est.P, work.P9_new, est.F, est.c[3])
-    est.p[:] = work.p
-    est.v[:] = work.v
-    est.R[:, :] = work.R
+    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    p, v, R, P, Q, F, c = est.p, est.v, est.R, est.P, est.Q, est.F, est.c
+    wp, wv, wR, P9, P9_new = est.work.p, est.work.v, est.work.R, est.work.P9, est.work.P9_new
+    for i in range(9):
+        for j in range(9):
+            P9[i, j] = P[i, j]
+    predict_state(p, v, R, P9, acc, gyr, dt, Q, F, wp, wv, wR, P9_new)
+    augmented_predict(P, P9_new, F, c[3])
+    for k in range(3):
+        p[k] = wp[k]
+        v[k] = wv[k]
+        for j in range(3):
+            R[k, j] = wR[k, j]
 
 
 @njit(cache=True, inline="always")
 def sbe_range_update(est, anchor, z):
     """``SequentialBiasEstimator.update_range`` in place on ``FilterArrays``. Returns (status,
     z − ȳ): status 0 updated, 1 rejected by the gate, 2 P̃_ss not positive definite."""
-    work = est.work
-    status, innovation, P_y = augmented_range_update(est.P, est.p, est.extra, anchor,
-                                                     (est.nb, est.Zt, est.w, est.omega, est.is_cos),
-                                                     est.anchors[anchor], z, (est.c[0], est.c[2]), est.path, est.half,
-                                                     est.f[0], work.dx)
+    p, v, R, P, extra, f, i, c, augmented = est.p, est.v, est.R, est.P, est.extra, est.f, est.i, est.c, est.augmented
+    sigma_set = (est.nb, est.Zt, est.w, est.omega, est.is_cos)
+    anchor_p, path, half = est.anchors[anchor], est.path, est.half
+    dx, wp, wv, wR = est.work.dx, est.work.p, est.work.v, est.work.R
+    status, innovation, P_y = augmented_range_update(P, p, extra, anchor, sigma_set, anchor_p, z, (c[0], c[2]), path,
+                                                     half, f[0], dx)
     if status == 2:
         return status, innovation
-    est.f[2] = innovation
-    est.f[3] = P_y
+    f[2] = innovation
+    f[3] = P_y
     if status == 1:
-        est.i[2] = 1
-        est.i[1] += 1
+        i[2] = 1
+        i[1] += 1
     else:
-        est.i[2] = 0
-        est.i[0] += 1
-        correct_state(est, work.dx)
+        i[2] = 0
+        i[0] += 1
+        correct_leaves(p, v, R, extra, augmented, dx, wp, wv, wR)
     return status, innovation
 
 

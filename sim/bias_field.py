@@ -177,17 +177,20 @@ def range_terms(field, anchor, position, eta, parts):
     """``BiasField.terms`` compiled: (bias m with the antenna offset, std m, line of sight) of
     anchor index ``anchor`` for the tag at position (3,) m, true η m (along the path only);
     field: ``FieldTables``; parts (B,) ← σ_b m of each box where the random NLOS error is on."""
-    if field.along_path:
-        bias, std, los = along_path_terms(field.theta, field.kind, field.scale, field.omega, field.std, field.los,
-                                          field.length, anchor, eta)
-    elif field.has_random:
-        bias, std, los = field_terms_one(field.anchors[anchor], position, field.lower, field.upper, field.kb,
-                                         field.kn, field.kr, parts)
+    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    along_path, has_random = field.along_path, field.has_random
+    start, offset = field.anchors[anchor], field.offsets[anchor]
+    lower, upper, kb, kn, kr = field.lower, field.upper, field.kb, field.kn, field.kr
+    theta, kind, scale, omega, std_table, los_table, length = (field.theta, field.kind, field.scale, field.omega,
+                                                               field.std, field.los, field.length)
+    if along_path:
+        bias, std, los = along_path_terms(theta, kind, scale, omega, std_table, los_table, length, anchor, eta)
+    elif has_random:
+        bias, std, los = field_terms_one(start, position, lower, upper, kb, kn, kr, parts)
     else:
-        bias, std = field_bias_and_std_one(field.anchors[anchor], position, field.lower, field.upper, field.kb,
-                                           field.kn)
+        bias, std = field_bias_and_std_one(start, position, lower, upper, kb, kn)
         los = std == 0.0 and bias == 0.0
-    return bias + field.offsets[anchor], std, los
+    return bias + offset, std, los
 
 
 @njit(cache=True)

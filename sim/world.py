@@ -128,28 +128,36 @@ def world_period(world, uwb_rng, imu_rng, command, out):
     η first, where tracked; then ``range_measurement``); into out (``SensorOutput``). The
     thesis's normals are taken from the buffer, which must hold 6 n + 3 of them ahead
     (``World.normals_ahead``); uwb_rng, imu_rng: the models' generators."""
-    tables, f, i, x = world.tables, world.state.f, world.state.i, world.vehicle.x
+    # the fields taken out first and the tuples not read again: binding a tuple counts a reference
+    # to every array it holds, and numba drops those counts only where the binding and its end
+    # fall in one straight run of code (before any branch or call)
+    tables, state, x, clock, plant, normals = (world.tables, world.state, world.vehicle.x, world.vehicle.clock,
+                                               world.plant, world.normals)
+    field, uwb, imu, path = world.field, world.uwb, world.imu, world.path
+    raw_accel, raw_gyro, accel, gyro = out.raw_accel, out.raw_gyro, out.accel, out.gyro
+    imu_time, o, pos, track = out.imu_time, out.f, out.pos, out.track
+    f, i = state.f, state.i
     n = tables.imu_per_step
     start = -1
     if tables.noise:
         start = i[2]
         i[2] = start + 6 * n
-    integrate(x, command, n, world.plant, out.raw_accel, out.raw_gyro,
-              (world.normals, start, tables.acc_std, tables.gyr_std))
-    world.vehicle.clock[0] += n * world.plant[0]
+    integrate(x, command, n, plant, raw_accel, raw_gyro, (normals, start, tables.acc_std, tables.gyr_std))
+    clock[0] += n * plant[0]
     t0 = f[0]
     i[0] += 1
     t = i[0] * tables.control_period
     f[0] = t
     if tables.imu_on:
-        imu_errors_apply(imu_rng, world.imu, tables.control_period, out.raw_accel, out.raw_gyro, out.accel, out.gyro)
+        imu_errors_apply(imu_rng, imu, tables.control_period, raw_accel, raw_gyro, accel, gyro)
     else:
-        out.accel[:, :] = out.raw_accel
-        out.gyro[:, :] = out.raw_gyro
-    imu_time, imu_dt = out.imu_time, tables.imu_dt
+        for k in range(n):
+            for c in range(3):
+                accel[k, c] = raw_accel[k, c]
+                gyro[k, c] = raw_gyro[k, c]
+    imu_dt = tables.imu_dt
     for k in range(n):
         imu_time[k] = t0 + imu_dt[k]
-    o = out.f
     o[0] = 0.0
     o[2] = 0.0
     if t + 1e-9 >= f[1]:
@@ -157,8 +165,8 @@ def world_period(world, uwb_rng, imu_rng, command, out):
         if tables.noise:
             k = i[2]
             i[2] = k + 2
-            f[3] += tables.baro_walk * world.normals[k]
-            o[1] = x[2] + f[3] + tables.baro_noise * world.normals[k + 1]
+            f[3] += tables.baro_walk * normals[k]
+            o[1] = x[2] + f[3] + tables.baro_noise * normals[k + 1]
         else:
             o[1] = x[2] + f[3]
         o[0] = 1.0
@@ -166,21 +174,21 @@ def world_period(world, uwb_rng, imu_rng, command, out):
         f[2] += tables.uwb_period
         a = i[1]
         i[1] = (a + 1) % tables.n_anchors
-        pos = out.pos
         pos[0], pos[1], pos[2] = x[0], x[1], x[2]
         if tables.tracks_true_eta:
-            track_true_eta(world, pos, out.track)
-        range_measurement(world, uwb_rng, a, out)
+            track_true_eta(path, tables.half, state, pos, track)
+        range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out)
 
 
 @njit(cache=True, inline="always")
-def track_true_eta(world, pos, track):
-    """The true η of the tag at pos (3,) m near the last one (±0.5 m), its unwrapped value and
-    the true laps, in the world's state (as ``World.step`` tracks them, without the environment
-    changes); track (7,) scratch."""
-    path, f, i = world.path, world.state.f, world.state.i
+def track_true_eta(path, half, state, pos, track):
+    """The true η of the tag at pos (3,) m near the last one (±0.5 m: half samples each side of
+    it on the ``PathTables`` path), its unwrapped value and the true laps, in the world's state
+    (``WorldState``, as ``World.step`` tracks them, without the environment changes); track
+    (7,) scratch."""
+    f, i = state.f, state.i
     L = path.length
-    closest_local_one(path.padded_points, path.padded_sq, path.table, path.pad, world.tables.half, path.step, L,
+    closest_local_one(path.padded_points, path.padded_sq, path.table, path.pad, half, path.step, L,
                       pos[0], pos[1], pos[2], f[4], track)
     f[5] += (track[0] - f[4] + 0.5 * L) % L - 0.5 * L
     f[4] = track[0]
@@ -188,23 +196,26 @@ def track_true_eta(world, pos, track):
 
 
 @njit(cache=True, inline="always")
-def range_measurement(world, uwb_rng, a, out):
-    """The range of anchor a for the tag at out.pos (3,) m: its white normal (drawn for a lost
-    range too), the loss chain, the bias field's terms, σ = hypot(σ_uwb, std) of the white
-    noise, the realistic UWB error; into out.f[2:7] (nothing due where lost)."""
-    tables, x, uwb = world.tables, world.vehicle.x, world.uwb
+def range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out):
+    """The range of anchor a for the tag at out.pos (3,) m, on the world's ``WorldTables``,
+    ``WorldState``, the vehicle's state x (14,) and the thesis's normals: its white normal
+    (drawn for a lost range too), the loss chain, the bias field's terms (``FieldTables``
+    field), σ = hypot(σ_uwb, std) of the white noise, the realistic UWB error (``UwbModel``
+    uwb); into out.f[2:7] (nothing due where lost)."""
+    f, i = state.f, state.i
+    pos, o, parts, rot = out.pos, out.f, out.parts, out.rot
     white = 0.0
     if tables.noise:
-        k = world.state.i[2]
-        world.state.i[2] = k + 1
-        white = world.normals[k]
+        k = i[2]
+        i[2] = k + 1
+        white = normals[k]
     if tables.uwb_on and uwb.noise and uwb.loss[0] > 0:  # UwbErrors.dropped
-        dropped = loss_step(uwb_rng, uwb.losing[0], uwb.loss[0], uwb.loss[1])
-        uwb.losing[0] = dropped
+        losing, loss = uwb.losing, uwb.loss
+        dropped = loss_step(uwb_rng, losing[0], loss[0], loss[1])
+        losing[0] = dropped
         if dropped:
             return
-    pos = out.pos
-    bias, std, los = range_terms(world.field, a, pos, world.state.f[4], out.parts)
+    bias, std, los = range_terms(field, a, pos, f[4], parts)
     anchors = tables.anchors
     dx, dy, dz = anchors[a, 0] - x[0], anchors[a, 1] - x[1], anchors[a, 2] - x[2]
     true_range = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -213,9 +224,8 @@ def range_measurement(world, uwb_rng, a, out):
         err += math.hypot(tables.uwb_noise, std) * white
     if tables.uwb_on:
         if tables.orientation:
-            quaternion_matrix_into(x[6], x[7], x[8], x[9], out.rot)
-        err += realistic_range_error(uwb_rng, uwb, a, pos, out.rot, out.parts, world.field.has_random)
-    o = out.f
+            quaternion_matrix_into(x[6], x[7], x[8], x[9], rot)
+        err += realistic_range_error(uwb_rng, uwb, a, pos, rot, parts, field.has_random)
     o[2] = 1.0
     o[3] = a
     o[4] = true_range + err
