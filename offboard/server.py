@@ -209,7 +209,7 @@ class OffboardServer:
             session.last_seen = time.time()
             resent = session.last_update is not None and int(body["iteration"]) <= session.iteration
             if self.pool is not None and identity is not None and not resent:
-                session._check_limits(body)  # bad_field now, not from a worker
+                session.check_limits(body)  # bad_field now, not from a worker
                 self._enqueue(session, {"identity": identity, "seq": seq, "vehicle": vehicle, "body": body,
                                         "nbytes": nbytes})
                 return None

@@ -216,7 +216,7 @@ class Session:
                 return f"the lap has no barometer samples; the {self.framework} MAP needs them for its height"
         return None
 
-    def _check_limits(self, log: dict) -> None:
+    def check_limits(self, log: dict) -> None:
         """ProtocolError bad_field for a lap the server will not take at all (protocol.limits):
         an implausible jump of the lap index, or more MAP knots than MAX_MAP_KNOTS."""
         j = int(log["iteration"])
@@ -233,12 +233,12 @@ class Session:
 
     def process(self, log: dict) -> dict:
         """One lap's iteration_log body → bias_update body (see module doc). ProtocolError
-        (bad_field) for a lap beyond the limits (``_check_limits``), before any work."""
+        (bad_field) for a lap beyond the limits (``check_limits``), before any work."""
         j = int(log["iteration"])
         self.last_errors = None
         if self.last_update is not None and j <= self.iteration:
             return self.last_update  # a re-sent lap: answer it again, do not learn it twice
-        self._check_limits(log)
+        self.check_limits(log)
         t0 = time.perf_counter()
         reason = self._check_log(log)
         if reason is not None:

@@ -100,7 +100,10 @@ def test_ibe_control_points_are_bounded():
 ])
 def test_the_server_refuses_before_allocating(hello):
     """What took gigabytes is answered bad_field with a few megabytes at most (tracemalloc peak
-    over the whole handle, the frame's own decoding included)."""
+    over the whole handle, the frame's own decoding included). The lap pipeline's modules, which
+    a server loads once at its first hello, are loaded before the measurement."""
+    import offboard.session  # noqa: F401
+
     srv = OffboardServer("tcp://127.0.0.1:*")
     try:
         frame = encode(hello)
