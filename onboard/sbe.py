@@ -55,10 +55,8 @@ sets are offered (``sigma_points``):
 Performance: ``predict`` and ``update_range`` are compiled (numba: ``augmented_predict``,
 ``augmented_range_update``; the numpy code stays as ``_predict_reference`` and
 ``_update_range_reference``, which tests/test_sbe.py checks the kernels against, step by step, and
-both against the brute force). ``python -m benchmarks.closed_loop --laps 3 --frameworks
-sbe,sbe-3,sbe-const`` printed 14.6 → 27.4 ×, 17.2 → 22.2 × and 14.8 → 28.6 × real time (numpy →
-compiled, this 2-core machine; the runner's Python periods are the rest); a one-lap ``sbe``
-flight's MAE of p, v and ξ moved by 7 × 10⁻¹³ (relative).
+both against the brute force; they agree to rounding). Their speed is docs/benchmarks.md's
+(``python -m benchmarks.closed_loop --frameworks sbe,sbe-3,sbe-const``).
 """
 from __future__ import annotations
 
