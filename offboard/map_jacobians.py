@@ -278,13 +278,16 @@ def _norm_and_priors(x, K, cq0, norm_weight, prior_weight, bias_start, bias_coun
 
 
 @njit(cache=True)
-def _evaluate(x, K, imu_seg, imu_w0, imu_w1, imu_w2, acc, gyr, imu_scale,
-              rng_seg, rng_w0, rng_bias_index, rng_wb, rng_anchor_position, rng_z, inv_uwb, robust_scale,
-              bar_seg, bar_w0, o_bar, bar_z, inv_bar,
-              cq0, norm_weight, prior_weight, bias_start, bias_count, bias_mean, bias_weight,
-              pos, H, g, with_jacobian):
+def _evaluate(x, K, imu, rng, bar, priors, pos, H, g, with_jacobian):
     """Cost ½‖r‖² (ranges through the Huber loss) at x; with_jacobian: also H += JᵀWJ, g += JᵀWr,
-    parameter i at row and column pos[i] of H and g (``ArrowSolver``'s order)."""
+    parameter i at row and column pos[i] of H and g (``ArrowSolver``'s order). The rows' tables
+    as tuples: imu (segment, w0, w1, w2, acc, gyr, scale), rng (segment, w0, bias_index, wb,
+    anchor_position, z, inv_uwb, robust_scale), bar (segment, w0, o_bar, z, inv_bar), priors
+    (cq0, norm_weight, prior_weight, bias_start, bias_count, bias_mean, bias_weight)."""
+    imu_seg, imu_w0, imu_w1, imu_w2, acc, gyr, imu_scale = imu
+    rng_seg, rng_w0, rng_bias_index, rng_wb, rng_anchor_position, rng_z, inv_uwb, robust_scale = rng
+    bar_seg, bar_w0, o_bar, bar_z, inv_bar = bar
+    cq0, norm_weight, prior_weight, bias_start, bias_count, bias_mean, bias_weight = priors
     n_imu = imu_seg.shape[0]
     n_rng = rng_seg.shape[0]
     n_bar = bar_seg.shape[0]
@@ -400,12 +403,12 @@ class CompiledProblem:
         bw0, bz = (f64(a) for a in asm.bar)
         self.n = asm.n
         bias_index = asm.o_uwb + i64(asm.rng_bias_idx).reshape(len(asm.rng_i), -1)
-        self._args = (asm.K, i64(asm.imu_i), w0, w1, w2, acc, gyr, f64(asm.imu_scale),
-                      i64(asm.rng_i), rw0, bias_index, f64(rwb.reshape(bias_index.shape)), ranchor, rz,
-                      float(asm.inv_uwb), float(asm.robust_scale),
-                      i64(asm.bar_i), bw0, int(asm.o_bar), bz, float(asm.inv_bar),
-                      f64(np.asarray(asm.cq0)), float(asm.norm_w), float(asm.prior_w), int(asm.o_uwb),
-                      int(asm.A * asm.L), f64(asm.offset_prior_mean), float(asm.offset_prior_w))
+        self._args = (asm.K, (i64(asm.imu_i), w0, w1, w2, acc, gyr, f64(asm.imu_scale)),
+                      (i64(asm.rng_i), rw0, bias_index, f64(rwb.reshape(bias_index.shape)), ranchor, rz,
+                       float(asm.inv_uwb), float(asm.robust_scale)),
+                      (i64(asm.bar_i), bw0, int(asm.o_bar), bz, float(asm.inv_bar)),
+                      (f64(np.asarray(asm.cq0)), float(asm.norm_w), float(asm.prior_w), int(asm.o_uwb),
+                       int(asm.A * asm.L), f64(asm.offset_prior_mean), float(asm.offset_prior_w)))
         self.order = solver_order(asm.K, asm.n)
         self._pos = np.empty(asm.n, np.int64)
         self._pos[self.order] = np.arange(asm.n)
@@ -426,8 +429,8 @@ class CompiledProblem:
     def residuals(self, x):
         """Whitened residuals at x (n,): imu (Ni, 6), range (Nr,), baro (Nz,) — before any Huber weight."""
         x = np.ascontiguousarray(x, dtype=np.float64)
-        (K, imu_seg, w0, w1, w2, acc, gyr, scale, rng_seg, rw0, bias_index, rwb, ranchor, rz, inv_uwb, _,
-         bar_seg, bw0, o_bar, bz, inv_bar) = self._args[:21]
+        K, (imu_seg, w0, w1, w2, acc, gyr, scale), (rng_seg, rw0, bias_index, rwb, ranchor, rz, inv_uwb, _), \
+            (bar_seg, bw0, o_bar, bz, inv_bar), _ = self._args
         r_imu, r_rng, r_bar = np.empty((imu_seg.size, 6)), np.empty(rng_seg.size), np.empty(bar_seg.size)
         imu_rows(x, K, imu_seg, w0, w1, w2, acc, gyr, scale, r_imu, np.empty((0, 6, 28)), False)
         range_rows(x, rng_seg, rw0, bias_index, rwb, ranchor, rz, inv_uwb, r_rng, np.empty((0, 12 + rwb.shape[1])), False)
