@@ -8,6 +8,7 @@ import zmq
 
 from onboard.link import LinkClient
 from protocol.codec import encode
+from protocol.messages import make_message
 from sim.scenario import load_scenario
 from tests.protocol_examples import examples
 from uwb_ibe.flight import fly, hello_body
@@ -52,11 +53,28 @@ def _mutations(rng):
                 yield msgpack.packb(repr(msg))
 
 
+def _first_hello(endpoint, hello):
+    """One hello answered: the server has loaded its lap pipeline (it does so at its first hello,
+    once), so that what its memory does afterwards is the fuzzing's."""
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    try:
+        sock.send(encode(make_message("hello", "fuzz-warm-up", 1, hello)))
+        assert sock.poll(60_000), "no welcome within 60 s"
+        sock.recv()
+    finally:
+        sock.close()
+
+
 @pytest.mark.slow
 def test_fuzzing_while_a_vehicle_flies():
+    """10,000 mutated frames while a vehicle flies: one reply each, the flight unchanged, and the
+    server's memory bounded (its growth measured from a server that has answered a hello)."""
     sc = load_scenario("A")
     endpoint = f"tcp://127.0.0.1:{_free_port()}"
     server = start_server("--bind", endpoint, "--quiet", "--max-sessions", 64)
+    _first_hello(endpoint, hello_body(sc, "mc"))
     assert server.endpoint == endpoint
     counts = {"sent": 0, "replies": 0}
     stop = threading.Event()
