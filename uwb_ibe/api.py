@@ -81,18 +81,15 @@ def fly(scenario, framework: str = "base", laps: int = 10, seed: int = 0, *, ser
 
     from protocol.frameworks import get_framework
     from uwb_ibe.compare import local_server as start_local
-    from uwb_ibe.flight import fly as fly_scenario, hello_body
+    from uwb_ibe.flight import fly as fly_scenario, vehicle_link
 
     if isinstance(scenario, (str, Path)):
         scenario = load_scenario(scenario)
     with ExitStack() as stack:
         link = None
         if get_framework(framework).needs_server:
-            from onboard.link import LinkClient
-
             endpoint = server if server is not None else stack.enter_context(start_local())
-            link = LinkClient(endpoint, f"{scenario.name}-{framework}-seed{seed}", hello_body(scenario, framework),
-                              timeout_s=timeout_s, mode=mode)
+            link = vehicle_link(scenario, framework, seed, endpoint, mode=mode, timeout_s=timeout_s)
             stack.callback(link.close)
         return fly_scenario(scenario, framework, laps, seed, link=link, on_lap=on_lap, keep_logs=keep_logs,
                             save_logs=save_logs)

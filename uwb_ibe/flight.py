@@ -184,6 +184,21 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
     return result
 
 
+def vehicle_link(scenario, framework: str, seed: int, server: str, *, mode: str = "lockstep",
+                 timeout_s: float = 30.0, vehicle_id: str | None = None, curve_keys=None):
+    """The ``onboard.link.LinkClient`` of a flight of ``framework`` on ``scenario`` to the server
+    at ``server``, as ``vehicle_id`` [default: SETUP-FRAMEWORK-seedSEED], over CURVE with the keys
+    in ``curve_keys`` where given; None for a framework that learns onboard."""
+    if not get_framework(framework).needs_server:
+        return None
+    from onboard.link import LinkClient
+    from protocol.transport import client_curve
+
+    curve = client_curve(curve_keys) if curve_keys is not None else None
+    vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
+    return LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout_s, mode=mode, curve=curve)
+
+
 def fly_to_dir(scenario, framework: str, iterations: int, seed: int, out=None, *, server: str | None = None,
                mode: str = "lockstep", timeout_s: float = 30.0, vehicle_id: str | None = None, save_logs=None,
                curve_keys=None, on_lap=None) -> dict:
@@ -200,14 +215,8 @@ def fly_to_dir(scenario, framework: str, iterations: int, seed: int, out=None, *
     ``protocol.transport.CurveKeyError`` for keys that cannot be used; ``FlightDiverged`` when
     the vehicle is lost.
     """
-    link = None
-    if get_framework(framework).needs_server:
-        from onboard.link import LinkClient
-        from protocol.transport import client_curve
-
-        curve = client_curve(curve_keys) if curve_keys is not None else None
-        vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
-        link = LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout_s, mode=mode, curve=curve)
+    link = vehicle_link(scenario, framework, seed, server, mode=mode, timeout_s=timeout_s, vehicle_id=vehicle_id,
+                        curve_keys=curve_keys)
     try:
         result = fly(scenario, framework, iterations, seed, on_lap=on_lap, link=link, save_logs=save_logs)
     finally:
