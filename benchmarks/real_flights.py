@@ -4,11 +4,15 @@ ribe-const, mc and robust, and the truth's constant θ beside them. Per flight i
 
 * MAE p on laps ≥ 3 (m) and its change against base, and the worst 3-lap window after lap 2
   against base's same laps (< 1: better);
-* the MAP's median position error on laps ≥ 3;
+* the MAP's median position error on laps ≥ 3, the lap's mean error (a shift of the lap, the
+  median over those laps) and the median error less that shift;
 * the learned antenna offsets (the last lap's) against the truth's constant offsets (each anchor's
   median true range error): the common part's error, the per-anchor rms, and the size of the
   shift of the lap that explains them (``real_flights.offset_shift``);
-* the classifier's precision and recall against labels from the truth (``importing.los_labels``).
+* the classifier's precision and recall against labels from the truth (``importing.los_labels``);
+* with the truth alone: the shift of the lap that the line-of-sight ranges prefer under the MAP's
+  deviation prior (``real_flights.shift_under_deviation_prior``) and the ranges' time offset against
+  the truth (``real_flights.range_time_offset``).
 
     .venv/bin/python -m benchmarks.real_flights FLIGHTS --runs real-flight-runs \\
         [--tuning profiles/crazyflie-loco-flowdeck.toml] [--gate X,Y,Z] [--workers 2]
@@ -56,11 +60,19 @@ def _f(x, fmt=".3f") -> str:
     return "-" if x is None or not np.isfinite(x) else format(x, fmt)
 
 
+def _shift(v) -> str:
+    return "-" if v is None else " ".join(f"{x:+.3f}" for x in v)
+
+
 def print_report(rep: dict) -> None:
     print(f"\n{rep['flight']}: truth's constant offsets (m) " + " ".join(f"{c:+.3f}" for c in rep["truth_constant_offsets"])
           + f"; mean range error {rep['truth_mean_error']:+.3f} m; line-of-sight share per anchor "
           + " ".join(f"{x:.2f}" for x in rep.get("los_share", [])))
-    print("  framework     MAE p≥3  vs base  worst3/base  MAP err  common off  dev rms  as shift  precision  recall")
+    if "truth_shift" in rep:
+        print("  with the truth: the shift of the lap its line-of-sight ranges prefer under the deviation prior "
+              + "; ".join(f"σ_d {sd}: {_shift(d)} m" for sd, d in rep["truth_shift"].items())
+              + f"; the ranges' time offset against the truth {1000 * rep['truth_time_offset_s']:+.0f} ms")
+    print("  framework     MAE p≥3  vs base  worst3/base  MAP err  common off  dev rms  as shift  precision  recall  MAP shift (x, y, z)   less shift")
     for fw, row in rep["frameworks"].items():
         if "error" in row:
             print(f"  {fw:12s}  failed: {row['error']}")
@@ -68,7 +80,7 @@ def print_report(rep: dict) -> None:
         print(f"  {fw:12s}  {_f(row.get('mae_p'))}  {_pct(row.get('vs_base')):>7s}  {_f(row.get('worst_window_vs_base'), '.2f'):>10s}"
               f"  {_f(row.get('map_error_median')):>7s}  {_f(row.get('common_offset_error'), '+.3f'):>10s}"
               f"  {_f(row.get('deviation_rms')):>7s}  {_f(row.get('offset_shift')):>8s}  {_f(row.get('precision'), '.2f'):>9s}"
-              f"  {_f(row.get('recall'), '.2f'):>6s}")
+              f"  {_f(row.get('recall'), '.2f'):>6s}  {_shift(row.get('map_shift')):>19s}  {_f(row.get('map_error_unshifted')):>10s}")
 
 
 def main(argv=None) -> int:
@@ -116,7 +128,7 @@ def main(argv=None) -> int:
                 (work / f"{fw}.json").write_text(json.dumps(doc, default=float))
         for fw in frameworks:
             runs[fw] = json.loads((work / f"{fw}.json").read_text())
-        truth = rf.truth_offsets(logs)
+        truth = {**rf.truth_offsets(logs), **rf.truth_geometry(logs)}
         if not (work / "const-truth.json").exists():
             (work / "const-truth.json").write_text(json.dumps(rf.const_reference(logs, tuning, truth), default=float))
         runs["const-truth"] = json.loads((work / "const-truth.json").read_text())

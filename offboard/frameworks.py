@@ -187,7 +187,9 @@ def _lap_imu(session, log):
 
 
 def _errors_from_map(session, log, result):
-    """(2-2)–(2-5) for every range from the MAP trajectory, and the MAP's diagnostics."""
+    """(2-2)–(2-5) for every range from the MAP trajectory, and the MAP's diagnostics; with the
+    truth in the log also its position error: the median, the lap's mean error (``map_shift_x/y/z``,
+    m: a common shift of the lap) and the median error less that shift."""
     if not result.converged:
         raise LapRejected(f"the spline MAP did not converge in {result.iterations} iterations "
                           f"(cost {result.cost[0]:.0f} → {result.cost[-1]:.0f})")
@@ -199,9 +201,14 @@ def _errors_from_map(session, log, result):
     eta = session.path.closest(p).eta
     truth = _truth_at(log, log["range_time"])
     if truth is not None:
-        err = np.linalg.norm(p - truth, axis=1)
+        diff = p - truth
+        err = np.linalg.norm(diff, axis=1)
         diag["map_position_error_median"] = float(np.median(err))
         diag["map_position_error_p95"] = float(np.percentile(err, 95))
+        # the error as a common shift of the lap (the weak direction of a small loop) and the rest
+        shift = diff.mean(axis=0)
+        diag.update({f"map_shift_{c}": float(v) for c, v in zip("xyz", shift)})
+        diag["map_position_error_unshifted_median"] = float(np.median(np.linalg.norm(diff - shift, axis=1)))
     return eta, e, diag
 
 

@@ -65,6 +65,52 @@ def test_offset_shift_recovers_a_shift_of_the_lap():
     assert rms < 0.006
 
 
+def _small_loop(rng, n=3000):
+    """A circle of r 1 m at 1 m height inside an 8 m box of 8 anchors: times (n,), positions (n, 3),
+    anchors (8, 3), anchor index (n,)."""
+    anchors = np.array([[x, y, z] for x in (-4.0, 4.0) for y in (-4.0, 4.0) for z in (0.2, 3.2)])
+    anchors += 0.3 * rng.normal(size=anchors.shape)
+    t = np.linspace(0.0, 10.0, n)
+    p = np.column_stack([np.cos(0.63 * t), np.sin(0.63 * t), 1.0 + 0.1 * np.sin(1.3 * t)])
+    return t, p, anchors, np.arange(n) % 8
+
+
+def test_the_shift_under_the_deviation_prior_is_the_minimum_of_its_cost():
+    rng = np.random.default_rng(3)
+    t, p, anchors, a = _small_loop(rng)
+    delta0 = np.array([0.06, -0.03, 0.02])
+    z = np.linalg.norm(p + delta0 - anchors[a], axis=1) - 0.3 + 0.05 * rng.normal(size=t.size)
+    sd, laps = 0.03, 4
+
+    def profiled_cost(delta):   # the offsets solved for exactly (they enter linearly) at a given shift
+        resid0 = z - np.linalg.norm(p + delta - anchors[a], axis=1)
+        M = np.zeros((t.size + 8, 8))
+        M[np.arange(t.size), a] = 1.0 / 0.05
+        M[t.size:] = np.sqrt(laps) * (np.eye(8) - 1.0 / 8) / sd
+        rhs = np.concatenate([resid0 / 0.05, np.zeros(8)])
+        o, *_ = np.linalg.lstsq(M, rhs, rcond=None)
+        return float(np.sum((M @ o - rhs) ** 2))
+
+    delta, offsets = rf.shift_under_deviation_prior(anchors, a, z, p, sd, laps)
+    best = profiled_cost(delta)
+    for axis in range(3):
+        for step in (-0.005, 0.005):
+            assert best <= profiled_cost(delta + step * np.eye(3)[axis]) + 1e-9
+    # common offsets (no deviation) and a tight prior: the shift the ranges were made with
+    tight, offsets = rf.shift_under_deviation_prior(anchors, a, z, p, 0.001, laps)
+    assert np.allclose(tight, delta0, atol=0.01) and np.allclose(offsets, -0.3, atol=0.01)
+
+
+def test_the_range_time_offset_finds_a_late_stamp():
+    rng = np.random.default_rng(4)
+    t, p, anchors, a = _small_loop(rng)
+    lag = 0.04        # each range measured 40 ms before its stamp
+    p_measured = np.column_stack([np.interp(t - lag, t, p[:, k]) for k in range(3)])
+    z = np.linalg.norm(p_measured - anchors[a], axis=1) - 0.3 + 0.01 * rng.normal(size=t.size)
+    keep = t > 0.2
+    assert rf.range_time_offset(anchors, a[keep], t[keep], z[keep], t, p) == pytest.approx(-lag, abs=0.0051)
+
+
 def test_the_fixed_theta_link_gives_each_anchor_its_constant_along_the_path():
     from onboard.link import profiles_from_update
 

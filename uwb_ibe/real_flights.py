@@ -11,7 +11,8 @@ For each flight (a folder in the CSV layout of docs/importing.md, with ``groundt
    vehicle profile (``profiles/``) — for every framework;
 3. ``flight_report``: per framework the MAE of the position error on laps ≥ ``FIRST_SCORED_LAP``
    and its change against base, the worst 3-lap window after lap 2 against base's same laps, and
-   for the frameworks with a MAP its position error, its learned antenna offsets (the last lap's)
+   for the frameworks with a MAP its position error (the median; the median of the laps' mean
+   error, a shift of the lap; the median error less that shift), its learned antenna offsets (the last lap's)
    against the truth's constant offsets (their common part, the rms of the rest, and how much of
    it is a shift of the lap: ``offset_shift``), and the classifier's precision and recall against
    the labels; ``ribe-free`` (ribe without the profile's hardware keys: free offsets, a free height
@@ -31,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FRAMEWORKS", "VARIANTS", "offset_shift", "FIRST_SCORED_LAP", "find_flights", "auto_gate", "import_flight", "replay_all",
-           "flight_report", "truth_offsets", "const_reference", "ConstantThetaLink", "ImportOptions", "write_summary"]
+           "flight_report", "truth_offsets", "truth_geometry", "shift_under_deviation_prior", "range_time_offset", "const_reference", "ConstantThetaLink", "ImportOptions", "write_summary"]
 
 #: the frameworks replayed on every flight (base first: the others are judged against it);
 #: "ribe-free" is ribe without what the profile says of the hardware (VARIANTS)
@@ -193,6 +194,90 @@ def truth_offsets(directory) -> dict:
             "directions": d / np.linalg.norm(d, axis=1, keepdims=True)}
 
 
+def _truth_ranges(directory):
+    """The ranges of a flight imported with its truth: anchors (A, 3), range_anchor (Nr,),
+    range_time (Nr,) s, ranges (Nr,) m, and the truth's samples (time (Nt,) s, position (Nt, 3) m)."""
+    from onboard.sources import read_recorded_flight
+
+    hello, laps = read_recorded_flight(directory)
+    cat = lambda k: np.concatenate([lap[k] for lap in laps])  # noqa: E731
+    return (np.asarray(hello["anchors"], dtype=np.float64), cat("range_anchor").astype(np.int64), cat("range_time"),
+            cat("range"), cat("est_time"), cat("true_position"), len(laps))
+
+
+def shift_under_deviation_prior(anchors, range_anchor, ranges, true_position, deviation_std: float, n_laps: int,
+                                uwb_std: float = 0.05):
+    """The rigid shift δ (3,) m of the true positions and the antenna offsets o (A,) m that explain
+    line-of-sight ranges best under RIBE's offset model (a free common delay, per-anchor deviations
+    of scale σ_d = ``deviation_std``): the least-squares minimum of
+    Σ_k ((z_k − ‖p_k + δ − p_a‖ − o_a)/σ_uwb)² + n_laps ‖(I − 11ᵀ/A) o‖²/σ_d²
+    (the MAP applies its deviation prior once per lap: ``n_laps`` laps of ranges). ranges (Nr,) m
+    of anchors range_anchor (Nr,), true_position (Nr, 3) m. A δ far from 0 is a shift of the lap
+    that the ranges themselves prefer, even from the true trajectory: the MAP of a lap lands there
+    whatever its classifier. Returns (δ, o)."""
+    from scipy.optimize import least_squares
+
+    A = anchors.shape[0]
+    a = np.asarray(range_anchor)
+    z = np.asarray(ranges, dtype=np.float64)
+    p = np.asarray(true_position, dtype=np.float64)
+    project = np.eye(A) - 1.0 / A
+
+    def residuals(x):
+        d = p + x[:3] - anchors[a]
+        return np.concatenate([(z - np.linalg.norm(d, axis=1) - x[3 + a]) / uwb_std,
+                               np.sqrt(n_laps) * (project @ x[3:]) / deviation_std])
+
+    def jacobian(x):
+        d = p + x[:3] - anchors[a]
+        u = d / np.linalg.norm(d, axis=1, keepdims=True)
+        J = np.zeros((z.size + A, 3 + A))
+        J[:z.size, :3] = -u / uwb_std
+        J[np.arange(z.size), 3 + a] = -1.0 / uwb_std
+        J[z.size:, 3:] = np.sqrt(n_laps) * project / deviation_std
+        return J
+
+    start = np.concatenate([np.zeros(3), np.full(A, np.median(z - np.linalg.norm(p - anchors[a], axis=1)))])
+    x = least_squares(residuals, start, jac=jacobian, method="lm").x
+    return x[:3], x[3:]
+
+
+def range_time_offset(anchors, range_anchor, range_time, ranges, truth_time, truth_position,
+                      offsets=np.arange(-0.15, 0.1501, 0.005)) -> float:
+    """The time offset τ (s) of the ranges against the ground truth: the τ of ``offsets`` at which
+    the true range errors z_k − ‖p_true(t_k + τ) − p_a‖ are tightest (the median over anchors of
+    their median absolute deviation). τ < 0: a range is stamped later than the truth's sample
+    it agrees with; on a lap at speed v it puts v·|τ| of along-track error between the two clocks
+    that no estimator without the truth can remove."""
+    from offboard.frameworks import positions_at, range_errors
+
+    a = np.asarray(range_anchor)
+    spread = []
+    for tau in offsets:
+        e = range_errors(anchors, a, ranges, positions_at(range_time + tau, truth_time, truth_position))
+        spread.append(np.median([np.median(np.abs(e[a == k] - np.median(e[a == k]))) for k in np.unique(a)]))
+    return float(offsets[int(np.argmin(spread))])
+
+
+def truth_geometry(directory, deviation_stds=(0.03, 0.01)) -> dict:
+    """What the ground truth of a flight imported with it says of a shift of the lap and of its
+    clocks: ``shift`` {σ_d: δ (3,) m} (``shift_under_deviation_prior`` on the ranges within
+    ``importing.LOS_LABEL_TOLERANCE`` of the flight's common offset, the median true range error)
+    and ``time_offset_s`` (``range_time_offset``)."""
+    from offboard.frameworks import positions_at, range_errors
+    from uwb_ibe.importing import LOS_LABEL_TOLERANCE
+
+    anchors, a, t, r, t_truth, p_truth, n_laps = _truth_ranges(directory)
+    order = np.argsort(t_truth, kind="stable")
+    t_truth, p_truth = t_truth[order], p_truth[order]
+    p = positions_at(t, t_truth, p_truth)
+    e = range_errors(anchors, a, r, p)
+    common = np.abs(e - np.median(e)) <= LOS_LABEL_TOLERANCE
+    shift = {float(sd): shift_under_deviation_prior(anchors, a[common], r[common], p[common], sd, n_laps)[0]
+             for sd in deviation_stds}
+    return {"shift": shift, "time_offset_s": range_time_offset(anchors, a, t, r, t_truth, p_truth)}
+
+
 def offset_shift(offset_error, directions):
     """The learned offsets' error (A,) m as a common part c, a shift δ (3,) m of the trajectory and
     the rest: the least-squares fit offset_error ≈ c + u_a·δ, u_a (A, 3) the unit vectors from the
@@ -210,7 +295,8 @@ def _scored(doc) -> np.ndarray:
 
 def flight_report(name: str, runs: dict, truth: dict) -> dict:
     """The measures of one flight (see the module doc) from its replays ``runs`` ({framework:
-    metrics document}) and ``truth`` (``truth_offsets``)."""
+    metrics document}) and ``truth`` (``truth_offsets``, with ``truth_geometry``'s entries where
+    given)."""
     k0 = FIRST_SCORED_LAP - 1
     base = _scored(runs["base"]) if "error" not in runs.get("base", {"error": 1}) else None
     rows = {}
@@ -232,6 +318,10 @@ def flight_report(name: str, runs: dict, truth: dict) -> dict:
         map_err = [o["map_position_error_median"] for o in scored if "map_position_error_median" in o]
         if map_err:
             row["map_error_median"] = float(np.median(map_err))
+        shifts = [[o[f"map_shift_{c}"] for c in "xyz"] for o in scored if "map_shift_x" in o]
+        if shifts:
+            row["map_shift"] = [round(float(x), 4) for x in np.median(shifts, axis=0)]
+            row["map_error_unshifted"] = float(np.median([o["map_position_error_unshifted_median"] for o in scored]))
         with_offsets = [o for o in laps if "antenna_offset_0" in o]
         if with_offsets:
             c = truth["constant"]
@@ -254,7 +344,9 @@ def flight_report(name: str, runs: dict, truth: dict) -> dict:
         rows[fw] = row
     return {"flight": name, "frameworks": rows, "truth_constant_offsets": [round(float(x), 4) for x in truth["constant"]],
             "truth_mean_error": truth["mean_error"],
-            **({"los_share": [round(float(x), 3) for x in truth["los_share"]]} if "los_share" in truth else {})}
+            **({"los_share": [round(float(x), 3) for x in truth["los_share"]]} if "los_share" in truth else {}),
+            **({"truth_shift": {f"{sd:g}": [round(float(x), 4) for x in d] for sd, d in truth["shift"].items()},
+                "truth_time_offset_s": truth["time_offset_s"]} if "shift" in truth else {})}
 
 
 def write_summary(reports: list, path, meta: dict) -> None:
