@@ -4,7 +4,7 @@ filters and the last θ (protocol/README.md, section 6 "State machines").
 ``Session.process(log)`` turns one lap's ``iteration_log`` body into a ``bias_update`` body. It
 never raises for a bad lap: a lap that cannot be used (missing data, NaNs, anchors out of range,
 a pipeline that rejects it) gets ``status: "kept"`` with the previous θ and the reason; a θ that
-comes out non-finite is never pushed.
+comes out non-finite or outside the protocol's bounds (protocol.limits) is never pushed.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from protocol.bias import make_parametrization
 from protocol.frameworks import FRAMEWORKS
 from protocol.limits import MAX_ITERATION_JUMP, MAX_MAP_KNOTS
 from protocol.tuning import MapTuning, TuningError, parse_tuning
-from protocol.messages import ProtocolError, lap_span
+from protocol.messages import ProtocolError, lap_span, validate_body
 from protocol.path import ReferencePath
 
 __all__ = ["Session", "sorted_log"]
@@ -286,6 +286,13 @@ class Session:
                 and np.isfinite(errors.baro_offset)):
             self.filter.load_state(previous)
             return self._kept(j, "the RLS update produced a non-finite θ; the update was undone")
+        try:   # what the vehicle would refuse (protocol.limits) is never sent
+            validate_body("bias_update", {"iteration": j, "status": "updated", **self._theta_fields(profiles),
+                                          "baro_offset": float(errors.baro_offset)})
+        except ProtocolError as exc:
+            self.filter.load_state(previous)
+            return self._kept(j, f"the new θ is outside the protocol's bounds ({exc.reason}); the update was undone",
+                              diagnostics=diagnostics)
         self.profiles = profiles
         self.baro_offset = float(errors.baro_offset)
         if errors.antenna_offset is not None and np.all(np.isfinite(errors.antenna_offset)):

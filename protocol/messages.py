@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.frameworks import FRAMEWORK_NAMES
-from protocol.limits import (MAX_ANCHORS, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES, MAX_ITERATION,
-                             MAX_LAP_DURATION_S, MAX_MAP_ENTRIES, MAX_N_BASIS, MAX_RANGES, MAX_STRING,
-                             MAX_WAYPOINTS, MIN_ANCHORS)
+from protocol.limits import (MAX_ANCHORS, MAX_BARO_OFFSET_M, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES,
+                             MAX_ITERATION, MAX_LAP_DURATION_S, MAX_MAP_ENTRIES, MAX_N_BASIS, MAX_RANGE_BIAS_M,
+                             MAX_RANGES, MAX_STRING, MAX_VARIANCE_M2, MAX_WAYPOINTS, MIN_ANCHORS)
 
 #: the bias parametrizations a θ may use: the kinds of protocol.bias.KINDS (named here, so that
 #: reading and checking messages does not load protocol.bias and its numba kernel)
@@ -27,7 +27,7 @@ PARAMETRIZATIONS = ("piecewise_linear", "fourier")
 
 __all__ = [
     "PROTOCOL_VERSION", "MESSAGE_TYPES", "ERROR_CODES", "FRAMEWORKS", "ProtocolError", "Field",
-    "SCHEMAS", "make_message", "validate", "schema_table", "lap_span",
+    "SCHEMAS", "make_message", "validate", "validate_body", "schema_table", "lap_span",
 ]
 
 PROTOCOL_VERSION = 1
@@ -68,7 +68,7 @@ class Field:
     For arrays: ``dtype`` is "float", "int" or "bool"; ``shape`` a tuple of ints, None (any) or
     symbolic names shared within one body (e.g. ("A", 3) and ("A", "Nb")); ``finite`` requires
     every element finite. ``min`` and ``max`` bound numbers (int/float) or the first dimension of
-    arrays (protocol.limits).
+    arrays (protocol.limits); ``bound`` bounds every element of an array, |x| ≤ bound.
     """
 
     kind: str
@@ -81,10 +81,15 @@ class Field:
     min: float | None = None
     choices: tuple | None = None
     max: float | None = None
+    bound: float | None = None
 
 
-def _a(dtype, shape, unit, doc, required=True, finite=False, min=None, max=None):
-    return Field("array", unit, doc, required, dtype, shape, finite, min, max=max)
+def _a(dtype, shape, unit, doc, required=True, finite=False, min=None, max=None, bound=None):
+    return Field("array", unit, doc, required, dtype, shape, finite, min, max=max, bound=bound)
+
+
+def _baro_offset(doc: str, required: bool = True) -> Field:
+    return Field("float", "m", doc, required, min=-MAX_BARO_OFFSET_M, max=MAX_BARO_OFFSET_M)
 
 
 #: rows allowed along each symbolic dimension (protocol.limits)
@@ -96,7 +101,7 @@ _LOG_FIELDS = {
     "session": Field("str", "-", "the welcome's session token (required by the server; lap files omit it)",
                      required=False),
     "iteration": Field("int", "-", "lap index j, from 1", min=1, max=MAX_ITERATION),
-    "baro_offset": Field("float", "m", "barometer offset the vehicle subtracted during this lap"),
+    "baro_offset": _baro_offset("barometer offset the vehicle subtracted during this lap"),
     "imu_time": _a("float", ("Ni",), "s", "IMU sample times"),
     "accel": _a("float", ("Ni", 3), "m/s^2", "specific force, body frame"),
     "gyro": _a("float", ("Ni", 3), "rad/s", "body rates"),
@@ -119,8 +124,8 @@ _LOG_FIELDS = {
 _THETA_FIELDS = {
     "parametrization": Field("str", "-", "bias parametrization", choices=PARAMETRIZATIONS),
     "n_basis": Field("int", "-", "N_b, parameters per anchor and profile", min=1, max=MAX_N_BASIS),
-    "theta_mean": _a("float", ("A", "Nb"), "m", "θ_b̄ per anchor (5-16)", finite=True),
-    "theta_var": _a("float", ("A", "Nb"), "m^2", "θ_σ² per anchor", finite=True),
+    "theta_mean": _a("float", ("A", "Nb"), "m", "θ_b̄ per anchor (5-16)", finite=True, bound=MAX_RANGE_BIAS_M),
+    "theta_var": _a("float", ("A", "Nb"), "m^2", "θ_σ² per anchor", finite=True, bound=MAX_VARIANCE_M2),
 }
 
 #: body schema per message type
@@ -142,13 +147,15 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "framework": Field("str", "-", "framework served", choices=FRAMEWORKS),
         "iteration": Field("int", "-", "last lap index the session has processed (0: new)", min=0,
                            max=MAX_ITERATION),
-        "baro_offset": Field("float", "m", "barometer offset to apply"),
+        "baro_offset": _baro_offset("barometer offset to apply"),
         "parametrization": Field("str", "-", "bias parametrization", required=False, choices=PARAMETRIZATIONS),
         "n_basis": Field("int", "-", "N_b", required=False, min=1, max=MAX_N_BASIS),
-        "theta_mean": _a("float", ("A", "Nb"), "m", "resumed θ_b̄, if any", required=False, finite=True),
-        "theta_var": _a("float", ("A", "Nb"), "m^2", "resumed θ_σ², if any", required=False, finite=True),
+        "theta_mean": _a("float", ("A", "Nb"), "m", "resumed θ_b̄, if any", required=False, finite=True,
+                         bound=MAX_RANGE_BIAS_M),
+        "theta_var": _a("float", ("A", "Nb"), "m^2", "resumed θ_σ², if any", required=False, finite=True,
+                        bound=MAX_VARIANCE_M2),
         "variance_floor": Field("float", "m^2", "lower bound of the variance σ²(η) the vehicle evaluates (0 if absent)",
-                                required=False, min=0),
+                                required=False, min=0, max=MAX_VARIANCE_M2),
     },
     "iteration_log": _LOG_FIELDS,
     "bias_update": {
@@ -156,11 +163,11 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "status": Field("str", "-", "updated: new θ; kept: the previous θ is kept (see reason)", choices=("updated", "kept")),
         "reason": Field("str", "-", "why θ was kept (status kept)", required=False),
         **_THETA_FIELDS,
-        "baro_offset": Field("float", "m", "estimated barometer offset o_bar to apply"),
+        "baro_offset": _baro_offset("estimated barometer offset o_bar to apply"),
         "baro_offset_std": Field("float", "m", "std of that estimate: the vehicle applies the offset only when it "
                                  "is better supported than its own (absent: always)", required=False, min=0),
         "variance_floor": Field("float", "m^2", "lower bound of the variance σ²(η) the vehicle evaluates (0 if absent)",
-                                required=False, min=0),
+                                required=False, min=0, max=MAX_VARIANCE_M2),
         "diagnostics": Field("map", "-", "per-stage diagnostics (numbers, strings)", required=False),
         "timings": Field("map", "s", "wall time of each offboard stage", required=False),
     },
@@ -181,7 +188,8 @@ _ENVELOPE = {"version": int, "type": str, "vehicle": str, "seq": int, "body": di
 def _type_text(f: Field) -> str:
     if f.kind == "array":
         dims = ", ".join(str(d) for d in f.shape) if f.shape else "any"
-        return f"array {f.dtype} ({dims})" + (", finite" if f.finite else "")
+        return (f"array {f.dtype} ({dims})" + (", finite" if f.finite else "")
+                + (f", \\|x\\| ≤ {f.bound:g}" if f.bound is not None else ""))
     text = {"float": "number", "int": "integer", "str": "string", "bool": "boolean", "map": "map"}[f.kind]
     if f.choices:
         text += ": " + " \\| ".join(f.choices)
@@ -244,6 +252,12 @@ def validate(msg) -> dict:
     return msg
 
 
+def validate_body(mtype: str, body: dict) -> None:
+    """Check a body against its type's schema (``validate`` without the envelope): a sender's
+    check of what it is about to send. ProtocolError bad_field naming the field."""
+    _validate_body(mtype, body)
+
+
 def _validate_body(mtype: str, body: dict) -> None:
     schema = SCHEMAS[mtype]
     extra = set(body) - set(schema)
@@ -278,6 +292,8 @@ def _validate_body(mtype: str, body: dict) -> None:
                 raise ProtocolError("bad_field", f"{where} must be finite, got {v}")
             if f.min is not None and v < f.min:
                 raise ProtocolError("bad_field", f"{where} must be >= {f.min:g}, got {v}")
+            if f.max is not None and v > f.max:
+                raise ProtocolError("bad_field", f"{where} must be <= {f.max:g}, got {v}")
         elif f.kind == "bool":
             if not isinstance(v, bool):
                 raise ProtocolError("bad_field", f"{where} must be a boolean, got {type(v).__name__}")
@@ -344,3 +360,6 @@ def _check_array(where, v, f: Field, dims: dict) -> None:
         raise ProtocolError("bad_field", f"{where} needs at least {f.min:g} rows, got {v.shape[0]}")
     if f.finite and v.dtype.kind == "f" and not np.all(np.isfinite(v)):
         raise ProtocolError("bad_field", f"{where} must be finite everywhere")
+    if f.bound is not None and v.size and not float(np.max(np.abs(v))) <= f.bound:
+        raise ProtocolError("bad_field", f"{where} must lie within ±{f.bound:g} {f.unit} everywhere, "
+                                         f"got {float(np.max(np.abs(v))):.6g}")

@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
+from protocol.limits import MAX_VARIANCE_M2
+
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
            "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "HARDWARE_KEYS", "ABSOLUTE_HEIGHT_OFFSET_STD",
            "tuning_keys", "keys_taken", "tuning_table"]
@@ -48,11 +50,12 @@ class RlsTuning:
 
     forgetting: float = _key(0.9, "-", "λ̄, forgetting factor of both RLS filters (5-14)", low=0.0, high=1.0,
                              low_open=True)
-    prior_variance: float = _key(0.15 ** 2, "m^2", "θ̄_σ², prior of the variance profile", low=0.0, high=100.0)
+    prior_variance: float = _key(0.15 ** 2, "m^2", "θ̄_σ², prior of the variance profile", low=0.0,
+                                 high=MAX_VARIANCE_M2)
     n_prior_samples: int = _key(0, "-", "N_sub: ranges per anchor per lap, weight of the prior Π₀⁻¹ = UUᵀ "
                                 "(0: counted on the session's first lap)", low=0, high=50_000)
     variance_floor: float = _key(1e-4, "m^2", "lower bound of the variance σ²(η) the vehicle evaluates", low=0.0,
-                                 high=100.0)
+                                 high=MAX_VARIANCE_M2)
     holdout_share: float = _key(0.2, "-", "share of a lap's ranges (in 1 s blocks) held out to check that the new θ "
                                 "predicts them better than the last one (0: no check)", low=0.0, high=0.5)
 

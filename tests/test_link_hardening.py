@@ -129,3 +129,49 @@ def test_a_hello_refused_at_the_start_flies_on_and_writes_every_lap(serving, tmp
     assert res.exit_code == 0, res.output
     rows = json.loads((tmp_path / "metrics.json").read_text())["iterations"]
     assert [r.get("degraded") for r in rows] == [True, True]
+
+
+class AbsurdServer(OffboardServer):
+    """An OffboardServer whose bias_updates fit the schema's shapes but carry ``changes``: values
+    no learning gives (θ of 1e300, an offset of a thousand kilometres)."""
+
+    def __init__(self, *args, changes=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.changes = changes or {}
+
+    def handle(self, frames, peer=None, identity=None):
+        reply = super().handle(frames, peer, identity)
+        msg = decode(reply) if reply is not None else None
+        if msg is not None and msg["type"] == "bias_update":
+            msg["body"].update({k: (v(msg["body"]) if callable(v) else v) for k, v in self.changes.items()})
+            return encode(msg)
+        return reply
+
+
+@pytest.mark.parametrize("changes", [
+    {"theta_mean": lambda body: body["theta_mean"] + 1e300},
+    {"theta_var": lambda body: body["theta_var"] + 1e300},
+    {"baro_offset": 1e6},
+    {"variance_floor": 1e300},
+])
+def test_absurd_replies_are_refused_and_the_flight_flies_on(changes, caplog):
+    """A reply that fits the schema's shapes with absurd values (protocol.limits' bounds) is
+    dropped: the vehicle flies every lap on its last good θ (none: zeros) and says why."""
+    srv = AbsurdServer("tcp://127.0.0.1:*", changes=changes)
+    stop = threading.Event()
+    th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
+    th.start()
+    try:
+        sc = load_scenario("A")
+        link = LinkClient(srv.endpoint, "absurd", hello_body(sc, "mc"), timeout_s=1.0)
+        with caplog.at_level(logging.WARNING, logger="onboard.link"):
+            res = fly(sc, "mc", 3, seed=0, link=link)
+        link.close()
+    finally:
+        stop.set()
+        th.join(5)
+        srv.close()
+    assert len(res.iterations) == 3 and all(r.get("degraded") for r in res.iterations[1:])
+    assert all(0 < r["mae_p"] < 1.0 for r in res.iterations), [r["mae_p"] for r in res.iterations]
+    name = next(iter(changes))
+    assert any("does not fit the protocol" in r.getMessage() and name in r.getMessage() for r in caplog.records)

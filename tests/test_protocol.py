@@ -9,6 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from offboard.server import OffboardServer
 from onboard.link import LinkClient
@@ -95,6 +97,57 @@ def test_codec_rejects(data, needle):
         decode(data)
 
 
+@pytest.mark.parametrize("data, needle", [
+    (b"\x91" * 990 + b"\xc0", "deeper than 32"),                        # 990 nested arrays in 991 bytes
+    (b"\xdd" + (1_300_000).to_bytes(4, "big") + b"\x90" * 1_300_000, "more than 65536"),   # empty arrays
+    (b"\xde" + (40_000).to_bytes(2, "big") + b"\xa0\x80" * 40_000, "more than 65536"),     # empty maps
+    (msgpack.packb({"t": msgpack.Timestamp(1, 0)}), r"extension type -1 \(timestamp\)"),
+    (msgpack.packb({"a": msgpack.ExtType(1, b"\x91" * 40 + b"\xc0")}), "deeper than 2"),
+    (b"\xdd\xff\xff\xff\xff", "ends inside"),
+])
+def test_codec_refuses_structure_before_building_it(data, needle):
+    with pytest.raises(CodecError, match=needle):
+        decode(data)
+
+
+def test_codec_takes_nesting_up_to_the_limit():
+    from protocol.limits import MAX_DEPTH
+
+    deep = None
+    for _ in range(MAX_DEPTH):
+        deep = [deep]
+    assert decode(msgpack.packb(deep)) == deep
+    with pytest.raises(CodecError, match="deeper"):
+        decode(msgpack.packb([deep]))
+
+
+def _count(obj, depth=0):
+    """(objects, depth) of a decoded msgpack object, by recursion over it: the reference."""
+    if isinstance(obj, dict):
+        parts = [_count(x, depth + 1) for kv in obj.items() for x in kv]
+    elif isinstance(obj, list):
+        parts = [_count(x, depth + 1) for x in obj]
+    else:
+        return 1, depth
+    return 1 + sum(p[0] for p in parts), max([depth + 1] + [p[1] for p in parts])
+
+
+_scalars = st.one_of(st.none(), st.booleans(), st.integers(-2 ** 63, 2 ** 64 - 1), st.floats(allow_nan=False),
+                     st.text(max_size=40), st.binary(max_size=300))
+_objects = st.recursive(_scalars, lambda kids: st.one_of(st.lists(kids, max_size=20),
+                                                         st.dictionaries(st.text(max_size=5), kids, max_size=20)),
+                        max_leaves=200)
+
+
+@given(_objects)
+@settings(max_examples=300, deadline=None)
+def test_structure_counts_what_msgpack_builds(obj):
+    from protocol.codec import structure
+
+    data = msgpack.packb(obj, use_bin_type=True)
+    assert structure(data) == _count(msgpack.unpackb(data, raw=False, strict_map_key=False))
+
+
 # ---------------------------------------------------------------- validation
 def _with(mtype, **changes):
     msg = examples()[mtype]
@@ -125,6 +178,11 @@ def _with(mtype, **changes):
     (_with("hello", framework="magic"), "bad_field", "must be one of"),
     (_with("bias_update", theta_mean=np.full((4, 3), np.nan)), "bad_field", "finite"),
     (_with("bias_update", baro_offset=float("inf")), "bad_field", "finite"),
+    (_with("bias_update", baro_offset=1e6), "bad_field", "bias_update.baro_offset must be <= 10000"),
+    (_with("bias_update", theta_mean=np.full((4, 3), 6.0)), "bad_field", "theta_mean must lie within ±5 m"),
+    (_with("bias_update", theta_var=np.full((4, 3), 1e300)), "bad_field", "theta_var must lie within ±25 m^2"),
+    (_with("bias_update", variance_floor=1e300), "bad_field", "variance_floor must be <= 25"),
+    (_with("welcome", baro_offset=-1e6), "bad_field", "welcome.baro_offset must be >= -10000"),
 ])
 def test_validation_names_the_problem(msg, code, needle):
     with pytest.raises(ProtocolError) as info:

@@ -86,3 +86,23 @@ def test_the_error_reply_never_carries_an_invalid_vehicle_id(server):
     for vehicle in ("", "x" * 129):
         reply = _ask(server, encode(make_message("hello", vehicle, 1, {})))
         assert reply["body"]["code"] == "bad_envelope" and reply["vehicle"] == "?"
+
+
+def test_a_theta_outside_the_protocols_bounds_is_kept_not_sent(server):
+    """A lap whose range errors are 50 m (a vehicle's ranges in another unit, say) would give a θ
+    the vehicle refuses (MAX_RANGE_BIAS_M): the session keeps its θ and says why; the same lap
+    with plausible ranges is learned."""
+    token = _ask(server, _hello("v"))["body"]["session"]
+    body = {**_log_body(n_imu=40, n_baro=4, n_range=4, n_est=8), "iteration": 1, "session": token}
+    body["est_time"] = np.arange(8) * 5e-3
+    body["est_position"] = np.tile([3.0, 2.5, 1.5], (8, 1))
+    body["est_velocity"] = np.zeros((8, 3))
+    body["est_quaternion"] = np.tile([1.0, 0, 0, 0], (8, 1))
+    body["est_eta"] = np.zeros(8)
+    for k in ("true_position", "true_velocity", "true_quaternion"):
+        body[k] = np.tile(body[k][:1], (8, 1))
+    body["range"] = body["range"] + 50.0
+    reply = _ask(server, encode(make_message("iteration_log", "v", 2, body)))["body"]
+    assert reply["status"] == "kept" and "outside the protocol's bounds" in reply["reason"], reply
+    assert "theta_mean" in reply["reason"] and np.all(reply["theta_mean"] == 0)
+    _learn_one_lap(server, "v", token)     # the lap with its own ranges: learned
