@@ -52,6 +52,17 @@ def test_the_report_measures_what_plain_loops_measure():
     assert rep["frameworks"]["base"]["vs_base"] == pytest.approx(0.0)
 
 
+def test_the_maps_shift_is_the_median_over_the_scored_laps_that_have_one():
+    shifts = np.array([[-0.1, 0.02, 0.0], [-0.08, 0.04, 0.01], [-0.12, 0.03, -0.01], [-0.09, 0.01, 0.0]])
+    off = [{"status": "kept"}] * 4 + [{"status": "updated", "map_position_error_median": 0.1,
+                                       "map_position_error_unshifted_median": 0.03 + 0.01 * k,
+                                       **{f"map_shift_{c}": float(shifts[k, i]) for i, c in enumerate("xyz")}}
+                                      for k in range(4)]
+    row = rf.flight_report("f", {"base": _doc([0.2] * 8), "ribe": _doc([0.1] * 8, off)},
+                           {"constant": np.zeros(4), "mean_error": 0.0})["frameworks"]["ribe"]
+    assert row["map_shift"] == pytest.approx(np.median(shifts, axis=0)) and row["map_error_unshifted"] == pytest.approx(0.045)
+
+
 def test_offset_shift_recovers_a_shift_of_the_lap():
     rng = np.random.default_rng(1)
     u = rng.normal(size=(8, 3))

@@ -318,10 +318,12 @@ def flight_report(name: str, runs: dict, truth: dict) -> dict:
         map_err = [o["map_position_error_median"] for o in scored if "map_position_error_median" in o]
         if map_err:
             row["map_error_median"] = float(np.median(map_err))
-        shifts = [[o[f"map_shift_{c}"] for c in "xyz"] for o in scored if "map_shift_x" in o]
-        if shifts:
-            row["map_shift"] = [round(float(x), 4) for x in np.median(shifts, axis=0)]
-            row["map_error_unshifted"] = float(np.median([o["map_position_error_unshifted_median"] for o in scored]))
+        with_shift = [o for o in scored if "map_shift_x" in o]
+        if with_shift:
+            row["map_shift"] = [round(float(x), 4) for x in np.median([[o[f"map_shift_{c}"] for c in "xyz"]
+                                                                        for o in with_shift], axis=0)]
+            row["map_error_unshifted"] = float(np.median([o["map_position_error_unshifted_median"]
+                                                          for o in with_shift]))
         with_offsets = [o for o in laps if "antenna_offset_0" in o]
         if with_offsets:
             c = truth["constant"]
