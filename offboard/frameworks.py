@@ -133,14 +133,22 @@ def _truth_at(log, times):
 #: least-squares MAP needs more than with it; most laps converge in a few, and the limit costs
 #: only the laps that need it.
 MAP_MAX_ITERATIONS = 30
+#: passes of the strict refinement and of the anchor outlier test (RibeTuning's
+#: strict_refine_threshold, offset_outlier_threshold): each pass solves the MAP again, and most
+#: laps settle in one or two
+STRICT_REFINE_PASSES = 3
+#: σ_uwb: a range of an outlier anchor is kept where the common delay explains it within this
+ANCHOR_OUTLIER_TOLERANCE = 2.0
 
 
 def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
     """The spline MAP (6-9)/(5-9) of one lap on the ranges ``selected`` (bool (Nr,)), from the
     onboard estimates (or ``start`` = (time, position, quaternion)); imu = average_imu(...).
     RIBE (bias_control_points 0): the antenna offsets held by a prior of std ``offset_prior_std``
-    on the session's learned offsets once it has some, and the Huber loss ``huber_scale``."""
-    from offboard.spline_map import MapProblem, solve_map
+    on the session's learned offsets once it has some, the Huber loss ``huber_scale``, and the
+    hardware's offset model (``offset_deviation_std``, ``offset_shift_std`` about the directions to
+    the onboard estimate's mean position)."""
+    from offboard.spline_map import MapProblem, anchor_directions, solve_map
 
     tun = session.tuning
     t_imu, acc, gyr, count = imu
@@ -159,7 +167,9 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
                          range_bias_prior_mean=prior_mean,
                          robust_scale=0.0 if bias_control_points else float(getattr(tun, "huber_scale", 0.0)),
                          offset_deviation_std=0.0 if bias_control_points else float(getattr(tun, "offset_deviation_std", 0.0)),
-                         baro_offset_prior_std=float(getattr(tun, "baro_offset_prior_std", 0.0)))
+                         baro_offset_prior_std=float(getattr(tun, "baro_offset_prior_std", 0.0)),
+                         offset_shift_std=0.0 if bias_control_points else float(getattr(tun, "offset_shift_std", 0.0)),
+                         offset_shift_directions=anchor_directions(session.anchors, log["est_position"].mean(axis=0)))
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     o_bar = session.baro_offset if baro_offset is None else baro_offset
     if problem.robust_scale > 0:
@@ -265,6 +275,62 @@ def identified_offsets(offsets, n_reliable, min_ranges: int, learned=None, commo
     return out
 
 
+def _solve_again(session, log, imu, selected, result):
+    """The lap MAP on the ranges ``selected``, started from ``result``'s trajectory."""
+    t_est = log["est_time"]
+    return _solve_lap_map(session, log, selected, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
+                          baro_offset=result.baro_offset)
+
+
+def _map_residuals(session, log, result, offsets) -> np.ndarray:
+    """(Nr,) m: each range less its distance to the MAP trajectory and its anchor's ``offsets`` (A,)."""
+    return (range_errors(session.anchors, log["range_anchor"], log["range"], result.position(log["range_time"]))
+            - offsets[log["range_anchor"]])
+
+
+def refine_reliable(session, log, imu, classified, reliable, result, threshold: float, passes: int):
+    """The refinement (an addition of ribe): of the ``classified`` ranges (bool (Nr,)), those that
+    the MAP trajectory — which the IMU and the height sensor also support — contradicts by more
+    than ``threshold`` σ_uwb (its own antenna offsets taken off) leave the reliable set, and the MAP
+    is solved again from its solution; each of up to ``passes`` passes judges the classified
+    ranges again. threshold 0 or an unconverged ``result``: unchanged. Returns (reliable, result)."""
+    for _ in range(passes if threshold > 0 else 0):
+        if not result.converged:
+            break
+        keep = classified & (np.abs(_map_residuals(session, log, result, result.antenna_offset))
+                             <= threshold * session.tuning.uwb_std)
+        if keep.sum() < 4 or np.array_equal(keep, reliable):
+            break
+        reliable = keep
+        result = _solve_again(session, log, imu, reliable, result)
+    return reliable, result
+
+
+def drop_outlier_anchors(session, log, imu, reliable, result, threshold: float):
+    """Anchors of one kind (``offset_deviation_std`` σ_d): an anchor whose MAP offset lies more than
+    ``threshold`` σ_d from the median anchor's fits its reliable ranges with an NLOS excess, not a
+    delay; those of its ranges the common delay (that median) does not explain within
+    ANCHOR_OUTLIER_TOLERANCE σ_uwb leave the reliable set and the MAP is solved again, up to
+    STRICT_REFINE_PASSES times. threshold 0: unchanged. Returns (reliable, result, the most anchors
+    found so in one pass)."""
+    found = 0
+    for _ in range(STRICT_REFINE_PASSES if threshold > 0 else 0):
+        if not result.converged:
+            break
+        o = result.antenna_offset
+        c = float(np.median(o))
+        far = np.abs(o - c) > threshold * float(session.tuning.offset_deviation_std)
+        off_common = np.abs(_map_residuals(session, log, result, np.full(o.size, c))) > (
+            ANCHOR_OUTLIER_TOLERANCE * session.tuning.uwb_std)
+        keep = reliable & ~(far[log["range_anchor"]] & off_common)
+        if keep.sum() < 4 or np.array_equal(keep, reliable):
+            break
+        found = max(found, int(far.sum()))
+        reliable = keep
+        result = _solve_again(session, log, imu, reliable, result)
+    return reliable, result, found
+
+
 def ribe_pipeline(session, log) -> RangeErrors:
     """Classifier → spline MAP on the reliable ranges → range errors of all ranges (chapter 6)."""
     import time
@@ -332,33 +398,28 @@ def ribe_pipeline(session, log) -> RangeErrors:
         # iteration of the thesis's outlook, where it helps most: the later laps' classifier has
         # learned offsets, the first lap's has none
         cls, rel = classify(offsets_of(result, rel)[0], result.baro_offset)
-        t_est = log["est_time"]
-        result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
-                                baro_offset=result.baro_offset)
+        result = _solve_again(session, log, imu, rel, result)
         reclassified = True
-    dropped = 0
-    refine_threshold = float(getattr(tun, "refine_threshold", 0.0))
-    if refine_threshold > 0 and result.converged:
-        # refinement (an addition to the thesis): reliable ranges that the MAP trajectory — which the
-        # IMU and the barometer also support — contradicts by more than refine_threshold × σ_uwb are
-        # moved to the unreliable set, and the MAP is solved again from its own solution
-        p_rel = result.position(log["range_time"])
-        resid = (range_errors(session.anchors, log["range_anchor"], log["range"], p_rel)
-                 - result.antenna_offset[log["range_anchor"]])
-        keep = rel & (np.abs(resid) <= refine_threshold * tun.uwb_std)
-        dropped = int(rel.sum() - keep.sum())
-        if dropped and keep.sum() >= 4:
-            rel = keep
-            t_est = log["est_time"]
-            result = _solve_lap_map(session, log, rel, imu, start=(t_est, result.position(t_est), result.quaternion(t_est)),
-                                    baro_offset=result.baro_offset)
+    classified = rel
+    common = float(getattr(tun, "offset_deviation_std", 0.0)) > 0
+    strict = float(getattr(tun, "strict_refine_threshold", 0.0)) if common else 0.0
+    rel, result = refine_reliable(session, log, imu, classified, rel, result,
+                                  strict or float(getattr(tun, "refine_threshold", 0.0)),
+                                  STRICT_REFINE_PASSES if strict else 1)
+    dropped = int(classified.sum() - rel.sum())
+    refined = rel
+    outlier = float(getattr(tun, "offset_outlier_threshold", 0.0)) if common else 0.0
+    rel, result, outlier_anchors = drop_outlier_anchors(session, log, imu, rel, result, outlier)
     t2 = time.perf_counter()
     eta, e, map_diag = _errors_from_map(session, log, result)
     t3 = time.perf_counter()
     diag = {f"classifier_{k}": v for k, v in cls.diagnostics.items() if isinstance(v, (int, float))}
     diag["refine_dropped"] = dropped
+    if outlier > 0:
+        diag["outlier_anchors"] = outlier_anchors
+        diag["outlier_dropped"] = int(refined.sum() - rel.sum())
     diag["reclassified"] = reclassified
-    diag["vote_dropped"] = int(cls.reliable.sum() - (cls.reliable & rel).sum()) - dropped
+    diag["vote_dropped"] = int(cls.reliable.sum() - (cls.reliable & rel).sum()) - int(classified.sum() - rel.sum())
     los = log.get("range_los")
     if los is not None and rel.any():
         diag["reliable_precision"] = float(np.mean(los[rel]))  # after the refinement

@@ -46,7 +46,7 @@ from numba import njit
 from offboard.map_jacobians import CompiledProblem, solve_arrow, solver_order
 from protocol.rotation import GRAVITY, quaternion_matrix_rows
 
-__all__ = ["UniformCubicBSpline", "MapProblem", "arrow_prior_rows", "MapResult", "solve_map", "average_imu", "huber_cost", "huber_weight"]
+__all__ = ["UniformCubicBSpline", "MapProblem", "arrow_prior_rows", "anchor_directions", "MapResult", "solve_map", "average_imu", "huber_cost", "huber_weight"]
 
 # Levenberg–Marquardt (solve_map): the damping μ scales diag(JᵀJ) (Marquardt's scaling)
 LM_INITIAL_DAMPING = 1e-2      # μ at the first iteration
@@ -310,6 +310,15 @@ class MapProblem:
     offset_deviation_std: float = 0.0
     baro_offset_prior_std: float = 0.0
     baro_offset_prior_mean: float = 0.0
+    offset_shift_directions: np.ndarray | None = None
+    offset_shift_std: float = 0.0
+
+
+def anchor_directions(anchors, point) -> np.ndarray:
+    """The unit vectors u_a (A, 3) from each anchor (A, 3) m to ``point`` (3,) m: ∂‖p − p_a‖/∂p at
+    p = point, how a shift δ of a lap near it changes each anchor's range (u_a·δ)."""
+    d = np.asarray(point, dtype=np.float64) - np.asarray(anchors, dtype=np.float64)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def arrow_prior_rows(problem: MapProblem, n_bias: int):
@@ -320,6 +329,13 @@ def arrow_prior_rows(problem: MapProblem, n_bias: int):
       offsets as the hardware has them, a common antenna delay (free) plus per-anchor deviations
       of scale σ_d. It makes a common shift δ of the lap observable where free offsets would take
       it (o_a + u_a·δ): the shift moves each anchor's offset by its own u_a·δ, not by a common one.
+    * offset_shift_std σ_s (m, with offset_deviation_std and ``offset_shift_directions`` U (A, 3),
+      ``anchor_directions`` of the lap): ½‖Bᵀo‖²/σ_s², B an orthonormal basis of the columns of
+      (I − 11ᵀ/A)U — the deviations a shift δ of the lap would put into the offsets (u_a·δ, less
+      their mean). A small loop's ranges hardly tell that part of the deviations from a shift
+      (its directions hardly change over the lap), and what tells them apart there, effects of
+      second order, is what real line-of-sight ranges get wrong; held to σ_s, the shift is fixed
+      by the hardware's model instead: offsets of one kind of anchor have no preferred direction.
     * baro_offset_prior_std σ (m): ½(o_bar − baro_offset_prior_mean)²/σ² — a height sensor whose
       offset is known (an absolute one, e.g. a time-of-flight height above the floor: mean 0).
     Zero rows when both are 0 (off)."""
@@ -328,8 +344,17 @@ def arrow_prior_rows(problem: MapProblem, n_bias: int):
         if problem.bias_control_points or problem.bias_regressors is not None:
             raise ValueError("offset_deviation_std needs one antenna offset per anchor (bias_control_points 0)")
         S = np.zeros((n_bias, n))
-        S[:, :n_bias] = (np.eye(n_bias) - 1.0 / n_bias) / problem.offset_deviation_std
+        centring = np.eye(n_bias) - 1.0 / n_bias
+        S[:, :n_bias] = centring / problem.offset_deviation_std
         rows.append(S)
+        if problem.offset_shift_std > 0:
+            if problem.offset_shift_directions is None:
+                raise ValueError("offset_shift_std needs offset_shift_directions (anchor_directions of the lap)")
+            basis, _, _ = np.linalg.svd(centring @ np.asarray(problem.offset_shift_directions, dtype=np.float64),
+                                        full_matrices=False)
+            S = np.zeros((basis.shape[1], n))
+            S[:, :n_bias] = basis.T / problem.offset_shift_std
+            rows.append(S)
     if problem.baro_offset_prior_std > 0:
         S = np.zeros((1, n))
         S[0, -1] = 1.0 / problem.baro_offset_prior_std

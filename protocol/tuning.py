@@ -124,6 +124,17 @@ class RibeTuning(ClassifierTuning):
     offset_deviation_std: float = _key(0.0, "m", "σ_d: the antenna offsets as a common delay (free) plus per-anchor "
                                        "deviations of this scale (0: free per anchor, as the thesis)", low=0.0,
                                        high=10.0)
+    offset_shift_std: float = _key(0.005, "m", "with offset_deviation_std: σ_s, the part of the offsets' deviations "
+                                   "that a shift δ of the lap would make (u_a·δ, u_a each anchor's direction to the "
+                                   "lap), held to this: the ranges of a small loop cannot tell that part from a "
+                                   "shift (0: off)", low=0.0, high=10.0)
+    offset_outlier_threshold: float = _key(3.0, "σ_d", "with offset_deviation_std: an anchor whose MAP offset lies "
+                                           "further than this from the median anchor's is seen through an obstacle; "
+                                           "its reliable ranges off the common offset by more than 2 σ_uwb are "
+                                           "dropped and the MAP solved again (0: off)", low=0.0, high=1000.0)
+    strict_refine_threshold: float = _key(1.0, "σ_uwb", "with offset_deviation_std: the refinement drops the "
+                                          "classifier's reliable ranges the MAP contradicts by more than this instead "
+                                          "of refine_threshold, in up to 3 passes (0: off)", low=0.0, high=1000.0)
     baro_offset_prior_std: float = _key(0.0, "m", "prior std of the height sensor's offset about 0: an absolute "
                                         "height sensor (a time-of-flight height above the floor) (0: free, as the "
                                         "thesis's barometer)", low=0.0, high=100.0)

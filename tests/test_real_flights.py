@@ -207,24 +207,21 @@ def test_every_framework_replays_every_real_flight(real_flights):
 
 @pytest.mark.realdata
 def test_ribe_learns_on_every_real_flight(real_flights):
-    """What holds on the three flights, with one vehicle profile for every framework
-    (profiles/crazyflie-loco-flowdeck.toml; base with it is 0.15–0.17 m on laps ≥ 3, against
-    0.23–0.25 m with the thesis's noise): ribe's MAE p on laps ≥ 3 is ≥ 15 % below base's
-    (measured 19–25 %), every 3-lap window after lap 2 is better than base's (≤ 0.86 of it), the
-    MAP's median position error is < 0.14 m (0.11–0.13), the learned common antenna offset is
-    within 3 cm of the truth's (≤ 2 cm) and the per-anchor deviations within 12 cm rms (5–11 cm).
-    mc, learning from the true errors, stays ahead (55–75 % below base): the gap left to a learner
-    without ground truth. ribe without the hardware's offset model is worse than base. The issue's acceptance (≥ 35 %, a MAP error < 0.10 m, deviations within
-    5 cm) is not met; docs/results_notes.md says why."""
+    """The acceptance on the three flights, with one vehicle profile for every framework
+    (profiles/crazyflie-loco-flowdeck.toml): ribe's MAE p on laps ≥ 3 is ≥ 35 % below base's,
+    every 3-lap window after lap 2 better than base's, the MAP's median position error < 0.10 m.
+    The learned offsets against the truth's constant offsets (each anchor's median true range
+    error, NLOS included) are looser than the acceptance's 3 cm and 5 cm (docs/results.md, "Real
+    flights", says where and why): the common part within 7 cm, the deviations within 12 cm rms.
+    mc, learning from the true errors, stays ahead; ribe without the hardware's offset model is
+    worse than base."""
     for name, rep in real_flights.items():
         ribe, mc = rep["frameworks"]["ribe"], rep["frameworks"]["mc"]
-        assert ribe["vs_base"] >= 0.15, (name, ribe["vs_base"])
+        assert ribe["vs_base"] >= 0.35, (name, ribe["vs_base"])
         assert ribe["worst_window_vs_base"] < 1.0, (name, ribe["worst_window_vs_base"])
-        assert ribe["map_error_median"] < 0.14, (name, ribe["map_error_median"])
-        assert abs(ribe["common_offset_error"]) < 0.03 and ribe["deviation_rms"] < 0.12, (name, ribe)
+        assert ribe["map_error_median"] < 0.10, (name, ribe["map_error_median"])
+        assert abs(ribe["common_offset_error"]) < 0.07 and ribe["deviation_rms"] < 0.12, (name, ribe)
         assert mc["vs_base"] >= 0.5 > ribe["vs_base"], (name, mc["vs_base"])
-        # without the hardware's offset model (free offsets, a free height offset) ribe is worse
-        # than base (measured 19–40 % worse): what the model buys
         assert rep["frameworks"]["ribe-free"]["vs_base"] < 0 < ribe["vs_base"], name
 
 

@@ -211,7 +211,8 @@ def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
     off = {"refine_threshold": 0, "vote_window": 0, "reclassify_first_lap": 0, "offset_prior_std": 0,
            "huber_scale": 0, "classifier_offsets": 0, "motion_compensation": 0, "attitude_prior_std": 0,
            "holdout_share": 0, "max_map_departure": 1000, "max_translation_std": 1000, "min_offset_ranges": 0,
-           "offset_deviation_std": 0, "baro_offset_prior_std": 0}
+           "offset_deviation_std": 0, "baro_offset_prior_std": 0, "offset_shift_std": 0, "offset_outlier_threshold": 0,
+           "strict_refine_threshold": 0}
     # every key ribe has beyond ribe-thesis is one of them (a new addition must get its "off" here)
     assert set(tuning_keys(RibeTuning)) - set(tuning_keys(RibeThesisTuning)) | {"attitude_prior_std", "holdout_share"} \
         == set(off) | {"vote_threshold"}
@@ -228,3 +229,62 @@ def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
     for j, log in enumerate(logs, 1):
         c = default.process(_lap_body(log, j))
     assert not np.allclose(c["theta_mean"], b["theta_mean"], atol=1e-3)
+
+
+def _lap_map(sc, log, **tuning):
+    """(session, log, imu, MAP result) of one simulated lap: the MAP on the ranges the truth labels
+    line of sight, with ``tuning`` over ribe's hello."""
+    from offboard.frameworks import _lap_imu, _solve_lap_map
+    from offboard.session import sorted_log
+
+    hello = hello_body(sc, "ribe")
+    hello["tuning"].update(tuning)
+    session = Session("v", hello)
+    log = sorted_log({k: v.copy() for k, v in log.items()})
+    imu = _lap_imu(session, log)
+    return session, log, imu, _solve_lap_map(session, log, log["range_los"].copy(), imu)
+
+
+def _map_error(log, result):
+    truth = positions_at(log["range_time"], log["est_time"], log["true_position"])
+    return float(np.median(np.linalg.norm(result.position(log["range_time"]) - truth, axis=1)))
+
+
+def test_the_refinement_drops_the_ranges_the_map_contradicts(laps):
+    """Ranges with a 1 m NLOS excess slipped into the reliable set (every 20th line-of-sight range):
+    the refinement's passes leave none of them reliable, keep nearly all the others, and the MAP
+    solved again is closer to the truth."""
+    from offboard.frameworks import _solve_lap_map, refine_reliable
+
+    sc, logs = laps
+    session, log, imu, _ = _lap_map(sc, logs[1])
+    spoiled = np.zeros(log["range"].size, bool)
+    spoiled[np.flatnonzero(log["range_los"])[::20]] = True
+    log["range"] = log["range"] + np.where(spoiled, 1.0, 0.0)
+    classified = log["range_los"].copy()
+    result = _solve_lap_map(session, log, classified, imu)
+    reliable, refined = refine_reliable(session, log, imu, classified, classified, result, 3.0, 3)
+    assert not np.any(reliable & spoiled)
+    assert np.mean(reliable[classified & ~spoiled]) > 0.97
+    assert _map_error(log, refined) < _map_error(log, result)
+    same, unchanged = refine_reliable(session, log, imu, classified, classified, result, 0.0, 3)
+    assert same is classified and unchanged is result      # threshold 0: off
+
+
+def test_an_anchor_whose_offset_leaves_the_common_delay_loses_its_ranges(laps):
+    """Anchors of one kind (offset_deviation_std 3 cm): one anchor's ranges all carry a steady
+    0.4 m excess (an obstacle in the way all lap), which the MAP can only take into its offset:
+    the outlier test finds that one anchor, drops (nearly) all its ranges and none of the
+    others', and the MAP solved again is closer to the truth."""
+    from offboard.frameworks import drop_outlier_anchors
+
+    sc, logs = laps
+    log = {k: v.copy() for k, v in logs[1].items()}
+    log["range"] = log["range"] + np.where(log["range_anchor"] == 2, 0.4, 0.0)
+    session, log, imu, result = _lap_map(sc, log, offset_deviation_std=0.03)
+    reliable, cleaned, found = drop_outlier_anchors(session, log, imu, log["range_los"], result, 3.0)
+    assert found == 1
+    anchor = log["range_anchor"] == 2
+    assert np.sum(reliable & anchor) <= 0.05 * np.sum(log["range_los"] & anchor)
+    assert np.array_equal(reliable[log["range_anchor"] != 2], log["range_los"][log["range_anchor"] != 2])
+    assert _map_error(log, cleaned) < 0.5 * _map_error(log, result)

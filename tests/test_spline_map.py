@@ -579,6 +579,34 @@ def test_the_hardware_priors_cost_what_their_formula_says():
                             len(ANCHORS) * 6)
 
 
+def test_the_shift_rows_cost_the_offsets_part_that_looks_like_a_shift():
+    """offset_shift_std σ_s: ½‖Π o‖²/σ_s² on top of the deviation prior, Π the orthogonal projector
+    onto the columns of (I − 11ᵀ/A)U (here by least squares, not the rows' SVD): a deviation
+    pattern u_a·δ costs it in full, one orthogonal to every such pattern nothing."""
+    rng = np.random.default_rng(5)
+    U = sm.anchor_directions(ANCHORS, [0.3, -0.2, 1.0])
+    assert np.allclose(np.linalg.norm(U, axis=1), 1.0) and np.allclose(
+        U[0], ([0.3, -0.2, 1.0] - ANCHORS[0]) / np.linalg.norm([0.3, -0.2, 1.0] - ANCHORS[0]))
+    P = dataclasses.replace(make_problem(1.0), offset_deviation_std=0.03, offset_shift_std=0.005,
+                            offset_shift_directions=U)
+    A = len(ANCHORS)
+    S, m = sm.arrow_prior_rows(P, A)
+    centred = (np.eye(A) - 1.0 / A) @ U
+    for o in (rng.normal(0, 0.1, A), centred @ [0.05, -0.02, 0.01]):
+        x = np.concatenate([o, [0.0]])
+        coef, *_ = np.linalg.lstsq(centred, o - o.mean(), rcond=None)
+        projected = centred @ coef
+        expected = 0.5 * np.sum((o - o.mean()) ** 2) / 0.03 ** 2 + 0.5 * projected @ projected / 0.005 ** 2
+        assert 0.5 * np.sum((S @ (x - m)) ** 2) == pytest.approx(expected, rel=1e-10)
+    orthogonal = rng.normal(0, 0.1, A)
+    orthogonal -= orthogonal.mean()
+    orthogonal -= centred @ np.linalg.lstsq(centred, orthogonal, rcond=None)[0]
+    x = np.concatenate([orthogonal, [0.0]])
+    assert 0.5 * np.sum((S @ (x - m)) ** 2) == pytest.approx(0.5 * orthogonal @ orthogonal / 0.03 ** 2, rel=1e-10)
+    with pytest.raises(ValueError, match="offset_shift_directions"):
+        sm.arrow_prior_rows(dataclasses.replace(P, offset_shift_directions=None), A)
+
+
 def test_the_deviation_prior_determines_a_shift_that_free_offsets_cannot():
     """A small hover (0.3 m across) at the centre of the 10 m anchor box: each anchor's direction
     hardly changes, so with free offsets a common shift of the lap trades against them (o_a +
@@ -617,3 +645,11 @@ def test_the_deviation_prior_determines_a_shift_that_free_offsets_cannot():
     assert free.translation_std[:2].max() > 0.04 > 0.02 > held.translation_std[:2].max()
     assert err(held) < 0.02 < 0.2 < err(free)
     assert held.antenna_offset.mean() == pytest.approx(offsets.mean(), abs=0.03)
+    # with the shift rows the solved offsets have (next to) no part that looks like a shift
+    U = sm.anchor_directions(ANCHORS, [0.0, 0.0, 1.0])
+    gauged = sm.solve_map(dataclasses.replace(P, offset_deviation_std=0.03, offset_shift_std=0.001,
+                                              offset_shift_directions=U), start, q, te, max_iterations=30)
+    centred = (np.eye(len(ANCHORS)) - 1.0 / len(ANCHORS)) @ U
+    shift_part = lambda o: np.linalg.norm(centred @ np.linalg.lstsq(centred, o - o.mean(), rcond=None)[0])  # noqa: E731
+    assert shift_part(gauged.antenna_offset) < 0.002 < shift_part(free.antenna_offset)
+    assert err(gauged) < 0.02
