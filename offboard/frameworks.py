@@ -30,6 +30,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from protocol.tuning import RibeTuning
+
 __all__ = ["RangeErrors", "LapRejected", "LapPipeline", "PIPELINES", "positions_at", "range_errors"]
 
 
@@ -148,7 +150,7 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
         prior_std, prior_mean = float(tun.bias_prior_std), None
     else:
         learned = getattr(session, "antenna_offset", None)
-        prior_std = float(getattr(tun, "offset_prior_std", 0.0)) if learned is not None else 0.0
+        prior_std = float(tun.offset_prior_std) if learned is not None else 0.0
         # without the prior the offsets start at zero every lap, as (6-9)'s initial guess
         prior_mean = learned if prior_std > 0 else None
     problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
@@ -157,9 +159,9 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
                          baro_std=tun.baro_std, attitude_prior_std=tun.attitude_prior_std,
                          bias_control_points=bias_control_points, range_bias_prior_std=prior_std,
                          range_bias_prior_mean=prior_mean,
-                         robust_scale=0.0 if bias_control_points else float(getattr(tun, "huber_scale", 0.0)),
-                         offset_deviation_std=0.0 if bias_control_points else float(getattr(tun, "offset_deviation_std", 0.0)),
-                         baro_offset_prior_std=float(getattr(tun, "baro_offset_prior_std", 0.0)))
+                         robust_scale=0.0 if bias_control_points else float(tun.huber_scale),
+                         offset_deviation_std=0.0 if bias_control_points else float(tun.offset_deviation_std),
+                         baro_offset_prior_std=0.0 if bias_control_points else float(tun.baro_offset_prior_std))
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     o_bar = session.baro_offset if baro_offset is None else baro_offset
     if problem.robust_scale > 0:
@@ -211,7 +213,7 @@ def map_plausibility(session, log, result) -> dict:
     ``map_translation_std_x/y/z`` — the std of a common shift of the trajectory
     (``MapResult.translation_std``); ``map_offset_std_max``, ``map_baro_offset_std``. Raises
     LapRejected (with them) when the departure's 95th percentile exceeds ``max_map_departure`` or
-    a translation std exceeds ``max_translation_std`` (frameworks whose tuning has these keys):
+    a translation std exceeds ``max_translation_std`` (ribe's tuning; 0 turns a check off):
     an onboard estimate that flew the lap is rarely a metre off everywhere, and a MAP that can
     shift the whole lap freely has put the shift into the offsets."""
     departure = np.linalg.norm(result.position(log["est_time"]) - log["est_position"], axis=1)
@@ -222,13 +224,14 @@ def map_plausibility(session, log, result) -> dict:
     if result.offset_std is not None and result.offset_std.size:
         diag["map_offset_std_max"] = float(np.max(result.offset_std))
     tun = session.tuning
-    limit = getattr(tun, "max_map_departure", None)
-    if limit is not None and diag["map_departure_p95"] > limit:
+    checks = isinstance(tun, RibeTuning)   # ibe's tuning has no such checks; 0: no check (ribe-thesis)
+    limit = tun.max_map_departure if checks else 0.0
+    if limit > 0 and diag["map_departure_p95"] > limit:
         raise LapRejected(f"the MAP trajectory departs from the onboard estimate by {diag['map_departure_p95']:.2f} m "
                           f"(95th percentile), more than max_map_departure = {limit:g} m", diag)
-    limit = getattr(tun, "max_translation_std", None)
+    limit = tun.max_translation_std if checks else 0.0
     worst = float(np.max(result.translation_std))
-    if limit is not None and not worst <= limit:
+    if limit > 0 and not worst <= limit:
         raise LapRejected(f"the MAP is ill-conditioned: a common shift of the trajectory has std {worst:.3f} m, "
                           f"more than max_translation_std = {limit:g} m", diag)
     return diag
@@ -282,12 +285,12 @@ def ribe_pipeline(session, log) -> RangeErrors:
     if mid.size == 0:
         raise LapRejected(f"the lap has fewer ranges ({log['range'].size}) than one subsequence of {A}")
     p_mid = positions_at(mid, log["est_time"], log["est_position"])
-    # motion compensation (an addition of ribe; ribe-thesis's tuning has no such key: off)
-    v_mid = positions_at(mid, log["est_time"], log["est_velocity"]) if getattr(tun, "motion_compensation", 0) else None
+    # motion compensation (an addition of ribe; off in ribe-thesis's tuning)
+    v_mid = positions_at(mid, log["est_time"], log["est_velocity"]) if tun.motion_compensation else None
     order = np.argsort(log["range_time"], kind="stable")
 
-    # the additions of ribe (RibeTuning); ribe-thesis's tuning has none of these keys: all off
-    with_offsets = bool(getattr(tun, "classifier_offsets", 0))
+    # the additions of ribe (RibeTuning); ribe-thesis's tuning has each at its off value
+    with_offsets = bool(tun.classifier_offsets)
 
     def classify(offsets, baro_offset):
         # the consistency test on ranges less the antenna offsets learned so far (an addition: real
@@ -298,28 +301,28 @@ def ribe_pipeline(session, log) -> RangeErrors:
                                 baro_offset=baro_offset, uwb_std=tun.uwb_std, baro_std=tun.baro_std,
                                 initial_position=p_mid, velocity=v_mid, los=log.get("range_los"))
         rel = np.empty_like(cls.reliable)
-        rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(getattr(tun, "vote_window", 0)),
-                                   float(getattr(tun, "vote_threshold", 1.0)))
+        rel[order] = temporal_vote(cls.reliable[order], log["range_anchor"][order], int(tun.vote_window),
+                                   float(tun.vote_threshold))
         if rel.sum() < 4:
             raise LapRejected("the classifier found fewer than 4 reliable ranges")
         return cls, rel
 
     learned = getattr(session, "antenna_offset", None)
-    min_offset_ranges = int(getattr(tun, "min_offset_ranges", 0))
+    min_offset_ranges = int(tun.min_offset_ranges)
 
     def offsets_of(result, reliable):
         """The offsets this lap's MAP determines, for the classifier and the session, and the
         reliable ranges per anchor (A,) they were judged on."""
         n = np.bincount(log["range_anchor"][reliable], minlength=A)
         return identified_offsets(result.antenna_offset, n, min_offset_ranges, learned,
-                                  common=float(getattr(tun, "offset_deviation_std", 0.0)) > 0), n
+                                  common=float(tun.offset_deviation_std) > 0), n
 
     cls, rel = classify(learned, session.baro_offset)
     t1 = time.perf_counter()
     imu = _lap_imu(session, log)
     result = _solve_lap_map(session, log, rel, imu)
     reclassified = False
-    if learned is None and getattr(tun, "reclassify_first_lap", 0) and result.converged:
+    if learned is None and tun.reclassify_first_lap and result.converged:
         # nothing learned yet (the session's first lap): classify once more with this MAP's offsets
         # and barometer offset, and solve again from its trajectory — the classifier ↔ MAP
         # iteration of the thesis's outlook, where it helps most: the later laps' classifier has
@@ -330,7 +333,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
                                 baro_offset=result.baro_offset)
         reclassified = True
     dropped = 0
-    refine_threshold = float(getattr(tun, "refine_threshold", 0.0))
+    refine_threshold = float(tun.refine_threshold)
     if refine_threshold > 0 and result.converged:
         # refinement (an addition to the thesis): reliable ranges that the MAP trajectory — which the
         # IMU and the barometer also support — contradicts by more than refine_threshold × σ_uwb are

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -33,13 +32,14 @@ from numba import njit
 from protocol.bias import NO_BIAS_TABLES, BiasTables, profile_mean_and_variance
 from protocol.path import PathTables, local_path_variable
 from protocol.rotation import GRAVITY as _G, so3_exp_into
-from protocol.tuning import VEHICLE_FILTER_KEYS
+from protocol.spec import SettingError, check, setting
+from protocol.tuning import VEHICLE_TUNING_KEYS, TuningError, vehicle_setting
 
 GRAVITY = np.array(_G)  # m/s², world frame (z up)
 GRAVITY_Z = float(_G[2])
 _I3 = np.eye(3)
 
-__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "CONFIG_TUNING_KEYS", "config_with_tuning",
+__all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "config_with_tuning",
            "FilterArrays", "FilterWork", "filter_work", "online_predict", "filter_height_update",
            "online_range_update", "correct_state"]
 
@@ -48,9 +48,14 @@ __all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "CONF
 class EstimatorConfig:
     """Noise levels and initial uncertainty of the online estimator (appendix C defaults).
 
-    accel_noise: σ_acc, m/s² per IMU sample (Σacc = σ² I). gyro_noise: σ_gyr, rad/s per sample.
+    Each setting is declared once (``protocol.spec.setting``) and checked however the config is
+    built; the vehicle's noise and gyro-bias settings are the hello tuning keys of the same names
+    (``protocol.tuning.VEHICLE_TUNING_KEYS``, declared in ``protocol.tuning``: the offboard MAP
+    takes the same quantities with the same bounds).
+
+    accel_std: σ_acc, m/s² per IMU sample (Σacc = σ² I). gyro_std: σ_gyr, rad/s per sample.
     imu_samples_per_step: IMU samples averaged into one estimator step (1 kHz / 200 Hz = 5).
-    baro_noise: σ_bar, m. uwb_noise: σ_uwb, m (LOS). initial_position_std m,
+    baro_std: σ_bar, m. uwb_std: σ_uwb, m (LOS). initial_position_std m,
     initial_velocity_std m/s, initial_attitude_std rad: P0. baro_drift: m/√s, how fast the
     barometer's offset is expected to wander (a random walk); the vehicle uses it to judge how
     well its own offset still holds (``onboard.runner.VehicleRunner.apply_update``). Default
@@ -61,24 +66,20 @@ class EstimatorConfig:
     default): no such state, the thesis's nine-state filter; either above 0 adds it.
     """
 
-    accel_noise: float = 3.4
-    gyro_noise: float = 0.14
-    imu_samples_per_step: int = 5
-    baro_noise: float = 0.44
-    uwb_noise: float = 0.05
-    initial_position_std: float = 0.1
-    initial_velocity_std: float = 0.1
-    initial_attitude_std: float = 0.05
-    baro_drift: float = 0.01
-    gyro_bias_std: float = 0.0
-    gyro_bias_walk: float = 0.0
+    accel_std: float = vehicle_setting("accel_std")
+    gyro_std: float = vehicle_setting("gyro_std")
+    imu_samples_per_step: int = setting(5, "-", "IMU samples averaged into one estimator step", low=1)
+    baro_std: float = vehicle_setting("baro_std")
+    uwb_std: float = vehicle_setting("uwb_std")
+    initial_position_std: float = setting(0.1, "m", "initial position std (P0)", low=0.0, low_open=True)
+    initial_velocity_std: float = setting(0.1, "m/s", "initial velocity std (P0)", low=0.0, low_open=True)
+    initial_attitude_std: float = setting(0.05, "rad", "initial attitude std (P0)", low=0.0, low_open=True)
+    baro_drift: float = setting(0.01, "m/√s", "expected random walk of the barometer's offset", low=0.0)
+    gyro_bias_std: float = vehicle_setting("gyro_bias_std")
+    gyro_bias_walk: float = vehicle_setting("gyro_bias_walk")
 
     def __post_init__(self):
-        for name in ("gyro_bias_std", "gyro_bias_walk"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value)
-                                                                                     and value >= 0.0):
-                raise ValueError(f"EstimatorConfig.{name} must be finite and >= 0, got {value!r}")
+        check(self)
 
     @property
     def has_gyro_bias_state(self) -> bool:
@@ -86,29 +87,16 @@ class EstimatorConfig:
         return self.gyro_bias_std > 0.0 or self.gyro_bias_walk > 0.0
 
 
-#: the tuning keys (a hello's ``tuning``, a tuning file, ``--set``) that are the estimator's noise
-#: model → the EstimatorConfig field each sets. The first four are also the offboard MAP's
-#: (protocol.tuning.MapTuning) and must be > 0; the gyro-bias keys, protocol.tuning.
-#: VEHICLE_FILTER_KEYS, are the vehicle's alone (no server takes them) and may be 0 (no state).
-CONFIG_TUNING_KEYS = {"accel_std": "accel_noise", "gyro_std": "gyro_noise", "uwb_std": "uwb_noise",
-                      "baro_std": "baro_noise", "gyro_bias_std": "gyro_bias_std", "gyro_bias_walk": "gyro_bias_walk"}
-
-
 def config_with_tuning(config: EstimatorConfig, tuning: dict) -> EstimatorConfig:
-    """``config`` with the values of ``tuning``'s CONFIG_TUNING_KEYS (other keys are ignored).
-    ValueError naming the key for a value that is not a finite number > 0 (≥ 0 for
-    VEHICLE_FILTER_KEYS)."""
-    changes = {}
-    for key, field_name in CONFIG_TUNING_KEYS.items():
-        if key not in tuning:
-            continue
-        value = tuning[key]
-        ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
-        if not ok or value < 0 or (value == 0 and key not in VEHICLE_FILTER_KEYS):
-            raise ValueError(f"tuning.{key} must be a {'non-negative' if key in VEHICLE_FILTER_KEYS else 'positive'} "
-                             f"number, got {value!r}")
-        changes[field_name] = float(value)
-    return dataclasses.replace(config, **changes) if changes else config
+    """``config`` with the values of ``tuning``'s VEHICLE_TUNING_KEYS (other keys are ignored).
+    TuningError naming the key (``tuning.KEY ...``) for a value its declaration refuses."""
+    changes = {k: tuning[k] for k in VEHICLE_TUNING_KEYS if k in tuning}
+    if not changes:
+        return config
+    try:
+        return dataclasses.replace(config, **changes)
+    except SettingError as exc:
+        raise TuningError(f"tuning.{exc}") from None
 
 
 def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
@@ -377,10 +365,10 @@ class OnlineEstimator:
         self.eta = float(eta) if eta is not None else float(path.path_variable(self.p)[0])
         self.bias = None
         self.baro_offset = 0.0
-        self._acc_var = c.accel_noise ** 2 / c.imu_samples_per_step
-        self._gyr_var = c.gyro_noise ** 2 / c.imu_samples_per_step
-        self._uwb_var = c.uwb_noise ** 2
-        self._baro_var = c.baro_noise ** 2
+        self._acc_var = c.accel_std ** 2 / c.imu_samples_per_step
+        self._gyr_var = c.gyro_std ** 2 / c.imu_samples_per_step
+        self._uwb_var = c.uwb_std ** 2
+        self._baro_var = c.baro_std ** 2
         self._gyro_walk_var = c.gyro_bias_walk ** 2
         self._q_dt = None
         self._F = np.eye(n)

@@ -15,7 +15,7 @@ The MAP range update with a robust measurement term is
 
 with s = √P_y the standard deviation of the innovation that the unscented transform predicts,
 P_y = H P⁻ Hᵀ + σ²_b + σ² (the state's spread of the sigma points' ranges, the bias profile's
-variance σ²_b if ``bias`` is set, and σ² = σ_uwb², ``config.uwb_noise`` m), and the
+variance σ²_b if ``bias`` is set, and σ² = σ_uwb², ``config.uwb_std`` m), and the
 Geman–McClure function of a normalised residual u = e/c, e = r/s:
 
     ρ(u) = (u²/2)/(1 + u²),   ψ(u) = ρ'(u) = u/(1 + u²)²,   w(u) = ψ(u)/u = 1/(1 + u²)².

@@ -400,7 +400,7 @@ class VehicleRunner:
         if not self._baro_zero_left:
             self.estimator.baro_offset = math.fsum(self._baro_zero_readings) / len(self._baro_zero_readings) \
                 - self._baro_zero_height
-            self._baro_offset_var = self.estimator.config.baro_noise ** 2 / len(self._baro_zero_readings)
+            self._baro_offset_var = self.estimator.config.baro_std ** 2 / len(self._baro_zero_readings)
             self._baro_offset_set_at = self._now
             logger.info("barometer zeroed: offset %.3f m from %d readings", self.estimator.baro_offset,
                         len(self._baro_zero_readings))

@@ -129,7 +129,7 @@ class SequentialBiasEstimator(OnlineEstimator):
     ----------
     path : protocol.path.ReferencePath (η of sigma points, L for the Fourier series).
     anchor_positions : (A, 3) m.
-    config : EstimatorConfig — IMU and barometer noise, P0 of (p, v, δ). Its ``uwb_noise`` is NOT
+    config : EstimatorConfig — IMU and barometer noise, P0 of (p, v, δ). Its ``uwb_std`` is NOT
         used: the SBE has its own Σuwb (``uwb_noise``), 0.08 m in the thesis (4-1-1). Nor is its
         gyro-bias state: the SBE augments the thesis's nine-state filter, as chapter 4 does.
     position, velocity, attitude, eta : initial estimate as OnlineEstimator.

@@ -1,45 +1,109 @@
 """Typed tuning of the offboard frameworks: the keys a ``hello`` may set in ``tuning``.
 
-One dataclass per family of frameworks, each key with its type, unit, default, bounds and a doc
-line (dataclass field metadata). The registry (``protocol.frameworks``) names each offboard
-framework's class; ``parse_tuning`` is the one place a ``hello.tuning`` map is validated, and
-protocol/README.md's tuning table is generated from these classes (``tuning_table``).
+One dataclass per family of frameworks, each key declared once with its type, unit, default,
+bounds and a doc line (``protocol.spec.setting``: every instance is checked against it, however
+it is built). The registry (``protocol.frameworks``) names each offboard framework's class;
+``parse_tuning`` reads a ``hello.tuning`` map into one, and protocol/README.md's tuning table is
+generated from these classes (``tuning_table``).
 
 * ``RlsTuning`` — the RLS filters of every offboard framework (5-10)–(5-18), 5-1-1;
 * ``MapTuning`` — adds the vehicle's sensor noise and the spline MAP's settings (6-7)–(6-9);
 * ``ClassifierTuning`` — adds the reliable-range classifier (6-2)–(6-6);
-* ``RibeThesisTuning`` — chapter 6 as written (``ribe-thesis``): the classifier's keys, with no
-  attitude prior and no held-out check by default (the thesis has neither);
 * ``RibeTuning`` — adds this project's additions to chapter 6 (temporal vote, MAP refinement,
-  Huber loss, learned offsets in the classifier and the MAP, ...), each with a value that turns it off;
+  Huber loss, learned offsets in the classifier and the MAP, ...); each addition's keys declare
+  the value that turns it off (``off``), which is the thesis's method;
+* ``RibeThesisTuning`` — chapter 6 as written (``ribe-thesis``): ``RibeTuning`` with every key's
+  ``off`` value, derived from it; the keys ``RibeTuning`` adds to ``ClassifierTuning`` are fixed
+  there (a hello cannot set them);
 * ``IbeTuning`` — adds chapter 5's per-anchor bias trajectories.
+
+The vehicle's sensor noise (``accel_std``, ``gyro_std``, ``uwb_std``, ``baro_std``) and its
+gyro-bias state (``VEHICLE_FILTER_KEYS``) are declared here once (``vehicle_setting``) and are
+also the onboard estimator's settings of the same names (``onboard.estimator.EstimatorConfig``):
+one name and one set of bounds per quantity, wherever it is given.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
+from typing import NamedTuple
+
+from protocol.spec import SettingError, bounds_text, check, setting
 
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
-           "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "HARDWARE_KEYS", "ABSOLUTE_HEIGHT_OFFSET_STD",
-           "tuning_keys", "keys_taken", "tuning_table"]
+           "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "SENSOR_NOISE_KEYS", "VEHICLE_TUNING_KEYS",
+           "HARDWARE_KEYS", "ABSOLUTE_HEIGHT_OFFSET_STD", "vehicle_setting", "Addition", "RIBE_ADDITIONS",
+           "addition_off", "off_values", "tuning_keys", "keys_taken", "tuning_table"]
 
 
 class TuningError(ValueError):
     """A tuning map that does not fit its class; the message names the key."""
 
 
-def _key(default, unit: str, doc: str, *, low=None, high=None, low_open=False, zero_ok=False):
-    """A tuning key: default, unit, doc line, bounds low ≤ value ≤ high (low < value if low_open;
-    0 allowed besides if zero_ok: "0: off" keys whose other values need a floor)."""
-    return field(default=default, metadata={"unit": unit, "doc": doc, "low": low, "high": high, "low_open": low_open,
-                                            "zero_ok": zero_ok})
+_key = setting
 
 
-def _default(cls, name: str, default):
-    """The key ``name`` of ``cls`` (its unit, doc and bounds) with another default: a framework
-    whose method lacks what the key adds (e.g. ``ribe-thesis``: no attitude prior)."""
-    (f,) = [f for f in fields(cls) if f.name == name]
-    return field(default=default, metadata=dict(f.metadata))
+class Addition(NamedTuple):
+    """One addition of ``ribe`` to chapter 6: its name and what it does (one line, the results
+    page's); its keys name it (``addition``) beside their ``off`` value."""
+
+    label: str
+    text: str
+
+
+VOTE = Addition("vote", "temporal vote: a range stays reliable only if its anchor was excluded in < 30 % of the 9 "
+                "nearest subsequences")
+REFINEMENT = Addition("refinement", "reliable ranges the MAP contradicts by > 3 σ_uwb dropped, the MAP solved again")
+RECLASSIFICATION = Addition("reclassification", "first lap: classified again with its MAP's offsets and barometer "
+                            "offset, solved again")
+CLASSIFIER_OFFSETS = Addition("classifier offsets", "the classifier tests the ranges less the antenna offsets "
+                              "learned so far")
+MOTION_COMPENSATION = Addition("motion compensation", "the classifier's position moves with the onboard velocity "
+                               "within a subsequence")
+OFFSET_PRIOR = Addition("offset prior", "the MAP's antenna offsets held (std 2 cm) near the learned ones, started "
+                        "from them")
+IDENTIFIED_OFFSETS = Addition("identified offsets", "an anchor's offset learned only from a lap with ≥ 10 of its "
+                              "ranges reliable")
+HUBER = Addition("Huber loss", "the MAP's reliable ranges under a Huber loss (2 σ_uwb) after a least-squares start")
+ATTITUDE_PRIOR = Addition("attitude prior", "the MAP's attitude held (0.01 rad) near the onboard estimate")
+HOLDOUT = Addition("held-out check", "a θ that predicts 20 % held-out ranges worse than the current one is not "
+                   "pushed")
+MAP_CHECKS = Addition("MAP checks", "a lap whose MAP departs > 1 m from the onboard estimate or leaves a shift "
+                      "> 0.1 m std is kept")
+
+#: the additions of ``ribe`` to chapter 6, in the order the results page lists them
+RIBE_ADDITIONS = (VOTE, REFINEMENT, RECLASSIFICATION, CLASSIFIER_OFFSETS, MOTION_COMPENSATION, OFFSET_PRIOR,
+                  IDENTIFIED_OFFSETS, HUBER, ATTITUDE_PRIOR, HOLDOUT, MAP_CHECKS)
+
+#: the vehicle's own settings a hello's tuning carries: its sensor noise (the offboard MAP's and
+#: classifier's too) and its gyro-bias state (onboard only), each declared once
+_VEHICLE = {
+    "accel_std": dict(default=3.4, unit="m/s^2", doc="accelerometer noise per IMU sample (appendix C)", low=1e-4,
+                      high=100.0),
+    "gyro_std": dict(default=0.14, unit="rad/s", doc="gyroscope noise per IMU sample (appendix C)", low=1e-5,
+                     high=10.0),
+    "uwb_std": dict(default=0.05, unit="m", doc="σ_uwb of a line-of-sight range", low=1e-4, high=10.0),
+    "baro_std": dict(default=0.44, unit="m", doc="barometer noise", low=1e-4, high=100.0),
+    "gyro_bias_std": dict(default=0.0, unit="rad/s", doc="prior std of the onboard estimator's gyroscope-bias state "
+                          "on each axis (0 with gyro_bias_walk 0: no such state)", low=0.0),
+    "gyro_bias_walk": dict(default=0.0, unit="rad/s/√s", doc="random walk of that bias", low=0.0),
+}
+
+#: the vehicle's sensor noise: keys of the offboard MAP (MapTuning) and of the onboard estimator
+SENSOR_NOISE_KEYS = ("accel_std", "gyro_std", "uwb_std", "baro_std")
+
+#: keys of a ``hello.tuning`` that describe the vehicle's own filter (its gyroscope-bias state,
+#: onboard/estimator.py): no server framework takes them, every one accepts and ignores them (a
+#: recording's hello carries them so that a replay flies the filter that flew)
+VEHICLE_FILTER_KEYS = ("gyro_bias_std", "gyro_bias_walk")
+
+#: the keys of a ``hello.tuning`` that are the onboard estimator's settings of the same names
+VEHICLE_TUNING_KEYS = SENSOR_NOISE_KEYS + VEHICLE_FILTER_KEYS
+
+
+def vehicle_setting(name: str):
+    """The declaration (a ``protocol.spec.setting`` field) of the vehicle's setting ``name``
+    (VEHICLE_TUNING_KEYS), for each class that has it."""
+    return setting(**_VEHICLE[name])
 
 
 @dataclass(frozen=True)
@@ -54,22 +118,26 @@ class RlsTuning:
     variance_floor: float = _key(1e-4, "m^2", "lower bound of the variance σ²(η) the vehicle evaluates", low=0.0,
                                  high=100.0)
     holdout_share: float = _key(0.2, "-", "share of a lap's ranges (in 1 s blocks) held out to check that the new θ "
-                                "predicts them better than the last one (0: no check)", low=0.0, high=0.5)
+                                "predicts them better than the last one (0: no check)", low=0.0, high=0.5,
+                                off=0.0, addition=HOLDOUT)
+
+    def __post_init__(self):
+        check(self)
 
 
 @dataclass(frozen=True)
 class MapTuning(RlsTuning):
     """The vehicle's sensor noise and the continuous-time spline MAP (6-7)–(6-9)."""
 
-    accel_std: float = _key(3.4, "m/s^2", "accelerometer noise per IMU sample (appendix C)", low=1e-4, high=100.0)
-    gyro_std: float = _key(0.14, "rad/s", "gyroscope noise per IMU sample (appendix C)", low=1e-5, high=10.0)
-    uwb_std: float = _key(0.05, "m", "σ_uwb of a line-of-sight range", low=1e-4, high=10.0)
-    baro_std: float = _key(0.44, "m", "barometer noise", low=1e-4, high=100.0)
+    accel_std: float = vehicle_setting("accel_std")
+    gyro_std: float = vehicle_setting("gyro_std")
+    uwb_std: float = vehicle_setting("uwb_std")
+    baro_std: float = vehicle_setting("baro_std")
     knot_spacing: float = _key(0.5, "s", "spacing of the MAP's B-spline knots", low=0.05, high=10.0)
     imu_period: float = _key(0.02, "s", "IMU averaging window of the MAP (0: the estimator period)", low=1e-3,
                               high=1.0, zero_ok=True)
     attitude_prior_std: float = _key(0.01, "rad", "weak prior of the MAP's attitude on the onboard estimate",
-                                     low=0.0, high=10.0)
+                                     low=0.0, high=10.0, off=0.0, addition=ATTITUDE_PRIOR)
 
 
 @dataclass(frozen=True)
@@ -82,48 +150,67 @@ class ClassifierTuning(MapTuning):
 
 
 @dataclass(frozen=True)
-class RibeThesisTuning(ClassifierTuning):
-    """Chapter 6 as written (``ribe-thesis``): the plain classifier, the least-squares MAP (6-9)
-    with free antenna offsets started at zero every lap, no attitude prior, no held-out check."""
-
-    holdout_share: float = _default(RlsTuning, "holdout_share", 0.0)
-    attitude_prior_std: float = _default(MapTuning, "attitude_prior_std", 0.0)
-
-
-@dataclass(frozen=True)
 class RibeTuning(ClassifierTuning):
-    """The additions of ``ribe`` to chapter 6; each key's "off" value is the thesis's method
-    (``ribe-thesis`` is ``ribe`` with all of them off)."""
+    """The additions of ``ribe`` to chapter 6; each addition's keys declare the value that turns
+    it off (``off``: the thesis's method; ``ribe-thesis`` is ``ribe`` with all of them off), and
+    the hardware's keys (HARDWARE_KEYS) theirs (the thesis's free offsets and barometer)."""
 
     refine_threshold: float = _key(3.0, "σ_uwb", "drop reliable ranges the MAP contradicts by more than this (0: off)",
-                                   low=0.0, high=1000.0)
-    vote_window: int = _key(9, "-", "subsequences in the classifier's temporal vote (≤ 1: off)", low=0, high=100)
+                                   low=0.0, high=1000.0, off=0.0, addition=REFINEMENT)
+    vote_window: int = _key(9, "-", "subsequences in the classifier's temporal vote (≤ 1: off)", low=0, high=100,
+                            off=0, addition=VOTE)
     vote_threshold: float = _key(0.3, "-", "an anchor excluded in at least this share of them is unreliable there",
                                  low=0.0, high=1.0)
     reclassify_first_lap: int = _key(1, "-", "on the session's first lap, classify again with the MAP's offsets "
-                                     "and solve again (0: once, as the thesis)", low=0, high=1)
+                                     "and solve again (0: once, as the thesis)", low=0, high=1, off=0,
+                                     addition=RECLASSIFICATION)
     offset_prior_std: float = _key(0.02, "m", "prior of the MAP's antenna offsets on the session's learned ones "
-                                   "(0: free every lap, as the thesis)", low=0.0, high=10.0)
+                                   "(0: free every lap, as the thesis)", low=0.0, high=10.0, off=0.0,
+                                   addition=OFFSET_PRIOR)
     min_offset_ranges: int = _key(10, "-", "an anchor's MAP offset is learned only from a lap with this many of its "
                                   "ranges reliable, else its last learned one is kept (first lap: the median of the "
-                                  "identified anchors' MAP offsets) (0: every lap's MAP offset)", low=0, high=10_000)
+                                  "identified anchors' MAP offsets) (0: every lap's MAP offset)", low=0, high=10_000,
+                                  off=0, addition=IDENTIFIED_OFFSETS)
     classifier_offsets: int = _key(1, "-", "classify the ranges less the antenna offsets learned so far "
-                                   "(0: the raw ranges, as the thesis)", low=0, high=1)
+                                   "(0: the raw ranges, as the thesis)", low=0, high=1, off=0,
+                                   addition=CLASSIFIER_OFFSETS)
     motion_compensation: int = _key(1, "-", "the classifier's position moves with the onboard velocity within a "
-                                    "subsequence (0: fixed, as the thesis)", low=0, high=1)
+                                    "subsequence (0: fixed, as the thesis)", low=0, high=1, off=0,
+                                    addition=MOTION_COMPENSATION)
     huber_scale: float = _key(2.0, "σ_uwb", "Huber loss of the MAP's reliable ranges beyond this residual "
-                              "(0: least squares, as the thesis)", low=0.0, high=1000.0)
+                              "(0: least squares, as the thesis)", low=0.0, high=1000.0, off=0.0, addition=HUBER)
     max_map_departure: float = _key(1.0, "m", "a lap whose MAP trajectory departs further from the onboard estimate "
-                                    "(95th percentile) is kept", low=0.0, low_open=True, high=1000.0)
+                                    "(95th percentile) is kept (0: no check, as the thesis)", low=0.0, high=1000.0,
+                                    off=0.0, addition=MAP_CHECKS)
     max_translation_std: float = _key(0.1, "m", "a lap whose MAP leaves a common shift of the trajectory less certain "
-                                      "than this is kept (ill-conditioned)", low=0.0, low_open=True,
-                                      high=1000.0)
+                                      "than this is kept (ill-conditioned) (0: no check, as the thesis)", low=0.0,
+                                      high=1000.0, off=0.0, addition=MAP_CHECKS)
     offset_deviation_std: float = _key(0.0, "m", "σ_d: the antenna offsets as a common delay (free) plus per-anchor "
                                        "deviations of this scale (0: free per anchor, as the thesis)", low=0.0,
-                                       high=10.0)
+                                       high=10.0, off=0.0)
     baro_offset_prior_std: float = _key(0.0, "m", "prior std of the height sensor's offset about 0: an absolute "
                                         "height sensor (a time-of-flight height above the floor) (0: free, as the "
-                                        "thesis's barometer)", low=0.0, high=100.0)
+                                        "thesis's barometer)", low=0.0, high=100.0, off=0.0)
+
+
+def _with_additions_off(name: str, doc: str, cls, taken_from):
+    """The tuning class ``name``: ``cls`` with each key that declares an ``off`` value defaulting
+    to it, and the keys ``cls`` adds to ``taken_from`` fixed (``fixed``: not taken from a hello)."""
+    taken = {f.name for f in fields(taken_from)}
+    namespace = {"__doc__": doc, "__module__": __name__, "__qualname__": name, "__annotations__": {}}
+    for f in fields(cls):
+        if "off" in f.metadata or f.name not in taken:
+            namespace["__annotations__"][f.name] = f.type
+            namespace[f.name] = field(default=f.metadata.get("off", f.default),
+                                      metadata={**f.metadata, "fixed": f.name not in taken})
+    return dataclass(frozen=True)(type(name, (cls,), namespace))
+
+
+RibeThesisTuning = _with_additions_off(
+    "RibeThesisTuning", """Chapter 6 as written (``ribe-thesis``): the plain classifier, the least-squares MAP (6-9)
+    with free antenna offsets started at zero every lap, no attitude prior, no held-out check —
+    ``RibeTuning`` with every addition off; a hello sets only ``ClassifierTuning``'s keys.""",
+    RibeTuning, ClassifierTuning)
 
 
 @dataclass(frozen=True)
@@ -136,9 +223,25 @@ class IbeTuning(MapTuning):
                                   high=100.0)
 
 
+def addition_off(addition: Addition, cls=RibeTuning) -> tuple:
+    """((key, off value), ...) of the keys of ``cls`` that make ``addition``: the tuning that turns it off."""
+    return tuple((f.name, f.metadata["off"]) for f in fields(cls) if f.metadata.get("addition") == addition)
+
+
+def off_values(cls=RibeTuning) -> dict:
+    """{key: off value} of every key of ``cls`` that declares one (each addition's and the
+    hardware's): the tuning that makes ``ribe`` the thesis's method."""
+    return {f.name: f.metadata["off"] for f in fields(cls) if "off" in f.metadata}
+
+
+def _taken(cls) -> tuple:
+    """The fields of a tuning class that a hello may set (all but the ``fixed`` ones)."""
+    return tuple(f for f in fields(cls) if not f.metadata.get("fixed"))
+
+
 def tuning_keys(cls) -> tuple:
-    """The key names of a tuning class, in declaration order."""
-    return tuple(f.name for f in fields(cls))
+    """The key names a hello may set for a tuning class, in declaration order."""
+    return tuple(f.name for f in _taken(cls))
 
 
 def keys_taken(cls, mapping: dict | None) -> dict:
@@ -147,39 +250,6 @@ def keys_taken(cls, mapping: dict | None) -> dict:
     mapping = dict(mapping or {})
     return mapping if cls is None else {k: v for k, v in mapping.items() if k in tuning_keys(cls)}
 
-
-def _unit(metadata) -> str:
-    return "" if metadata["unit"] == "-" else f" {metadata['unit']}"
-
-
-def _coerce(cls_name: str, f, value):
-    where = f"tuning.{f.name}"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TuningError(f"{where} must be a number ({f.type}), got {type(value).__name__} {value!r}")
-    if not math.isfinite(value):
-        raise TuningError(f"{where} must be finite, got {value!r}")
-    if f.type == "int":
-        if value != int(value):
-            raise TuningError(f"{where} must be a whole number, got {value!r}")
-        value = int(value)
-    else:
-        value = float(value)
-    m = f.metadata
-    low, high = m["low"], m["high"]
-    if m["zero_ok"] and value == 0:
-        return value
-    if low is not None and (value <= low if m["low_open"] else value < low):
-        raise TuningError(f"{where} must be {'0 or ' if m['zero_ok'] else ''}{'>' if m['low_open'] else '>='} "
-                          f"{low:g}{_unit(m)}, got {value!r}")
-    if high is not None and value > high:
-        raise TuningError(f"{where} must be <= {high:g}{_unit(m)}, got {value!r}")
-    return value
-
-
-#: keys of a ``hello.tuning`` that describe the vehicle's own filter (its gyroscope-bias state,
-#: onboard/estimator.py): no server framework takes them, every one accepts and ignores them (a
-#: recording's hello carries them so that a replay flies the filter that flew)
-VEHICLE_FILTER_KEYS = ("gyro_bias_std", "gyro_bias_walk")
 
 #: keys of a ``hello.tuning`` that describe the hardware — the anchors' antenna offsets
 #: (``offset_deviation_std``) and an absolute height sensor (``baro_offset_prior_std``) — rather
@@ -197,29 +267,23 @@ def parse_tuning(cls, mapping: dict | None):
     vehicle's VEHICLE_FILTER_KEYS, and the HARDWARE_KEYS ``cls`` does not take, are ignored).
 
     Raises TuningError naming the key for an unknown key, a value of the wrong type (a boolean or
-    a string for a number, a fraction for a whole number), a non-finite value or one out of bounds.
+    a string for a number, a fraction for a whole number), a non-finite value or one out of bounds
+    (the keys' declarations, ``protocol.spec.check``).
     """
     mapping = mapping or {}
     if not isinstance(mapping, dict):
         raise TuningError(f"tuning must be a map, got {type(mapping).__name__}")
-    known = {f.name: f for f in fields(cls)}
+    known = tuning_keys(cls)
     mapping = {k: v for k, v in mapping.items()
                if k not in VEHICLE_FILTER_KEYS and not (k in HARDWARE_KEYS and k not in known)}
     unknown = [str(k) for k in mapping if k not in known]
     if unknown:
         raise TuningError(f"tuning key(s) {', '.join(sorted(unknown))} are not taken by this framework "
                           f"(it takes: {', '.join(known)})")
-    return cls(**{k: _coerce(cls.__name__, known[k], v) for k, v in mapping.items()})
-
-
-def _bounds(f) -> str:
-    m = f.metadata
-    parts = []
-    if m["low"] is not None:
-        parts.append(f"{'0 or ' if m['zero_ok'] else ''}{'>' if m['low_open'] else '≥'} {m['low']:g}")
-    if m["high"] is not None:
-        parts.append(f"≤ {m['high']:g}")
-    return ", ".join(parts) or "-"
+    try:
+        return cls(**mapping)
+    except SettingError as exc:
+        raise TuningError(f"tuning.{exc}") from None
 
 
 def tuning_table(framework_tuning: dict) -> str:
@@ -229,7 +293,7 @@ def tuning_table(framework_tuning: dict) -> str:
     order: dict[str, object] = {}
     defaults: dict[str, dict] = {}
     for name, cls in framework_tuning.items():
-        for f in fields(cls):
+        for f in _taken(cls):
             takers.setdefault(f.name, []).append(name)
             order.setdefault(f.name, f)
             defaults.setdefault(f.name, {})[name] = f.default
@@ -241,6 +305,6 @@ def tuning_table(framework_tuning: dict) -> str:
         values = list(defaults[key].values())
         common = max(values, key=values.count)
         other = "".join(f"; {fw}: {d:g}" for fw, d in defaults[key].items() if d != common)
-        rows.append(f"| `{key}` | {kind} | {f.metadata['unit']} | {common:g}{other} | {_bounds(f)} | "
+        rows.append(f"| `{key}` | {kind} | {f.metadata['unit']} | {common:g}{other} | {bounds_text(f)} | "
                     f"{', '.join(takers[key])} | {f.metadata['doc']} |")
     return "\n".join(rows)

@@ -27,6 +27,10 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli bac
 from protocol.limits import MAX_ANCHORS as LIMIT_MAX_ANCHORS
 from protocol.limits import MAX_LAP_DURATION_S as LIMIT_MAX_LAP_DURATION_S
 from protocol.limits import MAX_WAYPOINTS as LIMIT_MAX_WAYPOINTS
+from protocol.spec import SettingError, check_value, settings_of
+from protocol.tuning import SENSOR_NOISE_KEYS, MapTuning
+from sim.settings import (CONTROL_RATE_HZ, MAX_IMU_RATE_HZ, ImuErrorConfig, SensorConfig, UwbErrorConfig,
+                          VehicleConfig, readonly)
 
 __all__ = [
     "BIAS_MODES",
@@ -59,136 +63,26 @@ MIN_WAYPOINTS = 4
 #: "Scenario bounds"): the protocol's anchor and waypoint counts and lap duration
 #: (protocol.limits); every coordinate within the arena, which the vehicle runner leaves as
 #: diverged at 100 m from the origin; sensor rates the simulator steps (the IMU a whole multiple
-#: of the 200 Hz control rate, at most one range and one barometer sample per control step); noise
-#: above zero where the estimators divide by it.
+#: of the 200 Hz control rate, at most one range and one barometer sample per control step:
+#: ``sim.settings``); noise the vehicle's estimator can assume (its floor: protocol.tuning).
 MAX_ANCHORS = LIMIT_MAX_ANCHORS
 MAX_WAYPOINTS = LIMIT_MAX_WAYPOINTS
 MAX_COORDINATE_M = 50.0
 MIN_LAP_DURATION_S = 2.0
 MAX_LAP_DURATION_S = LIMIT_MAX_LAP_DURATION_S
-CONTROL_RATE_HZ = 200.0
-MAX_IMU_RATE_HZ = 8000.0
-MIN_NOISE = 1e-4  # m, uwb_noise and baro_noise
 
 
 class ScenarioError(ValueError):
     """A scenario file that cannot be read or does not validate; the message is one line."""
 
 
-def _readonly(x, shape_tail: tuple[int, ...] | None = None) -> np.ndarray:
-    """Return a read-only float64 copy of ``x``."""
-    a = np.array(x, dtype=np.float64)
-    if shape_tail is not None and a.shape[a.ndim - len(shape_tail):] != shape_tail:
-        a = a.reshape((-1,) + shape_tail)
-    a.setflags(write=False)
-    return a
-
-
-
-# ----------------------------------------------------------------------------------------------
-# The realistic error model (sim/README.md, "Realistic errors"). Every key is off by default, so
-# the thesis's idealized setups (A, B) fly exactly as before. One spec per key: its name, unit,
-# default, constraint and meaning; the parser, the error messages and the README table use it.
-
-
-@dataclass(frozen=True)
-class _Key:
-    """One realistic-model key: kind is "number", "probability", "vec3" or "range" ([lo, hi]); its
-    default is the field's in UwbErrorConfig / ImuErrorConfig."""
-
-    name: str
-    kind: str
-    unit: str
-    doc: str
-    low: float | None = None          # inclusive lower bound
-    above: float | None = None        # exclusive lower bound
-    below: float | None = None        # exclusive upper bound
-
-
-_UWB_ERROR_KEYS = (
-    _Key("offset_range", "range", "m",
-         "per-anchor constant offsets drawn uniformly in [lo, hi] once per seed, added to each anchor's "
-         "`antenna_offset` (none: only `antenna_offset`)"),
-    _Key("los_excess_mean", "number", "m",
-         "mean of an exponential excess added to every range (LOS noise becomes ex-Gaussian: skewed, "
-         "mean shifted by this value)", low=0.0),
-    _Key("nlos_correlation_length", "number", "m",
-         "correlation length, in metres travelled by the tag, of the non-repeatable NLOS error "
-         "(an Ornstein–Uhlenbeck process per anchor; re-drawn on every pass when ≪ the lap length)",
-         above=0.0),
-    _Key("outlier_rate", "probability", "1", "probability that a range is a gross outlier", low=0.0),
-    _Key("outlier_scale", "number", "m", "mean size of an outlier (exponential)", low=0.0),
-    _Key("outlier_negative_share", "probability", "1", "share of outliers that are negative", low=0.0),
-    _Key("orientation_amplitude", "number", "m",
-         "tag-antenna orientation bias amplitude: bias = amplitude · (u · d), d the unit direction to the "
-         "anchor in the body frame", low=0.0),
-    _Key("orientation_axis", "vec3", "—",
-         "u, the body-frame direction of the largest orientation bias (normalised; not zero)"),
-    _Key("drop_probability", "probability", "1",
-         "long-run share of ranges lost (packet loss); 1 is rejected (no range would ever arrive)",
-         low=0.0, below=1.0),
-    _Key("drop_burst_length", "number", "ranges",
-         "mean length of a loss burst (Gilbert–Elliott two-state loss; 1: independent losses)", low=1.0),
-)
-
-_IMU_ERROR_KEYS = (
-    _Key("accel_noise_density", "number", "m/s²/√Hz",
-         "accelerometer white-noise density; the per-sample std is density·√imu_rate (replaces "
-         "`sensors.accel_noise`, which must then not be given)", low=0.0),
-    _Key("gyro_noise_density", "number", "rad/s/√Hz",
-         "gyroscope white-noise density (replaces `sensors.gyro_noise` likewise)", low=0.0),
-    _Key("accel_bias_std", "number", "m/s²",
-         "std of the accelerometer turn-on bias, drawn once per seed on each axis", low=0.0),
-    _Key("gyro_bias_std", "number", "rad/s",
-         "std of the gyroscope turn-on bias, drawn once per seed on each axis", low=0.0),
-    _Key("accel_bias_walk", "number", "m/s²/√s",
-         "random-walk intensity of the accelerometer bias (std grows as walk·√t)", low=0.0),
-    _Key("gyro_bias_walk", "number", "rad/s/√s", "random-walk intensity of the gyroscope bias", low=0.0),
-    _Key("lowpass_cutoff", "number", "Hz",
-         "cut-off of a first-order low-pass on both IMU outputs (0: none; below imu_rate / 2)", low=0.0),
-)
+_readonly = readonly
 
 _CHANGE_KEYS = ("after_lap", "obstacle", "move_by")
 
-#: every realistic-model key per scenario table, for the documentation check
-REALISTIC_KEYS = {"sensors.uwb": _UWB_ERROR_KEYS, "sensors.imu": _IMU_ERROR_KEYS}
-
-
-@dataclass(frozen=True)
-class UwbErrorConfig:
-    """The realistic UWB error model (all off by default; sim/README.md "Realistic errors").
-
-    offset_range: None or (lo, hi) m, per-anchor offsets drawn per seed. los_excess_mean m.
-    nlos_correlation_length m travelled. outlier_rate, outlier_negative_share:
-    probabilities; outlier_scale m. orientation_amplitude m; orientation_axis (3,) unit, body.
-    drop_probability: long-run loss share; drop_burst_length: mean burst, ranges.
-    """
-
-    offset_range: tuple | None = None
-    los_excess_mean: float = 0.0
-    nlos_correlation_length: float = 0.5
-    outlier_rate: float = 0.0
-    outlier_scale: float = 0.5
-    outlier_negative_share: float = 0.0
-    orientation_amplitude: float = 0.0
-    orientation_axis: tuple = (1.0, 0.0, 0.0)
-    drop_probability: float = 0.0
-    drop_burst_length: float = 1.0
-
-
-@dataclass(frozen=True)
-class ImuErrorConfig:
-    """The realistic IMU error model (all off by default). Densities (None: the per-sample std of
-    ``SensorConfig`` is given directly), turn-on bias stds, bias random walks and a low-pass
-    cut-off (0: none); units as in sim/README.md."""
-
-    accel_noise_density: float | None = None
-    gyro_noise_density: float | None = None
-    accel_bias_std: float = 0.0
-    gyro_bias_std: float = 0.0
-    accel_bias_walk: float = 0.0
-    gyro_bias_walk: float = 0.0
-    lowpass_cutoff: float = 0.0
+#: every realistic-model key per scenario table (its declaration: name, unit, doc), for the
+#: documentation check
+REALISTIC_KEYS = {"sensors.uwb": settings_of(UwbErrorConfig), "sensors.imu": settings_of(ImuErrorConfig)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,68 +93,6 @@ class ObstacleChange:
     after_lap: int
     obstacle: int
     move_by: np.ndarray
-
-@dataclass(frozen=True)
-class SensorConfig:
-    """Sensor rates and noise levels (thesis appendix C defaults).
-
-    Attributes:
-        imu_rate: IMU sample rate, Hz.
-        accel_noise: accelerometer white-noise std per sample, m/s^2 (each axis).
-        gyro_noise: gyroscope white-noise std per sample, rad/s (each axis).
-        baro_rate: barometer sample rate, Hz.
-        baro_noise: barometer white-noise std, m.
-        baro_drift: random-walk intensity of the barometer offset, m/sqrt(s).
-        baro_initial_offset: barometer offset at t = 0, m.
-        uwb_rate: UWB range rate, Hz (one anchor per measurement, round robin).
-        uwb_noise: UWB range noise std in line of sight, m (the Gaussian part).
-        uwb: the realistic UWB error model (off by default).
-        imu: the realistic IMU error model (off by default); with a density given, accel_noise /
-            gyro_noise hold the per-sample std it implies.
-    """
-
-    imu_rate: float = 1000.0
-    accel_noise: float = 3.4
-    gyro_noise: float = 0.14
-    baro_rate: float = 50.0
-    baro_noise: float = 0.44
-    baro_drift: float = 0.01
-    baro_initial_offset: float = 0.3
-    uwb_rate: float = 200.0
-    uwb_noise: float = 0.05
-    uwb: UwbErrorConfig = field(default_factory=UwbErrorConfig)
-    imu: ImuErrorConfig = field(default_factory=ImuErrorConfig)
-
-
-@dataclass(frozen=True, eq=False)
-class VehicleConfig:
-    """Simulated vehicle settings.
-
-    Attributes:
-        rate_time_constant: first-order lag of the inner body-rate loop, s.
-        thrust_time_constant: first-order lag of the collective thrust, s.
-        drag: linear drag coefficient, 1/s.
-        start_offset: (3,) initial position relative to the path's first waypoint, m.
-        zero_barometer: the vehicle zeroes its barometer at the start (its onboard offset is the
-            first readings minus its initial height) instead of starting from o_bar = 0.
-        anchor_offset_deviation: m, the scale of the anchors' offsets about their common delay
-            that the vehicle's profile declares (its hello's ``offset_deviation_std``: anchors of
-            one kind); 0: none declared (free offsets).
-        absolute_height: the height sensor is an absolute one (a time-of-flight height above the
-            floor: offset known to be 0), declared in the hello (``baro_offset_prior_std``).
-    """
-
-    rate_time_constant: float = 0.03
-    thrust_time_constant: float = 0.03
-    drag: float = 0.1
-    start_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    zero_barometer: bool = False
-    anchor_offset_deviation: float = 0.0
-    absolute_height: bool = False
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "start_offset", _readonly(self.start_offset).reshape(3))
-        self.start_offset.setflags(write=False)
 
 
 _RANDOM_FIELDS = ("random_per_m", "random_skew", "random_tail")
@@ -469,16 +301,7 @@ _PATH_KEYS = ("waypoints", "reference_speed")
 _ANCHOR_KEYS = ("position", "antenna_offset")
 _OBSTACLE_KEYS = ("name", "min", "max", "bias_per_m", "noise_per_m", "random_per_m", "random_skew", "random_tail")
 _BIAS_KEYS = ("mode", "noise")
-_SENSOR_RATES = ("imu_rate", "baro_rate", "uwb_rate")
-_SENSOR_NONNEGATIVE = ("accel_noise", "gyro_noise", "baro_noise", "baro_drift", "uwb_noise")
-_SENSOR_SIGNED = ("baro_initial_offset",)
-_SENSOR_KEYS = ("imu_rate", "accel_noise", "gyro_noise", "baro_rate", "baro_noise", "baro_drift",
-                "baro_initial_offset", "uwb_rate", "uwb_noise")
 _SENSOR_TABLES = ("uwb", "imu")
-_VEHICLE_KEYS = ("rate_time_constant", "thrust_time_constant", "drag", "start_offset", "zero_barometer",
-                 "anchor_offset_deviation", "absolute_height")
-
-assert set(_SENSOR_KEYS) == set(_SENSOR_RATES + _SENSOR_NONNEGATIVE + _SENSOR_SIGNED)
 
 
 def _parse_path(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, float]:
@@ -571,84 +394,69 @@ def _parse_bias(ctx: _Ctx, doc: dict) -> tuple[str, bool]:
     return mode, noise
 
 
-def _parse_keys(ctx: _Ctx, table: dict, specs: tuple, prefix: str) -> dict:
-    """Values of the realistic-model keys ``specs`` given in ``table`` (absent keys take the
-    config class's defaults)."""
-    ctx.keys(table, tuple(k.name for k in specs), prefix)
+def _read_settings(ctx: _Ctx, table: dict, cls, prefix: str, extra: tuple = ()) -> dict:
+    """The values of ``cls``'s settings given in ``table`` (absent keys take the class's
+    defaults), the structured ones (``shape`` "vec3", "range") read here; ``extra``: further keys
+    the table may hold (nested tables), left to the caller. The class checks the scalar ones."""
+    specs = settings_of(cls)
+    ctx.keys(table, tuple(f.name for f in specs) + extra, prefix)
     out = {}
-    for k in specs:
-        where = prefix + k.name
-        if k.name not in table:
+    for f in specs:
+        if f.name not in table:
             continue
-        value = table[k.name]
-        if k.kind == "vec3":
+        where, value, shape = prefix + f.name, table[f.name], f.metadata.get("shape")
+        if shape == "vec3":
             v = ctx.vec3(value, where)
             if math.hypot(*v) < 1e-9:
                 ctx.fail(f"{where} must not be the zero vector")
-            out[k.name] = tuple(x / math.hypot(*v) for x in v)
-            continue
-        if k.kind == "range":
+            out[f.name] = tuple(x / math.hypot(*v) for x in v)
+        elif shape == "range":
             if not isinstance(value, list) or len(value) != 2:
-                ctx.fail(f"{where} must be a list of 2 numbers [lo, hi] ({k.unit}), got {_show(value)}")
+                ctx.fail(f"{where} must be a list of 2 numbers [lo, hi] ({f.metadata['unit']}), got {_show(value)}")
             lo, hi = (ctx.number(x, f"{where}[{i}]") for i, x in enumerate(value))
             if lo > hi:
                 ctx.fail(f"{where} must have lo <= hi, got [{lo:g}, {hi:g}]")
-            out[k.name] = (lo, hi)
-            continue
-        x = ctx.number(value, where)
-        unit = "" if k.unit in ("1", "—") else f" {k.unit}"
-        if k.kind == "probability" and not 0.0 <= x <= 1.0:
-            ctx.fail(f"{where} is a probability and must be in [0, 1], got {_show(value)}")
-        if k.low is not None and x < k.low:
-            ctx.fail(f"{where} must be >= {k.low:g}{unit}, got {_show(value)}")
-        if k.above is not None and not x > k.above:
-            ctx.fail(f"{where} must be > {k.above:g}{unit}, got {_show(value)}")
-        if k.below is not None and not x < k.below:
-            ctx.fail(f"{where} must be < {k.below:g}{unit}, got {_show(value)}")
-        out[k.name] = x
+            out[f.name] = (lo, hi)
+        else:
+            out[f.name] = value
     return out
+
+
+def _build(ctx: _Ctx, cls, prefix: str, values: dict):
+    """``cls(**values)``, a refused setting failing the scenario with its key under ``prefix``."""
+    try:
+        return cls(**values)
+    except SettingError as exc:
+        ctx.fail(f"{prefix}{exc}")
+
+
+#: the scenario's noise that its vehicle's estimator assumes (uwb_ibe.flight.estimator_config_for),
+#: paired with the estimator's setting: a scenario file must give one the estimator can assume
+_ASSUMED_NOISE = dict(zip(("accel_noise", "gyro_noise", "uwb_noise", "baro_noise"), SENSOR_NOISE_KEYS))
 
 
 def _parse_sensors(ctx: _Ctx, doc: dict) -> SensorConfig:
     sensors = ctx.table(ctx.get(doc, "sensors", "", {}), "sensors")
-    ctx.keys(sensors, _SENSOR_KEYS + _SENSOR_TABLES, "sensors.")
-    defaults = SensorConfig()
-    values = {}
-    for key in _SENSOR_KEYS:
-        values[key] = ctx.number(
-            ctx.get(sensors, key, "sensors.", getattr(defaults, key)),
-            f"sensors.{key}",
-            positive=key in _SENSOR_RATES,
-            nonnegative=key in _SENSOR_NONNEGATIVE,
-        )
-    uwb = UwbErrorConfig(**_parse_keys(ctx, ctx.table(sensors.get("uwb", {}), "sensors.uwb"), _UWB_ERROR_KEYS,
-                                       "sensors.uwb."))
-    imu = ImuErrorConfig(**_parse_keys(ctx, ctx.table(sensors.get("imu", {}), "sensors.imu"), _IMU_ERROR_KEYS,
-                                       "sensors.imu."))
-    rate = values["imu_rate"]
-    multiple = rate / CONTROL_RATE_HZ
-    if not (CONTROL_RATE_HZ <= rate <= MAX_IMU_RATE_HZ and abs(multiple - round(multiple)) < 1e-9):
-        ctx.fail(f"sensors.imu_rate must be a whole multiple of the {CONTROL_RATE_HZ:g} Hz control rate from "
-                 f"{CONTROL_RATE_HZ:g} to {MAX_IMU_RATE_HZ:g} Hz (the simulator steps the IMU within each control "
-                 f"step), got {rate:g}")
-    for key in ("uwb_rate", "baro_rate"):
-        if values[key] > CONTROL_RATE_HZ:
-            ctx.fail(f"sensors.{key} must be at most {CONTROL_RATE_HZ:g} Hz (one sample per control step), "
-                     f"got {values[key]:g}")
-    for key in ("uwb_noise", "baro_noise"):
-        if values[key] < MIN_NOISE:
-            ctx.fail(f"sensors.{key} must be at least {MIN_NOISE:g} m (the estimators weigh each measurement by "
-                     f"1/{key}²), got {values[key]:g}")
+    values = _read_settings(ctx, sensors, SensorConfig, "sensors.", _SENSOR_TABLES)
+    uwb = _build(ctx, UwbErrorConfig, "sensors.uwb.",
+                 _read_settings(ctx, ctx.table(sensors.get("uwb", {}), "sensors.uwb"), UwbErrorConfig, "sensors.uwb."))
+    imu = _build(ctx, ImuErrorConfig, "sensors.imu.",
+                 _read_settings(ctx, ctx.table(sensors.get("imu", {}), "sensors.imu"), ImuErrorConfig, "sensors.imu."))
+    rate = _build(ctx, SensorConfig, "sensors.", values).imu_rate
     for kind in ("accel", "gyro"):
         density = getattr(imu, f"{kind}_noise_density")
         if density is not None:
             if f"{kind}_noise" in sensors:
                 ctx.fail(f"give either sensors.{kind}_noise (per sample) or sensors.imu.{kind}_noise_density, not both")
-            values[f"{kind}_noise"] = density * math.sqrt(values["imu_rate"])
-    if not imu.lowpass_cutoff < 0.5 * values["imu_rate"]:
-        ctx.fail(f"sensors.imu.lowpass_cutoff must be below imu_rate / 2 = {0.5 * values['imu_rate']:g} Hz, "
-                 f"got {imu.lowpass_cutoff:g}")
-    return SensorConfig(**values, uwb=uwb, imu=imu)
+            values[f"{kind}_noise"] = density * math.sqrt(rate)
+    config = _build(ctx, SensorConfig, "sensors.", {**values, "uwb": uwb, "imu": imu})
+    assumed = {f.name: f for f in settings_of(MapTuning)}
+    for key, setting_name in _ASSUMED_NOISE.items():
+        try:
+            check_value(assumed[setting_name], getattr(config, key))
+        except SettingError as exc:
+            ctx.fail(f"sensors.{key} is the noise the vehicle's estimator assumes ({setting_name}), which {exc.problem}")
+    return config
 
 
 def _parse_changes(ctx: _Ctx, doc: dict, obstacles: Obstacles) -> tuple:
@@ -671,23 +479,9 @@ def _parse_changes(ctx: _Ctx, doc: dict, obstacles: Obstacles) -> tuple:
 
 def _parse_vehicle(ctx: _Ctx, doc: dict) -> VehicleConfig:
     vehicle = ctx.table(ctx.get(doc, "vehicle", "", {}), "vehicle")
-    ctx.keys(vehicle, _VEHICLE_KEYS, "vehicle.")
-    defaults = VehicleConfig()
-    return VehicleConfig(
-        rate_time_constant=ctx.number(ctx.get(vehicle, "rate_time_constant", "vehicle.", defaults.rate_time_constant),
-                                      "vehicle.rate_time_constant", positive=True),
-        thrust_time_constant=ctx.number(
-            ctx.get(vehicle, "thrust_time_constant", "vehicle.", defaults.thrust_time_constant),
-            "vehicle.thrust_time_constant", positive=True),
-        drag=ctx.number(ctx.get(vehicle, "drag", "vehicle.", defaults.drag), "vehicle.drag", nonnegative=True),
-        start_offset=np.array(
-            ctx.vec3(ctx.get(vehicle, "start_offset", "vehicle.", [0.0, 0.0, 0.0]), "vehicle.start_offset")
-        ),
-        zero_barometer=ctx.boolean(ctx.get(vehicle, "zero_barometer", "vehicle.", False), "vehicle.zero_barometer"),
-        anchor_offset_deviation=ctx.number(ctx.get(vehicle, "anchor_offset_deviation", "vehicle.", 0.0),
-                                           "vehicle.anchor_offset_deviation", nonnegative=True),
-        absolute_height=ctx.boolean(ctx.get(vehicle, "absolute_height", "vehicle.", False), "vehicle.absolute_height"),
-    )
+    values = _read_settings(ctx, vehicle, VehicleConfig, "vehicle.", ("start_offset",))
+    offset = np.array(ctx.vec3(ctx.get(vehicle, "start_offset", "vehicle.", [0.0, 0.0, 0.0]), "vehicle.start_offset"))
+    return _build(ctx, VehicleConfig, "vehicle.", {**values, "start_offset": offset})
 
 
 def parse_scenario(text: str, source: str = "<string>") -> Scenario:

@@ -192,7 +192,7 @@ REALISTIC = (Path(__file__).resolve().parents[1] / "sim" / "scenarios" / "A-real
 
 @pytest.mark.parametrize("old, new, needle", [
     ("uwb_rate = 70.0", "uwb_rate = -70.0", "sensors.uwb_rate must be > 0"),
-    ("drop_probability = 0.1", "drop_probability = 1.5", "sensors.uwb.drop_probability is a probability and must be in [0, 1]"),
+    ("drop_probability = 0.1", "drop_probability = 1.5", "sensors.uwb.drop_probability must be < 1"),
     ("drop_probability = 0.1", "drop_probability = 1.0", "sensors.uwb.drop_probability must be < 1"),
     ("outlier_rate = 0.01", "outlier_rat = 0.01", "unknown key 'sensors.uwb.outlier_rat'"),
     ("outlier_scale = 0.12", "outlier_scale = -0.12", "sensors.uwb.outlier_scale must be >= 0 m"),

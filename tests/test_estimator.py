@@ -178,7 +178,7 @@ def test_online_update_range_matches_brute_force(path, use_mean):
     rng = np.random.default_rng(7)
     est, tm, tv = _estimator_with_bias(path, rng, use_mean)
     true_p = est.p + np.array([0.03, 0.02, -0.05])
-    noise_var = est.config.uwb_noise ** 2
+    noise_var = est.config.uwb_std ** 2
     for step in range(2 * len(ANCHORS)):
         a = step % len(ANCHORS)
         z = np.linalg.norm(ANCHORS[a] - true_p) + 0.1 + rng.normal(0.0, 0.05)
@@ -213,7 +213,7 @@ def test_online_update_range_without_bias(path):
     p0, P0 = est.p.copy(), est.P.copy()
     z = np.linalg.norm(ANCHORS[2] - p0) + 0.07
     innov = est.update_range(2, z)
-    ref = brute_force_ukf(p0, P0, ANCHORS[2], z, est.config.uwb_noise ** 2)
+    ref = brute_force_ukf(p0, P0, ANCHORS[2], z, est.config.uwb_std ** 2)
     np.testing.assert_allclose(innov, ref["innovation"], atol=1e-10)
     np.testing.assert_allclose(est.p, p0 + ref["dx"][:3], atol=1e-10)
     np.testing.assert_allclose(est.P, ref["P_post"], atol=1e-12)
@@ -379,8 +379,8 @@ def _fd_jacobian(path_, state, f, w, dt, h=1e-6):
 
 
 def _q_reference(cfg, dt):
-    qa = cfg.accel_noise ** 2 / cfg.imu_samples_per_step
-    qg = cfg.gyro_noise ** 2 / cfg.imu_samples_per_step
+    qa = cfg.accel_std ** 2 / cfg.imu_samples_per_step
+    qg = cfg.gyro_std ** 2 / cfg.imu_samples_per_step
     Gm = np.zeros((9, 6))
     Gm[0:3, 0:3] = 0.5 * dt * dt * np.eye(3)
     Gm[3:6, 0:3] = dt * np.eye(3)
@@ -479,7 +479,7 @@ def test_a_range_update_corrects_the_gyro_bias_through_its_correlation(path):
     pts = np.concatenate([L.T, -L.T])   # (2n, n) offsets
     y = np.linalg.norm(ANCHORS[2] - (p0 + pts[:, :3]), axis=1)
     y_bar = y.mean()
-    P_y = ((y - y_bar) ** 2).mean() + cfg.uwb_noise ** 2
+    P_y = ((y - y_bar) ** 2).mean() + cfg.uwb_std ** 2
     P_xy = (pts * (y - y_bar)[:, None]).mean(0)
     K = P_xy / P_y
     np.testing.assert_allclose(innovation, z - y_bar, atol=1e-12)
@@ -503,8 +503,8 @@ def test_process_noise_matches_monte_carlo_of_averaged_imu_noise(path):
     p_n, v_n, R_n = est.p.copy(), est.v.copy(), est.R.copy()
 
     N, m = 20000, cfg.imu_samples_per_step
-    acc_noise = rng.normal(0.0, cfg.accel_noise, (N, m, 3)).mean(1)
-    gyr_noise = rng.normal(0.0, cfg.gyro_noise, (N, m, 3)).mean(1)
+    acc_noise = rng.normal(0.0, cfg.accel_std, (N, m, 3)).mean(1)
+    gyr_noise = rng.normal(0.0, cfg.gyro_std, (N, m, 3)).mean(1)
     errs = np.empty((N, 9))
     for i in range(N):
         est.p, est.v, est.R = p, v, R
@@ -518,7 +518,7 @@ def test_process_noise_matches_monte_carlo_of_averaged_imu_noise(path):
     assert np.all(np.abs(C - Q_code) <= 5 * se)
     # the closed form (appendix C values per sample, averaged over 5 samples)
     np.testing.assert_allclose(Q_code, _q_reference(cfg, dt), rtol=1e-12, atol=0)
-    np.testing.assert_allclose(Q_code[3, 3], cfg.accel_noise ** 2 / 5 * dt ** 2, rtol=1e-12)
+    np.testing.assert_allclose(Q_code[3, 3], cfg.accel_std ** 2 / 5 * dt ** 2, rtol=1e-12)
 
 
 # ------------------------------------------------------------------ 5. barometer
@@ -536,7 +536,7 @@ def test_baro_update_matches_linear_kalman(path):
     est.update_baro(altitude)
     H = np.zeros((1, 9))
     H[0, 2] = 1.0
-    S = (H @ P0 @ H.T)[0, 0] + cfg.baro_noise ** 2
+    S = (H @ P0 @ H.T)[0, 0] + cfg.baro_std ** 2
     K = (P0 @ H.T)[:, 0] / S
     dx = K * (altitude - 0.37 - p0[2])
     P_post = (np.eye(9) - np.outer(K, H[0])) @ P0
@@ -546,7 +546,7 @@ def test_baro_update_matches_linear_kalman(path):
     np.testing.assert_allclose(est.P, P_post, atol=1e-14)
     # Joseph form agrees for the optimal gain (symmetric, SPD result)
     IKH = np.eye(9) - np.outer(K, H[0])
-    joseph = IKH @ P0 @ IKH.T + np.outer(K, K) * cfg.baro_noise ** 2
+    joseph = IKH @ P0 @ IKH.T + np.outer(K, K) * cfg.baro_std ** 2
     np.testing.assert_allclose(est.P, joseph, atol=1e-13)
 
 
@@ -560,18 +560,18 @@ def test_static_vehicle_converges_and_is_consistent(path):
     After 2000 steps the position is within 3 cm and the mean position NEES of the last 1000
     steps lies within [0.3, 3] × 3."""
     rng = np.random.default_rng(1)
-    cfg = EstimatorConfig(accel_noise=0.3, gyro_noise=0.02)
+    cfg = EstimatorConfig(accel_std=0.3, gyro_std=0.02)
     p_true = np.array([1.0, 0.5, 1.4])
     est = OnlineEstimator(path, ANCHORS, cfg,
                           position=p_true + rng.normal(0.0, cfg.initial_position_std, 3))
-    sa = cfg.accel_noise / np.sqrt(cfg.imu_samples_per_step)
-    sg = cfg.gyro_noise / np.sqrt(cfg.imu_samples_per_step)
+    sa = cfg.accel_std / np.sqrt(cfg.imu_samples_per_step)
+    sg = cfg.gyro_std / np.sqrt(cfg.imu_samples_per_step)
     dt, steps = 0.005, 2000
     nees = np.empty(steps)
     for k in range(steps):
         est.predict(np.array([0.0, 0.0, 9.81]) + rng.normal(0.0, sa, 3), rng.normal(0.0, sg, 3), dt)
         a = k % len(ANCHORS)
-        est.update_range(a, np.linalg.norm(ANCHORS[a] - p_true) + rng.normal(0.0, cfg.uwb_noise))
+        est.update_range(a, np.linalg.norm(ANCHORS[a] - p_true) + rng.normal(0.0, cfg.uwb_std))
         e = est.p - p_true
         nees[k] = e @ np.linalg.solve(est.P[:3, :3], e)
     assert np.linalg.norm(est.p - p_true) < 0.03

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from onboard.estimator import CONFIG_TUNING_KEYS
+from protocol.tuning import VEHICLE_TUNING_KEYS
 from onboard.sources import read_recorded_flight
 from protocol.rotation import so3_exp
 from sim.scenario import load_scenario
@@ -121,7 +121,7 @@ def csv_flight(tmp_path_factory):
 def _noise_settings(sc) -> list:
     """--set KEY=VALUE options for the noise model the simulated flight's estimator had."""
     c = estimator_config_for(sc)
-    return [x for key, name in CONFIG_TUNING_KEYS.items() for x in ("--set", f"{key}={getattr(c, name)}")]
+    return [x for key in VEHICLE_TUNING_KEYS for x in ("--set", f"{key}={getattr(c, key)}")]
 
 
 def _split(sc, d, cut: str) -> list:

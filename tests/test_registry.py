@@ -107,7 +107,7 @@ def test_parse_tuning_defaults_and_types():
     (RibeTuning, {"uwb_std": True}, "uwb_std must be a number"),
     (RibeTuning, {"uwb_std": "0.05"}, "uwb_std must be a number"),
     (RibeTuning, {"uwb_std": None}, "uwb_std must be a number"),
-    (RibeTuning, {"uwb_std": float("nan")}, "uwb_std must be finite"),
+    (RibeTuning, {"uwb_std": float("nan")}, "uwb_std must be a finite number"),
     (RibeTuning, {"uwb_std": 0.0}, "uwb_std must be >= 0.0001 m"),
     (RibeTuning, {"forgetting": 1.5}, "forgetting must be <= 1"),
     (RibeTuning, {"forgetting": 0.0}, "forgetting must be > 0"),

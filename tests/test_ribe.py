@@ -1,5 +1,6 @@
 """RIBE end to end: replay of real-like logs, the link, bad laps."""
 import threading
+from dataclasses import asdict, fields
 
 import numpy as np
 import pytest
@@ -205,16 +206,15 @@ def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
     """Each addition of ribe has an "off" value that is the thesis's method: ribe with all of them
     off gives ribe-thesis's θ, bit for bit (the departure and conditioning checks, which can only
     keep a lap, set out of reach)."""
-    from protocol.tuning import RibeThesisTuning, RibeTuning, tuning_keys
+    from protocol.tuning import ClassifierTuning, RibeThesisTuning, RibeTuning, off_values
 
     sc, logs = laps
-    off = {"refine_threshold": 0, "vote_window": 0, "reclassify_first_lap": 0, "offset_prior_std": 0,
-           "huber_scale": 0, "classifier_offsets": 0, "motion_compensation": 0, "attitude_prior_std": 0,
-           "holdout_share": 0, "max_map_departure": 1000, "max_translation_std": 1000, "min_offset_ranges": 0,
-           "offset_deviation_std": 0, "baro_offset_prior_std": 0}
-    # every key ribe has beyond ribe-thesis is one of them (a new addition must get its "off" here)
-    assert set(tuning_keys(RibeTuning)) - set(tuning_keys(RibeThesisTuning)) | {"attitude_prior_std", "holdout_share"} \
-        == set(off) | {"vote_threshold"}
+    off = off_values(RibeTuning)
+    # every key ribe has beyond ribe-thesis's (a new addition must declare its "off") is among them,
+    # and ribe-thesis's tuning is ribe's with each at its off value
+    assert set(f.name for f in fields(RibeTuning)) - set(f.name for f in fields(ClassifierTuning)) \
+        == set(off) - {"attitude_prior_std", "holdout_share"} | {"vote_threshold"}
+    assert asdict(RibeThesisTuning()) == asdict(RibeTuning(**off))
     hello = hello_body(sc, "ribe")
     hello["tuning"].update(off)
     ribe, thesis = Session("a", hello), Session("b", hello_body(sc, "ribe-thesis"))

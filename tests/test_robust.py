@@ -120,7 +120,7 @@ def test_update_equals_irls_over_brute_force_ukf(path, seed, offset):
     a = int(rng.integers(0, 7))
     p0, P0 = rob.p.copy(), rob.P.copy()
     z = float(np.linalg.norm(ANCHORS[a] - p0)) + offset
-    dx, P_post, w = irls_reference(p0, P0, ANCHORS[a], z, rob.config.uwb_noise, rob.scale, rob.iterations)
+    dx, P_post, w = irls_reference(p0, P0, ANCHORS[a], z, rob.config.uwb_std, rob.scale, rob.iterations)
     rob.update_range(a, z)
     np.testing.assert_allclose(rob.p, p0 + dx[:3], rtol=0, atol=1e-12)
     np.testing.assert_allclose(rob.P, P_post, rtol=0, atol=1e-14)
@@ -161,8 +161,8 @@ def test_gross_outlier_barely_moves_the_state(path):
         rob, plain = pair(path, rng)
         a = (2 * seed + 1) % 7
         p0 = rob.p.copy()
-        s = innovation_std(p0, rob.P, ANCHORS[a], rob.config.uwb_noise)
-        assert s > 1.2 * rob.config.uwb_noise  # the state's share is not negligible here
+        s = innovation_std(p0, rob.P, ANCHORS[a], rob.config.uwb_std)
+        assert s > 1.2 * rob.config.uwb_std  # the state's share is not negligible here
         z = float(np.linalg.norm(ANCHORS[a] - p0)) + 20.0 * s
         innov = rob.update_range(a, z)
         plain.update_range(a, z)
@@ -187,7 +187,7 @@ def test_residual_large_against_sigma_uwb_but_small_against_innovation_std(path)
         plain = OnlineEstimator(path, ANCHORS, position=p)
         rob.P, plain.P = P.copy(), P.copy()
         a = seed % 7
-        sigma = rob.config.uwb_noise
+        sigma = rob.config.uwb_std
         s = innovation_std(p, P, ANCHORS[a], sigma)
         z = float(np.linalg.norm(ANCHORS[a] - p)) + 4.0 * sigma
         assert 4.0 * sigma < s  # the premise: < 1 innovation std
@@ -324,7 +324,7 @@ def _lost_by_2_m(path, direction_deg, predict, **kw):
     before its first recovery (all of them if none)."""
     p_true = path.position(2.0)[0]
     d = 2.0 * np.array([math.cos(math.radians(direction_deg)), math.sin(math.radians(direction_deg)), 0.0])
-    cfg = EstimatorConfig(accel_noise=0.5, gyro_noise=0.01)
+    cfg = EstimatorConfig(accel_std=0.5, gyro_std=0.01)
     est = RobustEstimator(path, ANCHORS, cfg, position=p_true + d, **kw)
     est.P = np.diag([0.03 ** 2] * 3 + [0.05 ** 2] * 3 + [0.02 ** 2] * 3)
     rng = np.random.default_rng(0)

@@ -289,7 +289,7 @@ def test_the_servers_barometer_offset_is_applied_only_when_better_supported():
 
     sc = load_scenario("A-real")
     path = ReferencePath(sc.waypoints)
-    config = dataclasses.replace(estimator_config_for(sc), baro_noise=0.2, baro_drift=0.02)
+    config = dataclasses.replace(estimator_config_for(sc), baro_std=0.2, baro_drift=0.02)
     est = make_estimator("base", path, sc.anchor_positions, config, path.position(0.0)[0])
     runner = VehicleRunner(path, est, baro_zero_samples=4)
     assert runner.own_baro_offset_std() == np.inf

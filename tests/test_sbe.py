@@ -263,7 +263,7 @@ def test_barometer_update_on_augmented_state(path):
     est.update_baro(alt)
     H = np.zeros(est.n_states)
     H[2] = 1.0
-    S = H @ P0 @ H + est.config.baro_noise ** 2
+    S = H @ P0 @ H + est.config.baro_std ** 2
     K = P0 @ H / S
     dx = K * (alt - 0.2 - p0[2])
     np.testing.assert_allclose(est.p, p0 + dx[:3], atol=1e-14)
@@ -299,7 +299,7 @@ def test_hover_learns_constant_bias_of_one_anchor(path, mode):
     p_true = path.position(2.0)[0]
     bias = np.zeros(6)
     bias[2] = 0.3
-    cfg = EstimatorConfig(accel_noise=1e-3, gyro_noise=1e-4, initial_position_std=0.01,
+    cfg = EstimatorConfig(accel_std=1e-3, gyro_std=1e-4, initial_position_std=0.01,
                           initial_velocity_std=1e-3, initial_attitude_std=0.01)
     est = SequentialBiasEstimator(path, anchors, cfg, position=p_true, n_basis=1, initial_bias_std=0.5,
                                   bias_process_std=0.0, sigma_points=mode)

@@ -277,9 +277,9 @@ MALFORMED = {
     "obstacle name not string": (_replace('name = "box"', "name = 7"), "obstacles[0].name must be a string"),
     "overflowing float": (_replace("drag = 0.1", "drag = 1e400"), "vehicle.drag must be a finite number"),
     # values of the right type that would break the flight
-    "zero uwb noise": (_replace("uwb_noise = 0.05", "uwb_noise = 0"), "sensors.uwb_noise must be at least 0.0001 m"),
+    "zero uwb noise": (_replace("uwb_noise = 0.05", "uwb_noise = 0"), "sensors.uwb_noise is the noise the vehicle's estimator assumes (uwb_std), which must be >= 0.0001 m"),
     "zero baro noise": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nbaro_noise = 0"),
-                        "sensors.baro_noise must be at least"),
+                        "sensors.baro_noise is the noise the vehicle's estimator assumes (baro_std), which must be >= 0.0001 m"),
     "anchor far away": (_replace("position = [3, 3, 2]", "position = [3, 1e300, 2]"),
                         "anchors[2].position = [3, 1e+300, 2] is outside the arena"),
     "waypoint 10 km out": (_replace("[[0, 0, 1],", "[[10000, 0, 1],"), "path.waypoints[0] = [10000, 0, 1] is outside"),
@@ -287,7 +287,7 @@ MALFORMED = {
     "imu not a multiple": (_replace("imu_rate = 1000.0", "imu_rate = 300.0"), "whole multiple"),
     "huge imu rate": (_replace("imu_rate = 1000.0", "imu_rate = 1e7"), "sensors.imu_rate must be a whole multiple"),
     "uwb above the control rate": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nuwb_rate = 400.0"),
-                                   "sensors.uwb_rate must be at most 200 Hz"),
+                                   "sensors.uwb_rate must be <= 200 Hz"),
     "crawling speed": (_replace("[path]\n", "[path]\nreference_speed = 1e-6\n"), "would take 4e+06 s"),
     "waypoints 1 mm apart": (_replace("[[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]]",
                                       "[[0, 0, 1], [0.001, 0, 1], [0.001, 0.001, 1], [0, 0.001, 1]]"),
@@ -404,7 +404,7 @@ def test_every_realistic_key_is_documented_in_the_sim_readme():
     for table, keys in scenario_module.REALISTIC_KEYS.items():
         assert f"`[{table}]`" in readme
         for k in keys:
-            assert f"| `{k.name}` | {k.unit} |" in readme, k.name
+            assert f"| `{k.name}` | {k.metadata['unit']} |" in readme, k.name
     for key in ("random_per_m", "random_skew", "random_tail", "zero_barometer", "after_lap", "move_by"):
         assert f"| `{key}` |" in readme, key
 

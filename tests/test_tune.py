@@ -132,13 +132,13 @@ class _ReferenceUkf(OnlineEstimator):
         L = np.linalg.cholesky(n * self.P)
         pts = np.concatenate([self.p + L[:3].T, self.p - L[:3].T])  # the 2n sigma points' positions
         y = np.linalg.norm(self.anchors[anchor] - pts, axis=1)
-        s = np.mean((y - y.mean()) ** 2) + self.config.uwb_noise ** 2
+        s = np.mean((y - y.mean()) ** 2) + self.config.uwb_std ** 2
         self.ll += -0.5 * (math.log(2 * math.pi * s) + (z - y.mean()) ** 2 / s)
         self.n += 1
         return super().update_range(anchor, z)
 
     def update_baro(self, altitude):
-        s = self.P[2, 2] + self.config.baro_noise ** 2
+        s = self.P[2, 2] + self.config.baro_std ** 2
         nu = altitude - self.baro_offset - self.p[2]
         self.ll += -0.5 * (math.log(2 * math.pi * s) + nu * nu / s)
         self.n += 1
@@ -215,8 +215,8 @@ def test_profiles_hold_the_documented_values():
     thesis = tuning_overrides(PROFILES / "thesis.toml", ())
     d, c = MapTuning(), EstimatorConfig()
     assert thesis == {"accel_std": d.accel_std, "gyro_std": d.gyro_std, "uwb_std": d.uwb_std, "baro_std": d.baro_std}
-    assert thesis == {"accel_std": c.accel_noise, "gyro_std": c.gyro_noise, "uwb_std": c.uwb_noise,
-                      "baro_std": c.baro_noise}
+    assert thesis == {"accel_std": c.accel_std, "gyro_std": c.gyro_std, "uwb_std": c.uwb_std,
+                      "baro_std": c.baro_std}
     small = tuning_overrides(PROFILES / "small-quadcopter.toml", ())
     assert (small["accel_std"], small["gyro_std"]) == (0.5, 0.05)  # a real Crazyflie-class flight's calibration
     readme = (PROFILES / "README.md").read_text(encoding="utf-8")

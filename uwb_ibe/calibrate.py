@@ -29,7 +29,7 @@ def constant_truth(logs, scenario, with_variance: bool = True) -> BiasProfiles:
     repeated (a constant function)."""
     sample = range_error_sample(logs, scenario.anchor_positions)
     A = scenario.n_anchors
-    own = estimator_config_for(scenario).uwb_noise ** 2
+    own = estimator_config_for(scenario).uwb_std ** 2
     mean = np.array([sample.error[sample.anchor == a].mean() for a in range(A)])
     var = np.array([max(sample.error[sample.anchor == a].var() - own, 0.0) for a in range(A)])
     param = PiecewiseLinear(4, ReferencePath(scenario.waypoints).length)

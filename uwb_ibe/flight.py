@@ -16,14 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig
+from onboard.estimator import EstimatorConfig
 from onboard.estimators import make_estimator
 from onboard.runner import FlightDiverged, VehicleRunner
 from onboard.sbe import SBE_FRAMEWORKS
 from protocol.frameworks import get_framework
 from protocol.logfiles import LapLogWriter
 from protocol.path import ReferencePath
-from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_FILTER_KEYS, keys_taken
+from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, SENSOR_NOISE_KEYS, VEHICLE_FILTER_KEYS, keys_taken
 from sim.bias_field import true_profiles
 from sim.evaluation import lap_metrics
 from sim.sensor_errors import los_noise_std
@@ -67,9 +67,9 @@ def estimator_config_for(scenario, gyro_bias: bool = True) -> EstimatorConfig:
     turn-on bias std and walk become the estimator's gyro-bias state (none where the scenario has
     no bias, as A and B); gyro_bias=False: the thesis's nine-state filter whatever the scenario."""
     s = scenario.sensors
-    return EstimatorConfig(accel_noise=s.accel_noise, gyro_noise=s.gyro_noise,
+    return EstimatorConfig(accel_std=s.accel_noise, gyro_std=s.gyro_noise,
                            imu_samples_per_step=int(round(s.imu_rate / CONTROL_RATE)),
-                           baro_noise=s.baro_noise, uwb_noise=los_noise_std(s), baro_drift=s.baro_drift,
+                           baro_std=s.baro_noise, uwb_std=los_noise_std(s), baro_drift=s.baro_drift,
                            gyro_bias_std=s.imu.gyro_bias_std if gyro_bias else 0.0,
                            gyro_bias_walk=s.imu.gyro_bias_walk if gyro_bias else 0.0)
 
@@ -83,9 +83,9 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     lap_time = path_length / scenario.reference_speed
     s = scenario.sensors
     ranges_per_s = s.uwb_rate * (1.0 - s.uwb.drop_probability) / scenario.n_anchors
+    config = estimator_config_for(scenario, gyro_bias=False)
     vehicle = {"n_prior_samples": max(1, int(round(lap_time * ranges_per_s))),
-               "accel_std": s.accel_noise, "gyro_std": s.gyro_noise, "uwb_std": los_noise_std(s),
-               "baro_std": s.baro_noise}
+               **{k: getattr(config, k) for k in SENSOR_NOISE_KEYS}}
     # what the vehicle's profile says of the hardware (protocol.tuning.HARDWARE_KEYS)
     if scenario.vehicle.anchor_offset_deviation > 0:
         vehicle["offset_deviation_std"] = scenario.vehicle.anchor_offset_deviation
@@ -153,7 +153,7 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         # the recording's hello also keeps the vehicle's keys that no server takes (its
         # gyro-bias state), so that a replay flies the filter that flew
         body = hello_body(scenario, framework)
-        body["tuning"].update({k: getattr(estimator.config, CONFIG_TUNING_KEYS[k]) for k in VEHICLE_FILTER_KEYS})
+        body["tuning"].update({k: getattr(estimator.config, k) for k in VEHICLE_FILTER_KEYS})
         writer.hello(body)
     if initial_bias is None and entry.ground_truth == "bias":
         initial_bias = true_profiles(scenario, path, ORACLE_N_BASIS, offsets=world.range_offsets)

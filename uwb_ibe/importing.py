@@ -29,14 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig
+from onboard.estimator import EstimatorConfig
 from onboard.estimators import make_estimator
 from onboard.runner import VehicleRunner
 from onboard.sources import RecordedSource
 from protocol.logfiles import LapLogWriter
 from protocol.path import ReferencePath
 from protocol.rotation import matrix_from_quat
-from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD
+from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_TUNING_KEYS
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 
 __all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "multilaterate", "attitude_from_accel",
@@ -384,7 +384,7 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     {laps, waypoints, boundaries, initial_position}. Laps by ``gate`` (3,) m (passes within
     ``gate_radius`` m) or ``lap_times`` (K,) s (boundaries). ``config``: the vehicle's noise model
     (EstimatorConfig; default the thesis's), used for the onboard estimate and written into the
-    hello's tuning (``onboard.estimator.CONFIG_TUNING_KEYS``) for the commands that read it.
+    hello's tuning (``protocol.tuning.VEHICLE_TUNING_KEYS``) for the commands that read it.
     ``start_position`` (3,) m: where the vehicle stood when the estimate starts (a take-off pad),
     instead of the multilateration of the first ranges — which the ranges' own offsets bias, and
     with it the barometer's zero (the first readings minus the start height). ``hardware``: keys of
@@ -470,7 +470,7 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
                   "tuning": {"n_prior_samples": max(1, int(np.median(per_anchor))),
                              **({"baro_offset_prior_std": ABSOLUTE_HEIGHT_OFFSET_STD} if rec.height_absolute else {}),
                              **hardware,
-                             **{key: getattr(config, name) for key, name in CONFIG_TUNING_KEYS.items()}}})
+                             **{key: getattr(config, key) for key in VEHICLE_TUNING_KEYS}}})
     truth_t, truth_p, truth_v, truth_q = [], [], [], []
     velocity = np.gradient(rec.truth[1], rec.truth[0], axis=0) if rec.truth is not None else None
     in_laps = (rec.range_time > bounds[0]) & (rec.range_time <= bounds[-1])

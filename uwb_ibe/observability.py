@@ -41,7 +41,7 @@ from offboard.spline_map import (MapProblem, UniformCubicBSpline, average_imu, b
 from protocol.bias import make_parametrization
 from protocol.frameworks import get_framework
 from protocol.path import ReferencePath
-from protocol.tuning import parse_tuning
+from protocol.tuning import IbeTuning, parse_tuning
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +109,7 @@ def lap_model(scenario, framework: str = "ibe", seed: int = 0, lap: int = 2, anc
         ranges = np.linalg.norm(anchor_positions[log["range_anchor"]] - p_range, axis=1)
         los = np.ones(ranges.size, bool)
     true_error = ranges - np.linalg.norm(anchor_positions[log["range_anchor"]] - p_range, axis=1)
-    bias_points = int(getattr(tuning, "bias_control_points", 0))
+    bias_points = int(tuning.bias_control_points) if isinstance(tuning, IbeTuning) else 0
     path = ReferencePath(scenario.waypoints)
     regressors = None
     if framework.startswith("sbe"):

@@ -10,7 +10,7 @@ logs (``true_position``, ``true_velocity``: a simulated flight, or motion captur
 logs) or in an import's side file ``groundtruth.npz``, every lap gets the MAE and the median of its position error and the MAE of its velocity.
 
 The estimator starts from the recording's first onboard estimate and its barometer offset, with
-the noise model of the recording's hello (its tuning: ``onboard.estimator.CONFIG_TUNING_KEYS``,
+the noise model of the recording's hello (its tuning: ``protocol.tuning.VEHICLE_TUNING_KEYS``,
 the four noise keys and the gyro-bias state's) — nothing from the truth.
 """
 from __future__ import annotations
@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig, config_with_tuning
+from onboard.estimator import EstimatorConfig, config_with_tuning
 from onboard.estimators import make_estimator
 from onboard.runner import VehicleRunner
 from onboard.sources import RecordedSource, read_recorded_flight
 from protocol.frameworks import get_framework
 from protocol.path import ReferencePath
-from protocol.tuning import keys_taken
+from protocol.tuning import VEHICLE_TUNING_KEYS, keys_taken
 
 GROUNDTRUTH_FILE = "groundtruth.npz"   # the side file of an import (uwb_ibe.importing)
 
@@ -114,28 +114,25 @@ def replay_hello(hello: dict, framework: str) -> dict:
 
 
 #: the tuning keys that describe the vehicle itself (its estimator's noise model), taken by every framework
-VEHICLE_KEYS = (*CONFIG_TUNING_KEYS, "n_prior_samples")
+VEHICLE_KEYS = (*VEHICLE_TUNING_KEYS, "n_prior_samples")
 
 
 def check_tuning(framework: str, overrides: dict) -> dict:
     """``overrides`` validated for replaying with ``framework``: the vehicle's keys (VEHICLE_KEYS),
     the hardware's (protocol.tuning.HARDWARE_KEYS: every framework accepts them) and the
-    framework's own (protocol.tuning); TuningError (one line, naming the key) otherwise."""
-    from protocol.tuning import HARDWARE_KEYS, MapTuning, RibeTuning, TuningError, parse_tuning, tuning_keys
+    framework's own (protocol.tuning), each against its one declaration; TuningError (one line,
+    naming the key) otherwise."""
+    from protocol.tuning import HARDWARE_KEYS, RibeTuning, TuningError, parse_tuning, tuning_keys
 
     cls = get_framework(framework).tuning
     allowed = set(VEHICLE_KEYS) | set(HARDWARE_KEYS) | (set(tuning_keys(cls)) if cls is not None else set())
     unknown = sorted(set(overrides) - allowed)
     if unknown:
         raise TuningError(f"tuning.{unknown[0]} is not a key of {framework} (allowed: {', '.join(sorted(allowed))})")
-    parse_tuning(MapTuning, {k: v for k, v in overrides.items() if k in tuning_keys(MapTuning)})
-    parse_tuning(RibeTuning, {k: v for k, v in overrides.items() if k in HARDWARE_KEYS})
+    config_with_tuning(EstimatorConfig(), overrides)
+    parse_tuning(RibeTuning, {k: v for k, v in overrides.items() if k in (*HARDWARE_KEYS, "n_prior_samples")})
     if cls is not None:
-        parse_tuning(cls, {k: v for k, v in overrides.items() if k in tuning_keys(cls)})
-    try:
-        config_with_tuning(EstimatorConfig(), overrides)
-    except ValueError as exc:
-        raise TuningError(str(exc)) from None
+        parse_tuning(cls, keys_taken(cls, overrides))
     return dict(overrides)
 
 

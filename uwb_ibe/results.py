@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.tuning import RIBE_ADDITIONS as TUNING_ADDITIONS, addition_off
+
 __all__ = ["Experiment", "experiments", "run_experiments", "write_results"]
 
 
@@ -99,36 +101,12 @@ FREE_OFFSETS_TUNING = (("offset_deviation_std", 0.0), ("baro_offset_prior_std", 
 REALISTIC_SETUPS = ("A-real", "B-real")
 REALISTIC_FRAMEWORKS = ("base", "robust", "mc", "ribe-thesis", "ribe", "ibe", "oracle")
 
-#: the additions of ``ribe`` to chapter 6 (protocol.tuning.RibeTuning), each as the tuning that
-#: turns it off (the thesis's method), and the setups on which each is measured
-RIBE_ADDITIONS = (
-    ("vote", (("vote_window", 0),)),
-    ("refinement", (("refine_threshold", 0),)),
-    ("reclassification", (("reclassify_first_lap", 0),)),
-    ("classifier offsets", (("classifier_offsets", 0),)),
-    ("motion compensation", (("motion_compensation", 0),)),
-    ("offset prior", (("offset_prior_std", 0),)),
-    ("identified offsets", (("min_offset_ranges", 0),)),
-    ("Huber loss", (("huber_scale", 0),)),
-    ("attitude prior", (("attitude_prior_std", 0),)),
-    ("held-out check", (("holdout_share", 0),)),
-    ("MAP checks", (("max_map_departure", 1000), ("max_translation_std", 1000))),
-)
+#: the additions of ``ribe`` to chapter 6, each as the tuning that turns it off (the thesis's
+#: method), from their declarations (protocol.tuning.RIBE_ADDITIONS, each key's ``off``)
+RIBE_ADDITIONS = tuple((a.label, addition_off(a)) for a in TUNING_ADDITIONS)
 #: one line per addition: what it does (the page's table)
-RIBE_ADDITION_TEXT = {
-    "vote": "temporal vote: a range stays reliable only if its anchor was excluded in < 30 % of the 9 nearest "
-            "subsequences",
-    "refinement": "reliable ranges the MAP contradicts by > 3 σ_uwb dropped, the MAP solved again",
-    "reclassification": "first lap: classified again with its MAP's offsets and barometer offset, solved again",
-    "classifier offsets": "the classifier tests the ranges less the antenna offsets learned so far",
-    "motion compensation": "the classifier's position moves with the onboard velocity within a subsequence",
-    "offset prior": "the MAP's antenna offsets held (std 2 cm) near the learned ones, started from them",
-    "identified offsets": "an anchor's offset learned only from a lap with ≥ 10 of its ranges reliable",
-    "Huber loss": "the MAP's reliable ranges under a Huber loss (2 σ_uwb) after a least-squares start",
-    "attitude prior": "the MAP's attitude held (0.01 rad) near the onboard estimate",
-    "held-out check": "a θ that predicts 20 % held-out ranges worse than the current one is not pushed",
-    "MAP checks": "a lap whose MAP departs > 1 m from the onboard estimate or leaves a shift > 0.1 m std is kept",
-}
+RIBE_ADDITION_TEXT = {a.label: a.text for a in TUNING_ADDITIONS}
+#: the setups on which each addition is measured
 ABLATION_SETUPS = ("A", "A-real")
 
 

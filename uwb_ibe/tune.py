@@ -164,11 +164,11 @@ def innovation_likelihood(steps: RecordedSteps, settings: dict, laps: int | None
 
 def _recording_settings(hello: dict) -> dict:
     """The recording's noise model: its hello tuning, the estimator's defaults where absent."""
-    from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig
+    from onboard.estimator import EstimatorConfig
 
     d = EstimatorConfig()
     tuning = hello.get("tuning") or {}
-    return {k: float(tuning.get(k, getattr(d, CONFIG_TUNING_KEYS[k]))) for k in TUNED_KEYS}
+    return {k: float(tuning.get(k, getattr(d, k))) for k in TUNED_KEYS}
 
 
 @dataclass

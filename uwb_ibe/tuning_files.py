@@ -58,19 +58,20 @@ def tuning_overrides(tuning_file, settings) -> dict:
 def import_tuning(overrides: dict) -> tuple:
     """(EstimatorConfig, hardware) of an import's tuning keys ``overrides``.
 
-    The estimator's keys (``onboard.estimator.CONFIG_TUNING_KEYS``) go over the default
-    ``EstimatorConfig``; the hardware's (``protocol.tuning.HARDWARE_KEYS``) are returned as a
-    dict, checked as ``RibeTuning`` takes them. ValueError (a ``TuningError`` among them) for a
-    key that is neither, naming the allowed ones, or a value out of its bounds.
+    The estimator's keys (``protocol.tuning.VEHICLE_TUNING_KEYS``) go over the default
+    ``EstimatorConfig``; the hardware's (``offset_deviation_std``) are returned as a dict, checked
+    as ``RibeTuning`` takes them. Each value is checked against its one declaration, as a server's
+    hello is. ValueError (a ``TuningError`` among them) for a key that is neither, naming the
+    allowed ones, or a value out of its bounds.
     """
-    from onboard.estimator import CONFIG_TUNING_KEYS, EstimatorConfig, config_with_tuning
-    from protocol.tuning import HARDWARE_KEYS, RibeTuning, parse_tuning
+    from onboard.estimator import EstimatorConfig, config_with_tuning
+    from protocol.tuning import HARDWARE_KEYS, VEHICLE_TUNING_KEYS, RibeTuning, parse_tuning
 
-    allowed = (*CONFIG_TUNING_KEYS, "offset_deviation_std")
+    allowed = (*VEHICLE_TUNING_KEYS, "offset_deviation_std")
     for key in overrides:
         if key not in allowed:
             raise ValueError(f"unknown key {key!r} (allowed: {', '.join(allowed)})")
     hardware = {k: v for k, v in overrides.items() if k in HARDWARE_KEYS}
-    config = config_with_tuning(EstimatorConfig(), {k: v for k, v in overrides.items() if k not in HARDWARE_KEYS})
+    config = config_with_tuning(EstimatorConfig(), overrides)
     parse_tuning(RibeTuning, hardware)
     return config, hardware
