@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
-from protocol.spec import SettingError, bounds_text, check, setting
+from protocol.spec import SettingError, bounds_text, check, check_value, setting
 
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
            "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "SENSOR_NOISE_KEYS", "VEHICLE_TUNING_KEYS",
@@ -262,9 +262,24 @@ HARDWARE_KEYS = ("offset_deviation_std", "baro_offset_prior_std")
 ABSOLUTE_HEIGHT_OFFSET_STD = 0.02
 
 
+@dataclass(frozen=True)
+class _VehicleFilter:
+    """The vehicle's own filter keys (VEHICLE_FILTER_KEYS), for checking them where they are ignored."""
+
+    gyro_bias_std: float = vehicle_setting("gyro_bias_std")
+    gyro_bias_walk: float = vehicle_setting("gyro_bias_walk")
+
+
+def _ignored_keys() -> dict:
+    """{key: declaration} of the keys every framework accepts, taking them or not."""
+    return {f.name: f for f in (*fields(_VehicleFilter), *fields(RibeTuning)) if f.name in (*VEHICLE_FILTER_KEYS,
+                                                                                            *HARDWARE_KEYS)}
+
+
 def parse_tuning(cls, mapping: dict | None):
     """A ``cls`` instance from a ``hello.tuning`` map (absent keys take their defaults; the
-    vehicle's VEHICLE_FILTER_KEYS, and the HARDWARE_KEYS ``cls`` does not take, are ignored).
+    vehicle's VEHICLE_FILTER_KEYS, and the HARDWARE_KEYS ``cls`` does not take, are checked
+    against their declarations and ignored).
 
     Raises TuningError naming the key for an unknown key, a value of the wrong type (a boolean or
     a string for a number, a fraction for a whole number), a non-finite value or one out of bounds
@@ -274,8 +289,13 @@ def parse_tuning(cls, mapping: dict | None):
     if not isinstance(mapping, dict):
         raise TuningError(f"tuning must be a map, got {type(mapping).__name__}")
     known = tuning_keys(cls)
-    mapping = {k: v for k, v in mapping.items()
-               if k not in VEHICLE_FILTER_KEYS and not (k in HARDWARE_KEYS and k not in known)}
+    ignored = {k: f for k, f in _ignored_keys().items() if k not in known}
+    try:
+        for k in ignored.keys() & mapping.keys():
+            check_value(ignored[k], mapping[k])
+    except SettingError as exc:
+        raise TuningError(f"tuning.{exc}") from None
+    mapping = {k: v for k, v in mapping.items() if k not in ignored}
     unknown = [str(k) for k in mapping if k not in known]
     if unknown:
         raise TuningError(f"tuning key(s) {', '.join(sorted(unknown))} are not taken by this framework "

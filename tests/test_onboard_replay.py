@@ -106,7 +106,7 @@ def test_tuning_overrides_reach_the_estimator_and_bad_keys_are_refused(recording
     assert abs(nine[4]["mae_p"] - default[4]["mae_p"]) > 1e-4
     for setting, needle in (("knot_spacing=0.3", "tuning.knot_spacing is not a key of base"),
                             ("accel_std=-1", "tuning.accel_std must be >= 0.0001 m/s^2"), ("accel_std=x", "must be a number"),
-                            ("gyro_bias_std=-1", "tuning.gyro_bias_std must be a non-negative number")):
+                            ("gyro_bias_std=-1", "tuning.gyro_bias_std must be >= 0 rad/s")):
         res = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "base", "--set", setting,
                                         "--out", str(tmp_path / "o")])
         assert res.exit_code != 0 and needle in res.output and not (tmp_path / "o").exists(), res.output
