@@ -29,8 +29,7 @@ from protocol.limits import MAX_LAP_DURATION_S as LIMIT_MAX_LAP_DURATION_S
 from protocol.limits import MAX_WAYPOINTS as LIMIT_MAX_WAYPOINTS
 from protocol.spec import SettingError, check_value, settings_of
 from protocol.tuning import SENSOR_NOISE_KEYS, MapTuning
-from sim.settings import (CONTROL_RATE_HZ, MAX_IMU_RATE_HZ, ImuErrorConfig, SensorConfig, UwbErrorConfig,
-                          VehicleConfig, readonly)
+from sim.settings import ImuErrorConfig, SensorConfig, UwbErrorConfig, VehicleConfig, readonly
 
 __all__ = [
     "BIAS_MODES",
