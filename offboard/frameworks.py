@@ -141,6 +141,8 @@ MAP_MAX_ITERATIONS = 30
 STRICT_REFINE_PASSES = 3
 #: σ_uwb: a range of an outlier anchor is kept where the common delay explains it within this
 ANCHOR_OUTLIER_TOLERANCE = 2.0
+#: m, the step of the first lap's search for the common delay (RibeTuning's delay_search)
+DELAY_SEARCH_STEP = 0.05
 
 
 def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
@@ -390,7 +392,16 @@ def ribe_pipeline(session, log) -> RangeErrors:
         return identified_offsets(result.antenna_offset, n, min_offset_ranges, learned,
                                   common=float(tun.offset_deviation_std) > 0), n
 
-    cls, rel = classify(learned, session.baro_offset)
+    start = learned
+    if learned is None and float(tun.offset_deviation_std) > 0 and float(tun.delay_search) > 0:
+        # nothing learned yet and the anchors share a delay: the first classification tests the
+        # ranges less the common delay under which most of them are consistent — tested raw, the
+        # ranges whose NLOS excess cancels the delay look the most consistent, and the first MAP's
+        # offsets (which every later lap starts from) take their delay
+        delays = np.arange(-float(tun.delay_search), float(tun.delay_search) + 1e-9, DELAY_SEARCH_STEP)
+        counts = [int(classify(np.full(A, d), session.baro_offset)[1].sum()) for d in delays]
+        start = np.full(A, float(delays[int(np.argmax(counts))]))
+    cls, rel = classify(start, session.baro_offset)
     t1 = time.perf_counter()
     imu = _lap_imu(session, log)
     result = _solve_lap_map(session, log, rel, imu)

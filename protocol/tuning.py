@@ -33,6 +33,7 @@ from protocol.spec import SettingError, bounds_text, check, check_value, setting
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
            "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "SENSOR_NOISE_KEYS", "VEHICLE_TUNING_KEYS",
            "HARDWARE_KEYS", "ABSOLUTE_HEIGHT_OFFSET_STD", "vehicle_setting", "Addition", "RIBE_ADDITIONS",
+           "HARDWARE_ADDITIONS",
            "addition_off", "off_values", "tuning_keys", "keys_taken", "tuning_table"]
 
 
@@ -71,9 +72,21 @@ HOLDOUT = Addition("held-out check", "a θ that predicts 20 % held-out ranges wo
 MAP_CHECKS = Addition("MAP checks", "a lap whose MAP departs > 1 m from the onboard estimate or leaves a shift "
                       "> 0.1 m std is kept")
 
+SHIFT_GAUGE = Addition("shift gauge", "anchors of one kind: the part of the offsets' deviations that a shift of "
+                      "the lap would make held to 5 mm")
+OUTLIER_ANCHORS = Addition("outlier anchors", "anchors of one kind: an anchor whose offset leaves the common delay "
+                           "by > 3 σ_d loses the ranges that delay does not explain")
+DELAY_SEARCH = Addition("delay search", "anchors of one kind, first lap: classified less the common delay "
+                        "(±0.6 m) under which most ranges are consistent")
+STRICT_REFINEMENT = Addition("strict refinement", "anchors of one kind: the refinement at 1 σ_uwb, in up to 3 "
+                             "passes")
+
 #: the additions of ``ribe`` to chapter 6, in the order the results page lists them
 RIBE_ADDITIONS = (VOTE, REFINEMENT, RECLASSIFICATION, CLASSIFIER_OFFSETS, MOTION_COMPENSATION, OFFSET_PRIOR,
                   IDENTIFIED_OFFSETS, HUBER, ATTITUDE_PRIOR, HOLDOUT, MAP_CHECKS)
+#: the additions that act only where the anchors are of one kind (``offset_deviation_std`` > 0,
+#: a hardware key): the results page measures them where the hardware has that
+HARDWARE_ADDITIONS = (DELAY_SEARCH, SHIFT_GAUGE, OUTLIER_ANCHORS, STRICT_REFINEMENT)
 
 #: the vehicle's own settings a hello's tuning carries: its sensor noise (the offboard MAP's and
 #: classifier's too) and its gyro-bias state (onboard only), each declared once
@@ -193,14 +206,21 @@ class RibeTuning(ClassifierTuning):
     offset_shift_std: float = _key(0.005, "m", "with offset_deviation_std: σ_s, the part of the offsets' deviations "
                                    "that a shift δ of the lap would make (u_a·δ, u_a each anchor's direction to the "
                                    "lap), held to this: the ranges of a small loop cannot tell that part from a "
-                                   "shift (0: off)", low=0.0, high=10.0, off=0.0)
+                                   "shift (0: off)", low=0.0, high=10.0, off=0.0,
+                                   addition=SHIFT_GAUGE)
     offset_outlier_threshold: float = _key(3.0, "σ_d", "with offset_deviation_std: an anchor whose MAP offset lies "
                                            "further than this from the median anchor's is seen through an obstacle; "
                                            "its reliable ranges off the common offset by more than 2 σ_uwb are "
-                                           "dropped and the MAP solved again (0: off)", low=0.0, high=1000.0, off=0.0)
+                                           "dropped and the MAP solved again (0: off)", low=0.0, high=1000.0,
+                                           off=0.0, addition=OUTLIER_ANCHORS)
     strict_refine_threshold: float = _key(1.0, "σ_uwb", "with offset_deviation_std: the refinement drops the "
                                           "classifier's reliable ranges the MAP contradicts by more than this instead "
-                                          "of refine_threshold, in up to 3 passes (0: off)", low=0.0, high=1000.0, off=0.0)
+                                          "of refine_threshold, in up to 3 passes (0: off)", low=0.0, high=1000.0,
+                                          off=0.0, addition=STRICT_REFINEMENT)
+    delay_search: float = _key(0.6, "m", "with offset_deviation_std, on the session's first lap: the classifier "
+                               "tests the ranges less the common delay within ±this (5 cm steps) under which most "
+                               "are consistent (0: the raw ranges)", low=0.0, high=5.0, off=0.0,
+                               addition=DELAY_SEARCH)
     baro_offset_prior_std: float = _key(0.0, "m", "prior std of the height sensor's offset about 0: an absolute "
                                         "height sensor (a time-of-flight height above the floor) (0: free, as the "
                                         "thesis's barometer)", low=0.0, high=100.0, off=0.0)

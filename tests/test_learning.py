@@ -266,6 +266,30 @@ def test_a_stale_offset_does_not_lock_an_anchor_out_where_offsets_share_a_delay(
     assert shares["held"] < 0.05 < 0.15 < shares["common"], shares
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 2])
+def test_the_first_lap_is_classified_less_the_common_delay(seed):
+    """C-real (anchors of one kind, a common delay of −0.29 m), a session's first lap: tested raw,
+    the ranges whose NLOS excess cancels the delay look the most consistent, and the MAP's offsets
+    take their delay. With the delay search (``delay_search``) the classifier's reliable ranges
+    are more often line of sight and the learned common delay (the offsets' median) is nearer
+    the scenario's."""
+    from uwb_ibe.flight import fly, hello_body
+
+    sc = load_scenario("C-real")
+    truth = float(np.mean(sc.antenna_offsets))
+    (log,) = fly(sc, "base", 1, seed, keep_logs=True).logs
+    found = {}
+    for search in (0.0, 0.6):
+        hello = hello_body(sc, "ribe")
+        hello["tuning"]["delay_search"] = search
+        session = Session("v", hello)
+        update = session.process({"iteration": 1, "baro_offset": float(log.get("baro_offset", 0.0)), **log})
+        assert update["status"] == "updated", update.get("reason")
+        found[search] = (abs(float(np.median(session.antenna_offset)) - truth), update["diagnostics"]["reliable_precision"])
+    assert found[0.6][0] < found[0.0][0] and found[0.6][1] > found[0.0][1], found
+
+
 def test_a_first_lap_does_not_lock_an_obstructed_anchor_out_with_its_one_range_offset():
     """B-real seed 2, lap 1: the partition hides anchor 3 all the way. Classified again with the
     first MAP's offsets, one of its 136 ranges stays reliable, and the MAP fits that range's +1 m

@@ -159,10 +159,13 @@ def test_ribe_thesis_is_ribe_with_each_declared_off_value():
 
 
 def test_the_results_ablation_list_is_the_declared_one():
-    from uwb_ibe.results import RIBE_ADDITION_TEXT, RIBE_ADDITIONS as ABLATION, experiments
+    from protocol.tuning import HARDWARE_ADDITIONS
+    from uwb_ibe.results import HARDWARE_ABLATION, RIBE_ADDITION_TEXT, RIBE_ADDITIONS as ABLATION, experiments
 
     assert [name for name, _ in ABLATION] == [a.label for a in RIBE_ADDITIONS]
+    assert [name for name, _ in HARDWARE_ABLATION] == [a.label for a in HARDWARE_ADDITIONS]
     assert dict(ABLATION)["MAP checks"] == (("max_map_departure", 0.0), ("max_translation_std", 0.0))
-    assert set(RIBE_ADDITION_TEXT) == {a.label for a in RIBE_ADDITIONS}
+    assert dict(HARDWARE_ABLATION)["delay search"] == (("delay_search", 0.0),)
+    assert set(RIBE_ADDITION_TEXT) == {a.label for a in RIBE_ADDITIONS + HARDWARE_ADDITIONS}
     runs = {e.label: e for e in experiments()}
     assert runs["ribe without vote A"].tuning == (("vote_window", 0),)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.tuning import RIBE_ADDITIONS as TUNING_ADDITIONS, addition_off
+from protocol.tuning import HARDWARE_ADDITIONS, RIBE_ADDITIONS as TUNING_ADDITIONS, addition_off
 
 __all__ = ["Experiment", "experiments", "run_experiments", "write_results"]
 
@@ -71,8 +71,8 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
         out.append(E(f"{fw} {SMALL_LOOP_SETUP}", SMALL_LOOP_SETUP, fw, n(30)))
     out.append(E(f"{FREE_OFFSETS} {SMALL_LOOP_SETUP}", SMALL_LOOP_SETUP, "ribe", n(30), (), FREE_OFFSETS_TUNING))
     # what each addition of ribe buys: ribe with that one addition off (its thesis value)
-    for s in ABLATION_SETUPS:
-        for name, off in RIBE_ADDITIONS:
+    for s, additions in ABLATIONS.items():
+        for name, off in additions:
             out.append(E(f"ribe without {name} {s}", s, "ribe", n(30), (), off))
     return out
 
@@ -104,10 +104,13 @@ REALISTIC_FRAMEWORKS = ("base", "robust", "mc", "ribe-thesis", "ribe", "ibe", "o
 #: the additions of ``ribe`` to chapter 6, each as the tuning that turns it off (the thesis's
 #: method), from their declarations (protocol.tuning.RIBE_ADDITIONS, each key's ``off``)
 RIBE_ADDITIONS = tuple((a.label, addition_off(a)) for a in TUNING_ADDITIONS)
+#: the additions that act only with anchors of one kind (protocol.tuning.HARDWARE_ADDITIONS), the same way
+HARDWARE_ABLATION = tuple((a.label, addition_off(a)) for a in HARDWARE_ADDITIONS)
 #: one line per addition: what it does (the page's table)
-RIBE_ADDITION_TEXT = {a.label: a.text for a in TUNING_ADDITIONS}
-#: the setups on which each addition is measured
-ABLATION_SETUPS = ("A", "A-real")
+RIBE_ADDITION_TEXT = {a.label: a.text for a in TUNING_ADDITIONS + HARDWARE_ADDITIONS}
+#: the setups on which each addition is measured, and the additions measured on each
+ABLATIONS = {"A": RIBE_ADDITIONS, "A-real": RIBE_ADDITIONS, "C-real": HARDWARE_ABLATION}
+ABLATION_SETUPS = tuple(ABLATIONS)
 
 
 def experiment_key(exp: Experiment) -> dict:
@@ -304,8 +307,8 @@ def _ablation_section(docs: dict) -> list[str]:
     """What each addition of ribe buys: ribe with that one addition off against ribe, over the
     ablation runs' last third of laps (the same laps of the ribe and base runs)."""
     rows = []
-    for s in ABLATION_SETUPS:
-        labels = [f"ribe without {name} {s}" for name, _ in RIBE_ADDITIONS]
+    for s, additions in ABLATIONS.items():
+        labels = [f"ribe without {name} {s}" for name, _ in additions]
         if not all(lab in docs for lab in labels + [f"ribe {s}", f"base {s}"]):
             continue
         if any(lab in docs and not _kept(docs, lab) for lab in labels + [f"ribe {s}", f"base {s}", f"ribe-thesis {s}"]):
@@ -324,7 +327,7 @@ def _ablation_section(docs: dict) -> list[str]:
 
         ribe = m(f"ribe {s}")
         rows.append((s, None, ribe, m(f"base {s}"), lo, n, ""))
-        for name, _ in RIBE_ADDITIONS:
+        for name, _ in additions:
             lab = f"ribe without {name} {s}"
             lost = len(docs[lab]) - len(_kept(docs, lab))
             rows.append((s, name, m(lab), ribe, lost, len(docs[lab]), per_seed(lab)))
@@ -339,7 +342,8 @@ def _ablation_section(docs: dict) -> list[str]:
              "key whose off value is the thesis's method). Each row flies `ribe` with that one addition off: "
              "MAE ξ over the rows' laps, and how much higher it is than with every addition on (positive: the "
              "addition helps), over the seeds and seed by seed. 'all' is `ribe-thesis` (over the same laps of its "
-             "longer runs).", "",
+             "longer runs). The additions that act only with anchors of one kind (`offset_deviation_std`, a "
+             "hardware key) are measured on C-real, whose vehicle profile has it.", "",
              "| setup | without | what it does | MAE ξ (m) | ξ above ribe | per seed (%) | runs that lost the vehicle |",
              "|---|---|---|---|---|---|---|"]
     for s, name, value, ref, a, b, seeds in rows:
