@@ -10,6 +10,9 @@ ribe-const, mc and robust, and the truth's constant θ beside them. Per flight i
   median true range error): the common part's error, the per-anchor rms, and the size of the
   shift of the lap that explains them (``real_flights.offset_shift``);
 * the classifier's precision and recall against labels from the truth (``importing.los_labels``);
+* the learned offsets against the truth's delays (each anchor's median error over the ranges
+  near the flight's common offset: ``truth_offsets``' ``delay``): the common part's error and
+  the per-anchor rms;
 * with the truth alone: the shift of the lap that the line-of-sight ranges prefer under the MAP's
   deviation prior (``real_flights.shift_under_deviation_prior``) and the ranges' time offset against
   the truth (``real_flights.range_time_offset``).
@@ -72,7 +75,7 @@ def print_report(rep: dict) -> None:
         print("  with the truth: the shift of the lap its line-of-sight ranges prefer under the deviation prior "
               + "; ".join(f"σ_d {sd}: {_shift(d)} m" for sd, d in rep["truth_shift"].items())
               + f"; the ranges' time offset against the truth {1000 * rep['truth_time_offset_s']:+.0f} ms")
-    print("  framework     MAE p≥3  vs base  worst3/base  MAP err  common off  dev rms  as shift  precision  recall  MAP shift (x, y, z)   less shift")
+    print("  framework     MAE p≥3  vs base  worst3/base  MAP err  common off  dev rms  as shift  precision  recall  MAP shift (x, y, z)   less shift  delay off  dev rms")
     for fw, row in rep["frameworks"].items():
         if "error" in row:
             print(f"  {fw:12s}  failed: {row['error']}")
@@ -80,7 +83,8 @@ def print_report(rep: dict) -> None:
         print(f"  {fw:12s}  {_f(row.get('mae_p'))}  {_pct(row.get('vs_base')):>7s}  {_f(row.get('worst_window_vs_base'), '.2f'):>10s}"
               f"  {_f(row.get('map_error_median')):>7s}  {_f(row.get('common_offset_error'), '+.3f'):>10s}"
               f"  {_f(row.get('deviation_rms')):>7s}  {_f(row.get('offset_shift')):>8s}  {_f(row.get('precision'), '.2f'):>9s}"
-              f"  {_f(row.get('recall'), '.2f'):>6s}  {_shift(row.get('map_shift')):>19s}  {_f(row.get('map_error_unshifted')):>10s}")
+              f"  {_f(row.get('recall'), '.2f'):>6s}  {_shift(row.get('map_shift')):>19s}  {_f(row.get('map_error_unshifted')):>10s}"
+              f"  {_f(row.get('common_delay_error'), '+.3f'):>9s}  {_f(row.get('delay_deviation_rms')):>7s}")
 
 
 def main(argv=None) -> int:

@@ -212,7 +212,9 @@ def test_ribe_learns_on_every_real_flight(real_flights):
     every 3-lap window after lap 2 better than base's, the MAP's median position error < 0.10 m.
     The learned offsets against the truth's constant offsets (each anchor's median true range
     error, NLOS included) are looser than the acceptance's 3 cm and 5 cm (docs/results.md, "Real
-    flights", says where and why): the common part within 7 cm, the deviations within 12 cm rms.
+    flights", says where and why): the common part within 7 cm, the deviations within 12 cm rms;
+    against the truth's delays (each anchor's median error over the ranges near the common offset,
+    NLOS excess left out) they are within the 3 cm and 5 cm.
     mc, learning from the true errors, stays ahead; ribe without the hardware's offset model is
     worse than base."""
     for name, rep in real_flights.items():
@@ -221,6 +223,8 @@ def test_ribe_learns_on_every_real_flight(real_flights):
         assert ribe["worst_window_vs_base"] < 1.0, (name, ribe["worst_window_vs_base"])
         assert ribe["map_error_median"] < 0.10, (name, ribe["map_error_median"])
         assert abs(ribe["common_offset_error"]) < 0.07 and ribe["deviation_rms"] < 0.12, (name, ribe)
+        # against the truth's delays (NLOS excess left out): within the acceptance's 3 cm and 5 cm
+        assert abs(ribe["common_delay_error"]) < 0.03 and ribe["delay_deviation_rms"] < 0.05, (name, ribe)
         assert mc["vs_base"] >= 0.5 > ribe["vs_base"], (name, mc["vs_base"])
         assert rep["frameworks"]["ribe-free"]["vs_base"] < 0 < ribe["vs_base"], name
 

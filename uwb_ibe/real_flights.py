@@ -171,11 +171,13 @@ def const_reference(directory, tuning: dict, truth: dict) -> dict:
 def truth_offsets(directory) -> dict:
     """From a flight imported with its truth in the lap logs: the truth's constant offset per
     anchor (``importing.los_labels``: the median true range error, m), the mean true range error
-    over all ranges, and per anchor the mean and variance of the true errors (the constant θ a
+    over all ranges, the delay per anchor (``delay``: its median error over the ranges within
+    ``LOS_LABEL_TOLERANCE`` of the flight's median error — the antenna delay, NLOS excess left
+    out), and per anchor the mean and variance of the true errors (the constant θ a
     truth-learned constant bias would give)."""
     from offboard.frameworks import positions_at, range_errors
     from onboard.sources import read_recorded_flight
-    from uwb_ibe.importing import los_labels
+    from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels
 
     hello, laps = read_recorded_flight(directory)
     anchors = np.asarray(hello["anchors"], dtype=np.float64)
@@ -186,9 +188,13 @@ def truth_offsets(directory) -> dict:
     los, c = los_labels(anchors, a, r, p)
     e = range_errors(anchors, a, r, p)
     A = anchors.shape[0]
+    # the delay the hardware has: each anchor's median over the ranges near the flight's common
+    # offset (the median of every error), NLOS excess left out
+    near = np.abs(e - np.median(e)) <= LOS_LABEL_TOLERANCE
+    delay = np.array([np.median(e[near & (a == k)]) if np.any(near & (a == k)) else np.nan for k in range(A)])
     centre = true_p.mean(axis=0)
     d = centre - anchors
-    return {"constant": c, "mean_error": float(e.mean()),
+    return {"constant": c, "mean_error": float(e.mean()), "delay": delay,
             "mean": np.array([e[a == k].mean() for k in range(A)]), "var": np.array([e[a == k].var() for k in range(A)]),
             "los_share": np.array([los[a == k].mean() for k in range(A)]),
             "directions": d / np.linalg.norm(d, axis=1, keepdims=True)}
@@ -332,6 +338,10 @@ def flight_report(name: str, runs: dict, truth: dict) -> dict:
             row["common_offset_error"] = float(learned.mean() - c.mean())
             row["deviation_rms"] = float(np.sqrt(np.mean(((learned - learned.mean()) - (c - c.mean())) ** 2)))
             row["offset_rms"] = float(np.sqrt(np.mean((learned - c) ** 2)))
+            if "delay" in truth and np.all(np.isfinite(truth["delay"])):
+                d = truth["delay"]
+                row["common_delay_error"] = float(learned.mean() - d.mean())
+                row["delay_deviation_rms"] = float(np.sqrt(np.mean(((learned - learned.mean()) - (d - d.mean())) ** 2)))
             if "directions" in truth:
                 _, delta, rest = offset_shift(learned - c, truth["directions"])
                 row["offset_shift"] = float(np.linalg.norm(delta))
@@ -345,6 +355,7 @@ def flight_report(name: str, runs: dict, truth: dict) -> dict:
             row["laps_updated"] = sum(s == "updated" for s in statuses)
         rows[fw] = row
     return {"flight": name, "frameworks": rows, "truth_constant_offsets": [round(float(x), 4) for x in truth["constant"]],
+            **({"truth_delays": [round(float(x), 4) for x in truth["delay"]]} if "delay" in truth else {}),
             "truth_mean_error": truth["mean_error"],
             **({"los_share": [round(float(x), 3) for x in truth["los_share"]]} if "los_share" in truth else {}),
             **({"truth_shift": {f"{sd:g}": [round(float(x), 4) for x in d] for sd, d in truth["shift"].items()},

@@ -382,8 +382,7 @@ def real_flights_section(summary_path: Path) -> list[str]:
              f"`{summary['command']}` (on {summary.get('machine', '?')}); one vehicle profile for every framework "
              "(`profiles/crazyflie-loco-flowdeck.toml`). MAE p on laps ≥ 3 against the Vicon positions, its change "
              "against base, the worst 3-lap window after lap 2 against base's same laps, the MAP's median position "
-             "error on laps ≥ 3 (and, last, the median of the laps' mean error — a shift of the whole lap — "
-             "and the median error less it), the learned antenna offsets against the truth's constant offsets (each anchor's "
+             "error on laps ≥ 3, the learned antenna offsets against the truth's constant offsets (each anchor's "
              "median true range error): the error of their common part, the rms of the per-anchor deviations and the "
              "size of the shift δ of the lap that best explains them (their error fitted as c + u_a·δ, u_a each "
              "anchor's direction to the flight's centre: offsets that took a shift of the lap); `ribe-free` is ribe "
@@ -391,30 +390,37 @@ def real_flights_section(summary_path: Path) -> list[str]:
              "before it had them; "
              "the classifier's precision and recall against labels from the truth (a range within 0.1 m of its "
              "anchor's constant offset). `const-truth` is the vehicle given the truth's constant θ (each anchor's "
-             "mean true range error and its variance) from lap 2 on: what a constant bias per anchor gives at best.",
+             "mean true range error and its variance) from lap 2 on: what a constant bias per anchor gives at best. "
+             "The last four columns: the median of the laps' mean MAP error (a shift of the whole lap) and the "
+             "median MAP error less it; the learned offsets against the truth's delays (each anchor's median error "
+             "over the ranges within 0.1 m of the flight's common offset: the antenna delay, NLOS excess left out), "
+             "their common part's error and the per-anchor rms.",
              ""]
     for rep in summary["flights"]:
         lines += [f"**{rep['flight']}**: the truth's constant offsets (m) "
                   + ", ".join(f"{c:+.3f}" for c in rep["truth_constant_offsets"])
                   + f" (mean range error {rep['truth_mean_error']:+.3f} m); the share of each anchor's ranges in "
                   "line of sight " + ", ".join(f"{x:.2f}" for x in rep.get("los_share", []))
+                  + ("; the truth's delays (m) " + ", ".join(f"{c:+.3f}" for c in rep["truth_delays"])
+                     if "truth_delays" in rep else "")
                   + ("; with the truth, the shift of the lap its line-of-sight ranges prefer under the deviation prior "
                      + "; ".join(f"σ_d {sd} m: ({shift(d)}) m" for sd, d in rep["truth_shift"].items())
                      + f", and the ranges' time offset against the truth {1000 * rep['truth_time_offset_s']:+.0f} ms"
                      if "truth_shift" in rep else ""), "",
                   "| framework | MAE p laps ≥ 3 (m) | vs base | worst 3-lap window / base | MAP error (m) | "
                   "common offset error (m) | deviations rms (m) | as a shift of the lap (m) | precision | recall | "
-                  "MAP shift x, y, z (m) | MAP error less the shift (m) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "MAP shift x, y, z (m) | MAP error less the shift (m) | common delay error (m) | delay deviations rms (m) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for fw, row in rep["frameworks"].items():
             if "error" in row:
-                lines.append(f"| {fw} | failed: {row['error']} | | | | | | | | | | |")
+                lines.append(f"| {fw} | failed: {row['error']} | | | | | | | | | | | | |")
                 continue
             lines.append(f"| {fw} | {f(row.get('mae_p'))} | {pct(row.get('vs_base'))} | "
                          f"{f(row.get('worst_window_vs_base'), '.2f')} | {f(row.get('map_error_median'))} | "
                          f"{f(row.get('common_offset_error'), '+.3f')} | {f(row.get('deviation_rms'))} | "
                          f"{f(row.get('offset_shift'))} | {f(row.get('precision'), '.2f')} | {f(row.get('recall'), '.2f')} | "
-                         f"{shift(row.get('map_shift'))} | {f(row.get('map_error_unshifted'))} |")
+                         f"{shift(row.get('map_shift'))} | {f(row.get('map_error_unshifted'))} | "
+                         f"{f(row.get('common_delay_error'), '+.3f')} | {f(row.get('delay_deviation_rms'))} |")
         lines.append("")
     return lines
 
