@@ -12,6 +12,7 @@ from onboard.link import LinkClient
 from protocol.codec import decode, encode
 from protocol.messages import make_message
 from sim.scenario import load_scenario
+from tests.util import serving_in_a_thread
 from uwb_ibe.flight import fly, hello_body
 
 
@@ -157,20 +158,12 @@ class AbsurdServer(OffboardServer):
 def test_absurd_replies_are_refused_and_the_flight_flies_on(changes, caplog):
     """A reply that fits the schema's shapes with absurd values (protocol.limits' bounds) is
     dropped: the vehicle flies every lap on its last good θ (none: zeros) and says why."""
-    srv = AbsurdServer("tcp://127.0.0.1:*", changes=changes)
-    stop = threading.Event()
-    th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
-    th.start()
-    try:
-        sc = load_scenario("A")
+    sc = load_scenario("A")
+    with serving_in_a_thread(AbsurdServer("tcp://127.0.0.1:*", changes=changes)) as srv:
         link = LinkClient(srv.endpoint, "absurd", hello_body(sc, "mc"), timeout_s=1.0)
         with caplog.at_level(logging.WARNING, logger="onboard.link"):
             res = fly(sc, "mc", 3, seed=0, link=link)
         link.close()
-    finally:
-        stop.set()
-        th.join(5)
-        srv.close()
     assert len(res.iterations) == 3 and all(r.get("degraded") for r in res.iterations[1:])
     assert all(0 < r["mae_p"] < 1.0 for r in res.iterations), [r["mae_p"] for r in res.iterations]
     name = next(iter(changes))

@@ -17,7 +17,7 @@ from onboard.link import LinkClient
 from protocol.codec import CodecError, decode, encode
 from protocol.messages import ERROR_CODES, PROTOCOL_VERSION, SCHEMAS, ProtocolError, make_message, schema_table, validate
 from tests.protocol_examples import ANCHORS, _log_body, examples
-from tests.util import link_notices
+from tests.util import link_notices, serving_in_a_thread
 
 GOLDEN = Path(__file__).parent / "golden"
 README = Path(__file__).parent.parent / "protocol" / "README.md"
@@ -405,21 +405,13 @@ def test_lost_reply_vehicle_flies_on(caplog):
     from sim.scenario import load_scenario
     from uwb_ibe.flight import fly, hello_body
 
-    srv = DroppingServer("tcp://127.0.0.1:*", drop=(1,))
-    stop = threading.Event()
-    th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
-    th.start()
     caplog.set_level(logging.INFO, logger="onboard.link")
-    try:
-        sc = load_scenario("A")
+    sc = load_scenario("A")
+    with serving_in_a_thread(DroppingServer("tcp://127.0.0.1:*", drop=(1,))) as srv:
         link = LinkClient(srv.endpoint, "lossy", hello_body(sc, "mc"), timeout_s=1.0)
         t0 = time.monotonic()
         res = fly(sc, "mc", 3, seed=0, link=link)
         link.close()
-    finally:
-        stop.set()
-        th.join(5)
-        srv.close()
     rows = res.iterations
     notices = link_notices(caplog)
     assert len(rows) == 3

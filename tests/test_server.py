@@ -27,7 +27,8 @@ def _ask(srv, frame):
     return validate(decode(srv.handle([frame])))
 
 
-def _learn_one_lap(srv, vehicle, token):
+def _hovering_lap(token):
+    """A first lap's iteration_log body: 8 estimator samples at one point, its truth there."""
     body = {**_log_body(n_imu=40, n_baro=4, n_range=4, n_est=8), "iteration": 1, "session": token}
     body["est_time"] = np.arange(8) * 5e-3
     body["est_position"] = np.tile([3.0, 2.5, 1.5], (8, 1))
@@ -36,7 +37,11 @@ def _learn_one_lap(srv, vehicle, token):
     body["est_eta"] = np.zeros(8)
     for k in ("true_position", "true_velocity", "true_quaternion"):
         body[k] = np.tile(body[k][:1], (8, 1))
-    reply = _ask(srv, encode(make_message("iteration_log", vehicle, 2, body)))
+    return body
+
+
+def _learn_one_lap(srv, vehicle, token):
+    reply = _ask(srv, encode(make_message("iteration_log", vehicle, 2, _hovering_lap(token))))
     assert reply["type"] == "bias_update" and reply["body"]["status"] == "updated", reply
     return reply
 
@@ -93,14 +98,7 @@ def test_a_theta_outside_the_protocols_bounds_is_kept_not_sent(server):
     the vehicle refuses (MAX_RANGE_BIAS_M): the session keeps its θ and says why; the same lap
     with plausible ranges is learned."""
     token = _ask(server, _hello("v"))["body"]["session"]
-    body = {**_log_body(n_imu=40, n_baro=4, n_range=4, n_est=8), "iteration": 1, "session": token}
-    body["est_time"] = np.arange(8) * 5e-3
-    body["est_position"] = np.tile([3.0, 2.5, 1.5], (8, 1))
-    body["est_velocity"] = np.zeros((8, 3))
-    body["est_quaternion"] = np.tile([1.0, 0, 0, 0], (8, 1))
-    body["est_eta"] = np.zeros(8)
-    for k in ("true_position", "true_velocity", "true_quaternion"):
-        body[k] = np.tile(body[k][:1], (8, 1))
+    body = _hovering_lap(token)
     body["range"] = body["range"] + 50.0
     reply = _ask(server, encode(make_message("iteration_log", "v", 2, body)))["body"]
     assert reply["status"] == "kept" and "outside the protocol's bounds" in reply["reason"], reply

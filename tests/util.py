@@ -1,4 +1,5 @@
-"""Helpers shared by the tests that run `uwb-ibe offboard serve` as a separate process."""
+"""Helpers shared by the tests that run `uwb-ibe offboard serve` as a separate process or in a thread."""
+import contextlib
 import socket
 import subprocess
 import sys
@@ -47,3 +48,17 @@ def rss_kb(pid, field="VmRSS") -> int:
         if line.startswith(field + ":"):
             return int(line.split()[1])
     return 0
+
+
+@contextlib.contextmanager
+def serving_in_a_thread(server):
+    """``server`` (an OffboardServer) serving in a thread for the block, then stopped and closed."""
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield server
+    finally:
+        stop.set()
+        thread.join(5)
+        server.close()
