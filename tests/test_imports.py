@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).parent.parent
 
 VEHICLE_MODULES = sorted(
@@ -23,6 +25,7 @@ def loaded_after(code: str, *modules: str) -> set:
     return set(res.stdout.split())
 
 
+@pytest.mark.slow
 def test_the_probe_sees_torch_where_the_autodiff_reference_runs():
     assert loaded_after("import offboard.spline_map", "torch") == set()
     assert loaded_after("import offboard.spline_map as sm\nsm._batched()", "torch") == {"torch"}

@@ -151,9 +151,9 @@ class AbsurdServer(OffboardServer):
 
 @pytest.mark.parametrize("changes", [
     {"theta_mean": lambda body: body["theta_mean"] + 1e300},
-    {"theta_var": lambda body: body["theta_var"] + 1e300},
-    {"baro_offset": 1e6},
-    {"variance_floor": 1e300},
+    pytest.param({"theta_var": lambda body: body["theta_var"] + 1e300}, marks=pytest.mark.slow),
+    pytest.param({"baro_offset": 1e6}, marks=pytest.mark.slow),
+    pytest.param({"variance_floor": 1e300}, marks=pytest.mark.slow),
 ])
 def test_absurd_replies_are_refused_and_the_flight_flies_on(changes, caplog):
     """A reply that fits the schema's shapes with absurd values (protocol.limits' bounds) is

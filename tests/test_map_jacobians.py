@@ -105,7 +105,7 @@ def test_arrow_solve_falls_back_to_lapack_where_not_positive_definite():
         solve_arrow(np.zeros((7 * 6 + 2, 7 * 6 + 2)), b, 6)
 
 
-@pytest.mark.parametrize("robust_scale", [0.0, 2.0], ids=["ls", "huber"])
+@pytest.mark.parametrize("robust_scale", [pytest.param(0.0, marks=pytest.mark.slow), 2.0], ids=["ls", "huber"])
 def test_a_solve_with_analytic_jacobians_equals_the_autodiff_solve(robust_scale):
     rng = np.random.default_rng(11)
     P = make_problem(4.0, rng=rng)

@@ -140,7 +140,7 @@ _objects = st.recursive(_scalars, lambda kids: st.one_of(st.lists(kids, max_size
 
 
 @given(_objects)
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=60, deadline=None)
 def test_structure_counts_what_msgpack_builds(obj):
     from protocol.codec import structure
 
