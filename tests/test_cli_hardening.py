@@ -3,6 +3,7 @@ mistake is one line and a non-zero exit before anything runs, never a traceback,
 are checked before the work that would fill them."""
 import json
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -132,6 +133,21 @@ def test_an_output_that_cannot_be_made_is_refused_before_the_work(tmp_path, comm
     res = CliRunner().invoke(main, [c.replace("{bad}", bad) for c in command])
     assert res.exit_code != 0 and "Traceback" not in res.output, res.output
     assert ("cannot write" in res.output or "cannot" in res.output), res.output
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, where the permission bits say "
+                    "writable to root and nothing can be made")
+@pytest.mark.parametrize("option", ["--out", "--save-logs"])
+def test_an_output_where_nothing_can_be_made_is_refused_before_the_flight(option):
+    """/proc passes the permission check for root, yet no directory can be made there: a flight
+    told to write there is refused before it flies, with one line naming the place."""
+    from click.testing import CliRunner
+
+    from uwb_ibe.cli import main
+
+    res = CliRunner().invoke(main, ["onboard", "fly", "--iterations", "1", option, "/proc/uwb-ibe-out"])
+    assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+    assert "cannot write to '/proc/uwb-ibe-out'" in res.output and "laps" not in res.output, res.output
 
 
 def test_save_logs_refuses_an_old_flights_directory(tmp_path, two_flights):

@@ -162,7 +162,17 @@ def test_a_csv_flight_imports_and_replays_like_its_own_logs(csv_flight, own_repl
         np.testing.assert_allclose(gt["position"][100], p[k], atol=1e-9)
 
 
+def _clock_reset(text: str) -> str:
+    """The CSV ``text`` with the clock reset half way: the second half's stamps 50 s earlier."""
+    head, *rows = text.rstrip("\n").split("\n")
+    half = len(rows) // 2
+    moved = [f"{float(r.split(',', 1)[0]) - 50.0:.6f},{r.split(',', 1)[1]}" for r in rows[half:]]
+    return "\n".join([head, *rows[:half], *moved]) + "\n"
+
+
 BAD = [
+    ("imu.csv", _clock_reset, "time_s goes back from"),
+    ("uwb.csv", _clock_reset, "time_s goes back from"),
     ("uwb.csv", lambda t: t.replace("anchor_id", "anchor"), "header must be time_s,anchor_id,range_m"),
     ("uwb.csv", lambda t: t.split("\n", 1)[0] + "\n", "no ranges"),
     ("uwb.csv", lambda t: t.replace(f",{ID0 + 3},", ",99,", 1), "anchor id 99 is not in"),

@@ -86,10 +86,15 @@ class Recording:
     truth_attitude: bool = True
 
 
+#: s: a time stamp this far before the one above it in a CSV file is a clock reset, not a log's
+#: reordering of nearly simultaneous samples (those are sorted)
+CLOCK_RESET_S = 0.5
+
+
 def _read_table(path: Path, required: bool = True, layout: str | None = None, alternatives: dict | None = None):
     """The columns of a CSV file with the documented header of ``layout`` (default: the file's
     name), as float64 arrays (None if absent and not required); sorted by time when the first
-    column is time_s. ``alternatives``: {name: columns} of other headers the file may have; the
+    column is time_s, and refused where it goes back by more than CLOCK_RESET_S. ``alternatives``: {name: columns} of other headers the file may have; the
     columns read are then returned with the header's name, (name, data)."""
     cols = CSV_COLUMNS[layout or path.name]
     if not path.exists():
@@ -120,6 +125,11 @@ def _read_table(path: Path, required: bool = True, layout: str | None = None, al
         row = int(np.flatnonzero(~np.all(np.isfinite(data), axis=1))[0]) + 2
         raise RecordingError(f"{path}: line {row} holds a non-finite value (NaN or inf)")
     if cols[0] == "time_s" and data.shape[0]:
+        back = np.flatnonzero(np.diff(data[:, 0]) < -CLOCK_RESET_S)
+        if back.size:
+            k = int(back[0])
+            raise RecordingError(f"{path}: line {k + 3}: time_s goes back from {data[k, 0]:.6g} to {data[k + 1, 0]:.6g} s "
+                                 "(a clock reset?): cut the recording there, or fix its time stamps")
         data = data[np.argsort(data[:, 0], kind="stable")]
     return (which, data) if alternatives else data
 

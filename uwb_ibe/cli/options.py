@@ -92,6 +92,7 @@ class OutputDir(click.Path):
 
     def convert(self, value, param, ctx):
         import os
+        import tempfile
 
         path = super().convert(value, param, ctx)
         if self.new:
@@ -108,6 +109,11 @@ class OutputDir(click.Path):
             self.fail(f"cannot write to {str(path)!r}: {str(existing)!r} is not a directory", param, ctx)
         if not os.access(existing, os.W_OK | os.X_OK):
             self.fail(f"cannot write to {str(path)!r}: {str(existing)!r} is not writable", param, ctx)
+        try:   # what the permission bits do not say (a root process, /proc, a read-only mount)
+            os.rmdir(tempfile.mkdtemp(prefix=".uwb-ibe-write-check-", dir=existing))
+        except OSError as exc:
+            self.fail(f"cannot write to {str(path)!r}: a directory cannot be made in {str(existing)!r} "
+                      f"({exc.strerror or exc})", param, ctx)
         if self.no_laps:
             old = sorted(path.glob("lap_*.msgpack"))
             if old:
