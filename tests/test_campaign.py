@@ -57,6 +57,46 @@ def test_a_failing_job_is_one_error_naming_it_and_the_results_before_it_stay():
 
 
 @pytest.mark.slow
+def test_a_port_that_accepts_and_stays_silent_is_one_line_within_30_s(tmp_path):
+    """Another service's port (it accepts a connection and never speaks Dask): one line and a
+    non-zero exit within the scheduler timeout, not a wait for ever."""
+    import socket
+    import threading
+    import time
+
+    from click.testing import CliRunner
+
+    from uwb_ibe.cli import main
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(4)
+    accepted, stop = [], threading.Event()
+
+    def accept():
+        listener.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                accepted.append(listener.accept()[0])
+            except OSError:
+                pass
+
+    threading.Thread(target=accept, daemon=True).start()
+    port = listener.getsockname()[1]
+    try:
+        t0 = time.monotonic()
+        res = CliRunner().invoke(main, ["compare", "--setup", "A", "--frameworks", "base", "--seeds", "1",
+                                        "--iterations", "1", "--scheduler", f"tcp://127.0.0.1:{port}",
+                                        "--out", str(tmp_path)])
+        waited = time.monotonic() - t0
+    finally:
+        stop.set()
+        listener.close()
+    assert res.exit_code != 0 and waited < 30 and accepted, (res.output, waited)
+    assert "no Dask handshake within" in res.output and "Traceback" not in res.output, res.output
+
+
+@pytest.mark.slow
 def test_an_unreachable_scheduler_is_one_line(tmp_path):
     from tests.util import free_port
 

@@ -31,6 +31,29 @@ class CampaignError(RuntimeError):
     names the job)."""
 
 
+#: s: how long a Dask scheduler has to answer a connection, handshake included
+SCHEDULER_TIMEOUT_S = 10.0
+
+
+def probe_scheduler(address: str, seconds: float) -> None:
+    """TimeoutError unless a Dask peer at ``address`` completes a connection and its handshake
+    within ``seconds``; OSError where nothing listens. ``distributed.Client``'s own timeout covers
+    the connection, not the handshake: a port that accepts and stays silent (another service's)
+    would hold it for ever."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def probe():
+        comm = await asyncio.wait_for(connect(address, timeout=seconds), seconds)
+        await comm.close()
+
+    try:
+        asyncio.run(probe())
+    except asyncio.TimeoutError:
+        raise TimeoutError(f"no Dask handshake within {seconds:g} s") from None
+
+
 @contextmanager
 def cluster_client(scheduler: str | None = None, workers: int | None = None):
     """A ``distributed.Client``: of the scheduler at ``scheduler`` (tcp://HOST:PORT), or of a
@@ -43,7 +66,8 @@ def cluster_client(scheduler: str | None = None, workers: int | None = None):
     single_threaded_blas()  # here, and in the local workers: they inherit its environment
     if scheduler is not None:
         try:
-            client = Client(scheduler, timeout="10s")
+            probe_scheduler(scheduler, SCHEDULER_TIMEOUT_S)
+            client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S:g}s")
         except (OSError, TimeoutError) as exc:
             raise CampaignError(f"no Dask scheduler answers at {scheduler} ({exc}); start one with "
                                 f"'dask scheduler' and workers with 'dask worker {scheduler}'") from None
