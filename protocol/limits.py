@@ -11,7 +11,8 @@ from __future__ import annotations
 
 __all__ = ["LIMITS", "MIN_ANCHORS", "MAX_ANCHORS", "MAX_WAYPOINTS", "MAX_N_BASIS", "MAX_LAP_DURATION_S",
            "MAX_IMU_SAMPLES", "MAX_RANGES", "MAX_ESTIMATES", "MAX_BARO_SAMPLES", "MAX_ITERATION",
-           "MAX_ITERATION_JUMP", "MAX_MAP_KNOTS", "MAX_STRING", "MAX_MAP_ENTRIES", "MAX_DEPTH", "MAX_OBJECTS",
+           "MAX_ITERATION_JUMP", "MAX_MAP_KNOTS", "MAX_STRING", "MAX_MAP_ENTRIES", "MAX_VEHICLE_ID", "MAX_DEPTH",
+           "MAX_OBJECTS",
            "MAX_RANGE_BIAS_M", "MAX_VARIANCE_M2", "MAX_BARO_OFFSET_M", "limits_table"]
 
 MIN_ANCHORS = 4                 # anchors in a hello (fewer cannot fix a position)
@@ -28,6 +29,7 @@ MAX_ITERATION_JUMP = 1000       # laps a session's next iteration_log may skip a
 MAX_MAP_KNOTS = 600             # lap duration / knot_spacing: the MAP's B-spline knots on one lap
 MAX_STRING = 1024               # characters of a string field (reasons, names)
 MAX_MAP_ENTRIES = 256           # entries of a map field (tuning, diagnostics, timings)
+MAX_VEHICLE_ID = 128            # characters of an envelope's vehicle id
 MAX_DEPTH = 32                  # nesting of maps and arrays in one frame
 MAX_OBJECTS = 2 ** 16           # msgpack objects in one frame (an array's binary data counts as one)
 MAX_RANGE_BIAS_M = 5.0          # m, |θ_b̄| element of a reply: a range bias beyond it is not a bias
@@ -53,6 +55,7 @@ LIMITS = {
                       "answers `bad_field` before solving)"),
     "MAX_STRING": (MAX_STRING, "-", "characters of a string body field"),
     "MAX_MAP_ENTRIES": (MAX_MAP_ENTRIES, "-", "entries of a map body field (`tuning`, `diagnostics`, `timings`)"),
+    "MAX_VEHICLE_ID": (MAX_VEHICLE_ID, "-", "characters of the envelope's `vehicle` (non-empty)"),
     "MAX_DEPTH": (MAX_DEPTH, "-", "nesting of maps and arrays in a frame, checked by the decoder before it builds "
                   "anything (`bad_encoding`)"),
     "MAX_OBJECTS": (MAX_OBJECTS, "-", "msgpack objects in a frame (a typed array is one, whatever its length), "

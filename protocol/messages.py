@@ -19,7 +19,8 @@ import numpy as np
 from protocol.frameworks import FRAMEWORK_NAMES
 from protocol.limits import (MAX_ANCHORS, MAX_BARO_OFFSET_M, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES,
                              MAX_ITERATION, MAX_LAP_DURATION_S, MAX_MAP_ENTRIES, MAX_N_BASIS, MAX_RANGE_BIAS_M,
-                             MAX_RANGES, MAX_STRING, MAX_VARIANCE_M2, MAX_WAYPOINTS, MIN_ANCHORS)
+                             MAX_RANGES, MAX_STRING, MAX_VARIANCE_M2, MAX_VEHICLE_ID, MAX_WAYPOINTS,
+                             MIN_ANCHORS)
 
 #: the bias parametrizations a θ may use: the kinds of protocol.bias.KINDS (named here, so that
 #: reading and checking messages does not load protocol.bias and its numba kernel)
@@ -246,8 +247,9 @@ def validate(msg) -> dict:
         raise ProtocolError("version_mismatch", f"protocol version {msg['version']} is not supported (this side speaks {PROTOCOL_VERSION})")
     if msg["type"] not in SCHEMAS:
         raise ProtocolError("unknown_type", f"unknown message type {msg['type']!r} (known: {', '.join(MESSAGE_TYPES)})")
-    if not msg["vehicle"] or len(msg["vehicle"]) > 128:
-        raise ProtocolError("bad_envelope", "envelope field 'vehicle' must be a non-empty string of at most 128 characters")
+    if not msg["vehicle"] or len(msg["vehicle"]) > MAX_VEHICLE_ID:
+        raise ProtocolError("bad_envelope", f"envelope field 'vehicle' must be a non-empty string of at most "
+                                            f"{MAX_VEHICLE_ID} characters")
     _validate_body(msg["type"], msg["body"])
     return msg
 

@@ -89,6 +89,8 @@ def test_replay_refuses_a_bad_csv_hello_with_one_line(tmp_path, two_flights, row
     (["onboard", "fly", "--framework", "mc", "--server", "garbage"], "is not a ZeroMQ endpoint"),
     (["onboard", "fly", "--framework", "mc", "--server", "tcp://127.0.0.1:*"], "not '*'"),
     (["onboard", "fly", "--seed", "-1"], "--seed"),
+    (["onboard", "fly", "--vehicle-id", "v" * 129], "must be 1 to 128 characters, got 129"),
+    (["onboard", "replay", ".", "--vehicle-id", ""], "must be 1 to 128 characters, got 0"),
     (["offboard", "serve", "--max-message", str(2 ** 62)], "--max-message"),
     (["offboard", "serve", "--bind", "tcp://127.0.0.1:93827"], "port 93827 is not in 1–65535"),
     (["compare", "--frameworks", ","], "names no framework"),

@@ -170,7 +170,23 @@ def _clock_reset(text: str) -> str:
     return "\n".join([head, *rows[:half], *moved]) + "\n"
 
 
+def _first_row(column: int, value: str):
+    """The CSV text with the first data row's ``column`` replaced by ``value``."""
+    def change(text: str) -> str:
+        head, first, rest = text.split("\n", 2)
+        cells = first.split(",")
+        cells[column] = value
+        return "\n".join([head, ",".join(cells), rest])
+    return change
+
+
 BAD = [
+    ("uwb.csv", _first_row(2, "0"), "line 2: range_m 0 is not a distance in (0, 1000] m"),
+    ("uwb.csv", _first_row(2, "-1.5"), "range_m -1.5 is not a distance"),
+    ("uwb.csv", _first_row(2, "1e308"), "range_m 1e+308 is not a distance"),
+    ("uwb.csv", _first_row(1, "20.5"), "anchor_id 20.5 is not a whole number"),
+    ("anchors.csv", _first_row(0, "20.5"), "id 20.5 is not a whole number"),
+    ("imu.csv", _first_row(1, "1e30"), "ax_mps2 1e+30 is outside"),
     ("imu.csv", _clock_reset, "time_s goes back from"),
     ("uwb.csv", _clock_reset, "time_s goes back from"),
     ("uwb.csv", lambda t: t.replace("anchor_id", "anchor"), "header must be time_s,anchor_id,range_m"),

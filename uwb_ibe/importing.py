@@ -60,6 +60,36 @@ CSV_COLUMNS = {
 }
 
 
+#: physical bounds of the CSV columns: name → (low, high, unit); a range must be above its low
+#: bound (a distance), the others within both; ids are whole numbers
+COLUMN_BOUNDS = {
+    "range_m": (0.0, 1000.0, "m"), "altitude_m": (-1e4, 1e4, "m"), "height_m": (-10.0, 100.0, "m"),
+    "zrange_m": (-10.0, 100.0, "m"), "x_m": (-1e4, 1e4, "m"), "y_m": (-1e4, 1e4, "m"), "z_m": (-1e4, 1e4, "m"),
+    **{f"a{c}_mps2": (-2000.0, 2000.0, "m/s²") for c in "xyz"}, **{f"g{c}_radps": (-100.0, 100.0, "rad/s") for c in "xyz"},
+}
+ID_COLUMNS = ("anchor_id", "id")
+
+
+def _check_bounds(path: Path, cols: tuple, data: np.ndarray) -> None:
+    """RecordingError naming the first line (of the file) whose value lies outside its column's
+    COLUMN_BOUNDS, or whose id is not a whole number from 0 to 2³¹ − 1."""
+    for k, name in enumerate(cols):
+        col = data[:, k]
+        if name in ID_COLUMNS:
+            bad = (col != np.round(col)) | (col < 0) | (col > 2 ** 31 - 1)
+            what = "is not a whole number from 0 to 2147483647"
+        elif name in COLUMN_BOUNDS:
+            low, high, unit = COLUMN_BOUNDS[name]
+            bad = (col <= low) | (col > high) if name == "range_m" else (col < low) | (col > high)
+            what = (f"is not a distance in (0, {high:g}] {unit}" if name == "range_m"
+                    else f"is outside [{low:g}, {high:g}] {unit}")
+        else:
+            continue
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise RecordingError(f"{path}: line {row + 2}: {name} {col[row]:g} {what}")
+
+
 class RecordingError(ValueError):
     """A recorded flight that cannot be imported; the message is one line naming the file."""
 
@@ -124,6 +154,7 @@ def _read_table(path: Path, required: bool = True, layout: str | None = None, al
     if not np.all(np.isfinite(data)):
         row = int(np.flatnonzero(~np.all(np.isfinite(data), axis=1))[0]) + 2
         raise RecordingError(f"{path}: line {row} holds a non-finite value (NaN or inf)")
+    _check_bounds(path, cols, data)
     if cols[0] == "time_s" and data.shape[0]:
         back = np.flatnonzero(np.diff(data[:, 0]) < -CLOCK_RESET_S)
         if back.size:

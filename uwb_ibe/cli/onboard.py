@@ -6,8 +6,8 @@ from pathlib import Path
 import click
 
 from protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS
-from uwb_ibe.cli.options import (FRAMEWORKS_OFFBOARD, SEED, Endpoint, FiniteFloatRange, OutputDir, frameworks_help,
-                                 load_scenario, tuning_options, tuning_overrides)
+from uwb_ibe.cli.options import (FRAMEWORKS_OFFBOARD, SEED, Endpoint, FiniteFloatRange, OutputDir, VehicleId,
+                                 frameworks_help, load_scenario, tuning_options, tuning_overrides)
 
 __all__ = ["onboard", "onboard_fly", "onboard_replay"]
 
@@ -35,7 +35,7 @@ def onboard():
 @click.option("--timeout", type=FiniteFloatRange(min=0.1), default=30.0, show_default=True,
               help="Seconds a lap's end waits for θ in lockstep mode (and for the server's welcome); "
                    "after it the vehicle flies on with the last θ.")
-@click.option("--vehicle-id", default=None,
+@click.option("--vehicle-id", type=VehicleId(), default=None,
               help="Vehicle id on the server (each flight gets its own session) [default: SETUP-FRAMEWORK-seedSEED].")
 @click.option("--out", type=OutputDir(), default=Path("out"), show_default=True,
               help="Directory for metrics.json (created if missing).")
@@ -101,7 +101,7 @@ def _lap_line(row: dict) -> str:
                    "in-process session].")
 @click.option("--timeout", type=FiniteFloatRange(min=0.1), default=30.0, show_default=True,
               help="Seconds to wait for each lap's θ from --server.")
-@click.option("--vehicle-id", default=None,
+@click.option("--vehicle-id", type=VehicleId(), default=None,
               help="Vehicle id on the server (each replay gets its own session) [default: replay-FRAMEWORK].")
 @click.option("--out", type=OutputDir(), default=Path("replay-out"), show_default=True,
               help="Directory for metrics.json.")

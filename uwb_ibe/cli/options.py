@@ -57,6 +57,20 @@ class Endpoint(click.ParamType):
 SEED = click.IntRange(min=0, max=2 ** 32 - 1)
 
 
+class VehicleId(click.ParamType):
+    """A vehicle id the protocol's envelope takes (non-empty, at most MAX_VEHICLE_ID characters),
+    checked when the command line is read — not by the server at every lap."""
+
+    name = "id"
+
+    def convert(self, value, param, ctx):
+        from protocol.limits import MAX_VEHICLE_ID
+
+        if not value or len(value) > MAX_VEHICLE_ID:
+            self.fail(f"must be 1 to {MAX_VEHICLE_ID} characters, got {len(value)}", param, ctx)
+        return value
+
+
 class SchedulerAddress(click.ParamType):
     """A Dask scheduler's address, tcp://HOST:PORT or tls://HOST:PORT, checked when read."""
 
