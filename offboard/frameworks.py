@@ -163,6 +163,8 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
         prior_std = float(tun.offset_prior_std) if learned is not None else 0.0
         # without the prior the offsets start at zero every lap, as (6-9)'s initial guess
         prior_mean = learned if prior_std > 0 else None
+    # the shift gauge belongs to the common-delay model (arrow_prior_rows: only with σ_d)
+    shift_std = float(tun.offset_shift_std) if not bias_control_points and tun.offset_deviation_std > 0 else 0.0
     problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
                          log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
                          accel_std=tun.accel_std, gyro_std=tun.gyro_std, uwb_std=tun.uwb_std,
@@ -172,8 +174,9 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
                          robust_scale=0.0 if bias_control_points else float(tun.huber_scale),
                          offset_deviation_std=0.0 if bias_control_points else float(tun.offset_deviation_std),
                          baro_offset_prior_std=0.0 if bias_control_points else float(tun.baro_offset_prior_std),
-                         offset_shift_std=0.0 if bias_control_points else float(tun.offset_shift_std),
-                         offset_shift_directions=anchor_directions(session.anchors, log["est_position"].mean(axis=0)))
+                         offset_shift_std=shift_std,
+                         offset_shift_directions=anchor_directions(session.anchors, log["est_position"].mean(axis=0))
+                         if shift_std > 0 else None)
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     o_bar = session.baro_offset if baro_offset is None else baro_offset
     if problem.robust_scale > 0:

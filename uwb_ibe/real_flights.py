@@ -176,15 +176,11 @@ def truth_offsets(directory) -> dict:
     out), and per anchor the mean and variance of the true errors (the constant θ a
     truth-learned constant bias would give)."""
     from offboard.frameworks import positions_at, range_errors
-    from onboard.sources import read_recorded_flight
+    from offboard.spline_map import anchor_directions
     from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels
 
-    hello, laps = read_recorded_flight(directory)
-    anchors = np.asarray(hello["anchors"], dtype=np.float64)
-    cat = lambda k: np.concatenate([lap[k] for lap in laps])  # noqa: E731
-    t, a, r = cat("range_time"), cat("range_anchor").astype(np.int64), cat("range")
-    true_p = cat("true_position")
-    p = positions_at(t, cat("est_time"), true_p)
+    anchors, a, t, r, t_truth, true_p, _ = _truth_ranges(directory)
+    p = positions_at(t, t_truth, true_p)
     los, c = los_labels(anchors, a, r, p)
     e = range_errors(anchors, a, r, p)
     A = anchors.shape[0]
@@ -192,12 +188,10 @@ def truth_offsets(directory) -> dict:
     # offset (the median of every error), NLOS excess left out
     near = np.abs(e - np.median(e)) <= LOS_LABEL_TOLERANCE
     delay = np.array([np.median(e[near & (a == k)]) if np.any(near & (a == k)) else np.nan for k in range(A)])
-    centre = true_p.mean(axis=0)
-    d = centre - anchors
     return {"constant": c, "mean_error": float(e.mean()), "delay": delay,
             "mean": np.array([e[a == k].mean() for k in range(A)]), "var": np.array([e[a == k].var() for k in range(A)]),
             "los_share": np.array([los[a == k].mean() for k in range(A)]),
-            "directions": d / np.linalg.norm(d, axis=1, keepdims=True)}
+            "directions": anchor_directions(anchors, true_p.mean(axis=0))}
 
 
 def _truth_ranges(directory):

@@ -108,7 +108,7 @@ RIBE_ADDITIONS = tuple((a.label, addition_off(a)) for a in TUNING_ADDITIONS)
 HARDWARE_ABLATION = tuple((a.label, addition_off(a)) for a in HARDWARE_ADDITIONS)
 #: one line per addition: what it does (the page's table)
 RIBE_ADDITION_TEXT = {a.label: a.text for a in TUNING_ADDITIONS + HARDWARE_ADDITIONS}
-#: the setups on which each addition is measured, and the additions measured on each
+#: the setups whose ablation rows the page flies, and the additions each of them turns off
 ABLATIONS = {"A": RIBE_ADDITIONS, "A-real": RIBE_ADDITIONS, "C-real": HARDWARE_ABLATION}
 ABLATION_SETUPS = tuple(ABLATIONS)
 
@@ -343,7 +343,7 @@ def _ablation_section(docs: dict) -> list[str]:
              "MAE ξ over the rows' laps, and how much higher it is than with every addition on (positive: the "
              "addition helps), over the seeds and seed by seed. 'all' is `ribe-thesis` (over the same laps of its "
              "longer runs). The additions that act only with anchors of one kind (`offset_deviation_std`, a "
-             "hardware key) are measured on C-real, whose vehicle profile has it.", "",
+             "hardware key) are turned off on C-real, whose vehicle profile has it.", "",
              "| setup | without | what it does | MAE ξ (m) | ξ above ribe | per seed (%) | runs that lost the vehicle |",
              "|---|---|---|---|---|---|---|"]
     for s, name, value, ref, a, b, seeds in rows:
