@@ -75,7 +75,7 @@ def print_report(rep: dict) -> None:
         print("  with the truth: the shift of the lap its line-of-sight ranges prefer under the deviation prior "
               + "; ".join(f"σ_d {sd}: {_shift(d)} m" for sd, d in rep["truth_shift"].items())
               + f"; the ranges' time offset against the truth {1000 * rep['truth_time_offset_s']:+.0f} ms")
-    print("  framework     MAE p≥3  vs base  worst3/base  MAP err  common off  dev rms  as shift  precision  recall  MAP shift (x, y, z)   less shift  delay off  dev rms")
+    print("  framework     MAE p≥3  vs base  worst3/base  MAP err  common off  dev rms  as shift  precision  recall  MAP shift (x, y, z)   less shift  delay off  dev rms  θ level off  θ rms")
     for fw, row in rep["frameworks"].items():
         if "error" in row:
             print(f"  {fw:12s}  failed: {row['error']}")
@@ -84,7 +84,8 @@ def print_report(rep: dict) -> None:
               f"  {_f(row.get('map_error_median')):>7s}  {_f(row.get('common_offset_error'), '+.3f'):>10s}"
               f"  {_f(row.get('deviation_rms')):>7s}  {_f(row.get('offset_shift')):>8s}  {_f(row.get('precision'), '.2f'):>9s}"
               f"  {_f(row.get('recall'), '.2f'):>6s}  {_shift(row.get('map_shift')):>19s}  {_f(row.get('map_error_unshifted')):>10s}"
-              f"  {_f(row.get('common_delay_error'), '+.3f'):>9s}  {_f(row.get('delay_deviation_rms')):>7s}")
+              f"  {_f(row.get('common_delay_error'), '+.3f'):>9s}  {_f(row.get('delay_deviation_rms')):>7s}"
+              f"  {_f(row.get('level_common_error'), '+.3f'):>11s}  {_f(row.get('level_rms')):>5s}")
 
 
 def main(argv=None) -> int:

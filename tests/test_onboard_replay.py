@@ -67,6 +67,17 @@ def test_in_process_and_server_routes_learn_the_same(tmp_path):
     assert all(r.get("completed") is False and r["n_range"] == 0 for r in remote["iterations"][3:])
     np.testing.assert_allclose([r["mae_p"] for r in remote["iterations"]], [r["mae_p"] for r in local["iterations"]],
                                rtol=0, atol=1e-9)
+    # the document's final θ is the one the session sent last, as the vehicle applied it
+    from offboard.session import Session
+    from uwb_ibe.onboard_replay import InProcessLink
+
+    session = Session("replay", replay_hello(hello, "ribe"))
+    own = replay_flight(tmp_path, "ribe", link=InProcessLink(session))
+    for key in ("theta_mean", "theta_var"):
+        np.testing.assert_array_equal(own["final_theta"][key], getattr(session.profiles, key))
+        np.testing.assert_allclose(remote["final_theta"][key], own["final_theta"][key], rtol=0, atol=1e-9)
+    assert own["final_theta"]["n_basis"] == session.profiles.parametrization.n_basis
+    assert "final_theta" not in replay_flight(tmp_path, "base")
 
 
 def test_cli_replay_writes_metrics_and_rejects_what_it_cannot_do(recording, tmp_path):

@@ -52,6 +52,27 @@ def test_the_report_measures_what_plain_loops_measure():
     assert rep["frameworks"]["base"]["vs_base"] == pytest.approx(0.0)
 
 
+def test_the_theta_level_is_the_mean_profile_at_each_range_by_brute_force():
+    from protocol.bias import make_parametrization
+
+    rng = np.random.default_rng(3)
+    length, n_basis, A = 6.0, 12, 3
+    theta = rng.normal(-0.3, 0.1, (A, n_basis))
+    anchor = rng.integers(0, A - 1, 500)          # the last anchor has no range
+    eta = rng.uniform(0.0, length, 500)
+    final = {"parametrization": "piecewise_linear", "n_basis": n_basis, "theta_mean": theta.tolist(),
+             "theta_var": np.ones((A, n_basis)).tolist()}
+    per_anchor, overall = rf.theta_level(final, length, anchor, eta)
+    H = make_parametrization("piecewise_linear", n_basis, length).regressors(eta)   # (M, N_b)
+    level = np.array([H[m] @ theta[anchor[m]] for m in range(eta.size)])
+    assert overall == pytest.approx(level.mean())
+    assert per_anchor[:2] == pytest.approx([level[anchor == k].mean() for k in range(2)])
+    assert np.isnan(per_anchor[2])
+    # a constant θ per anchor reads as that constant (the basis sums to one along the path)
+    const = {**final, "theta_mean": np.repeat([[-0.2], [-0.3], [-0.4]], n_basis, axis=1).tolist()}
+    assert rf.theta_level(const, length, anchor, eta)[0][:2] == pytest.approx([-0.2, -0.3])
+
+
 def test_the_maps_shift_is_the_median_over_the_scored_laps_that_have_one():
     shifts = np.array([[-0.1, 0.02, 0.0], [-0.08, 0.04, 0.01], [-0.12, 0.03, -0.01], [-0.09, 0.01, 0.0]])
     off = [{"status": "kept"}] * 4 + [{"status": "updated", "map_position_error_median": 0.1,
@@ -210,11 +231,12 @@ def test_ribe_learns_on_every_real_flight(real_flights):
     """The acceptance on the three flights, with one vehicle profile for every framework
     (profiles/crazyflie-loco-flowdeck.toml): ribe's MAE p on laps ≥ 3 is ≥ 35 % below base's,
     every 3-lap window after lap 2 better than base's, the MAP's median position error < 0.10 m.
-    The learned offsets against the truth's constant offsets (each anchor's median true range
-    error, NLOS included) are looser than the acceptance's 3 cm and 5 cm (docs/results.md, "Real
-    flights", says where and why): the common part within 7 cm, the deviations within 12 cm rms;
-    against the truth's delays (each anchor's median error over the ranges near the common offset,
-    NLOS excess left out) they are within the 3 cm and 5 cm.
+    The learned offsets alone against the truth's constant offsets (each anchor's median true
+    range error, NLOS included) are looser than the acceptance's 3 cm and 5 cm (docs/results.md,
+    "Real flights", says where and why): the common part within 7 cm, the deviations within 12 cm
+    rms; against the truth's delays (each anchor's median error over the ranges near the common
+    offset, NLOS excess left out) they are within the 3 cm and 5 cm, and so is the learned θ as a
+    whole (``theta_level``) against the truth's mean range errors.
     mc, learning from the true errors, stays ahead; ribe without the hardware's offset model is
     worse than base."""
     for name, rep in real_flights.items():
@@ -225,6 +247,10 @@ def test_ribe_learns_on_every_real_flight(real_flights):
         assert abs(ribe["common_offset_error"]) < 0.07 and ribe["deviation_rms"] < 0.12, (name, ribe)
         # against the truth's delays (NLOS excess left out): within the acceptance's 3 cm and 5 cm
         assert abs(ribe["common_delay_error"]) < 0.03 and ribe["delay_deviation_rms"] < 0.05, (name, ribe)
+        # θ as a whole (offset and NLOS profile) against the truth's mean errors: within 3 cm and
+        # 5 cm; ribe without the hardware's offset model is not
+        assert abs(ribe["level_common_error"]) < 0.03 and ribe["level_rms"] < 0.05, (name, ribe)
+        assert rep["frameworks"]["ribe-thesis"]["level_rms"] > 0.05, name
         assert mc["vs_base"] >= 0.5 > ribe["vs_base"], (name, mc["vs_base"])
         assert rep["frameworks"]["ribe-free"]["vs_base"] < 0 < ribe["vs_base"], name
 

@@ -139,7 +139,9 @@ def check_tuning(framework: str, overrides: dict) -> dict:
 def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | None = None, on_lap=None,
                   tuning: dict | None = None) -> dict:
     """Replay the recorded flight in ``directory`` with ``framework`` (see the module doc) and
-    return its metrics document (schema ``uwb-ibe/replay/1``: framework, recording, iterations).
+    return its metrics document (schema ``uwb-ibe/replay/1``: framework, recording, iterations,
+    and ``final_theta`` — the θ the vehicle flew with at the end (parametrization, n_basis,
+    theta_mean (A, N_b) m, theta_var (A, N_b) m²) — where it had one).
 
     link: None (the frameworks that learn offboard get an in-process session) or a link with the
     runner's lockstep interface (``LinkClient`` to a server). tuning: keys that replace the
@@ -182,10 +184,15 @@ def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | Non
     finally:
         if own_link is not None:
             own_link.close()
-    return {"schema": REPLAY_SCHEMA, "framework": framework, "recording": str(directory),
-            "setup": hello.get("setup"), "recorded_framework": hello.get("framework"),
-            "iterations": run.iterations, "replayed_s": round(float(run.sim_time_s), 6),
-            "wall_time_s": round(float(run.wall_time_s), 3)}
+    doc = {"schema": REPLAY_SCHEMA, "framework": framework, "recording": str(directory),
+           "setup": hello.get("setup"), "recorded_framework": hello.get("framework"),
+           "iterations": run.iterations, "replayed_s": round(float(run.sim_time_s), 6),
+           "wall_time_s": round(float(run.wall_time_s), 3)}
+    if estimator.bias is not None:   # the θ the vehicle flew with at the end, as it applied it
+        bias = estimator.bias
+        doc["final_theta"] = {"parametrization": bias.parametrization.kind, "n_basis": bias.parametrization.n_basis,
+                              "theta_mean": bias.theta_mean.tolist(), "theta_var": bias.theta_var.tolist()}
+    return doc
 
 
 def replay_with_server(directory, framework: str, *, server: str | None = None, timeout_s: float = 30.0,

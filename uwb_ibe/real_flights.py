@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FRAMEWORKS", "VARIANTS", "offset_shift", "FIRST_SCORED_LAP", "find_flights", "auto_gate", "import_flight", "replay_all",
-           "flight_report", "truth_offsets", "truth_geometry", "shift_under_deviation_prior", "range_time_offset", "const_reference", "ConstantThetaLink", "ImportOptions", "write_summary"]
+           "flight_report", "truth_offsets", "theta_level", "truth_geometry", "shift_under_deviation_prior", "range_time_offset", "const_reference", "ConstantThetaLink", "ImportOptions", "write_summary"]
 
 #: the frameworks replayed on every flight (base first: the others are judged against it);
 #: "ribe-free" is ribe without what the profile says of the hardware (VARIANTS)
@@ -173,10 +173,14 @@ def truth_offsets(directory) -> dict:
     anchor (``importing.los_labels``: the median true range error, m), the mean true range error
     over all ranges, the delay per anchor (``delay``: its median error over the ranges within
     ``LOS_LABEL_TOLERANCE`` of the flight's median error — the antenna delay, NLOS excess left
-    out), and per anchor the mean and variance of the true errors (the constant θ a
-    truth-learned constant bias would give)."""
+    out), per anchor the mean and variance of the true errors (the constant θ a truth-learned
+    constant bias would give), and each range's anchor and path variable (``range_anchor``,
+    ``range_eta``: the truth's position projected on the path) at which ``theta_level`` reads a
+    learned θ."""
     from offboard.frameworks import positions_at, range_errors
     from offboard.spline_map import anchor_directions
+    from onboard.sources import read_recorded_flight
+    from protocol.path import ReferencePath
     from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels
 
     anchors, a, t, r, t_truth, true_p, _ = _truth_ranges(directory)
@@ -188,7 +192,10 @@ def truth_offsets(directory) -> dict:
     # offset (the median of every error), NLOS excess left out
     near = np.abs(e - np.median(e)) <= LOS_LABEL_TOLERANCE
     delay = np.array([np.median(e[near & (a == k)]) if np.any(near & (a == k)) else np.nan for k in range(A)])
+    hello, _ = read_recorded_flight(directory)
+    path = ReferencePath(np.asarray(hello["waypoints"], dtype=np.float64))
     return {"constant": c, "mean_error": float(e.mean()), "delay": delay,
+            "range_anchor": a, "range_eta": path.closest(p).eta, "path_length": path.length,
             "mean": np.array([e[a == k].mean() for k in range(A)]), "var": np.array([e[a == k].var() for k in range(A)]),
             "los_share": np.array([los[a == k].mean() for k in range(A)]),
             "directions": anchor_directions(anchors, true_p.mean(axis=0))}
@@ -289,6 +296,23 @@ def offset_shift(offset_error, directions):
     return float(sol[0]), sol[1:], float(np.sqrt(np.mean((offset_error - X @ sol) ** 2)))
 
 
+def theta_level(final_theta: dict, path_length: float, range_anchor, range_eta):
+    """What a learned θ says the mean range error is: its mean profile (2-8) b̄_a(η) at each
+    range's anchor and path variable (range_anchor (M,) int, range_eta (M,) m), averaged per
+    anchor (A,) m (NaN for an anchor without ranges) and over all M ranges (m). final_theta: a
+    replay's ``final_theta`` (parametrization, n_basis, theta_mean (A, N_b) m). Compared with
+    the truth's mean errors (``truth_offsets``), it judges θ as a whole — offset and NLOS profile
+    together — where the offsets alone leave an anchor's NLOS excess to its profile."""
+    from protocol.bias import make_parametrization
+
+    param = make_parametrization(final_theta["parametrization"], int(final_theta["n_basis"]), path_length)
+    theta = np.asarray(final_theta["theta_mean"], dtype=np.float64)
+    a = np.asarray(range_anchor, dtype=np.int64)
+    level = param.evaluate_at(np.asarray(range_eta, dtype=np.float64), theta[a])
+    per_anchor = np.array([level[a == k].mean() if np.any(a == k) else np.nan for k in range(theta.shape[0])])
+    return per_anchor, float(level.mean())
+
+
 def _scored(doc) -> np.ndarray:
     return np.array([r["mae_p"] for r in doc["iterations"] if "mae_p" in r])
 
@@ -340,6 +364,12 @@ def flight_report(name: str, runs: dict, truth: dict) -> dict:
                 _, delta, rest = offset_shift(learned - c, truth["directions"])
                 row["offset_shift"] = float(np.linalg.norm(delta))
                 row["offset_rest_rms"] = rest
+        if "final_theta" in doc and "range_eta" in truth:
+            level, overall = theta_level(doc["final_theta"], truth["path_length"], truth["range_anchor"],
+                                         truth["range_eta"])
+            row["theta_level"] = [round(float(x), 4) for x in level]
+            row["level_common_error"] = overall - truth["mean_error"]
+            row["level_rms"] = float(np.sqrt(np.nanmean((level - truth["mean"]) ** 2)))
         prec = [o["reliable_precision"] for o in laps if "reliable_precision" in o]
         rec = [o["reliable_recall"] for o in laps if "reliable_recall" in o]
         if prec:

@@ -391,10 +391,13 @@ def real_flights_section(summary_path: Path) -> list[str]:
              "the classifier's precision and recall against labels from the truth (a range within 0.1 m of its "
              "anchor's constant offset). `const-truth` is the vehicle given the truth's constant θ (each anchor's "
              "mean true range error and its variance) from lap 2 on: what a constant bias per anchor gives at best. "
-             "The last four columns: the median of the laps' mean MAP error (a shift of the whole lap) and the "
+             "Then: the median of the laps' mean MAP error (a shift of the whole lap) and the "
              "median MAP error less it; the learned offsets against the truth's delays (each anchor's median error "
              "over the ranges within 0.1 m of the flight's common offset: the antenna delay, NLOS excess left out), "
-             "their common part's error and the per-anchor rms.",
+             "their common part's error and the per-anchor rms. The last two: the θ the vehicle flew with at the end "
+             "as a whole (offset and NLOS profile together), read at every range's anchor and true path variable "
+             "(`real_flights.theta_level`): its mean over all ranges less the truth's mean range error, and the rms "
+             "over the anchors of its mean per anchor less the truth's mean error per anchor.",
              ""]
     for rep in summary["flights"]:
         lines += [f"**{rep['flight']}**: the truth's constant offsets (m) "
@@ -409,18 +412,20 @@ def real_flights_section(summary_path: Path) -> list[str]:
                      if "truth_shift" in rep else ""), "",
                   "| framework | MAE p laps ≥ 3 (m) | vs base | worst 3-lap window / base | MAP error (m) | "
                   "common offset error (m) | deviations rms (m) | as a shift of the lap (m) | precision | recall | "
-                  "MAP shift x, y, z (m) | MAP error less the shift (m) | common delay error (m) | delay deviations rms (m) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "MAP shift x, y, z (m) | MAP error less the shift (m) | common delay error (m) | delay deviations rms (m) | "
+                  "θ level error (m) | θ level rms (m) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for fw, row in rep["frameworks"].items():
             if "error" in row:
-                lines.append(f"| {fw} | failed: {row['error']} | | | | | | | | | | | | |")
+                lines.append(f"| {fw} | failed: {row['error']} | | | | | | | | | | | | | | |")
                 continue
             lines.append(f"| {fw} | {f(row.get('mae_p'))} | {pct(row.get('vs_base'))} | "
                          f"{f(row.get('worst_window_vs_base'), '.2f')} | {f(row.get('map_error_median'))} | "
                          f"{f(row.get('common_offset_error'), '+.3f')} | {f(row.get('deviation_rms'))} | "
                          f"{f(row.get('offset_shift'))} | {f(row.get('precision'), '.2f')} | {f(row.get('recall'), '.2f')} | "
                          f"{shift(row.get('map_shift'))} | {f(row.get('map_error_unshifted'))} | "
-                         f"{f(row.get('common_delay_error'), '+.3f')} | {f(row.get('delay_deviation_rms'))} |")
+                         f"{f(row.get('common_delay_error'), '+.3f')} | {f(row.get('delay_deviation_rms'))} | "
+                         f"{f(row.get('level_common_error'), '+.3f')} | {f(row.get('level_rms'))} |")
         lines.append("")
     return lines
 
