@@ -133,6 +133,16 @@ class OffboardServer:
         del self.sessions[victim.token]
         logger.info("session %r: dropped (never learned a lap) to make room", victim.vehicle)
 
+    @staticmethod
+    def _restored(state: dict, session: Session) -> Session:
+        """A session rebuilt from ``state`` (``Session.to_state``), with the live session's
+        last use and message counter."""
+        from offboard.session import Session
+
+        restored = Session.from_state(state)
+        restored.last_seen, restored.seq = session.last_seen, session.seq
+        return restored
+
     def _session_of(self, token, vehicle: str, owner):
         """The session with ``token`` if it belongs to ``vehicle`` and ``owner``, else None."""
         session = self.sessions.get(token) if isinstance(token, str) else None
@@ -213,9 +223,17 @@ class OffboardServer:
                 self._enqueue(session, {"identity": identity, "seq": seq, "vehicle": vehicle, "body": body,
                                         "nbytes": nbytes})
                 return None
+            before = session.to_state() if self.store is not None and not resent else None
             body_out = session.process(body)
-            if self.store is not None and not resent and session.iteration > 0:
-                self.store.save(session.to_state(), session.last_seen)  # before the reply: a lost reply loses nothing
+            if before is not None and session.iteration > 0:
+                try:   # before the reply: a lost reply loses nothing
+                    self.store.save(session.to_state(), session.last_seen)
+                except StateError:
+                    # not stored, so not learned: the session goes back to its state before the
+                    # lap, and the lap's re-send is solved (and saved) again, never answered
+                    # "updated" from memory
+                    self.sessions[session.token] = self._restored(before, session)
+                    raise
             self.counters["updates"] += 1
             status = body_out["status"]
             logger.info("session %r: lap %d %s", vehicle, int(body["iteration"]),
@@ -295,14 +313,11 @@ class OffboardServer:
                 continue
             session = self.sessions.get(token)
             if session is not None:
-                from offboard.session import Session
-
-                updated = Session.from_state(state)
-                updated.last_seen, updated.seq = session.last_seen, session.seq
-                self.sessions[token] = session = updated
-                try:
-                    if self.store is not None and session.iteration > 0:
-                        self.store.save(session.to_state(), session.last_seen)
+                updated = self._restored(state, session)
+                try:   # stored first: a session that is not on disk has not learned the lap
+                    if self.store is not None and updated.iteration > 0:
+                        self.store.save(updated.to_state(), updated.last_seen)
+                    self.sessions[token] = session = updated
                 except StateError as exc:
                     logger.error("state directory: %s", exc)
                     for identity, seq in lap["askers"]:

@@ -227,3 +227,55 @@ def test_ids_that_differ_only_outside_the_safe_characters_never_share_stored_sta
     loaded = store.load()
     store.close()
     assert {s["vehicle"]: s["iteration"] for s in loaded.values()} == {vid: k + 1 for k, vid in enumerate(ids)}
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_lap_whose_save_fails_is_never_answered_updated(tmp_path, workers):
+    """The disk is full when lap 1 is saved: the vehicle gets ``internal``, and its re-send of
+    lap 1 is solved and saved again (answered "updated" only once it is on disk), learned once —
+    not answered "updated" from the memory of a lap that was never stored. With the worker pool
+    (workers 1) and in the socket loop (0)."""
+    from protocol.messages import make_message
+    from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
+
+    hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
+             "n_basis": 3, "tuning": {"n_prior_samples": 10}}
+    srv = OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path, workers=workers)
+    try:
+        token = decode(srv.handle([encode(make_message("hello", "v", 1, hello))]))["body"]["session"]
+        real_save, calls = srv.store.save, []
+
+        def full_disk(state, last_seen=None):
+            calls.append(state["iteration"])
+            if len(calls) == 1:
+                raise StateError("cannot write session: database or disk is full")
+            real_save(state, last_seen)
+
+        srv.store.save = full_disk
+        lap = encode(make_message("iteration_log", "v", 2, {**_log_body(), "iteration": 1, "session": token}))
+
+        def send():
+            if workers == 0:
+                return decode(srv.handle([lap]))
+            sent = []
+            srv.transport.send = lambda identity, reply: sent.append(reply)
+            assert srv.handle([lap], identity=b"peer") is None
+            deadline = time.monotonic() + 120
+            while not sent and time.monotonic() < deadline:
+                srv._collect()
+                time.sleep(0.01)
+            return decode(sent[0])
+
+        first = send()
+        assert first["type"] == "error" and first["body"]["code"] == "internal", first
+        assert srv.sessions[token].iteration == 0 and srv.store.load() == {}
+        again = send()
+        assert again["type"] == "bias_update" and again["body"]["status"] == "updated", again
+        assert calls == [1, 1] and srv.store.load()[token]["iteration"] == 1
+        # learned once: the same θ as one session given the lap once
+        once = Session("v", {**hello, "anchors": np.asarray(ANCHORS), "waypoints": np.asarray(WAYPOINTS)})
+        want = once.process({**_log_body(), "iteration": 1})
+        np.testing.assert_array_equal(again["body"]["theta_mean"], want["theta_mean"])
+        np.testing.assert_array_equal(again["body"]["theta_var"], want["theta_var"])
+    finally:
+        srv.close()
