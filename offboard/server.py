@@ -6,8 +6,8 @@ reason) for anything that does not fit. Nothing a peer sends can stop the server
 answered and forgotten, a failing pipeline is an ``internal`` error for that message only.
 
 Binding needs none of the lap pipeline (``offboard.session`` and the numba and scipy it brings):
-it is imported where a session is first made, and by ``serve`` as it starts, so a server
-listens before paying for it.
+it is imported where a session is first made, and in a thread by ``serve`` as it starts, so a
+server listens, and answers heartbeats and bad frames, before paying for it.
 """
 from __future__ import annotations
 
@@ -337,9 +337,11 @@ class OffboardServer:
 
     # ------------------------------------------------------------------ socket loop
     def serve(self, stop: threading.Event | None = None, poll_ms: int = 100):
-        """Receive and answer until ``stop`` is set (forever if None), the lap pipeline imported
-        first (the socket is bound: what arrives meanwhile waits in it)."""
-        importlib.import_module("offboard.session")
+        """Receive and answer until ``stop`` is set (forever if None). The lap pipeline is imported
+        in a thread meanwhile: heartbeats and bad frames are answered at once, and a hello or a
+        lap that needs the pipeline waits on the import."""
+        threading.Thread(target=importlib.import_module, args=("offboard.session",), daemon=True,
+                         name="import-pipeline").start()
         stop = stop or threading.Event()
         while not stop.is_set():
             got = self.transport.recv(IN_FLIGHT_POLL_MS if self._inflight else poll_ms)

@@ -54,6 +54,29 @@ def test_malformed_frames_then_a_full_flight(tmp_path):
     assert "stopped (" in err and "2 updates" in err and "2 errors" in err
 
 
+def test_a_heartbeat_is_answered_while_the_pipeline_still_imports():
+    """The server answers a heartbeat sent at its ``listening on`` line within 1.5 s (the lap
+    pipeline's imports, seconds of numba and scipy, run beside the socket loop, not before it)."""
+    from protocol.codec import encode
+    from protocol.messages import make_message
+
+    proc, endpoint = _start_server()
+    try:
+        t0 = time.monotonic()
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(endpoint)
+        sock.send(encode(make_message("heartbeat", "v", 1, {"time": 0.0})))
+        assert sock.poll(10000), "no reply within 10 s"
+        waited = time.monotonic() - t0
+        assert validate(decode(sock.recv()))["type"] == "heartbeat"
+        assert waited < 1.5, waited
+        sock.close()
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
+
+
 def test_fly_mc_without_server_option_is_a_clear_error():
     res = subprocess.run([EXE, "onboard", "fly", "--framework", "mc", "--iterations", "1"], capture_output=True, text=True)
     assert res.returncode != 0 and "--server" in res.stderr and "Traceback" not in res.stderr
