@@ -51,8 +51,9 @@ class OffboardServer:
 
     ``workers`` > 0: ``serve`` solves laps in that many worker processes (``offboard.workers``),
     so heartbeats, hellos and other vehicles are answered while a lap is solved; laps of one
-    session in order, one at a time; at most ``max_queued_bytes`` of lap logs waiting (a lap
-    beyond is answered ``busy``). 0: every lap is solved in the socket loop (``handle``).
+    session in order, one at a time; an idle worker takes the waiting lap of the vehicle served
+    longest ago (round robin over vehicle ids); a worker that dies fails its own lap only; at
+    most ``max_queued_bytes`` of lap logs waiting (a lap beyond is answered ``busy``). 0: every lap is solved in the socket loop (``handle``).
     """
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
@@ -64,7 +65,9 @@ class OffboardServer:
         self.max_queued_bytes = int(max_queued_bytes)
         self.pool = None
         self._waiting: dict = {}   # token → deque of queued laps (dicts: identity, seq, vehicle, body, nbytes, askers)
-        self._inflight: dict = {}  # token → (future, lap)
+        self._inflight: dict = {}  # token → (future, lap, the worker's slot)
+        self._served: dict = {}    # vehicle id → the turn it was last given a worker
+        self._turn = 0             # counts arrivals and turns (their order)
         self.queued_bytes = 0
         self.max_sessions = int(max_sessions)
         self.session_expiry_s = float(session_expiry_s)
@@ -259,28 +262,47 @@ class OffboardServer:
             raise ProtocolError("busy", f"the server's lap queue is full ({self.queued_bytes} bytes waiting, at most "
                                         f"{self.max_queued_bytes}): send the lap again later")
         lap["askers"] = [(lap["identity"], lap["seq"])]
+        self._turn += 1
+        lap["arrival"] = self._turn
         self.queued_bytes += lap["nbytes"]
         self._waiting.setdefault(session.token, collections.deque()).append(lap)
-        self._start(session.token)
+        self._start_waiting()
 
-    def _start(self, token: str) -> None:
-        """Send the session's next queued lap to the pool, unless one of its laps is there."""
-        waiting = self._waiting.get(token)
-        while token not in self._inflight and waiting:
-            lap = waiting.popleft()
-            session = self.sessions.get(token)
-            if session is None:  # expired while the lap waited
-                self.queued_bytes -= lap["nbytes"]
-                self._reply_all(lap, self._error("no_session", "the session expired", lap["vehicle"], lap["seq"]))
-                continue
-            if session.last_update is not None and int(lap["body"]["iteration"]) <= session.iteration:
-                self.queued_bytes -= lap["nbytes"]  # became a re-send while it waited
-                self._reply_all(lap, encode(make_message("bias_update", SERVER_ID, session.next_seq(),
-                                                         session.last_update, re=lap["seq"])))
-                continue
-            self._inflight[token] = (self.pool.submit(session.to_state(), lap["body"]), lap)
-        if not waiting:
-            self._waiting.pop(token, None)
+    def _start_waiting(self) -> None:
+        """Hand queued laps to the idle workers: of the sessions with a lap waiting and none
+        being solved, the one whose vehicle was served longest ago goes first (round robin over
+        the vehicle ids, so one vehicle's backlog delays another's lap by one lap solve at most),
+        its oldest lap first. Laps that need no worker (their session expired, or they became
+        a re-send while they waited) are answered on the way."""
+        while self._waiting:
+            ready = [t for t in self._waiting if t not in self._inflight]
+            if not ready:
+                return
+            for token in ready:   # the laps answered without a worker
+                waiting, session = self._waiting[token], self.sessions.get(token)
+                while waiting and (session is None or (session.last_update is not None and
+                                                       int(waiting[0]["body"]["iteration"]) <= session.iteration)):
+                    lap = waiting.popleft()
+                    self.queued_bytes -= lap["nbytes"]
+                    self._reply_all(lap, self._error("no_session", "the session expired", lap["vehicle"], lap["seq"])
+                                    if session is None else
+                                    encode(make_message("bias_update", SERVER_ID, session.next_seq(),
+                                                        session.last_update, re=lap["seq"])))
+                if not waiting:
+                    del self._waiting[token]
+            ready = [t for t in ready if t in self._waiting]
+            if not ready or self.pool.idle() is None:
+                return
+            token = min(ready, key=lambda t: (self._served.get(self.sessions[t].vehicle, -1),
+                                              self._waiting[t][0]["arrival"]))
+            lap = self._waiting[token].popleft()
+            if not self._waiting[token]:
+                del self._waiting[token]
+            session = self.sessions[token]
+            self._turn += 1
+            self._served[session.vehicle] = self._turn
+            future, slot = self.pool.submit(session.to_state(), lap["body"])
+            self._inflight[token] = (future, lap, slot)
 
     def _reply_all(self, lap: dict, reply: bytes) -> None:
         for identity, _ in lap["askers"]:
@@ -291,7 +313,7 @@ class OffboardServer:
         reply), the bias_update to everyone who sent the lap, the session's next lap started."""
         from concurrent.futures.process import BrokenProcessPool
 
-        for token, (future, lap) in list(self._inflight.items()):
+        for token, (future, lap, slot) in list(self._inflight.items()):
             if not future.done():
                 continue
             del self._inflight[token]
@@ -301,16 +323,14 @@ class OffboardServer:
                 state, body_out = future.result()
             except Exception as exc:  # noqa: BLE001 - a failed lap is an error reply, never a stopped server
                 logger.error("internal error solving lap %d of %r: %r", j, vehicle, exc)
-                if isinstance(exc, BrokenProcessPool):
-                    from offboard.workers import LapPool
-
-                    logger.error("a worker process died: starting the pool again")
-                    self.pool.close()
-                    self.pool = LapPool(self.workers)
+                broken = isinstance(exc, BrokenProcessPool)
+                if broken:
+                    logger.error("the worker solving lap %d of %r died: starting that worker again", j, vehicle)
+                self.pool.release(slot, broken=broken)
                 for identity, seq in lap["askers"]:
                     self.transport.send(identity, self._error("internal", f"{type(exc).__name__}: {exc}", vehicle, seq))
-                self._start(token)
                 continue
+            self.pool.release(slot)
             session = self.sessions.get(token)
             if session is not None:
                 updated = self._restored(state, session)
@@ -323,7 +343,6 @@ class OffboardServer:
                     for identity, seq in lap["askers"]:
                         self.transport.send(identity, self._error(
                             "internal", f"the server could not save the session: {exc}", vehicle, seq))
-                    self._start(token)
                     continue
             self.counters["updates"] += 1
             status = body_out["status"]
@@ -333,7 +352,7 @@ class OffboardServer:
             for identity, seq in lap["askers"]:
                 seq_out = session.next_seq() if session is not None else 0
                 self.transport.send(identity, encode(make_message("bias_update", SERVER_ID, seq_out, body_out, re=seq)))
-            self._start(token)
+        self._start_waiting()
 
     # ------------------------------------------------------------------ socket loop
     def serve(self, stop: threading.Event | None = None, poll_ms: int = 100):

@@ -3,8 +3,9 @@
 The server's socket loop keeps every session; a lap is solved in a process of a
 ``concurrent.futures.ProcessPoolExecutor`` from the session's state (``Session.to_state``) and
 the lap's body, and comes back as the session's new state and the ``bias_update`` body
-(``solve_lap``). Laps of one session are solved one at a time, in order (the server queues the
-next until the last is back); laps of different sessions run side by side. The workers start
+(``solve_lap``). Each worker is an executor of its own and solves one lap at a time, so a worker
+that dies fails its own lap alone. Laps of one session are solved one at a time, in order (the
+server queues the next until the last is back); laps of different sessions run side by side. The workers start
 with the pool and, while the server already listens, import the pipeline and run its compiled
 kernels once: a lap sent meanwhile waits until a worker is warm, and none pays for loading them.
 """
@@ -72,26 +73,53 @@ def _ready() -> int:
 
 
 class LapPool:
-    """``workers`` processes solving laps (``submit(state, log)`` → a Future of ``solve_lap``)."""
+    """``workers`` worker processes, each in an executor of its own (a slot) that solves one lap
+    at a time: ``idle()`` → an idle slot or None, ``submit(state, log)`` → (a Future of
+    ``solve_lap``, its slot), ``release(slot, broken)`` once its future is done. A worker that
+    dies breaks its own slot only (``BrokenProcessPool`` on that slot's one lap): ``release(slot,
+    broken=True)`` starts that slot again and leaves the other workers, and their laps, alone."""
 
     def __init__(self, workers: int):
         import multiprocessing
 
         self.workers = int(workers)
         # spawn: a fork of a process holding ZeroMQ sockets and threads is not safe
-        context = multiprocessing.get_context("spawn")
-        self.stop = context.Event()
-        self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=context, initializer=_warm,
-                                            initargs=(os.getpid(), self.stop))
-        # one call each starts every worker now (a pool starts one per call it cannot give an idle
-        # worker); they warm up in the background
-        for _ in range(self.workers):
-            self.executor.submit(_ready)
+        self.context = multiprocessing.get_context("spawn")
+        self.stop = self.context.Event()
+        self.slots = [self._start_slot() for _ in range(self.workers)]
+        self.busy = [False] * self.workers
+        self.restarts = 0
+
+    def _start_slot(self) -> ProcessPoolExecutor:
+        executor = ProcessPoolExecutor(max_workers=1, mp_context=self.context, initializer=_warm,
+                                       initargs=(os.getpid(), self.stop))
+        # one call starts its worker now; it warms up in the background
+        executor.submit(_ready)
+        return executor
+
+    def idle(self) -> int | None:
+        """The first slot without a lap, or None when every worker solves one."""
+        return next((k for k, b in enumerate(self.busy) if not b), None)
 
     def submit(self, state: dict, log: dict):
-        return self.executor.submit(solve_lap, state, log)
+        """(future, slot): ``solve_lap(state, log)`` on an idle slot (ValueError if none is)."""
+        slot = self.idle()
+        if slot is None:
+            raise ValueError("every worker is solving a lap")
+        self.busy[slot] = True
+        return self.slots[slot].submit(solve_lap, state, log), slot
+
+    def release(self, slot: int, broken: bool = False) -> None:
+        """The slot's lap is done; ``broken``: its worker died, so the slot starts a new one
+        (without waiting on the dead one)."""
+        self.busy[slot] = False
+        if broken:
+            self.slots[slot].shutdown(wait=False, cancel_futures=True)
+            self.slots[slot] = self._start_slot()
+            self.restarts += 1
 
     def close(self) -> None:
         """Stop the workers at once (``_exit_with_parent``) and wait until they are gone."""
         self.stop.set()
-        self.executor.shutdown(wait=True, cancel_futures=True)
+        for executor in self.slots:
+            executor.shutdown(wait=True, cancel_futures=True)
