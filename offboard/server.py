@@ -32,6 +32,7 @@ SERVER_ID = "server"
 DEFAULT_SESSION_EXPIRY_S = 24 * 3600.0  # s a session may stay idle before the server forgets it
 DEFAULT_MAX_QUEUED_BYTES = 256 * 1024 * 1024  # bytes of lap logs waiting for a worker, all sessions together
 IN_FLIGHT_POLL_MS = 5  # ms, the longest a finished lap waits for the socket loop to send its reply
+STOP_LINGER_MS = 1000  # ms the replies sent as the server stops may take to leave
 
 logger = logging.getLogger(__name__)
 
@@ -104,6 +105,7 @@ class OffboardServer:
 
             self.pool = LapPool(self.workers)
         self.counters = {"frames": 0, "errors": 0, "updates": 0}
+        self._linger_ms = 0   # how long close() lets the replies already sent leave
         self._seq = 0
         self._swept = time.monotonic()
 
@@ -371,12 +373,28 @@ class OffboardServer:
                     self.transport.send(identity, reply)
             if self._inflight:
                 self._collect()
+        self._refuse_pending()
+
+    def _refuse_pending(self) -> None:
+        """As the server stops: every lap waiting for or in a worker is answered ``busy`` (the
+        vehicle sends it again, to this server restarted or another), never left unanswered
+        nor solved after the vehicle stopped waiting; what was stored stays stored."""
+        laps = [lap for _, lap, _ in self._inflight.values()] + [lap for q in self._waiting.values() for lap in q]
+        for lap in laps:
+            self._reply_all(lap, self._error("busy", "the server is stopping: send the lap again", lap["vehicle"],
+                                             lap["seq"]))
+        if laps:
+            logger.info("stopping: %d lap(s) not solved, answered busy", len(laps))
+            self._linger_ms = STOP_LINGER_MS
+        self._inflight.clear()
+        self._waiting.clear()
+        self.queued_bytes = 0
 
     def close(self):
         if self.pool is not None:
             self.pool.close()
             self.pool = None
-        self.transport.close()
+        self.transport.close(self._linger_ms)
         if self.store is not None:
             self.store.close()
             self.store = None

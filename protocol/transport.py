@@ -228,8 +228,10 @@ class ServerTransport:
         except zmq.ZMQError:
             return False
 
-    def close(self):
-        self.socket.close(0)
+    def close(self, linger_ms: int = 0):
+        """Close the socket; ``linger_ms``: how long the context may still deliver the replies
+        already sent (0: drop them)."""
+        self.socket.close(int(linger_ms))
 
 
 class ClientTransport:

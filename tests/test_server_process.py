@@ -117,6 +117,7 @@ def _serve_with_two_workers():
         proc.kill()
         proc.wait()
         pytest.fail(f"the server did not start: {line}")
+    proc.endpoint = line.split("listening on ", 1)[1].strip()
     return proc
 
 
@@ -163,3 +164,42 @@ def test_a_server_stopped_while_its_workers_warm_up_exits_cleanly_and_takes_them
     assert proc.returncode == 0 and "stopped (0 frames" in err and "Traceback" not in err
     assert not [w for w in workers if Path(f"/proc/{w}").exists()
                 and Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+
+
+def test_sigterm_with_laps_in_flight_answers_them_busy_within_the_grace():
+    """SIGTERM while two vehicles' laps wait for or sit in the workers (sent as it starts, while
+    the workers warm up): the server exits 0 within Docker's 10 s grace, and each lap is
+    answered ``busy`` (the vehicle sends it again) — none is left unanswered."""
+    from protocol.codec import encode
+    from protocol.messages import make_message
+    from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
+
+    hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
+             "n_basis": 3, "tuning": {"n_prior_samples": 10}}
+    proc = _serve_with_two_workers()
+    socks = []
+    try:
+        for vid in ("a", "b"):
+            sock = zmq.Context.instance().socket(zmq.DEALER)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.connect(proc.endpoint)
+            sock.send(encode(make_message("hello", vid, 1, hello)))
+            assert sock.poll(20000), "no welcome"
+            token = decode(sock.recv())["body"]["session"]
+            sock.send(encode(make_message("iteration_log", vid, 2, {**_log_body(), "iteration": 1, "session": token})))
+            socks.append(sock)
+        t0 = time.monotonic()
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and took < 10.0, (proc.returncode, took, err)
+    for sock in socks:
+        assert sock.poll(2000), "a lap in flight was left unanswered"
+        reply = validate(decode(sock.recv()))
+        assert reply["type"] == "error" and reply["body"]["code"] == "busy", reply
+        sock.close()
+    assert "2 lap(s) not solved, answered busy" in err

@@ -66,3 +66,10 @@ def serve_until_stopped(server, auth=None, on_listening=None) -> None:
         server.close()
         if auth is not None:
             auth.stop()
+        # the process ends here: the replies sent as it stopped leave first (the lingering
+        # sockets' at most STOP_LINGER_MS), then the context is gone
+        import zmq
+
+        from offboard.server import STOP_LINGER_MS
+
+        zmq.Context.instance().destroy(linger=STOP_LINGER_MS)
