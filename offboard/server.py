@@ -32,6 +32,7 @@ SERVER_ID = "server"
 DEFAULT_SESSION_EXPIRY_S = 24 * 3600.0  # s a session may stay idle before the server forgets it
 DEFAULT_MAX_QUEUED_BYTES = 256 * 1024 * 1024  # bytes of lap logs waiting for a worker, all sessions together
 IN_FLIGHT_POLL_MS = 5  # ms, the longest a finished lap waits for the socket loop to send its reply
+UNLEARNED_GRACE_S = 120.0  # s a session that never learned is kept, however full the server, after its last message
 STOP_LINGER_MS = 1000  # ms the replies sent as the server stops may take to leave
 
 logger = logging.getLogger(__name__)
@@ -48,7 +49,8 @@ class OffboardServer:
     without ``resume`` opens a new one, a lap is taken only with its session's token and, under
     CURVE, only from the key that opened the session. A session idle for ``session_expiry_s`` is
     forgotten (and deleted from the state directory); when the server holds ``max_sessions``, a
-    new one takes the place of the longest-idle session that never learned a lap, else ``busy``.
+    new one takes the place of the longest-idle session that never learned a lap and has been
+    idle for ``UNLEARNED_GRACE_S``, else ``busy``.
 
     ``workers`` > 0: ``serve`` solves laps in that many worker processes (``offboard.workers``),
     so heartbeats, hellos and other vehicles are answered while a lap is solved; laps of one
@@ -122,7 +124,9 @@ class OffboardServer:
     def _make_room(self, vehicle: str, owner) -> None:
         """Before a new session: under CURVE the same key's earlier session of this vehicle is
         replaced (the same vehicle starting a new flight); when full, the longest-idle session
-        that never learned a lap gives way; else ProtocolError busy."""
+        that never learned a lap, has none waiting and has been idle for ``UNLEARNED_GRACE_S``
+        gives way (a vehicle flying its first lap is never evicted by a flood of hellos); else
+        ProtocolError busy."""
         if owner is not None:
             for token, s in list(self.sessions.items()):
                 if s.vehicle == vehicle and s.owner == owner:
@@ -131,7 +135,9 @@ class OffboardServer:
                         self.store.delete(token)
         if len(self.sessions) < self.max_sessions:
             return
-        idle = [s for s in self.sessions.values() if s.iteration == 0]
+        now = time.time()
+        idle = [s for s in self.sessions.values() if s.iteration == 0 and now - s.last_seen >= UNLEARNED_GRACE_S
+                and s.token not in self._waiting and s.token not in self._inflight]
         if not idle:
             raise ProtocolError("busy", f"the server already serves its maximum of {self.max_sessions} sessions")
         victim = min(idle, key=lambda s: s.last_seen)

@@ -3,7 +3,7 @@ geometry change, refused when the server is full."""
 import numpy as np
 import pytest
 
-from offboard.server import OffboardServer
+from offboard.server import UNLEARNED_GRACE_S, OffboardServer
 from protocol.codec import decode, encode
 from protocol.messages import make_message, validate
 from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
@@ -72,6 +72,9 @@ def test_busy_when_full_but_known_vehicles_still_served(server):
     session that never learned gives way to a new one (squatters cannot fill the server)."""
     ta = _ask(server, _hello("a"))["body"]["session"]
     tb = _ask(server, _hello("b"))["body"]["session"]
+    assert _ask(server, _hello("c"))["body"]["code"] == "busy"   # a and b are within their grace
+    server.sessions[ta].last_seen -= UNLEARNED_GRACE_S
+    server.sessions[tb].last_seen -= UNLEARNED_GRACE_S - 1.0
     tc = _ask(server, _hello("c"))["body"]["session"]  # takes the place of a, the longest idle that never learned
     assert set(server.sessions) == {tb, tc}
     _learn_one_lap(server, "b", tb)
@@ -83,6 +86,20 @@ def test_busy_when_full_but_known_vehicles_still_served(server):
     # the two known vehicles are still answered, resumed
     assert _ask(server, _hello("b", seq=2, resume=tb))["body"]["iteration"] == 1
     assert ta not in server.sessions
+
+
+def test_a_flood_of_hellos_never_evicts_a_vehicle_flying_its_first_lap():
+    """--max-sessions 50; a vehicle says hello and flies its first lap; one peer sends 60
+    hellos in a second under as many ids: the first 49 fill the server, the rest are busy; the
+    flying vehicle's session is still there and learns its first lap."""
+    srv = OffboardServer("tcp://127.0.0.1:*", max_sessions=50)
+    try:
+        token = _ask(srv, _hello("flyer"))["body"]["session"]
+        codes = [_ask(srv, _hello(f"flood-{k}")).get("body", {}).get("code") for k in range(60)]
+        assert codes.count("busy") == 11 and token in srv.sessions
+        _learn_one_lap(srv, "flyer", token)
+    finally:
+        srv.close()
 
 
 def test_the_error_reply_never_carries_an_invalid_vehicle_id(server):

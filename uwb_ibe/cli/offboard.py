@@ -32,7 +32,8 @@ def offboard():
                    "vehicle public keys (DIR/authorized/*.key) from `uwb-ibe keys generate DIR`.")
 @click.option("--max-sessions", type=click.IntRange(min=1), default=256, show_default=True,
               help="Most sessions held at once; when full, a new one replaces the longest-idle session "
-                   "that never learned a lap, else the hello is answered with error busy.")
+                   "that never learned a lap and was idle for 2 minutes, else the hello is answered with "
+                   "error busy.")
 @click.option("--session-expiry", type=FiniteFloatRange(min=1.0), default=24 * 3600.0, show_default=True,
               help="Seconds a session may stay idle before the server forgets it (and its stored state).")
 @click.option("--workers", type=click.IntRange(min=0, max=256), default=None,
