@@ -11,9 +11,9 @@ polls ``poll()`` every control step, applying θ when it arrives.
 """
 from __future__ import annotations
 
-import math
-
+import collections
 import logging
+import math
 import time
 
 import numpy as np
@@ -37,6 +37,8 @@ ERROR_BACKOFF_S = 0.5        # s, first pause before re-sending a lap the server
 #: error codes after which re-sending the same lap may succeed (the server was full or failed);
 #: after any other code the same bytes would be refused again, so the lap is given up
 RETRYABLE_ERRORS = ("busy", "internal", "no_session")
+SENT_MEMORY = 256            # requests remembered (seq → type, lap) to match the replies' re
+MAX_MESSAGES_PER_POLL = 100  # messages one poll() reads at most: a flood cannot stall a control period
 
 
 def mask_profiles(profiles: BiasProfiles, applies=PROFILE_KINDS) -> BiasProfiles:
@@ -97,14 +99,37 @@ class LinkClient:
         self._asked_at = None
         self.token = None          # the welcome's session token (hello.resume, iteration_log.session)
         self._last_error = None    # code of the last error answering our pending request
+        self._sent = collections.OrderedDict()  # seq → (type, lap) of the requests sent last (SENT_MEMORY)
         self._said = set()         # error notices already logged (each (code, reason) once)
-        self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0}
+        self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0, "mismatched": 0}
 
     # ------------------------------------------------------------------ low level
     def _send(self, mtype: str, body: dict) -> int | None:
         self.seq += 1
         data = encode(make_message(mtype, self.vehicle, self.seq, body))
-        return self.seq if self.transport.send(data) else None
+        if not self.transport.send(data):
+            return None
+        self._sent[self.seq] = (mtype, int(body.get("iteration", 0)))
+        while len(self._sent) > SENT_MEMORY:
+            self._sent.popitem(last=False)
+        return self.seq
+
+    def _answers(self, msg: dict) -> bool:
+        """Whether ``msg`` answers a request this link sent: a welcome or an error whose ``re`` is
+        one of its requests, a bias_update whose ``re`` is one of its laps and whose lap is not
+        older than that one. Any other reply (a server's mistake or a forgery) is dropped,
+        counted in ``counters['mismatched']`` and said once."""
+        sent = self._sent.get(msg.get("re"))
+        ok = sent is not None and (
+            msg["type"] == "error"
+            or (msg["type"] == "welcome" and sent[0] == "hello")
+            or (msg["type"] == "bias_update" and sent[0] == "iteration_log" and int(msg["body"]["iteration"]) >= sent[1]))
+        if not ok:
+            self.counters["mismatched"] += 1
+            if self.counters["mismatched"] == 1:
+                logger.warning("link: dropped a %s from %s that answers no request of this vehicle (re %r)",
+                               msg["type"], self.server, msg.get("re"))
+        return ok
 
     def _receive(self, timeout_ms: int):
         """One valid message or None (a corrupt reply is reported and dropped)."""
@@ -279,12 +304,20 @@ class LinkClient:
         mode this also drives the link (hello, queued logs, backoff); it never blocks."""
         if self.mode == "realtime":
             self._pump()
-        while True:
+        for _ in range(MAX_MESSAGES_PER_POLL):
             msg = self._receive(timeout_ms)
             if msg is None:
                 return None
             timeout_ms = 0
             mtype, body = msg["type"], msg["body"]
+            if mtype == "heartbeat":
+                continue
+            if mtype == "error" and msg.get("re") is None:   # a frame the server could not read (too large)
+                self.counters["errors"] += 1
+                self._say_error(body, "a request")
+                continue
+            if not self._answers(msg):
+                continue
             if mtype == "welcome":
                 self._welcomed(body)
                 if self.mode == "realtime":
@@ -324,7 +357,7 @@ class LinkClient:
                         self._last_error = None
                     self._pending = None
                     return None
-            # welcome / heartbeat replies: nothing to apply
+        return None   # more messages wait: the next poll reads them
 
     def close(self):
         self.transport.close()

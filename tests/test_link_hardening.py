@@ -168,3 +168,87 @@ def test_absurd_replies_are_refused_and_the_flight_flies_on(changes, caplog):
     assert all(0 < r["mae_p"] < 1.0 for r in res.iterations), [r["mae_p"] for r in res.iterations]
     name = next(iter(changes))
     assert any("does not fit the protocol" in r.getMessage() and name in r.getMessage() for r in caplog.records)
+
+
+class _ForgingServer(threading.Thread):
+    """A bare ROUTER that answers hello with a welcome and each iteration_log first with a
+    bias_update whose ``re`` matches no request (baro_offset 0.9), then ``flood`` heartbeats,
+    then the real bias_update (baro_offset 0.5, ``re`` the lap's seq)."""
+
+    def __init__(self, flood=20000):
+        import zmq
+
+        super().__init__(daemon=True)
+        self.sock = zmq.Context.instance().socket(zmq.ROUTER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.SNDHWM, 0)
+        self.endpoint = f"tcp://127.0.0.1:{self.sock.bind_to_random_port('tcp://127.0.0.1')}"
+        self.flood, self.stop = flood, threading.Event()
+
+    def run(self):
+        from tests.protocol_examples import examples
+
+        update = examples()["bias_update"]["body"]
+        while not self.stop.is_set():
+            if not self.sock.poll(50):
+                continue
+            identity, frame = self.sock.recv_multipart()
+            msg = decode(frame)
+            if msg["type"] == "hello":
+                body = {**examples()["welcome"]["body"], "session": "tok", "iteration": 0}
+                self.sock.send_multipart([identity, encode(make_message("welcome", "server", 1, body, re=msg["seq"]))])
+            elif msg["type"] == "iteration_log":
+                j = msg["body"]["iteration"]
+                forged = {**update, "iteration": j, "baro_offset": 0.9}
+                self.sock.send_multipart([identity, encode(make_message("bias_update", "server", 2, forged,
+                                                                        re=msg["seq"] + 7))])
+                beat = encode(make_message("heartbeat", "server", 3, {"time": 0.0}))
+                for _ in range(self.flood):
+                    self.sock.send_multipart([identity, beat])
+                real = {**update, "iteration": j, "baro_offset": 0.5}
+                self.sock.send_multipart([identity, encode(make_message("bias_update", "server", 4, real,
+                                                                        re=msg["seq"]))])
+
+    def close(self):
+        self.stop.set()
+        self.join(5)
+        self.sock.close(0)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_reply_to_no_request_is_dropped_and_a_heartbeat_flood_stalls_no_period(mode):
+    """The server answers lap 1 with a bias_update whose ``re`` matches no request, then 20,000
+    heartbeats, then the real update: the vehicle applies the real one only (counting the other
+    as mismatched), and in realtime no single poll — one control period's look at the link —
+    takes more than 50 ms however many messages wait."""
+    import time
+
+    from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
+
+    hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
+             "n_basis": 3}
+    server = _ForgingServer()
+    server.start()
+    link = LinkClient(server.endpoint, "v", hello, timeout_s=30.0, mode=mode)
+    try:
+        log = {k: v for k, v in _log_body().items() if k not in ("iteration", "baro_offset")}
+        if mode == "lockstep":
+            assert link.connect() is not None
+            got = link.end_of_lap(1, log, 0.0)
+        else:
+            link.start()
+            deadline, got, longest = time.monotonic() + 60, None, 0.0
+            while link.welcome is None and time.monotonic() < deadline:
+                link.poll(timeout_ms=10)
+            link.end_of_lap(1, log, 0.0)
+            while got is None and time.monotonic() < deadline:
+                t0 = time.monotonic()
+                got = link.poll()
+                longest = max(longest, time.monotonic() - t0)
+                time.sleep(0.005)   # a control period
+            assert longest < 0.05, longest
+        assert got is not None and got["baro_offset"] == 0.5, got
+        assert link.counters["mismatched"] == 1
+    finally:
+        link.close()
+        server.close()
