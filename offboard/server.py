@@ -62,7 +62,9 @@ class OffboardServer:
     def __init__(self, endpoint: str = "tcp://127.0.0.1:5555", max_message: int = DEFAULT_MAX_MESSAGE,
                  transport=None, state_dir=None, curve=None, max_sessions: int = 256,
                  session_expiry_s: float = DEFAULT_SESSION_EXPIRY_S, workers: int = 0,
-                 max_queued_bytes: int = DEFAULT_MAX_QUEUED_BYTES):
+                 max_queued_bytes: int = DEFAULT_MAX_QUEUED_BYTES, vehicle_keys: dict | None = None):
+        self.vehicle_keys = dict(vehicle_keys or {})   # CURVE key (Z85) → the one vehicle id it may speak as
+        self._bound_ids = set(self.vehicle_keys.values())
         self.max_message = int(max_message)
         self.workers = int(workers)
         self.max_queued_bytes = int(max_queued_bytes)
@@ -122,12 +124,14 @@ class OffboardServer:
                 logger.info("session %r: expired after %.0f s idle", session.vehicle, now - session.last_seen)
 
     def _make_room(self, vehicle: str, owner) -> None:
-        """Before a new session: under CURVE the same key's earlier session of this vehicle is
-        replaced (the same vehicle starting a new flight); when full, the longest-idle session
+        """Before a new session: under CURVE, the earlier session of a vehicle whose key is bound
+        to it is replaced (the same vehicle starting a new flight; a fleet key proves no more
+        than membership, so its sessions are never replaced — two flights with one id each keep
+        their own); when full, the longest-idle session
         that never learned a lap, has none waiting and has been idle for ``UNLEARNED_GRACE_S``
         gives way (a vehicle flying its first lap is never evicted by a flood of hellos); else
         ProtocolError busy."""
-        if owner is not None:
+        if owner is not None and self.vehicle_keys.get(owner) == vehicle:
             for token, s in list(self.sessions.items()):
                 if s.vehicle == vehicle and s.owner == owner:
                     del self.sessions[token]
@@ -200,8 +204,19 @@ class OffboardServer:
             logger.error("internal error handling %r from %r: %r", msg.get("type"), vehicle, exc)
             return self._error("internal", f"{type(exc).__name__}: {exc}", vehicle, seq)
 
+    def _check_key(self, vehicle: str, peer) -> None:
+        """Under CURVE with keys bound to vehicles: ProtocolError forbidden for a key bound to
+        another vehicle id, or for an id bound to another key than the sender's."""
+        bound = self.vehicle_keys.get(peer)
+        if bound is not None and bound != vehicle:
+            raise ProtocolError("forbidden", f"this CURVE key is bound to vehicle {bound!r}, not {vehicle!r}")
+        if bound is None and vehicle in self._bound_ids:
+            raise ProtocolError("forbidden", f"vehicle id {vehicle!r} is bound to another CURVE key than this one")
+
     def _dispatch(self, msg: dict, peer, identity=None, nbytes: int = 0) -> bytes | None:
         mtype, vehicle, seq, body = msg["type"], msg["vehicle"], msg["seq"], msg["body"]
+        if mtype in ("hello", "iteration_log") and self.vehicle_keys:
+            self._check_key(vehicle, peer)
         if mtype == "hello":
             session = self._session_of(body.get("resume"), vehicle, peer)
             if session is not None and not (session.framework == body["framework"] and _same_geometry(session, body)

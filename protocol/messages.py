@@ -50,6 +50,7 @@ ERROR_CODES = {
     "unsupported": "the framework or parametrization asked for is not served",
     "busy": "the server already holds its maximum number of sessions, all of which have learned (a new session is refused)",
     "internal": "the receiver failed while handling a valid message",
+    "forbidden": "under CURVE, a vehicle id bound to another key, or a key bound to another vehicle id",
 }
 
 

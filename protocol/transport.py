@@ -10,12 +10,14 @@ alive. Frames above ``max_message`` bytes are refused by the application (and ab
 from __future__ import annotations
 
 import ipaddress
+import re
 from urllib.parse import urlparse
 
 import zmq
 
 __all__ = ["DEFAULT_MAX_MESSAGE", "ServerTransport", "ClientTransport", "is_loopback_endpoint",
-           "generate_keys", "server_curve", "client_curve", "CurveKeyError", "KEY_FILES"]
+           "generate_keys", "generate_vehicle_key", "vehicle_key_bindings", "server_curve", "client_curve",
+           "CurveKeyError", "KEY_FILES", "BINDABLE_VEHICLE_ID"]
 
 DEFAULT_MAX_MESSAGE = 16 * 1024 * 1024  # bytes; a 15 s lap's log is ~1.5 MB
 HEARTBEAT_IVL_MS = 1000                 # ms between ZMTP heartbeats (pyzmq's ZMQ_HEARTBEAT_IVL)
@@ -48,6 +50,10 @@ class CurveKeyError(ValueError):
 
 
 KEY_FILES = ("server.key", "server.key_secret", "vehicle.key", "vehicle.key_secret")
+VEHICLE_KEYS = "vehicles"   # DIR/vehicles/ID.key(_secret): key pairs bound to one vehicle id each
+#: the vehicle ids a key can be bound to (they name files)
+BINDABLE_VEHICLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_BOUND_TO = re.compile(r'^\s+vehicle\s*=\s*"([^"]*)"\s*$', re.MULTILINE)
 
 
 def generate_keys(directory) -> dict:
@@ -83,6 +89,63 @@ def generate_keys(directory) -> dict:
     except OSError as exc:
         raise CurveKeyError(f"cannot write keys to {d}: {exc.strerror or exc}") from None
     return {"server": server_secret, "vehicle": vehicle_secret, "authorized": d / "authorized"}
+
+
+def generate_vehicle_key(directory, vehicle: str):
+    """A key pair bound to one vehicle id: DIR/vehicles/ID.key and ID.key_secret (0600), and its
+    public key in DIR/authorized/vehicle-ID.key, each with the metadata ``vehicle = "ID"``. A
+    server reading that authorized/ (``vehicle_key_bindings``) lets this key speak as ID only,
+    and no other key speak as ID. DIR gets the server's keys and a fleet key first if it holds
+    none (``generate_keys``). Returns the secret's path. CurveKeyError for an id outside
+    ``BINDABLE_VEHICLE_ID`` or one whose key exists (it would be replaced)."""
+    import shutil
+    from pathlib import Path
+
+    import zmq.auth
+
+    if not (isinstance(vehicle, str) and BINDABLE_VEHICLE_ID.fullmatch(vehicle)):
+        raise CurveKeyError(f"a key can be bound to a vehicle id of 1–128 letters, digits, '.', '_' or '-' "
+                            f"(starting with a letter or digit), not {vehicle!r}")
+    d = Path(directory)
+    if not (d / "server.key").exists():
+        generate_keys(d)
+    own = d / VEHICLE_KEYS
+    if (own / f"{vehicle}.key").exists() or (d / "authorized" / f"vehicle-{vehicle}.key").exists():
+        raise CurveKeyError(f"{d} already holds a key of vehicle {vehicle!r}: generating again would replace it")
+    try:
+        own.mkdir(exist_ok=True)
+        own.chmod(0o700)
+        public, secret = zmq.auth.create_certificates(own, vehicle)
+        for path in (public, secret):   # the binding, in the certificates' metadata section
+            text = Path(path).read_text()
+            Path(path).write_text(text.replace("metadata\n", f'metadata\n    vehicle = "{vehicle}"\n', 1))
+        shutil.copy(public, d / "authorized" / f"vehicle-{vehicle}.key")
+        for path in (public, d / "authorized" / f"vehicle-{vehicle}.key"):
+            Path(path).chmod(0o644)
+        Path(secret).chmod(0o600)
+    except OSError as exc:
+        raise CurveKeyError(f"cannot write keys to {d}: {exc.strerror or exc}") from None
+    return Path(secret)
+
+
+def vehicle_key_bindings(directory) -> dict:
+    """{client public key (Z85 str): vehicle id} of the accepted keys in DIR/authorized that are
+    bound to a vehicle (``generate_vehicle_key``'s metadata); keys without it (a fleet key) are
+    not in it. CurveKeyError for two keys bound to one id."""
+    from pathlib import Path
+
+    out, seen = {}, {}
+    for path in sorted((Path(directory) / "authorized").glob("*.key")):
+        bound = _BOUND_TO.search(path.read_text(errors="replace"))
+        if bound is None:
+            continue
+        public, _ = _load(path, secret=False)
+        vehicle = bound.group(1)
+        if vehicle in seen and seen[vehicle] != public:
+            raise CurveKeyError(f"{path} and {seen[vehicle]} bind two keys to vehicle {vehicle!r}")
+        seen[vehicle] = public
+        out[public.decode()] = vehicle
+    return out
 
 
 def _load(path, secret: bool):
@@ -161,12 +224,16 @@ def server_curve(directory, context=None):
     return auth, (public, secret)
 
 
-def client_curve(directory):
-    """(vehicle_public, vehicle_secret, server_public) from DIR for ``ClientTransport(curve=...)``."""
+def client_curve(directory, vehicle: str | None = None):
+    """(vehicle_public, vehicle_secret, server_public) from DIR for ``ClientTransport(curve=...)``:
+    the key pair bound to ``vehicle`` (DIR/vehicles/ID.key_secret) where there is one, else the
+    fleet key (DIR/vehicle.key_secret)."""
     from pathlib import Path
 
     d = Path(directory)
-    public, secret = _load(d / "vehicle.key_secret", secret=True)
+    own = d / VEHICLE_KEYS / f"{vehicle}.key_secret"
+    use_own = isinstance(vehicle, str) and BINDABLE_VEHICLE_ID.fullmatch(vehicle) and own.exists()
+    public, secret = _load(own if use_own else d / "vehicle.key_secret", secret=True)
     server_public, _ = _load(d / "server.key", secret=False)
     return public, secret, server_public
 

@@ -219,3 +219,97 @@ def test_under_curve_a_session_belongs_to_the_key_that_opened_it(tmp_path):
         th.join(5)
         srv.close()
         auth.stop()
+
+
+def _curve_server(keys):
+    """An OffboardServer under CURVE with the keys in ``keys`` (bindings read as the CLI reads
+    them), serving in a thread; returns (server, stop callable)."""
+    import threading
+
+    from offboard.server import OffboardServer
+    from protocol.transport import server_curve, vehicle_key_bindings
+
+    auth, curve = server_curve(keys)
+    srv = OffboardServer("tcp://127.0.0.1:*", curve=curve, vehicle_keys=vehicle_key_bindings(keys))
+    stop = threading.Event()
+    th = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
+    th.start()
+
+    def close():
+        stop.set()
+        th.join(5)
+        srv.close()
+        auth.stop()
+
+    return srv, close
+
+
+def _ask(transport, msg):
+    from protocol.messages import validate
+
+    deadline = time.monotonic() + 5
+    while not transport.send(encode(msg)) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return validate(decode(transport.recv(5000)))
+
+
+def test_a_key_bound_to_a_vehicle_alone_speaks_as_that_vehicle(tmp_path):
+    """`keys generate --vehicle A`: the fleet key saying hello (or sending a lap) as A is
+    refused ``forbidden``, so is A's key as B; A's key as A and the fleet key as an unbound id
+    are welcome; A's own new flight replaces its earlier session."""
+    from protocol.messages import make_message
+    from protocol.transport import generate_vehicle_key
+    from tests.protocol_examples import _log_body
+
+    keys = tmp_path / "keys"
+    generate_vehicle_key(keys, "A")
+    srv, close = _curve_server(keys)
+    try:
+        fleet = ClientTransport(srv.endpoint, curve=client_curve(keys))
+        own = ClientTransport(srv.endpoint, curve=client_curve(keys, "A"))
+        hello = examples()["hello"]
+        as_a = {**hello, "vehicle": "A"}
+        refused = _ask(fleet, as_a)
+        assert refused["type"] == "error" and refused["body"]["code"] == "forbidden", refused
+        assert "bound to another CURVE key" in refused["body"]["reason"]
+        wrong = _ask(own, {**hello, "vehicle": "B"})
+        assert wrong["body"]["code"] == "forbidden" and "bound to vehicle 'A'" in wrong["body"]["reason"]
+        token = _ask(own, as_a)["body"]["session"]
+        log = {**_log_body(), "iteration": 1, "session": token}
+        assert _ask(fleet, make_message("iteration_log", "A", 2, log))["body"]["code"] == "forbidden"
+        assert _ask(own, make_message("iteration_log", "A", 3, log))["body"]["status"] == "updated"
+        assert _ask(fleet, {**hello, "vehicle": "unbound"})["type"] == "welcome"
+        again = _ask(own, as_a)["body"]["session"]   # A starts a new flight
+        assert again != token and token not in srv.sessions and again in srv.sessions
+        fleet.close()
+        own.close()
+    finally:
+        close()
+
+
+def test_two_flights_on_the_fleet_key_with_one_id_keep_their_own_sessions(tmp_path):
+    """Two vehicles holding the one fleet key, flying with the same vehicle id: the second
+    hello opens a second session and leaves the first alone (a fleet key proves membership, not
+    which vehicle): each flight's laps are learned in its own session, no ping-pong of hellos."""
+    from protocol.messages import make_message
+    from tests.protocol_examples import _log_body
+
+    keys = tmp_path / "keys"
+    generate_keys(keys)
+    srv, close = _curve_server(keys)
+    try:
+        one = ClientTransport(srv.endpoint, curve=client_curve(keys))
+        two = ClientTransport(srv.endpoint, curve=client_curve(keys))
+        hello = examples()["hello"]
+        first = _ask(one, hello)["body"]["session"]
+        second = _ask(two, hello)["body"]["session"]
+        assert first != second and {first, second} <= set(srv.sessions)
+        for j, (transport, token) in enumerate(((one, first), (two, second), (one, first)), start=1):
+            log = {**_log_body(), "iteration": 1 + (j == 3), "session": token}
+            reply = _ask(transport, make_message("iteration_log", hello["vehicle"], 10 + j, log))
+            assert reply["type"] == "bias_update" and reply["body"]["status"] == "updated", reply
+        assert srv.sessions[first].iteration == 2 and srv.sessions[second].iteration == 1
+        one.close()
+        two.close()
+    finally:
+        close()

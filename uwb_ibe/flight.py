@@ -194,8 +194,8 @@ def vehicle_link(scenario, framework: str, seed: int, server: str, *, mode: str 
     from onboard.link import LinkClient
     from protocol.transport import client_curve
 
-    curve = client_curve(curve_keys) if curve_keys is not None else None
     vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
+    curve = client_curve(curve_keys, vid) if curve_keys is not None else None
     return LinkClient(server, vid, hello_body(scenario, framework), timeout_s=timeout_s, mode=mode, curve=curve)
 
 

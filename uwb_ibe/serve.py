@@ -27,15 +27,17 @@ def start_server(bind: str, *, max_message: int, state_dir=None, curve_keys=None
     from offboard.server import OffboardServer
     from offboard.state import StateError
     from offboard.workers import default_workers
-    from protocol.transport import CurveKeyError, server_curve
+    from protocol.transport import CurveKeyError, server_curve, vehicle_key_bindings
 
     auth = curve = None
+    bindings = {}
     try:
         if curve_keys is not None:
+            bindings = vehicle_key_bindings(curve_keys)
             auth, curve = server_curve(curve_keys)
         server = OffboardServer(bind, max_message=max_message, state_dir=state_dir, curve=curve,
                                 max_sessions=max_sessions, session_expiry_s=session_expiry_s,
-                                workers=default_workers() if workers is None else workers)
+                                workers=default_workers() if workers is None else workers, vehicle_keys=bindings)
     except (CurveKeyError, StateError) as exc:
         raise ServeError(str(exc)) from None
     except zmq.ZMQError as exc:
