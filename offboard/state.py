@@ -12,7 +12,8 @@ The store takes the database's lock for as long as it is open (``locking_mode=EX
 second server on the same directory is refused at start with a ``StateError``. A row that does
 not decode, lacks a field, holds an out-of-range value or was written for another format or
 protocol version is refused with a ``StateError`` naming the session and the problem — never
-silently reused; so is a directory of an earlier version's ``*.state`` files.
+silently reused; so is a directory of an earlier version's ``*.state`` files, a database file
+that is not one or is damaged (truncated), and a ``sessions`` table of another layout.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ STATE_FORMAT = "uwb-ibe/session-state/2"
 DATABASE = "sessions.sqlite3"
 
 _REQUIRED = ("token", "vehicle", "hello", "iteration", "baro_offset", "filter", "last_update")
+_COLUMNS = ("token", "vehicle", "owner", "last_seen", "state")
 
 
 class StateError(ValueError):
@@ -103,14 +105,36 @@ class SessionStore:
                 raise StateError(f"{self.directory / DATABASE} is in use by another server (one server per "
                                  "--state-dir)") from None
             raise StateError(f"cannot use the state directory {self.directory}: {exc}") from None
+        except sqlite3.DatabaseError as exc:   # not a database, or a damaged one
+            db.close()
+            raise StateError(f"{self.directory / DATABASE} is not a usable session database ({exc}); move it "
+                             "away or use another --state-dir") from None
+        try:
+            columns = [row[1] for row in db.execute("PRAGMA table_info(sessions)")]
+        except sqlite3.DatabaseError as exc:
+            db.close()
+            raise StateError(f"{self.directory / DATABASE} cannot be read ({exc})") from None
+        if columns != list(_COLUMNS):
+            db.close()
+            raise StateError(f"{self.directory / DATABASE} has a table 'sessions' of another layout (columns "
+                             f"{', '.join(columns)}; this server writes {', '.join(_COLUMNS)}); move it away or use "
+                             "another --state-dir")
         self.db = db
 
     def load(self) -> dict:
         """token → state (with ``last_seen``, s since the epoch) of every stored session."""
         out = {}
-        for token, vehicle, owner, last_seen, blob in self.db.execute(
-                "SELECT token, vehicle, owner, last_seen, state FROM sessions ORDER BY token"):
+        try:
+            rows = self.db.execute("SELECT token, vehicle, owner, last_seen, state FROM sessions ORDER BY token").fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise StateError(f"{self.directory / DATABASE} cannot be read ({exc}); move it away or use another "
+                             "--state-dir") from None
+        for token, vehicle, owner, last_seen, blob in rows:
             where = f"session {token!r} (vehicle {vehicle!r}) in {self.directory / DATABASE}"
+            if not (isinstance(last_seen, (int, float)) and math.isfinite(last_seen)):
+                raise StateError(f"{where}: last_seen must be a finite time in seconds, got {last_seen!r}")
+            if not isinstance(blob, bytes) or owner is not None and not isinstance(owner, str):
+                raise StateError(f"{where}: state must be a blob and owner a key or empty")
             try:
                 state = decode(bytes(blob))
             except CodecError as exc:

@@ -279,3 +279,52 @@ def test_a_lap_whose_save_fails_is_never_answered_updated(tmp_path, workers):
         np.testing.assert_array_equal(again["body"]["theta_var"], want["theta_var"])
     finally:
         srv.close()
+
+
+def _random_bytes(directory):
+    (directory / DATABASE).write_bytes(np.random.default_rng(5).bytes(5000))
+
+
+def _truncated(directory):
+    store = SessionStore(directory)
+    store.save(_learned_state())
+    store.close()
+    data = (directory / DATABASE).read_bytes()
+    (directory / DATABASE).write_bytes(data[:len(data) // 2])
+
+
+def _text_last_seen(directory):
+    import sqlite3
+
+    store = SessionStore(directory)
+    store.save(_learned_state())
+    store.close()
+    db = sqlite3.connect(directory / DATABASE)
+    db.execute("UPDATE sessions SET last_seen = 'yesterday'")
+    db.commit()
+    db.close()
+
+
+def _foreign_table(directory):
+    import sqlite3
+
+    db = sqlite3.connect(directory / DATABASE)
+    db.execute("CREATE TABLE sessions (a INTEGER)")
+    db.execute("INSERT INTO sessions VALUES (1)")
+    db.commit()
+    db.close()
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (_random_bytes, "is not a usable session database"),
+    (_truncated, "is not a usable session database"),
+    (_text_last_seen, "last_seen must be a finite time"),
+    (_foreign_table, "of another layout"),
+])
+def test_a_damaged_or_foreign_state_database_is_refused_with_one_line(tmp_path, damage, needle):
+    """Random bytes or a truncated file in place of the database, a text last_seen, a table
+    'sessions' of another layout: a StateError naming the problem (the CLI's one line), not a
+    sqlite3 or ValueError traceback."""
+    damage(tmp_path)
+    with pytest.raises(StateError, match=needle):
+        OffboardServer("tcp://127.0.0.1:*", state_dir=tmp_path)
