@@ -2,12 +2,12 @@
 accordingly", 4-1-1).
 
 For each family of SBE runs on the results page (the SBE experiments of
-``uwb_ibe.results.experiments``: match, mismatch and real on A, real on B, N_b 11 and 3, the
+``uwb_ibe.experiments.experiments``: match, mismatch and real on A, real on B, N_b 11 and 3, the
 constant-bias runs), a grid of √P̃0 (``initial_bias_std``) × √Σbias (``bias_process_std``) is flown
 with the family's setup, variant and lap count on a tuning seed the page does not use (100; the
 page flies 0..2). The criterion: the lowest mean MAE p over all laps of the run — a run that
 diverges late pays for it, one that lost the vehicle ranks last. Prints every run's score, the
-chosen pair per family and whether ``uwb_ibe.results.SBE_FAMILY_TUNING`` (what the page flies)
+chosen pair per family and whether ``uwb_ibe.experiments.SBE_FAMILY_TUNING`` (what the page flies)
 holds them. Not a test.
 
     .venv/bin/python -m benchmarks.sbe_tuning [--seed 100] [--workers 2]
@@ -22,7 +22,7 @@ import numpy as np
 
 from benchmarks.closed_loop import machine
 from uwb_ibe.campaign import cluster_client, run_jobs
-from uwb_ibe.results import SBE_FAMILY_TUNING, Experiment, _run, experiments
+from uwb_ibe.experiments import SBE_FAMILY_TUNING, Experiment, _run, experiments
 from uwb_ibe.api import single_threaded_blas
 
 #: the grid, m: √P̃0 (the thesis's real-flight value 0.001, one below it, larger ones) × √Σbias per step

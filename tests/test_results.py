@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from uwb_ibe.results import _diverges, experiments, write_results
+from uwb_ibe.experiments import experiments
+from uwb_ibe.results import _diverges, write_results
 
 
 def _doc(label, curve_p, curve_xi=None, seed=0):
@@ -51,7 +52,7 @@ def test_claims_follow_the_numbers(tmp_path):
 def test_ablation_table_follows_the_numbers(tmp_path):
     """Each addition's row: ribe without it against ribe over the ablation runs' last third of laps
     (30-lap rows against a 60-lap ribe run: laps 20–30 of both, as `_m` counts a last third), lost runs counted, not averaged."""
-    from uwb_ibe.results import ABLATION_SETUPS, RIBE_ADDITIONS
+    from uwb_ibe.experiments import ABLATION_SETUPS, RIBE_ADDITIONS
 
     ribe = np.r_[np.full(30, 0.10), np.full(30, 0.05)]   # laps 20–30: 0.10 (not the 60-lap run's last third)
     docs = {"ribe A": [_doc("ribe A", ribe)], "base A": [_doc("base A", np.full(60, 0.2))]}
@@ -85,12 +86,12 @@ def test_results_resume_reuses_only_runs_with_the_same_key(tmp_path, monkeypatch
     the page from the runs on disk without flying."""
     from click.testing import CliRunner
 
-    import uwb_ibe.results as results
+    import uwb_ibe.experiments as experiments_module
     from uwb_ibe.cli import main
-    from uwb_ibe.results import Experiment, run_experiments
+    from uwb_ibe.experiments import Experiment, run_experiments
 
     laps = {"n": 1}
-    monkeypatch.setattr(results, "experiments",
+    monkeypatch.setattr(experiments_module, "experiments",
                         lambda scale=1.0: [Experiment("base A", "A", "base", laps["n"]),
                                            Experiment("truth A", "A", "truth", 1)])
     flown = []
@@ -110,7 +111,7 @@ def test_results_resume_reuses_only_runs_with_the_same_key(tmp_path, monkeypatch
     run_experiments(tmp_path, 1, workers=1, progress=progress)
     assert sorted(flown) == [("base A", 0, 2), ("truth A", 0, 1)]
     # --page-only: nothing flown, the page written from what is on disk
-    monkeypatch.setattr(results, "run_experiments", lambda *a, **k: pytest.fail("--page-only flew runs"))
+    monkeypatch.setattr(experiments_module, "run_experiments", lambda *a, **k: pytest.fail("--page-only flew runs"))
     res = CliRunner().invoke(main, ["results", "--out", str(tmp_path), "--seeds", "1", "--page-only"])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "results.md").exists() and "wrote" in res.output
@@ -159,7 +160,7 @@ def test_every_sbe_family_flies_its_own_tuning():
     """SBE_FAMILY_TUNING covers exactly the SBE experiments of the page, and each of them carries
     its family's P̃0 and Σbias as its tuning (what ``fly_run`` hands the SBE)."""
     from onboard.sbe import SBE_FRAMEWORKS
-    from uwb_ibe.results import SBE_FAMILY_TUNING
+    from uwb_ibe.experiments import SBE_FAMILY_TUNING
 
     sbe = [e for e in experiments() if e.framework in SBE_FRAMEWORKS]
     assert {e.label for e in sbe} == set(SBE_FAMILY_TUNING)

@@ -160,7 +160,7 @@ def test_ribe_thesis_is_ribe_with_each_declared_off_value():
 
 def test_the_results_ablation_list_is_the_declared_one():
     from protocol.tuning import HARDWARE_ADDITIONS
-    from uwb_ibe.results import HARDWARE_ABLATION, RIBE_ADDITION_TEXT, RIBE_ADDITIONS as ABLATION, experiments
+    from uwb_ibe.experiments import HARDWARE_ABLATION, RIBE_ADDITION_TEXT, RIBE_ADDITIONS as ABLATION, experiments
 
     assert [name for name, _ in ABLATION] == [a.label for a in RIBE_ADDITIONS]
     assert [name for name, _ in HARDWARE_ABLATION] == [a.label for a in HARDWARE_ADDITIONS]

@@ -1,5 +1,5 @@
 """``uwb-ibe compare`` (frameworks × seeds: ``uwb_ibe.compare``) and ``uwb-ibe results`` (the
-thesis's experiments: ``uwb_ibe.results``)."""
+thesis's experiments: ``uwb_ibe.experiments``, the page: ``uwb_ibe.results``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -92,7 +92,8 @@ def results(out, seeds, scale, workers, scheduler, page_only):
     Dask (a local cluster, or --scheduler's) and are written as they arrive; an interrupted run
     resumes from the runs it finished.
     """
-    from uwb_ibe.results import load_runs, run_experiments, write_results
+    from uwb_ibe.experiments import load_runs, run_experiments
+    from uwb_ibe.results import write_results
 
     def progress(k, n, label, seed, doc):
         laps = doc["iterations"]
