@@ -1,6 +1,6 @@
-"""Importing recorded flights (uwb_ibe.importing, `uwb-ibe import csv`): the geometry helpers
-against analytic cases, a simulated flight written as CSV and imported against the same flight's
-own logs, and every bad file answered with one line and nothing written."""
+"""Importing recorded flights (uwb_ibe.recording, uwb_ibe.importing, `uwb-ibe import csv`): the
+geometry helpers against analytic cases, a simulated flight written as CSV and imported against
+the same flight's own logs, and every bad file answered with one line and nothing written."""
 
 import math
 from pathlib import Path
@@ -328,7 +328,7 @@ def test_bad_crazyflie_logs_get_one_line_and_nothing_is_written(tmp_path, kind, 
 def test_drop_repeats_keeps_what_a_loop_over_the_stream_keeps():
     """drop_repeats against a plain loop: a sample is stale when it equals its stream's previous
     one in every column (per key, when given)."""
-    from uwb_ibe.importing import drop_repeats
+    from uwb_ibe.recording import drop_repeats
 
     rng = np.random.default_rng(4)
     values = rng.integers(0, 3, (400, 2)).astype(float)       # many exact repeats
@@ -447,7 +447,7 @@ def test_a_crazyflie_log_with_a_fixed_rate_imu_and_the_flow_deck():
     height is the flow deck's range.zrange (mm), without estBarometer: the Recording holds the
     IMU in SI units, the height in m as an absolute height, each without its stale repeats."""
     from uwb_ibe.crazyflie import encode_usdlog, recording_from_events, decode_usdlog
-    from uwb_ibe.importing import without_repeats
+    from uwb_ibe.recording import without_repeats
 
     types = {"fixedFrequency": (1, [("acc.x", "f"), ("acc.y", "f"), ("acc.z", "f"), ("gyro.x", "f"), ("gyro.y", "f"),
                                     ("gyro.z", "f"), ("range.zrange", "H")]),

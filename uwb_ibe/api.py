@@ -146,7 +146,7 @@ def import_csv(directory, out, *, anchors=None, gate=None, lap_times=None, waypo
     path, else the average loop; airborne_above (m): only the airborne part; tag_offset (m, body
     frame): the tag from the truth's body origin; truth_in_logs: the truth in every lap log.
     RecordingError names what is wrong in the files."""
-    from uwb_ibe.importing import read_csv_flight
+    from uwb_ibe.recording import read_csv_flight
 
     return _import(read_csv_flight(directory, anchors, tag_offset), out, gate, lap_times, waypoints, airborne_above,
                    truth_in_logs)

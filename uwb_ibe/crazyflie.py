@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.rotation import STANDARD_GRAVITY
-from uwb_ibe.importing import Recording, RecordingError
+from uwb_ibe.recording import Recording, RecordingError
 
 __all__ = ["MAGIC", "decode_usdlog", "encode_usdlog", "recording_from_events", "read_crazyflie_logs"]
 
@@ -179,7 +179,7 @@ def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndar
 def read_crazyflie_logs(paths, anchors_csv, tag_offset=(0.0, 0.0, 0.0)) -> Recording:
     """A Recording from one or more event-log files (their events merged in time order) and an
     anchors CSV (id,x_m,y_m,z_m); ``tag_offset`` moves the ground truth to the tag."""
-    from uwb_ibe.importing import _read_table, check_anchor_ids, with_tag_offset, without_repeats
+    from uwb_ibe.recording import _read_table, check_anchor_ids, with_tag_offset, without_repeats
 
     merged: dict = {}
     for path in paths:

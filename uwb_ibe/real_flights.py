@@ -79,7 +79,8 @@ def import_flight(source, out, options: ImportOptions = ImportOptions(), config=
     """Import the CSV flight ``source`` into ``out`` (new) with its ground truth and labels in the
     lap logs, the vehicle's noise model ``config`` and ``hardware`` keys in its hello; returns the
     import's summary with the ``gate`` used."""
-    from uwb_ibe.importing import import_recording, read_csv_flight
+    from uwb_ibe.importing import import_recording
+    from uwb_ibe.recording import read_csv_flight
 
     rec = read_csv_flight(source)
     gate = (np.asarray(options.gate, dtype=np.float64) if options.gate is not None

@@ -1,5 +1,5 @@
 """``uwb-ibe import``: a recorded flight (CSV files, Crazyflie logs) into the on-disk lap-log format
-(``uwb_ibe.importing``, ``uwb_ibe.crazyflie``)."""
+(``uwb_ibe.recording``, ``uwb_ibe.crazyflie``, ``uwb_ibe.importing``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -53,7 +53,8 @@ def _import_options(f):
 def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, airborne_above, start_position,
                truth_in_logs, settings, tuning_file):
     """Read a Recording with ``read(tag_offset)`` and import it (uwb_ibe.importing)."""
-    from uwb_ibe.importing import RecordingError, import_recording, read_waypoints
+    from uwb_ibe.importing import import_recording, read_waypoints
+    from uwb_ibe.recording import RecordingError
     from uwb_ibe.tuning_files import import_tuning
 
     try:
@@ -93,7 +94,7 @@ def import_csv(directory, anchors, **options):
     The onboard estimate is computed by the vehicle runner over the recorded sensors (no ground
     truth used); the ground truth goes to OUT/groundtruth.npz, which `onboard replay` reads.
     """
-    from uwb_ibe.importing import read_csv_flight
+    from uwb_ibe.recording import read_csv_flight
 
     _do_import(lambda offset: read_csv_flight(directory, anchors, offset), **options)
 
