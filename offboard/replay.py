@@ -125,7 +125,7 @@ def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progre
                 np.savez(out / f"trajectory_{j:04d}.npz", time=t, position=traj.position(t),
                          velocity=traj.velocity(t), quaternion=traj.quaternion(t),
                          antenna_offset=traj.antenna_offset, baro_offset=traj.baro_offset)  # the MAP's
-                # (diagnostics.antenna_offset_a: what the session learned, offboard.frameworks.identified_offsets)
+                # (diagnostics.antenna_offset_a: what the session learned, offboard.lap_map.identified_offsets)
         summary = {"file": str(path), "iteration": j, "status": update["status"],
                    "reason": update.get("reason"), "diagnostics": update.get("diagnostics", {}),
                    "timings": update.get("timings", {}), "baro_offset": update["baro_offset"]}

@@ -1,12 +1,13 @@
-"""The offboard pipelines (offboard.frameworks) against independent references: exact range
-errors (2-2) from a known geometry, the temporal vote against a brute-force window count, and
-what the vote and the MAP refinement do to RIBE's reliable set on a simulated lap."""
+"""The offboard pipelines (offboard.frameworks, offboard.lap_map) against independent references:
+exact range errors (2-2) from a known geometry, the temporal vote against a brute-force window
+count, and what the vote and the MAP refinement do to RIBE's reliable set on a simulated lap."""
 import dataclasses
 
 import numpy as np
 import pytest
 
-from offboard.frameworks import LapRejected, mc_pipeline, range_errors, ribe_pipeline, temporal_vote
+from offboard.frameworks import LapRejected, mc_pipeline, ribe_pipeline, temporal_vote
+from offboard.lap_map import range_errors
 from offboard.session import Session
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
@@ -212,7 +213,7 @@ def test_the_session_tuning_reaches_the_map(simulated_lap):
 
 
 def test_map_imu_window_defaults_to_the_estimator_period(simulated_lap):
-    from offboard.frameworks import _lap_imu
+    from offboard.lap_map import _lap_imu
 
     sc, log = simulated_lap
     session = Session("v", hello_body(sc, "ribe"))

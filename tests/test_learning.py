@@ -150,7 +150,7 @@ def test_ribe_learns_the_offsets_of_a_real_arena_and_reports_its_conditioning(re
 def test_huber_loss_resists_nlos_ranges_let_through(real_lap):
     """Ranges of the lap's most obstructed anchor all taken as reliable (the classifier's worst
     case): the Huber MAP's trajectory stays closer to the truth than the least-squares one."""
-    from offboard.frameworks import _lap_imu, _solve_lap_map, positions_at
+    from offboard.lap_map import _lap_imu, _solve_lap_map, positions_at
 
     sc, log = real_lap
     los = log["range_los"]
@@ -216,7 +216,7 @@ def test_an_offset_the_lap_does_not_determine_is_not_learned():
     """identified_offsets: an anchor with fewer reliable ranges than the limit keeps its learned
     offset, or without one takes the median of the identified anchors'; none identified: the
     learned offsets, or without them the MAP's; a limit of 0: the MAP's offsets as they are."""
-    from offboard.frameworks import identified_offsets
+    from offboard.lap_map import identified_offsets
 
     offsets = np.array([-0.2, -0.3, 0.9, -0.25])
     counts = np.array([40, 30, 1, 25])
@@ -242,12 +242,13 @@ def test_a_stale_offset_does_not_lock_an_anchor_out_where_offsets_share_a_delay(
     though every one is line of sight. Re-seeded each lap from the identified anchors' median
     (``identified_offsets(common=True)``, on with offset_deviation_std), its offset comes to the
     common delay and the anchor back into the set (23 %)."""
-    import offboard.frameworks as fw
+    import offboard.frameworks as fw   # ribe_pipeline looks identified_offsets up here: patched here
+    from offboard.lap_map import identified_offsets
     from uwb_ibe.flight import fly, hello_body
 
     sc = load_scenario("C-real")
     logs = fly(sc, "base", 8, 0, keep_logs=True).logs
-    held = fw.identified_offsets
+    held = identified_offsets
     shares = {}
     for rule in ("held", "common"):
         if rule == "held":   # weak anchors keep their learned offset, whatever the offset model

@@ -5,7 +5,7 @@ from dataclasses import asdict, fields
 import numpy as np
 import pytest
 
-from offboard.frameworks import positions_at
+from offboard.lap_map import positions_at
 from offboard.replay import replay
 from offboard.server import OffboardServer
 from offboard.session import Session
@@ -161,7 +161,7 @@ def test_ribe_thesis_is_the_classifier_then_one_least_squares_map(laps):
     attitude prior, the antenna offsets free and started at zero; the errors (2-2) of every range
     from its trajectory; the RLS filter fed all of them (no held-out share). θ and o_bar equal."""
     from offboard.classifier import classify_reliable, subsequence_mid_times
-    from offboard.frameworks import MAP_MAX_ITERATIONS, range_errors
+    from offboard.lap_map import MAP_MAX_ITERATIONS, range_errors
     from offboard.rls import BiasProfileFilter
     from offboard.spline_map import MapProblem, average_imu, solve_map
 
@@ -233,7 +233,7 @@ def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
 def _lap_map(sc, log, **tuning):
     """(session, log, imu, MAP result) of one simulated lap: the MAP on the ranges the truth labels
     line of sight, with ``tuning`` over ribe's hello."""
-    from offboard.frameworks import _lap_imu, _solve_lap_map
+    from offboard.lap_map import _lap_imu, _solve_lap_map
     from offboard.session import sorted_log
 
     hello = hello_body(sc, "ribe")
@@ -253,7 +253,7 @@ def test_the_refinement_drops_the_ranges_the_map_contradicts(laps):
     """Ranges with a 1 m NLOS excess slipped into the reliable set (every 20th line-of-sight range):
     the refinement's passes leave none of them reliable, keep nearly all the others, and the MAP
     solved again is closer to the truth."""
-    from offboard.frameworks import _solve_lap_map, refine_reliable
+    from offboard.lap_map import _solve_lap_map, refine_reliable
 
     sc, logs = laps
     session, log, imu, _ = _lap_map(sc, logs[1])
@@ -275,7 +275,7 @@ def test_an_anchor_whose_offset_leaves_the_common_delay_loses_its_ranges(laps):
     0.4 m excess (an obstacle in the way all lap), which the MAP can only take into its offset:
     the outlier test finds that one anchor, drops (nearly) all its ranges and none of the
     others', and the MAP solved again is closer to the truth."""
-    from offboard.frameworks import drop_outlier_anchors
+    from offboard.lap_map import drop_outlier_anchors
 
     sc, logs = laps
     log = {k: v.copy() for k, v in logs[1].items()}

@@ -137,7 +137,7 @@ def los_labels(anchors, range_anchor, ranges, true_position):
     labelled line of sight where |e_k − c_a| ≤ LOS_LABEL_TOLERANCE. anchors (A, 3) m,
     range_anchor (Nr,), ranges (Nr,) m, true_position (Nr, 3) m → (labels (Nr,) bool, c (A,) m;
     nan for an anchor without ranges)."""
-    from offboard.frameworks import range_errors
+    from offboard.lap_map import range_errors
 
     anchors = np.asarray(anchors, dtype=np.float64)
     e = range_errors(anchors, range_anchor, np.asarray(ranges), true_position)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.frameworks import MAP_MAX_ITERATIONS, positions_at
+from offboard.lap_map import MAP_MAX_ITERATIONS, positions_at
 from offboard.observability import (bias_width, covariance, fisher_information, map_spline, parameter_blocks,
                                     range_bias_std, range_error_gradient, range_error_std, truth_parameters,
                                     weakest_directions)

@@ -178,7 +178,7 @@ def truth_offsets(directory) -> dict:
     constant bias would give), and each range's anchor and path variable (``range_anchor``,
     ``range_eta``: the truth's position projected on the path) at which ``theta_level`` reads a
     learned θ."""
-    from offboard.frameworks import positions_at, range_errors
+    from offboard.lap_map import positions_at, range_errors
     from offboard.spline_map import anchor_directions
     from onboard.sources import read_recorded_flight
     from protocol.path import ReferencePath
@@ -257,7 +257,7 @@ def range_time_offset(anchors, range_anchor, range_time, ranges, truth_time, tru
     their median absolute deviation). τ < 0: a range is stamped later than the truth's sample
     it agrees with; on a lap at speed v it puts v·|τ| of along-track error between the two clocks
     that no estimator without the truth can remove."""
-    from offboard.frameworks import positions_at, range_errors
+    from offboard.lap_map import positions_at, range_errors
 
     a = np.asarray(range_anchor)
     spread = []
@@ -272,7 +272,7 @@ def truth_geometry(directory, deviation_stds=(0.03, 0.01)) -> dict:
     clocks: ``shift`` {σ_d: δ (3,) m} (``shift_under_deviation_prior`` on the ranges within
     ``importing.LOS_LABEL_TOLERANCE`` of the flight's common offset, the median true range error)
     and ``time_offset_s`` (``range_time_offset``)."""
-    from offboard.frameworks import positions_at, range_errors
+    from offboard.lap_map import positions_at, range_errors
     from uwb_ibe.importing import LOS_LABEL_TOLERANCE
 
     anchors, a, t, r, t_truth, p_truth, n_laps = _truth_ranges(directory)
