@@ -17,6 +17,7 @@ from uwb_ibe.cli import main
 from uwb_ibe.flight import estimator_config_for, fly
 from uwb_ibe.importing import attitude_from_accel, gate_passes, multilaterate
 from uwb_ibe.onboard_replay import replay_flight
+from uwb_ibe.recording import RecordingError
 
 HEADERS = {"imu.csv": "time_s,ax_mps2,ay_mps2,az_mps2,gx_radps,gy_radps,gz_radps", "uwb.csv": "time_s,anchor_id,range_m",
            "baro.csv": "time_s,altitude_m", "groundtruth.csv": "time_s,x_m,y_m,z_m,qw,qx,qy,qz",
@@ -321,6 +322,59 @@ def test_bad_crazyflie_logs_get_one_line_and_nothing_is_written(tmp_path, kind, 
                                     "--out", str(tmp_path / "o"), "--gate", "0,0,1"])
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0] and str(tmp_path / "log00") in lines[0], res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_cut_log_is_salvaged_to_its_whole_records(tmp_path, caplog):
+    """A log cut off mid-record (a flat battery: no CRC at its end) is refused, naming
+    --salvage; with --salvage decode_usdlog keeps exactly the whole records before the cut — the
+    same events as the uncut log's first records — and says how many bytes it dropped."""
+    import logging
+
+    from uwb_ibe.crazyflie import decode_usdlog, encode_usdlog
+
+    records = [("estDistance", 0.01 * k, (ID0 + k % 4, 2.0 + 0.01 * k)) for k in range(50)]
+    data = encode_usdlog(CF_TYPES, records)
+    record_size = 2 + 8 + 1 + 4                     # id, µs timestamp, B + f
+    cut = data[:-4 - 20 * record_size - 7]          # 29 whole records and 8 bytes of the 30th
+    with pytest.raises(RecordingError, match="--salvage"):
+        decode_usdlog(cut, "cut")
+    with caplog.at_level(logging.WARNING, logger="uwb_ibe.crazyflie"):
+        ev = decode_usdlog(cut, "cut", salvage=True)
+    whole = decode_usdlog(encode_usdlog(CF_TYPES, records[:29]))
+    for k in whole["estDistance"]:
+        np.testing.assert_array_equal(ev["estDistance"][k], whole["estDistance"][k])
+    assert any("salvaged 29 whole records, dropped the last 8 bytes" in r.getMessage() for r in caplog.records)
+    # an uncut log is read the same with or without --salvage
+    full = decode_usdlog(data, salvage=True)
+    np.testing.assert_array_equal(full["estDistance"]["distance.distance"],
+                                  np.float32([r[2][1] for r in records]))   # float32 on the card
+
+
+@pytest.mark.parametrize("event, values, needle", [
+    ("estAcceleration", (float("nan"), 0.0, 1.0), "estAcceleration sample 2"),
+    ("estAcceleration", (float("inf"), 0.0, 1.0), "estAcceleration sample 2"),
+    ("estGyroscope", (1e30, 0.0, 0.0), "estGyroscope sample 2"),
+    ("estDistance", (ID0, -1.0), "estDistance sample"),
+    ("estPose", (float("nan"), 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), "estPose sample"),
+    ("estPose", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "is not a rotation"),
+])
+def test_a_crazyflie_log_value_that_is_not_finite_or_physical_is_refused_with_one_line(tmp_path, event, values, needle):
+    """A NaN or infinite acceleration, a gyro of 1e30, a negative distance, a NaN pose or a
+    zero quaternion in a Crazyflie log: one line naming the event and sample, nothing written
+    (not NaN laps with exit 0, nor "SVD did not converge")."""
+    from uwb_ibe.crazyflie import encode_usdlog
+
+    good = {"estAcceleration": (0.0, 0.0, 1.0), "estGyroscope": (0.0, 0.0, 0.0), "estDistance": (ID0, 2.0),
+            "estPose": (0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)}
+    records = [(e, 0.001 * k, values if (e == event and k == 2) else v) for k in range(5) for e, v in good.items()]
+    (tmp_path / "log00").write_bytes(encode_usdlog(CF_TYPES, records))
+    np.savetxt(tmp_path / "anchors.csv", np.column_stack([np.arange(4) + ID0, np.eye(4, 3)]), delimiter=",",
+               header=HEADERS["anchors.csv"], comments="", fmt="%.17g")
+    res = CliRunner().invoke(main, ["import", "crazyflie", str(tmp_path / "log00"), "--anchors", str(tmp_path / "anchors.csv"),
+                                    "--out", str(tmp_path / "o"), "--gate", "0,0,1"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0], res.output
     assert not (tmp_path / "o").exists()
 
 

@@ -19,6 +19,7 @@ neither needed — and, as ground truth, ``estPose`` (x, y, z m, qx, qy, qz, qw)
 """
 from __future__ import annotations
 
+import logging
 import struct
 import zlib
 from pathlib import Path
@@ -28,9 +29,14 @@ import numpy as np
 from protocol.rotation import STANDARD_GRAVITY
 from uwb_ibe.recording import Recording, RecordingError
 
-__all__ = ["MAGIC", "decode_usdlog", "encode_usdlog", "recording_from_events", "read_crazyflie_logs"]
+#: |‖q‖ − 1| of a logged pose quaternion beyond which it is not a rotation (float32 logs: ~1e-7)
+QUATERNION_TOLERANCE = 1e-2
+
+__all__ = ["MAGIC", "QUATERNION_TOLERANCE", "decode_usdlog", "encode_usdlog", "recording_from_events", "read_crazyflie_logs"]
 
 MAGIC = 0xBC
+
+logger = logging.getLogger(__name__)
 
 
 def _name(data: bytes, i: int, where: str) -> tuple[str, int]:
@@ -43,13 +49,20 @@ def _name(data: bytes, i: int, where: str) -> tuple[str, int]:
         raise RecordingError(f"{where}: corrupt header (a name is not UTF-8)") from None
 
 
-def decode_usdlog(data: bytes, where: str = "<bytes>") -> dict:
+def decode_usdlog(data: bytes, where: str = "<bytes>", salvage: bool = False) -> dict:
     """The events of one log file's bytes (see the module doc); RecordingError naming ``where``
-    for a wrong magic or version, a truncated file, a CRC mismatch or an unknown event id."""
+    for a wrong magic or version, a truncated file, a CRC mismatch or an unknown event id.
+
+    salvage: a file whose CRC does not match (a log cut off when the battery went flat) keeps
+    its whole records up to the first that is cut or unknown, and the bytes from there are
+    dropped and reported (a ``logger`` warning: the records kept, the bytes dropped). A header
+    that is cut is still refused."""
     if len(data) < 9 or data[0] != MAGIC:
         raise RecordingError(f"{where}: not a Crazyflie event log (first byte {data[:1].hex() or 'missing'}, expected bc)")
-    if zlib.crc32(data[:-4]) != struct.unpack("<I", data[-4:])[0]:
-        raise RecordingError(f"{where}: CRC-32 does not match: the file is truncated or corrupt")
+    cut = zlib.crc32(data[:-4]) != struct.unpack("<I", data[-4:])[0]
+    if cut and not salvage:
+        raise RecordingError(f"{where}: CRC-32 does not match: the file is truncated or corrupt "
+                             "(--salvage keeps its whole records before the cut)")
     version, n_types = struct.unpack("<HH", data[1:5])
     if version not in (1, 2):
         raise RecordingError(f"{where}: unsupported event-log version {version} (1 and 2 are known)")
@@ -57,7 +70,7 @@ def decode_usdlog(data: bytes, where: str = "<bytes>") -> dict:
     scale = 1e-3 if version == 1 else 1e-6   # timestamps: ms / µs → s
     types, i = {}, 5
     for _ in range(n_types):
-        if i + 2 > len(data) - 4:
+        if i + 2 > len(data) - (0 if cut else 4):
             raise RecordingError(f"{where}: truncated header")
         (eid,) = struct.unpack("<H", data[i:i + 2])
         name, i = _name(data, i + 2, where)
@@ -75,21 +88,31 @@ def decode_usdlog(data: bytes, where: str = "<bytes>") -> dict:
         except struct.error:
             raise RecordingError(f"{where}: event {name} has an unknown variable type in {fmt[1:]!r}") from None
     out = {name: {v: [] for v in variables + ["timestamp"]} for name, variables, _ in types.values()}
-    end = len(data) - 4
+    end = len(data) if cut else len(data) - 4
+    records = 0
     while i < end:
+        problem = None
         if i + head.size > end:
-            raise RecordingError(f"{where}: truncated record at byte {i}")
-        eid, stamp = head.unpack_from(data, i)
-        i += head.size
-        if eid not in types:
-            raise RecordingError(f"{where}: unknown event id {eid} at byte {i - head.size}")
+            problem = f"truncated record at byte {i}"
+        else:
+            eid, stamp = head.unpack_from(data, i)
+            if eid not in types:
+                problem = f"unknown event id {eid} at byte {i}"
+            elif i + head.size + types[eid][2].size > end:
+                problem = f"truncated record of {types[eid][0]} at byte {i}"
+        if problem is not None:
+            if cut:   # salvage: the records before the cut are whole
+                break
+            raise RecordingError(f"{where}: {problem}")
         name, variables, body = types[eid]
-        if i + body.size > end:
-            raise RecordingError(f"{where}: truncated record of {name} at byte {i - head.size}")
-        for v, x in zip(variables, body.unpack_from(data, i)):
+        for v, x in zip(variables, body.unpack_from(data, i + head.size)):
             out[name][v].append(x)
         out[name]["timestamp"].append(stamp * scale)
-        i += body.size
+        i += head.size + body.size
+        records += 1
+    if cut:
+        logger.warning("%s: CRC-32 does not match; salvaged %d whole records, dropped the last %d bytes",
+                       where, records, len(data) - i)
     return {n: {k: np.asarray(v, dtype=np.float64) for k, v in ev.items()} for n, ev in out.items() if ev["timestamp"]}
 
 
@@ -169,16 +192,47 @@ def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndar
         pose = events["estPose"]
         q = np.stack([_column(pose, c, "estPose", where) for c in ("qw", "qx", "qy", "qz")], axis=1)
         p = np.stack([_column(pose, c, "estPose", where) for c in "xyz"], axis=1)
-        truth = (pose["timestamp"], p, q / np.linalg.norm(q, axis=1, keepdims=True))
+        norm = np.linalg.norm(q, axis=1)
+        bad = ~(np.isfinite(norm) & (np.abs(norm - 1.0) < QUATERNION_TOLERANCE))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise RecordingError(f"{where}: estPose sample {k} (t {pose['timestamp'][k]:.3f} s): the quaternion "
+                                 f"{np.round(q[k], 4).tolist()} is not a rotation (norm {norm[k]:.3g}, not 1)")
+        truth = (pose["timestamp"], p, q / norm[:, None])
+    ranges = _column(dist, "distance", "estDistance", where)
+    for event, column, values in ((acc_name, "ax_mps2", accel), (gyr_name, "gx_radps", gyro),
+                                  ("estDistance", "range_m", ranges), (zrange or "estBarometer", "altitude_m", z),
+                                  ("estPose", "x_m", truth[1] if truth is not None else np.zeros((0, 3)))):
+        _check_values(where, event, column, np.asarray(values, dtype=np.float64))
     return Recording(t_imu, accel, gyro, np.asarray(z_time, dtype=np.float64), np.asarray(z, dtype=np.float64),
                      dist["timestamp"], np.array([index[int(i)] for i in ids], dtype=np.int64),
-                     _column(dist, "distance", "estDistance", where), np.asarray(anchors, dtype=np.float64),
-                     np.asarray(anchor_ids), truth, height_absolute=absolute)
+                     ranges, np.asarray(anchors, dtype=np.float64), np.asarray(anchor_ids), truth,
+                     height_absolute=absolute)
 
 
-def read_crazyflie_logs(paths, anchors_csv, tag_offset=(0.0, 0.0, 0.0)) -> Recording:
+def _check_values(where: str, event: str, column: str, values: np.ndarray) -> None:
+    """RecordingError naming the first sample of ``event`` whose value is not finite or lies
+    outside the bounds of the CSV layout's ``column`` (``uwb_ibe.recording.COLUMN_BOUNDS``, as
+    an imported CSV's: a NaN or 1e30 acceleration, a range of 0 or −1 m)."""
+    from uwb_ibe.recording import COLUMN_BOUNDS
+
+    if values.size == 0:
+        return
+    low, high, unit = COLUMN_BOUNDS[column]
+    v = values.reshape(len(values), -1)
+    ok = np.isfinite(v) & (v >= low) & (v <= high)
+    if column == "range_m":
+        ok &= v > 0.0
+    if not ok.all():
+        k = int(np.flatnonzero(~ok.all(axis=1))[0])
+        raise RecordingError(f"{where}: {event} sample {k}: {v[k].tolist()} is not finite or lies outside "
+                             f"[{low:g}, {high:g}] {unit}")
+
+
+def read_crazyflie_logs(paths, anchors_csv, tag_offset=(0.0, 0.0, 0.0), salvage: bool = False) -> Recording:
     """A Recording from one or more event-log files (their events merged in time order) and an
-    anchors CSV (id,x_m,y_m,z_m); ``tag_offset`` moves the ground truth to the tag."""
+    anchors CSV (id,x_m,y_m,z_m); ``tag_offset`` moves the ground truth to the tag; ``salvage``:
+    logs cut off keep their whole records (``decode_usdlog``)."""
     from uwb_ibe.recording import _read_table, check_anchor_ids, with_tag_offset, without_repeats
 
     merged: dict = {}
@@ -187,7 +241,7 @@ def read_crazyflie_logs(paths, anchors_csv, tag_offset=(0.0, 0.0, 0.0)) -> Recor
             data = open(path, "rb").read()
         except OSError as exc:
             raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
-        for name, ev in decode_usdlog(data, str(path)).items():
+        for name, ev in decode_usdlog(data, str(path), salvage=salvage).items():
             dst = merged.setdefault(name, {k: [] for k in ev})
             if set(dst) != set(ev):
                 raise RecordingError(f"{path}: event {name} has other variables than in the files before")

@@ -103,8 +103,11 @@ def import_csv(directory, anchors, **options):
 @click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), required=True,
               help="Anchors CSV (id,x_m,y_m,z_m), the ids the estDistance events use.")
+@click.option("--salvage", is_flag=True,
+              help="A log whose CRC does not match (cut off by a flat battery): keep its whole records "
+                   "before the cut and say how many bytes were dropped, instead of refusing it.")
 @_import_options
-def import_crazyflie(logs, anchors, **options):
+def import_crazyflie(logs, anchors, salvage, **options):
     """Import Crazyflie micro-SD event logs (LOGS: one or more files, merged in time order).
 
     Reads the estimator's event triggers: estAcceleration (g), estGyroscope (deg/s), estBarometer
@@ -113,4 +116,4 @@ def import_crazyflie(logs, anchors, **options):
     """
     from uwb_ibe.crazyflie import read_crazyflie_logs
 
-    _do_import(lambda offset: read_crazyflie_logs(list(logs), anchors, offset), **options)
+    _do_import(lambda offset: read_crazyflie_logs(list(logs), anchors, offset, salvage=salvage), **options)
