@@ -152,7 +152,8 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
     on the session's learned offsets once it has some, the Huber loss ``huber_scale``, and the
     hardware's offset model (``offset_deviation_std``, ``offset_shift_std`` about the directions to
     the onboard estimate's mean position)."""
-    from offboard.spline_map import MapProblem, anchor_directions, solve_map
+    from offboard.map_problem import MapProblem, anchor_directions
+    from offboard.spline_map import solve_map
 
     tun = session.tuning
     t_imu, acc, gyr, count = imu

@@ -1,6 +1,6 @@
 """Analytic residuals and Jacobians of the spline MAP (6-7)–(6-9), compiled (numba).
 
-The same measurement models as the PyTorch functions of ``offboard.spline_map`` (their autodiff
+The same measurement models as the PyTorch functions of ``offboard.map_problem`` (their autodiff
 Jacobians are the check these are tested against), written out by hand so that one
 Levenberg–Marquardt iteration of a 15 s lap costs milliseconds instead of the ~0.1 s of
 ``torch.func``'s vectorised forward mode:
@@ -12,12 +12,12 @@ Levenberg–Marquardt iteration of a 15 s lap costs milliseconds instead of the 
 * barometer (5-6): z − p_z − o_bar;
 * quaternion norm ‖c‖² − 1 and the attitude prior c − c₀ per control point.
 
-Residuals are whitened (divided by their noise std) as in ``offboard.spline_map``. Instead of the
+Residuals are whitened (divided by their noise std) as in ``offboard.map_problem``. Instead of the
 dense Jacobian J (residuals × parameters), ``normal_equations`` accumulates JᵀJ and Jᵀr straight
 from the local blocks: each IMU sample touches the 4 position and 4 quaternion control points of
 its segment (28 columns), each range its 4 position control points and its anchor's bias
 parameters (13 or 16 columns), each barometer sample 4 z control points and o_bar (5 columns).
-The Huber loss enters as IRLS weights on the range rows (``offboard.spline_map.huber_weight``).
+The Huber loss enters as IRLS weights on the range rows (``offboard.map_problem.huber_weight``).
 
 Parameter vector x (n,): [c_p (K·3), c_q (K·4), range bias (A·L), o_bar (1)] (``_Assembler``).
 """
@@ -216,7 +216,7 @@ def baro_rows(x, seg, w0, o_bar, z, inv_std, r, J, with_jacobian):
 
 @njit(cache=True)
 def _huber(r, k):
-    """(ρ(r), IRLS weight ρ'(r)/r) of the Huber loss (``spline_map.huber_cost``/``huber_weight``)."""
+    """(ρ(r), IRLS weight ρ'(r)/r) of the Huber loss (``map_problem.huber_cost``/``huber_weight``)."""
     if k <= 0.0:
         return 0.5 * r * r, 1.0
     a = abs(r)
@@ -389,7 +389,7 @@ def _evaluate(x, K, imu, rng, bar, priors, pos, H, g, with_jacobian):
 
 
 class CompiledProblem:
-    """The arrays of one ``spline_map._Assembler`` (with its ``cq0`` set) laid out for the kernels:
+    """The arrays of one ``map_problem._Assembler`` (with its ``cq0`` set) laid out for the kernels:
     ``cost(x)`` — the MAP's ½‖r‖², the ranges' through the Huber loss — and
     ``normal_equations(x)`` → (H = JᵀWJ (n, n), g = JᵀWr (n,), cost), W the ranges' IRLS weights
     (identity for least squares). Equal to rounding to the autodiff assembler's ``cost`` and to
@@ -414,7 +414,7 @@ class CompiledProblem:
         self._pos[self.order] = np.arange(asm.n)
         self._no_H = np.empty((0, 0))
         self._no_g = np.empty(0)
-        # the quadratic priors on the dense parameters [range bias, o_bar] (spline_map.arrow_prior_rows)
+        # the quadratic priors on the dense parameters [range bias, o_bar] (map_problem.arrow_prior_rows)
         S, self._arrow_mean = asm.arrow_rows, asm.arrow_mean
         self._arrow_start = asm.o_uwb
         self._arrow_info = S.T @ S if S.shape[0] else None

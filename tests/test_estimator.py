@@ -278,7 +278,7 @@ def test_one_gravity_for_the_simulator_the_estimator_and_the_map():
     for a trajectory at rest. A different gravity in any one of the three breaks this."""
     import torch
 
-    from offboard.spline_map import _imu_residual
+    from offboard.map_problem import _imu_residual
     from sim.quadcopter import Quadcopter
 
     quad = Quadcopter(0.001, 0.05, 0.03, 0.0, np.zeros(3))

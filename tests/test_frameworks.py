@@ -142,7 +142,7 @@ def test_ibe_pipeline_recovers_a_known_bias_trajectory_from_a_noise_free_lap():
     finds its solution (a bug in the bias model or the pipeline would show here; poor IBE flights
     on noisy laps are then a matter of conditioning, not of the model)."""
     from offboard.frameworks import ibe_pipeline
-    from offboard.spline_map import UniformCubicBSpline
+    from offboard.bspline import UniformCubicBSpline
     from tests import test_spline_map as syn
 
     n_c = 6

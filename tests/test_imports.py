@@ -28,7 +28,7 @@ def loaded_after(code: str, *modules: str) -> set:
 @pytest.mark.slow
 def test_the_probe_sees_torch_where_the_autodiff_reference_runs():
     assert loaded_after("import offboard.spline_map", "torch") == set()
-    assert loaded_after("import offboard.spline_map as sm\nsm._batched()", "torch") == {"torch"}
+    assert loaded_after("import offboard.map_problem as mp\nmp._batched()", "torch") == {"torch"}
 
 
 def test_the_vehicles_path_never_imports_torch(tmp_path):

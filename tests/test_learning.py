@@ -11,7 +11,7 @@ from offboard.frameworks import LapRejected, ribe_const_pipeline, ribe_pipeline
 from offboard.holdout import compare_on_holdout, holdout_mask
 from offboard.rls import BiasProfileFilter
 from offboard.session import Session, lap_baro_offset
-from offboard.spline_map import huber_cost, huber_weight
+from offboard.map_problem import huber_cost, huber_weight
 from protocol.bias import BiasProfiles, make_parametrization
 from sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body

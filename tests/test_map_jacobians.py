@@ -3,7 +3,7 @@
 References, independent of the code under test:
 
 * the hand-written Jacobians, accumulated into JᵀWJ and JᵀWr, against ``torch.func``'s
-  forward-mode Jacobians of the residual functions in ``offboard.spline_map`` (the autodiff
+  forward-mode Jacobians of the residual functions in ``offboard.map_problem`` (the autodiff
   assembler, itself checked against central finite differences in test_spline_map.py), on
   noisy data with both priors, for antenna offsets and bias trajectories, least squares and
   the Huber loss with NLOS outliers in the ranges;
@@ -16,7 +16,9 @@ import pytest
 import torch
 
 from offboard import classifier as cl
+from offboard import map_problem as mp
 from offboard import spline_map as sm
+from offboard.bspline import UniformCubicBSpline
 from offboard.map_jacobians import BANDWIDTH, CompiledProblem, solve_arrow, solver_order
 from tests.test_spline_map import ANCHORS, make_problem, near_solution, onboard_guess, true_position
 
@@ -164,11 +166,11 @@ def test_normal_equations_with_bias_regressors_equal_autodiffs():
     P = make_problem(3.0, rng=rng)
     P.attitude_prior_std = 0.02
     P.bias_regressors = rng.standard_normal((len(P.range_time), 5))
-    s = sm.UniformCubicBSpline(0.0, 3.0, 0.5)
+    s = UniformCubicBSpline(0.0, 3.0, 0.5)
     t = np.arange(3001) / 1000.0
     cp = s.fit(t, true_position(t)) + 0.01 * rng.standard_normal((s.n_control, 3))
     cq = s.fit(t, true_quaternion(t))
-    asm = sm._Assembler(s, P)
+    asm = mp._Assembler(s, P)
     assert asm.L == 5
     asm.cq0 = torch.as_tensor(cq / np.linalg.norm(cq, axis=1, keepdims=True))
     x = np.concatenate([cp.ravel(), cq.ravel(), 0.05 * rng.standard_normal(len(ANCHORS) * 5), [0.3]])
@@ -181,4 +183,4 @@ def test_normal_equations_with_bias_regressors_equal_autodiffs():
     assert cost == pytest.approx(asm.cost(torch.as_tensor(x)), rel=1e-12)
     with pytest.raises(ValueError, match="bias_regressors must have shape"):
         P.bias_regressors = P.bias_regressors[1:]
-        sm._Assembler(s, P)
+        mp._Assembler(s, P)

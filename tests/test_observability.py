@@ -18,7 +18,9 @@ from scipy.interpolate import BSpline
 
 from offboard.observability import (covariance, fisher_information, map_spline, parameter_blocks,
                                     range_bias_std, range_error_std, truth_parameters, weakest_directions)
-from offboard.spline_map import MapProblem, UniformCubicBSpline, solve_map
+from offboard.bspline import UniformCubicBSpline
+from offboard.map_problem import MapProblem
+from offboard.spline_map import solve_map
 
 LAP = 15.0            # s
 RADIUS = 1.5          # m

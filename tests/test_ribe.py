@@ -163,7 +163,8 @@ def test_ribe_thesis_is_the_classifier_then_one_least_squares_map(laps):
     from offboard.classifier import classify_reliable, subsequence_mid_times
     from offboard.frameworks import MAP_MAX_ITERATIONS, range_errors
     from offboard.rls import BiasProfileFilter
-    from offboard.spline_map import MapProblem, average_imu, solve_map
+    from offboard.map_problem import MapProblem
+    from offboard.spline_map import average_imu, solve_map
 
     sc, logs = laps
     hello = hello_body(sc, "ribe-thesis")

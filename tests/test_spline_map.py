@@ -25,8 +25,11 @@ import torch
 from scipy.interpolate import BSpline
 from scipy.spatial.transform import Rotation
 
+from offboard import map_problem as mp
 from offboard import spline_map as sm
-from offboard.spline_map import MapProblem, UniformCubicBSpline, average_imu, solve_map
+from offboard.bspline import UniformCubicBSpline
+from offboard.map_problem import MapProblem
+from offboard.spline_map import average_imu, solve_map
 
 G = np.array([0.0, 0.0, -9.81])
 
@@ -270,7 +273,7 @@ def _imu_model_at(s, cp, cq, t):
     zero = torch.zeros(3, dtype=torch.float64)
     for k in range(t.size):
         idx = i[k] + np.arange(4)
-        r = sm._imu_residual(torch.as_tensor(cp[idx]), torch.as_tensor(cq[idx]), torch.as_tensor(w0[k]),
+        r = mp._imu_residual(torch.as_tensor(cp[idx]), torch.as_tensor(cq[idx]), torch.as_tensor(w0[k]),
                              torch.as_tensor(w1[k]), torch.as_tensor(w2[k]), zero, zero, 1.0, 1.0)
         out.append(-r.numpy())
     out = np.array(out)
@@ -315,8 +318,8 @@ def test_imu_residual_whitening():
     w = [torch.as_tensor(rng.standard_normal(4)) for _ in range(3)]
     acc, gyr = torch.as_tensor(rng.standard_normal(3)), torch.as_tensor(rng.standard_normal(3))
     zero = torch.zeros(3, dtype=torch.float64)
-    model = -sm._imu_residual(cp, cq, *w, zero, zero, 1.0, 1.0).numpy()
-    r = sm._imu_residual(cp, cq, *w, acc, gyr, 0.5, 4.0).numpy()
+    model = -mp._imu_residual(cp, cq, *w, zero, zero, 1.0, 1.0).numpy()
+    r = mp._imu_residual(cp, cq, *w, acc, gyr, 0.5, 4.0).numpy()
     np.testing.assert_allclose(r[:3], (acc.numpy() - model[:3]) * 0.5, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(r[3:], (gyr.numpy() - model[3:]) * 4.0, rtol=1e-12, atol=1e-12)
 
@@ -333,19 +336,19 @@ def test_range_baro_and_norm_residuals():
         a, z, o = ANCHORS[k], 4.2 + k, 0.037 * (k - 1)
         tz = lambda v: torch.tensor(v, dtype=torch.float64)
         # RIBE: one antenna offset (L = 1, weight 1)
-        r = sm._range_residual(torch.as_tensor(cp[idx]), tz([o]), torch.as_tensor(w0[k]), tz([1.0]),
+        r = mp._range_residual(torch.as_tensor(cp[idx]), tz([o]), torch.as_tensor(w0[k]), tz([1.0]),
                                torch.as_tensor(a), tz(z), 1 / 0.05).numpy()
         assert r.shape == (1,)
         np.testing.assert_allclose(r[0], (z - np.linalg.norm(a - p[k]) - o) / 0.05, rtol=1e-12)
         # IBE: 4 local bias control points with their basis weights
         b, wb = rng.normal(0, 0.1, 4), rng.uniform(0, 1, 4)
-        r = sm._range_residual(torch.as_tensor(cp[idx]), torch.as_tensor(b), torch.as_tensor(w0[k]),
+        r = mp._range_residual(torch.as_tensor(cp[idx]), torch.as_tensor(b), torch.as_tensor(w0[k]),
                                torch.as_tensor(wb), torch.as_tensor(a), tz(z), 1 / 0.05).numpy()
         np.testing.assert_allclose(r[0], (z - np.linalg.norm(a - p[k]) - wb @ b) / 0.05, rtol=1e-12)
-        rb = sm._baro_residual(torch.as_tensor(cp[idx, 2]), tz(o), torch.as_tensor(w0[k]), tz(z), 1 / 0.44).numpy()
+        rb = mp._baro_residual(torch.as_tensor(cp[idx, 2]), tz(o), torch.as_tensor(w0[k]), tz(z), 1 / 0.44).numpy()
         np.testing.assert_allclose(rb[0], (z - p[k, 2] - o) / 0.44, rtol=1e-12)
     c, c0 = rng.standard_normal(4), rng.standard_normal(4)
-    rn = sm._norm_residual(torch.as_tensor(c), torch.as_tensor(c0), 10.0, 3.0).numpy()
+    rn = mp._norm_residual(torch.as_tensor(c), torch.as_tensor(c0), 10.0, 3.0).numpy()
     np.testing.assert_allclose(rn, np.concatenate([[(c @ c - 1) * 10.0], (c - c0) * 3.0]), rtol=1e-12)
 
 
@@ -375,7 +378,7 @@ def near_solution(bias_control_points, robust_scale=0.0, outliers=0.0, bias_jitt
     t = np.arange(3001) / 1000.0
     cp = s.fit(t, true_position(t)) + 0.01 * rng.standard_normal((s.n_control, 3))
     cq = s.fit(t, true_quaternion(t)) + 0.01 * rng.standard_normal((s.n_control, 4))
-    asm = sm._Assembler(s, P)
+    asm = mp._Assembler(s, P)
     cq0 = s.fit(t, true_quaternion(t)) + 0.02 * rng.standard_normal((s.n_control, 4))
     asm.cq0 = torch.as_tensor(cq0 / np.linalg.norm(cq0, axis=1, keepdims=True))
     L = max(1, bias_control_points)
@@ -575,7 +578,7 @@ def test_the_hardware_priors_cost_what_their_formula_says():
         fd = (asm.cost(torch.as_tensor(xp)) - asm.cost(torch.as_tensor(xm))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-6)
     with pytest.raises(ValueError, match="one antenna offset per anchor"):
-        sm.arrow_prior_rows(dataclasses.replace(make_problem(1.0), offset_deviation_std=0.03, bias_control_points=6),
+        mp.arrow_prior_rows(dataclasses.replace(make_problem(1.0), offset_deviation_std=0.03, bias_control_points=6),
                             len(ANCHORS) * 6)
 
 
@@ -584,13 +587,13 @@ def test_the_shift_rows_cost_the_offsets_part_that_looks_like_a_shift():
     onto the columns of (I − 11ᵀ/A)U (here by least squares, not the rows' SVD): a deviation
     pattern u_a·δ costs it in full, one orthogonal to every such pattern nothing."""
     rng = np.random.default_rng(5)
-    U = sm.anchor_directions(ANCHORS, [0.3, -0.2, 1.0])
+    U = mp.anchor_directions(ANCHORS, [0.3, -0.2, 1.0])
     assert np.allclose(np.linalg.norm(U, axis=1), 1.0) and np.allclose(
         U[0], ([0.3, -0.2, 1.0] - ANCHORS[0]) / np.linalg.norm([0.3, -0.2, 1.0] - ANCHORS[0]))
     P = dataclasses.replace(make_problem(1.0), offset_deviation_std=0.03, offset_shift_std=0.005,
                             offset_shift_directions=U)
     A = len(ANCHORS)
-    S, m = sm.arrow_prior_rows(P, A)
+    S, m = mp.arrow_prior_rows(P, A)
     centred = (np.eye(A) - 1.0 / A) @ U
     for o in (rng.normal(0, 0.1, A), centred @ [0.05, -0.02, 0.01]):
         x = np.concatenate([o, [0.0]])
@@ -604,7 +607,7 @@ def test_the_shift_rows_cost_the_offsets_part_that_looks_like_a_shift():
     x = np.concatenate([orthogonal, [0.0]])
     assert 0.5 * np.sum((S @ (x - m)) ** 2) == pytest.approx(0.5 * orthogonal @ orthogonal / 0.03 ** 2, rel=1e-10)
     with pytest.raises(ValueError, match="offset_shift_directions"):
-        sm.arrow_prior_rows(dataclasses.replace(P, offset_shift_directions=None), A)
+        mp.arrow_prior_rows(dataclasses.replace(P, offset_shift_directions=None), A)
 
 
 def test_the_deviation_prior_determines_a_shift_that_free_offsets_cannot():
@@ -633,7 +636,7 @@ def test_the_deviation_prior_determines_a_shift_that_free_offsets_cannot():
     z = (np.linalg.norm(ANCHORS[ra] - small_loop(t_rng), axis=1) + offsets[ra]
          + 0.02 * rng.standard_normal(t_rng.size))
     t_bar = np.arange(int(t_end * 50)) / 50.0
-    P = sm.MapProblem(t_avg, a_avg, g_avg, count, t_rng, ra, z, t_bar, small_loop(t_bar)[:, 2], ANCHORS,
+    P = mp.MapProblem(t_avg, a_avg, g_avg, count, t_rng, ra, z, t_bar, small_loop(t_bar)[:, 2], ANCHORS,
                       accel_std=0.05, gyro_std=0.005, uwb_std=0.02, baro_std=0.01, attitude_prior_std=0.01,
                       baro_offset_prior_std=0.005)
     te = np.arange(int(t_end * 200)) / 200.0
@@ -646,7 +649,7 @@ def test_the_deviation_prior_determines_a_shift_that_free_offsets_cannot():
     assert err(held) < 0.02 < 0.2 < err(free)
     assert held.antenna_offset.mean() == pytest.approx(offsets.mean(), abs=0.03)
     # with the shift rows the solved offsets have (next to) no part that looks like a shift
-    U = sm.anchor_directions(ANCHORS, [0.0, 0.0, 1.0])
+    U = mp.anchor_directions(ANCHORS, [0.0, 0.0, 1.0])
     gauged = sm.solve_map(dataclasses.replace(P, offset_deviation_std=0.03, offset_shift_std=0.001,
                                               offset_shift_directions=U), start, q, te, max_iterations=30)
     centred = (np.eye(len(ANCHORS)) - 1.0 / len(ANCHORS)) @ U

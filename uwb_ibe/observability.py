@@ -36,8 +36,9 @@ from offboard.observability import (bias_width, covariance, fisher_information, 
                                     range_bias_std, range_error_gradient, range_error_std, truth_parameters,
                                     weakest_directions)
 from offboard.rls import uniform_prior_weight
-from offboard.spline_map import (MapProblem, UniformCubicBSpline, average_imu, bias_trajectory_spline, shift_rows,
-                                 solve_map)
+from offboard.bspline import UniformCubicBSpline, bias_trajectory_spline
+from offboard.map_problem import MapProblem
+from offboard.spline_map import average_imu, shift_rows, solve_map
 from protocol.bias import make_parametrization
 from protocol.frameworks import get_framework
 from protocol.path import ReferencePath

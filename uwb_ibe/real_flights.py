@@ -178,7 +178,7 @@ def truth_offsets(directory) -> dict:
     ``range_eta``: the truth's position projected on the path) at which ``theta_level`` reads a
     learned θ."""
     from offboard.frameworks import positions_at, range_errors
-    from offboard.spline_map import anchor_directions
+    from offboard.map_problem import anchor_directions
     from onboard.sources import read_recorded_flight
     from protocol.path import ReferencePath
     from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels
