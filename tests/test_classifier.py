@@ -336,7 +336,7 @@ def test_linear_start_weighs_the_barometer_by_count_over_variance():
     """The closed-form start weighs the barometer mean by nb/σ_bar² (nb samples of variance σ² are
     one of variance σ²/nb): 4 samples at σ equal 1 at σ/2, and the start moves from the range
     solution towards the barometer as that weight grows."""
-    from offboard.classifier import _linear_start
+    from offboard.combination_ls import _linear_start
 
     rng = np.random.default_rng(5)
     tags = rng.uniform([-2, -2, 0.8], [2, 2, 2.0], (20, 3))
