@@ -69,8 +69,8 @@ from scipy.linalg import blas, lapack
 
 from numba import njit
 
-from onboard.estimator import (EstimatorConfig, FilterArrays, OnlineEstimator, correct_leaves, filter_work,
-                               predict_state)
+from onboard.estimator import EstimatorConfig, FilterArrays, OnlineEstimator, correct_leaves, filter_work
+from onboard.filter_kernels import predict_state
 from protocol.bias import NO_BIAS_TABLES, BiasProfiles, Fourier
 from protocol.path import PathTables, local_path_variable
 

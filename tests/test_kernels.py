@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from onboard.controller import ControllerConfig, PathFollowingController, control_law
-from onboard.estimator import (OnlineEstimator, apply_correction, linear_height_update, predict_state,
-                               unscented_update_no_bias)
+from onboard.estimator import OnlineEstimator
+from onboard.filter_kernels import apply_correction, linear_height_update, predict_state, unscented_update_no_bias
 from protocol.path import ReferencePath, track_local
 from protocol.rotation import GRAVITY, skew, so3_exp
 from sim import world as world_module
