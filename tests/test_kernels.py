@@ -319,7 +319,7 @@ def test_every_local_framework_flies_the_laps_it_flew_before_compilation():
 
 
 def test_the_periods_imu_mean_is_numpys_bit_for_bit():
-    from onboard.runner import imu_mean
+    from onboard.runner_kernels import imu_mean
 
     for n in (1, 2, 5, 10, 40):
         accel, gyro = RNG.normal(0, 5, (n, 3)), RNG.normal(0, 1, (n, 3))

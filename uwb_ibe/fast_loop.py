@@ -5,7 +5,7 @@ controller and the lap log of many control periods in one numba call.
 around the compiled kernels (calling them, building the SensorStep and the lap log's rows).
 ``advance_block`` runs up to ``max_steps`` periods by chaining the owners' own period kernels —
 ``sim.world.world_period`` (the plant, the IMU and UWB models, the bias field),
-``onboard.runner.runner_period`` (which chains the estimator's ``online_predict``,
+``onboard.runner_kernels.runner_period`` (which chains the estimator's ``online_predict``,
 ``filter_height_update``, ``online_range_update`` or the SBE's ``sbe_predict`` and
 ``sbe_range_update``, and the controller's ``command_into``) — and writes the lap log; the
 owners' state goes in and comes back through their ``compiled_arrays`` / ``load_compiled_arrays``
@@ -33,14 +33,15 @@ from numba import njit
 
 from onboard.controller import ControlCommand, PathFollowingController
 from onboard.estimator import OnlineEstimator, not_positive_definite
-from onboard.runner import LAP_FINISHED, LAP_TIMED_OUT, NOT_POSITIVE_DEFINITE, NOT_SANE, PERIOD_DONE, runner_period
+from onboard.runner_kernels import (LAP_FINISHED, LAP_TIMED_OUT, NOT_POSITIVE_DEFINITE, NOT_SANE, PERIOD_DONE,
+                                    runner_period)
 from onboard.sbe import SequentialBiasEstimator
 from sim.world import sensor_output, world_period
 
 __all__ = ["supported", "static_reason", "dynamic_reason", "advance_block", "FastLoop", "LapLog", "BLOCK_STEPS",
            "STEPS_DONE", "LAP_FINISHED", "LAP_TIMED_OUT", "SOURCE_ENDED", "NOT_POSITIVE_DEFINITE", "NOT_SANE"]
 
-# status of a block: the runner's (onboard.runner.runner_period), and the source's end
+# status of a block: the runner's (onboard.runner_kernels.runner_period), and the source's end
 STEPS_DONE, SOURCE_ENDED = PERIOD_DONE, 3
 BLOCK_STEPS = 2000  # periods at most in one call (10 s at 200 Hz)
 
