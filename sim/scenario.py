@@ -4,7 +4,8 @@ A scenario is a TOML file (format in ``sim/README.md``). The shipped ones
 live in ``sim/scenarios/<name>.toml`` and are loaded by name (``load_scenario("A")``); any other
 file is loaded by path. Parsing validates every field and raises :class:`ScenarioError` with a
 one-line message naming the file and the offending field; unknown keys are errors too, so a
-typo never silently falls back to a default.
+typo never silently falls back to a default. The ``Scenario`` it returns, with its
+``Obstacles`` and ``ObstacleChange``, is defined in ``sim.scenario_model``.
 
 Units are SI throughout: metres, seconds, hertz, radians. Arrays are float64 and read-only.
 """
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -29,10 +29,10 @@ from protocol.limits import MAX_LAP_DURATION_S as LIMIT_MAX_LAP_DURATION_S
 from protocol.limits import MAX_WAYPOINTS as LIMIT_MAX_WAYPOINTS
 from protocol.spec import SettingError, check_value, settings_of
 from protocol.tuning import SENSOR_NOISE_KEYS, MapTuning
-from sim.settings import ImuErrorConfig, SensorConfig, UwbErrorConfig, VehicleConfig, readonly
+from sim.scenario_model import BIAS_MODES, ObstacleChange, Obstacles, Scenario
+from sim.settings import ImuErrorConfig, SensorConfig, UwbErrorConfig, VehicleConfig
 
 __all__ = [
-    "BIAS_MODES",
     "MIN_ANCHORS",
     "MIN_WAYPOINTS",
     "MAX_ANCHORS",
@@ -42,7 +42,6 @@ __all__ = [
     "SensorConfig",
     "UwbErrorConfig",
     "ImuErrorConfig",
-    "ObstacleChange",
     "VehicleConfig",
     "REALISTIC_KEYS",
     "Obstacles",
@@ -53,9 +52,6 @@ __all__ = [
     "scenarios_dir",
 ]
 
-#: Allowed values of ``[bias] mode``: ray-cast through obstacles, truncated Fourier profile of the
-#: true eta (N_b = 11), or piece-wise linear profile of the true eta (N_b = 100).
-BIAS_MODES = ("field", "match", "mismatch")
 MIN_ANCHORS = 4
 MIN_WAYPOINTS = 4
 #: Bounds a scenario must keep so that the flight it describes can be flown and sent (sim/README.md,
@@ -75,126 +71,11 @@ class ScenarioError(ValueError):
     """A scenario file that cannot be read or does not validate; the message is one line."""
 
 
-_readonly = readonly
-
 _CHANGE_KEYS = ("after_lap", "obstacle", "move_by")
 
 #: every realistic-model key per scenario table (its declaration: name, unit, doc), for the
 #: documentation check
 REALISTIC_KEYS = {"sensors.uwb": settings_of(UwbErrorConfig), "sensors.imu": settings_of(ImuErrorConfig)}
-
-
-@dataclass(frozen=True, eq=False)
-class ObstacleChange:
-    """An environment change: obstacle index ``obstacle`` moves by ``move_by`` (3,) m once the
-    vehicle has completed ``after_lap`` laps (counted on its true path variable)."""
-
-    after_lap: int
-    obstacle: int
-    move_by: np.ndarray
-
-
-_RANDOM_FIELDS = ("random_per_m", "random_skew", "random_tail")
-
-
-@dataclass(frozen=True, eq=False)
-class Obstacles:
-    """B axis-aligned obstacle boxes (B may be 0).
-
-    Attributes:
-        names: B names.
-        lower: (B, 3) minimum corners, m.
-        upper: (B, 3) maximum corners, m (``upper > lower`` on every axis).
-        bias_per_m: (B,) range bias per metre of anchor-tag segment inside the box, m/m.
-        noise_per_m: (B,) extra range-noise std per metre inside the box, m/m.
-        random_per_m: (B,) std of the non-repeatable NLOS error per metre inside the box, m/m
-            (zeros when not given: the thesis's model).
-        random_skew, random_tail: (B,) Tukey g and h of that error's shape (zeros: Gaussian;
-            sim.sensor_errors.tukey_gh).
-    """
-
-    names: tuple[str, ...] = ()
-    lower: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    upper: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    bias_per_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    noise_per_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    random_per_m: np.ndarray | None = None
-    random_skew: np.ndarray | None = None
-    random_tail: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "names", tuple(self.names))
-        for name in _RANDOM_FIELDS:
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, np.zeros(len(self.names)))
-        for name, tail in (("lower", (3,)), ("upper", (3,)), ("bias_per_m", None), ("noise_per_m", None),
-                           *((f, None) for f in _RANDOM_FIELDS)):
-            object.__setattr__(self, name, _readonly(getattr(self, name), tail))
-        b = len(self.names)
-        if not (self.lower.shape == self.upper.shape == (b, 3)
-                and all(getattr(self, f).shape == (b,) for f in ("bias_per_m", "noise_per_m") + _RANDOM_FIELDS)):
-            raise ValueError(
-                f"Obstacles: inconsistent shapes: {b} names, lower {self.lower.shape}, upper {self.upper.shape}, "
-                f"bias_per_m {self.bias_per_m.shape}, noise_per_m {self.noise_per_m.shape}"
-            )
-
-    def __len__(self) -> int:
-        """Number of boxes B."""
-        return len(self.names)
-
-
-@dataclass(frozen=True, eq=False)
-class Scenario:
-    """A validated scenario.
-
-    Attributes:
-        name: scenario name (the file's ``name``).
-        description: free text ("" when absent).
-        source: where it was read from (a file path, or ``"<string>"``).
-        waypoints: (N, 3) closed reference path waypoints, m, N >= 4 (the last joins the first).
-        reference_speed: reference path speed d(eta)/dt, m/s.
-        anchor_positions: (A, 3) anchor positions, m, A >= 4.
-        antenna_offsets: (A,) constant range offset of each anchor's antenna, m.
-        obstacles: the obstacle boxes.
-        bias_mode: one of :data:`BIAS_MODES`.
-        bias_noise: whether sensor noise is simulated (False: deterministic match/mismatch runs).
-        sensors: sensor rates and noise levels.
-        vehicle: vehicle settings.
-        changes: environment changes (obstacles that move after a lap), in file order.
-    """
-
-    name: str
-    description: str
-    source: str
-    waypoints: np.ndarray
-    reference_speed: float
-    anchor_positions: np.ndarray
-    antenna_offsets: np.ndarray
-    obstacles: Obstacles = field(default_factory=Obstacles)
-    bias_mode: str = "field"
-    bias_noise: bool = True
-    sensors: SensorConfig = field(default_factory=SensorConfig)
-    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
-    changes: tuple = ()
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "changes", tuple(self.changes))
-        object.__setattr__(self, "waypoints", _readonly(self.waypoints, (3,)))
-        object.__setattr__(self, "anchor_positions", _readonly(self.anchor_positions, (3,)))
-        object.__setattr__(self, "antenna_offsets", _readonly(self.antenna_offsets).reshape(-1))
-        self.antenna_offsets.setflags(write=False)
-        if self.antenna_offsets.shape != (self.anchor_positions.shape[0],):
-            raise ValueError(
-                f"Scenario: antenna_offsets {self.antenna_offsets.shape} does not match "
-                f"anchor_positions {self.anchor_positions.shape}"
-            )
-        if self.bias_mode not in BIAS_MODES:
-            raise ValueError(f"Scenario: bias_mode must be one of {', '.join(BIAS_MODES)}, got {self.bias_mode!r}")
-
-    @property
-    def n_anchors(self) -> int:
-        """Number of anchors A."""
-        return int(self.anchor_positions.shape[0])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -174,10 +174,10 @@ class UwbErrors:
     """The per-range realistic UWB error of one flight (see module doc); explicit state per
     anchor: the OU value ``nlos_state`` (A,), the tag position at its last range, the loss chain.
 
-    config: sim.scenario.UwbErrorConfig. anchor_positions (A, 3) m. obstacles: sim.scenario.
-    Obstacles (the shape of each one's non-repeatable error). rng: numpy Generator. noise: False
-    turns the random per-range parts off (the thesis's deterministic runs); the drawn offsets
-    and the orientation bias stay.
+    config: sim.scenario.UwbErrorConfig. anchor_positions (A, 3) m. obstacles:
+    sim.scenario_model.Obstacles (the shape of each one's non-repeatable error). rng: numpy
+    Generator. noise: False turns the random per-range parts off (the thesis's deterministic
+    runs); the drawn offsets and the orientation bias stay.
     """
 
     def __init__(self, config, anchor_positions, obstacles, rng, noise: bool = True):

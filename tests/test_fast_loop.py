@@ -145,7 +145,7 @@ def test_the_compiled_fallback_of_track_is_closest():
 
 def test_what_the_compiled_loop_does_not_fly_is_said_and_flown_in_python(monkeypatch):
     from onboard.runner import VehicleRunner
-    from sim.scenario import ObstacleChange
+    from sim.scenario_model import ObstacleChange
 
     moving = dataclasses.replace(SCENARIO, changes=(ObstacleChange(after_lap=2, obstacle=0, move_by=np.array([0.5, 0.0, 0.0])),))
     path = ReferencePath(moving.waypoints)

@@ -121,7 +121,8 @@ def _a_real_unflyable_after(lap: int, bias_per_m: float = 0.5):
     ``bias_per_m`` and no noise, parked 1 km away and moved over the arena once ``lap`` laps are
     flown: from then on every range reads 50 % long (for bias_per_m 0.5), which no position
     agrees with — a flight no estimator survives (base and robust both lose it in the next lap)."""
-    from sim.scenario import ObstacleChange, Obstacles, load_scenario
+    from sim.scenario import load_scenario
+    from sim.scenario_model import ObstacleChange, Obstacles
 
     sc = load_scenario("A-real")
     o = sc.obstacles

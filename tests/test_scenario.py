@@ -10,13 +10,13 @@ import pytest
 
 import sim.scenario as scenario_module
 from sim.scenario import (
-    Scenario,
     ScenarioError,
     SensorConfig,
     load_scenario,
     parse_scenario,
     shipped_scenarios,
 )
+from sim.scenario_model import Scenario
 
 FULL = textwrap.dedent(
     """\

@@ -9,7 +9,8 @@ import pytest
 from scipy.stats import skew
 
 from protocol.path import ReferencePath
-from sim.scenario import ImuErrorConfig, Obstacles, UwbErrorConfig, load_scenario, parse_scenario
+from sim.scenario import ImuErrorConfig, UwbErrorConfig, load_scenario, parse_scenario
+from sim.scenario_model import Obstacles
 from sim.sensor_errors import ImuErrors, UwbErrors, loss_transitions, tukey_gh, tukey_gh_moments
 from sim.world import World
 

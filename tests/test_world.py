@@ -15,7 +15,8 @@ import pytest
 from protocol.path import ReferencePath
 from sim.bias_field import along_path_profile
 from sim.quadcopter import Quadcopter
-from sim.scenario import Obstacles, load_scenario
+from sim.scenario import load_scenario
+from sim.scenario_model import Obstacles
 from sim.world import World
 
 G = 9.81

@@ -57,7 +57,7 @@ def _entry_point(function):
 
 @_entry_point
 def load_scenario(setup):
-    """A ``sim.scenario.Scenario``: a shipped set-up's name (``sim/scenarios/NAME.toml``) or the
+    """A ``sim.scenario_model.Scenario``: a shipped set-up's name (``sim/scenarios/NAME.toml``) or the
     path of a scenario TOML file. ScenarioError names what is wrong in a file."""
     from sim.scenario import load_scenario as load
 
