@@ -75,8 +75,17 @@ def read_recorded_flight(directory) -> tuple:
     files = lap_files(directory)
     if not files:
         raise ValueError(f"{directory}: no lap_NNNN.msgpack files")
+    numbers = [int(f.name[4:-8]) for f in files]
+    missing = sorted(set(range(1, numbers[-1] + 1)) - set(numbers))
+    if missing:
+        raise ValueError(f"{directory}: lap_{missing[0]:04d}.msgpack is missing (laps {numbers[0]}–{numbers[-1]} are "
+                         f"there but {len(missing)} of them not): a recording holds every lap from 1 on")
     hello = read_message(directory / HELLO_FILE, "hello")["body"]
-    return hello, [read_message(f, "iteration_log")["body"] for f in files]
+    laps = [read_message(f, "iteration_log")["body"] for f in files]
+    for n, f, lap in zip(numbers, files, laps):
+        if int(lap["iteration"]) != n:
+            raise ValueError(f"{f}: holds lap {lap['iteration']}, its name says lap {n}")
+    return hello, laps
 
 
 class RecordedSource:
@@ -171,7 +180,12 @@ class RecordedLink:
 
     def end_of_lap(self, iteration: int, log: dict, baro_offset: float):
         f = update_file(self.directory, iteration)
-        return read_message(f, "bias_update")["body"] if f.exists() else None
+        if not f.exists():
+            return None
+        body = read_message(f, "bias_update")["body"]
+        if int(body["iteration"]) != int(iteration):
+            raise ValueError(f"{f}: holds the update of lap {body['iteration']}, its name says lap {iteration}")
+        return body
 
     def close(self):
         pass

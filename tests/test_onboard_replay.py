@@ -121,3 +121,80 @@ def test_tuning_overrides_reach_the_estimator_and_bad_keys_are_refused(recording
         res = CliRunner().invoke(main, ["onboard", "replay", str(d), "--framework", "base", "--set", setting,
                                         "--out", str(tmp_path / "o")])
         assert res.exit_code != 0 and needle in res.output and not (tmp_path / "o").exists(), res.output
+
+
+def _damaged_copy(src, dst, damage):
+    import shutil
+
+    shutil.copytree(src, dst)
+    damage(dst)
+    return dst
+
+
+def _drop_lap_2(d):
+    (d / "lap_0002.msgpack").unlink()
+
+
+def _laps_3_and_5_swapped(d):
+    (d / "lap_0003.msgpack").rename(d / "tmp")
+    (d / "lap_0005.msgpack").rename(d / "lap_0003.msgpack")
+    (d / "tmp").rename(d / "lap_0005.msgpack")
+
+
+def _cut_groundtruth(d):
+    data = (d / "groundtruth.npz").read_bytes()
+    (d / "groundtruth.npz").write_bytes(data[: len(data) // 2])
+
+
+def _nan_groundtruth(d):
+    with np.load(d / "groundtruth.npz") as gt:
+        arrays = {k: gt[k] for k in gt.files}
+    arrays["position"][5, 1] = np.nan
+    np.savez(d / "groundtruth.npz", **arrays)
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (_drop_lap_2, "lap_0002.msgpack is missing"),
+    (_laps_3_and_5_swapped, "holds lap 5, its name says lap 3"),
+    (_cut_groundtruth, "not a ground-truth file of an import"),
+    (_nan_groundtruth, "holds values that are not finite"),
+])
+def test_a_damaged_recording_is_refused_with_one_line_and_no_metrics(recording, tmp_path, damage, needle):
+    """A recording with a lap missing in the middle, a lap file holding another lap, or a side
+    ground-truth file that is cut or holds a NaN: `onboard replay` says so in one line and writes
+    no metrics (not "diverged", not a replay against a wrong truth)."""
+    d, _ = recording
+    src = tmp_path / "src"
+    _damaged_copy(d, src, lambda x: None)
+    if damage in (_cut_groundtruth, _nan_groundtruth):   # the side file an import writes
+        from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
+
+        hello, laps = read_recorded_flight(src)
+        cat = lambda k: np.concatenate([lap[k] for lap in laps])  # noqa: E731
+        np.savez(src / GROUNDTRUTH_FILE, time=cat("est_time"), position=cat("true_position"),
+                 velocity=cat("true_velocity"), quaternion=cat("true_quaternion"), attitude=True)
+        from protocol.logfiles import LapLogWriter
+
+        writer = LapLogWriter(src)
+        for lap in laps:
+            writer.lap({k: v for k, v in lap.items() if not k.startswith("true_")})
+    damage(src)
+    res = CliRunner().invoke(main, ["onboard", "replay", str(src), "--framework", "base", "--out", str(tmp_path / "o"),
+                                    "--quiet"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0], res.output
+    assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_a_recorded_update_of_another_lap_is_refused(tmp_path):
+    """RecordedLink: update_0002.msgpack holding lap 3's update is refused naming the file, not
+    applied after lap 2."""
+    from onboard.sources import RecordedLink
+    from protocol.logfiles import LapLogWriter
+    from tests.protocol_examples import examples
+
+    LapLogWriter(tmp_path).update({**examples()["bias_update"]["body"], "iteration": 3})
+    (tmp_path / "update_0003.msgpack").rename(tmp_path / "update_0002.msgpack")
+    with pytest.raises(ValueError, match="holds the update of lap 3, its name says lap 2"):
+        RecordedLink(tmp_path).end_of_lap(2, {}, 0.0)
+    assert RecordedLink(tmp_path).end_of_lap(1, {}, 0.0) is None

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -90,11 +91,24 @@ def _attach_side_truth(directory, logs) -> None:
     f = Path(directory) / GROUNDTRUTH_FILE
     if not f.exists():
         return True
-    with np.load(f) as gt:
-        attitude = bool(gt["attitude"]) if "attitude" in gt.files else True
-        if all("true_position" in g for g in logs):   # the laps carry it (--truth-in-logs)
-            return attitude
-        t, p, v, q = gt["time"], gt["position"], gt["velocity"], gt["quaternion"]
+    try:
+        with np.load(f) as gt:
+            attitude = bool(gt["attitude"]) if "attitude" in gt.files else True
+            if all("true_position" in g for g in logs):   # the laps carry it (--truth-in-logs)
+                return attitude
+            t, p, v, q = (np.asarray(gt[k], dtype=np.float64) for k in ("time", "position", "velocity", "quaternion"))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:   # not an npz, a cut one, a key missing
+        raise ValueError(f"{f}: not a ground-truth file of an import ({type(exc).__name__}: {exc})") from None
+    n = t.shape[0] if t.ndim == 1 else -1
+    if n < 2 or p.shape != (n, 3) or v.shape != (n, 3) or q.shape != (n, 4):
+        raise ValueError(f"{f}: time (N,), position (N, 3), velocity (N, 3) and quaternion (N, 4) with N ≥ 2 "
+                         f"expected, got {t.shape}, {p.shape}, {v.shape}, {q.shape}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(q))):
+        raise ValueError(f"{f}: holds values that are not finite")
+    if np.any(np.diff(t) <= 0):
+        raise ValueError(f"{f}: its time is not strictly increasing")
+    if np.any(np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-6):
+        raise ValueError(f"{f}: a quaternion is not of norm 1")
     for log in logs:
         if "true_position" in log:
             continue
