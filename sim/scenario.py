@@ -27,6 +27,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli bac
 from protocol.limits import MAX_ANCHORS as LIMIT_MAX_ANCHORS
 from protocol.limits import MAX_LAP_DURATION_S as LIMIT_MAX_LAP_DURATION_S
 from protocol.limits import MAX_WAYPOINTS as LIMIT_MAX_WAYPOINTS
+from protocol.limits import MAX_RANGE_BIAS_M
 from protocol.spec import SettingError, check_value, settings_of
 from protocol.tuning import SENSOR_NOISE_KEYS, MapTuning
 from sim.scenario_model import BIAS_MODES, ObstacleChange, Obstacles, Scenario
@@ -150,6 +151,14 @@ class _Ctx:
             self.fail(f"{where} must be a list of 3 numbers, got {_show(value)}")
         return [self.number(v, f"{where}[{k}]") for k, v in enumerate(value)]
 
+    def bias(self, value: Any, where: str) -> float:
+        """A range bias or offset, m: a number within ±MAX_RANGE_BIAS_M (the protocol's bound on
+        a bias: beyond it a range is no longer one)."""
+        x = self.number(value, where)
+        if abs(x) > MAX_RANGE_BIAS_M:
+            self.fail(f"{where} = {_show(value)} m is beyond ±{MAX_RANGE_BIAS_M:g} m, the protocol's bound on a range bias")
+        return x
+
     def coordinates(self, value: Any, where: str) -> list[float]:
         """A point of the arena: 3 numbers, each within ±MAX_COORDINATE_M."""
         v = self.vec3(value, where)
@@ -225,7 +234,7 @@ def _parse_anchors(ctx: _Ctx, doc: dict) -> tuple[np.ndarray, np.ndarray]:
         prefix = f"anchors[{i}]."
         ctx.keys(a, _ANCHOR_KEYS, prefix)
         positions.append(ctx.coordinates(ctx.get(a, "position", prefix, required=True), prefix + "position"))
-        offsets.append(ctx.number(ctx.get(a, "antenna_offset", prefix, 0.0), prefix + "antenna_offset"))
+        offsets.append(ctx.bias(ctx.get(a, "antenna_offset", prefix, 0.0), prefix + "antenna_offset"))
     return np.array(positions, dtype=np.float64), np.array(offsets, dtype=np.float64)
 
 
@@ -293,7 +302,7 @@ def _read_settings(ctx: _Ctx, table: dict, cls, prefix: str, extra: tuple = ()) 
         elif shape == "range":
             if not isinstance(value, list) or len(value) != 2:
                 ctx.fail(f"{where} must be a list of 2 numbers [lo, hi] ({f.metadata['unit']}), got {_show(value)}")
-            lo, hi = (ctx.number(x, f"{where}[{i}]") for i, x in enumerate(value))
+            lo, hi = (ctx.bias(x, f"{where}[{i}]") for i, x in enumerate(value))
             if lo > hi:
                 ctx.fail(f"{where} must have lo <= hi, got [{lo:g}, {hi:g}]")
             out[f.name] = (lo, hi)
@@ -360,7 +369,8 @@ def _parse_changes(ctx: _Ctx, doc: dict, obstacles: Obstacles) -> tuple:
 def _parse_vehicle(ctx: _Ctx, doc: dict) -> VehicleConfig:
     vehicle = ctx.table(ctx.get(doc, "vehicle", "", {}), "vehicle")
     values = _read_settings(ctx, vehicle, VehicleConfig, "vehicle.", ("start_offset",))
-    offset = np.array(ctx.vec3(ctx.get(vehicle, "start_offset", "vehicle.", [0.0, 0.0, 0.0]), "vehicle.start_offset"))
+    offset = np.array(ctx.coordinates(ctx.get(vehicle, "start_offset", "vehicle.", [0.0, 0.0, 0.0]),
+                                      "vehicle.start_offset"))
     return _build(ctx, VehicleConfig, "vehicle.", {**values, "start_offset": offset})
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.limits import MAX_BARO_OFFSET_M, MAX_RANGE_BIAS_M
 from protocol.spec import SettingError, check, setting
 
 __all__ = ["CONTROL_RATE_HZ", "MAX_IMU_RATE_HZ", "UwbErrorConfig", "ImuErrorConfig", "SensorConfig",
@@ -47,17 +48,17 @@ class UwbErrorConfig:
         "`antenna_offset` (none: only `antenna_offset`)", shape="range")
     los_excess_mean: float = setting(
         0.0, "m", "mean of an exponential excess added to every range (LOS noise becomes ex-Gaussian: skewed, "
-        "mean shifted by this value)", low=0.0)
+        "mean shifted by this value)", low=0.0, high=MAX_RANGE_BIAS_M)
     nlos_correlation_length: float = setting(
         0.5, "m", "correlation length, in metres travelled by the tag, of the non-repeatable NLOS error "
         "(an Ornstein–Uhlenbeck process per anchor; re-drawn on every pass when ≪ the lap length)",
-        low=0.0, low_open=True)
+        low=0.0, low_open=True, high=1e4)
     outlier_rate: float = _probability(0.0, "probability that a range is a gross outlier")
-    outlier_scale: float = setting(0.5, "m", "mean size of an outlier (exponential)", low=0.0)
+    outlier_scale: float = setting(0.5, "m", "mean size of an outlier (exponential)", low=0.0, high=MAX_RANGE_BIAS_M)
     outlier_negative_share: float = _probability(0.0, "share of outliers that are negative")
     orientation_amplitude: float = setting(
         0.0, "m", "tag-antenna orientation bias amplitude: bias = amplitude · (u · d), d the unit direction to the "
-        "anchor in the body frame", low=0.0)
+        "anchor in the body frame", low=0.0, high=MAX_RANGE_BIAS_M)
     orientation_axis: tuple = setting(
         (1.0, 0.0, 0.0), "—", "u, the body-frame direction of the largest orientation bias (normalised; not zero)",
         shape="vec3")
@@ -65,7 +66,7 @@ class UwbErrorConfig:
         0.0, "long-run share of ranges lost (packet loss); 1 is rejected (no range would ever arrive)",
         high_open=True)
     drop_burst_length: float = setting(
-        1.0, "ranges", "mean length of a loss burst (Gilbert–Elliott two-state loss; 1: independent losses)", low=1.0)
+        1.0, "ranges", "mean length of a loss burst (Gilbert–Elliott two-state loss; 1: independent losses)", low=1.0, high=1e6)
 
     def __post_init__(self) -> None:
         check(self)
@@ -79,16 +80,16 @@ class ImuErrorConfig:
 
     accel_noise_density: float | None = setting(
         None, "m/s²/√Hz", "accelerometer white-noise density; the per-sample std is density·√imu_rate (replaces "
-        "`sensors.accel_noise`, which must then not be given)", low=0.0)
+        "`sensors.accel_noise`, which must then not be given)", low=0.0, high=100.0)
     gyro_noise_density: float | None = setting(
-        None, "rad/s/√Hz", "gyroscope white-noise density (replaces `sensors.gyro_noise` likewise)", low=0.0)
+        None, "rad/s/√Hz", "gyroscope white-noise density (replaces `sensors.gyro_noise` likewise)", low=0.0, high=10.0)
     accel_bias_std: float = setting(0.0, "m/s²", "std of the accelerometer turn-on bias, drawn once per seed on each "
-                                    "axis", low=0.0)
+                                    "axis", low=0.0, high=100.0)
     gyro_bias_std: float = setting(0.0, "rad/s", "std of the gyroscope turn-on bias, drawn once per seed on each axis",
-                                   low=0.0)
+                                   low=0.0, high=10.0)
     accel_bias_walk: float = setting(0.0, "m/s²/√s", "random-walk intensity of the accelerometer bias (std grows as "
-                                     "walk·√t)", low=0.0)
-    gyro_bias_walk: float = setting(0.0, "rad/s/√s", "random-walk intensity of the gyroscope bias", low=0.0)
+                                     "walk·√t)", low=0.0, high=100.0)
+    gyro_bias_walk: float = setting(0.0, "rad/s/√s", "random-walk intensity of the gyroscope bias", low=0.0, high=10.0)
     lowpass_cutoff: float = setting(0.0, "Hz", "cut-off of a first-order low-pass on both IMU outputs (0: none; below "
                                     "imu_rate / 2)", low=0.0)
 
@@ -108,14 +109,15 @@ class SensorConfig:
     accel_noise / gyro_noise hold the per-sample std it implies."""
 
     imu_rate: float = _rate(1000.0, "IMU sample rate")
-    accel_noise: float = setting(3.4, "m/s^2", "accelerometer white-noise std per sample (each axis)", low=0.0)
-    gyro_noise: float = setting(0.14, "rad/s", "gyroscope white-noise std per sample (each axis)", low=0.0)
+    accel_noise: float = setting(3.4, "m/s^2", "accelerometer white-noise std per sample (each axis)", low=0.0, high=1000.0)
+    gyro_noise: float = setting(0.14, "rad/s", "gyroscope white-noise std per sample (each axis)", low=0.0, high=100.0)
     baro_rate: float = _rate(50.0, "barometer sample rate", high=CONTROL_RATE_HZ)
-    baro_noise: float = setting(0.44, "m", "barometer white-noise std", low=0.0)
-    baro_drift: float = setting(0.01, "m/√s", "random-walk intensity of the barometer offset", low=0.0)
-    baro_initial_offset: float = setting(0.3, "m", "barometer offset at t = 0")
+    baro_noise: float = setting(0.44, "m", "barometer white-noise std", low=0.0, high=100.0)
+    baro_drift: float = setting(0.01, "m/√s", "random-walk intensity of the barometer offset", low=0.0, high=10.0)
+    baro_initial_offset: float = setting(0.3, "m", "barometer offset at t = 0", low=-MAX_BARO_OFFSET_M,
+                                         high=MAX_BARO_OFFSET_M)
     uwb_rate: float = _rate(200.0, "UWB range rate (one anchor per measurement, round robin)", high=CONTROL_RATE_HZ)
-    uwb_noise: float = setting(0.05, "m", "UWB range noise std in line of sight (the Gaussian part)", low=0.0)
+    uwb_noise: float = setting(0.05, "m", "UWB range noise std in line of sight (the Gaussian part)", low=0.0, high=MAX_RANGE_BIAS_M)
     uwb: UwbErrorConfig = field(default_factory=UwbErrorConfig)
     imu: ImuErrorConfig = field(default_factory=ImuErrorConfig)
 
@@ -138,16 +140,16 @@ class VehicleConfig:
     profile declares in its hello (``offset_deviation_std``, ``baro_offset_prior_std``)."""
 
     rate_time_constant: float = setting(0.03, "s", "first-order lag of the inner body-rate loop", low=0.0,
-                                        low_open=True)
+                                        low_open=True, high=10.0)
     thrust_time_constant: float = setting(0.03, "s", "first-order lag of the collective thrust", low=0.0,
-                                          low_open=True)
-    drag: float = setting(0.1, "1/s", "linear drag coefficient", low=0.0)
+                                          low_open=True, high=10.0)
+    drag: float = setting(0.1, "1/s", "linear drag coefficient", low=0.0, high=50.0)
     start_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     zero_barometer: bool = setting(False, "-", "the vehicle zeroes its barometer at the start (its onboard offset is "
                                    "the first readings minus its initial height) instead of starting from o_bar = 0")
     anchor_offset_deviation: float = setting(0.0, "m", "the scale of the anchors' offsets about their common delay "
                                              "that the vehicle's profile declares (0: none declared, free offsets)",
-                                             low=0.0)
+                                             low=0.0, high=MAX_RANGE_BIAS_M)
     absolute_height: bool = setting(False, "-", "the height sensor is an absolute one (offset known to be 0), "
                                     "declared in the hello")
 

@@ -292,6 +292,15 @@ MALFORMED = {
     "waypoints 1 mm apart": (_replace("[[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]]",
                                       "[[0, 0, 1], [0.001, 0, 1], [0.001, 0.001, 1], [0, 0.001, 1]]"),
                              "would take 0.00267 s"),
+    # finite but absurd: a NaN truth, a flight lost in the first period
+    "drag 1e300": (_replace("drag = 0.1", "drag = 1e300"), "vehicle.drag must be <= 50 1/s"),
+    "antenna offset 1e300": (_replace("position = [3, 3, 2]", "position = [3, 3, 2]\nantenna_offset = 1e300"),
+                             "anchors[2].antenna_offset = 1e+300 m is beyond ±5 m"),
+    "baro offset 1e300": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nbaro_initial_offset = 1e300"),
+                          "sensors.baro_initial_offset must be <= 10000 m"),
+    "start offset 1e300": (_replace("drag = 0.1", "drag = 0.1\nstart_offset = [1e300, 0, 0]"),
+                           "vehicle.start_offset = [1e+300, 0, 0] is outside the arena"),
+    "uwb noise 1e300": (_replace("uwb_noise = 0.05", "uwb_noise = 1e300"), "sensors.uwb_noise must be <= 5 m"),
     "17 anchors": (BASE.replace("[[anchors]]", "".join(f"[[anchors]]\nposition = [{k % 5}, {k // 5}, 2]\n"
                                                        for k in range(13)) + "[[anchors]]", 1),
                    "has 17 anchors, more than the protocol's 16"),
