@@ -1,7 +1,9 @@
 """Property-based fuzzing at volume against one `uwb-ibe offboard serve` process while a vehicle
 flies RIBE laps against it (the hardening acceptance): ``--messages`` Hypothesis-generated
 messages of every type (tests/fuzzing.py: valid envelopes with mutated bodies, boundary values,
-type confusion), each of which must get exactly one reply of the protocol within 10 s; a
+type confusion) and, after every ``--hostile-every`` of them, one of the decoder-exhausting frames
+of ``tests.fuzzing.hostile_frames`` (deep nesting, empty-array and empty-map floods), each of
+which must get exactly one reply of the protocol within 10 s; a
 heartbeat every 20 ms from another process throughout (so the fuzzer's and the vehicle's Python
 work in this process cannot delay it), its latency percentiles printed with the messages being
 fuzzed at the slowest heartbeats; the
@@ -41,6 +43,7 @@ def main(argv=None) -> int:
     ap.add_argument("--laps", type=int, default=4)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--framework", default="ribe")
+    ap.add_argument("--hostile-every", type=int, default=100, help="a hostile frame after every N messages (0: none)")
     args = ap.parse_args(argv)
 
     from hypothesis import HealthCheck, given, settings
@@ -49,7 +52,7 @@ def main(argv=None) -> int:
     from protocol.codec import decode
     from protocol.messages import ERROR_CODES, validate
     from sim.scenario import load_scenario
-    from tests.fuzzing import dealer, frame, mutated_messages
+    from tests.fuzzing import dealer, frame, hostile_frames, mutated_messages
     from tests.test_fuzz_properties import _strip
     from tests.util import rss_kb, start_server
     from uwb_ibe.flight import fly, hello_body
@@ -57,7 +60,8 @@ def main(argv=None) -> int:
     server = start_server("--bind", "tcp://127.0.0.1:*", "--quiet", "--workers", str(args.workers),
                           "--max-sessions", "100000")
     sc = load_scenario("A")
-    counts = {"sent": 0, "errors": 0, "unanswered": 0, "invalid": 0}
+    counts = {"sent": 0, "errors": 0, "unanswered": 0, "invalid": 0, "hostile": 0}
+    hostile = hostile_frames()
     try:
         t0 = time.perf_counter()
         quiet = fly(sc, args.framework, args.laps, seed=7,
@@ -89,7 +93,11 @@ def main(argv=None) -> int:
         @given(mutated_messages())
         def one(msg):
             data = frame(msg)
-            fuzzed.append((time.time(), str(msg.get("type", "?")) if isinstance(msg, dict) else "?", len(data)))
+            kind = str(msg.get("type", "?")) if isinstance(msg, dict) else "?"
+            if args.hostile_every and counts["sent"] % args.hostile_every == args.hostile_every - 1:
+                kind, data = hostile[counts["hostile"] % len(hostile)]
+                counts["hostile"] += 1
+            fuzzed.append((time.time(), kind, len(data)))
             sock.send(data)
             counts["sent"] += 1
             if counts["sent"] % 10_000 == 0:
@@ -119,7 +127,8 @@ def main(argv=None) -> int:
     lat = 1000 * np.array(latencies)
     print(f"machine: {platform.processor() or platform.machine()}, Python {platform.python_version()}, "
           f"server workers {args.workers}")
-    print(f"{counts['sent']} messages in {fuzz_s:.0f} s ({counts['sent'] / fuzz_s:.0f}/s): {counts['errors']} error "
+    print(f"{counts['sent']} messages ({counts['hostile']} of them hostile frames) in {fuzz_s:.0f} s "
+          f"({counts['sent'] / fuzz_s:.0f}/s): {counts['errors']} error "
           f"replies, {counts['sent'] - counts['errors'] - counts['unanswered'] - counts['invalid']} other replies, "
           f"{counts['unanswered']} unanswered within 10 s, {counts['invalid']} replies outside the protocol")
     print(f"heartbeats: {lat.size} answered, {lost} lost; latency p50 {np.percentile(lat, 50):.1f} ms, "

@@ -135,3 +135,21 @@ class Heartbeats(threading.Thread):
                     break
             time.sleep(0.02)
         sock.close()
+
+
+def hostile_frames() -> list:
+    """Frames built to exhaust the decoder rather than the schema, (name, bytes): 990 nested
+    arrays in 991 bytes, nested maps, 1.3 M empty arrays in one array (1.3 MB), 1 M empty maps,
+    an array header claiming 2³² − 1 elements with none there, and a nest of an ext inside maps.
+    Each must get one error reply, fast, from a server that goes on serving."""
+    import struct
+
+    flood = 1_300_000
+    return [
+        ("nested arrays", b"\x91" * 990 + b"\xc0"),
+        ("nested maps", b"\x81\xa1k" * 600 + b"\xc0"),
+        ("empty-array flood", b"\xdd" + struct.pack(">I", flood) + b"\x90" * flood),
+        ("empty-map flood", b"\xdd" + struct.pack(">I", 1_000_000) + b"\x80" * 1_000_000),
+        ("array header without elements", b"\xdd\xff\xff\xff\xff"),
+        ("ext in nested maps", b"\x81\xa1k" * 20 + msgpack.packb(msgpack.ExtType(1, b"\x91" * 40 + b"\xc0"))),
+    ]
