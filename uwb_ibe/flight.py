@@ -18,7 +18,7 @@ import numpy as np
 from onboard.controller import ControllerConfig, PathFollowingController
 from onboard.estimator import EstimatorConfig
 from onboard.estimators import make_estimator
-from onboard.runner import FlightDiverged, VehicleRunner
+from onboard.runner import FlightDiverged, RunResult, VehicleRunner
 from onboard.sbe import SBE_FRAMEWORKS
 from protocol.frameworks import get_framework
 from protocol.logfiles import LapLogWriter
@@ -213,12 +213,20 @@ def fly_to_dir(scenario, framework: str, iterations: int, seed: int, out=None, *
     the directory ``curve_keys`` (``protocol.transport.generate_keys``) where given.
     on_lap(row) gets each lap's metrics row as it ends; save_logs: as ``fly``.
     ``protocol.transport.CurveKeyError`` for keys that cannot be used; ``FlightDiverged`` when
-    the vehicle is lost.
+    the vehicle is lost — OUT/metrics.json then holds the laps completed before it and
+    ``diverged``, the reason.
     """
     link = vehicle_link(scenario, framework, seed, server, mode=mode, timeout_s=timeout_s, vehicle_id=vehicle_id,
                         curve_keys=curve_keys)
     try:
         result = fly(scenario, framework, iterations, seed, on_lap=on_lap, link=link, save_logs=save_logs)
+    except FlightDiverged as exc:
+        # nothing flown is lost: the laps completed before, and why the flight ended
+        if out is not None:
+            Path(out).mkdir(parents=True, exist_ok=True)
+            partial = metrics_document(framework, scenario.name, seed, RunResult(iterations=list(exc.iterations)))
+            write_json_atomic(Path(out) / "metrics.json", {**partial, "diverged": str(exc)})
+        raise
     finally:
         if link is not None:
             link.close()

@@ -79,7 +79,7 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
     except CurveKeyError as exc:
         raise click.ClickException(str(exc)) from None
     except FlightDiverged as exc:
-        raise click.ClickException(f"flight diverged: {exc}") from None
+        raise click.ClickException(f"flight diverged: {exc} (the laps before it are in {out / 'metrics.json'})") from None
     click.echo(f"wrote {out / 'metrics.json'}  ({len(doc['iterations'])} laps, "
                f"{doc['sim_time_s']:.1f} s simulated in {doc['wall_time_s']:.1f} s)")
 
@@ -120,7 +120,7 @@ def onboard_replay(directory, framework, server, timeout, vehicle_id, out, setti
     """
     from onboard.runner import FlightDiverged
     from uwb_ibe.metrics import write_json_atomic
-    from uwb_ibe.onboard_replay import replay_with_server
+    from uwb_ibe.onboard_replay import REPLAY_SCHEMA, replay_with_server
 
     tuning = tuning_overrides(tuning_file, settings)
 
@@ -137,7 +137,13 @@ def onboard_replay(directory, framework, server, timeout, vehicle_id, out, setti
     except (ValueError, KeyError) as exc:  # TuningError among them
         raise click.ClickException(str(exc)) from None
     except FlightDiverged as exc:
-        raise click.ClickException(f"the replayed estimate diverged: {exc}") from None
+        # the laps replayed before it are kept, with the reason
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "metrics.json", {"schema": REPLAY_SCHEMA, "framework": framework,
+                                                 "recording": str(directory),
+                                                 "iterations": list(exc.iterations), "diverged": str(exc)})
+        raise click.ClickException(f"the replayed estimate diverged: {exc} ({len(exc.iterations)} laps before it "
+                                   f"in {out / 'metrics.json'})") from None
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "metrics.json", doc)
     click.echo(f"wrote {out / 'metrics.json'}  ({len(doc['iterations'])} laps replayed in {doc['wall_time_s']:.1f} s)")
