@@ -252,3 +252,22 @@ def test_a_reply_to_no_request_is_dropped_and_a_heartbeat_flood_stalls_no_period
     finally:
         link.close()
         server.close()
+
+
+def test_a_flight_lost_to_a_valid_but_absurd_theta_keeps_its_laps(tmp_path):
+    """A θ within the protocol's bounds but absurd (a 4.99 m bias on every anchor) can lose the
+    vehicle; the flight's metrics.json still holds the laps completed before, and the reason."""
+    import json
+
+    import numpy as np
+
+    from uwb_ibe.flight import FlightDiverged, fly_to_dir
+
+    sc = load_scenario("A")
+    changes = {"theta_mean": lambda body: np.full_like(np.asarray(body["theta_mean"]), 4.99)}
+    with serving_in_a_thread(AbsurdServer("tcp://127.0.0.1:*", changes=changes)) as srv:
+        with pytest.raises(FlightDiverged) as info:
+            fly_to_dir(sc, "mc", 4, 0, tmp_path / "out", server=srv.endpoint, timeout_s=10.0)
+    doc = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert doc["diverged"] == str(info.value) and doc["framework"] == "mc"
+    assert len(doc["iterations"]) >= 1 and doc["iterations"][0]["iteration"] == 1
