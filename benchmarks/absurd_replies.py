@@ -14,7 +14,7 @@ the flights that wrote metrics.json (all must), those that ended diverged (their
 holds the laps before and the reason), the replies the vehicles dropped as outside the protocol,
 and the machine. Not a test: it prints.
 
-    .venv/bin/python -m benchmarks.absurd_replies [--flights 20] [--laps 10] [--per-lap 50]
+    .venv/bin/python -m benchmarks.absurd_replies [--flights 20] [--laps 10] [--per-lap 50] [--values all]
 """
 from __future__ import annotations
 
@@ -33,10 +33,15 @@ from protocol.messages import make_message
 from uwb_ibe.api import single_threaded_blas
 
 
-def absurd_body(body: dict, rng) -> dict:
-    """One absurd variant of a bias_update ``body`` (see the module doc)."""
+#: the absurd variants whose values lie within the protocol's bounds (the vehicle applies them)
+WITHIN_BOUNDS = (2, 4, 7, 10)
+BEYOND_BOUNDS = tuple(k for k in range(12) if k not in WITHIN_BOUNDS)
+
+
+def absurd_body(body: dict, rng, kinds=tuple(range(12))) -> dict:
+    """One absurd variant of a bias_update ``body`` (see the module doc), of one of ``kinds``."""
     mean, var = np.asarray(body["theta_mean"]), np.asarray(body["theta_var"])
-    kind = int(rng.integers(0, 12))
+    kind = int(rng.choice(kinds))
     if kind == 0:
         return {**body, "theta_mean": mean + 1e300}
     if kind == 1:
@@ -68,9 +73,9 @@ def absurd_body(body: dict, rng) -> dict:
 class AbsurdServer(OffboardServer):
     """An OffboardServer that sends ``per_lap`` absurd variants of each bias_update before it."""
 
-    def __init__(self, *args, per_lap: int = 50, seed: int = 0, **kwargs):
+    def __init__(self, *args, per_lap: int = 50, seed: int = 0, kinds=tuple(range(12)), **kwargs):
         super().__init__(*args, **kwargs)
-        self.per_lap, self.rng, self.sent = per_lap, np.random.default_rng(seed), 0
+        self.per_lap, self.rng, self.sent, self.kinds = per_lap, np.random.default_rng(seed), 0, kinds
         self._identity = None
 
     def handle(self, frames, peer=None, identity=None):
@@ -79,7 +84,7 @@ class AbsurdServer(OffboardServer):
         if msg is not None and msg["type"] == "bias_update" and self._identity is not None:
             for _ in range(self.per_lap):
                 self.transport.send(self._identity, encode(make_message(
-                    "bias_update", "server", msg["seq"], absurd_body(msg["body"], self.rng), re=msg["re"])))
+                    "bias_update", "server", msg["seq"], absurd_body(msg["body"], self.rng, self.kinds), re=msg["re"])))
                 self.sent += 1
         return reply
 
@@ -91,7 +96,11 @@ def main(argv=None) -> int:
     ap.add_argument("--laps", type=int, default=10)
     ap.add_argument("--per-lap", type=int, default=50)
     ap.add_argument("--framework", default="mc")
+    ap.add_argument("--values", choices=("beyond", "within", "all"), default="all",
+                    help="the absurd replies' values: beyond the protocol's bounds (the vehicle must drop them "
+                         "and fly every lap), within them (it applies them and may be lost), or both")
     args = ap.parse_args(argv)
+    kinds = {"beyond": BEYOND_BOUNDS, "within": WITHIN_BOUNDS, "all": tuple(range(12))}[args.values]
     import threading
 
     from benchmarks.closed_loop import machine
@@ -99,7 +108,7 @@ def main(argv=None) -> int:
     from uwb_ibe.flight import FlightDiverged, fly_to_dir
 
     logging.getLogger("onboard").setLevel(logging.ERROR)   # the vehicle says each refusal; counted below
-    srv = AbsurdServer("tcp://127.0.0.1:*", per_lap=args.per_lap)
+    srv = AbsurdServer("tcp://127.0.0.1:*", per_lap=args.per_lap, kinds=kinds)
     original = srv.transport.recv
 
     def recv(timeout_ms):   # remember who asks: the absurd replies go to that vehicle
@@ -113,7 +122,7 @@ def main(argv=None) -> int:
     thread = threading.Thread(target=srv.serve, args=(stop,), daemon=True)
     thread.start()
     sc = load_scenario("A")
-    written = diverged = degraded = 0
+    written = diverged = degraded = complete = 0
     try:
         with tempfile.TemporaryDirectory() as tmp:
             for seed in range(args.flights):
@@ -127,14 +136,16 @@ def main(argv=None) -> int:
                     written += 1
                     doc = json.loads((out / "metrics.json").read_text())
                     degraded += sum(1 for r in doc["iterations"] if r.get("degraded"))
+                    complete += len(doc["iterations"]) == args.laps and "diverged" not in doc
                 print(f"  flight {seed + 1}/{args.flights}: {srv.sent} absurd replies so far", flush=True)
     finally:
         stop.set()
         thread.join(10)
         srv.close()
     print(f"machine: {machine()}")
-    print(f"{srv.sent} absurd replies to {args.flights} flights of {args.laps} {args.framework} laps (setup A); "
-          f"metrics.json written by {written} of {args.flights}; {diverged} ended diverged; "
+    print(f"{srv.sent} absurd replies ({args.values} the bounds) to {args.flights} flights of {args.laps} "
+          f"{args.framework} laps (setup A); metrics.json written by {written} of {args.flights}; {complete} flew "
+          f"every lap; {diverged} ended diverged; "
           f"{degraded} laps degraded (no θ applied after them)")
     return 0 if written == args.flights else 1
 

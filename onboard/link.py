@@ -101,7 +101,7 @@ class LinkClient:
         self._last_error = None    # code of the last error answering our pending request
         self._sent = collections.OrderedDict()  # seq → (type, lap) of the requests sent last (SENT_MEMORY)
         self._said = set()         # error notices already logged (each (code, reason) once)
-        self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0, "mismatched": 0}
+        self.counters = {"sent_logs": 0, "updates": 0, "timeouts": 0, "errors": 0, "mismatched": 0, "invalid": 0}
 
     # ------------------------------------------------------------------ low level
     def _send(self, mtype: str, body: dict) -> int | None:
@@ -113,6 +113,23 @@ class LinkClient:
         while len(self._sent) > SENT_MEMORY:
             self._sent.popitem(last=False)
         return self.seq
+
+    def _fits(self, body: dict) -> bool:
+        """Whether a bias_update's θ has this vehicle's parametrization, basis size and anchor
+        count (its hello's): one that does not is dropped here, counted in
+        ``counters['mismatched']`` and said once, and the link waits on for the lap's reply."""
+        n_anchors = len(self.hello_body["anchors"])
+        shape = (n_anchors, int(self.hello_body["n_basis"]))
+        ok = (body.get("parametrization") == self.hello_body["parametrization"] and int(body["n_basis"]) == shape[1]
+              and np.shape(body["theta_mean"]) == shape and np.shape(body["theta_var"]) == shape)
+        if not ok:
+            self.counters["mismatched"] += 1
+            if self.counters["mismatched"] == 1:
+                logger.warning("link: dropped a bias_update from %s whose θ (%s, n_basis %s, %s) does not fit this "
+                               "vehicle (%s, %d anchors × %d)", self.server, body.get("parametrization"),
+                               body.get("n_basis"), np.shape(body["theta_mean"]), self.hello_body["parametrization"],
+                               *shape)
+        return ok
 
     def _answers(self, msg: dict) -> bool:
         """Whether ``msg`` answers a request this link sent: a welcome or an error whose ``re`` is
@@ -140,7 +157,10 @@ class LinkClient:
             return validate(decode(data))
         except (CodecError, ProtocolError) as exc:
             self.counters["errors"] += 1
-            logger.warning("link: dropped a reply from %s that does not fit the protocol: %s", self.server, exc)
+            self.counters["invalid"] += 1
+            # said once (the first, with its reason); a flood of them is counted, not logged
+            (logger.warning if self.counters["invalid"] == 1 else logger.debug)(
+                "link: dropped a reply from %s that does not fit the protocol: %s", self.server, exc)
             return None
 
     def _notice_down(self, what: str):
@@ -317,6 +337,8 @@ class LinkClient:
                 self._say_error(body, "a request")
                 continue
             if not self._answers(msg):
+                continue
+            if mtype == "bias_update" and body["status"] == "updated" and not self._fits(body):
                 continue
             if mtype == "welcome":
                 self._welcomed(body)

@@ -5,6 +5,7 @@ that failed is re-sent with a backoff."""
 import logging
 import threading
 
+import numpy as np
 import pytest
 
 from offboard.server import OffboardServer
@@ -175,10 +176,11 @@ class _ForgingServer(threading.Thread):
     bias_update whose ``re`` matches no request (baro_offset 0.9), then ``flood`` heartbeats,
     then the real bias_update (baro_offset 0.5, ``re`` the lap's seq)."""
 
-    def __init__(self, flood=20000):
+    def __init__(self, flood=20000, forge="re"):
         import zmq
 
         super().__init__(daemon=True)
+        self.forge = forge
         self.sock = zmq.Context.instance().socket(zmq.ROUTER)
         self.sock.setsockopt(zmq.LINGER, 0)
         self.sock.setsockopt(zmq.SNDHWM, 0)
@@ -200,8 +202,12 @@ class _ForgingServer(threading.Thread):
             elif msg["type"] == "iteration_log":
                 j = msg["body"]["iteration"]
                 forged = {**update, "iteration": j, "baro_offset": 0.9}
-                self.sock.send_multipart([identity, encode(make_message("bias_update", "server", 2, forged,
-                                                                        re=msg["seq"] + 7))])
+                if self.forge == "shape":   # answers the lap, with a θ of another basis size
+                    n = int(update["n_basis"]) + 1
+                    forged.update(n_basis=n, theta_mean=np.zeros((len(update["theta_mean"]), n)),
+                                  theta_var=np.ones((len(update["theta_mean"]), n)))
+                self.sock.send_multipart([identity, encode(make_message(
+                    "bias_update", "server", 2, forged, re=msg["seq"] + (7 if self.forge == "re" else 0)))])
                 beat = encode(make_message("heartbeat", "server", 3, {"time": 0.0}))
                 for _ in range(self.flood):
                     self.sock.send_multipart([identity, beat])
@@ -215,19 +221,22 @@ class _ForgingServer(threading.Thread):
         self.sock.close(0)
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-def test_a_reply_to_no_request_is_dropped_and_a_heartbeat_flood_stalls_no_period(mode):
-    """The server answers lap 1 with a bias_update whose ``re`` matches no request, then 20,000
-    heartbeats, then the real update: the vehicle applies the real one only (counting the other
-    as mismatched), and in realtime no single poll — one control period's look at the link —
-    takes more than 50 ms however many messages wait."""
+@pytest.mark.parametrize("mode, forge", [("lockstep", "re"), ("realtime", "re"), ("lockstep", "shape"),
+                                         ("realtime", "shape")])
+def test_a_reply_to_no_request_is_dropped_and_a_heartbeat_flood_stalls_no_period(mode, forge):
+    """The server answers lap 1 with a bias_update whose ``re`` matches no request (or one that
+    answers it with a θ of another basis size), then 20,000 heartbeats, then the real update: the
+    vehicle applies the real one only (counting the other as mismatched), and in realtime no
+    single poll — one control period's look at the link — takes more than 50 ms however many
+    messages wait."""
+
     import time
 
     from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
     hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
              "n_basis": 3}
-    server = _ForgingServer()
+    server = _ForgingServer(forge=forge)
     server.start()
     link = LinkClient(server.endpoint, "v", hello, timeout_s=30.0, mode=mode)
     try:
