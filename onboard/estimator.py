@@ -189,10 +189,10 @@ class FilterArrays(NamedTuple):
     updates, rejections, last rejected] (the SBE's counters); Q (n, n) the process noise of one
     period, F (n, n) the Jacobian's scratch, anchors (A, 3) m; c (4,) [Σuwb m², Σbar m², the
     Mahalanobis gate (0: none), Σbias m² per step]; augmented: n > 9; sbe: the SBE's steps
-    (``sbe_predict``, ``sbe_range_update``); bias: the profiles (``BiasTables``, kind −1: none);
-    nb N_b, half the samples of the sigma points' η window, Zt (k + 1, k), w (k + 1,), omega,
-    is_cos (N_b,): the SBE's sigma set and regressors (empty otherwise); path: its tables;
-    work: ``FilterWork``."""
+    (``onboard.sbe_kernels``: ``sbe_predict``, ``sbe_range_update``); bias: the profiles
+    (``BiasTables``, kind −1: none); nb N_b, half the samples of the sigma points' η window, Zt
+    (k + 1, k), w (k + 1,), omega, is_cos (N_b,): the SBE's sigma set and regressors (empty
+    otherwise); path: its tables; work: ``FilterWork``."""
 
     p: np.ndarray
     v: np.ndarray

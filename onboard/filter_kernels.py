@@ -12,8 +12,8 @@ state; the SBE appends θ). Every kernel writes its outputs into arrays the call
 * ``apply_correction``: the error-state correction x ⊕ dx, R ← R exp([[δ]]×).
 
 ``onboard.estimator`` builds the filter around them (``OnlineEstimator`` and its in-place
-periods on ``FilterArrays``), ``onboard.sbe`` its augmented steps. Each kernel's ``.py_func`` is
-the same code uncompiled.
+periods on ``FilterArrays``), ``onboard.sbe`` and ``onboard.sbe_kernels`` its augmented steps.
+Each kernel's ``.py_func`` is the same code uncompiled.
 """
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ from numba import njit
 
 from onboard.controller import command_into
 from onboard.estimator import filter_height_update, online_predict, online_range_update
-from onboard.sbe import sbe_predict, sbe_range_update
+from onboard.sbe_kernels import sbe_predict, sbe_range_update
 from protocol.path import position_one, track_one
 from protocol.rotation import quaternion_matrix_into
 

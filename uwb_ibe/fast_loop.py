@@ -7,11 +7,12 @@ around the compiled kernels (calling them, building the SensorStep and the lap l
 ``sim.world.world_period`` (the plant, the IMU and UWB models, the bias field),
 ``onboard.runner_kernels.runner_period`` (which chains the estimator's ``online_predict``,
 ``filter_height_update``, ``online_range_update`` or the SBE's ``sbe_predict`` and
-``sbe_range_update``, and the controller's ``command_into``) — and writes the lap log; the
-owners' state goes in and comes back through their ``compiled_arrays`` / ``load_compiled_arrays``
-(``World``, ``OnlineEstimator`` and ``SequentialBiasEstimator``, ``PathFollowingController``,
-``VehicleRunner``), so the Python periods and the compiled ones can alternate period by period
-and a flight is the same bit for bit (``tests/test_fast_loop.py`` flies both).
+``sbe_range_update`` of ``onboard.sbe_kernels``, and the controller's ``command_into``) — and
+writes the lap log; the owners' state goes in and comes back through their ``compiled_arrays`` /
+``load_compiled_arrays`` (``World``, ``OnlineEstimator`` and ``SequentialBiasEstimator``,
+``PathFollowingController``, ``VehicleRunner``), so the Python periods and the compiled ones can
+alternate period by period and a flight is the same bit for bit (``tests/test_fast_loop.py``
+flies both).
 
 It is the wiring's (it knows both the simulator and the vehicle), reached through the runner's
 source contract: ``SimulatorSource.advance`` (``onboard.runner``). ``supported`` says when it
