@@ -34,6 +34,7 @@ DEFAULT_MAX_QUEUED_BYTES = 256 * 1024 * 1024  # bytes of lap logs waiting for a 
 IN_FLIGHT_POLL_MS = 5  # ms, the longest a finished lap waits for the socket loop to send its reply
 UNLEARNED_GRACE_S = 120.0  # s a session that never learned is kept, however full the server, after its last message
 STOP_LINGER_MS = 1000  # ms the replies sent as the server stops may take to leave
+STOP_DRAIN_MS = 50     # ms of quiet after which a stopping server has read every request in its socket
 
 logger = logging.getLogger(__name__)
 
@@ -397,13 +398,34 @@ class OffboardServer:
         self._refuse_pending()
 
     def _refuse_pending(self) -> None:
-        """As the server stops: every lap waiting for or in a worker is answered ``busy`` (the
-        vehicle sends it again, to this server restarted or another), never left unanswered
-        nor solved after the vehicle stopped waiting; what was stored stays stored."""
+        """As the server stops: every lap waiting for or in a worker, or still in the socket
+        (read until nothing more arrives for ``STOP_DRAIN_MS``, at most ``STOP_LINGER_MS``), is
+        answered ``busy`` (the vehicle sends it again, to this server restarted or another),
+        never left unanswered nor solved after the vehicle stopped waiting; other requests still
+        in the socket are answered as always; what was stored stays stored."""
         laps = [lap for _, lap, _ in self._inflight.values()] + [lap for q in self._waiting.values() for lap in q]
+        deadline = time.monotonic() + STOP_LINGER_MS / 1000
+        while time.monotonic() < deadline:
+            got = self.transport.recv(STOP_DRAIN_MS)
+            if got is None:
+                break
+            identity, frames, peer = got
+            try:
+                msg = decode(frames[0]) if len(frames) == 1 else None
+            except CodecError:
+                msg = None
+            if isinstance(msg, dict) and msg.get("type") == "iteration_log":
+                seq = msg.get("seq") if isinstance(msg.get("seq"), int) else None
+                vehicle = msg.get("vehicle") if isinstance(msg.get("vehicle"), str) else "?"
+                laps.append({"askers": [(identity, seq)], "vehicle": vehicle[:128] or "?", "seq": seq})
+                continue
+            reply = self.handle(frames, peer, None)
+            if reply is not None:
+                self.transport.send(identity, reply)
         for lap in laps:
-            self._reply_all(lap, self._error("busy", "the server is stopping: send the lap again", lap["vehicle"],
-                                             lap["seq"]))
+            for identity, seq in lap["askers"]:
+                self.transport.send(identity, self._error("busy", "the server is stopping: send the lap again",
+                                                          lap["vehicle"], seq))
         if laps:
             logger.info("stopping: %d lap(s) not solved, answered busy", len(laps))
             self._linger_ms = STOP_LINGER_MS
