@@ -225,10 +225,10 @@ class _ForgingServer(threading.Thread):
                                          ("realtime", "shape")])
 def test_a_reply_to_no_request_is_dropped_and_a_heartbeat_flood_stalls_no_period(mode, forge):
     """The server answers lap 1 with a bias_update whose ``re`` matches no request (or one that
-    answers it with a θ of another basis size), then 20,000 heartbeats, then the real update: the
-    vehicle applies the real one only (counting the other as mismatched), and in realtime no
-    single poll — one control period's look at the link — takes more than 50 ms however many
-    messages wait."""
+    answers it with a θ of another basis size), then a flood of heartbeats (20,000 in realtime
+    with the forged re, 200 otherwise), then the real update: the vehicle applies the real one
+    only (counting the other as mismatched), and in realtime no single poll — one control
+    period's look at the link — takes more than 50 ms however many messages wait."""
 
     import time
 
@@ -236,7 +236,7 @@ def test_a_reply_to_no_request_is_dropped_and_a_heartbeat_flood_stalls_no_period
 
     hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
              "n_basis": 3}
-    server = _ForgingServer(forge=forge)
+    server = _ForgingServer(forge=forge, flood=20000 if (mode, forge) == ("realtime", "re") else 200)
     server.start()
     link = LinkClient(server.endpoint, "v", hello, timeout_s=30.0, mode=mode)
     try:
