@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.server import OffboardServer
-from protocol.codec import decode, encode
-from protocol.limits import MAX_BARO_OFFSET_M, MAX_RANGE_BIAS_M, MAX_VARIANCE_M2
-from protocol.messages import make_message
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.protocol.limits import MAX_BARO_OFFSET_M, MAX_RANGE_BIAS_M, MAX_VARIANCE_M2
+from uwb_ibe.protocol.messages import make_message
 from uwb_ibe.api import single_threaded_blas
 
 
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     import threading
 
     from benchmarks.closed_loop import machine
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import FlightDiverged, fly_to_dir
 
     logging.getLogger("onboard").setLevel(logging.ERROR)   # the vehicle says each refusal; counted below

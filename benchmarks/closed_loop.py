@@ -17,9 +17,9 @@ import os
 import platform
 import sys
 
-from sim.scenario import load_scenario
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly
-from onboard.sbe import SequentialBiasEstimator
+from uwb_ibe.onboard.sbe import SequentialBiasEstimator
 from uwb_ibe.sim_source import SimulatorSource
 from uwb_ibe.api import single_threaded_blas
 

@@ -33,7 +33,7 @@ from uwb_ibe.api import single_threaded_blas
 
 def light_vehicle(endpoint, hello, logs, period, laps, out):
     """Hello, then ``laps`` laps, one every ``period`` s; out: [(latency s | None)]."""
-    from onboard.link import LinkClient
+    from uwb_ibe.onboard.link import LinkClient
 
     link = LinkClient(endpoint, "light", hello, timeout_s=600.0, resend_s=600.0)
     try:
@@ -53,7 +53,7 @@ def light_vehicle(endpoint, hello, logs, period, laps, out):
 def heavy_session(endpoint, hello, log, stop, solves):
     """One session of the heavy vehicle: its lap again and again until ``stop``; solves: the
     server's ``timings.total`` of each reply."""
-    from onboard.link import LinkClient
+    from uwb_ibe.onboard.link import LinkClient
 
     link = LinkClient(endpoint, "heavy", hello, timeout_s=600.0, resend_s=600.0)
     try:

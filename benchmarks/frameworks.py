@@ -21,7 +21,7 @@ FRAMEWORKS = ("truth", "base", "oracle")
 
 def _run(job):
     setup, fw, seed, laps = job
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import fly
 
     return job, fly(load_scenario(setup), fw, laps, seed).iterations

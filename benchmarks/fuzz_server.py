@@ -48,10 +48,10 @@ def main(argv=None) -> int:
 
     from hypothesis import HealthCheck, given, settings
 
-    from onboard.link import LinkClient
-    from protocol.codec import decode
-    from protocol.messages import ERROR_CODES, validate
-    from sim.scenario import load_scenario
+    from uwb_ibe.onboard.link import LinkClient
+    from uwb_ibe.protocol.codec import decode
+    from uwb_ibe.protocol.messages import ERROR_CODES, validate
+    from uwb_ibe.sim.scenario import load_scenario
     from tests.fuzzing import dealer, frame, hostile_frames, mutated_messages
     from tests.test_fuzz_properties import _strip
     from tests.util import rss_kb, start_server

@@ -2,7 +2,7 @@
 
 Records a few laps of setup A flown at the speed that makes a lap last ``--lap-seconds`` (the
 thesis's 15 s), then, for every K of ``--vehicles`` and every W of ``--workers``, starts a server
-with ``--workers W`` and K vehicles, each a thread with its own link (``onboard.link.LinkClient``,
+with ``--workers W`` and K vehicles, each a thread with its own link (``uwb_ibe.onboard.link.LinkClient``,
 lockstep, its own session). Vehicle k says hello, then sends one recorded lap every lap period
 (cycling through the recording, iteration 1, 2, ...), its first at a phase of k/K of a period, as
 K vehicles flying laps of their own would; a lap is sent late only while the vehicle still waits
@@ -27,8 +27,8 @@ from uwb_ibe.api import single_threaded_blas
 
 def record(lap_seconds: float, laps: int, framework: str):
     """(hello body, [lap logs]) of a base flight of setup A with laps of ``lap_seconds``."""
-    from protocol.path import ReferencePath
-    from sim.scenario import load_scenario
+    from uwb_ibe.protocol.path import ReferencePath
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import fly, hello_body
 
     sc = load_scenario("A")
@@ -40,7 +40,7 @@ def record(lap_seconds: float, laps: int, framework: str):
 
 def vehicle(k, K, endpoint, hello, logs, period, laps, t0, out):
     """One vehicle's flight: hello, then ``laps`` laps sent on its schedule; (latency s | None) per lap into out[k]."""
-    from onboard.link import LinkClient
+    from uwb_ibe.onboard.link import LinkClient
 
     # patient: a saturated server answers late, and a re-sent lap would only add load
     link = LinkClient(endpoint, f"load-{K}-{k}", hello, timeout_s=40 * period, resend_s=40 * period)

@@ -3,7 +3,7 @@
 Flies setup A with the reference speed lowered so that one lap lasts 15 s (the thesis's lap),
 records a few laps, and runs the RIBE pipeline of a server session over them, printing per lap the
 wall time of every stage, the ratio lap duration / update time, and the accuracy diagnostics.
-Before lap 1 it runs the warm-up a server's workers run at start (``offboard.frameworks.warm_up``),
+Before lap 1 it runs the warm-up a server's workers run at start (``uwb_ibe.offboard.frameworks.warm_up``),
 so lap 1 is what a vehicle's first lap costs; it is reported apart from the median, because it
 does more work (it reclassifies with its own MAP). Not a test.
 
@@ -19,10 +19,10 @@ import time
 import numpy as np
 
 from benchmarks.closed_loop import machine, python_speed
-from offboard.frameworks import warm_up
-from offboard.session import Session
-from protocol.path import ReferencePath
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.frameworks import warm_up
+from uwb_ibe.offboard.session import Session
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 from uwb_ibe.api import single_threaded_blas
 

@@ -45,9 +45,9 @@ def _fly(args):
 def true_offsets(setup: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(A,) the scenario's constant range offset per anchor for ``seed`` (m), and (A,) the share of
     a base lap's ranges of each anchor that are in line of sight."""
-    from protocol.path import ReferencePath
-    from sim.scenario import load_scenario
-    from sim.world import World
+    from uwb_ibe.protocol.path import ReferencePath
+    from uwb_ibe.sim.scenario import load_scenario
+    from uwb_ibe.sim.world import World
     from uwb_ibe.flight import fly
 
     sc = load_scenario(setup)

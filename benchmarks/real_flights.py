@@ -101,8 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--airborne-above", type=float, default=rf.ImportOptions.airborne_above)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
-    from onboard.estimator import EstimatorConfig, config_with_tuning
-    from protocol.tuning import HARDWARE_KEYS
+    from uwb_ibe.onboard.estimator import EstimatorConfig, config_with_tuning
+    from uwb_ibe.protocol.tuning import HARDWARE_KEYS
 
     flights = rf.find_flights(args.flights)
     if not flights:

@@ -5,7 +5,7 @@ Records one lap of setup A (base, seed 0) first. Then starts ``python -m uwb_ibe
 serve --bind tcp://127.0.0.1:PORT --quiet`` (a free loopback port each time, the default
 workers: the cores) ``--runs`` times one after another, each from the current directory's
 checkout, and stops it with SIGTERM after its run; at its ``listening on`` line a vehicle
-(``onboard.link.LinkClient``, lockstep) says hello and sends the recorded lap as lap 1 of a
+(``uwb_ibe.onboard.link.LinkClient``, lockstep) says hello and sends the recorded lap as lap 1 of a
 ``--framework`` session. Printed per run: seconds from the spawn to ``listening on``, to the
 welcome and to the lap's ``bias_update``; then the median, min and max of each, and the
 machine. One run before them is not counted: it fills numba's cache of a fresh checkout and the
@@ -28,7 +28,7 @@ from tests.util import free_port
 
 def record(framework: str):
     """(hello body, lap log) of the first lap of a base flight of setup A, as a vehicle sends it."""
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import fly, hello_body
 
     sc = load_scenario("A")
@@ -40,7 +40,7 @@ def record(framework: str):
 def start_up(extra: list[str], hello: dict, log: dict, timeout_s: float = 120.0) -> tuple[float, float, float]:
     """Seconds from spawning one server to its ``listening on`` line, to the welcome of a hello
     sent then and to the bias_update of the lap sent after it; the server is stopped after."""
-    from onboard.link import LinkClient
+    from uwb_ibe.onboard.link import LinkClient
 
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "uwb_ibe.cli", "offboard", "serve", "--bind", endpoint, "--quiet", *extra]

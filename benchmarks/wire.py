@@ -17,11 +17,11 @@ import time
 
 
 from benchmarks.closed_loop import machine
-from offboard.server import OffboardServer
-from protocol.codec import decode, encode
-from protocol.messages import make_message
-from protocol.transport import ClientTransport, ServerTransport
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.protocol.messages import make_message
+from uwb_ibe.protocol.transport import ClientTransport, ServerTransport
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 from uwb_ibe.api import single_threaded_blas
 

@@ -51,8 +51,8 @@ RUN pip install -c constraints.txt . \
 # compiles at its first flight or lap.
 ENV NUMBA_CACHE_DIR=/var/cache/uwb-ibe/numba
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
- && python -c "from sim.scenario import load_scenario; from uwb_ibe.flight import fly; [fly(load_scenario(s), f, 1, 0) for s, f in (('A', 'base'), ('A', 'oracle'), ('A', 'sbe'), ('A-real', 'base'))]" \
- && python -c "from offboard.frameworks import warm_up; warm_up()" \
+ && python -c "from uwb_ibe.sim.scenario import load_scenario; from uwb_ibe.flight import fly; [fly(load_scenario(s), f, 1, 0) for s, f in (('A', 'base'), ('A', 'oracle'), ('A', 'sbe'), ('A-real', 'base'))]" \
+ && python -c "from uwb_ibe.offboard.frameworks import warm_up; warm_up()" \
  && chown -R uwb:uwb /var/cache/uwb-ibe
 
 USER uwb

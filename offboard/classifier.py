@@ -28,7 +28,7 @@ Additions to the thesis, all optional and documented where they act:
   1e-6-of-trace Tikhonov pull to the anchor centroid + 1 m up so that coplanar anchors without
   barometer stay solvable).
 
-All S × N_c problems are solved at once (``offboard.combination_ls``: a batched modified Newton
+All S × N_c problems are solved at once (``uwb_ibe.offboard.combination_ls``: a batched modified Newton
 method with line search, a few iterations from the start above). Memory is bounded by solving
 blocks of subsequences (one block for A = 7; several only for large C(A, N_rel)). Its time
 per lap is in docs/benchmarks.md (``benchmarks/offboard.py``).
@@ -41,7 +41,7 @@ from math import comb
 
 import numpy as np
 
-from offboard.combination_ls import _gauss_newton, _linear_start
+from uwb_ibe.offboard.combination_ls import _gauss_newton, _linear_start
 
 __all__ = ["Classification", "classify_reliable", "subsequence_mid_times", "combination_table"]
 

@@ -18,7 +18,7 @@ step is needed: plain Gauss–Newton converges slowly on the problems whose chos
 agree and leaves many unconverged after a few iterations (see ``_gauss_newton``). The loops are
 over iterations and line-search scales, never over subsequences or combinations.
 
-``offboard.classifier`` cuts a lap into subsequences, calls these in blocks of them and picks
+``uwb_ibe.offboard.classifier`` cuts a lap into subsequences, calls these in blocks of them and picks
 the lowest residual per subsequence (6-3).
 """
 from __future__ import annotations

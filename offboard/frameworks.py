@@ -2,20 +2,20 @@
 
 Each pipeline maps (session, log) → ``RangeErrors``: for every range k its anchor, path variable
 η_k (2-3)/(2-4) and error e_k = z_k − ‖p_a − p(t_k)‖ (2-2), plus the barometer offset estimate
-and diagnostics. The session feeds the errors to the RLS filter (``offboard.rls``).
+and diagnostics. The session feeds the errors to the RLS filter (``uwb_ibe.offboard.rls``).
 
 * ``mc`` — the thesis's motion-capture best case: p(t_k) is the log's ground truth.
 * ``ribe-thesis`` — chapter 6 as written: the classifier (6-2)–(6-6) picks the reliable ranges,
   the spline MAP estimator (6-7)–(6-9) fits the lap's trajectory to the IMU, the barometer and
   the reliable ranges (least squares, an antenna offset per anchor started at zero), and p(t_k)
   is that trajectory — for every range, reliable or not. No ground truth.
-* ``ribe`` — the same pipeline with this project's additions (``protocol.tuning.RibeTuning``,
+* ``ribe`` — the same pipeline with this project's additions (``uwb_ibe.protocol.tuning.RibeTuning``,
   each a key whose "off" value is the thesis's method): the classifier on ranges less the
   learned antenna offsets, with motion compensation and a temporal vote; a second
   classification on the first lap; the MAP with an attitude prior, the learned offsets as a
   prior and a Huber loss after a least-squares start; a refinement that drops the reliable
   ranges the MAP contradicts; the MAP's departure and conditioning checks; the held-out check
-  of the new θ (offboard.session).
+  of the new θ (uwb_ibe.offboard.session).
 * ``ribe-var`` — the same errors; the vehicle uses only the variance profile (F-3).
 * ``ribe-const`` — the errors replaced by their mean per anchor, so the RLS filter learns a
   constant bias (F-4), with one variance per anchor (the thesis applies only the mean).
@@ -29,9 +29,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from offboard.lap_map import (STRICT_REFINE_PASSES, _lap_imu, _solve_again, _solve_lap_map, drop_outlier_anchors,
+from uwb_ibe.offboard.lap_map import (STRICT_REFINE_PASSES, _lap_imu, _solve_again, _solve_lap_map, drop_outlier_anchors,
                               identified_offsets, positions_at, range_errors, refine_reliable)
-from protocol.tuning import RibeTuning
+from uwb_ibe.protocol.tuning import RibeTuning
 
 __all__ = ["RangeErrors", "LapRejected", "LapPipeline", "PIPELINES"]
 
@@ -70,7 +70,7 @@ class RangeErrors:
 @runtime_checkable
 class LapPipeline(Protocol):
     """What the server runs on one lap (every value of ``PIPELINES``): ``session`` the vehicle's
-    ``offboard.session.Session`` (its ``tuning``, ``anchors``, ``path``, learned offsets), ``log``
+    ``uwb_ibe.offboard.session.Session`` (its ``tuning``, ``anchors``, ``path``, learned offsets), ``log``
     the lap's iteration_log body (protocol/README.md) → the lap's ``RangeErrors``; LapRejected
     when the lap cannot be used."""
 
@@ -183,7 +183,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
     """Classifier → spline MAP on the reliable ranges → range errors of all ranges (chapter 6)."""
     import time
 
-    from offboard.classifier import classify_reliable, subsequence_mid_times
+    from uwb_ibe.offboard.classifier import classify_reliable, subsequence_mid_times
 
     tun = session.tuning
     A = session.n_anchors
@@ -327,12 +327,12 @@ def ribe_const_pipeline(session, log) -> RangeErrors:
 
 def warm_up() -> None:
     """Run every compiled kernel of the pipelines once on a tiny synthetic lap (4 anchors, 2 s of
-    hovering): the MAP (offboard.spline_map.warm_up), the classifier and the path lookups. numba
+    hovering): the MAP (uwb_ibe.offboard.spline_map.warm_up), the classifier and the path lookups. numba
     loads each kernel from its on-disk cache on the first call of a process (or compiles it, the
     first time on a machine); a server's workers pay that at start instead of a vehicle's first lap."""
-    from offboard.classifier import classify_reliable
-    from offboard.spline_map import warm_up as map_warm_up
-    from protocol.path import ReferencePath
+    from uwb_ibe.offboard.classifier import classify_reliable
+    from uwb_ibe.offboard.spline_map import warm_up as map_warm_up
+    from uwb_ibe.protocol.path import ReferencePath
 
     map_warm_up()
     anchors = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 2.0], [4.0, 4.0, 0.0], [0.0, 4.0, 2.0]])

@@ -18,7 +18,7 @@ as worse than no θ although the flights gain from it.
 
 What it cannot detect: the errors come from the lap's MAP trajectory, so a MAP that is wrong as
 a whole (shifted, with the shift in the offsets) produces held-out errors that agree with the
-rest. That is what ``offboard.frameworks.map_plausibility`` checks.
+rest. That is what ``uwb_ibe.offboard.frameworks.map_plausibility`` checks.
 """
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def holdout_mask(range_time, share: float, block: float = BLOCK_SECONDS) -> np.n
 
 
 def prediction_error(profiles, anchor, eta, error) -> np.ndarray:
-    """(e − b̄(η))² per range (M,) m²: profiles a protocol.bias.BiasProfiles or None (no θ:
+    """(e − b̄(η))² per range (M,) m²: profiles a uwb_ibe.protocol.bias.BiasProfiles or None (no θ:
     b̄ = 0), anchor (M,) int, eta (M,) m, error (M,) m."""
     error = np.asarray(error, dtype=np.float64)
     if profiles is None:

@@ -5,7 +5,7 @@ lap MAP (6-9)/(5-9) from the session's tuning on a chosen set of ranges (``_solv
 the IMU averaged by ``_lap_imu``); the additions of ribe that judge the reliable set by the MAP
 and solve it again from its solution (``refine_reliable``, ``drop_outlier_anchors``); and the
 antenna offsets a session learns from a lap's MAP (``identified_offsets``). The pipelines that
-use them are in ``offboard.frameworks``.
+use them are in ``uwb_ibe.offboard.frameworks``.
 """
 from __future__ import annotations
 
@@ -49,8 +49,8 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
     on the session's learned offsets once it has some, the Huber loss ``huber_scale``, and the
     hardware's offset model (``offset_deviation_std``, ``offset_shift_std`` about the directions to
     the onboard estimate's mean position)."""
-    from offboard.map_problem import MapProblem, anchor_directions
-    from offboard.spline_map import solve_map
+    from uwb_ibe.offboard.map_problem import MapProblem, anchor_directions
+    from uwb_ibe.offboard.spline_map import solve_map
 
     tun = session.tuning
     t_imu, acc, gyr, count = imu
@@ -93,7 +93,7 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
 
 
 def _lap_imu(session, log):
-    from offboard.spline_map import average_imu
+    from uwb_ibe.offboard.spline_map import average_imu
 
     period = float(session.tuning.imu_period)
     if period <= 0:

@@ -1,6 +1,6 @@
 """Analytic residuals and Jacobians of the spline MAP (6-7)–(6-9), compiled (numba).
 
-The same measurement models as the PyTorch functions of ``offboard.map_problem`` (their autodiff
+The same measurement models as the PyTorch functions of ``uwb_ibe.offboard.map_problem`` (their autodiff
 Jacobians are the check these are tested against), written out by hand so that one
 Levenberg–Marquardt iteration of a 15 s lap costs milliseconds instead of the ~0.1 s of
 ``torch.func``'s vectorised forward mode:
@@ -12,12 +12,12 @@ Levenberg–Marquardt iteration of a 15 s lap costs milliseconds instead of the 
 * barometer (5-6): z − p_z − o_bar;
 * quaternion norm ‖c‖² − 1 and the attitude prior c − c₀ per control point.
 
-Residuals are whitened (divided by their noise std) as in ``offboard.map_problem``. Instead of the
+Residuals are whitened (divided by their noise std) as in ``uwb_ibe.offboard.map_problem``. Instead of the
 dense Jacobian J (residuals × parameters), ``normal_equations`` accumulates JᵀJ and Jᵀr straight
 from the local blocks: each IMU sample touches the 4 position and 4 quaternion control points of
 its segment (28 columns), each range its 4 position control points and its anchor's bias
 parameters (13 or 16 columns), each barometer sample 4 z control points and o_bar (5 columns).
-The Huber loss enters as IRLS weights on the range rows (``offboard.map_problem.huber_weight``).
+The Huber loss enters as IRLS weights on the range rows (``uwb_ibe.offboard.map_problem.huber_weight``).
 
 Parameter vector x (n,): [c_p (K·3), c_q (K·4), range bias (A·L), o_bar (1)] (``_Assembler``).
 """
@@ -28,7 +28,7 @@ import math
 import numpy as np
 from numba import njit
 
-from protocol.rotation import GRAVITY
+from uwb_ibe.protocol.rotation import GRAVITY
 
 __all__ = ["imu_rows", "range_rows", "baro_rows", "CompiledProblem", "solver_order", "solve_arrow"]
 

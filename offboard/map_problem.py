@@ -2,7 +2,7 @@
 
 The unknowns x = [c_p (K·3), c_q (K·4), range bias (A·L), o_bar (1)]: the control points of the
 position spline p(t) m and of the attitude quaternion spline q(t) (body → world, Hamilton,
-(w, x, y, z)), both ``offboard.bspline.UniformCubicBSpline`` with K control points; the range-bias
+(w, x, y, z)), both ``uwb_ibe.offboard.bspline.UniformCubicBSpline`` with K control points; the range-bias
 parameters of each of the A anchors (L = 1: one antenna offset o_a; L = N_c: the control points
 of a bias trajectory b_a(t); L = N_b: regressor coefficients θ_a); the barometer offset o_bar m.
 The measurement models, each residual divided by its noise standard deviation:
@@ -19,7 +19,7 @@ The measurement models, each residual divided by its noise standard deviation:
 ``MapProblem`` holds the data and noise levels; ``arrow_prior_rows`` the quadratic priors on the
 dense parameters (range bias, o_bar); ``huber_cost``/``huber_weight`` the optional robust loss of
 the ranges. The residual functions are written in PyTorch, and ``_Assembler`` (the parameter
-layout and index tables, which ``offboard.map_jacobians`` compiles from) evaluates them and
+layout and index tables, which ``uwb_ibe.offboard.map_jacobians`` compiles from) evaluates them and
 their forward-mode Jacobians (``torch.func.vmap(torch.func.jacfwd(...))``): the autodiff
 reference of the analytic Jacobians. Torch is imported only there, on first use.
 """
@@ -31,8 +31,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from offboard.bspline import bias_trajectory_spline
-from protocol.rotation import GRAVITY, quaternion_matrix_rows
+from uwb_ibe.offboard.bspline import bias_trajectory_spline
+from uwb_ibe.protocol.rotation import GRAVITY, quaternion_matrix_rows
 
 __all__ = ["MapProblem", "arrow_prior_rows", "anchor_directions", "huber_cost", "huber_weight"]
 
@@ -128,7 +128,7 @@ class MapProblem:
     bias_regressors (Nr, N_b): instead, the range bias of range k is h_kᵀθ_a, one parameter vector
     θ_a (N_b,) per anchor and given regressor rows h_k (e.g. the SBE's Fourier profile of the path
     variable, (2-12), at each range's η): the batch form of chapter 4's augmented state over a lap
-    (``offboard.observability`` uses it; bias_control_points must be 0).
+    (``uwb_ibe.offboard.observability`` uses it; bias_control_points must be 0).
     robust_scale k (dimensionless, in units of the range's σ; 0: least squares as in (6-9)): the
     Huber loss ρ(r) = ½r² for |r| ≤ k, k|r| − ½k² beyond, on the whitened range residuals r
     (an addition: NLOS ranges the classifier let through pull the trajectory linearly, not

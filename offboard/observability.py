@@ -1,7 +1,7 @@
 """Local observability of a lap's MAP (chapters 5 and 6, appendix E's question): its Fisher
 information at a given parameter vector, what it can and cannot determine, and how well.
 
-For a lap's ``MapProblem`` (``offboard.map_problem``) the whitened residuals r(x) have unit
+For a lap's ``MapProblem`` (``uwb_ibe.offboard.map_problem``) the whitened residuals r(x) have unit
 variance, so the Fisher information of the parameters x = [c_p (3K), c_q (4K), range bias (A·L),
 o_bar] at x is
 
@@ -31,10 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.map_jacobians import CompiledProblem
-from offboard.bspline import UniformCubicBSpline, bias_trajectory_spline
-from offboard.map_problem import MapProblem, _Assembler
-from offboard.spline_map import lap_spline
+from uwb_ibe.offboard.map_jacobians import CompiledProblem
+from uwb_ibe.offboard.bspline import UniformCubicBSpline, bias_trajectory_spline
+from uwb_ibe.offboard.map_problem import MapProblem, _Assembler
+from uwb_ibe.offboard.spline_map import lap_spline
 
 __all__ = ["map_spline", "truth_parameters", "fisher_information", "covariance", "Direction",
            "weakest_directions", "range_bias_std", "range_error_std", "range_error_gradient", "parameter_blocks",

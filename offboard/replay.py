@@ -1,10 +1,10 @@
 """Offline replay of recorded laps: the server's pipeline over lap-log files (no socket).
 
-On-disk lap logs (protocol/README.md, section 8; ``protocol.logfiles``): a directory with ``hello.msgpack`` (one encoded
+On-disk lap logs (protocol/README.md, section 8; ``uwb_ibe.protocol.logfiles``): a directory with ``hello.msgpack`` (one encoded
 ``hello`` message: anchors, waypoints, parametrization, framework, tuning) and one file per lap,
 ``lap_0001.msgpack``, … each holding one encoded ``iteration_log`` message — the same bytes the
 vehicle sends. ``uwb-ibe onboard fly --save-logs DIR`` writes them; a real vehicle's logger can
-write them with ``protocol.logfiles.LapLogWriter``.
+write them with ``uwb_ibe.protocol.logfiles.LapLogWriter``.
 
 ``replay(hello, lap_files, out_dir)`` runs one session over the laps in order and writes, per lap
 j: ``theta_j.npz`` (θ mean/variance, barometer offset, status), ``range_errors_j.npz`` (time,
@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.session import Session
-from protocol.frameworks import get_framework
-from protocol.logfiles import read_message
-from protocol.messages import make_message, validate
-from protocol.tuning import keys_taken
+from uwb_ibe.offboard.session import Session
+from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.logfiles import read_message
+from uwb_ibe.protocol.messages import make_message, validate
+from uwb_ibe.protocol.tuning import keys_taken
 
 __all__ = ["replay", "hello_from_files", "hello_with_tuning", "lap_order", "OUTPUTS"]
 
@@ -44,12 +44,12 @@ def hello_from_files(anchors_csv, waypoints_csv, framework: str, n_basis: int = 
 
 def hello_with_tuning(hello: dict, framework: str, overrides: dict) -> dict:
     """``hello`` with the tuning keys ``overrides`` over those of its tuning that ``framework``
-    takes (``protocol.tuning.keys_taken``); ``hello`` itself where there are none. TuningError,
+    takes (``uwb_ibe.protocol.tuning.keys_taken``); ``hello`` itself where there are none. TuningError,
     its message ending in "(framework NAME)", for a key or value the framework's tuning class
     refuses."""
     if not overrides:
         return hello
-    from protocol.tuning import TuningError, parse_tuning
+    from uwb_ibe.protocol.tuning import TuningError, parse_tuning
 
     cls = get_framework(framework).tuning
     try:
@@ -125,7 +125,7 @@ def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progre
                 np.savez(out / f"trajectory_{j:04d}.npz", time=t, position=traj.position(t),
                          velocity=traj.velocity(t), quaternion=traj.quaternion(t),
                          antenna_offset=traj.antenna_offset, baro_offset=traj.baro_offset)  # the MAP's
-                # (diagnostics.antenna_offset_a: what the session learned, offboard.lap_map.identified_offsets)
+                # (diagnostics.antenna_offset_a: what the session learned, uwb_ibe.offboard.lap_map.identified_offsets)
         summary = {"file": str(path), "iteration": j, "status": update["status"],
                    "reason": update.get("reason"), "diagnostics": update.get("diagnostics", {}),
                    "timings": update.get("timings", {}), "baro_offset": update["baro_offset"]}

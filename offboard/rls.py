@@ -1,7 +1,7 @@
 """Regularised recursive least squares with exponential forgetting (5-10)–(5-18).
 
 Per anchor, two linear-in-parameters profiles of the path variable η share one parametrization
-h(η) (``protocol.bias``): the mean range error b̄(η) = hᵀθ_b̄ and its variance σ²(η) = hᵀθ_σ².
+h(η) (``uwb_ibe.protocol.bias``): the mean range error b̄(η) = hᵀθ_b̄ and its variance σ²(η) = hᵀθ_σ².
 Each lap j brings a set B(j) of (η_k, e_k) pairs. For the mean (5-14)–(5-16):
 
     Φ(j) = λ̄ Φ(j−1) + H(j) H(j)ᵀ,     S(j) = λ̄ S(j−1) + H(j) (e(j) − H(j)ᵀ θ̄),
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.bias import BiasProfiles
+from uwb_ibe.protocol.bias import BiasProfiles
 
 __all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight", "solve_stacked"]
 
@@ -95,7 +95,7 @@ class RecursiveLeastSquares:
 class BiasProfileFilter:
     """Mean and variance RLS filters for every anchor: the server's learned θ.
 
-    parametrization: protocol.bias parametrization; n_anchors A; forgetting λ̄ (0.9);
+    parametrization: uwb_ibe.protocol.bias parametrization; n_anchors A; forgetting λ̄ (0.9);
     prior_variance θ̄_σ² (0.15² m²); n_prior_samples N_sub for Π₀⁻¹; variance_floor (m²).
     ``update(anchor, eta, error)`` takes one lap's range errors (arrays of equal length M) with
     their anchors and path variables and returns the new BiasProfiles.

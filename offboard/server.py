@@ -5,7 +5,7 @@ Every frame gets exactly one reply (or none if the peer is gone): ``welcome`` fo
 reason) for anything that does not fit. Nothing a peer sends can stop the server: a bad frame is
 answered and forgotten, a failing pipeline is an ``internal`` error for that message only.
 
-Binding needs none of the lap pipeline (``offboard.session`` and the numba and scipy it brings):
+Binding needs none of the lap pipeline (``uwb_ibe.offboard.session`` and the numba and scipy it brings):
 it is imported where a session is first made, and in a thread by ``serve`` as it starts, so a
 server listens, and answers heartbeats and bad frames, before paying for it.
 """
@@ -18,13 +18,13 @@ import threading
 import time
 from typing import TYPE_CHECKING
 
-from offboard.state import SessionStore, StateError
-from protocol.codec import CodecError, decode, encode
-from protocol.messages import ProtocolError, make_message, validate
-from protocol.transport import DEFAULT_MAX_MESSAGE, ServerTransport
+from uwb_ibe.offboard.state import SessionStore, StateError
+from uwb_ibe.protocol.codec import CodecError, decode, encode
+from uwb_ibe.protocol.messages import ProtocolError, make_message, validate
+from uwb_ibe.protocol.transport import DEFAULT_MAX_MESSAGE, ServerTransport
 
 if TYPE_CHECKING:
-    from offboard.session import Session
+    from uwb_ibe.offboard.session import Session
 
 __all__ = ["OffboardServer", "DEFAULT_SESSION_EXPIRY_S"]
 
@@ -53,7 +53,7 @@ class OffboardServer:
     new one takes the place of the longest-idle session that never learned a lap and has been
     idle for ``UNLEARNED_GRACE_S``, else ``busy``.
 
-    ``workers`` > 0: ``serve`` solves laps in that many worker processes (``offboard.workers``),
+    ``workers`` > 0: ``serve`` solves laps in that many worker processes (``uwb_ibe.offboard.workers``),
     so heartbeats, hellos and other vehicles are answered while a lap is solved; laps of one
     session in order, one at a time; an idle worker takes the waiting lap of the vehicle served
     longest ago (round robin over vehicle ids); a worker that dies fails its own lap only; at
@@ -84,7 +84,7 @@ class OffboardServer:
             # refuse to start on a locked, unwritable or corrupt state directory before binding
             self.store = SessionStore(state_dir)
             try:
-                from offboard.session import Session
+                from uwb_ibe.offboard.session import Session
 
                 for token, state in self.store.load().items():
                     try:
@@ -106,7 +106,7 @@ class OffboardServer:
             raise
         self.endpoint = self.transport.endpoint
         if self.workers > 0:
-            from offboard.workers import LapPool
+            from uwb_ibe.offboard.workers import LapPool
 
             self.pool = LapPool(self.workers)
         self.counters = {"frames": 0, "errors": 0, "updates": 0}
@@ -153,7 +153,7 @@ class OffboardServer:
     def _restored(state: dict, session: Session) -> Session:
         """A session rebuilt from ``state`` (``Session.to_state``), with the live session's
         last use and message counter."""
-        from offboard.session import Session
+        from uwb_ibe.offboard.session import Session
 
         restored = Session.from_state(state)
         restored.last_seen, restored.seq = session.last_seen, session.seq
@@ -225,7 +225,7 @@ class OffboardServer:
                 logger.info("session %r: hello with another framework, geometry or tuning: a new session", vehicle)
                 session = None
             if session is None:
-                from offboard.session import Session
+                from uwb_ibe.offboard.session import Session
 
                 new = Session(vehicle, body, owner=peer)  # validates the tuning before making room
                 self._make_room(vehicle, peer)
@@ -383,7 +383,7 @@ class OffboardServer:
         """Receive and answer until ``stop`` is set (forever if None). The lap pipeline is imported
         in a thread meanwhile: heartbeats and bad frames are answered at once, and a hello or a
         lap that needs the pipeline waits on the import."""
-        threading.Thread(target=importlib.import_module, args=("offboard.session",), daemon=True,
+        threading.Thread(target=importlib.import_module, args=("uwb_ibe.offboard.session",), daemon=True,
                          name="import-pipeline").start()
         stop = stop or threading.Event()
         while not stop.is_set():

@@ -4,7 +4,7 @@ filters and the last θ (protocol/README.md, section 6 "State machines").
 ``Session.process(log)`` turns one lap's ``iteration_log`` body into a ``bias_update`` body. It
 never raises for a bad lap: a lap that cannot be used (missing data, NaNs, anchors out of range,
 a pipeline that rejects it) gets ``status: "kept"`` with the previous θ and the reason; a θ that
-comes out non-finite or outside the protocol's bounds (protocol.limits) is never pushed.
+comes out non-finite or outside the protocol's bounds (uwb_ibe.protocol.limits) is never pushed.
 """
 from __future__ import annotations
 
@@ -12,15 +12,15 @@ import time
 
 import numpy as np
 
-from offboard.frameworks import PIPELINES, LapRejected
-from offboard.holdout import compare_on_holdout, holdout_mask
-from offboard.rls import BiasProfileFilter
-from protocol.bias import make_parametrization
-from protocol.frameworks import FRAMEWORKS
-from protocol.limits import MAX_ITERATION_JUMP, MAX_MAP_KNOTS
-from protocol.tuning import MapTuning, TuningError, parse_tuning
-from protocol.messages import ProtocolError, lap_span, validate_body
-from protocol.path import ReferencePath
+from uwb_ibe.offboard.frameworks import PIPELINES, LapRejected
+from uwb_ibe.offboard.holdout import compare_on_holdout, holdout_mask
+from uwb_ibe.offboard.rls import BiasProfileFilter
+from uwb_ibe.protocol.bias import make_parametrization
+from uwb_ibe.protocol.frameworks import FRAMEWORKS
+from uwb_ibe.protocol.limits import MAX_ITERATION_JUMP, MAX_MAP_KNOTS
+from uwb_ibe.protocol.tuning import MapTuning, TuningError, parse_tuning
+from uwb_ibe.protocol.messages import ProtocolError, lap_span, validate_body
+from uwb_ibe.protocol.path import ReferencePath
 
 __all__ = ["Session", "sorted_log"]
 
@@ -73,7 +73,7 @@ class Session:
         if self.framework not in PIPELINES:
             raise ProtocolError("unsupported", f"framework {self.framework!r} is not served "
                                                f"(this server runs: {', '.join(sorted(PIPELINES))})")
-        try:  # the framework's typed tuning (protocol.tuning), validated in one place
+        try:  # the framework's typed tuning (uwb_ibe.protocol.tuning), validated in one place
             tuning = parse_tuning(FRAMEWORKS[self.framework].tuning, hello.get("tuning"))
         except TuningError as exc:
             raise ProtocolError("bad_field", f"hello.{exc} (framework {self.framework})") from None
@@ -115,7 +115,7 @@ class Session:
                                  variance_floor=tuning.variance_floor)
 
     def to_state(self) -> dict:
-        """What ``offboard.state`` writes: enough to resume exactly where the session was."""
+        """What ``uwb_ibe.offboard.state`` writes: enough to resume exactly where the session was."""
         state = {"token": self.token, "owner": self.owner, "vehicle": self.vehicle, "hello": self.hello,
                  "iteration": self.iteration,
                  "baro_offset": float(self.baro_offset),
@@ -181,7 +181,7 @@ class Session:
         return body
 
     def _holdout(self, errors, range_time):
-        """The held-out check (offboard.holdout) of this lap's update, or None when off."""
+        """The held-out check (uwb_ibe.offboard.holdout) of this lap's update, or None when off."""
         held = holdout_mask(range_time, float(self.tuning.holdout_share))
         if "mean" not in self.applies or held.sum() < 10 or (~held).sum() < 10:
             return None
@@ -217,7 +217,7 @@ class Session:
         return None
 
     def check_limits(self, log: dict) -> None:
-        """ProtocolError bad_field for a lap the server will not take at all (protocol.limits):
+        """ProtocolError bad_field for a lap the server will not take at all (uwb_ibe.protocol.limits):
         an implausible jump of the lap index, or more MAP knots than MAX_MAP_KNOTS."""
         j = int(log["iteration"])
         if self.last_update is not None and j > self.iteration + MAX_ITERATION_JUMP:
@@ -286,7 +286,7 @@ class Session:
                 and np.isfinite(errors.baro_offset)):
             self.filter.load_state(previous)
             return self._kept(j, "the RLS update produced a non-finite θ; the update was undone")
-        try:   # what the vehicle would refuse (protocol.limits) is never sent
+        try:   # what the vehicle would refuse (uwb_ibe.protocol.limits) is never sent
             validate_body("bias_update", {"iteration": j, "status": "updated", **self._theta_fields(profiles),
                                           "baro_offset": float(errors.baro_offset)})
         except ProtocolError as exc:

@@ -1,19 +1,19 @@
 """Non-causal continuous-time MAP estimator of one lap's trajectory (6-7)–(6-9).
 
-The trajectory is a uniform cubic B-spline in time (``offboard.bspline``) for the position p(t)
+The trajectory is a uniform cubic B-spline in time (``uwb_ibe.offboard.bspline``) for the position p(t)
 (3 component splines) and for the attitude quaternion q(t) (4 component splines, body → world,
 Hamilton, (w, x, y, z)), with knots ``knot_spacing`` ≈ 0.5 s apart (thesis 5-1-1/6-1-1). The
 unknowns are the control points of both, one antenna offset o_a per anchor and one barometer
 offset o_bar for the lap. The problem — data, measurement models (accelerometer (5-7), gyro
 (5-8), barometer (5-6), reliable ranges (6-8)), priors and whitened residuals — is
-``offboard.map_problem``; this module solves it.
+``uwb_ibe.offboard.map_problem``; this module solves it.
 
 The IMU is averaged over windows of the estimator period (the thesis assumes it unbiased).
 
 Solver: Levenberg–Marquardt. Every residual touches the 4 consecutive control points of its
-spline segment (plus an offset). The Jacobians come from ``offboard.map_jacobians`` — written out
+spline segment (plus an offset). The Jacobians come from ``uwb_ibe.offboard.map_jacobians`` — written out
 by hand, compiled, accumulated straight into JᵀJ and Jᵀr — or, with ``jacobian="autodiff"``,
-from the PyTorch functions of ``offboard.map_problem`` with ``torch.func.vmap(torch.func.jacfwd(...))``
+from the PyTorch functions of ``uwb_ibe.offboard.map_problem`` with ``torch.func.vmap(torch.func.jacfwd(...))``
 (forward mode, vectorised over residuals), assembled into a dense J: the reference the analytic
 ones are tested against (torch is imported only there, on first use). With the control
 points interleaved (``map_jacobians.solver_order``), JᵀJ is banded plus a dense arrow (offsets,
@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from offboard.bspline import UniformCubicBSpline
-from offboard.map_jacobians import CompiledProblem, solve_arrow, solver_order
-from offboard.map_problem import MapProblem, _Assembler
+from uwb_ibe.offboard.bspline import UniformCubicBSpline
+from uwb_ibe.offboard.map_jacobians import CompiledProblem, solve_arrow, solver_order
+from uwb_ibe.offboard.map_problem import MapProblem, _Assembler
 
 __all__ = ["MapResult", "solve_map", "average_imu"]
 
@@ -125,7 +125,7 @@ def solve_map(problem: MapProblem, initial_position, initial_quaternion, initial
     estimates, fitted by the splines to start from; baro_offset: the previous lap's o_bar;
     initial_bias: the range-bias parameters to start from ((A·L,) m; the prior mean if the
     problem has one, else zeros). jacobian: ``"analytic"`` — the compiled hand-written Jacobians
-    of ``offboard.map_jacobians``, accumulated straight into JᵀJ (milliseconds per iteration);
+    of ``uwb_ibe.offboard.map_jacobians``, accumulated straight into JᵀJ (milliseconds per iteration);
     ``"autodiff"`` — PyTorch's forward-mode Jacobians of this module's residual functions (the
     reference; the two agree to rounding, tests/test_map_jacobians.py). conditioning: compute the
     conditioning fields (False for a stage whose result is only a start: they stay NaN).

@@ -22,9 +22,9 @@ import sqlite3
 import time
 from pathlib import Path
 
-from protocol.codec import CodecError, decode, encode
-from protocol.limits import MAX_ITERATION
-from protocol.messages import PROTOCOL_VERSION, ProtocolError, validate, make_message
+from uwb_ibe.protocol.codec import CodecError, decode, encode
+from uwb_ibe.protocol.limits import MAX_ITERATION
+from uwb_ibe.protocol.messages import PROTOCOL_VERSION, ProtocolError, validate, make_message
 
 __all__ = ["STATE_FORMAT", "DATABASE", "StateError", "SessionStore"]
 

@@ -31,7 +31,7 @@ def default_workers() -> int:
 def solve_lap(state: dict, log: dict) -> tuple[dict, dict]:
     """(the session's state after the lap, the bias_update body): ``Session.process`` on a
     session rebuilt from ``state``. Runs in a worker process."""
-    from offboard.session import Session
+    from uwb_ibe.offboard.session import Session
 
     session = Session.from_state(state)
     body = session.process(log)
@@ -55,13 +55,13 @@ def _exit_with_parent(parent: int, stop) -> None:
 def _warm(parent: int, stop) -> None:
     """Worker initializer: watch the server process ``parent`` and its ``stop``
     (``_exit_with_parent``: a server gone before this worker started is noticed too), import the
-    pipeline and run its compiled kernels once (``offboard.frameworks.warm_up``), so the first
+    pipeline and run its compiled kernels once (``uwb_ibe.offboard.frameworks.warm_up``), so the first
     lap a vehicle sends does not pay for loading them."""
     import threading
 
     threading.Thread(target=_exit_with_parent, args=(parent, stop), daemon=True, name="parent-watch").start()
     try:
-        from offboard import frameworks
+        from uwb_ibe.offboard import frameworks
 
         frameworks.warm_up()
     except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs the first lap time

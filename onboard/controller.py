@@ -26,8 +26,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from protocol.path import frame_into, track_one
-from protocol.rotation import STANDARD_GRAVITY
+from uwb_ibe.protocol.path import frame_into, track_one
+from uwb_ibe.protocol.rotation import STANDARD_GRAVITY
 
 G = STANDARD_GRAVITY  # m/s²
 MIN_PATH_SPEED_DIVISOR = 0.2   # lower bound of 1 − κn·ξ in η̇ = t·v / (1 − κn·ξ): at most 5× the tangential speed
@@ -225,7 +225,7 @@ def command_into(ctl, path, position, v, R, dt, track, tracked, cmd):
     the closest point of position (3,) m near the last η (``track_one``) unless tracked (track
     (7,) then holds it), the control law with v (3,) m/s, R (3, 3), dt s on the path's tables;
     cmd (10,) ← [thrust m/s², ω_cmd (3,) rad/s, η m, η̇ m/s, ξ₁, ξ₂ m, ξ̇₁, ξ̇₂ m/s]."""
-    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    # the fields taken out first and the tuples not read again (see uwb_ibe.sim.world.world_period)
     gains, integrators, last_eta, half, offset, out, body_rate = (ctl.gains, ctl.integrators, ctl.eta, ctl.half,
                                                                   ctl.offset, ctl.out, ctl.body_rate)
     table, padded_points, padded_sq, pad, step, length, frames = (path.table, path.padded_points, path.padded_sq,

@@ -19,7 +19,7 @@ thesis's set-ups (A, B) have no gyro bias and fly the nine-state filter.
 * ``update_range``: the unscented update (3-5)–(3-9) with 2n sigma points from nP = LLᵀ, the bias
   profile's mean b̄ and variance σ² evaluated at every sigma point's path variable η(p⁽ⁱ⁾).
 
-The arithmetic of each step is compiled in ``onboard.filter_kernels``. ``FilterArrays`` is the
+The arithmetic of each step is compiled in ``uwb_ibe.onboard.filter_kernels``. ``FilterArrays`` is the
 estimator as compiled loops take it, and ``online_predict``, ``filter_height_update``,
 ``online_range_update`` are its periods in place on those arrays.
 """
@@ -32,12 +32,12 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from onboard.filter_kernels import (_NO_BIAS, apply_correction, linear_height_update, predict_state,
+from uwb_ibe.onboard.filter_kernels import (_NO_BIAS, apply_correction, linear_height_update, predict_state,
                                     sigma_positions, unscented_update_from, unscented_update_no_bias)
-from protocol.bias import NO_BIAS_TABLES, BiasTables, profile_mean_and_variance
-from protocol.path import PathTables, local_path_variable
-from protocol.spec import SettingError, check, setting
-from protocol.tuning import VEHICLE_TUNING_KEYS, TuningError, vehicle_setting
+from uwb_ibe.protocol.bias import NO_BIAS_TABLES, BiasTables, profile_mean_and_variance
+from uwb_ibe.protocol.path import PathTables, local_path_variable
+from uwb_ibe.protocol.spec import SettingError, check, setting
+from uwb_ibe.protocol.tuning import VEHICLE_TUNING_KEYS, TuningError, vehicle_setting
 
 _I3 = np.eye(3)
 
@@ -50,9 +50,9 @@ __all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "conf
 class EstimatorConfig:
     """Noise levels and initial uncertainty of the online estimator (appendix C defaults).
 
-    Each setting is declared once (``protocol.spec.setting``) and checked however the config is
+    Each setting is declared once (``uwb_ibe.protocol.spec.setting``) and checked however the config is
     built; the vehicle's noise and gyro-bias settings are the hello tuning keys of the same names
-    (``protocol.tuning.VEHICLE_TUNING_KEYS``, declared in ``protocol.tuning``: the offboard MAP
+    (``uwb_ibe.protocol.tuning.VEHICLE_TUNING_KEYS``, declared in ``uwb_ibe.protocol.tuning``: the offboard MAP
     takes the same quantities with the same bounds).
 
     accel_std: σ_acc, m/s² per IMU sample (Σacc = σ² I). gyro_std: σ_gyr, rad/s per sample.
@@ -60,7 +60,7 @@ class EstimatorConfig:
     baro_std: σ_bar, m. uwb_std: σ_uwb, m (LOS). initial_position_std m,
     initial_velocity_std m/s, initial_attitude_std rad: P0. baro_drift: m/√s, how fast the
     barometer's offset is expected to wander (a random walk); the vehicle uses it to judge how
-    well its own offset still holds (``onboard.runner.VehicleRunner.apply_update``). Default
+    well its own offset still holds (``uwb_ibe.onboard.runner.VehicleRunner.apply_update``). Default
     0.01 m/√s (~8 cm a minute, the simulator's default drift): with 0 a vehicle that once took a
     server's offset would trust it forever and stop following the barometer's real drift.
     gyro_bias_std: rad/s, the prior std of the gyroscope-bias state on each axis (its initial
@@ -183,13 +183,13 @@ def filter_work(n: int) -> FilterWork:
 
 class FilterArrays(NamedTuple):
     """An estimator as the compiled filter periods take it (``OnlineEstimator.compiled_arrays``;
-    the same type for the SBE, ``onboard.sbe``): its state p (3,) m, v (3,) m/s, R (3, 3), P
+    the same type for the SBE, ``uwb_ibe.onboard.sbe``): its state p (3,) m, v (3,) m/s, R (3, 3), P
     (n, n), extra (n − 9,) the states after the first nine (the gyro bias rad/s, or the SBE's θ
     m), f (4,) [η m, barometer offset m, last innovation m, its variance m²], i (3,) [range
     updates, rejections, last rejected] (the SBE's counters); Q (n, n) the process noise of one
     period, F (n, n) the Jacobian's scratch, anchors (A, 3) m; c (4,) [Σuwb m², Σbar m², the
     Mahalanobis gate (0: none), Σbias m² per step]; augmented: n > 9; sbe: the SBE's steps
-    (``onboard.sbe_kernels``: ``sbe_predict``, ``sbe_range_update``); bias: the profiles
+    (``uwb_ibe.onboard.sbe_kernels``: ``sbe_predict``, ``sbe_range_update``); bias: the profiles
     (``BiasTables``, kind −1: none); nb N_b, half the samples of the sigma points' η window, Zt
     (k + 1, k), w (k + 1,), omega, is_cos (N_b,): the SBE's sigma set and regressors (empty
     otherwise); path: its tables; work: ``FilterWork``."""
@@ -226,7 +226,7 @@ class OnlineEstimator:
 
     Parameters
     ----------
-    path : protocol.path.ReferencePath, for the path variable of sigma points.
+    path : uwb_ibe.protocol.path.ReferencePath, for the path variable of sigma points.
     anchor_positions : (A, 3) m.
     config : EstimatorConfig.
     position, velocity : (3,) initial estimate; attitude : (3, 3) initial R.
@@ -234,8 +234,8 @@ class OnlineEstimator:
     Explicit state: ``p``, ``v``, ``R``, ``gyro_bias`` ((3,) rad/s; zeros and not estimated when
     the config has no gyro-bias state), ``P`` (n, n) with n = ``n_states`` (9, or 12 with the
     gyro bias), ``eta`` (last path variable, m), ``bias``
-    (a protocol.bias.BiasProfiles or None: no bias; a framework that applies only the variance
-    or only the mean gets the other profile zeroed, ``onboard.link.profiles_from_update``),
+    (a uwb_ibe.protocol.bias.BiasProfiles or None: no bias; a framework that applies only the variance
+    or only the mean gets the other profile zeroed, ``uwb_ibe.onboard.link.profiles_from_update``),
     ``baro_offset`` (m).
     """
 
@@ -360,7 +360,7 @@ class OnlineEstimator:
 def correct_state(est, dx):
     """x ⊕ dx (n,) in place on ``FilterArrays``: ``apply_correction`` of (p, v, R), and the states
     after the first nine (the gyro bias, the SBE's θ) += dx[9:]."""
-    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    # the fields taken out first and the tuples not read again (see uwb_ibe.sim.world.world_period)
     correct_leaves(est.p, est.v, est.R, est.extra, est.augmented, dx, est.work.p, est.work.v, est.work.R)
 
 

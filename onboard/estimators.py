@@ -1,10 +1,10 @@
 """The vehicle's side of the framework registry: which estimator each framework flies.
 
-``ONBOARD_ESTIMATORS`` maps every framework that runs onboard (``protocol.frameworks``,
+``ONBOARD_ESTIMATORS`` maps every framework that runs onboard (``uwb_ibe.protocol.frameworks``,
 ``runs == "onboard"``) to a factory; every framework that learns offboard flies the online
 estimator of section 3-1 with the θ the server sends (``OFFBOARD_ESTIMATOR``). A test checks
 that the map covers the registry's onboard frameworks exactly. Factories take
-``(path, anchor_positions, config, position, **options)``: ``path`` a protocol.path.ReferencePath,
+``(path, anchor_positions, config, position, **options)``: ``path`` a uwb_ibe.protocol.path.ReferencePath,
 ``anchor_positions`` (A, 3) m, ``config`` an EstimatorConfig, ``position`` (3,) m the initial
 estimate; ``options`` go to the estimator's constructor (e.g. the SBE's tuning).
 """
@@ -12,10 +12,10 @@ from __future__ import annotations
 
 from functools import partial
 
-from onboard.estimator import EstimatorConfig, OnlineEstimator
-from onboard.robust import make_robust
-from onboard.sbe import make_sbe
-from protocol.frameworks import ONBOARD, get_framework
+from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator
+from uwb_ibe.onboard.robust import make_robust
+from uwb_ibe.onboard.sbe import make_sbe
+from uwb_ibe.protocol.frameworks import ONBOARD, get_framework
 
 __all__ = ["ONBOARD_ESTIMATORS", "OFFBOARD_ESTIMATOR", "make_estimator"]
 

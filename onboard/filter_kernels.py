@@ -11,8 +11,8 @@ state; the SBE appends θ). Every kernel writes its outputs into arrays the call
   call): the unscented range update (3-5)–(3-9), exact with 7 distinct sigma positions;
 * ``apply_correction``: the error-state correction x ⊕ dx, R ← R exp([[δ]]×).
 
-``onboard.estimator`` builds the filter around them (``OnlineEstimator`` and its in-place
-periods on ``FilterArrays``), ``onboard.sbe`` and ``onboard.sbe_kernels`` its augmented steps.
+``uwb_ibe.onboard.estimator`` builds the filter around them (``OnlineEstimator`` and its in-place
+periods on ``FilterArrays``), ``uwb_ibe.onboard.sbe`` and ``uwb_ibe.onboard.sbe_kernels`` its augmented steps.
 Each kernel's ``.py_func`` is the same code uncompiled.
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-from protocol.rotation import GRAVITY as _G, so3_exp_into
+from uwb_ibe.protocol.rotation import GRAVITY as _G, so3_exp_into
 
 __all__ = ["linear_height_update", "sigma_positions", "unscented_update_no_bias", "unscented_update_from",
            "apply_correction", "predict_state"]

@@ -1,7 +1,7 @@
 """The vehicle's link to the offboard server (protocol/README.md, "Vehicle behaviour").
 
 ``LinkClient`` says ``hello``, sends each lap's ``iteration_log`` and turns ``bias_update``
-bodies into ``protocol.bias.BiasProfiles``. It never stops the vehicle: if the server is slow or
+bodies into ``uwb_ibe.protocol.bias.BiasProfiles``. It never stops the vehicle: if the server is slow or
 gone it says so once, the vehicle flies on with the last θ, and the link keeps trying (a new
 ``hello`` at the next lap's end until a ``welcome`` arrives).
 
@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
-from protocol.bias import BiasProfiles, make_parametrization
-from protocol.codec import CodecError, decode, encode
-from protocol.frameworks import PROFILE_KINDS
-from protocol.messages import ProtocolError, make_message, validate
-from protocol.transport import ClientTransport
+from uwb_ibe.protocol.bias import BiasProfiles, make_parametrization
+from uwb_ibe.protocol.codec import CodecError, decode, encode
+from uwb_ibe.protocol.frameworks import PROFILE_KINDS
+from uwb_ibe.protocol.messages import ProtocolError, make_message, validate
+from uwb_ibe.protocol.transport import ClientTransport
 
 __all__ = ["LinkClient", "mask_profiles", "profiles_from_update"]
 
@@ -42,7 +42,7 @@ MAX_MESSAGES_PER_POLL = 100  # messages one poll() reads at most: a flood cannot
 
 
 def mask_profiles(profiles: BiasProfiles, applies=PROFILE_KINDS) -> BiasProfiles:
-    """The profiles as a framework applies them (``protocol.frameworks.Framework.applies``): a
+    """The profiles as a framework applies them (``uwb_ibe.protocol.frameworks.Framework.applies``): a
     profile not applied is zeroed (the variance with its floor), so the estimator sees b̄ = 0
     (variance only, F-3) or σ² = 0 (mean only, F-4)."""
     mean, var, floor = profiles.theta_mean, profiles.theta_var, profiles.variance_floor
@@ -68,7 +68,7 @@ class LinkClient:
     server: endpoint URL; vehicle: the vehicle/session id; hello_body: the ``hello`` body
     (framework, anchors, waypoints, parametrization, n_basis, tuning); timeout_s: how long a
     lockstep lap end waits for θ (and ``connect`` for the welcome). Notices go to the
-    ``onboard.link`` logger: warnings when the server is away or answers with an error (each
+    ``uwb_ibe.onboard.link`` logger: warnings when the server is away or answers with an error (each
     outage said once), info when it answers again or keeps θ.
     """
 

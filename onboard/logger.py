@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.rotation import quat_from_matrix
+from uwb_ibe.protocol.rotation import quat_from_matrix
 
 __all__ = ["IterationLogger"]
 
@@ -82,7 +82,7 @@ class IterationLogger:
 
     def finish(self) -> dict:
         """The lap's arrays, named and shaped as the iteration_log fields of protocol/README.md
-        (5.3; the schema in protocol.messages); the truth fields only if truth was added."""
+        (5.3; the schema in uwb_ibe.protocol.messages); the truth fields only if truth was added."""
         d = {
             "imu_time": np.concatenate(self._imu_t) if self._imu_t else np.zeros(0),
             "accel": np.concatenate(self._acc) if self._acc else np.zeros((0, 3)),

@@ -38,7 +38,7 @@ the residual is measured against, and it does not depend on w (the reweighted in
 variance P_y − σ² + σ²/w would grow as w falls and make the weight a function of itself).
 
 The UKF statistics (ȳ, P_xy, P_y − σ²) do not depend on the noise, so the unscented transform
-(``onboard.estimator.unscented_range_update``, 2n sigma points (3-5)–(3-9)) runs once and every
+(``uwb_ibe.onboard.estimator.unscented_range_update``, 2n sigma points (3-5)–(3-9)) runs once and every
 reweighted update is a scalar rescaling: with S_w = P_y − σ² + σ²/w and g = P_y/S_w,
 dx_w = g·dx, P_w = P⁻ − g(P⁻ − P⁺). The bias profile's variance σ²_b stays un-weighted inside
 P_y; only Σuwb is inflated. r(x_j) uses h at the iterate's mean position,
@@ -102,7 +102,7 @@ import math
 
 import numpy as np
 
-from onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
+from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
 
 __all__ = ["RobustEstimator", "geman_mcclure_rho", "geman_mcclure_psi", "geman_mcclure_weight",
            "make_robust", "RECOVERY_WINDOW", "RECOVERY_SHARE", "RECOVERY_UPDATES", "RECOVERY_WEIGHT"]

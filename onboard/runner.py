@@ -8,11 +8,11 @@
   detection on the controller's unwrapped path variable η;
 * per lap (``run``): the lap's ``iteration_log``, written to disk (``writer``) and sent over the
   link; the θ and barometer offset of the reply applied to the estimator — only the profiles the
-  framework applies (``protocol.frameworks``). ``lockstep`` waits for θ(j) at lap j's end;
+  framework applies (``uwb_ibe.protocol.frameworks``). ``lockstep`` waits for θ(j) at lap j's end;
   ``realtime`` polls the link every period and never waits.
 
 It takes its parts instead of building them: ``run(source, laps)`` with any sensor source
-(``onboard.sources``: the simulator through the CLI's wiring, a recorded flight, a real vehicle's
+(``uwb_ibe.onboard.sources``: the simulator through the CLI's wiring, a recorded flight, a real vehicle's
 drivers). A source may also offer ``advance(runner, command, steps, lap_start)``: fly whole
 periods of this runner itself — its sensors and ``step``'s arithmetic, the state left in the
 runner's objects as ``step`` would leave it — returning after a lap's last period (finished or
@@ -22,7 +22,7 @@ returns (periods, time s, last ControlCommand, lap finished, truth), or None whe
 now; the runner then calls ``next_step`` and ``step`` as for any source. The simulator's
 compiled closed loop does (``uwb_ibe.fast_loop``; its test flies both ways and compares the
 flights bit for bit): it chains ``runner_period``, this runner's period compiled on
-``RunnerArrays`` (``compiled_arrays``; both in ``onboard.runner_kernels``), with the estimator's
+``RunnerArrays`` (``compiled_arrays``; both in ``uwb_ibe.onboard.runner_kernels``), with the estimator's
 and controller's kernels; lap detection (``lap_step``) and the sanity check (``sanity_code``) are
 the same kernels in ``step`` and ``run``.
 
@@ -40,13 +40,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.controller import PathFollowingController
-from onboard.link import mask_profiles, profiles_from_update
-from onboard.logger import IterationLogger
-from onboard.runner_kernels import (DIVERGENCE_CHECK_STEPS, INNOVATION_LIMIT_M, INNOVATION_WINDOW, OFF_PATH,
+from uwb_ibe.onboard.controller import PathFollowingController
+from uwb_ibe.onboard.link import mask_profiles, profiles_from_update
+from uwb_ibe.onboard.logger import IterationLogger
+from uwb_ibe.onboard.runner_kernels import (DIVERGENCE_CHECK_STEPS, INNOVATION_LIMIT_M, INNOVATION_WINDOW, OFF_PATH,
                                     RANGES_DISAGREE, SANE, RunnerArrays, imu_mean, lap_step, sanity_code)
-from protocol.frameworks import get_framework
-from protocol.rotation import matrix_from_quat
+from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.rotation import matrix_from_quat
 
 __all__ = ["VehicleRunner", "RunResult", "FlightDiverged", "DEFAULT_CONTROL_PERIOD"]
 
@@ -86,13 +86,13 @@ def offboard_summary(body: dict) -> dict:
 class VehicleRunner:
     """The onboard program of one vehicle (see the module doc).
 
-    path: protocol.path.ReferencePath. estimator: an OnlineEstimator-like object (``predict``,
+    path: uwb_ibe.protocol.path.ReferencePath. estimator: an OnlineEstimator-like object (``predict``,
     ``update_baro``, ``update_range``, ``p``, ``v``, ``R``, ``eta``, ``bias``, ``baro_offset``),
-    constructed once by the caller (``onboard.estimators.make_estimator``). controller: a
+    constructed once by the caller (``uwb_ibe.onboard.estimators.make_estimator``). controller: a
     PathFollowingController or None (one on the estimator's η with default gains). framework: the
-    registry name. link: None, an ``onboard.link.LinkClient`` or a stand-in with its interface
+    registry name. link: None, an ``uwb_ibe.onboard.link.LinkClient`` or a stand-in with its interface
     (``connect``/``end_of_lap``, and ``start``/``poll`` for ``mode == "realtime"``). writer: None
-    or a ``protocol.logfiles.LapLogWriter`` (``--save-logs``; the caller writes the hello).
+    or a ``uwb_ibe.protocol.logfiles.LapLogWriter`` (``--save-logs``; the caller writes the hello).
     control_period: nominal estimator period, s. initial_bias: BiasProfiles the vehicle starts
     with (the oracle's true profile), applied as the framework applies profiles.
     baro_zero_samples: 0 (the thesis: the barometer offset o_bar starts at 0 and is learned
@@ -152,7 +152,7 @@ class VehicleRunner:
 
     # ------------------------------------------------------------------ one period
     def step(self, s):
-        """One estimator period with the samples of ``s`` (onboard.sources.SensorStep).
+        """One estimator period with the samples of ``s`` (uwb_ibe.onboard.sources.SensorStep).
         Returns (ControlCommand, lap_finished: bool)."""
         est = self.estimator
         log = self.logger

@@ -1,4 +1,4 @@
-"""The vehicle runner's period compiled: the numba kernels ``onboard.runner.VehicleRunner`` shares
+"""The vehicle runner's period compiled: the numba kernels ``uwb_ibe.onboard.runner.VehicleRunner`` shares
 with the simulator's compiled closed loop.
 
 ``runner_period`` is ``VehicleRunner.step`` of one period and the checks ``VehicleRunner.run``
@@ -18,11 +18,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from onboard.controller import command_into
-from onboard.estimator import filter_height_update, online_predict, online_range_update
-from onboard.sbe_kernels import sbe_predict, sbe_range_update
-from protocol.path import position_one, track_one
-from protocol.rotation import quaternion_matrix_into
+from uwb_ibe.onboard.controller import command_into
+from uwb_ibe.onboard.estimator import filter_height_update, online_predict, online_range_update
+from uwb_ibe.onboard.sbe_kernels import sbe_predict, sbe_range_update
+from uwb_ibe.protocol.path import position_one, track_one
+from uwb_ibe.protocol.rotation import quaternion_matrix_into
 
 __all__ = ["RunnerArrays", "runner_period", "imu_mean", "lap_step", "sanity_code"]
 
@@ -132,7 +132,7 @@ def runner_period(runner, est, ctl, path, sensors, truth, t):
     t s, the sanity check at every DIVERGENCE_CHECK_STEPS-th period, the lap's timeout. Returns
     ``PERIOD_DONE``, ``LAP_FINISHED``, ``LAP_TIMED_OUT``, ``NOT_SANE`` (the period flown) or
     ``NOT_POSITIVE_DEFINITE`` (a range update failed: the period not finished)."""
-    # the fields taken out first and the tuples not read again (see sim.world.world_period), the
+    # the fields taken out first and the tuples not read again (see uwb_ibe.sim.world.world_period), the
     # estimator's apart: its kernels take it
     rf, ri, far_ring, last_acc, last_gyr, cmd, half = (runner.f, runner.i, runner.far_ring, runner.last_acc,
                                                        runner.last_gyr, runner.cmd, runner.half)

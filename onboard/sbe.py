@@ -1,7 +1,7 @@
 """The Sequential Bias Estimator (SBE) of chapter 4: the online estimator with the state
 augmented by the mean-bias parameters of every anchor, (4-1)–(4-5).
 
-Augmented state x̃ = (x, θ_b̄) with x = (p, v, R(δ)) of section 3-1 (``onboard.estimator``) and
+Augmented state x̃ = (x, θ_b̄) with x = (p, v, R(δ)) of section 3-1 (``uwb_ibe.onboard.estimator``) and
 θ_b̄ = (θ_1, …, θ_A), θ_a ∈ R^{N_b} the truncated-Fourier coefficients (2-12)/(2-13) of anchor a's
 mean bias b̄_a(η) = h(η)ᵀθ_a along the closed path (m). The covariance P̃ (n, n), n = 9 + A·N_b,
 is over (δp, δv, δ, θ_1, …, θ_A) — the attribute ``P`` of this class is that full P̃.
@@ -53,7 +53,7 @@ sets are offered (``sigma_points``):
   instead of up to √n σ.
 
 Performance: ``predict`` and ``update_range`` are compiled (numba: ``augmented_predict``,
-``augmented_range_update`` in ``onboard.sbe_kernels``; the numpy code stays as
+``augmented_range_update`` in ``uwb_ibe.onboard.sbe_kernels``; the numpy code stays as
 ``_predict_reference`` and ``_update_range_reference``, which tests/test_sbe.py checks the kernels
 against, step by step, and both against the brute force; they agree to rounding). Their speed is docs/benchmarks.md's
 (``python -m benchmarks.closed_loop --frameworks sbe,sbe-3,sbe-const``).
@@ -67,11 +67,11 @@ import numpy as np
 from filterpy.kalman import SimplexSigmaPoints
 from scipy.linalg import blas, lapack
 
-from onboard.estimator import EstimatorConfig, FilterArrays, OnlineEstimator, filter_work
-from onboard.filter_kernels import predict_state
-from onboard.sbe_kernels import augmented_predict, augmented_range_update
-from protocol.bias import NO_BIAS_TABLES, BiasProfiles, Fourier
-from protocol.path import PathTables
+from uwb_ibe.onboard.estimator import EstimatorConfig, FilterArrays, OnlineEstimator, filter_work
+from uwb_ibe.onboard.filter_kernels import predict_state
+from uwb_ibe.onboard.sbe_kernels import augmented_predict, augmented_range_update
+from uwb_ibe.protocol.bias import NO_BIAS_TABLES, BiasProfiles, Fourier
+from uwb_ibe.protocol.path import PathTables
 
 __all__ = ["SequentialBiasEstimator", "SBE_FRAMEWORKS", "make_sbe", "simplex_marginal_set"]
 
@@ -125,7 +125,7 @@ class SequentialBiasEstimator(OnlineEstimator):
 
     Parameters
     ----------
-    path : protocol.path.ReferencePath (η of sigma points, L for the Fourier series).
+    path : uwb_ibe.protocol.path.ReferencePath (η of sigma points, L for the Fourier series).
     anchor_positions : (A, 3) m.
     config : EstimatorConfig — IMU and barometer noise, P0 of (p, v, δ). Its ``uwb_std`` is NOT
         used: the SBE has its own Σuwb (``uwb_noise``), 0.08 m in the thesis (4-1-1). Nor is its
@@ -209,7 +209,7 @@ class SequentialBiasEstimator(OnlineEstimator):
         return self.theta.reshape(self.anchors.shape[0], self.n_basis)
 
     def profiles(self) -> BiasProfiles:
-        """The current estimate as protocol.bias.BiasProfiles: mean θ_b̄ (A, N_b) copy, variance
+        """The current estimate as uwb_ibe.protocol.bias.BiasProfiles: mean θ_b̄ (A, N_b) copy, variance
         parameters zero (the SBE assumes a constant range variance, chapter 4)."""
         tm = self.theta_mean.copy()
         return BiasProfiles(self.parametrization, tm, np.zeros_like(tm))

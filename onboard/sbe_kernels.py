@@ -7,14 +7,14 @@ The augmented state is x̃ = (p, v, R(δ), θ_b̄), θ_b̄ (A·N_b,) m the trunc
 * ``augmented_predict``: the augmented part of (4-1) — P̃_xx the parent's F P Fᵀ + Q (9, 9),
   P̃_xθ ← F P̃_xθ, P̃_θθ += Σbias (m² per prediction step);
 * ``augmented_range_update``: the simplex-UKF range update (4-2)–(4-5) and its gain (3-9) by the
-  fast exact form of ``onboard.sbe``'s module doc — the distinct sigma points of s = (p, θ_a)
+  fast exact form of ``uwb_ibe.onboard.sbe``'s module doc — the distinct sigma points of s = (p, θ_a)
   only, through a k × k Cholesky factor of the reversed P̃_ss (``_reversed_cholesky``),
   k = 3 + N_b;
 * ``sbe_predict``, ``sbe_range_update``: ``SequentialBiasEstimator.predict`` and
   ``update_range`` as the compiled filter periods run them, on ``FilterArrays``.
 
-``onboard.sbe`` builds the estimator around them (``SequentialBiasEstimator``, whose numpy steps
-stay as their reference), ``onboard.runner_kernels`` chains ``sbe_predict`` and
+``uwb_ibe.onboard.sbe`` builds the estimator around them (``SequentialBiasEstimator``, whose numpy steps
+stay as their reference), ``uwb_ibe.onboard.runner_kernels`` chains ``sbe_predict`` and
 ``sbe_range_update`` in the runner's period. Each kernel's ``.py_func`` is the same code
 uncompiled.
 """
@@ -25,9 +25,9 @@ import math
 import numpy as np
 from numba import njit
 
-from onboard.estimator import correct_leaves
-from onboard.filter_kernels import predict_state
-from protocol.path import local_path_variable
+from uwb_ibe.onboard.estimator import correct_leaves
+from uwb_ibe.onboard.filter_kernels import predict_state
+from uwb_ibe.protocol.path import local_path_variable
 
 __all__ = ["augmented_predict", "augmented_range_update", "sbe_predict", "sbe_range_update"]
 
@@ -186,7 +186,7 @@ def augmented_range_update(P, p, theta, a, sigma_set, anchor, z, noise, path, ha
 def sbe_predict(est, acc, gyr, dt):
     """``SequentialBiasEstimator.predict`` in place on ``FilterArrays``: (3-2) on the 9 × 9 block,
     then (4-1)'s augmented part with Σbias."""
-    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    # the fields taken out first and the tuples not read again (see uwb_ibe.sim.world.world_period)
     p, v, R, P, Q, F, c = est.p, est.v, est.R, est.P, est.Q, est.F, est.c
     wp, wv, wR, P9, P9_new = est.work.p, est.work.v, est.work.R, est.work.P9, est.work.P9_new
     for i in range(9):

@@ -12,7 +12,7 @@ clock in seconds, increasing.
 
 * ``SensorStep`` — one period's samples: IMU (all samples of the period), barometer and UWB
   samples (zero or more each), optional ground truth at the period's end;
-* ``RecordedSource`` — a recorded flight (the on-disk lap logs, ``protocol.logfiles``) cut back
+* ``RecordedSource`` — a recorded flight (the on-disk lap logs, ``uwb_ibe.protocol.logfiles``) cut back
   into estimator periods at its ``est_time`` stamps: replaying a flight's recorded sensors through
   the runner with the same estimator reproduces its onboard estimates;
 * ``RecordedLink`` — stands in for the offboard link with the ``bias_update`` messages a recorded
@@ -29,7 +29,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from protocol.logfiles import HELLO_FILE, WELCOME_FILE, lap_files, read_message, update_file
+from uwb_ibe.protocol.logfiles import HELLO_FILE, WELCOME_FILE, lap_files, read_message, update_file
 
 __all__ = ["SensorSource", "SensorStep", "RecordedSource", "RecordedLink", "read_recorded_flight"]
 

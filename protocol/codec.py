@@ -8,7 +8,7 @@ little-endian), ``shape`` an array of non-negative integers, ``data`` the C-orde
 Decoding is strict: any other extension type, a dtype outside the list, a size mismatch, a
 non-string map key, or a trailing byte raises ``CodecError`` with a reason. Before msgpack builds
 anything, ``structure`` walks the frame's bytes and refuses one nested deeper than
-``protocol.limits.MAX_DEPTH`` or holding more than ``MAX_OBJECTS`` objects: a frame of a few
+``uwb_ibe.protocol.limits.MAX_DEPTH`` or holding more than ``MAX_OBJECTS`` objects: a frame of a few
 hundred bytes can otherwise hold a thousand nested arrays, and one of a few megabytes millions of
 empty ones, each a Python object to build.
 """
@@ -19,7 +19,7 @@ import math
 import msgpack
 import numpy as np
 
-from protocol.limits import MAX_DEPTH, MAX_OBJECTS
+from uwb_ibe.protocol.limits import MAX_DEPTH, MAX_OBJECTS
 
 __all__ = ["CodecError", "encode", "decode", "structure", "ARRAY_EXT", "ALLOWED_DTYPES"]
 

@@ -6,9 +6,9 @@ Markdown files mark each generated block as
     ...table...
     <!-- /generated -->
 
-and ``python -m protocol.docgen FILE ...`` rewrites every block from its source (the schemas in
-``protocol.messages``, the registry in ``protocol.frameworks``, the tuning classes in
-``protocol.tuning``); ``--check`` only reports stale blocks (exit 1). A test runs the check on
+and ``python -m uwb_ibe.protocol.docgen FILE ...`` rewrites every block from its source (the schemas in
+``uwb_ibe.protocol.messages``, the registry in ``uwb_ibe.protocol.frameworks``, the tuning classes in
+``uwb_ibe.protocol.tuning``); ``--check`` only reports stale blocks (exit 1). A test runs the check on
 the repository's docs, so a table can never drift from the code.
 """
 from __future__ import annotations
@@ -18,10 +18,10 @@ import re
 import sys
 from pathlib import Path
 
-from protocol.frameworks import FRAMEWORKS, framework_table
-from protocol.limits import limits_table
-from protocol.messages import ERROR_CODES, SCHEMAS, schema_table
-from protocol.tuning import tuning_table
+from uwb_ibe.protocol.frameworks import FRAMEWORKS, framework_table
+from uwb_ibe.protocol.limits import limits_table
+from uwb_ibe.protocol.messages import ERROR_CODES, SCHEMAS, schema_table
+from uwb_ibe.protocol.tuning import tuning_table
 
 __all__ = ["blocks", "render", "main"]
 

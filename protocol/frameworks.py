@@ -2,8 +2,8 @@
 
 A *framework* is one way of flying the repeated path: with or without bias learning, learned
 onboard or by the server. Both processes import this registry and map its names to their own
-implementations — the vehicle to an estimator factory (``onboard.estimators``), the server to a
-lap pipeline (``offboard.frameworks``) — and a test checks that those maps cover it exactly.
+implementations — the vehicle to an estimator factory (``uwb_ibe.onboard.estimators``), the server to a
+lap pipeline (``uwb_ibe.offboard.frameworks``) — and a test checks that those maps cover it exactly.
 Every list of frameworks elsewhere (the CLI's choices and help texts, the protocol schema, the
 tables in protocol/README.md and the READMEs) is derived from ``FRAMEWORKS``.
 
@@ -23,7 +23,7 @@ Facts per framework (``Framework``):
 * ``description`` — one line, used in help texts and the generated tables.
 * ``thesis`` — where the thesis describes it.
 * ``tuning`` — offboard frameworks: the dataclass of the ``hello.tuning`` keys the server takes
-  for it (``protocol.tuning``); None for the onboard ones.
+  for it (``uwb_ibe.protocol.tuning``); None for the onboard ones.
 
 Adding a framework: one entry here, plus its implementation on the side where it runs (an
 estimator factory in ``onboard/estimators.py`` or a pipeline in ``offboard/frameworks.py``);
@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.tuning import IbeTuning, RibeThesisTuning, RibeTuning, RlsTuning
+from uwb_ibe.protocol.tuning import IbeTuning, RibeThesisTuning, RibeTuning, RlsTuning
 
 __all__ = ["Framework", "FRAMEWORKS", "FRAMEWORK_NAMES", "ONBOARD", "OFFBOARD", "get_framework",
            "framework_names", "framework_table", "PROFILE_KINDS"]

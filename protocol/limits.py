@@ -1,7 +1,7 @@
 """The protocol's bounds: every count, size and duration a message may carry (protocol/README.md,
 section 4 "Limits"; the table there is generated from this module).
 
-A receiver checks them while validating (``protocol.messages.validate``), before it allocates
+A receiver checks them while validating (``uwb_ibe.protocol.messages.validate``), before it allocates
 anything that grows with them, and answers ``bad_field`` naming the field and the bound. They
 are generous for a quadcopter flying laps of a path in a room — a 120 s lap at 2 kHz IMU and
 1 kHz ranges fits — and small enough that no message can make the server allocate more than a

@@ -19,8 +19,8 @@ import os
 import re
 from pathlib import Path
 
-from protocol.codec import CodecError, decode, encode
-from protocol.messages import ProtocolError, make_message, validate
+from uwb_ibe.protocol.codec import CodecError, decode, encode
+from uwb_ibe.protocol.messages import ProtocolError, make_message, validate
 
 __all__ = ["write_message", "read_message", "lap_file", "update_file", "lap_files", "LapLogWriter",
            "HELLO_FILE", "WELCOME_FILE"]

@@ -1,6 +1,6 @@
 """Message types, the envelope and their validation (protocol/README.md is the specification).
 
-Every message is one msgpack map (``protocol.codec``)::
+Every message is one msgpack map (``uwb_ibe.protocol.codec``)::
 
     {"version": 1, "type": <str>, "vehicle": <str>, "seq": <int>, "re": <int, optional>, "body": <map>}
 
@@ -16,14 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.frameworks import FRAMEWORK_NAMES
-from protocol.limits import (MAX_ANCHORS, MAX_BARO_OFFSET_M, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES,
+from uwb_ibe.protocol.frameworks import FRAMEWORK_NAMES
+from uwb_ibe.protocol.limits import (MAX_ANCHORS, MAX_BARO_OFFSET_M, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES,
                              MAX_ITERATION, MAX_LAP_DURATION_S, MAX_MAP_ENTRIES, MAX_N_BASIS, MAX_RANGE_BIAS_M,
                              MAX_RANGES, MAX_STRING, MAX_VARIANCE_M2, MAX_VEHICLE_ID, MAX_WAYPOINTS,
                              MIN_ANCHORS)
 
-#: the bias parametrizations a θ may use: the kinds of protocol.bias.KINDS (named here, so that
-#: reading and checking messages does not load protocol.bias and its numba kernel)
+#: the bias parametrizations a θ may use: the kinds of uwb_ibe.protocol.bias.KINDS (named here, so that
+#: reading and checking messages does not load uwb_ibe.protocol.bias and its numba kernel)
 PARAMETRIZATIONS = ("piecewise_linear", "fourier")
 
 __all__ = [
@@ -33,7 +33,7 @@ __all__ = [
 
 PROTOCOL_VERSION = 1
 
-#: every framework name a hello may carry (the registry, protocol.frameworks); a server answers
+#: every framework name a hello may carry (the registry, uwb_ibe.protocol.frameworks); a server answers
 #: ``unsupported`` for those it does not run
 FRAMEWORKS = FRAMEWORK_NAMES
 
@@ -70,7 +70,7 @@ class Field:
     For arrays: ``dtype`` is "float", "int" or "bool"; ``shape`` a tuple of ints, None (any) or
     symbolic names shared within one body (e.g. ("A", 3) and ("A", "Nb")); ``finite`` requires
     every element finite. ``min`` and ``max`` bound numbers (int/float) or the first dimension of
-    arrays (protocol.limits); ``bound`` bounds every element of an array, |x| ≤ bound.
+    arrays (uwb_ibe.protocol.limits); ``bound`` bounds every element of an array, |x| ≤ bound.
     """
 
     kind: str
@@ -94,7 +94,7 @@ def _baro_offset(doc: str, required: bool = True) -> Field:
     return Field("float", "m", doc, required, min=-MAX_BARO_OFFSET_M, max=MAX_BARO_OFFSET_M)
 
 
-#: rows allowed along each symbolic dimension (protocol.limits)
+#: rows allowed along each symbolic dimension (uwb_ibe.protocol.limits)
 _MAX_ROWS = {"A": MAX_ANCHORS, "W": MAX_WAYPOINTS, "Nb": MAX_N_BASIS, "Ni": MAX_IMU_SAMPLES, "Nr": MAX_RANGES,
              "Ne": MAX_ESTIMATES, "Nz": MAX_BARO_SAMPLES}
 

@@ -5,12 +5,12 @@ declared with ``setting`` — default, unit, doc line and bounds in the field's 
 from its annotation (``float``, ``int``, ``bool``, ``float | None``) — and whose
 ``__post_init__`` calls ``check``:
 
-* each offboard framework's tuning (``protocol.tuning``), which a ``hello`` sets;
-* the onboard estimator's noise model (``onboard.estimator.EstimatorConfig``), which shares the
-  sensor-noise declarations of ``protocol.tuning`` (one name and one set of bounds per quantity);
-* a scenario's sensor, realistic-error and vehicle tables (``sim.scenario``).
+* each offboard framework's tuning (``uwb_ibe.protocol.tuning``), which a ``hello`` sets;
+* the onboard estimator's noise model (``uwb_ibe.onboard.estimator.EstimatorConfig``), which shares the
+  sensor-noise declarations of ``uwb_ibe.protocol.tuning`` (one name and one set of bounds per quantity);
+* a scenario's sensor, realistic-error and vehicle tables (``uwb_ibe.sim.scenario``).
 
-Whatever builds an instance — ``protocol.tuning.parse_tuning`` (a server's hello, a replay's
+Whatever builds an instance — ``uwb_ibe.protocol.tuning.parse_tuning`` (a server's hello, a replay's
 ``--set`` or ``--tuning FILE``), an import's ``--set``, a scenario file, ``dataclasses.replace``
 or a direct call — goes through ``check``, so a value is refused or taken the same way
 everywhere, with a ``SettingError`` that names the key; each route puts its own prefix in front
@@ -50,7 +50,7 @@ def setting(default, unit: str, doc: str, *, low=None, high=None, low_open: bool
     """A dataclass field declaring a setting: its default, unit ("-" for none), one doc line and
     bounds low ≤ value ≤ high (low < value if low_open, value < high if high_open; 0 allowed
     besides if zero_ok: "0: off" keys whose other values need a floor). ``extra`` goes into the
-    metadata too (e.g. ``protocol.tuning``'s ``off``)."""
+    metadata too (e.g. ``uwb_ibe.protocol.tuning``'s ``off``)."""
     return field(default=default, metadata={"setting": True, "unit": unit, "doc": doc, "low": low, "high": high,
                                             "low_open": low_open, "high_open": high_open, "zero_ok": zero_ok,
                                             **extra})

@@ -218,7 +218,7 @@ def server_curve(directory, context=None):
         raise CurveKeyError(f"{authorized} holds no vehicle public key (*.key): no vehicle could connect")
     for key in keys:
         _load(key, secret=False)
-    auth = ThreadAuthenticator(context or zmq.Context.instance(), log=_AuthLog(logging.getLogger("offboard.server")))
+    auth = ThreadAuthenticator(context or zmq.Context.instance(), log=_AuthLog(logging.getLogger("uwb_ibe.offboard.server")))
     auth.start()
     auth.configure_curve(domain="*", location=str(authorized))
     return auth, (public, secret)

@@ -1,8 +1,8 @@
 """Typed tuning of the offboard frameworks: the keys a ``hello`` may set in ``tuning``.
 
 One dataclass per family of frameworks, each key declared once with its type, unit, default,
-bounds and a doc line (``protocol.spec.setting``: every instance is checked against it, however
-it is built). The registry (``protocol.frameworks``) names each offboard framework's class;
+bounds and a doc line (``uwb_ibe.protocol.spec.setting``: every instance is checked against it, however
+it is built). The registry (``uwb_ibe.protocol.frameworks``) names each offboard framework's class;
 ``parse_tuning`` reads a ``hello.tuning`` map into one, and protocol/README.md's tuning table is
 generated from these classes (``tuning_table``).
 
@@ -19,7 +19,7 @@ generated from these classes (``tuning_table``).
 
 The vehicle's sensor noise (``accel_std``, ``gyro_std``, ``uwb_std``, ``baro_std``) and its
 gyro-bias state (``VEHICLE_FILTER_KEYS``) are declared here once (``vehicle_setting``) and are
-also the onboard estimator's settings of the same names (``onboard.estimator.EstimatorConfig``):
+also the onboard estimator's settings of the same names (``uwb_ibe.onboard.estimator.EstimatorConfig``):
 one name and one set of bounds per quantity, wherever it is given.
 """
 from __future__ import annotations
@@ -27,8 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
-from protocol.limits import MAX_VARIANCE_M2
-from protocol.spec import SettingError, bounds_text, check, check_value, setting
+from uwb_ibe.protocol.limits import MAX_VARIANCE_M2
+from uwb_ibe.protocol.spec import SettingError, bounds_text, check, check_value, setting
 
 __all__ = ["TuningError", "RlsTuning", "MapTuning", "ClassifierTuning", "RibeThesisTuning", "RibeTuning",
            "IbeTuning", "parse_tuning", "VEHICLE_FILTER_KEYS", "SENSOR_NOISE_KEYS", "VEHICLE_TUNING_KEYS",
@@ -115,7 +115,7 @@ VEHICLE_TUNING_KEYS = SENSOR_NOISE_KEYS + VEHICLE_FILTER_KEYS
 
 
 def vehicle_setting(name: str):
-    """The declaration (a ``protocol.spec.setting`` field) of the vehicle's setting ``name``
+    """The declaration (a ``uwb_ibe.protocol.spec.setting`` field) of the vehicle's setting ``name``
     (VEHICLE_TUNING_KEYS), for each class that has it."""
     return setting(**_VEHICLE[name])
 
@@ -316,7 +316,7 @@ def parse_tuning(cls, mapping: dict | None):
 
     Raises TuningError naming the key for an unknown key, a value of the wrong type (a boolean or
     a string for a number, a fraction for a whole number), a non-finite value or one out of bounds
-    (the keys' declarations, ``protocol.spec.check``).
+    (the keys' declarations, ``uwb_ibe.protocol.spec.check``).
     """
     mapping = mapping or {}
     if not isinstance(mapping, dict):

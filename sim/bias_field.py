@@ -1,7 +1,7 @@
 """The simulated range bias: the obstacle field and the thesis's along-path profiles.
 
 * ``field`` (the thesis's "real" simulation, 4-1-2): bias and extra noise from the anchor–tag
-  segment's length inside each obstacle (``sim.nlos``), so they vary along and across the path.
+  segment's length inside each obstacle (``uwb_ibe.sim.nlos``), so they vary along and across the path.
 * ``match``: the field's mean bias sampled along the reference path and fitted by a truncated
   Fourier series with N_b = 11 (2-12), evaluated at the vehicle's true η.
 * ``mismatch``: the same fitted by a periodic piece-wise linear profile with N_b = 100 (2-10).
@@ -19,8 +19,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares, profile_mean_and_variance
-from sim.nlos import LOS_TOLERANCE, line_of_sight, nlos_bias_and_std, segment_length_in_boxes, segment_lengths_one, field_bias_and_std_one
+from uwb_ibe.protocol.bias import BiasProfiles, Fourier, PiecewiseLinear, fit_least_squares, profile_mean_and_variance
+from uwb_ibe.sim.nlos import LOS_TOLERANCE, line_of_sight, nlos_bias_and_std, segment_length_in_boxes, segment_lengths_one, field_bias_and_std_one
 
 __all__ = ["AlongPathProfile", "along_path_profile", "BiasField", "FieldTables", "range_terms", "true_profiles",
            "true_range_error_profile"]
@@ -55,7 +55,7 @@ class FieldTables(NamedTuple):
 class AlongPathProfile:
     """Field bias and extra std on the reference path: eta (S,) m, bias (A, S) m, std (A, S) m,
     los (A, S) bool, random (A, S) m: the std σ_r of the non-repeatable NLOS error
-    (``sim.sensor_errors``; zeros without ``random_per_m``)."""
+    (``uwb_ibe.sim.sensor_errors``; zeros without ``random_per_m``)."""
 
     def __init__(self, eta, bias, std, los, random=None):
         self.eta, self.bias, self.std, self.los = eta, bias, std, los
@@ -177,7 +177,7 @@ def range_terms(field, anchor, position, eta, parts):
     """``BiasField.terms`` compiled: (bias m with the antenna offset, std m, line of sight) of
     anchor index ``anchor`` for the tag at position (3,) m, true η m (along the path only);
     field: ``FieldTables``; parts (B,) ← σ_b m of each box where the random NLOS error is on."""
-    # the fields taken out first and the tuples not read again (see sim.world.world_period)
+    # the fields taken out first and the tuples not read again (see uwb_ibe.sim.world.world_period)
     along_path, has_random = field.along_path, field.has_random
     start, offset = field.anchors[anchor], field.offsets[anchor]
     lower, upper, kb, kn, kr = field.lower, field.upper, field.kb, field.kn, field.kr
@@ -215,7 +215,7 @@ def field_terms_one(start, end, lower, upper, bias_per_m, noise_per_m, random_pe
 @njit(cache=True)
 def along_path_terms(theta, kind, scale, omega, std, los, length, anchor, eta):
     """(bias m, std m, los) of ``match``/``mismatch`` at the true η (m): the fitted profile
-    (2-12)/(2-10) of θ rows theta (A, 2, N_b) (``protocol.bias.profile_mean_and_variance``, kind
+    (2-12)/(2-10) of θ rows theta (A, 2, N_b) (``uwb_ibe.protocol.bias.profile_mean_and_variance``, kind
     1 Fourier with frequencies omega, 0 piece-wise linear with scale), the field's std (A, S) m
     linearly interpolated between its S samples spaced L/S (periodic), and its line of sight
     (A, S) at the sample η falls in. Compiled: the simulator asks at every range."""

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.rotation import GRAVITY, matrix_from_quat
+from uwb_ibe.protocol.rotation import GRAVITY, matrix_from_quat
 
 __all__ = ["RangeErrorSample", "range_error_sample", "flight_statistics", "pair_correlation", "Band",
            "REAL_ARENA", "check", "skewness"]

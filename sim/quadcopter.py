@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from protocol.rotation import GRAVITY as _G, STANDARD_GRAVITY, quaternion_matrix_rows
+from uwb_ibe.protocol.rotation import GRAVITY as _G, STANDARD_GRAVITY, quaternion_matrix_rows
 
 GRAVITY = np.array(_G)
 

@@ -5,7 +5,7 @@ live in ``sim/scenarios/<name>.toml`` and are loaded by name (``load_scenario("A
 file is loaded by path. Parsing validates every field and raises :class:`ScenarioError` with a
 one-line message naming the file and the offending field; unknown keys are errors too, so a
 typo never silently falls back to a default. The ``Scenario`` it returns, with its
-``Obstacles`` and ``ObstacleChange``, is defined in ``sim.scenario_model``.
+``Obstacles`` and ``ObstacleChange``, is defined in ``uwb_ibe.sim.scenario_model``.
 
 Units are SI throughout: metres, seconds, hertz, radians. Arrays are float64 and read-only.
 """
@@ -24,14 +24,14 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli backport
     import tomli as tomllib  # type: ignore[no-redef]
 
-from protocol.limits import MAX_ANCHORS as LIMIT_MAX_ANCHORS
-from protocol.limits import MAX_LAP_DURATION_S as LIMIT_MAX_LAP_DURATION_S
-from protocol.limits import MAX_WAYPOINTS as LIMIT_MAX_WAYPOINTS
-from protocol.limits import MAX_RANGE_BIAS_M
-from protocol.spec import SettingError, check_value, settings_of
-from protocol.tuning import SENSOR_NOISE_KEYS, MapTuning
-from sim.scenario_model import BIAS_MODES, ObstacleChange, Obstacles, Scenario
-from sim.settings import ImuErrorConfig, SensorConfig, UwbErrorConfig, VehicleConfig
+from uwb_ibe.protocol.limits import MAX_ANCHORS as LIMIT_MAX_ANCHORS
+from uwb_ibe.protocol.limits import MAX_LAP_DURATION_S as LIMIT_MAX_LAP_DURATION_S
+from uwb_ibe.protocol.limits import MAX_WAYPOINTS as LIMIT_MAX_WAYPOINTS
+from uwb_ibe.protocol.limits import MAX_RANGE_BIAS_M
+from uwb_ibe.protocol.spec import SettingError, check_value, settings_of
+from uwb_ibe.protocol.tuning import SENSOR_NOISE_KEYS, MapTuning
+from uwb_ibe.sim.scenario_model import BIAS_MODES, ObstacleChange, Obstacles, Scenario
+from uwb_ibe.sim.settings import ImuErrorConfig, SensorConfig, UwbErrorConfig, VehicleConfig
 
 __all__ = [
     "MIN_ANCHORS",
@@ -57,10 +57,10 @@ MIN_ANCHORS = 4
 MIN_WAYPOINTS = 4
 #: Bounds a scenario must keep so that the flight it describes can be flown and sent (sim/README.md,
 #: "Scenario bounds"): the protocol's anchor and waypoint counts and lap duration
-#: (protocol.limits); every coordinate within the arena, which the vehicle runner leaves as
+#: (uwb_ibe.protocol.limits); every coordinate within the arena, which the vehicle runner leaves as
 #: diverged at 100 m from the origin; sensor rates the simulator steps (the IMU a whole multiple
 #: of the 200 Hz control rate, at most one range and one barometer sample per control step:
-#: ``sim.settings``); noise the vehicle's estimator can assume (its floor: protocol.tuning).
+#: ``uwb_ibe.sim.settings``); noise the vehicle's estimator can assume (its floor: uwb_ibe.protocol.tuning).
 MAX_ANCHORS = LIMIT_MAX_ANCHORS
 MAX_WAYPOINTS = LIMIT_MAX_WAYPOINTS
 MAX_COORDINATE_M = 50.0

@@ -3,9 +3,9 @@
 ``Scenario``: the closed reference path (waypoints (N, 3) m, reference speed m/s), the anchors
 (positions (A, 3) m, antenna offsets (A,) m), the ``Obstacles`` (B axis-aligned boxes and their
 per-metre range bias and noise), the bias mode (one of ``BIAS_MODES``), the sensor and vehicle
-settings (``sim.settings``) and the environment changes (``ObstacleChange``: an obstacle that
+settings (``uwb_ibe.sim.settings``) and the environment changes (``ObstacleChange``: an obstacle that
 moves after a lap). All are frozen, their arrays float64 and read-only; the constructors check
-shapes and the bias mode. Reading and validating a scenario file is ``sim.scenario``'s.
+shapes and the bias mode. Reading and validating a scenario file is ``uwb_ibe.sim.scenario``'s.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.settings import SensorConfig, VehicleConfig, readonly
+from uwb_ibe.sim.settings import SensorConfig, VehicleConfig, readonly
 
 __all__ = ["BIAS_MODES", "ObstacleChange", "Obstacles", "Scenario"]
 
@@ -52,7 +52,7 @@ class Obstacles:
         random_per_m: (B,) std of the non-repeatable NLOS error per metre inside the box, m/m
             (zeros when not given: the thesis's model).
         random_skew, random_tail: (B,) Tukey g and h of that error's shape (zeros: Gaussian;
-            sim.sensor_errors.tukey_gh).
+            uwb_ibe.sim.sensor_errors.tukey_gh).
     """
 
     names: tuple[str, ...] = ()

@@ -174,8 +174,8 @@ class UwbErrors:
     """The per-range realistic UWB error of one flight (see module doc); explicit state per
     anchor: the OU value ``nlos_state`` (A,), the tag position at its last range, the loss chain.
 
-    config: sim.scenario.UwbErrorConfig. anchor_positions (A, 3) m. obstacles:
-    sim.scenario_model.Obstacles (the shape of each one's non-repeatable error). rng: numpy
+    config: uwb_ibe.sim.scenario.UwbErrorConfig. anchor_positions (A, 3) m. obstacles:
+    uwb_ibe.sim.scenario_model.Obstacles (the shape of each one's non-repeatable error). rng: numpy
     Generator. noise: False turns the random per-range parts off (the thesis's deterministic
     runs); the drawn offsets and the orientation bias stay.
     """
@@ -312,7 +312,7 @@ def realistic_range_error(rng, model, anchor, position, rotation, parts, has_par
 class ImuErrors:
     """Turn-on biases, bias random walks and the low-pass of the IMU (see module doc).
 
-    config: sim.scenario.ImuErrorConfig. imu_rate Hz. rng: numpy Generator. Explicit state:
+    config: uwb_ibe.sim.scenario.ImuErrorConfig. imu_rate Hz. rng: numpy Generator. Explicit state:
     ``accel_bias`` (3,) m/s², ``gyro_bias`` (3,) rad/s, the filter state.
     """
 

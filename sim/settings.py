@@ -1,11 +1,11 @@
 """The simulator's settings: a scenario's sensor, realistic-error and vehicle tables.
 
-Each table is a frozen dataclass whose keys are declared once (``protocol.spec.setting``: unit,
+Each table is a frozen dataclass whose keys are declared once (``uwb_ibe.protocol.spec.setting``: unit,
 default, bounds, doc line) and checked however it is built — by a scenario file
-(``sim.scenario.parse_scenario``, which puts the table's name in front of the message),
+(``uwb_ibe.sim.scenario.parse_scenario``, which puts the table's name in front of the message),
 ``dataclasses.replace`` or a direct call. The simulated noise is what the world adds; it may be 0.
-The noise the vehicle's estimator assumes is another setting (``onboard.estimator.EstimatorConfig``),
-with its own floor; ``sim.scenario`` checks that a scenario file's noise is one the estimator
+The noise the vehicle's estimator assumes is another setting (``uwb_ibe.onboard.estimator.EstimatorConfig``),
+with its own floor; ``uwb_ibe.sim.scenario`` checks that a scenario file's noise is one the estimator
 can assume, since the simulator's vehicle assumes it.
 
 Units are SI: metres, seconds, hertz, radians. Sim/README.md documents every key.
@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.limits import MAX_BARO_OFFSET_M, MAX_RANGE_BIAS_M
-from protocol.spec import SettingError, check, setting
+from uwb_ibe.protocol.limits import MAX_BARO_OFFSET_M, MAX_RANGE_BIAS_M
+from uwb_ibe.protocol.spec import SettingError, check, setting
 
 __all__ = ["CONTROL_RATE_HZ", "MAX_IMU_RATE_HZ", "UwbErrorConfig", "ImuErrorConfig", "SensorConfig",
            "VehicleConfig", "readonly"]

@@ -1,14 +1,14 @@
 """The simulated world: vehicle, sensors and the NLOS bias field, stepped at the control rate.
 
 One control period (1/``control_rate`` s) of ``World.step(thrust, body_rate)``:
-  * the quadcopter is integrated over the IMU samples of that period (``sim.quadcopter``);
+  * the quadcopter is integrated over the IMU samples of that period (``uwb_ibe.sim.quadcopter``);
   * the IMU gives specific force (m/s², body) and body rates (rad/s) per sample, plus white noise
     Σacc, Σgyr (appendix C);
   * the barometer, when due (50 Hz), gives altitude + a slowly drifting offset (random walk) +
     white noise Σbar;
   * the UWB radio, when due (200 Hz, anchors in round robin), gives ‖p_a − p‖ + antenna offset +
-    NLOS bias + LOS white noise Σuwb + NLOS noise (``sim.bias_field``);
-  * with the realistic error model of the scenario (``sim.sensor_errors``, off in A and B): IMU
+    NLOS bias + LOS white noise Σuwb + NLOS noise (``uwb_ibe.sim.bias_field``);
+  * with the realistic error model of the scenario (``uwb_ibe.sim.sensor_errors``, off in A and B): IMU
     biases and low-pass, and the UWB's drawn offsets, skewed excess, non-repeatable NLOS error,
     outliers, orientation bias and packet loss;
   * the scenario's environment changes: an obstacle moves once the vehicle has flown N laps.
@@ -27,11 +27,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from protocol.path import PathTables, closest_local_one
-from protocol.rotation import quaternion_matrix_into
-from sim.bias_field import BiasField, FieldTables, range_terms
-from sim.quadcopter import Quadcopter, VehicleState, integrate
-from sim.sensor_errors import (NO_IMU_MODEL, NO_RNG, NO_UWB_MODEL, ImuErrors, ImuModel, UwbErrors, UwbModel,
+from uwb_ibe.protocol.path import PathTables, closest_local_one
+from uwb_ibe.protocol.rotation import quaternion_matrix_into
+from uwb_ibe.sim.bias_field import BiasField, FieldTables, range_terms
+from uwb_ibe.sim.quadcopter import Quadcopter, VehicleState, integrate
+from uwb_ibe.sim.sensor_errors import (NO_IMU_MODEL, NO_RNG, NO_UWB_MODEL, ImuErrors, ImuModel, UwbErrors, UwbModel,
                                imu_enabled, imu_errors_apply, loss_step, realistic_range_error, uwb_enabled)
 
 __all__ = ["World", "Measurements", "RangeMeasurement", "CONTROL_RATE", "WorldTables", "WorldState", "WorldArrays",

@@ -13,9 +13,9 @@ import msgpack
 import numpy as np
 from hypothesis import strategies as st
 
-from protocol import limits
-from protocol.codec import encode
-from protocol.messages import SCHEMAS, make_message
+from uwb_ibe.protocol import limits
+from uwb_ibe.protocol.codec import encode
+from uwb_ibe.protocol.messages import SCHEMAS, make_message
 from tests.protocol_examples import examples
 
 INTS = [0, 1, -1, 2, limits.MAX_ANCHORS, limits.MAX_ANCHORS + 1, limits.MAX_N_BASIS, limits.MAX_N_BASIS + 1,
@@ -115,7 +115,7 @@ class Heartbeats(threading.Thread):
         self.stop = stop if stop is not None else threading.Event()
 
     def run(self):
-        from protocol.codec import decode
+        from uwb_ibe.protocol.codec import decode
 
         sock = dealer(self.endpoint)
         seq = 0

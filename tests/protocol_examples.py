@@ -3,7 +3,7 @@ the golden encodings in tests/golden/. Regenerate the golden files only on a del
 change: ``UPDATE_GOLDEN=1 .venv/bin/python -m pytest tests/test_protocol.py -k golden``."""
 import numpy as np
 
-from protocol.messages import make_message
+from uwb_ibe.protocol.messages import make_message
 
 
 def _log_body(n_imu=10, n_baro=2, n_range=4, n_est=2, truth=True):

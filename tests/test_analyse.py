@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from sim.scenario import load_scenario
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.cli import main
 from uwb_ibe.flight import fly
 from uwb_ibe.observability import analyse, lap_model, rank_candidates, read_candidates, validate_theta_spread

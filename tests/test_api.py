@@ -61,7 +61,7 @@ def test_an_entry_point_runs_blas_single_threaded_unless_the_user_says_otherwise
 
 
 def test_fly_is_the_simulated_flight_and_learns_against_an_in_process_server():
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.compare import fly_run
     from uwb_ibe.flight import fly
 
@@ -77,9 +77,9 @@ def test_fly_is_the_simulated_flight_and_learns_against_an_in_process_server():
 
 
 def test_replay_and_replay_offboard_read_what_fly_recorded(tmp_path):
-    from offboard.replay import replay as pipeline
-    from onboard.sources import read_recorded_flight
-    from protocol.logfiles import lap_files
+    from uwb_ibe.offboard.replay import replay as pipeline
+    from uwb_ibe.onboard.sources import read_recorded_flight
+    from uwb_ibe.protocol.logfiles import lap_files
     from uwb_ibe.onboard_replay import replay_flight
 
     logs = tmp_path / "logs"
@@ -101,8 +101,8 @@ def test_replay_and_replay_offboard_read_what_fly_recorded(tmp_path):
 
 
 def test_the_sources_and_pipelines_are_the_protocols_outside_code_implements():
-    from offboard.frameworks import PIPELINES, LapPipeline
-    from onboard.sources import RecordedSource, SensorSource
+    from uwb_ibe.offboard.frameworks import PIPELINES, LapPipeline
+    from uwb_ibe.onboard.sources import RecordedSource, SensorSource
     from uwb_ibe.sim_source import SimulatorSource
 
     assert all(isinstance(p, LapPipeline) for p in PIPELINES.values())

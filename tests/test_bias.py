@@ -1,11 +1,11 @@
-"""Tests for protocol.bias (thesis (2-7)..(2-13)) against independent references."""
+"""Tests for uwb_ibe.protocol.bias (thesis (2-7)..(2-13)) against independent references."""
 
 import math
 
 import numpy as np
 import pytest
 
-from protocol.bias import (
+from uwb_ibe.protocol.bias import (
     BiasProfiles,
     Fourier,
     PiecewiseLinear,

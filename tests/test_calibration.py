@@ -1,4 +1,4 @@
-"""Tests of the calibration statistics (sim.calibration) against brute force and synthetic logs with
+"""Tests of the calibration statistics (uwb_ibe.sim.calibration) against brute force and synthetic logs with
 known errors, and of the calibration report on the shipped realistic scenarios."""
 
 import math
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.stats import skew
 
-from protocol.rotation import GRAVITY
-from sim.calibration import (REAL_ARENA, flight_statistics, pair_correlation, range_error_sample, rows,
+from uwb_ibe.protocol.rotation import GRAVITY
+from uwb_ibe.sim.calibration import (REAL_ARENA, flight_statistics, pair_correlation, range_error_sample, rows,
                              skewness)
-from sim.scenario import load_scenario
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.calibrate import calibrate, constant_truth, format_table
 
 

@@ -36,7 +36,7 @@ def test_a_campaign_on_two_local_workers_equals_the_serial_runs(tmp_path):
             on_disk = json.loads((tmp_path / fw / f"seed{seed}" / "metrics.json").read_text())
             assert _deterministic(docs[(fw, seed)]) == _deterministic(serial) == _deterministic(on_disk)
     theta = np.load(tmp_path / "mc" / "seed0" / "theta.npz")
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
 
     assert theta["theta_mean"].shape == (load_scenario("A").n_anchors, 50) and str(theta["kind"]) == "piecewise_linear"
 

@@ -1,4 +1,4 @@
-"""Tests for offboard.classifier: the reliable-range classifier, thesis chapter 6, (6-2)–(6-6).
+"""Tests for uwb_ibe.offboard.classifier: the reliable-range classifier, thesis chapter 6, (6-2)–(6-6).
 
 References are independent of the implementation: exact ranges from a known geometry with
 known biased anchors, a per-problem ``scipy.optimize.least_squares`` solve of (6-4)/(6-5) with
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from offboard.classifier import (Classification, classify_reliable, combination_table,
+from uwb_ibe.offboard.classifier import (Classification, classify_reliable, combination_table,
                                  subsequence_mid_times)
 
 #: 7 anchors around a 10 m × 10 m room, at different heights (m)
@@ -326,7 +326,7 @@ def test_bad_shapes_and_ids():
 
 
 def test_offboard_classifier_imports_neither_sim_nor_onboard():
-    code = ("import sys, offboard.classifier; "
+    code = ("import sys, uwb_ibe.offboard.classifier; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('sim', 'onboard')]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -336,7 +336,7 @@ def test_linear_start_weighs_the_barometer_by_count_over_variance():
     """The closed-form start weighs the barometer mean by nb/σ_bar² (nb samples of variance σ² are
     one of variance σ²/nb): 4 samples at σ equal 1 at σ/2, and the start moves from the range
     solution towards the barometer as that weight grows."""
-    from offboard.combination_ls import _linear_start
+    from uwb_ibe.offboard.combination_ls import _linear_start
 
     rng = np.random.default_rng(5)
     tags = rng.uniform([-2, -2, 0.8], [2, 2, 2.0], (20, 3))

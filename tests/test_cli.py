@@ -140,7 +140,7 @@ def test_offboard_replay_with_csv_anchors_and_waypoints(tmp_path):
     """The replay route for a real vehicle's logs: geometry from two CSV files, no hello."""
     import numpy as np
 
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import fly
 
     sc = load_scenario("A")
@@ -223,7 +223,7 @@ def test_malformed_realistic_key_one_line_error(tmp_path, old, new, needle):
 def test_non_finite_numbers_are_refused_where_a_range_is_checked(value):
     """A NaN passes every `>= min` comparison: --timeout nan once made the lockstep vehicle
     re-send lap 1 in a tight loop forever. Every numeric range option refuses it in one line."""
-    from onboard.link import LinkClient
+    from uwb_ibe.onboard.link import LinkClient
 
     for args in (["onboard", "fly", "--server", "tcp://127.0.0.1:1", "--timeout", value],
                  ["onboard", "replay", ".", "--timeout", value], ["results", "--scale", value]):

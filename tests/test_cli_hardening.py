@@ -14,7 +14,7 @@ from tests.util import EXE
 @pytest.fixture(scope="module")
 def two_flights(tmp_path_factory):
     """The lap files of two short flights (3 and 2 laps), read only by the tests."""
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import fly
 
     sc = load_scenario("A")
@@ -51,8 +51,8 @@ def test_replay_refuses_mixed_duplicated_or_corrupt_laps_before_writing_anything
 
 @pytest.mark.slow
 def test_replay_takes_laps_in_lap_order_and_writes_as_it_goes(tmp_path, two_flights):
-    from offboard.replay import replay
-    from protocol.logfiles import read_message
+    from uwb_ibe.offboard.replay import replay
+    from uwb_ibe.protocol.logfiles import read_message
 
     a, _ = two_flights
     hello = read_message(a / "hello.msgpack", "hello")["body"]

@@ -7,8 +7,8 @@ import subprocess
 import zmq
 import zmq.auth
 
-from protocol.codec import decode, encode
-from protocol.transport import ClientTransport, client_curve, generate_keys
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.protocol.transport import ClientTransport, client_curve, generate_keys
 from tests.protocol_examples import examples
 
 from tests.util import EXE, start_server
@@ -179,9 +179,9 @@ def test_under_curve_a_session_belongs_to_the_key_that_opened_it(tmp_path):
     keys; the second, with the first's vehicle id and token, gets no_session."""
     import threading
 
-    from offboard.server import OffboardServer
-    from protocol.messages import make_message, validate
-    from protocol.transport import server_curve
+    from uwb_ibe.offboard.server import OffboardServer
+    from uwb_ibe.protocol.messages import make_message, validate
+    from uwb_ibe.protocol.transport import server_curve
     from tests.protocol_examples import _log_body
 
     keys, second = tmp_path / "keys", tmp_path / "second"
@@ -226,8 +226,8 @@ def _curve_server(keys):
     them), serving in a thread; returns (server, stop callable)."""
     import threading
 
-    from offboard.server import OffboardServer
-    from protocol.transport import server_curve, vehicle_key_bindings
+    from uwb_ibe.offboard.server import OffboardServer
+    from uwb_ibe.protocol.transport import server_curve, vehicle_key_bindings
 
     auth, curve = server_curve(keys)
     srv = OffboardServer("tcp://127.0.0.1:*", curve=curve, vehicle_keys=vehicle_key_bindings(keys))
@@ -245,7 +245,7 @@ def _curve_server(keys):
 
 
 def _ask(transport, msg):
-    from protocol.messages import validate
+    from uwb_ibe.protocol.messages import validate
 
     deadline = time.monotonic() + 5
     while not transport.send(encode(msg)) and time.monotonic() < deadline:
@@ -257,8 +257,8 @@ def test_a_key_bound_to_a_vehicle_alone_speaks_as_that_vehicle(tmp_path):
     """`keys generate --vehicle A`: the fleet key saying hello (or sending a lap) as A is
     refused ``forbidden``, so is A's key as B; A's key as A and the fleet key as an unbound id
     are welcome; A's own new flight replaces its earlier session."""
-    from protocol.messages import make_message
-    from protocol.transport import generate_vehicle_key
+    from uwb_ibe.protocol.messages import make_message
+    from uwb_ibe.protocol.transport import generate_vehicle_key
     from tests.protocol_examples import _log_body
 
     keys = tmp_path / "keys"
@@ -291,7 +291,7 @@ def test_two_flights_on_the_fleet_key_with_one_id_keep_their_own_sessions(tmp_pa
     """Two vehicles holding the one fleet key, flying with the same vehicle id: the second
     hello opens a second session and leaves the first alone (a fleet key proves membership, not
     which vehicle): each flight's laps are learned in its own session, no ping-pong of hellos."""
-    from protocol.messages import make_message
+    from uwb_ibe.protocol.messages import make_message
     from tests.protocol_examples import _log_body
 
     keys = tmp_path / "keys"

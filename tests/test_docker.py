@@ -278,7 +278,7 @@ def test_commands_are_real_cli_command_lines(services, name):
 
 
 def test_vehicle_reaches_the_server_of_this_compose_file(services):
-    from protocol.frameworks import OFFBOARD, framework_names
+    from uwb_ibe.protocol.frameworks import OFFBOARD, framework_names
     SERVER_FRAMEWORKS = framework_names(OFFBOARD)
 
     server = parse_cli(command_words(services["offboard"])).params

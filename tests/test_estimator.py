@@ -1,4 +1,4 @@
-"""Tests of onboard.estimator (thesis section 3-1) against independent references.
+"""Tests of uwb_ibe.onboard.estimator (thesis section 3-1) against independent references.
 
 * the UKF range update (3-5)-(3-9) against a brute-force unscented transform over all 2n sigma
   points of a full Cholesky factor of nP (no shortcut), with and without the bias profile;
@@ -16,10 +16,10 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from onboard.link import profiles_from_update
-from onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
-from protocol.bias import BiasProfiles, PiecewiseLinear
-from protocol.path import ReferencePath
+from uwb_ibe.onboard.link import profiles_from_update
+from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
+from uwb_ibe.protocol.bias import BiasProfiles, PiecewiseLinear
+from uwb_ibe.protocol.path import ReferencePath
 
 G = np.array([0.0, 0.0, -9.81])
 
@@ -33,7 +33,7 @@ def hat(w):
 
 
 def exp_so3(phi):
-    """exp([φ]×) by the matrix exponential (independent of protocol.rotation)."""
+    """exp([φ]×) by the matrix exponential (independent of uwb_ibe.protocol.rotation)."""
     return expm(hat(phi))
 
 
@@ -103,7 +103,7 @@ def smooth_bias(pos):
 
 
 def pwl_reference(theta, length, eta):
-    """Periodic piecewise-linear profile by np.interp (independent of protocol.bias)."""
+    """Periodic piecewise-linear profile by np.interp (independent of uwb_ibe.protocol.bias)."""
     n = theta.shape[0]
     knots = np.arange(n + 1) * length / n
     return np.interp(np.mod(eta, length), knots, np.append(theta, theta[0]))
@@ -278,8 +278,8 @@ def test_one_gravity_for_the_simulator_the_estimator_and_the_map():
     for a trajectory at rest. A different gravity in any one of the three breaks this."""
     import torch
 
-    from offboard.map_problem import _imu_residual
-    from sim.quadcopter import Quadcopter
+    from uwb_ibe.offboard.map_problem import _imu_residual
+    from uwb_ibe.sim.quadcopter import Quadcopter
 
     quad = Quadcopter(0.001, 0.05, 0.03, 0.0, np.zeros(3))
     forces, rates = quad.step(quad.thrust, np.zeros(3), 5)

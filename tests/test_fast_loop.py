@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 import uwb_ibe.flight as flight
-from onboard.runner import FlightDiverged
-from protocol.path import ReferencePath, closest_local_one
-from sim.bias_field import BiasField, along_path_terms
-from sim.scenario import load_scenario
-from sim.world import World
+from uwb_ibe.onboard.runner import FlightDiverged
+from uwb_ibe.protocol.path import ReferencePath, closest_local_one
+from uwb_ibe.sim.bias_field import BiasField, along_path_terms
+from uwb_ibe.sim.scenario import load_scenario
+from uwb_ibe.sim.world import World
 from uwb_ibe import fast_loop
 from uwb_ibe.sim_source import SimulatorSource
 
@@ -62,7 +62,7 @@ def test_the_thesis_profiles_fly_compiled_bit_for_bit(monkeypatch, framework, mo
 
 @pytest.mark.slow
 def test_the_along_path_terms_are_the_profile_and_the_interpolated_field():
-    """``sim.bias_field.along_path_terms`` (compiled) against numpy: the parametrization's
+    """``uwb_ibe.sim.bias_field.along_path_terms`` (compiled) against numpy: the parametrization's
     ``evaluate``, ``np.interp`` of the field's std and its LOS sample."""
     path = ReferencePath(SCENARIO.waypoints)
     rng = np.random.default_rng(13)
@@ -125,7 +125,7 @@ def test_a_diverging_flight_stops_at_the_same_period_with_the_same_message(monke
 
 
 def test_the_compiled_fallback_of_track_is_closest():
-    """``protocol.path.closest_local_one`` (the compiled loop's fallback of ``track``) against ``closest`` with a ±0.5
+    """``uwb_ibe.protocol.path.closest_local_one`` (the compiled loop's fallback of ``track``) against ``closest`` with a ±0.5
     m window, on points near the path and guesses up to 0.45 m off."""
     path = ReferencePath(SCENARIO.waypoints)
     rng = np.random.default_rng(11)
@@ -144,8 +144,8 @@ def test_the_compiled_fallback_of_track_is_closest():
 
 
 def test_what_the_compiled_loop_does_not_fly_is_said_and_flown_in_python(monkeypatch):
-    from onboard.runner import VehicleRunner
-    from sim.scenario_model import ObstacleChange
+    from uwb_ibe.onboard.runner import VehicleRunner
+    from uwb_ibe.sim.scenario_model import ObstacleChange
 
     moving = dataclasses.replace(SCENARIO, changes=(ObstacleChange(after_lap=2, obstacle=0, move_by=np.array([0.5, 0.0, 0.0])),))
     path = ReferencePath(moving.waypoints)

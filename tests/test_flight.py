@@ -4,9 +4,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from protocol.path import ReferencePath
-from sim.bias_field import along_path_profile
-from sim.scenario import load_scenario
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.sim.bias_field import along_path_profile
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly
 
 
@@ -122,7 +122,7 @@ def test_a_compare_run_hands_an_sbe_its_tuning():
 def _steady_tilt_error(log) -> float:
     """The steady part of a lap's tilt error (rad): the norm of the lap's mean of the estimate's
     body z axis less the truth's (its noise averages out; a bias the filter leaves does not)."""
-    from protocol.rotation import matrix_from_quat
+    from uwb_ibe.protocol.rotation import matrix_from_quat
 
     ze = np.array([matrix_from_quat(q)[:, 2] for q in log["est_quaternion"][::10]])
     zt = np.array([matrix_from_quat(q)[:, 2] for q in log["true_quaternion"][::10]])
@@ -137,7 +137,7 @@ def test_the_gyro_bias_state_finds_the_simulators_bias_and_levels_the_estimate(m
     against the thesis's nine-state filter flown on the same seeds (at most 0.6 of it; measured
     0.49: the nine-state filter holds ~1° of steady tilt on seed 2)."""
     import uwb_ibe.flight as flight
-    from onboard.runner import VehicleRunner
+    from uwb_ibe.onboard.runner import VehicleRunner
 
     held = {}
 

@@ -1,4 +1,4 @@
-"""The offboard pipelines (offboard.frameworks, offboard.lap_map) against independent references:
+"""The offboard pipelines (uwb_ibe.offboard.frameworks, uwb_ibe.offboard.lap_map) against independent references:
 exact range errors (2-2) from a known geometry, the temporal vote against a brute-force window
 count, and what the vote and the MAP refinement do to RIBE's reliable set on a simulated lap."""
 import dataclasses
@@ -6,10 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from offboard.frameworks import LapRejected, mc_pipeline, ribe_pipeline, temporal_vote
-from offboard.lap_map import range_errors
-from offboard.session import Session
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.frameworks import LapRejected, mc_pipeline, ribe_pipeline, temporal_vote
+from uwb_ibe.offboard.lap_map import range_errors
+from uwb_ibe.offboard.session import Session
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
 
@@ -142,8 +142,8 @@ def test_ibe_pipeline_recovers_a_known_bias_trajectory_from_a_noise_free_lap():
     trajectory and the biases, so with noise-free data the problem is well posed and the solver
     finds its solution (a bug in the bias model or the pipeline would show here; poor IBE flights
     on noisy laps are then a matter of conditioning, not of the model)."""
-    from offboard.frameworks import ibe_pipeline
-    from offboard.bspline import UniformCubicBSpline
+    from uwb_ibe.offboard.frameworks import ibe_pipeline
+    from uwb_ibe.offboard.bspline import UniformCubicBSpline
     from tests import test_spline_map as syn
 
     n_c = 6
@@ -213,7 +213,7 @@ def test_the_session_tuning_reaches_the_map(simulated_lap):
 
 
 def test_map_imu_window_defaults_to_the_estimator_period(simulated_lap):
-    from offboard.lap_map import _lap_imu
+    from uwb_ibe.offboard.lap_map import _lap_imu
 
     sc, log = simulated_lap
     session = Session("v", hello_body(sc, "ribe"))
@@ -242,14 +242,14 @@ def test_a_session_starts_from_the_vehicles_barometer_offset(simulated_lap):
 
 
 def test_every_framework_accepts_and_ignores_the_vehicles_filter_keys(tmp_path):
-    """A recording's hello carries the vehicle's gyro-bias keys (protocol.tuning.VEHICLE_FILTER_KEYS):
+    """A recording's hello carries the vehicle's gyro-bias keys (uwb_ibe.protocol.tuning.VEHICLE_FILTER_KEYS):
     every server framework's session takes such a hello with the same tuning as without them,
     an unknown key next to them is still refused, and a recorded ribe flight replays offboard."""
     from click.testing import CliRunner
 
-    from protocol.frameworks import FRAMEWORKS, OFFBOARD
-    from protocol.logfiles import LapLogWriter, lap_files, read_message
-    from protocol.messages import ProtocolError
+    from uwb_ibe.protocol.frameworks import FRAMEWORKS, OFFBOARD
+    from uwb_ibe.protocol.logfiles import LapLogWriter, lap_files, read_message
+    from uwb_ibe.protocol.messages import ProtocolError
     from uwb_ibe.cli import main
 
     sc = load_scenario("A-real")

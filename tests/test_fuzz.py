@@ -6,10 +6,10 @@ import msgpack
 import numpy as np
 import zmq
 
-from onboard.link import LinkClient
-from protocol.codec import encode
-from protocol.messages import make_message
-from sim.scenario import load_scenario
+from uwb_ibe.onboard.link import LinkClient
+from uwb_ibe.protocol.codec import encode
+from uwb_ibe.protocol.messages import make_message
+from uwb_ibe.sim.scenario import load_scenario
 from tests.protocol_examples import examples
 from uwb_ibe.flight import fly, hello_body
 

@@ -12,10 +12,10 @@ import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings
 
-from onboard.link import LinkClient
-from protocol.codec import CodecError, decode, encode
-from protocol.messages import ERROR_CODES, ProtocolError, make_message, validate
-from sim.scenario import load_scenario
+from uwb_ibe.onboard.link import LinkClient
+from uwb_ibe.protocol.codec import CodecError, decode, encode
+from uwb_ibe.protocol.messages import ERROR_CODES, ProtocolError, make_message, validate
+from uwb_ibe.sim.scenario import load_scenario
 from tests.fuzzing import Heartbeats, dealer as _dealer, frame, mutated_messages
 from tests.protocol_examples import examples
 from tests.util import rss_kb, start_server

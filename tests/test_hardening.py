@@ -3,8 +3,8 @@ a lap without IMU or barometer samples is kept with its reason."""
 import numpy as np
 import pytest
 
-from offboard.session import Session, sorted_log
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.session import Session, sorted_log
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
 
@@ -59,8 +59,8 @@ def test_a_lap_without_a_stream_the_map_needs_is_kept_with_the_reason(lap, frame
 def test_unknown_envelope_keys_of_mixed_types_are_bad_envelope():
     """msgpack allows bytes and str keys side by side; naming them in the reason must not sort
     them (a TypeError, answered `internal`)."""
-    from protocol.codec import decode, encode
-    from protocol.messages import ProtocolError, validate
+    from uwb_ibe.protocol.codec import decode, encode
+    from uwb_ibe.protocol.messages import ProtocolError, validate
     from tests.protocol_examples import examples
 
     msg = {**examples()["heartbeat"], b"x": 1, "y": 2}
@@ -74,7 +74,7 @@ def test_a_msgpack_timestamp_is_bad_encoding():
     which then reached validation as an unknown type (`bad_field`)."""
     import msgpack
 
-    from protocol.codec import CodecError, decode
+    from uwb_ibe.protocol.codec import CodecError, decode
     from tests.protocol_examples import examples
 
     msg = examples()["heartbeat"]
@@ -85,7 +85,7 @@ def test_a_msgpack_timestamp_is_bad_encoding():
 
 @pytest.mark.parametrize("junk", [b"\x92", b"\xdd\xff\xff\xff\xff", b"\xc1", b"\x81\xa1"])
 def test_a_codec_error_always_says_why(junk):
-    from protocol.codec import CodecError, decode
+    from uwb_ibe.protocol.codec import CodecError, decode
 
     with pytest.raises(CodecError) as err:
         decode(junk)
@@ -93,7 +93,7 @@ def test_a_codec_error_always_says_why(junk):
 
 
 def test_local_endpoints_are_not_warned_about_and_ipv6_binds():
-    from protocol.transport import ServerTransport, is_loopback_endpoint
+    from uwb_ibe.protocol.transport import ServerTransport, is_loopback_endpoint
 
     assert is_loopback_endpoint("ipc:///tmp/uwb.sock") and is_loopback_endpoint("inproc://x")
     assert not is_loopback_endpoint("tcp://0.0.0.0:5555")
@@ -103,7 +103,7 @@ def test_local_endpoints_are_not_warned_about_and_ipv6_binds():
 
 
 def test_a_scenario_file_with_a_byte_order_mark_loads(tmp_path):
-    from sim.scenario import load_scenario, scenarios_dir
+    from uwb_ibe.sim.scenario import load_scenario, scenarios_dir
 
     path = tmp_path / "bom.toml"
     path.write_bytes(b"\xef\xbb\xbf" + (scenarios_dir() / "A.toml").read_bytes())
@@ -113,13 +113,13 @@ def test_a_scenario_file_with_a_byte_order_mark_loads(tmp_path):
 def test_a_re_sent_lap_is_logged_as_re_sent(caplog):
     import logging
 
-    from offboard.server import OffboardServer
-    from protocol.codec import decode, encode
-    from protocol.messages import make_message
+    from uwb_ibe.offboard.server import OffboardServer
+    from uwb_ibe.protocol.codec import decode, encode
+    from uwb_ibe.protocol.messages import make_message
     from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
     srv = OffboardServer("tcp://127.0.0.1:*")
-    caplog.set_level(logging.INFO, logger="offboard.server")
+    caplog.set_level(logging.INFO, logger="uwb_ibe.offboard.server")
     try:
         hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
                  "n_basis": 3, "tuning": {"n_prior_samples": 10}}

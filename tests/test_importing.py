@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from protocol.tuning import VEHICLE_TUNING_KEYS
-from onboard.sources import read_recorded_flight
-from protocol.rotation import so3_exp
-from sim.scenario import load_scenario
+from uwb_ibe.protocol.tuning import VEHICLE_TUNING_KEYS
+from uwb_ibe.onboard.sources import read_recorded_flight
+from uwb_ibe.protocol.rotation import so3_exp
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.cli import main
 from uwb_ibe.flight import estimator_config_for, fly
 from uwb_ibe.importing import attitude_from_accel, gate_passes, multilaterate

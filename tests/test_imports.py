@@ -27,12 +27,12 @@ def loaded_after(code: str, *modules: str) -> set:
 
 @pytest.mark.slow
 def test_the_probe_sees_torch_where_the_autodiff_reference_runs():
-    assert loaded_after("import offboard.spline_map", "torch") == set()
-    assert loaded_after("import offboard.map_problem as mp\nmp._batched()", "torch") == {"torch"}
+    assert loaded_after("import uwb_ibe.offboard.spline_map", "torch") == set()
+    assert loaded_after("import uwb_ibe.offboard.map_problem as mp\nmp._batched()", "torch") == {"torch"}
 
 
 def test_the_vehicles_path_never_imports_torch(tmp_path):
-    assert "onboard.runner" in VEHICLE_MODULES and "protocol.messages" in VEHICLE_MODULES
+    assert "uwb_ibe.onboard.runner" in VEHICLE_MODULES and "uwb_ibe.protocol.messages" in VEHICLE_MODULES
     imports = "\n".join(f"import {m}" for m in VEHICLE_MODULES)
     assert loaded_after(imports, "torch") == set()
     fly = (f"{imports}\nfrom click.testing import CliRunner\nfrom uwb_ibe.cli import main\n"
@@ -45,9 +45,9 @@ def test_the_vehicles_path_never_imports_torch(tmp_path):
 def test_the_server_listens_before_loading_the_lap_pipeline_and_its_workers_load_no_torch():
     """What `offboard serve` runs up to its `listening` line (uwb_ibe/cli.py's offboard_serve),
     then what a lap worker runs at its start."""
-    serve = ("import uwb_ibe.cli, zmq\nfrom offboard.server import OffboardServer\nfrom offboard.state import StateError\n"
-             "from offboard.workers import LapPool, default_workers\n"
-             "from protocol.transport import CurveKeyError, is_loopback_endpoint, server_curve\n"
+    serve = ("import uwb_ibe.cli, zmq\nfrom uwb_ibe.offboard.server import OffboardServer\nfrom uwb_ibe.offboard.state import StateError\n"
+             "from uwb_ibe.offboard.workers import LapPool, default_workers\n"
+             "from uwb_ibe.protocol.transport import CurveKeyError, is_loopback_endpoint, server_curve\n"
              "OffboardServer('tcp://127.0.0.1:*', workers=0).close()")
-    assert loaded_after(serve, "torch", "numba", "scipy", "offboard.session") == set()
-    assert loaded_after("from offboard import frameworks\nframeworks.warm_up()", "torch") == set()
+    assert loaded_after(serve, "torch", "numba", "scipy", "uwb_ibe.offboard.session") == set()
+    assert loaded_after("from uwb_ibe.offboard import frameworks\nframeworks.warm_up()", "torch") == set()

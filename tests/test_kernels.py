@@ -9,16 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard.controller import ControllerConfig, PathFollowingController, control_law
-from onboard.estimator import OnlineEstimator
-from onboard.filter_kernels import apply_correction, linear_height_update, predict_state, unscented_update_no_bias
-from protocol.path import ReferencePath, track_local
-from protocol.rotation import GRAVITY, skew, so3_exp
-from sim import world as world_module
-from sim.nlos import field_bias_and_std_one, nlos_bias_and_std, segment_length_in_boxes, segment_lengths_one
-from sim.quadcopter import integrate
-from sim.scenario import load_scenario
-from sim.world import World
+from uwb_ibe.onboard.controller import ControllerConfig, PathFollowingController, control_law
+from uwb_ibe.onboard.estimator import OnlineEstimator
+from uwb_ibe.onboard.filter_kernels import apply_correction, linear_height_update, predict_state, unscented_update_no_bias
+from uwb_ibe.protocol.path import ReferencePath, track_local
+from uwb_ibe.protocol.rotation import GRAVITY, skew, so3_exp
+from uwb_ibe.sim import world as world_module
+from uwb_ibe.sim.nlos import field_bias_and_std_one, nlos_bias_and_std, segment_length_in_boxes, segment_lengths_one
+from uwb_ibe.sim.quadcopter import integrate
+from uwb_ibe.sim.scenario import load_scenario
+from uwb_ibe.sim.world import World
 
 RNG = np.random.default_rng(20261217)
 
@@ -277,7 +277,7 @@ def _golden_pin_applies() -> str:
 
 _FLY_GOLDEN = """
 import json, sys
-from sim.scenario import load_scenario
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import estimator_config_for, fly
 golden = json.load(open(sys.argv[1]))
 scenarios = {key: load_scenario(key.split("/")[0]) for key in golden}
@@ -319,7 +319,7 @@ def test_every_local_framework_flies_the_laps_it_flew_before_compilation():
 
 
 def test_the_periods_imu_mean_is_numpys_bit_for_bit():
-    from onboard.runner_kernels import imu_mean
+    from uwb_ibe.onboard.runner_kernels import imu_mean
 
     for n in (1, 2, 5, 10, 40):
         accel, gyro = RNG.normal(0, 5, (n, 3)), RNG.normal(0, 1, (n, 3))
@@ -342,7 +342,7 @@ def test_the_path_variable_near_a_guess_is_the_windowed_closest_point(path):
 
 @pytest.mark.parametrize("kind,n", [("piecewise_linear", 50), ("fourier", 11)])
 def test_the_compiled_profile_is_the_parametrizations_regressors_times_theta(kind, n):
-    from protocol.bias import BiasProfiles, make_parametrization
+    from uwb_ibe.protocol.bias import BiasProfiles, make_parametrization
 
     param = make_parametrization(kind, n, 23.7)
     tm, tv = RNG.normal(0, 0.1, (3, n)), RNG.normal(0.01, 0.01, (3, n))
@@ -356,7 +356,7 @@ def test_the_compiled_profile_is_the_parametrizations_regressors_times_theta(kin
 
 
 def test_eval_quintic_equals_its_python_and_the_numpy_horner_it_replaced():
-    from protocol.path import eval_quintic
+    from uwb_ibe.protocol.path import eval_quintic
 
     path = ReferencePath(load_scenario("A").waypoints)
     u = np.concatenate([RNG.uniform(0, path._u_period, 500), path._u_breaks[:5]])

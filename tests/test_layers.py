@@ -30,7 +30,7 @@ def imported_packages(source: str) -> set:
 
 
 def test_the_import_finder_sees_imports_inside_functions():
-    src = "import numpy\ndef f():\n    from sim.world import World\n    import onboard.runner as r\n"
+    src = "import numpy\ndef f():\n    from uwb_ibe.sim.world import World\n    import uwb_ibe.onboard.runner as r\n"
     assert imported_packages(src) == {"numpy", "sim", "onboard"}
 
 
@@ -53,7 +53,7 @@ _DIST = {"zmq": "pyzmq", "yaml": "pyyaml"}
 
 def test_every_third_party_import_of_the_packages_is_a_declared_dependency():
     """What the runtime packages import is in pyproject's dependencies (tomli with its
-    python_version < '3.11' marker: sim.scenario falls back to it below 3.11)."""
+    python_version < '3.11' marker: uwb_ibe.sim.scenario falls back to it below 3.11)."""
     import sys
 
     try:

@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from offboard.frameworks import LapRejected, ribe_const_pipeline, ribe_pipeline
-from offboard.holdout import compare_on_holdout, holdout_mask
-from offboard.rls import BiasProfileFilter
-from offboard.session import Session, lap_baro_offset
-from offboard.map_problem import huber_cost, huber_weight
-from protocol.bias import BiasProfiles, make_parametrization
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.frameworks import LapRejected, ribe_const_pipeline, ribe_pipeline
+from uwb_ibe.offboard.holdout import compare_on_holdout, holdout_mask
+from uwb_ibe.offboard.rls import BiasProfileFilter
+from uwb_ibe.offboard.session import Session, lap_baro_offset
+from uwb_ibe.offboard.map_problem import huber_cost, huber_weight
+from uwb_ibe.protocol.bias import BiasProfiles, make_parametrization
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
 
@@ -123,8 +123,8 @@ def test_ribe_learns_the_offsets_of_a_real_arena_and_reports_its_conditioning(re
     from a poorer onboard estimate than in a RIBE flight) — the session carries them from lap to
     lap (classifier, MAP prior); each lap is well conditioned (a common shift of the trajectory
     within a few cm) and its MAP trajectory well below the onboard estimate's error."""
-    from protocol.path import ReferencePath
-    from sim.world import World
+    from uwb_ibe.protocol.path import ReferencePath
+    from uwb_ibe.sim.world import World
 
     sc, logs = real_laps
     world = World(sc, ReferencePath(sc.waypoints), 0)
@@ -150,7 +150,7 @@ def test_ribe_learns_the_offsets_of_a_real_arena_and_reports_its_conditioning(re
 def test_huber_loss_resists_nlos_ranges_let_through(real_lap):
     """Ranges of the lap's most obstructed anchor all taken as reliable (the classifier's worst
     case): the Huber MAP's trajectory stays closer to the truth than the least-squares one."""
-    from offboard.lap_map import _lap_imu, _solve_lap_map, positions_at
+    from uwb_ibe.offboard.lap_map import _lap_imu, _solve_lap_map, positions_at
 
     sc, log = real_lap
     los = log["range_los"]
@@ -216,7 +216,7 @@ def test_an_offset_the_lap_does_not_determine_is_not_learned():
     """identified_offsets: an anchor with fewer reliable ranges than the limit keeps its learned
     offset, or without one takes the median of the identified anchors'; none identified: the
     learned offsets, or without them the MAP's; a limit of 0: the MAP's offsets as they are."""
-    from offboard.lap_map import identified_offsets
+    from uwb_ibe.offboard.lap_map import identified_offsets
 
     offsets = np.array([-0.2, -0.3, 0.9, -0.25])
     counts = np.array([40, 30, 1, 25])
@@ -242,8 +242,8 @@ def test_a_stale_offset_does_not_lock_an_anchor_out_where_offsets_share_a_delay(
     though every one is line of sight. Re-seeded each lap from the identified anchors' median
     (``identified_offsets(common=True)``, on with offset_deviation_std), its offset comes to the
     common delay and the anchor back into the set (23 %)."""
-    import offboard.frameworks as fw   # ribe_pipeline looks identified_offsets up here: patched here
-    from offboard.lap_map import identified_offsets
+    import uwb_ibe.offboard.frameworks as fw   # ribe_pipeline looks identified_offsets up here: patched here
+    from uwb_ibe.offboard.lap_map import identified_offsets
     from uwb_ibe.flight import fly, hello_body
 
     sc = load_scenario("C-real")
@@ -299,8 +299,8 @@ def test_a_first_lap_does_not_lock_an_obstructed_anchor_out_with_its_one_range_o
     ``min_offset_ranges`` the session learns the median of the other anchors' offsets, within
     0.1 m of the scenario's offset (the simulator's, an independent reference), and the other
     anchors' offsets are the MAP's."""
-    from protocol.path import ReferencePath
-    from sim.world import World
+    from uwb_ibe.protocol.path import ReferencePath
+    from uwb_ibe.sim.world import World
 
     sc = load_scenario("B-real")
     log = fly(sc, "base", 1, seed=2, keep_logs=True).logs[0]

@@ -6,11 +6,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from offboard.server import OffboardServer
-from protocol import limits
-from protocol.codec import decode, encode
-from protocol.messages import ProtocolError, make_message, validate
-from protocol.tuning import IbeTuning, RibeTuning, TuningError, parse_tuning
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.protocol import limits
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.protocol.messages import ProtocolError, make_message, validate
+from uwb_ibe.protocol.tuning import IbeTuning, RibeTuning, TuningError, parse_tuning
 from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
 
@@ -102,7 +102,7 @@ def test_the_server_refuses_before_allocating(hello):
     """What took gigabytes is answered bad_field with a few megabytes at most (tracemalloc peak
     over the whole handle, the frame's own decoding included). The lap pipeline's modules, which
     a server loads once at its first hello, are loaded before the measurement."""
-    import offboard.session  # noqa: F401
+    import uwb_ibe.offboard.session  # noqa: F401
 
     srv = OffboardServer("tcp://127.0.0.1:*")
     try:
@@ -162,7 +162,7 @@ def test_a_hello_does_not_build_the_rls_prior_in_the_socket_loop():
     N_b of 255 and n_prior_samples 50,000 built the prior Π₀⁻¹ from 50,000 regressor rows. The
     filter is now made with the first lap (in the worker where there is a pool); the state sent
     to a worker carries no filter until then, and the session built from it learns the same."""
-    from offboard.session import Session
+    from uwb_ibe.offboard.session import Session
 
     srv = OffboardServer("tcp://127.0.0.1:*")
     try:

@@ -8,11 +8,11 @@ import threading
 import numpy as np
 import pytest
 
-from offboard.server import OffboardServer
-from onboard.link import LinkClient
-from protocol.codec import decode, encode
-from protocol.messages import make_message
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.onboard.link import LinkClient
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.protocol.messages import make_message
+from uwb_ibe.sim.scenario import load_scenario
 from tests.util import serving_in_a_thread
 from uwb_ibe.flight import fly, hello_body
 
@@ -87,7 +87,7 @@ def test_a_busy_re_hello_mid_flight_is_a_degraded_lap_not_a_lost_flight(serving,
 
     srv = serving(script=script)
     sc = load_scenario("A")
-    caplog.set_level(logging.INFO, logger="onboard.link")
+    caplog.set_level(logging.INFO, logger="uwb_ibe.onboard.link")
     link = LinkClient(srv.endpoint, "turned-away", hello_body(sc, "mc"), timeout_s=1.5, resend_s=0.3)
     def on_lap(row):
         if row["iteration"] == 1:
@@ -157,12 +157,12 @@ class AbsurdServer(OffboardServer):
     pytest.param({"variance_floor": 1e300}, marks=pytest.mark.slow),
 ])
 def test_absurd_replies_are_refused_and_the_flight_flies_on(changes, caplog):
-    """A reply that fits the schema's shapes with absurd values (protocol.limits' bounds) is
+    """A reply that fits the schema's shapes with absurd values (uwb_ibe.protocol.limits' bounds) is
     dropped: the vehicle flies every lap on its last good θ (none: zeros) and says why."""
     sc = load_scenario("A")
     with serving_in_a_thread(AbsurdServer("tcp://127.0.0.1:*", changes=changes)) as srv:
         link = LinkClient(srv.endpoint, "absurd", hello_body(sc, "mc"), timeout_s=1.0)
-        with caplog.at_level(logging.WARNING, logger="onboard.link"):
+        with caplog.at_level(logging.WARNING, logger="uwb_ibe.onboard.link"):
             res = fly(sc, "mc", 3, seed=0, link=link)
         link.close()
     assert len(res.iterations) == 3 and all(r.get("degraded") for r in res.iterations[1:])

@@ -3,7 +3,7 @@
 References, independent of the code under test:
 
 * the hand-written Jacobians, accumulated into JᵀWJ and JᵀWr, against ``torch.func``'s
-  forward-mode Jacobians of the residual functions in ``offboard.map_problem`` (the autodiff
+  forward-mode Jacobians of the residual functions in ``uwb_ibe.offboard.map_problem`` (the autodiff
   assembler, itself checked against central finite differences in test_spline_map.py), on
   noisy data with both priors, for antenna offsets and bias trajectories, least squares and
   the Huber loss with NLOS outliers in the ranges;
@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-from offboard import classifier as cl
-from offboard import map_problem as mp
-from offboard import spline_map as sm
-from offboard.bspline import UniformCubicBSpline
-from offboard.map_jacobians import BANDWIDTH, CompiledProblem, solve_arrow, solver_order
+from uwb_ibe.offboard import classifier as cl
+from uwb_ibe.offboard import map_problem as mp
+from uwb_ibe.offboard import spline_map as sm
+from uwb_ibe.offboard.bspline import UniformCubicBSpline
+from uwb_ibe.offboard.map_jacobians import BANDWIDTH, CompiledProblem, solve_arrow, solver_order
 from tests.test_spline_map import ANCHORS, make_problem, near_solution, onboard_guess, true_position
 
 

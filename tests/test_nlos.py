@@ -1,11 +1,11 @@
-"""Tests of sim.nlos: segment lengths inside boxes, NLOS bias and line of sight."""
+"""Tests of uwb_ibe.sim.nlos: segment lengths inside boxes, NLOS bias and line of sight."""
 
 import warnings
 
 import numpy as np
 import pytest
 
-from sim.nlos import line_of_sight, nlos_bias_and_std, segment_length_in_boxes
+from uwb_ibe.sim.nlos import line_of_sight, nlos_bias_and_std, segment_length_in_boxes
 
 UNIT_LO = np.array([[0.0, 0.0, 0.0]])
 UNIT_HI = np.array([[1.0, 1.0, 1.0]])

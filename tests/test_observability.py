@@ -1,4 +1,4 @@
-"""The lap MAP's observability (offboard.observability) and IBE's MAP examined against it.
+"""The lap MAP's observability (uwb_ibe.offboard.observability) and IBE's MAP examined against it.
 
 The lap is synthetic and its data are generated independently of the estimator's models: a
 circle flown at constant speed with the nose along the path (analytic position, acceleration,
@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from scipy.interpolate import BSpline
 
-from offboard.observability import (covariance, fisher_information, map_spline, parameter_blocks,
+from uwb_ibe.offboard.observability import (covariance, fisher_information, map_spline, parameter_blocks,
                                     range_bias_std, range_error_std, truth_parameters, weakest_directions)
-from offboard.bspline import UniformCubicBSpline
-from offboard.map_problem import MapProblem
-from offboard.spline_map import solve_map
+from uwb_ibe.offboard.bspline import UniformCubicBSpline
+from uwb_ibe.offboard.map_problem import MapProblem
+from uwb_ibe.offboard.spline_map import solve_map
 
 LAP = 15.0            # s
 RADIUS = 1.5          # m

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from onboard.link import LinkClient
-from onboard.sources import read_recorded_flight
-from sim.scenario import load_scenario
+from uwb_ibe.onboard.link import LinkClient
+from uwb_ibe.onboard.sources import read_recorded_flight
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.cli import main
 from uwb_ibe.compare import local_server
 from uwb_ibe.flight import fly
@@ -68,7 +68,7 @@ def test_in_process_and_server_routes_learn_the_same(tmp_path):
     np.testing.assert_allclose([r["mae_p"] for r in remote["iterations"]], [r["mae_p"] for r in local["iterations"]],
                                rtol=0, atol=1e-9)
     # the document's final θ is the one the session sent last, as the vehicle applied it
-    from offboard.session import Session
+    from uwb_ibe.offboard.session import Session
     from uwb_ibe.onboard_replay import InProcessLink
 
     session = Session("replay", replay_hello(hello, "ribe"))
@@ -98,7 +98,7 @@ def test_tuning_overrides_reach_the_estimator_and_bad_keys_are_refused(recording
     the estimator too; unknown or out-of-range keys get one line naming the key."""
     import shutil
 
-    from protocol.logfiles import read_message, write_message
+    from uwb_ibe.protocol.logfiles import read_message, write_message
 
     d, _ = recording
     edited = tmp_path / "edited"
@@ -173,7 +173,7 @@ def test_a_damaged_recording_is_refused_with_one_line_and_no_metrics(recording, 
         cat = lambda k: np.concatenate([lap[k] for lap in laps])  # noqa: E731
         np.savez(src / GROUNDTRUTH_FILE, time=cat("est_time"), position=cat("true_position"),
                  velocity=cat("true_velocity"), quaternion=cat("true_quaternion"), attitude=True)
-        from protocol.logfiles import LapLogWriter
+        from uwb_ibe.protocol.logfiles import LapLogWriter
 
         writer = LapLogWriter(src)
         for lap in laps:
@@ -189,8 +189,8 @@ def test_a_damaged_recording_is_refused_with_one_line_and_no_metrics(recording, 
 def test_a_recorded_update_of_another_lap_is_refused(tmp_path):
     """RecordedLink: update_0002.msgpack holding lap 3's update is refused naming the file, not
     applied after lap 2."""
-    from onboard.sources import RecordedLink
-    from protocol.logfiles import LapLogWriter
+    from uwb_ibe.onboard.sources import RecordedLink
+    from uwb_ibe.protocol.logfiles import LapLogWriter
     from tests.protocol_examples import examples
 
     LapLogWriter(tmp_path).update({**examples()["bias_update"]["body"], "iteration": 3})

@@ -1,4 +1,4 @@
-"""Tests of protocol.path: the closed quintic reference path by arc length, closest point (2-3)/(2-4).
+"""Tests of uwb_ibe.protocol.path: the closed quintic reference path by arc length, closest point (2-3)/(2-4).
 
 Every check compares against a reference computed here without the code under test's internals:
 brute-force search over densely sampled positions, a fine polyline for the arc length, finite
@@ -8,8 +8,8 @@ differences for the derivatives, and the analytic circle.
 import numpy as np
 import pytest
 
-from protocol.path import ReferencePath
-from sim.scenario import load_scenario
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.sim.scenario import load_scenario
 
 N_DENSE = 200_000          # brute-force samples of the path (spacing ~0.085 mm for setup A)
 N_POLY = 1_000_000         # polyline vertices for the arc length

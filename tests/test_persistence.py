@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from offboard.server import OffboardServer
-from offboard.session import Session
-from offboard.state import DATABASE, STATE_FORMAT, SessionStore, StateError
-from protocol.codec import decode, encode
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.offboard.session import Session
+from uwb_ibe.offboard.state import DATABASE, STATE_FORMAT, SessionStore, StateError
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
 from tests.util import EXE, free_port as _free_port, start_server
@@ -129,7 +129,7 @@ def test_only_sessions_that_learned_are_stored_and_idle_ones_expire(tmp_path):
     """A hello alone, or laps that were all kept, store nothing (squatted sessions, persisted,
     would make the server busy for new vehicles after a restart); a session idle past the expiry
     is forgotten, in memory and on disk."""
-    from protocol.messages import make_message
+    from uwb_ibe.protocol.messages import make_message
     from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
     hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",
@@ -235,7 +235,7 @@ def test_a_lap_whose_save_fails_is_never_answered_updated(tmp_path, workers):
     lap 1 is solved and saved again (answered "updated" only once it is on disk), learned once —
     not answered "updated" from the memory of a lap that was never stored. With the worker pool
     (workers 1) and in the socket loop (0)."""
-    from protocol.messages import make_message
+    from uwb_ibe.protocol.messages import make_message
     from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
     hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",

@@ -12,10 +12,10 @@ import zmq
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from offboard.server import OffboardServer
-from onboard.link import LinkClient
-from protocol.codec import CodecError, decode, encode
-from protocol.messages import ERROR_CODES, PROTOCOL_VERSION, SCHEMAS, ProtocolError, make_message, schema_table, validate
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.onboard.link import LinkClient
+from uwb_ibe.protocol.codec import CodecError, decode, encode
+from uwb_ibe.protocol.messages import ERROR_CODES, PROTOCOL_VERSION, SCHEMAS, ProtocolError, make_message, schema_table, validate
 from tests.protocol_examples import ANCHORS, _log_body, examples
 from tests.util import link_notices, serving_in_a_thread
 
@@ -44,8 +44,8 @@ def test_readme_tables_match_the_schemas():
 
 
 def test_the_schemas_parametrizations_are_the_kinds_of_protocol_bias():
-    from protocol.bias import KINDS
-    from protocol.messages import PARAMETRIZATIONS
+    from uwb_ibe.protocol.bias import KINDS
+    from uwb_ibe.protocol.messages import PARAMETRIZATIONS
 
     assert PARAMETRIZATIONS == tuple(KINDS)
 
@@ -111,7 +111,7 @@ def test_codec_refuses_structure_before_building_it(data, needle):
 
 
 def test_codec_takes_nesting_up_to_the_limit():
-    from protocol.limits import MAX_DEPTH
+    from uwb_ibe.protocol.limits import MAX_DEPTH
 
     deep = None
     for _ in range(MAX_DEPTH):
@@ -142,7 +142,7 @@ _objects = st.recursive(_scalars, lambda kids: st.one_of(st.lists(kids, max_size
 @given(_objects)
 @settings(max_examples=60, deadline=None)
 def test_structure_counts_what_msgpack_builds(obj):
-    from protocol.codec import structure
+    from uwb_ibe.protocol.codec import structure
 
     data = msgpack.packb(obj, use_bin_type=True)
     assert structure(data) == _count(msgpack.unpackb(data, raw=False, strict_map_key=False))
@@ -402,10 +402,10 @@ class DroppingServer(OffboardServer):
 
 
 def test_lost_reply_vehicle_flies_on(caplog):
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import fly, hello_body
 
-    caplog.set_level(logging.INFO, logger="onboard.link")
+    caplog.set_level(logging.INFO, logger="uwb_ibe.onboard.link")
     sc = load_scenario("A")
     with serving_in_a_thread(DroppingServer("tcp://127.0.0.1:*", drop=(1,))) as srv:
         link = LinkClient(srv.endpoint, "lossy", hello_body(sc, "mc"), timeout_s=1.0)
@@ -425,7 +425,7 @@ def test_lost_reply_vehicle_flies_on(caplog):
 
 
 def test_vehicle_without_server_flies_on_and_says_so_once(caplog):
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import fly, hello_body
 
     sc = load_scenario("A")
@@ -433,7 +433,7 @@ def test_vehicle_without_server_flies_on_and_says_so_once(caplog):
     probe = ctx.socket(zmq.ROUTER)
     port = probe.bind_to_random_port("tcp://127.0.0.1")
     probe.close(0)  # a port nobody listens on
-    caplog.set_level(logging.INFO, logger="onboard.link")
+    caplog.set_level(logging.INFO, logger="uwb_ibe.onboard.link")
     link = LinkClient(f"tcp://127.0.0.1:{port}", "alone", hello_body(sc, "mc"), timeout_s=0.3)
     res = fly(sc, "mc", 2, seed=1, link=link)
     link.close()

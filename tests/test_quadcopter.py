@@ -1,4 +1,4 @@
-"""Tests of sim.quadcopter: the rigid body with first-order rate and thrust lags.
+"""Tests of uwb_ibe.sim.quadcopter: the rigid body with first-order rate and thrust lags.
 
 References are analytic solutions of the model in the module doc
 (ṗ = v, v̇ = R e₃ T + g − d v, Ṙ = R [[ω]]×, ω̇ = (ω_c − ω)/τ_ω, Ṫ = (T_c − T)/τ_T)
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sim.quadcopter import Quadcopter
+from uwb_ibe.sim.quadcopter import Quadcopter
 
 G = 9.81
 DT = 1e-3

@@ -53,7 +53,7 @@ def test_the_report_measures_what_plain_loops_measure():
 
 
 def test_the_theta_level_is_the_mean_profile_at_each_range_by_brute_force():
-    from protocol.bias import make_parametrization
+    from uwb_ibe.protocol.bias import make_parametrization
 
     rng = np.random.default_rng(3)
     length, n_basis, A = 6.0, 12, 3
@@ -144,7 +144,7 @@ def test_the_range_time_offset_finds_a_late_stamp():
 
 
 def test_the_fixed_theta_link_gives_each_anchor_its_constant_along_the_path():
-    from onboard.link import profiles_from_update
+    from uwb_ibe.onboard.link import profiles_from_update
 
     mean, var = np.array([-0.3, 0.1, 0.0]), np.array([0.01, 0.04, 0.0025])
     for param in ("piecewise_linear", "fourier"):
@@ -199,7 +199,7 @@ def _realdata() -> Path:
 def real_flights(tmp_path_factory):
     """{flight: report} of the three aer1513 flights, imported (gate 1,0,1, radius 0.7, above
     0.3 m: where they take off and start their laps) and replayed with every framework."""
-    from onboard.estimator import EstimatorConfig, config_with_tuning
+    from uwb_ibe.onboard.estimator import EstimatorConfig, config_with_tuning
     from uwb_ibe.tuning_files import tuning_overrides
 
     src = _realdata()

@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from onboard.link import LinkClient
-from sim.scenario import load_scenario
+from uwb_ibe.onboard.link import LinkClient
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
 from tests.util import free_port as _free_port, link_notices, start_server
@@ -39,7 +39,7 @@ def test_server_away_20_s_mid_flight(caplog):
                 events.append(("up", time.monotonic()))
             threading.Thread(target=outage, daemon=True).start()
 
-    caplog.set_level(logging.INFO, logger="onboard.link")
+    caplog.set_level(logging.INFO, logger="uwb_ibe.onboard.link")
     link = LinkClient(endpoint, "rt", hello_body(sc, "mc"), timeout_s=3.0, mode="realtime")
     t0 = time.monotonic()
     try:

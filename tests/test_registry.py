@@ -1,4 +1,4 @@
-"""The framework registry (protocol.frameworks), the typed tuning (protocol.tuning) and the
+"""The framework registry (uwb_ibe.protocol.frameworks), the typed tuning (uwb_ibe.protocol.tuning) and the
 generated docs: one definition, every other list derived from it and checked here."""
 from pathlib import Path
 
@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from offboard.frameworks import PIPELINES
-from offboard.session import Session
-from protocol.tuning import VEHICLE_FILTER_KEYS
-from onboard.estimators import ONBOARD_ESTIMATORS, make_estimator
-from protocol.docgen import blocks, render
-from protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS, OFFBOARD, ONBOARD, Framework, framework_names
-from protocol.logfiles import lap_files, read_message
-from protocol.messages import SCHEMAS, ProtocolError
-from protocol.tuning import IbeTuning, RibeTuning, RlsTuning, TuningError, parse_tuning, tuning_keys
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.frameworks import PIPELINES
+from uwb_ibe.offboard.session import Session
+from uwb_ibe.protocol.tuning import VEHICLE_FILTER_KEYS
+from uwb_ibe.onboard.estimators import ONBOARD_ESTIMATORS, make_estimator
+from uwb_ibe.protocol.docgen import blocks, render
+from uwb_ibe.protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS, OFFBOARD, ONBOARD, Framework, framework_names
+from uwb_ibe.protocol.logfiles import lap_files, read_message
+from uwb_ibe.protocol.messages import SCHEMAS, ProtocolError
+from uwb_ibe.protocol.tuning import IbeTuning, RibeTuning, RlsTuning, TuningError, parse_tuning, tuning_keys
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.cli import main
 from uwb_ibe.flight import hello_body
 
@@ -59,7 +59,7 @@ def test_registry_entries_are_checked(bad):
 
 def test_estimator_factory_of_every_framework():
     sc = load_scenario("A")
-    from protocol.path import ReferencePath
+    from uwb_ibe.protocol.path import ReferencePath
 
     path = ReferencePath(sc.waypoints)
     for name in FRAMEWORK_NAMES:
@@ -79,7 +79,7 @@ def _docs_with_blocks():
 def test_generated_tables_in_the_docs_are_current():
     for f in _docs_with_blocks():
         text = f.read_text()
-        assert render(text) == text, f"{f} is stale: run python -m protocol.docgen {f.relative_to(ROOT)}"
+        assert render(text) == text, f"{f} is stale: run python -m uwb_ibe.protocol.docgen {f.relative_to(ROOT)}"
     readme = (ROOT / "protocol" / "README.md").read_text()
     for name in blocks():
         assert f"<!-- generated:{name} -->" in readme, name
@@ -174,7 +174,7 @@ def test_the_hardware_keys_are_taken_by_ribe_and_ignored_by_the_others():
     """offset_deviation_std and baro_offset_prior_std describe the hardware: ribe takes them (with
     their bounds), every other framework's tuning accepts and ignores them; any other unknown
     key is still refused."""
-    from protocol.tuning import HARDWARE_KEYS, IbeTuning, RibeThesisTuning, RlsTuning, TuningError
+    from uwb_ibe.protocol.tuning import HARDWARE_KEYS, IbeTuning, RibeThesisTuning, RlsTuning, TuningError
 
     hardware = {"offset_deviation_std": 0.03, "baro_offset_prior_std": 0.02}
     assert set(hardware) == set(HARDWARE_KEYS)

@@ -122,8 +122,8 @@ def _a_real_unflyable_after(lap: int, bias_per_m: float = 0.5):
     ``bias_per_m`` and no noise, parked 1 km away and moved over the arena once ``lap`` laps are
     flown: from then on every range reads 50 % long (for bias_per_m 0.5), which no position
     agrees with — a flight no estimator survives (base and robust both lose it in the next lap)."""
-    from sim.scenario import load_scenario
-    from sim.scenario_model import ObstacleChange, Obstacles
+    from uwb_ibe.sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario_model import ObstacleChange, Obstacles
 
     sc = load_scenario("A-real")
     o = sc.obstacles
@@ -160,7 +160,7 @@ def test_a_run_that_loses_the_vehicle_is_recorded_and_shown_as_lost():
 def test_every_sbe_family_flies_its_own_tuning():
     """SBE_FAMILY_TUNING covers exactly the SBE experiments of the page, and each of them carries
     its family's P̃0 and Σbias as its tuning (what ``fly_run`` hands the SBE)."""
-    from onboard.sbe import SBE_FRAMEWORKS
+    from uwb_ibe.onboard.sbe import SBE_FRAMEWORKS
     from uwb_ibe.experiments import SBE_FAMILY_TUNING
 
     sbe = [e for e in experiments() if e.framework in SBE_FRAMEWORKS]

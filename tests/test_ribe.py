@@ -5,12 +5,12 @@ from dataclasses import asdict, fields
 import numpy as np
 import pytest
 
-from offboard.lap_map import positions_at
-from offboard.replay import replay
-from offboard.server import OffboardServer
-from offboard.session import Session
-from onboard.link import LinkClient
-from sim.scenario import load_scenario
+from uwb_ibe.offboard.lap_map import positions_at
+from uwb_ibe.offboard.replay import replay
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.offboard.session import Session
+from uwb_ibe.onboard.link import LinkClient
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import fly, hello_body
 
 
@@ -32,8 +32,8 @@ def test_replay_of_a_real_like_log(laps, tmp_path):
     redundancy; removing a line-of-sight anchor instead — 5 — leaves three obstructed anchors of
     six, and lap 1's MAP is then no better than the onboard estimate: 10 cm median. That case is
     reported in offboard/README.md, not hidden here.)"""
-    from protocol.codec import encode
-    from protocol.messages import make_message
+    from uwb_ibe.protocol.codec import encode
+    from uwb_ibe.protocol.messages import make_message
 
     sc, logs = laps
     rng = np.random.default_rng(0)
@@ -109,12 +109,12 @@ def test_map_that_does_not_converge_keeps_theta(laps):
     sc, logs = laps
     hello = hello_body(sc, "ribe")
     session = Session("v", hello)
-    import offboard.frameworks as fw
+    import uwb_ibe.offboard.frameworks as fw
 
     original = fw.ribe_pipeline
     upd = None
     try:
-        from offboard import spline_map
+        from uwb_ibe.offboard import spline_map
 
         real = spline_map.solve_map
 
@@ -160,11 +160,11 @@ def test_ribe_thesis_is_the_classifier_then_one_least_squares_map(laps):
     picks reliable (no vote, no refinement); one least-squares MAP (6-9) on those ranges, no
     attitude prior, the antenna offsets free and started at zero; the errors (2-2) of every range
     from its trajectory; the RLS filter fed all of them (no held-out share). θ and o_bar equal."""
-    from offboard.classifier import classify_reliable, subsequence_mid_times
-    from offboard.lap_map import MAP_MAX_ITERATIONS, range_errors
-    from offboard.rls import BiasProfileFilter
-    from offboard.map_problem import MapProblem
-    from offboard.spline_map import average_imu, solve_map
+    from uwb_ibe.offboard.classifier import classify_reliable, subsequence_mid_times
+    from uwb_ibe.offboard.lap_map import MAP_MAX_ITERATIONS, range_errors
+    from uwb_ibe.offboard.rls import BiasProfileFilter
+    from uwb_ibe.offboard.map_problem import MapProblem
+    from uwb_ibe.offboard.spline_map import average_imu, solve_map
 
     sc, logs = laps
     hello = hello_body(sc, "ribe-thesis")
@@ -207,7 +207,7 @@ def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
     """Each addition of ribe has an "off" value that is the thesis's method: ribe with all of them
     off gives ribe-thesis's θ, bit for bit (the departure and conditioning checks, which can only
     keep a lap, set out of reach)."""
-    from protocol.tuning import ClassifierTuning, RibeThesisTuning, RibeTuning, off_values
+    from uwb_ibe.protocol.tuning import ClassifierTuning, RibeThesisTuning, RibeTuning, off_values
 
     sc, logs = laps
     off = off_values(RibeTuning)
@@ -234,8 +234,8 @@ def test_ribe_with_every_addition_off_is_ribe_thesis(laps):
 def _lap_map(sc, log, **tuning):
     """(session, log, imu, MAP result) of one simulated lap: the MAP on the ranges the truth labels
     line of sight, with ``tuning`` over ribe's hello."""
-    from offboard.lap_map import _lap_imu, _solve_lap_map
-    from offboard.session import sorted_log
+    from uwb_ibe.offboard.lap_map import _lap_imu, _solve_lap_map
+    from uwb_ibe.offboard.session import sorted_log
 
     hello = hello_body(sc, "ribe")
     hello["tuning"].update(tuning)
@@ -254,7 +254,7 @@ def test_the_refinement_drops_the_ranges_the_map_contradicts(laps):
     """Ranges with a 1 m NLOS excess slipped into the reliable set (every 20th line-of-sight range):
     the refinement's passes leave none of them reliable, keep nearly all the others, and the MAP
     solved again is closer to the truth."""
-    from offboard.lap_map import _solve_lap_map, refine_reliable
+    from uwb_ibe.offboard.lap_map import _solve_lap_map, refine_reliable
 
     sc, logs = laps
     session, log, imu, _ = _lap_map(sc, logs[1])
@@ -276,7 +276,7 @@ def test_an_anchor_whose_offset_leaves_the_common_delay_loses_its_ranges(laps):
     0.4 m excess (an obstacle in the way all lap), which the MAP can only take into its offset:
     the outlier test finds that one anchor, drops (nearly) all its ranges and none of the
     others', and the MAP solved again is closer to the truth."""
-    from offboard.lap_map import drop_outlier_anchors
+    from uwb_ibe.offboard.lap_map import drop_outlier_anchors
 
     sc, logs = laps
     log = {k: v.copy() for k, v in logs[1].items()}

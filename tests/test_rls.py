@@ -1,4 +1,4 @@
-"""Tests for offboard.rls: regularised RLS with exponential forgetting, thesis (5-14)–(5-18), 5-1-1.
+"""Tests for uwb_ibe.offboard.rls: regularised RLS with exponential forgetting, thesis (5-14)–(5-18), 5-1-1.
 
 References are computed independently in the tests: batch (weighted) regularised least squares
 solved as an augmented ``np.linalg.lstsq`` problem (no normal equations, no recursion), the
@@ -9,8 +9,8 @@ and statistical tolerances derived from the sampling design.
 import numpy as np
 import pytest
 
-from offboard.rls import BiasProfileFilter, RecursiveLeastSquares, uniform_prior_weight
-from protocol.bias import BiasProfiles, Fourier, PiecewiseLinear
+from uwb_ibe.offboard.rls import BiasProfileFilter, RecursiveLeastSquares, uniform_prior_weight
+from uwb_ibe.protocol.bias import BiasProfiles, Fourier, PiecewiseLinear
 
 L = 23.7  # metres, deliberately not a round number
 NB = 50  # thesis 5-1-1: N_b = 50 piece-wise linear knots

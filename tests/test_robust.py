@@ -1,4 +1,4 @@
-"""Tests of onboard.robust: the Geman–McClure M-estimation (IRLS) range update.
+"""Tests of uwb_ibe.onboard.robust: the Geman–McClure M-estimation (IRLS) range update.
 
 References: the weight, influence and cost functions against their formulas and finite
 differences; the update against an IRLS written here over a brute-force 2n-point UKF (full
@@ -17,10 +17,10 @@ import math
 import numpy as np
 import pytest
 
-from onboard.estimator import EstimatorConfig, OnlineEstimator
-from onboard.robust import (RECOVERY_SHARE, RECOVERY_WINDOW, RobustEstimator, geman_mcclure_psi, geman_mcclure_rho,
+from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator
+from uwb_ibe.onboard.robust import (RECOVERY_SHARE, RECOVERY_WINDOW, RobustEstimator, geman_mcclure_psi, geman_mcclure_rho,
                             geman_mcclure_weight, make_robust)
-from protocol.path import ReferencePath
+from uwb_ibe.protocol.path import ReferencePath
 
 ANCHORS = np.array([[-5.0, -4.0, 0.2], [5.0, -4.0, 3.0], [5.0, 4.0, 0.2], [-5.0, 4.0, 3.0],
                     [0.0, 0.0, 4.5], [0.0, 6.0, 0.5], [0.0, -6.0, 2.0]])
@@ -257,11 +257,11 @@ def test_recovery_triggers_at_the_share_of_a_full_window(path, accepted):
 @pytest.mark.parametrize("recovery_updates", [None, 3])
 def test_recovery_applies_the_plain_update_n_times_then_weights_again(path, recovery_updates):
     """Once triggered, the next recovery_updates (default: one per anchor, 7) updates are
-    onboard.estimator's plain UKF update bit for bit (with a bias profile set, so its path is
+    uwb_ibe.onboard.estimator's plain UKF update bit for bit (with a bias profile set, so its path is
     covered too), however far the range; then the weighted update resumes, the emptied window
     must fill again (40 weighted updates) before the next trigger, and ``recoveries`` counts
     the triggers."""
-    from onboard.link import profiles_from_update
+    from uwb_ibe.onboard.link import profiles_from_update
 
     rng = np.random.default_rng(12)
     rob, plain = pair(path, rng, recovery_updates=recovery_updates)

@@ -1,7 +1,7 @@
-"""protocol.rotation's quaternion ↔ matrix conversions against each other and Rodrigues."""
+"""uwb_ibe.protocol.rotation's quaternion ↔ matrix conversions against each other and Rodrigues."""
 import numpy as np
 
-from protocol.rotation import matrix_from_quat, quat_from_matrix, so3_exp
+from uwb_ibe.protocol.rotation import matrix_from_quat, quat_from_matrix, so3_exp
 
 
 def _unit_quaternions(rng, n):

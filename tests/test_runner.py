@@ -1,4 +1,4 @@
-"""The vehicle runner (onboard.runner) on its sensor sources (onboard.sources).
+"""The vehicle runner (uwb_ibe.onboard.runner) on its sensor sources (uwb_ibe.onboard.sources).
 
 The reference is the simulated flight itself: replaying its recorded sensors (the on-disk lap
 logs) through a new runner with a new estimator of the same framework must reproduce its onboard
@@ -7,15 +7,15 @@ estimates, lap boundaries and — with the recorded θ — a learning flight's e
 import numpy as np
 import pytest
 
-from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimators import make_estimator
-from onboard.link import profiles_from_update
-from onboard.runner import FlightDiverged, VehicleRunner
-from onboard.sources import RecordedLink, RecordedSource, SensorStep, read_recorded_flight
-from protocol.bias import BiasProfiles, PiecewiseLinear
-from protocol.logfiles import LapLogWriter, lap_files, read_message
-from protocol.path import ReferencePath
-from sim.scenario import load_scenario
+from uwb_ibe.onboard.controller import ControllerConfig, PathFollowingController
+from uwb_ibe.onboard.estimators import make_estimator
+from uwb_ibe.onboard.link import profiles_from_update
+from uwb_ibe.onboard.runner import FlightDiverged, VehicleRunner
+from uwb_ibe.onboard.sources import RecordedLink, RecordedSource, SensorStep, read_recorded_flight
+from uwb_ibe.protocol.bias import BiasProfiles, PiecewiseLinear
+from uwb_ibe.protocol.logfiles import LapLogWriter, lap_files, read_message
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.sim.scenario import load_scenario
 from uwb_ibe.flight import estimator_config_for, fly
 
 
@@ -39,7 +39,7 @@ def _same_estimates(original_logs, replayed_logs, atol):
         np.testing.assert_array_equal(a["est_time"], b["est_time"])
         for key in ("est_position", "est_velocity", "est_eta"):
             np.testing.assert_allclose(b[key], a[key], rtol=0, atol=atol, err_msg=key)
-        # the logged quaternion (protocol.rotation.quat_from_matrix) is as accurate as R
+        # the logged quaternion (uwb_ibe.protocol.rotation.quat_from_matrix) is as accurate as R
         np.testing.assert_allclose(b["est_quaternion"], a["est_quaternion"], rtol=0, atol=atol)
         for key in ("imu_time", "accel", "range", "range_anchor", "baro_altitude"):
             np.testing.assert_array_equal(b[key], a[key])
@@ -70,7 +70,7 @@ def test_replaying_recorded_sensors_reproduces_the_onboard_estimates(tmp_path):
 
 @pytest.mark.slow
 def test_replay_of_a_learning_flight_with_its_recorded_theta(tmp_path):
-    from onboard.link import LinkClient
+    from uwb_ibe.onboard.link import LinkClient
     from uwb_ibe.compare import local_server
     from uwb_ibe.flight import hello_body
 
@@ -237,7 +237,7 @@ def test_variance_floor_reaches_the_estimator():
 def test_server_variance_floor_tuning_reaches_the_vehicle():
     """tuning.variance_floor set in the hello → every bias_update and welcome carry it → the
     vehicle's profiles are floored there (before, the vehicle floored at 0 whatever the tuning)."""
-    from offboard.session import Session
+    from uwb_ibe.offboard.session import Session
     from uwb_ibe.flight import hello_body
 
     sc = load_scenario("A")

@@ -1,11 +1,11 @@
-"""Tests of onboard.sbe, the Sequential Bias Estimator of chapter 4 (4-1)–(4-5).
+"""Tests of uwb_ibe.onboard.sbe, the Sequential Bias Estimator of chapter 4 (4-1)–(4-5).
 
 References are independent of the module: the range update against brute-force unscented
 updates of the FULL augmented state written here from filterpy's SimplexSigmaPoints (all n + 1
 points, and a product set whose s-marginal is the marginal simplex), with the bias by an explicit
 Fourier formula; the prediction against F̃ P̃ F̃ᵀ + Q̃ with F built from its formula (scipy's expm)
 and OnlineEstimator; the barometer update against the linear Kalman formula; hover runs against
-the true bias; the profiles against protocol.bias.Fourier and the explicit series.
+the true bias; the profiles against uwb_ibe.protocol.bias.Fourier and the explicit series.
 """
 
 import math
@@ -15,10 +15,10 @@ import pytest
 from filterpy.kalman import SimplexSigmaPoints
 from scipy.linalg import expm
 
-from onboard.estimator import EstimatorConfig, OnlineEstimator
-from onboard.sbe import SBE_FRAMEWORKS, SequentialBiasEstimator, make_sbe, simplex_marginal_set
-from protocol.bias import BiasProfiles, Fourier
-from protocol.path import ReferencePath
+from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator
+from uwb_ibe.onboard.sbe import SBE_FRAMEWORKS, SequentialBiasEstimator, make_sbe, simplex_marginal_set
+from uwb_ibe.protocol.bias import BiasProfiles, Fourier
+from uwb_ibe.protocol.path import ReferencePath
 
 ANCHORS = np.array([[-5.0, -4.0, 0.2], [5.0, -4.0, 3.0], [5.0, 4.0, 0.2], [-5.0, 4.0, 3.0],
                     [0.0, 0.0, 4.5], [0.0, 6.0, 0.5], [0.0, -6.0, 2.0]])

@@ -1,4 +1,4 @@
-"""Tests of sim.scenario: TOML scenario files, validation and lookup of shipped scenarios."""
+"""Tests of uwb_ibe.sim.scenario: TOML scenario files, validation and lookup of shipped scenarios."""
 
 import dataclasses
 import re
@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim.scenario as scenario_module
-from sim.scenario import (
+import uwb_ibe.sim.scenario as scenario_module
+from uwb_ibe.sim.scenario import (
     ScenarioError,
     SensorConfig,
     load_scenario,
     parse_scenario,
     shipped_scenarios,
 )
-from sim.scenario_model import Scenario
+from uwb_ibe.sim.scenario_model import Scenario
 
 FULL = textwrap.dedent(
     """\

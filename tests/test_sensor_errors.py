@@ -1,4 +1,4 @@
-"""Tests of the realistic error model (sim.sensor_errors) and its wiring into the world: each part
+"""Tests of the realistic error model (uwb_ibe.sim.sensor_errors) and its wiring into the world: each part
 against an analytic value or a Monte Carlo reference, and the thesis's setups unchanged."""
 
 import math
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from scipy.stats import skew
 
-from protocol.path import ReferencePath
-from sim.scenario import ImuErrorConfig, UwbErrorConfig, load_scenario, parse_scenario
-from sim.scenario_model import Obstacles
-from sim.sensor_errors import ImuErrors, UwbErrors, loss_transitions, tukey_gh, tukey_gh_moments
-from sim.world import World
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.sim.scenario import ImuErrorConfig, UwbErrorConfig, load_scenario, parse_scenario
+from uwb_ibe.sim.scenario_model import Obstacles
+from uwb_ibe.sim.sensor_errors import ImuErrors, UwbErrors, loss_transitions, tukey_gh, tukey_gh_moments
+from uwb_ibe.sim.world import World
 
 
 @pytest.mark.parametrize("g,h", [(0.0, 0.0), (0.0, 0.2), (0.8, 0.1), (1.2, 0.0)])

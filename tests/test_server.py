@@ -3,9 +3,9 @@ geometry change, refused when the server is full."""
 import numpy as np
 import pytest
 
-from offboard.server import UNLEARNED_GRACE_S, OffboardServer
-from protocol.codec import decode, encode
-from protocol.messages import make_message, validate
+from uwb_ibe.offboard.server import UNLEARNED_GRACE_S, OffboardServer
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.protocol.messages import make_message, validate
 from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
 

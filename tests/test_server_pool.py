@@ -7,9 +7,9 @@ import time
 
 import pytest
 
-from offboard.server import OffboardServer
-from protocol.codec import decode, encode
-from protocol.messages import make_message
+from uwb_ibe.offboard.server import OffboardServer
+from uwb_ibe.protocol.codec import decode, encode
+from uwb_ibe.protocol.messages import make_message
 from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
 HELLO = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import zmq
 
-from protocol.codec import decode
-from protocol.messages import validate
+from uwb_ibe.protocol.codec import decode
+from uwb_ibe.protocol.messages import validate
 
 EXE = str(Path(sys.executable).parent / "uwb-ibe")
 
@@ -57,8 +57,8 @@ def test_malformed_frames_then_a_full_flight(tmp_path):
 def test_a_heartbeat_is_answered_while_the_pipeline_still_imports():
     """The server answers a heartbeat sent at its ``listening on`` line within 1.5 s (the lap
     pipeline's imports, seconds of numba and scipy, run beside the socket loop, not before it)."""
-    from protocol.codec import encode
-    from protocol.messages import make_message
+    from uwb_ibe.protocol.codec import encode
+    from uwb_ibe.protocol.messages import make_message
 
     proc, endpoint = _start_server()
     try:
@@ -170,8 +170,8 @@ def test_sigterm_with_laps_in_flight_answers_them_busy_within_the_grace():
     """SIGTERM while two vehicles' laps wait for or sit in the workers (sent as it starts, while
     the workers warm up): the server exits 0 within Docker's 10 s grace, and each lap is
     answered ``busy`` (the vehicle sends it again) — none is left unanswered."""
-    from protocol.codec import encode
-    from protocol.messages import make_message
+    from uwb_ibe.protocol.codec import encode
+    from uwb_ibe.protocol.messages import make_message
     from tests.protocol_examples import ANCHORS, WAYPOINTS, _log_body
 
     hello = {"framework": "mc", "anchors": ANCHORS, "waypoints": WAYPOINTS, "parametrization": "piecewise_linear",

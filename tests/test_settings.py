@@ -1,21 +1,21 @@
 """One declaration per setting, one verdict on every route: a value one route refuses, every
-route refuses, with the same message (protocol.spec, protocol.tuning, EstimatorConfig,
-sim.settings)."""
+route refuses, with the same message (uwb_ibe.protocol.spec, uwb_ibe.protocol.tuning, EstimatorConfig,
+uwb_ibe.sim.settings)."""
 import dataclasses
 import re
 
 import pytest
 from click.testing import CliRunner
 
-from offboard.replay import hello_with_tuning
-from offboard.session import Session
-from onboard.estimator import EstimatorConfig, config_with_tuning
-from protocol.messages import ProtocolError
-from protocol.spec import SettingError
-from protocol.tuning import (RIBE_ADDITIONS, VEHICLE_TUNING_KEYS, MapTuning, RibeThesisTuning, RibeTuning,
+from uwb_ibe.offboard.replay import hello_with_tuning
+from uwb_ibe.offboard.session import Session
+from uwb_ibe.onboard.estimator import EstimatorConfig, config_with_tuning
+from uwb_ibe.protocol.messages import ProtocolError
+from uwb_ibe.protocol.spec import SettingError
+from uwb_ibe.protocol.tuning import (RIBE_ADDITIONS, VEHICLE_TUNING_KEYS, MapTuning, RibeThesisTuning, RibeTuning,
                              TuningError, addition_off, off_values, parse_tuning)
-from sim.scenario import ScenarioError, load_scenario, parse_scenario, scenarios_dir
-from sim.settings import SensorConfig, VehicleConfig
+from uwb_ibe.sim.scenario import ScenarioError, load_scenario, parse_scenario, scenarios_dir
+from uwb_ibe.sim.settings import SensorConfig, VehicleConfig
 from uwb_ibe.cli import main
 from uwb_ibe.flight import hello_body
 from uwb_ibe.onboard_replay import check_tuning
@@ -159,7 +159,7 @@ def test_ribe_thesis_is_ribe_with_each_declared_off_value():
 
 
 def test_the_results_ablation_list_is_the_declared_one():
-    from protocol.tuning import HARDWARE_ADDITIONS
+    from uwb_ibe.protocol.tuning import HARDWARE_ADDITIONS
     from uwb_ibe.experiments import HARDWARE_ABLATION, RIBE_ADDITION_TEXT, RIBE_ADDITIONS as ABLATION, experiments
 
     assert [name for name, _ in ABLATION] == [a.label for a in RIBE_ADDITIONS]

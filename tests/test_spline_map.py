@@ -1,4 +1,4 @@
-"""Tests for offboard.spline_map: the continuous-time (cubic B-spline) MAP estimator of one lap,
+"""Tests for uwb_ibe.offboard.spline_map: the continuous-time (cubic B-spline) MAP estimator of one lap,
 thesis chapter 5 "Non-causal State Estimator" (5-2)–(5-9) and chapter 6 (6-7)–(6-9).
 
 References are independent of the code under test:
@@ -25,11 +25,11 @@ import torch
 from scipy.interpolate import BSpline
 from scipy.spatial.transform import Rotation
 
-from offboard import map_problem as mp
-from offboard import spline_map as sm
-from offboard.bspline import UniformCubicBSpline
-from offboard.map_problem import MapProblem
-from offboard.spline_map import average_imu, solve_map
+from uwb_ibe.offboard import map_problem as mp
+from uwb_ibe.offboard import spline_map as sm
+from uwb_ibe.offboard.bspline import UniformCubicBSpline
+from uwb_ibe.offboard.map_problem import MapProblem
+from uwb_ibe.offboard.spline_map import average_imu, solve_map
 
 G = np.array([0.0, 0.0, -9.81])
 

@@ -9,17 +9,17 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from onboard.estimator import EstimatorConfig, OnlineEstimator
-from onboard.runner import VehicleRunner
-from onboard.sources import RecordedSource, read_recorded_flight
-from protocol.frameworks import FRAMEWORKS, FRAMEWORK_NAMES, OFFBOARD
-from protocol.path import ReferencePath
-from protocol.tuning import MapTuning, parse_tuning
-from sim.scenario import parse_scenario
-from sim.sensor_errors import los_noise_std
+from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator
+from uwb_ibe.onboard.runner import VehicleRunner
+from uwb_ibe.onboard.sources import RecordedSource, read_recorded_flight
+from uwb_ibe.protocol.frameworks import FRAMEWORKS, FRAMEWORK_NAMES, OFFBOARD
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.protocol.tuning import MapTuning, parse_tuning
+from uwb_ibe.sim.scenario import parse_scenario
+from uwb_ibe.sim.sensor_errors import los_noise_std
 from uwb_ibe.cli import main
 from uwb_ibe.flight import fly
-from protocol.tuning import HARDWARE_KEYS, VEHICLE_FILTER_KEYS
+from uwb_ibe.protocol.tuning import HARDWARE_KEYS, VEHICLE_FILTER_KEYS
 from uwb_ibe.onboard_replay import check_tuning, estimator_config_from_hello, replay_flight
 from uwb_ibe.tune import TUNED_KEYS, RecordedSteps, innovation_likelihood, tune_flight, write_tuning_file
 from uwb_ibe.tuning_files import tuning_overrides

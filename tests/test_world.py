@@ -1,4 +1,4 @@
-"""Tests of sim.world: sensor rates, noise statistics, barometer drift, UWB ranges and their bias.
+"""Tests of uwb_ibe.sim.world: sensor rates, noise statistics, barometer drift, UWB ranges and their bias.
 
 The vehicle hovers (thrust g, zero rates), so its true state is constant and every sensor error
 is measured against an exact truth. Statistics are checked against the scenario's noise settings
@@ -12,12 +12,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from protocol.path import ReferencePath
-from sim.bias_field import along_path_profile
-from sim.quadcopter import Quadcopter
-from sim.scenario import load_scenario
-from sim.scenario_model import Obstacles
-from sim.world import World
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.sim.bias_field import along_path_profile
+from uwb_ibe.sim.quadcopter import Quadcopter
+from uwb_ibe.sim.scenario import load_scenario
+from uwb_ibe.sim.scenario_model import Obstacles
+from uwb_ibe.sim.world import World
 
 G = 9.81
 HOVER = (G, (0.0, 0.0, 0.0))

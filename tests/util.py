@@ -38,8 +38,8 @@ def start_server(*args):
 
 
 def link_notices(caplog) -> list:
-    """The messages the vehicle's link logged (logger ``onboard.link``) during a test."""
-    return [r.getMessage() for r in caplog.records if r.name == "onboard.link"]
+    """The messages the vehicle's link logged (logger ``uwb_ibe.onboard.link``) during a test."""
+    return [r.getMessage() for r in caplog.records if r.name == "uwb_ibe.onboard.link"]
 
 
 def rss_kb(pid, field="VmRSS") -> int:

@@ -20,8 +20,8 @@ multi-threaded BLAS call that waits for a busy core costs milliseconds of a 5 ms
 * ``plot_profiles(scenario, learned, out)`` — learned profiles against the simulator's truth.
 
 The extension points are ``typing.Protocol``\\ s: ``SensorSource`` (what the vehicle runner
-reads, ``onboard.sources``), ``LapPipeline`` (what the server runs on a lap,
-``offboard.frameworks``).
+reads, ``uwb_ibe.onboard.sources``), ``LapPipeline`` (what the server runs on a lap,
+``uwb_ibe.offboard.frameworks``).
 """
 from __future__ import annotations
 
@@ -57,9 +57,9 @@ def _entry_point(function):
 
 @_entry_point
 def load_scenario(setup):
-    """A ``sim.scenario_model.Scenario``: a shipped set-up's name (``sim/scenarios/NAME.toml``) or the
+    """A ``uwb_ibe.sim.scenario_model.Scenario``: a shipped set-up's name (``sim/scenarios/NAME.toml``) or the
     path of a scenario TOML file. ScenarioError names what is wrong in a file."""
-    from sim.scenario import load_scenario as load
+    from uwb_ibe.sim.scenario import load_scenario as load
 
     return load(str(setup))
 
@@ -76,10 +76,10 @@ def fly(scenario, framework: str = "base", laps: int = 10, seed: int = 0, *, ser
     server given, to a loopback server started in this process for the flight. save_logs: a
     directory for the lap logs (``replay`` and ``offboard replay`` read it); on_lap(row): each
     lap's metrics row as it ends; keep_logs: the lap logs in ``FlightResult.logs``.
-    ``onboard.runner.FlightDiverged`` when the vehicle is lost."""
+    ``uwb_ibe.onboard.runner.FlightDiverged`` when the vehicle is lost."""
     from contextlib import ExitStack
 
-    from protocol.frameworks import get_framework
+    from uwb_ibe.protocol.frameworks import get_framework
     from uwb_ibe.compare import local_server as start_local
     from uwb_ibe.flight import fly as fly_scenario, vehicle_link
 
@@ -118,9 +118,9 @@ def replay_offboard(directory, framework: str | None = None, out="replay-out", *
     range_errors_j.npz, trajectory_j.npz and diagnostics.json in ``out``; returns the per-lap
     summaries (``iteration``, ``status``, ``diagnostics``, ``timings`` s). tuning: keys over
     the hello's (TuningError for one the framework does not take)."""
-    from offboard.replay import hello_with_tuning, replay as run_pipeline
-    from onboard.sources import read_recorded_flight
-    from protocol.logfiles import lap_files
+    from uwb_ibe.offboard.replay import hello_with_tuning, replay as run_pipeline
+    from uwb_ibe.onboard.sources import read_recorded_flight
+    from uwb_ibe.protocol.logfiles import lap_files
 
     hello, _ = read_recorded_flight(directory)
     if tuning:
@@ -164,7 +164,7 @@ def import_crazyflie(logs, anchors, out, *, gate=None, lap_times=None, waypoints
 
 
 def local_server():
-    """A context manager: a loopback ``offboard.server.OffboardServer`` in a thread of this
+    """A context manager: a loopback ``uwb_ibe.offboard.server.OffboardServer`` in a thread of this
     process; yields its endpoint (for ``fly``'s or ``replay``'s ``server``)."""
     from uwb_ibe.compare import local_server as start_local
 
@@ -200,11 +200,11 @@ def analyse_observability(scenario, framework: str = "ribe", seed: int = 0, lap:
 
 
 def plot_profiles(scenario, learned: dict, out, title: str = "") -> None:
-    """Every anchor's learned mean ± std profile (``learned``: label → protocol.bias.BiasProfiles,
+    """Every anchor's learned mean ± std profile (``learned``: label → uwb_ibe.protocol.bias.BiasProfiles,
     e.g. ``{"mc": fly(...).bias}``) against the simulator's true range error along the path of
     ``scenario`` (a Scenario or a set-up name), Fig. 2-2 style, into the image file ``out``."""
-    from protocol.path import ReferencePath
-    from sim.bias_field import true_range_error_profile
+    from uwb_ibe.protocol.path import ReferencePath
+    from uwb_ibe.sim.bias_field import true_range_error_profile
     from uwb_ibe.plots import plot_profiles as plot
 
     if isinstance(scenario, (str, Path)):

@@ -1,7 +1,7 @@
 """The calibration benchmark: fly a scenario, compute the real-arena table from its logs.
 
 ``calibrate(scenario, laps, seed)`` flies ``base`` and keeps its lap logs, computes every error
-statistic of ``sim.calibration`` from them, then flies the two behaviour rows on the same seed:
+statistic of ``uwb_ibe.sim.calibration`` from them, then flies the two behaviour rows on the same seed:
 ``robust`` (Geman–McClure with the thesis's settings) against ``base``, and ``base`` with the
 true constant offsets and variances applied (each anchor's mean range error and its variance
 above the estimator's own σ_uwb², measured against the truth on the base flight, flown as the
@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.bias import BiasProfiles, PiecewiseLinear
-from protocol.path import ReferencePath
-from sim.calibration import REAL_ARENA, check, flight_statistics, range_error_sample, rows
+from uwb_ibe.protocol.bias import BiasProfiles, PiecewiseLinear
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.sim.calibration import REAL_ARENA, check, flight_statistics, range_error_sample, rows
 from uwb_ibe.flight import FlightDiverged, estimator_config_for, fly
 
 __all__ = ["calibrate", "recorded_report", "recorded_flight_report", "constant_truth", "format_table",
@@ -52,7 +52,7 @@ def _fly_mae(scenario, framework, laps, seed, notes, label, **kw) -> float:
 
 def calibrate(scenario, laps: int = 20, seed: int = 0, progress=None) -> dict:
     """The calibration report of ``scenario`` (see module doc): {"stats", "values", "checks",
-    "mae_p"} with checks {row: (values, holds)} for every row of sim.calibration.REAL_ARENA."""
+    "mae_p"} with checks {row: (values, holds)} for every row of uwb_ibe.sim.calibration.REAL_ARENA."""
     say = progress or (lambda text: None)
     # the real flight's behaviour rows were measured with the thesis's nine-state filter re-run
     # over its recorded sensors: the simulated ones fly the same filter
@@ -90,7 +90,7 @@ def recorded_flight_report(directory) -> dict:
     """``recorded_report`` of the recorded flight in ``directory`` (the on-disk format:
     hello.msgpack with the anchors, lap_NNNN.msgpack with ``true_position``), named by the
     directory. ValueError or KeyError for a recording that cannot be read or has no ground truth."""
-    from onboard.sources import read_recorded_flight
+    from uwb_ibe.onboard.sources import read_recorded_flight
 
     hello, logs = read_recorded_flight(directory)
     return recorded_report(logs, np.asarray(hello["anchors"], dtype=np.float64), str(directory))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.frameworks import FRAMEWORKS
+from uwb_ibe.protocol.frameworks import FRAMEWORKS
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 
 __all__ = ["local_server", "fly_run", "write_run", "run_one", "run_many", "summarise", "write_summary",
@@ -27,7 +27,7 @@ METRIC_KEYS = ("mae_p", "mae_v", "mae_xi", "mae_xi_dot")
 @contextmanager
 def local_server():
     """A loopback ``OffboardServer`` in a thread of this process for one run; yields its endpoint."""
-    from offboard.server import OffboardServer
+    from uwb_ibe.offboard.server import OffboardServer
 
     server = OffboardServer("tcp://127.0.0.1:*")
     stop = threading.Event()
@@ -51,7 +51,7 @@ def fly_run(setup: str, framework: str, seed: int, iterations: int, timeout_s: f
     arguments (writes nothing): the unit of work of a campaign (``uwb_ibe.campaign``)."""
     import dataclasses
 
-    from sim.scenario import load_scenario
+    from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.api import single_threaded_blas
     from uwb_ibe.flight import FlightDiverged, FlightResult, fly, hello_body
 
@@ -62,7 +62,7 @@ def fly_run(setup: str, framework: str, seed: int, iterations: int, timeout_s: f
     with ExitStack() as stack:
         link = None
         if FRAMEWORKS[framework].needs_server:
-            from onboard.link import LinkClient
+            from uwb_ibe.onboard.link import LinkClient
 
             endpoint = stack.enter_context(local_server())
             hello = hello_body(scenario, framework)
@@ -183,7 +183,7 @@ def write_summary(rows: list[dict], out: Path) -> str:
 def learned_profiles(out, frameworks) -> dict:
     """{framework: BiasProfiles} of the θ each of ``frameworks`` learned on seed 0, read from
     OUT/<framework>/seed0/theta.npz (``write_run``); a framework without that file is left out."""
-    from protocol.bias import BiasProfiles, make_parametrization
+    from uwb_ibe.protocol.bias import BiasProfiles, make_parametrization
 
     learned = {}
     for fw in frameworks:
@@ -208,8 +208,8 @@ def write_plots(docs: dict, scenario, frameworks, seeds: int, iterations: int, o
     written = ["laps.png"]
     learned = learned_profiles(out, frameworks)
     if learned:
-        from protocol.path import ReferencePath
-        from sim.bias_field import true_range_error_profile
+        from uwb_ibe.protocol.path import ReferencePath
+        from uwb_ibe.sim.bias_field import true_range_error_profile
         from uwb_ibe.plots import plot_profiles
 
         truth = true_range_error_profile(scenario, ReferencePath(scenario.waypoints))

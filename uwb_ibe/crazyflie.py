@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.rotation import STANDARD_GRAVITY
+from uwb_ibe.protocol.rotation import STANDARD_GRAVITY
 from uwb_ibe.recording import Recording, RecordingError
 
 #: |‖q‖ − 1| of a logged pose quaternion beyond which it is not a rotation (float32 logs: ~1e-7)

@@ -12,7 +12,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.tuning import HARDWARE_ADDITIONS, RIBE_ADDITIONS as TUNING_ADDITIONS, addition_off
+from uwb_ibe.protocol.tuning import HARDWARE_ADDITIONS, RIBE_ADDITIONS as TUNING_ADDITIONS, addition_off
 
 __all__ = ["Experiment", "experiments", "run_experiments", "load_runs"]
 
@@ -100,9 +100,9 @@ REALISTIC_SETUPS = ("A-real", "B-real")
 REALISTIC_FRAMEWORKS = ("base", "robust", "mc", "ribe-thesis", "ribe", "ibe", "oracle")
 
 #: the additions of ``ribe`` to chapter 6, each as the tuning that turns it off (the thesis's
-#: method), from their declarations (protocol.tuning.RIBE_ADDITIONS, each key's ``off``)
+#: method), from their declarations (uwb_ibe.protocol.tuning.RIBE_ADDITIONS, each key's ``off``)
 RIBE_ADDITIONS = tuple((a.label, addition_off(a)) for a in TUNING_ADDITIONS)
-#: the additions that act only with anchors of one kind (protocol.tuning.HARDWARE_ADDITIONS), the same way
+#: the additions that act only with anchors of one kind (uwb_ibe.protocol.tuning.HARDWARE_ADDITIONS), the same way
 HARDWARE_ABLATION = tuple((a.label, addition_off(a)) for a in HARDWARE_ADDITIONS)
 #: one line per addition: what it does (the page's table)
 RIBE_ADDITION_TEXT = {a.label: a.text for a in TUNING_ADDITIONS + HARDWARE_ADDITIONS}

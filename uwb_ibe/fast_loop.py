@@ -4,10 +4,10 @@ controller and the lap log of many control periods in one numba call.
 ``SimulatorSource.next_step`` + ``VehicleRunner.step`` spend most of a period in the Python
 around the compiled kernels (calling them, building the SensorStep and the lap log's rows).
 ``advance_block`` runs up to ``max_steps`` periods by chaining the owners' own period kernels —
-``sim.world.world_period`` (the plant, the IMU and UWB models, the bias field),
-``onboard.runner_kernels.runner_period`` (which chains the estimator's ``online_predict``,
+``uwb_ibe.sim.world.world_period`` (the plant, the IMU and UWB models, the bias field),
+``uwb_ibe.onboard.runner_kernels.runner_period`` (which chains the estimator's ``online_predict``,
 ``filter_height_update``, ``online_range_update`` or the SBE's ``sbe_predict`` and
-``sbe_range_update`` of ``onboard.sbe_kernels``, and the controller's ``command_into``) — and
+``sbe_range_update`` of ``uwb_ibe.onboard.sbe_kernels``, and the controller's ``command_into``) — and
 writes the lap log; the owners' state goes in and comes back through their ``compiled_arrays`` /
 ``load_compiled_arrays`` (``World``, ``OnlineEstimator`` and ``SequentialBiasEstimator``,
 ``PathFollowingController``, ``VehicleRunner``), so the Python periods and the compiled ones can
@@ -15,12 +15,12 @@ alternate period by period and a flight is the same bit for bit (``tests/test_fa
 flies both).
 
 It is the wiring's (it knows both the simulator and the vehicle), reached through the runner's
-source contract: ``SimulatorSource.advance`` (``onboard.runner``). ``supported`` says when it
+source contract: ``SimulatorSource.advance`` (``uwb_ibe.onboard.runner``). ``supported`` says when it
 applies: the online estimator of section 3-1 (with or without θ, with or without its gyro-bias
 state) or the SBE of chapter 4 (its compiled steps), the path-following controller, a lockstep
 or no link, one path object for the world and the vehicle; any bias mode (the field of
 obstacles, the thesis's match/mismatch profiles) and the realistic error models of
-``sim.sensor_errors`` (A-real, B-real). Anything else flies the Python periods: the robust
+``uwb_ibe.sim.sensor_errors`` (A-real, B-real). Anything else flies the Python periods: the robust
 estimator, the SBE's numpy reference, realtime pacing, and — while they last — obstacles still
 to move and a barometer being zeroed.
 """
@@ -32,17 +32,17 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from onboard.controller import ControlCommand, PathFollowingController
-from onboard.estimator import OnlineEstimator, not_positive_definite
-from onboard.runner_kernels import (LAP_FINISHED, LAP_TIMED_OUT, NOT_POSITIVE_DEFINITE, NOT_SANE, PERIOD_DONE,
+from uwb_ibe.onboard.controller import ControlCommand, PathFollowingController
+from uwb_ibe.onboard.estimator import OnlineEstimator, not_positive_definite
+from uwb_ibe.onboard.runner_kernels import (LAP_FINISHED, LAP_TIMED_OUT, NOT_POSITIVE_DEFINITE, NOT_SANE, PERIOD_DONE,
                                     runner_period)
-from onboard.sbe import SequentialBiasEstimator
-from sim.world import sensor_output, world_period
+from uwb_ibe.onboard.sbe import SequentialBiasEstimator
+from uwb_ibe.sim.world import sensor_output, world_period
 
 __all__ = ["supported", "static_reason", "dynamic_reason", "advance_block", "FastLoop", "LapLog", "BLOCK_STEPS",
            "STEPS_DONE", "LAP_FINISHED", "LAP_TIMED_OUT", "SOURCE_ENDED", "NOT_POSITIVE_DEFINITE", "NOT_SANE"]
 
-# status of a block: the runner's (onboard.runner_kernels.runner_period), and the source's end
+# status of a block: the runner's (uwb_ibe.onboard.runner_kernels.runner_period), and the source's end
 STEPS_DONE, SOURCE_ENDED = PERIOD_DONE, 3
 BLOCK_STEPS = 2000  # periods at most in one call (10 s at 200 Hz)
 

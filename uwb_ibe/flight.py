@@ -1,9 +1,9 @@
 """Closed-loop flight in the simulator: the wiring of ``sim`` to the vehicle runner (``onboard``).
 
 ``fly(scenario, framework, iterations, seed)`` builds the simulated world, the estimator of the
-framework (``onboard.estimators``), the controller and an ``onboard.runner.VehicleRunner``, runs
+framework (``uwb_ibe.onboard.estimators``), the controller and an ``uwb_ibe.onboard.runner.VehicleRunner``, runs
 it on a ``SimulatorSource`` and evaluates every lap against the simulator's truth (MAE of p, v,
-ξ, ξ̇; ``sim.evaluation``). The frameworks are those of the registry (``protocol.frameworks``);
+ξ, ξ̇; ``uwb_ibe.sim.evaluation``). The frameworks are those of the registry (``uwb_ibe.protocol.frameworks``);
 the simulator-specific parts live here: the oracle's true profile, the SBE's simulation tuning
 and the estimator's noise model taken from the scenario.
 """
@@ -15,19 +15,19 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimator import EstimatorConfig
-from onboard.estimators import make_estimator
-from onboard.runner import FlightDiverged, RunResult, VehicleRunner
-from onboard.sbe import SBE_FRAMEWORKS
-from protocol.frameworks import get_framework
-from protocol.logfiles import LapLogWriter
-from protocol.path import ReferencePath
-from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, SENSOR_NOISE_KEYS, VEHICLE_FILTER_KEYS, keys_taken
-from sim.bias_field import true_profiles
-from sim.evaluation import lap_metrics
-from sim.sensor_errors import los_noise_std
-from sim.world import CONTROL_RATE, World
+from uwb_ibe.onboard.controller import ControllerConfig, PathFollowingController
+from uwb_ibe.onboard.estimator import EstimatorConfig
+from uwb_ibe.onboard.estimators import make_estimator
+from uwb_ibe.onboard.runner import FlightDiverged, RunResult, VehicleRunner
+from uwb_ibe.onboard.sbe import SBE_FRAMEWORKS
+from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.logfiles import LapLogWriter
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, SENSOR_NOISE_KEYS, VEHICLE_FILTER_KEYS, keys_taken
+from uwb_ibe.sim.bias_field import true_profiles
+from uwb_ibe.sim.evaluation import lap_metrics
+from uwb_ibe.sim.sensor_errors import los_noise_std
+from uwb_ibe.sim.world import CONTROL_RATE, World
 from uwb_ibe.metrics import metrics_document, write_json_atomic
 from uwb_ibe.sim_source import SimulatorSource
 
@@ -76,7 +76,7 @@ def estimator_config_for(scenario, gyro_bias: bool = True) -> EstimatorConfig:
 
 def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str = "piecewise_linear") -> dict:
     """The ``hello`` body for a scenario: geometry, parametrization (piece-wise linear, N_b = 50,
-    thesis 5-1-1) and the tuning keys the framework takes (protocol.tuning) that describe this
+    thesis 5-1-1) and the tuning keys the framework takes (uwb_ibe.protocol.tuning) that describe this
     vehicle: N_sub = expected ranges per anchor per lap and the sensor noise. A framework without
     server tuning (onboard) records them all."""
     path_length = ReferencePath(scenario.waypoints).length
@@ -86,7 +86,7 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     config = estimator_config_for(scenario, gyro_bias=False)
     vehicle = {"n_prior_samples": max(1, int(round(lap_time * ranges_per_s))),
                **{k: getattr(config, k) for k in SENSOR_NOISE_KEYS}}
-    # what the vehicle's profile says of the hardware (protocol.tuning.HARDWARE_KEYS)
+    # what the vehicle's profile says of the hardware (uwb_ibe.protocol.tuning.HARDWARE_KEYS)
     if scenario.vehicle.anchor_offset_deviation > 0:
         vehicle["offset_deviation_std"] = scenario.vehicle.anchor_offset_deviation
     if scenario.vehicle.absolute_height:
@@ -126,14 +126,14 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         estimator_config: EstimatorConfig | None = None) -> FlightResult:
     """Fly ``iterations`` laps of ``scenario`` with ``framework`` in the simulator.
 
-    link: an ``onboard.link.LinkClient`` for the frameworks that learn offboard (``lockstep``:
+    link: an ``uwb_ibe.onboard.link.LinkClient`` for the frameworks that learn offboard (``lockstep``:
         each lap's end waits for θ(j); ``realtime``: the simulation is paced to the wall clock
         and θ is applied when it arrives).
     on_lap: optional callable(metrics_row) for progress (in realtime mode the MAE fields are
         added after the flight: evaluating against the truth is not the vehicle's job).
     keep_logs: keep every lap's log in ``FlightResult.logs``.
     save_logs: a directory for hello.msgpack, lap_NNNN.msgpack and update_NNNN.msgpack (the
-        on-disk format, protocol.logfiles, that ``uwb-ibe offboard replay`` reads).
+        on-disk format, uwb_ibe.protocol.logfiles, that ``uwb-ibe offboard replay`` reads).
     initial_bias: BiasProfiles to fly with from the start instead of the oracle's true profile
         (applied as the framework applies profiles: give it to ``oracle`` to fly a chosen θ).
     sbe_tuning: the SBE's P̃0 and Σbias for this flight (``sbe_options``), else ``SBE_SIM_TUNING``.
@@ -186,13 +186,13 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
 
 def vehicle_link(scenario, framework: str, seed: int, server: str, *, mode: str = "lockstep",
                  timeout_s: float = 30.0, vehicle_id: str | None = None, curve_keys=None):
-    """The ``onboard.link.LinkClient`` of a flight of ``framework`` on ``scenario`` to the server
+    """The ``uwb_ibe.onboard.link.LinkClient`` of a flight of ``framework`` on ``scenario`` to the server
     at ``server``, as ``vehicle_id`` [default: SETUP-FRAMEWORK-seedSEED], over CURVE with the keys
     in ``curve_keys`` where given; None for a framework that learns onboard."""
     if not get_framework(framework).needs_server:
         return None
-    from onboard.link import LinkClient
-    from protocol.transport import client_curve
+    from uwb_ibe.onboard.link import LinkClient
+    from uwb_ibe.protocol.transport import client_curve
 
     vid = vehicle_id or f"{scenario.name}-{framework}-seed{seed}"
     curve = client_curve(curve_keys, vid) if curve_keys is not None else None
@@ -210,9 +210,9 @@ def fly_to_dir(scenario, framework: str, iterations: int, seed: int, out=None, *
     caller checks that there is one) as ``vehicle_id`` [default: SETUP-FRAMEWORK-seedSEED], in
     ``mode`` (lockstep or realtime; ``timeout_s``: the seconds a lap's end waits for θ and the
     hello for the welcome), over CURVE with the vehicle key pair and the server's public key in
-    the directory ``curve_keys`` (``protocol.transport.generate_keys``) where given.
+    the directory ``curve_keys`` (``uwb_ibe.protocol.transport.generate_keys``) where given.
     on_lap(row) gets each lap's metrics row as it ends; save_logs: as ``fly``.
-    ``protocol.transport.CurveKeyError`` for keys that cannot be used; ``FlightDiverged`` when
+    ``uwb_ibe.protocol.transport.CurveKeyError`` for keys that cannot be used; ``FlightDiverged`` when
     the vehicle is lost — OUT/metrics.json then holds the laps completed before it and
     ``diverged``, the reason.
     """

@@ -6,7 +6,7 @@ replay``, ``uwb-ibe onboard replay`` and ``uwb-ibe calibrate --logs`` read:
 1. its raw samples as a ``Recording`` (``uwb_ibe.recording.read_csv_flight``; the layout in
    docs/importing.md);
 2. the ground truth, if any, moved from the body to the tag (``--tag-offset``);
-3. the onboard estimate, where the log holds none: the vehicle runner (``onboard.runner``, the
+3. the onboard estimate, where the log holds none: the vehicle runner (``uwb_ibe.onboard.runner``, the
    ``base`` estimator) over the recorded sensors, started without ground truth — the position by
    multilateration of the first ranges, roll and pitch from the accelerometer, yaw 0;
 4. the laps: split where the vehicle passes ``gate`` in the direction of its first pass, or at
@@ -27,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.estimator import EstimatorConfig
-from onboard.estimators import make_estimator
-from onboard.runner import VehicleRunner
-from onboard.sources import RecordedSource
-from protocol.logfiles import LapLogWriter
-from protocol.path import ReferencePath
-from protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_TUNING_KEYS
+from uwb_ibe.onboard.estimator import EstimatorConfig
+from uwb_ibe.onboard.estimators import make_estimator
+from uwb_ibe.onboard.runner import VehicleRunner
+from uwb_ibe.onboard.sources import RecordedSource
+from uwb_ibe.protocol.logfiles import LapLogWriter
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_TUNING_KEYS
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 from uwb_ibe.recording import Recording, RecordingError
 
@@ -137,7 +137,7 @@ def los_labels(anchors, range_anchor, ranges, true_position):
     labelled line of sight where |e_k − c_a| ≤ LOS_LABEL_TOLERANCE. anchors (A, 3) m,
     range_anchor (Nr,), ranges (Nr,) m, true_position (Nr, 3) m → (labels (Nr,) bool, c (A,) m;
     nan for an anchor without ranges)."""
-    from offboard.lap_map import range_errors
+    from uwb_ibe.offboard.lap_map import range_errors
 
     anchors = np.asarray(anchors, dtype=np.float64)
     e = range_errors(anchors, range_anchor, np.asarray(ranges), true_position)
@@ -181,11 +181,11 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     {laps, waypoints, boundaries, initial_position}. Laps by ``gate`` (3,) m (passes within
     ``gate_radius`` m) or ``lap_times`` (K,) s (boundaries). ``config``: the vehicle's noise model
     (EstimatorConfig; default the thesis's), used for the onboard estimate and written into the
-    hello's tuning (``protocol.tuning.VEHICLE_TUNING_KEYS``) for the commands that read it.
+    hello's tuning (``uwb_ibe.protocol.tuning.VEHICLE_TUNING_KEYS``) for the commands that read it.
     ``start_position`` (3,) m: where the vehicle stood when the estimate starts (a take-off pad),
     instead of the multilateration of the first ranges — which the ranges' own offsets bias, and
     with it the barometer's zero (the first readings minus the start height). ``hardware``: keys of
-    ``protocol.tuning.HARDWARE_KEYS`` the vehicle's profile gives (e.g. ``offset_deviation_std``),
+    ``uwb_ibe.protocol.tuning.HARDWARE_KEYS`` the vehicle's profile gives (e.g. ``offset_deviation_std``),
     written into the hello's tuning with the noise model."""
     config = config or EstimatorConfig()
     if gate is None and lap_times is None:

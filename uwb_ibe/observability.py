@@ -6,7 +6,7 @@ framework's lap MAP is set up on it as the server would (``ibe``: all ranges, a 
 b_a(t) per anchor; ``ribe``/``ribe-thesis``: the line-of-sight ranges — the classifier's best
 case — and one offset per anchor). At the truth (the true trajectory, the true barometer offset,
 the best representable bias: each anchor's true range errors fitted by its bias model) the Fisher
-information (``offboard.observability``) gives:
+information (``uwb_ibe.offboard.observability``) gives:
 
 * the weakest directions: how little information they carry, what they move (common shift, yaw,
   the share in the position, attitude, bias and barometer parameters);
@@ -31,18 +31,18 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.lap_map import MAP_MAX_ITERATIONS, positions_at
-from offboard.observability import (bias_width, covariance, fisher_information, map_spline, parameter_blocks,
+from uwb_ibe.offboard.lap_map import MAP_MAX_ITERATIONS, positions_at
+from uwb_ibe.offboard.observability import (bias_width, covariance, fisher_information, map_spline, parameter_blocks,
                                     range_bias_std, range_error_gradient, range_error_std, truth_parameters,
                                     weakest_directions)
-from offboard.rls import uniform_prior_weight
-from offboard.bspline import UniformCubicBSpline, bias_trajectory_spline
-from offboard.map_problem import MapProblem
-from offboard.spline_map import average_imu, shift_rows, solve_map
-from protocol.bias import make_parametrization
-from protocol.frameworks import get_framework
-from protocol.path import ReferencePath
-from protocol.tuning import IbeTuning, parse_tuning
+from uwb_ibe.offboard.rls import uniform_prior_weight
+from uwb_ibe.offboard.bspline import UniformCubicBSpline, bias_trajectory_spline
+from uwb_ibe.offboard.map_problem import MapProblem
+from uwb_ibe.offboard.spline_map import average_imu, shift_rows, solve_map
+from uwb_ibe.protocol.bias import make_parametrization
+from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.protocol.tuning import IbeTuning, parse_tuning
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ def _tuning(scenario, framework):
     if framework.startswith("sbe"):
         import inspect
 
-        from onboard.sbe import SequentialBiasEstimator
+        from uwb_ibe.onboard.sbe import SequentialBiasEstimator
 
         hello = hello_body(scenario, "ribe")
         tuning = parse_tuning(get_framework("ribe").tuning, hello["tuning"])
@@ -114,7 +114,7 @@ def lap_model(scenario, framework: str = "ibe", seed: int = 0, lap: int = 2, anc
     path = ReferencePath(scenario.waypoints)
     regressors = None
     if framework.startswith("sbe"):
-        from onboard.sbe import SBE_FRAMEWORKS
+        from uwb_ibe.onboard.sbe import SBE_FRAMEWORKS
 
         fourier = make_parametrization("fourier", SBE_FRAMEWORKS[framework]["n_basis"], path.length)
         regressors = fourier.regressors(path.closest(p_range).eta)
@@ -307,7 +307,7 @@ def validate_theta_spread(scenario, framework="ibe", seeds=8, lap=2) -> dict:
     spread of the true errors about the anchor's true profile, estimated by a running mean along
     η), propagated through the first RLS update. Returns per anchor the median predicted std over
     seeds and the empirical std over seeds (medians over the profile's knots), and their ratio."""
-    from offboard.session import Session
+    from uwb_ibe.offboard.session import Session
     from uwb_ibe.flight import fly, hello_body
 
     if not get_framework(framework).needs_server or framework not in FRAMEWORKS:

@@ -1,16 +1,16 @@
 """``uwb-ibe onboard replay``: what learning would have given on a recorded flight.
 
-The real-flight analogue of the closed loop. The vehicle runner (``onboard.runner``) re-estimates
+The real-flight analogue of the closed loop. The vehicle runner (``uwb_ibe.onboard.runner``) re-estimates
 a recorded flight (the on-disk lap logs, protocol/README.md §8) from its recorded sensors, open
-loop (``onboard.sources.RecordedSource``: the recorded vehicle flew where it flew). At each lap's
+loop (``uwb_ibe.onboard.sources.RecordedSource``: the recorded vehicle flew where it flew). At each lap's
 end the lap's log goes to the offboard pipeline — in-process (``InProcessLink`` over an
-``offboard.session.Session``) or a server (``onboard.link.LinkClient``) — and the θ(j) that comes
+``uwb_ibe.offboard.session.Session``) or a server (``uwb_ibe.onboard.link.LinkClient``) — and the θ(j) that comes
 back is applied to the estimate of lap j + 1, exactly as on the vehicle. With ground truth in the
 logs (``true_position``, ``true_velocity``: a simulated flight, or motion capture written into the
 logs) or in an import's side file ``groundtruth.npz``, every lap gets the MAE and the median of its position error and the MAE of its velocity.
 
 The estimator starts from the recording's first onboard estimate and its barometer offset, with
-the noise model of the recording's hello (its tuning: ``protocol.tuning.VEHICLE_TUNING_KEYS``,
+the noise model of the recording's hello (its tuning: ``uwb_ibe.protocol.tuning.VEHICLE_TUNING_KEYS``,
 the four noise keys and the gyro-bias state's) — nothing from the truth.
 """
 from __future__ import annotations
@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.controller import ControllerConfig, PathFollowingController
-from onboard.estimator import EstimatorConfig, config_with_tuning
-from onboard.estimators import make_estimator
-from onboard.runner import VehicleRunner
-from onboard.sources import RecordedSource, read_recorded_flight
-from protocol.frameworks import get_framework
-from protocol.path import ReferencePath
-from protocol.tuning import VEHICLE_TUNING_KEYS, keys_taken
+from uwb_ibe.onboard.controller import ControllerConfig, PathFollowingController
+from uwb_ibe.onboard.estimator import EstimatorConfig, config_with_tuning
+from uwb_ibe.onboard.estimators import make_estimator
+from uwb_ibe.onboard.runner import VehicleRunner
+from uwb_ibe.onboard.sources import RecordedSource, read_recorded_flight
+from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.protocol.tuning import VEHICLE_TUNING_KEYS, keys_taken
 
 GROUNDTRUTH_FILE = "groundtruth.npz"   # the side file of an import (uwb_ibe.importing)
 
@@ -61,7 +61,7 @@ class InProcessLink:
 
 
 def estimator_config_from_hello(hello: dict, logs) -> EstimatorConfig:
-    """The estimator's noise model from a recording's hello tuning (``onboard.estimator.
+    """The estimator's noise model from a recording's hello tuning (``uwb_ibe.onboard.estimator.
     config_with_tuning``; defaults where a key is absent) and the IMU samples per estimator period
     counted in its first lap."""
     d = EstimatorConfig()
@@ -123,7 +123,7 @@ def _attach_side_truth(directory, logs) -> None:
 
 def replay_hello(hello: dict, framework: str) -> dict:
     """The hello of a recording, for replaying it with ``framework``: the recorded tuning keys
-    that describe the vehicle and that the framework takes (protocol.tuning.keys_taken)."""
+    that describe the vehicle and that the framework takes (uwb_ibe.protocol.tuning.keys_taken)."""
     return {**hello, "framework": framework, "tuning": keys_taken(get_framework(framework).tuning, hello.get("tuning"))}
 
 
@@ -133,10 +133,10 @@ VEHICLE_KEYS = (*VEHICLE_TUNING_KEYS, "n_prior_samples")
 
 def check_tuning(framework: str, overrides: dict) -> dict:
     """``overrides`` validated for replaying with ``framework``: the vehicle's keys (VEHICLE_KEYS),
-    the hardware's (protocol.tuning.HARDWARE_KEYS: every framework accepts them) and the
-    framework's own (protocol.tuning), each against its one declaration; TuningError (one line,
+    the hardware's (uwb_ibe.protocol.tuning.HARDWARE_KEYS: every framework accepts them) and the
+    framework's own (uwb_ibe.protocol.tuning), each against its one declaration; TuningError (one line,
     naming the key) otherwise."""
-    from protocol.tuning import HARDWARE_KEYS, RibeTuning, TuningError, parse_tuning, tuning_keys
+    from uwb_ibe.protocol.tuning import HARDWARE_KEYS, RibeTuning, TuningError, parse_tuning, tuning_keys
 
     cls = get_framework(framework).tuning
     allowed = set(VEHICLE_KEYS) | set(HARDWARE_KEYS) | (set(tuning_keys(cls)) if cls is not None else set())
@@ -163,7 +163,7 @@ def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | Non
     cannot be read or a framework that needs what a recording does not have (the oracle's true
     profile).
     """
-    from offboard.session import Session
+    from uwb_ibe.offboard.session import Session
 
     hello, logs = read_recorded_flight(directory)
     if tuning:
@@ -219,7 +219,7 @@ def replay_with_server(directory, framework: str, *, server: str | None = None, 
     vehicle_id: the session's vehicle id [default: replay-FRAMEWORK]; tuning: keys over the
     recording's hello tuning, checked first (``check_tuning``: TuningError); on_lap(row): each
     replayed lap's row. ValueError or KeyError for a recording that cannot be replayed so
-    (``replay_flight``); ``onboard.runner.FlightDiverged`` when the estimate diverges.
+    (``replay_flight``); ``uwb_ibe.onboard.runner.FlightDiverged`` when the estimate diverges.
     """
     tuning = tuning or {}
     check_tuning(framework, tuning)
@@ -227,7 +227,7 @@ def replay_with_server(directory, framework: str, *, server: str | None = None, 
     link = None
     try:
         if server is not None and get_framework(framework).needs_server:
-            from onboard.link import LinkClient
+            from uwb_ibe.onboard.link import LinkClient
 
             hello, _ = read_recorded_flight(directory)
             hello = {**hello, "tuning": {**(hello.get("tuning") or {}), **tuning}}

@@ -93,8 +93,8 @@ def import_flight(source, out, options: ImportOptions = ImportOptions(), config=
 
 def _vehicle_keys(tuning: dict) -> dict:
     """The keys of ``tuning`` that describe the vehicle and the hardware, which every framework's
-    replay accepts (``onboard_replay.VEHICLE_KEYS``, ``protocol.tuning.HARDWARE_KEYS``)."""
-    from protocol.tuning import HARDWARE_KEYS
+    replay accepts (``onboard_replay.VEHICLE_KEYS``, ``uwb_ibe.protocol.tuning.HARDWARE_KEYS``)."""
+    from uwb_ibe.protocol.tuning import HARDWARE_KEYS
     from uwb_ibe.onboard_replay import VEHICLE_KEYS
 
     return {k: v for k, v in tuning.items() if k in VEHICLE_KEYS or k in HARDWARE_KEYS}
@@ -114,10 +114,10 @@ def _replay(job):
 
 def replay_all(directory, tuning: dict, frameworks=FRAMEWORKS, workers: int = 1) -> dict:
     """{framework: replay metrics document} of the recorded flight ``directory``, each replayed
-    with ``tuning`` (the keys each framework takes: ``protocol.tuning.keys_taken``; the vehicle's
+    with ``tuning`` (the keys each framework takes: ``uwb_ibe.protocol.tuning.keys_taken``; the vehicle's
     and the hardware's for every one). A framework whose replay fails is reported with its error."""
-    from protocol.frameworks import get_framework
-    from protocol.tuning import keys_taken
+    from uwb_ibe.protocol.frameworks import get_framework
+    from uwb_ibe.protocol.tuning import keys_taken
 
     jobs = []
     for name in frameworks:
@@ -161,7 +161,7 @@ def const_reference(directory, tuning: dict, truth: dict) -> dict:
     """The replay of ``directory`` with the truth's constant θ (``truth_offsets``: each anchor's
     mean true range error and its variance, from the first lap's end on) — what a constant bias
     per anchor can give at best, beside mc's profiles learned from the true errors."""
-    from onboard.sources import read_recorded_flight
+    from uwb_ibe.onboard.sources import read_recorded_flight
     from uwb_ibe.onboard_replay import replay_flight
 
     hello, _ = read_recorded_flight(directory)
@@ -178,10 +178,10 @@ def truth_offsets(directory) -> dict:
     constant bias would give), and each range's anchor and path variable (``range_anchor``,
     ``range_eta``: the truth's position projected on the path) at which ``theta_level`` reads a
     learned θ."""
-    from offboard.lap_map import positions_at, range_errors
-    from offboard.map_problem import anchor_directions
-    from onboard.sources import read_recorded_flight
-    from protocol.path import ReferencePath
+    from uwb_ibe.offboard.lap_map import positions_at, range_errors
+    from uwb_ibe.offboard.map_problem import anchor_directions
+    from uwb_ibe.onboard.sources import read_recorded_flight
+    from uwb_ibe.protocol.path import ReferencePath
     from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels
 
     anchors, a, t, r, t_truth, true_p, _ = _truth_ranges(directory)
@@ -205,7 +205,7 @@ def truth_offsets(directory) -> dict:
 def _truth_ranges(directory):
     """The ranges of a flight imported with its truth: anchors (A, 3), range_anchor (Nr,),
     range_time (Nr,) s, ranges (Nr,) m, and the truth's samples (time (Nt,) s, position (Nt, 3) m)."""
-    from onboard.sources import read_recorded_flight
+    from uwb_ibe.onboard.sources import read_recorded_flight
 
     hello, laps = read_recorded_flight(directory)
     cat = lambda k: np.concatenate([lap[k] for lap in laps])  # noqa: E731
@@ -257,7 +257,7 @@ def range_time_offset(anchors, range_anchor, range_time, ranges, truth_time, tru
     their median absolute deviation). τ < 0: a range is stamped later than the truth's sample
     it agrees with; on a lap at speed v it puts v·|τ| of along-track error between the two clocks
     that no estimator without the truth can remove."""
-    from offboard.lap_map import positions_at, range_errors
+    from uwb_ibe.offboard.lap_map import positions_at, range_errors
 
     a = np.asarray(range_anchor)
     spread = []
@@ -272,7 +272,7 @@ def truth_geometry(directory, deviation_stds=(0.03, 0.01)) -> dict:
     clocks: ``shift`` {σ_d: δ (3,) m} (``shift_under_deviation_prior`` on the ranges within
     ``importing.LOS_LABEL_TOLERANCE`` of the flight's common offset, the median true range error)
     and ``time_offset_s`` (``range_time_offset``)."""
-    from offboard.lap_map import positions_at, range_errors
+    from uwb_ibe.offboard.lap_map import positions_at, range_errors
     from uwb_ibe.importing import LOS_LABEL_TOLERANCE
 
     anchors, a, t, r, t_truth, p_truth, n_laps = _truth_ranges(directory)
@@ -304,7 +304,7 @@ def theta_level(final_theta: dict, path_length: float, range_anchor, range_eta):
     replay's ``final_theta`` (parametrization, n_basis, theta_mean (A, N_b) m). Compared with
     the truth's mean errors (``truth_offsets``), it judges θ as a whole — offset and NLOS profile
     together — where the offsets alone leave an anchor's NLOS excess to its profile."""
-    from protocol.bias import make_parametrization
+    from uwb_ibe.protocol.bias import make_parametrization
 
     param = make_parametrization(final_theta["parametrization"], int(final_theta["n_basis"]), path_length)
     theta = np.asarray(final_theta["theta_mean"], dtype=np.float64)

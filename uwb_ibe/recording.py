@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.rotation import matrix_from_quat
+from uwb_ibe.protocol.rotation import matrix_from_quat
 
 __all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "CSV_COLUMNS",
            "COLUMN_BOUNDS", "drop_repeats", "without_repeats"]

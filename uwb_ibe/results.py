@@ -160,7 +160,7 @@ def _ablation_section(docs: dict) -> list[str]:
     if not rows:
         return []
     lines = ["## What ribe adds to chapter 6", "",
-             "`ribe` is `ribe-thesis` with the additions below (`protocol.tuning.RibeTuning`; each is a tuning "
+             "`ribe` is `ribe-thesis` with the additions below (`uwb_ibe.protocol.tuning.RibeTuning`; each is a tuning "
              "key whose off value is the thesis's method). Each row flies `ribe` with that one addition off: "
              "MAE ξ over the rows' laps, and how much higher it is than with every addition on (positive: the "
              "addition helps), over the seeds and seed by seed. 'all' is `ribe-thesis` (over the same laps of its "

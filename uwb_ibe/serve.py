@@ -1,4 +1,4 @@
-"""``uwb-ibe offboard serve``: an ``offboard.server.OffboardServer`` started from the command's
+"""``uwb-ibe offboard serve``: an ``uwb_ibe.offboard.server.OffboardServer`` started from the command's
 settings and served until SIGTERM or Ctrl-C."""
 from __future__ import annotations
 
@@ -16,18 +16,18 @@ def start_server(bind: str, *, max_message: int, state_dir=None, curve_keys=None
 
     max_message: the largest accepted frame, bytes; state_dir: the directory of its sessions'
     store (None: kept in memory only); curve_keys: the directory of the server key pair and the
-    accepted vehicle public keys (``protocol.transport.server_curve``; None: no CURVE, and the
+    accepted vehicle public keys (``uwb_ibe.protocol.transport.server_curve``; None: no CURVE, and the
     authenticator returned is None); max_sessions, session_expiry_s: the sessions held at once
     and the idle seconds before one is forgotten; workers: the processes solving laps (0: in the
-    socket loop) [default: the cores, ``offboard.workers.default_workers``]. ServeError if it
+    socket loop) [default: the cores, ``uwb_ibe.offboard.workers.default_workers``]. ServeError if it
     cannot start.
     """
     import zmq
 
-    from offboard.server import OffboardServer
-    from offboard.state import StateError
-    from offboard.workers import default_workers
-    from protocol.transport import CurveKeyError, server_curve, vehicle_key_bindings
+    from uwb_ibe.offboard.server import OffboardServer
+    from uwb_ibe.offboard.state import StateError
+    from uwb_ibe.offboard.workers import default_workers
+    from uwb_ibe.protocol.transport import CurveKeyError, server_curve, vehicle_key_bindings
 
     auth = curve = None
     bindings = {}
@@ -72,6 +72,6 @@ def serve_until_stopped(server, auth=None, on_listening=None) -> None:
         # sockets' at most STOP_LINGER_MS), then the context is gone
         import zmq
 
-        from offboard.server import STOP_LINGER_MS
+        from uwb_ibe.offboard.server import STOP_LINGER_MS
 
         zmq.Context.instance().destroy(linger=STOP_LINGER_MS)

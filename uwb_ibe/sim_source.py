@@ -1,6 +1,6 @@
-"""The simulator as a sensor source of the vehicle runner (``onboard.sources`` contract).
+"""The simulator as a sensor source of the vehicle runner (``uwb_ibe.onboard.sources`` contract).
 
-``SimulatorSource.next_step(command)`` drives the simulated plant (``sim.world.World``) with the
+``SimulatorSource.next_step(command)`` drives the simulated plant (``uwb_ibe.sim.world.World``) with the
 runner's last command for one control period and returns that period's sensor samples with the
 simulator's truth. In ``realtime`` it first waits until the wall clock has caught up with the
 simulated time, as a real vehicle's sensors would arrive.
@@ -11,8 +11,8 @@ import time as _time
 
 import numpy as np
 
-from onboard.sources import SensorStep
-from protocol.rotation import STANDARD_GRAVITY
+from uwb_ibe.onboard.sources import SensorStep
+from uwb_ibe.protocol.rotation import STANDARD_GRAVITY
 from uwb_ibe.fast_loop import LAP_FINISHED, FastLoop
 
 __all__ = ["SimulatorSource", "HOVER_THRUST"]
@@ -21,7 +21,7 @@ HOVER_THRUST = STANDARD_GRAVITY  # m/s², the mass-normalised thrust command bef
 
 
 class SimulatorSource:
-    """World (sim.world.World) → SensorStep, one control period per call (see module doc).
+    """World (uwb_ibe.sim.world.World) → SensorStep, one control period per call (see module doc).
 
     duration_s: None (unbounded: the runner stops after its laps) or the simulated time after
     which the source ends. truth_rotation: also give the true attitude as a matrix (for a runner
@@ -42,7 +42,7 @@ class SimulatorSource:
         self._fast = None
 
     def advance(self, runner, command, steps: int, lap_start: float):
-        """The runner's periods compiled (``onboard.runner``'s source contract, ``uwb_ibe.fast_loop``):
+        """The runner's periods compiled (``uwb_ibe.onboard.runner``'s source contract, ``uwb_ibe.fast_loop``):
         None where they cannot be (``fast_loop.supported``), or in realtime."""
         if not self.compiled or self.realtime:
             return None

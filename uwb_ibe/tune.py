@@ -1,6 +1,6 @@
 """``uwb-ibe tune``: the noise settings of the onboard estimator learned from a recorded flight.
 
-The onboard estimator (``onboard.estimator.OnlineEstimator``, the ``base`` framework: no θ) is
+The onboard estimator (``uwb_ibe.onboard.estimator.OnlineEstimator``, the ``base`` framework: no θ) is
 re-run over the recorded sensors of the first ``laps`` laps of a flight (the on-disk lap logs,
 protocol/README.md §8), exactly as ``uwb-ibe onboard replay`` runs it, for candidate noise settings
 ``accel_std``, ``gyro_std``, ``uwb_std`` and ``baro_std``. Each candidate is scored by the Gaussian
@@ -17,7 +17,7 @@ ground truth (in the logs or in an import's ``groundtruth.npz``), the median pos
 ``base`` replay (``uwb_ibe.onboard_replay.replay_flight``), each with the starting settings (the
 recording's own tuning, or ``start``) and the tuned ones.
 
-The same four keys are the noise model of the offboard spline MAP (``protocol.tuning.MapTuning``:
+The same four keys are the noise model of the offboard spline MAP (``uwb_ibe.protocol.tuning.MapTuning``:
 ``ribe``, ``ribe-var``, ``ribe-const``, ``ibe``), so the file ``write_tuning_file`` writes serves
 both sides: ``uwb-ibe onboard replay --tuning FILE`` (the vehicle's model and, through the
 session's hello, the MAP's) and ``uwb-ibe offboard replay --tuning FILE`` for those frameworks.
@@ -31,14 +31,14 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.estimator import OnlineEstimator, unscented_range_update
-from onboard.sources import RecordedSource, read_recorded_flight
-from protocol.path import ReferencePath
+from uwb_ibe.onboard.estimator import OnlineEstimator, unscented_range_update
+from uwb_ibe.onboard.sources import RecordedSource, read_recorded_flight
+from uwb_ibe.protocol.path import ReferencePath
 
 __all__ = ["TUNED_KEYS", "BOUNDS", "TuneError", "RecordedSteps", "innovation_likelihood", "check_start", "tune_flight",
            "format_report", "tuning_file_text", "write_tuning_file"]
 
-#: the keys tune fits: the vehicle's noise model (protocol.tuning.MapTuning, onboard EstimatorConfig)
+#: the keys tune fits: the vehicle's noise model (uwb_ibe.protocol.tuning.MapTuning, onboard EstimatorConfig)
 TUNED_KEYS = ("accel_std", "gyro_std", "uwb_std", "baro_std")
 
 #: the search's bounds per key (unit of the key): a factor of ~100 either side of any real sensor's
@@ -54,9 +54,9 @@ class TuneError(ValueError):
 
 def check_start(start: dict) -> dict:
     """``start`` checked as the noise settings a tune starts from: TUNED_KEYS only, each within
-    ``protocol.tuning.MapTuning``'s bounds. TuneError for another key, TuningError for a value
+    ``uwb_ibe.protocol.tuning.MapTuning``'s bounds. TuneError for another key, TuningError for a value
     out of bounds (both name the key)."""
-    from protocol.tuning import MapTuning, parse_tuning
+    from uwb_ibe.protocol.tuning import MapTuning, parse_tuning
 
     other = sorted(set(start) - set(TUNED_KEYS))
     if other:
@@ -98,12 +98,12 @@ class _ScoredEstimator(OnlineEstimator):
 
 
 class RecordedSteps:
-    """A recorded flight cut into estimator periods once (``onboard.sources.RecordedSource``) and
+    """A recorded flight cut into estimator periods once (``uwb_ibe.onboard.sources.RecordedSource``) and
     reduced to what the estimator uses, as the vehicle runner reduces it (``VehicleRunner.step``):
     the period's mean IMU reading (the last good one where a period has none or a non-finite
     sample), its finite barometer readings and its finite ranges of known anchors.
 
-    hello, logs: the recording (``onboard.sources.read_recorded_flight``)."""
+    hello, logs: the recording (``uwb_ibe.onboard.sources.read_recorded_flight``)."""
 
     def __init__(self, hello: dict, logs: list):
         self.hello, self.logs = hello, logs
@@ -164,7 +164,7 @@ def innovation_likelihood(steps: RecordedSteps, settings: dict, laps: int | None
 
 def _recording_settings(hello: dict) -> dict:
     """The recording's noise model: its hello tuning, the estimator's defaults where absent."""
-    from onboard.estimator import EstimatorConfig
+    from uwb_ibe.onboard.estimator import EstimatorConfig
 
     d = EstimatorConfig()
     tuning = hello.get("tuning") or {}
@@ -362,7 +362,7 @@ def tuning_file_text(result: TuneResult) -> str:
         head.append(f"# per barometer reading {s['baro_ll_before']:+.3f} -> {s['baro_ll_after']:+.3f}"
                     + (f"; median position error {s['median_p_before']:.3f} -> {s['median_p_after']:.3f} m."
                        if "median_p_before" in s and "median_p_after" in s else "."))
-    head += ["# The vehicle's noise model and the offboard MAP's (protocol.tuning.MapTuning): give it to",
+    head += ["# The vehicle's noise model and the offboard MAP's (uwb_ibe.protocol.tuning.MapTuning): give it to",
              "# `uwb-ibe onboard replay --tuning FILE` or `uwb-ibe offboard replay --tuning FILE` (ribe, ibe)."]
     if "uwb_std" in result.keys:
         head += ["# uwb_std takes in the range errors base does not learn (offsets, NLOS); a framework that learns",

@@ -4,7 +4,7 @@
 A tuning file is TOML of ``KEY = VALUE`` lines: a vehicle profile (``profiles/``) or the file
 ``uwb-ibe tune`` writes (``uwb_ibe.tune.write_tuning_file``). A setting's value is a number: an
 int where it reads as one, else a float. Which keys a command takes is for the command (and
-``protocol.tuning``) to check; ``import_tuning`` checks those of an import.
+``uwb_ibe.protocol.tuning``) to check; ``import_tuning`` checks those of an import.
 """
 from __future__ import annotations
 
@@ -58,14 +58,14 @@ def tuning_overrides(tuning_file, settings) -> dict:
 def import_tuning(overrides: dict) -> tuple:
     """(EstimatorConfig, hardware) of an import's tuning keys ``overrides``.
 
-    The estimator's keys (``protocol.tuning.VEHICLE_TUNING_KEYS``) go over the default
+    The estimator's keys (``uwb_ibe.protocol.tuning.VEHICLE_TUNING_KEYS``) go over the default
     ``EstimatorConfig``; the hardware's (``offset_deviation_std``) are returned as a dict, checked
     as ``RibeTuning`` takes them. Each value is checked against its one declaration, as a server's
     hello is. ValueError (a ``TuningError`` among them) for a key that is neither, naming the
     allowed ones, or a value out of its bounds.
     """
-    from onboard.estimator import EstimatorConfig, config_with_tuning
-    from protocol.tuning import HARDWARE_KEYS, VEHICLE_TUNING_KEYS, RibeTuning, parse_tuning
+    from uwb_ibe.onboard.estimator import EstimatorConfig, config_with_tuning
+    from uwb_ibe.protocol.tuning import HARDWARE_KEYS, VEHICLE_TUNING_KEYS, RibeTuning, parse_tuning
 
     allowed = (*VEHICLE_TUNING_KEYS, "offset_deviation_std")
     for key in overrides:

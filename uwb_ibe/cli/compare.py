@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS
+from uwb_ibe.protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS
 from uwb_ibe.cli.options import SCHEDULER_HELP, FiniteFloatRange, OutputDir, SchedulerAddress, load_scenario
 
 __all__ = ["compare", "results"]

@@ -29,7 +29,7 @@ def keys_generate(directory, vehicles):
     The fleet key (vehicle.key) lets its holders speak as any vehicle id not bound to a key; a
     key from --vehicle ID speaks as ID alone (`onboard fly --vehicle-id ID` takes it from
     DIRECTORY/vehicles/ where it is there). Delete authorized/vehicle.key to accept bound keys only."""
-    from protocol.transport import CurveKeyError, generate_keys, generate_vehicle_key
+    from uwb_ibe.protocol.transport import CurveKeyError, generate_keys, generate_vehicle_key
 
     try:
         if not vehicles:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from protocol.frameworks import FRAMEWORKS
+from uwb_ibe.protocol.frameworks import FRAMEWORKS
 from uwb_ibe.cli.options import (FRAMEWORKS_OFFBOARD, Endpoint, FiniteFloatRange, OutputDir, frameworks_help,
                                  tuning_options, tuning_overrides)
 
@@ -45,11 +45,11 @@ def offboard_serve(bind, max_message, state_dir, curve_keys, max_sessions, sessi
 
     Prints `listening on ENDPOINT` on stderr once bound, then one line per session event.
     """
-    from protocol.transport import is_loopback_endpoint
+    from uwb_ibe.protocol.transport import is_loopback_endpoint
     from uwb_ibe.serve import ServeError, serve_until_stopped, start_server
 
     if quiet:  # session events are info; warnings and errors still show
-        logging.getLogger("offboard.server").setLevel(logging.WARNING)
+        logging.getLogger("uwb_ibe.offboard.server").setLevel(logging.WARNING)
     try:
         server, auth = start_server(bind, max_message=max_message, state_dir=state_dir, curve_keys=curve_keys,
                                     max_sessions=max_sessions, session_expiry_s=session_expiry, workers=workers)
@@ -91,9 +91,9 @@ def offboard_replay(laps, framework, hello_file, anchors, waypoints, n_basis, ou
     `uwb-ibe onboard fly --save-logs DIR` writes it. Nothing here assumes the simulator: any
     rates, 4 to 16 anchors, ranges in any order, no ground truth.
     """
-    from offboard.replay import hello_from_files, hello_with_tuning, replay
-    from protocol.logfiles import read_message
-    from protocol.messages import ProtocolError
+    from uwb_ibe.offboard.replay import hello_from_files, hello_with_tuning, replay
+    from uwb_ibe.protocol.logfiles import read_message
+    from uwb_ibe.protocol.messages import ProtocolError
 
     try:
         if anchors is not None or waypoints is not None:

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS
+from uwb_ibe.protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS
 from uwb_ibe.cli.options import (FRAMEWORKS_OFFBOARD, SEED, Endpoint, FiniteFloatRange, OutputDir, VehicleId,
                                  frameworks_help, load_scenario, tuning_options, tuning_overrides)
 
@@ -52,7 +52,7 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
     Progress: one line per lap on stderr (duration s, MAE of position m, velocity m/s, tracking
     error ξ m and its rate ξ̇ m/s against the simulator's truth).
     """
-    from protocol.transport import CurveKeyError
+    from uwb_ibe.protocol.transport import CurveKeyError
     from uwb_ibe.flight import FlightDiverged, fly_to_dir
 
     scenario = load_scenario(setup)
@@ -118,7 +118,7 @@ def onboard_replay(directory, framework, server, timeout, vehicle_id, out, setti
     for θ(j). With ground truth in the logs, metrics.json gets each lap's MAE and median of the
     position error and MAE of the velocity error.
     """
-    from onboard.runner import FlightDiverged
+    from uwb_ibe.onboard.runner import FlightDiverged
     from uwb_ibe.metrics import write_json_atomic
     from uwb_ibe.onboard_replay import REPLAY_SCHEMA, replay_with_server
 

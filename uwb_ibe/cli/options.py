@@ -1,5 +1,5 @@
 """What the commands share: the option types that check a value when the command line is read,
-the scenario and tuning arguments, and the framework help texts (from ``protocol.frameworks``)."""
+the scenario and tuning arguments, and the framework help texts (from ``uwb_ibe.protocol.frameworks``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from protocol.frameworks import FRAMEWORKS, OFFBOARD, framework_names
+from uwb_ibe.protocol.frameworks import FRAMEWORKS, OFFBOARD, framework_names
 
 __all__ = ["FRAMEWORKS_OFFBOARD", "FiniteFloatRange", "Endpoint", "SEED", "SchedulerAddress", "SCHEDULER_HELP",
            "OutputDir", "OutputFile", "frameworks_help", "load_scenario", "tuning_options", "tuning_overrides",
@@ -64,7 +64,7 @@ class VehicleId(click.ParamType):
     name = "id"
 
     def convert(self, value, param, ctx):
-        from protocol.limits import MAX_VEHICLE_ID
+        from uwb_ibe.protocol.limits import MAX_VEHICLE_ID
 
         if not value or len(value) > MAX_VEHICLE_ID:
             self.fail(f"must be 1 to {MAX_VEHICLE_ID} characters, got {len(value)}", param, ctx)
@@ -152,13 +152,13 @@ class OutputFile(click.Path):
 
 
 def frameworks_help(names) -> str:
-    """One clause per framework, from the registry (protocol.frameworks)."""
+    """One clause per framework, from the registry (uwb_ibe.protocol.frameworks)."""
     return "; ".join(f"{n}: {FRAMEWORKS[n].description}" for n in names)
 
 
 def load_scenario(setup: str):
     """The scenario SETUP names (a shipped name or a TOML file); its error as a one-line message."""
-    from sim.scenario import ScenarioError, load_scenario as load
+    from uwb_ibe.sim.scenario import ScenarioError, load_scenario as load
 
     try:
         return load(setup)

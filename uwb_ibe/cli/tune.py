@@ -34,7 +34,7 @@ def tune(directory, laps, fit_keys, max_evals, out, settings, tuning_file, quiet
     truth) the base replay's median position error, before and after; --out gets the tuning file
     that `onboard replay --tuning` and `offboard replay --tuning` take (docs/importing.md).
     """
-    from protocol.tuning import TuningError
+    from uwb_ibe.protocol.tuning import TuningError
     from uwb_ibe.tune import TUNED_KEYS, TuneError, check_start, format_report, tune_flight, write_tuning_file
 
     keys = tuple(k.strip() for k in fit_keys.split(",") if k.strip())
