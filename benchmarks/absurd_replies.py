@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     from uwb_ibe.sim.scenario import load_scenario
     from uwb_ibe.flight import FlightDiverged, fly_to_dir
 
-    logging.getLogger("onboard").setLevel(logging.ERROR)   # the vehicle says each refusal; counted below
+    logging.getLogger("uwb_ibe.onboard").setLevel(logging.ERROR)   # the vehicle says each refusal; counted below
     srv = AbsurdServer("tcp://127.0.0.1:*", per_lap=args.per_lap, kinds=kinds)
     original = srv.transport.recv
 

@@ -48,9 +48,11 @@ RUN pip install -c constraints.txt . \
 # is root's): one lap each of base and the oracle (without and with a bias profile), the SBE and
 # base on A-real (the realistic error models, and the periods flown in Python while the barometer
 # is zeroed) compiles the closed loop's, the offboard warm-up the lap update's, so no container
-# compiles at its first flight or lap.
+# compiles at its first flight or lap. They run outside /src, whose uwb_ibe/ folder would shadow
+# the installed package (its uwb_ibe.protocol, uwb_ibe.sim, ... are the folders beside it there).
 ENV NUMBA_CACHE_DIR=/var/cache/uwb-ibe/numba
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
+ && cd / \
  && python -c "from uwb_ibe.sim.scenario import load_scenario; from uwb_ibe.flight import fly; [fly(load_scenario(s), f, 1, 0) for s, f in (('A', 'base'), ('A', 'oracle'), ('A', 'sbe'), ('A-real', 'base'))]" \
  && python -c "from uwb_ibe.offboard.frameworks import warm_up; warm_up()" \
  && chown -R uwb:uwb /var/cache/uwb-ibe

@@ -61,7 +61,7 @@ def _configure_logging(level: int) -> None:
             root.removeHandler(old)
     root.addHandler(handler)
     root.setLevel(logging.WARNING)
-    for name in ("protocol", "onboard", "offboard", "sim", "uwb_ibe"):
+    for name in ("uwb_ibe", "uwb_ibe.protocol", "uwb_ibe.onboard", "uwb_ibe.offboard", "uwb_ibe.sim"):
         logging.getLogger(name).setLevel(level)
 
 
