@@ -39,7 +39,7 @@ def test_every_api_name_resolves_and_an_unknown_one_is_an_attribute_error():
 
 def test_importing_the_package_loads_nothing_heavy():
     loaded = json.loads(_fresh("import sys, json, uwb_ibe; "
-                               "print(json.dumps([m for m in ('numpy', 'torch', 'sim', 'onboard', 'offboard') "
+                               "print(json.dumps([m for m in ('numpy', 'torch', 'uwb_ibe.sim', 'uwb_ibe.onboard', 'uwb_ibe.offboard') "
                                "if m in sys.modules]))"))
     assert loaded == []
 

@@ -327,7 +327,7 @@ def test_bad_shapes_and_ids():
 
 def test_offboard_classifier_imports_neither_sim_nor_onboard():
     code = ("import sys, uwb_ibe.offboard.classifier; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('sim', 'onboard')]; "
+            "bad = [m for m in sys.modules if m.split('.')[:2] in (['uwb_ibe', 'sim'], ['uwb_ibe', 'onboard'])]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
 

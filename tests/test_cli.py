@@ -132,7 +132,7 @@ def test_verbosity_flags_set_the_log_level(flag, level):
 
     res = CliRunner().invoke(main, ([flag] if flag else []) + ["keys", "--help"])
     assert res.exit_code == 0
-    for name in ("onboard", "offboard", "uwb_ibe"):
+    for name in ("uwb_ibe.onboard", "uwb_ibe.offboard", "uwb_ibe"):
         assert logging.getLevelName(logging.getLogger(name).level) == level
 
 

@@ -8,7 +8,6 @@ what the package needs and enters through the console script.
 """
 from __future__ import annotations
 
-import fnmatch
 import importlib
 import json
 import re
@@ -217,11 +216,9 @@ def test_copy_sources_exist_and_cover_the_package():
     copied = {Path(s).parts[0] for s in sources}
     # What `pip install .` needs: the project file, the constraints, the readme pyproject names...
     assert {"pyproject.toml", "constraints.txt", PYPROJECT["project"]["readme"]} <= copied
-    # ...and every top-level package setuptools would find (a new package must be copied too).
-    include = PYPROJECT["tool"]["setuptools"]["packages"]["find"]["include"]
-    packages = {d.name for d in ROOT.iterdir() if (d / "__init__.py").is_file()
-                and any(fnmatch.fnmatchcase(d.name, pat) for pat in include)}
-    assert packages >= {"protocol", "sim", "onboard", "offboard", "uwb_ibe"}
+    # ...and every folder pyproject's package-dir installs (a new package must be copied too).
+    packages = {Path(d).parts[0] for d in PYPROJECT["tool"]["setuptools"]["package-dir"].values()}
+    assert packages == {"protocol", "sim", "onboard", "offboard", "uwb_ibe"}
     assert packages <= copied, f"not copied: {sorted(packages - copied)}"
     assert not copied & {"tests", "benchmarks", ".venv", ".git", "."}
 

@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).parent.parent
 
 VEHICLE_MODULES = sorted(
-    [f"{p.parent.name}.{p.stem}" for package in ("onboard", "protocol") for p in (ROOT / package).glob("*.py")
+    [f"uwb_ibe.{p.parent.name}.{p.stem}" for package in ("onboard", "protocol") for p in (ROOT / package).glob("*.py")
      if p.stem != "__init__"]
     + ["uwb_ibe.flight", "uwb_ibe.sim_source", "uwb_ibe.fast_loop", "uwb_ibe.onboard_replay"])
 
@@ -51,3 +51,28 @@ def test_the_server_listens_before_loading_the_lap_pipeline_and_its_workers_load
              "OffboardServer('tcp://127.0.0.1:*', workers=0).close()")
     assert loaded_after(serve, "torch", "numba", "scipy", "uwb_ibe.offboard.session") == set()
     assert loaded_after("from uwb_ibe.offboard import frameworks\nframeworks.warm_up()", "torch") == set()
+
+
+def test_each_module_loads_once_as_uwb_ibe_x_from_this_checkout(tmp_path):
+    """From the repository's root (on sys.path, so its protocol/, sim/, onboard/, offboard/ folders
+    would import under their bare names too) the library, the CLI and a flight load each of our
+    modules once, as uwb_ibe.X (pyproject.toml's package-dir), and from this checkout's files."""
+    import json
+
+    probe = ("import json, sys\nimport uwb_ibe.protocol.bias, uwb_ibe.cli\nfrom click.testing import CliRunner\n"
+             f"res = CliRunner().invoke(uwb_ibe.cli.main, ['onboard', 'fly', '--framework', 'base', '--iterations', '1', "
+             f"'--out', {str(tmp_path)!r}, '--quiet'])\nassert res.exit_code == 0, res.output\n"
+             "print(json.dumps({m: getattr(v, '__file__', None) for m, v in list(sys.modules.items()) "
+             "if m.split('.')[0] in ('uwb_ibe', 'protocol', 'sim', 'onboard', 'offboard')}))")
+    res = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    files = json.loads(res.stdout.splitlines()[-1])
+    assert not [m for m in files if not m.startswith("uwb_ibe")], sorted(files)
+    assert {"uwb_ibe.protocol.bias", "uwb_ibe.sim.world", "uwb_ibe.onboard.runner", "uwb_ibe.cli"} <= set(files)
+    for module, file in files.items():
+        parts = module.split(".")
+        folder = parts[1] if len(parts) > 1 and parts[1] in ("protocol", "sim", "onboard", "offboard") else None
+        where = ROOT / folder if folder else ROOT / "uwb_ibe"
+        inner = parts[2:] if folder else parts[1:]
+        expected = {where.joinpath(*inner).with_suffix(".py"), where.joinpath(*inner, "__init__.py")}
+        assert file is not None and Path(file).resolve() in {p.resolve() for p in expected}, (module, file)
