@@ -127,7 +127,7 @@ def test_no_bare_folder_module_is_loaded_in_this_process():
 
 def test_the_folders_install_under_uwb_ibe_and_nothing_else():
     """pyproject.toml maps each folder to uwb_ibe.<folder> and lists every package (each folder
-    with an __init__.py), all under uwb_ibe; the shipped scenarios are uwb_ibe.sim's data."""
+    below, the scenarios' data folder too), all under uwb_ibe; the shipped scenarios are data."""
     try:
         import tomllib
     except ModuleNotFoundError:  # pragma: no cover
@@ -136,11 +136,12 @@ def test_the_folders_install_under_uwb_ibe_and_nothing_else():
     assert setuptools["package-dir"] == {"uwb_ibe": "uwb_ibe", **{f"uwb_ibe.{d}": d for d in MAPPED}}
     expected = set()
     for name, folder in setuptools["package-dir"].items():
-        for init in (ROOT / folder).rglob("__init__.py"):
-            expected.add(".".join([name, *init.parent.relative_to(ROOT / folder).parts]))
+        for d in [ROOT / folder, *(ROOT / folder).rglob("*")]:
+            if d.is_dir() and d.name != "__pycache__" and "__pycache__" not in d.parts:
+                expected.add(".".join([name, *d.relative_to(ROOT / folder).parts]))
     assert set(setuptools["packages"]) == expected
     assert all(p == "uwb_ibe" or p.startswith("uwb_ibe.") for p in setuptools["packages"])
-    assert setuptools["package-data"] == {"uwb_ibe.sim": ["scenarios/*.toml"]}
+    assert setuptools["package-data"] == {"uwb_ibe.sim.scenarios": ["*.toml"]}
     assert sorted(p.name for p in (ROOT / "sim" / "scenarios").glob("*.toml"))
 
 
