@@ -85,17 +85,21 @@ class LapPool:
         self.workers = int(workers)
         # spawn: a fork of a process holding ZeroMQ sockets and threads is not safe
         self.context = multiprocessing.get_context("spawn")
-        self.stop = self.context.Event()
-        self.slots = [self._start_slot() for _ in range(self.workers)]
+        # one stop event per slot: a worker killed inside the event's wait would leave a shared
+        # one's condition waiting for it for ever, and every later set() would hang
+        started = [self._start_slot() for _ in range(self.workers)]
+        self.slots = [executor for executor, _ in started]
+        self.stops = [stop for _, stop in started]
         self.busy = [False] * self.workers
         self.restarts = 0
 
-    def _start_slot(self) -> ProcessPoolExecutor:
+    def _start_slot(self) -> tuple:
+        stop = self.context.Event()
         executor = ProcessPoolExecutor(max_workers=1, mp_context=self.context, initializer=_warm,
-                                       initargs=(os.getpid(), self.stop))
+                                       initargs=(os.getpid(), stop))
         # one call starts its worker now; it warms up in the background
         executor.submit(_ready)
-        return executor
+        return executor, stop
 
     def idle(self) -> int | None:
         """The first slot without a lap, or None when every worker solves one."""
@@ -113,13 +117,14 @@ class LapPool:
         """The slot's lap is done; ``broken``: its worker died, so the slot starts a new one
         (without waiting on the dead one)."""
         self.busy[slot] = False
-        if broken:
+        if broken:   # the dead worker's executor and stop event are left alone
             self.slots[slot].shutdown(wait=False, cancel_futures=True)
-            self.slots[slot] = self._start_slot()
+            self.slots[slot], self.stops[slot] = self._start_slot()
             self.restarts += 1
 
     def close(self) -> None:
         """Stop the workers at once (``_exit_with_parent``) and wait until they are gone."""
-        self.stop.set()
+        for stop in self.stops:
+            stop.set()
         for executor in self.slots:
             executor.shutdown(wait=True, cancel_futures=True)

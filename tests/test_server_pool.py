@@ -70,7 +70,7 @@ def test_a_killed_worker_fails_its_own_lap_only():
     """Two workers solving two vehicles' laps; the worker of one is killed (SIGKILL): that lap
     is answered ``internal``, the other lap ``updated``; the socket loop's collect stays under
     100 ms (heartbeats keep being answered) and the dead worker is replaced, so a next lap of
-    the failed vehicle is solved."""
+    the failed vehicle is solved; the server then stops at once."""
     srv = OffboardServer("tcp://127.0.0.1:*", workers=2)
     try:
         outbox = _Outbox(srv)
@@ -93,5 +93,9 @@ def test_a_killed_worker_fails_its_own_lap_only():
         _send_lap(srv, "a", tokens["a"], b"a2", log)
         _drain(srv, outbox, 3)
         assert outbox.sent[-1][1]["body"]["status"] == "updated", outbox.sent[-1]
+        time.sleep(2.5)   # the killed worker's siblings wait on their stop events meanwhile
+        t0 = time.monotonic()
+        srv.close()       # a worker killed inside its stop event's wait must not hang the others' stop
+        assert time.monotonic() - t0 < 10.0
     finally:
         srv.close()
