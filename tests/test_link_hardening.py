@@ -221,8 +221,8 @@ class _ForgingServer(threading.Thread):
         self.sock.close(0)
 
 
-@pytest.mark.parametrize("mode, forge", [("lockstep", "re"), ("realtime", "re"), ("lockstep", "shape"),
-                                         ("realtime", "shape")])
+@pytest.mark.parametrize("mode, forge", [("lockstep", "re"), pytest.param("realtime", "re", marks=pytest.mark.slow),
+                                         ("lockstep", "shape"), ("realtime", "shape")])
 def test_a_reply_to_no_request_is_dropped_and_a_heartbeat_flood_stalls_no_period(mode, forge):
     """The server answers lap 1 with a bias_update whose ``re`` matches no request (or one that
     answers it with a θ of another basis size), then a flood of heartbeats (20,000 in realtime

@@ -229,7 +229,7 @@ def test_ids_that_differ_only_outside_the_safe_characters_never_share_stored_sta
     assert {s["vehicle"]: s["iteration"] for s in loaded.values()} == {vid: k + 1 for k, vid in enumerate(ids)}
 
 
-@pytest.mark.parametrize("workers", [0, 1])
+@pytest.mark.parametrize("workers", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_a_lap_whose_save_fails_is_never_answered_updated(tmp_path, workers):
     """The disk is full when lap 1 is saved: the vehicle gets ``internal``, and its re-send of
     lap 1 is solved and saved again (answered "updated" only once it is on disk), learned once —

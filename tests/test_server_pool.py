@@ -66,6 +66,7 @@ def test_one_vehicles_backlog_delays_anothers_lap_by_one_lap_solve_at_most():
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the worker's pid in /proc")
+@pytest.mark.slow
 def test_a_killed_worker_fails_its_own_lap_only():
     """Two workers solving two vehicles' laps; the worker of one is killed (SIGKILL): that lap
     is answered ``internal``, the other lap ``updated``; the socket loop's collect stays under

@@ -166,6 +166,7 @@ def test_a_server_stopped_while_its_workers_warm_up_exits_cleanly_and_takes_them
                 and Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
 
 
+@pytest.mark.slow
 def test_sigterm_with_laps_in_flight_answers_them_busy_within_the_grace():
     """SIGTERM while two vehicles' laps wait for or sit in the workers (sent as it starts, while
     the workers warm up): the server exits 0 within Docker's 10 s grace, and each lap is
