@@ -197,6 +197,9 @@ BAD = [
     ("imu.csv", None, "imu.csv: missing"),
     ("anchors.csv", lambda t: t.split("\n")[0] + "\n" + "\n".join(t.split("\n")[1:4]) + "\n", "at least 4 are needed"),
     ("imu.csv", lambda t: t[: len(t) // 2] + "0.1,2,x\n", "cannot read"),
+    # valid files whose sensors cannot carry the onboard estimate: ranges to one anchor only
+    ("uwb.csv", lambda t: "\n".join([t.split("\n")[0]] + [r for r in t.split("\n")[1:] if r.split(",")[1:2] == [str(ID0)]])
+     + "\n", "the onboard estimate re-run over the recording diverged"),
 ]
 
 

@@ -54,6 +54,7 @@ def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, a
                truth_in_logs, settings, tuning_file):
     """Read a Recording with ``read(tag_offset)`` and import it (uwb_ibe.importing)."""
     from uwb_ibe.importing import import_recording, read_waypoints
+    from uwb_ibe.onboard.runner import FlightDiverged
     from uwb_ibe.recording import RecordingError
     from uwb_ibe.tuning_files import import_tuning
 
@@ -78,6 +79,10 @@ def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, a
                                    gate_radius=gate_radius, start_position=vector(start_position, "--start-position"))
     except (RecordingError, ValueError, OSError) as exc:
         raise click.ClickException(" ".join(str(exc).split())) from None
+    except FlightDiverged as exc:   # the recording's sensors cannot carry the onboard estimate
+        raise click.ClickException(f"the onboard estimate re-run over the recording diverged ({exc}): its sensors "
+                                   "cannot localise the vehicle there (a gap in a sensor, too few anchors in "
+                                   "range, a wrong anchors file or --start-position); nothing was written") from None
     click.echo(f"wrote {out}: {summary['laps']} laps, {rec.anchors.shape[0]} anchors"
                + (", ground truth in groundtruth.npz" if rec.truth is not None else ""))
 
