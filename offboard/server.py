@@ -189,10 +189,7 @@ class OffboardServer:
             msg = decode(frame)
         except CodecError as exc:
             return self._error("bad_encoding", str(exc))
-        vehicle = msg.get("vehicle") if isinstance(msg, dict) else None
-        vehicle = vehicle if isinstance(vehicle, str) and 0 < len(vehicle) <= 128 else "?"
-        seq = msg.get("seq") if isinstance(msg, dict) else None
-        seq = seq if isinstance(seq, int) and not isinstance(seq, bool) and -2 ** 63 <= seq < 2 ** 63 else None
+        vehicle, seq = _reply_address(msg)
         try:
             validate(msg)
             return self._dispatch(msg, peer, identity, len(frame))
@@ -415,9 +412,8 @@ class OffboardServer:
             except CodecError:
                 msg = None
             if isinstance(msg, dict) and msg.get("type") == "iteration_log":
-                seq = msg.get("seq") if isinstance(msg.get("seq"), int) else None
-                vehicle = msg.get("vehicle") if isinstance(msg.get("vehicle"), str) else "?"
-                laps.append({"askers": [(identity, seq)], "vehicle": vehicle[:128] or "?", "seq": seq})
+                vehicle, seq = _reply_address(msg)
+                laps.append({"askers": [(identity, seq)], "vehicle": vehicle, "seq": seq})
                 continue
             reply = self.handle(frames, peer, None)
             if reply is not None:
@@ -441,6 +437,16 @@ class OffboardServer:
         if self.store is not None:
             self.store.close()
             self.store = None
+
+
+def _reply_address(msg) -> tuple:
+    """(vehicle, seq) an error reply to the decoded ``msg`` may carry: its vehicle id where it is
+    a valid one (1–128 characters) else "?", its seq where it is a 64-bit integer else None."""
+    vehicle = msg.get("vehicle") if isinstance(msg, dict) else None
+    vehicle = vehicle if isinstance(vehicle, str) and 0 < len(vehicle) <= 128 else "?"
+    seq = msg.get("seq") if isinstance(msg, dict) else None
+    seq = seq if isinstance(seq, int) and not isinstance(seq, bool) and -2 ** 63 <= seq < 2 ** 63 else None
+    return vehicle, seq
 
 
 def _same_geometry(session: Session, hello: dict) -> bool:
