@@ -16,17 +16,18 @@ from uwb_ibe.offboard.frameworks import PIPELINES, LapRejected
 from uwb_ibe.offboard.holdout import compare_on_holdout, holdout_mask
 from uwb_ibe.offboard.rls import BiasProfileFilter
 from uwb_ibe.protocol.bias import make_parametrization
-from uwb_ibe.protocol.frameworks import FRAMEWORKS
+from uwb_ibe.protocol.frameworks import FRAMEWORKS, tdoa_refusal
 from uwb_ibe.protocol.limits import MAX_ITERATION_JUMP, MAX_MAP_KNOTS
 from uwb_ibe.protocol.tuning import MapTuning, TuningError, parse_tuning
 from uwb_ibe.protocol.messages import ProtocolError, lap_span, validate_body
 from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.protocol.ranging import TWR
 
 __all__ = ["Session", "sorted_log"]
 
 #: the streams of an iteration_log: its time field, then the fields sampled at those times
 _STREAMS = (("imu_time", "accel", "gyro"), ("baro_time", "baro_altitude"),
-            ("range_time", "range_anchor", "range", "range_los"))
+            ("range_time", "range_anchor", "range", "range_reference", "range_los"))
 
 
 def sorted_log(log: dict) -> dict:
@@ -78,6 +79,10 @@ class Session:
         except TuningError as exc:
             raise ProtocolError("bad_field", f"hello.{exc} (framework {self.framework})") from None
         self.tuning = tuning
+        #: the laps carry TDOA range differences (hello.ranging tdoa; uwb_ibe.protocol.ranging)
+        self.tdoa = hello.get("ranging", "twr") == "tdoa"
+        if self.tdoa and (refusal := tdoa_refusal(self.framework)):
+            raise ProtocolError("unsupported", refusal)
         self.applies = FRAMEWORKS[self.framework].applies
         self.anchors = np.asarray(hello["anchors"], dtype=np.float64)
         try:
@@ -207,12 +212,23 @@ class Session:
                 return f"{name} contains non-finite values (NaN or inf)"
         if log["range_anchor"].min() < 0 or log["range_anchor"].max() >= self.n_anchors:
             return f"range_anchor holds indices outside 0..{self.n_anchors - 1}"
+        if "range_reference" in log:
+            ref = log["range_reference"]
+            if ref.min() < TWR or ref.max() >= self.n_anchors:
+                return f"range_reference holds indices outside -1..{self.n_anchors - 1}"
+            if np.any(ref == log["range_anchor"]):
+                return "range_reference equals range_anchor in a row (a difference of an anchor with itself)"
+            if np.any(ref >= 0) != self.tdoa or np.any(ref < 0) == self.tdoa:
+                return (f"the session's hello said ranging {'tdoa' if self.tdoa else 'twr'}, the lap holds "
+                        f"{'two-way ranges' if self.tdoa else 'TDOA range differences'}")
+        elif self.tdoa:
+            return "the session's hello said ranging tdoa, the lap has no range_reference"
         if np.any(np.diff(log["est_time"]) <= 0):
             return "est_time is not strictly increasing"
         if isinstance(self.tuning, MapTuning):  # the spline MAP integrates the IMU and needs a height reference
             if log["imu_time"].size < 2:
                 return f"the lap has {log['imu_time'].size} IMU samples; the {self.framework} MAP needs at least 2"
-            if log["baro_time"].size == 0:
+            if log["baro_time"].size == 0 and not self.tdoa:
                 return f"the lap has no barometer samples; the {self.framework} MAP needs them for its height"
         return None
 

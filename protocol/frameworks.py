@@ -22,6 +22,8 @@ Facts per framework (``Framework``):
   motion capture can fly.
 * ``description`` — one line, used in help texts and the generated tables.
 * ``thesis`` — where the thesis describes it.
+* ``tdoa`` — whether it flies with TDOA range differences (``uwb_ibe.protocol.ranging``); a vehicle or
+  server asked to run one that does not refuses it in one line.
 * ``tuning`` — offboard frameworks: the dataclass of the ``hello.tuning`` keys the server takes
   for it (``uwb_ibe.protocol.tuning``); None for the onboard ones.
 
@@ -36,7 +38,7 @@ from dataclasses import dataclass
 from uwb_ibe.protocol.tuning import IbeTuning, RibeThesisTuning, RibeTuning, RlsTuning
 
 __all__ = ["Framework", "FRAMEWORKS", "FRAMEWORK_NAMES", "ONBOARD", "OFFBOARD", "get_framework",
-           "framework_names", "framework_table", "PROFILE_KINDS"]
+           "framework_names", "framework_table", "PROFILE_KINDS", "tdoa_refusal"]
 
 ONBOARD = "onboard"
 OFFBOARD = "offboard"
@@ -56,6 +58,7 @@ class Framework:
     ground_truth: str | None = None
     thesis: str = ""
     tuning: type | None = None
+    tdoa: bool = False
 
     def __post_init__(self):
         if self.runs not in (ONBOARD, OFFBOARD):
@@ -77,8 +80,8 @@ class Framework:
 
 _ALL = (
     Framework("truth", ONBOARD, "the controller is fed the true state (flying on motion capture)",
-              ground_truth="state", thesis="appendix D"),
-    Framework("base", ONBOARD, "no bias estimation: the online estimator alone", thesis="3-1"),
+              ground_truth="state", thesis="appendix D", tdoa=True),
+    Framework("base", ONBOARD, "no bias estimation: the online estimator alone", thesis="3-1", tdoa=True),
     Framework("oracle", ONBOARD, "the estimator is given the true along-path bias profile (an upper bound)",
               applies=("mean", "variance"), ground_truth="bias"),
     Framework("sbe", ONBOARD, "sequential bias estimation onboard, Fourier N_b = 11", thesis="chapter 4"),
@@ -87,19 +90,19 @@ _ALL = (
               constant=True, thesis="F-4"),
     Framework("sbe-const-md", ONBOARD, "sbe-const with Mahalanobis gating of the ranges", constant=True,
               thesis="F-4"),
-    Framework("robust", ONBOARD, "Geman-McClure M-estimation of the range update (common practice)"),
+    Framework("robust", ONBOARD, "Geman-McClure M-estimation of the range update (common practice)", tdoa=True),
     Framework("mc", OFFBOARD, "the server learns θ from the true range errors (motion-capture best case)",
-              applies=("mean", "variance"), ground_truth="position", thesis="5-2", tuning=RlsTuning),
+              applies=("mean", "variance"), ground_truth="position", thesis="5-2", tuning=RlsTuning, tdoa=True),
     Framework("ribe-thesis", OFFBOARD, "reliable iterative bias estimation as the thesis writes it: the plain "
               "classifier, the least-squares spline MAP, RLS", applies=("mean", "variance"),
               thesis="chapter 6, the paper", tuning=RibeThesisTuning),
     Framework("ribe", OFFBOARD, "ribe-thesis with this project's additions (temporal vote, refinement, Huber "
               "loss, learned offsets, ...)", applies=("mean", "variance"), thesis="chapter 6 + additions",
-              tuning=RibeTuning),
+              tuning=RibeTuning, tdoa=True),
     Framework("ribe-var", OFFBOARD, "ribe, the vehicle applies only the variance profile",
-              applies=("variance",), thesis="F-3", tuning=RibeTuning),
+              applies=("variance",), thesis="F-3", tuning=RibeTuning, tdoa=True),
     Framework("ribe-const", OFFBOARD, "ribe with a constant bias mean and variance per anchor",
-              applies=("mean", "variance"), constant=True, thesis="F-4", tuning=RibeTuning),
+              applies=("mean", "variance"), constant=True, thesis="F-4", tuning=RibeTuning, tdoa=True),
     Framework("ibe", OFFBOARD, "iterative bias estimation: spline MAP over all ranges with bias trajectories",
               applies=("mean", "variance"), thesis="chapter 5", tuning=IbeTuning),
 )
@@ -122,11 +125,20 @@ def get_framework(name: str) -> Framework:
         raise ValueError(f"unknown framework {name!r} (known: {', '.join(FRAMEWORK_NAMES)})") from None
 
 
+def tdoa_refusal(name: str) -> str | None:
+    """The one line refusing framework ``name`` for TDOA range differences, or None if it flies them."""
+    if get_framework(name).tdoa:
+        return None
+    able = ", ".join(f.name for f in FRAMEWORKS.values() if f.tdoa)
+    return f"framework {name} does not support TDOA range differences (these do: {able})"
+
+
 def framework_table() -> str:
     """The markdown table of the registry, as protocol/README.md and the README show it."""
-    rows = ["| framework | runs | vehicle applies | ground truth | what | thesis |", "|---|---|---|---|---|---|"]
+    rows = ["| framework | runs | vehicle applies | ground truth | TDOA | what | thesis |", "|---|---|---|---|---|---|---|"]
     for f in FRAMEWORKS.values():
         applies = " + ".join(f.applies) + (" (constant)" if f.constant and f.applies else "") if f.applies else "-"
-        rows.append(f"| `{f.name}` | {f.runs} | {applies} | {f.ground_truth or '-'} | {f.description} | "
+        rows.append(f"| `{f.name}` | {f.runs} | {applies} | {f.ground_truth or '-'} | {'yes' if f.tdoa else 'no'} | "
+                    f"{f.description} | "
                     f"{f.thesis or '-'} |")
     return "\n".join(rows)

@@ -45,7 +45,7 @@ LIMITS = {
     "MAX_LAP_DURATION_S": (MAX_LAP_DURATION_S, "s", "an `iteration_log`'s span, first to last finite time stamp "
                            "over all its time arrays"),
     "MAX_IMU_SAMPLES": (MAX_IMU_SAMPLES, "-", "`imu_time`, `accel`, `gyro` rows (Ni)"),
-    "MAX_RANGES": (MAX_RANGES, "-", "`range_time`, `range_anchor`, `range`, `range_los` rows (Nr)"),
+    "MAX_RANGES": (MAX_RANGES, "-", "`range_time`, `range_anchor`, `range`, `range_reference`, `range_los` rows (Nr)"),
     "MAX_ESTIMATES": (MAX_ESTIMATES, "-", "`est_*` and `true_*` rows (Ne)"),
     "MAX_BARO_SAMPLES": (MAX_BARO_SAMPLES, "-", "`baro_time`, `baro_altitude` rows (Nz)"),
     "MAX_ITERATION": (MAX_ITERATION, "-", "a lap index (`iteration`)"),

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uwb_ibe.protocol.frameworks import FRAMEWORK_NAMES
+from uwb_ibe.protocol.ranging import RANGING_MODES
 from uwb_ibe.protocol.limits import (MAX_ANCHORS, MAX_BARO_OFFSET_M, MAX_BARO_SAMPLES, MAX_ESTIMATES, MAX_IMU_SAMPLES,
                              MAX_ITERATION, MAX_LAP_DURATION_S, MAX_MAP_ENTRIES, MAX_N_BASIS, MAX_RANGE_BIAS_M,
                              MAX_RANGES, MAX_STRING, MAX_VARIANCE_M2, MAX_VEHICLE_ID, MAX_WAYPOINTS,
@@ -111,7 +112,11 @@ _LOG_FIELDS = {
     "baro_altitude": _a("float", ("Nz",), "m", "barometer altitude, uncorrected"),
     "range_time": _a("float", ("Nr",), "s", "UWB range times"),
     "range_anchor": _a("int", ("Nr",), "-", "anchor index (0-based, < A) of each range"),
-    "range": _a("float", ("Nr",), "m", "measured ranges"),
+    "range": _a("float", ("Nr",), "m", "measured ranges; for a TDOA row the range difference ‖p − p_B‖ − ‖p − p_A‖ "
+                "(B its range_anchor, A its range_reference)"),
+    "range_reference": _a("int", ("Nr",), "-", "TDOA: the anchor A (0-based, < A) whose distance each range "
+                          "difference subtracts; −1 for a two-way range (absent: every range two-way)",
+                          required=False),
     "est_time": _a("float", ("Ne",), "s", "onboard estimator step times"),
     "est_position": _a("float", ("Ne", 3), "m", "onboard position estimate, world frame"),
     "est_velocity": _a("float", ("Ne", 3), "m/s", "onboard velocity estimate, world frame"),
@@ -135,6 +140,8 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     "hello": {
         "framework": Field("str", "-", "framework the server runs for this vehicle", choices=FRAMEWORKS),
         "setup": Field("str", "-", "scenario name (informational)", required=False),
+        "ranging": Field("str", "-", "twr: the laps carry two-way ranges; tdoa: range differences (section 5.3); "
+                         "absent: twr", required=False, choices=RANGING_MODES),
         "anchors": _a("float", ("A", 3), "m", "anchor positions, world frame", finite=True,
                       min=MIN_ANCHORS),
         "waypoints": _a("float", ("W", 3), "m", "closed reference path waypoints", finite=True, min=4),

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uwb_ibe.protocol.ranging import TWR
 from uwb_ibe.protocol.rotation import matrix_from_quat
 
 __all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "CSV_COLUMNS",
@@ -74,7 +75,10 @@ class Recording:
     """A flight's samples. imu_time (Ni,) s, accel (Ni, 3) m/s² (specific force, body), gyro
     (Ni, 3) rad/s; baro_time (Nz,) s, baro_altitude (Nz,) m; range_time (Nr,) s, range_anchor
     (Nr,) index into ``anchors`` (A, 3) m, range (Nr,) m; anchor_ids (A,) the ids the log used;
-    truth: None or (time (Nt,) s, tag position (Nt, 3) m, quaternion (Nt, 4) body → world)."""
+    truth: None or (time (Nt,) s, tag position (Nt, 3) m, quaternion (Nt, 4) body → world);
+    range_reference (Nr,): for a TDOA range difference the index of the anchor A whose distance
+    it subtracts (``range`` = ‖p − p_B‖ − ‖p − p_A‖, m), ``uwb_ibe.protocol.ranging.TWR`` (−1) for
+    a two-way range (None: every range two-way)."""
 
     imu_time: np.ndarray
     accel: np.ndarray
@@ -89,6 +93,16 @@ class Recording:
     truth: tuple | None = None
     height_absolute: bool = False
     truth_attitude: bool = True
+    range_reference: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.range_reference is None:
+            self.range_reference = np.full(np.shape(self.range_anchor), TWR, dtype=np.int64)
+
+    @property
+    def tdoa(self) -> bool:
+        """Whether the recording's ranges are TDOA range differences."""
+        return bool(np.any(self.range_reference >= 0))
 
 
 #: s: a time stamp this far before the one above it in a CSV file is a clock reset, not a log's
@@ -227,9 +241,9 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
 
 def without_repeats(rec: Recording) -> Recording:
     """``rec`` without its stale log samples (``drop_repeats``: IMU samples, ranges per anchor,
-    heights), and without an absolute height's readings ≤ 0 (a rangefinder's "no return")."""
+    heights; a TDOA difference per anchor pair), and without an absolute height's readings ≤ 0 (a rangefinder's "no return")."""
     imu = drop_repeats(np.hstack([rec.accel, rec.gyro]))
-    rng = drop_repeats(rec.range, key=rec.range_anchor)
+    rng = drop_repeats(rec.range, key=rec.range_anchor * (rec.anchors.shape[0] + 1) + rec.range_reference)
     z = drop_repeats(rec.baro_altitude)
     if rec.height_absolute:
         z &= rec.baro_altitude > 0.0
@@ -240,7 +254,7 @@ def without_repeats(rec: Recording) -> Recording:
     return dataclasses.replace(rec, imu_time=rec.imu_time[imu], accel=rec.accel[imu], gyro=rec.gyro[imu],
                                baro_time=rec.baro_time[z], baro_altitude=rec.baro_altitude[z],
                                range_time=rec.range_time[rng], range_anchor=rec.range_anchor[rng],
-                               range=rec.range[rng])
+                               range=rec.range[rng], range_reference=rec.range_reference[rng])
 
 
 def check_anchor_ids(ids, where) -> np.ndarray:
