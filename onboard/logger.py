@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from uwb_ibe.protocol.ranging import TWR
 from uwb_ibe.protocol.rotation import quat_from_matrix
 
 __all__ = ["IterationLogger"]
@@ -21,7 +22,7 @@ class IterationLogger:
     def _clear(self):
         self._imu_t, self._acc, self._gyr = [], [], []
         self._baro_t, self._baro = [], []
-        self._rt, self._ra, self._r, self._rlos = [], [], [], []
+        self._rt, self._ra, self._r, self._rlos, self._rref = [], [], [], [], []
         self._et, self._ep, self._ev, self._eR, self._eeta = [], [], [], [], []
         self._tp, self._tv, self._tq = [], [], []
 
@@ -35,9 +36,12 @@ class IterationLogger:
         self._baro_t.append(time)
         self._baro.append(altitude)
 
-    def add_range(self, time, anchor, value, los=None):
+    def add_range(self, time, anchor, value, los=None, reference=TWR):
+        """One range (m) of anchor index ``anchor`` at time s; for a TDOA range difference
+        ``reference`` is the anchor whose distance it subtracts (``uwb_ibe.protocol.ranging``)."""
         self._rt.append(time)
         self._ra.append(anchor)
+        self._rref.append(reference)
         self._r.append(value)
         if los is not None:
             self._rlos.append(los)
@@ -55,16 +59,18 @@ class IterationLogger:
         self._tv.append(v)
         self._tq.append(q)
 
-    def add_block(self, imu_time, accel, gyro, baro, ranges, range_anchor, estimates, truth):
+    def add_block(self, imu_time, accel, gyro, baro, ranges, range_anchor, estimates, truth, range_reference=None):
         """Many periods at once, as the ``add_*`` calls of each would add them: imu_time (n,) s,
         accel, gyro (n, 3); baro (m, 2) time s, altitude m; ranges (r, 3) time s, range m, line of
         sight (1/0) with range_anchor (r,); estimates (k, 17) time s, p (3), v (3), R (9, row
-        major), η m; truth (k, 10) p, v, q — or None."""
+        major), η m; truth (k, 10) p, v, q — or None; range_reference (r,) the TDOA reference
+        anchors (None: every range two-way)."""
         self.add_imu(imu_time, accel, gyro)
         self._baro_t.extend(baro[:, 0].tolist())
         self._baro.extend(baro[:, 1].tolist())
         self._rt.extend(ranges[:, 0].tolist())
         self._ra.extend(range_anchor.tolist())
+        self._rref.extend(range_reference.tolist() if range_reference is not None else [TWR] * len(range_anchor))
         self._r.extend(ranges[:, 1].tolist())
         self._rlos.extend((ranges[:, 2] != 0.0).tolist())
         self._et.extend(estimates[:, 0].tolist())
@@ -98,6 +104,8 @@ class IterationLogger:
             "est_quaternion": quat_from_matrix(np.array(self._eR).reshape(-1, 3, 3)),
             "est_eta": np.array(self._eeta, dtype=np.float64),
         }
+        if any(r != TWR for r in self._rref):  # a TDOA lap; a TWR lap's log has no such field
+            d["range_reference"] = np.array(self._rref, dtype=np.int32)
         if self._tp:
             d["true_position"] = np.array(self._tp, dtype=np.float64)
             d["true_velocity"] = np.array(self._tv, dtype=np.float64)

@@ -45,6 +45,7 @@ from uwb_ibe.onboard.link import mask_profiles, profiles_from_update
 from uwb_ibe.onboard.logger import IterationLogger
 from uwb_ibe.onboard.runner_kernels import (DIVERGENCE_CHECK_STEPS, INNOVATION_LIMIT_M, INNOVATION_WINDOW, OFF_PATH,
                                     RANGES_DISAGREE, SANE, RunnerArrays, imu_mean, lap_step, sanity_code)
+from uwb_ibe.protocol.ranging import TWR
 from uwb_ibe.protocol.frameworks import get_framework
 from uwb_ibe.protocol.rotation import matrix_from_quat
 
@@ -179,8 +180,11 @@ class VehicleRunner:
             else:
                 est.update_baro(altitude)
         for r in s.ranges:
-            if math.isfinite(r[2]) and 0 <= r[1] < self._n_anchors:
-                innovation = est.update_range(r[1], r[2])
+            reference = r[4] if len(r) > 4 else TWR
+            if math.isfinite(r[2]) and 0 <= r[1] < self._n_anchors and reference < self._n_anchors and reference != r[1]:
+                # a two-way range as the estimators take it; a TDOA difference with its reference anchor
+                innovation = (est.update_range(r[1], r[2]) if reference < 0
+                              else est.update_range(r[1], r[2], reference))
                 self._far.append(innovation is not None and abs(innovation) > INNOVATION_LIMIT_M)
             else:
                 self.skipped_samples += 1
@@ -200,7 +204,7 @@ class VehicleRunner:
         for b in s.baro:
             log.add_baro(b[0], b[1])
         for r in s.ranges:
-            log.add_range(r[0], r[1], r[2], r[3])
+            log.add_range(r[0], r[1], r[2], r[3], r[4] if len(r) > 4 else TWR)
         log.add_estimate(s.time, est.p, est.v, est.R, cmd.eta)
         if truth is not None:
             log.add_truth(truth[0], truth[1], truth[2])

@@ -29,6 +29,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from uwb_ibe.protocol.ranging import reference_or_twr
 from uwb_ibe.protocol.logfiles import HELLO_FILE, WELCOME_FILE, lap_files, read_message, update_file
 
 __all__ = ["SensorSource", "SensorStep", "RecordedSource", "RecordedLink", "read_recorded_flight"]
@@ -41,7 +42,9 @@ class SensorStep:
     imu_time (n,) s, accel (n, 3) m/s² specific force in the body frame, gyro (n, 3) rad/s body
     rates — n ≥ 0 (with none the runner holds the last IMU reading). baro: list of
     (time s, altitude m) as measured (the runner subtracts the barometer offset). ranges: list of
-    (time s, anchor index, range m, line of sight or None). dt: the period's length, s (None: the
+    (time s, anchor index, range m, line of sight or None, reference anchor): the reference is the
+    anchor whose distance a TDOA range difference subtracts, ``uwb_ibe.protocol.ranging.TWR`` (−1)
+    for a two-way range, and a 4-tuple is a two-way range. dt: the period's length, s (None: the
     runner's nominal period). truth: None, or (position (3,) m, velocity (3,) m/s, quaternion (4,)
     (w, x, y, z), R (3, 3) or None) at ``time``, from the simulator or motion capture.
     """
@@ -112,6 +115,7 @@ class RecordedSource:
         self.baro_time, self.baro_altitude = cat("baro_time"), cat("baro_altitude")
         self.range_time, self.range = cat("range_time"), cat("range")
         self.range_anchor = np.concatenate([np.asarray(lap["range_anchor"]) for lap in laps]).astype(np.int64)
+        self.range_reference = np.concatenate([reference_or_twr(lap) for lap in laps]).astype(np.int64)
         self.range_los = (np.concatenate([np.asarray(lap["range_los"]) for lap in laps])
                           if all("range_los" in lap for lap in laps) else None)
         have_truth = all("true_position" in lap and "true_velocity" in lap and "true_quaternion" in lap for lap in laps)
@@ -132,7 +136,7 @@ class RecordedSource:
 
     def _reorder(self, name: str, order) -> None:
         groups = {"imu_time": ("imu_time", "accel", "gyro"), "baro_time": ("baro_time", "baro_altitude"),
-                  "range_time": ("range_time", "range", "range_anchor")}[name]
+                  "range_time": ("range_time", "range", "range_anchor", "range_reference")}[name]
         for attr in groups:
             setattr(self, attr, getattr(self, attr)[order])
         if name == "range_time" and self.range_los is not None:
@@ -153,8 +157,10 @@ class RecordedSource:
         b0, b1 = (self._baro_cut[k - 1] if k else 0), self._baro_cut[k]
         r0, r1 = (self._range_cut[k - 1] if k else 0), self._range_cut[k]
         los = self.range_los
+        ref = self.range_reference
         ranges = [(float(self.range_time[i]), int(self.range_anchor[i]), float(self.range[i]),
-                   None if los is None else bool(los[i])) for i in range(r0, r1)]
+                   None if los is None else bool(los[i])) + ((int(ref[i]),) if ref[i] >= 0 else ())
+                  for i in range(r0, r1)]
         baro = [(float(self.baro_time[i]), float(self.baro_altitude[i])) for i in range(b0, b1)]
         t = float(self.est_time[k])
         dt = t - float(self.est_time[k - 1]) if k else self.nominal_period

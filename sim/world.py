@@ -97,8 +97,9 @@ class WorldArrays(NamedTuple):
 
 class SensorOutput(NamedTuple):
     """What ``world_period`` gives of one period (``sensor_output``): accel (n, 3) m/s² and gyro
-    (n, 3) rad/s the IMU samples, imu_time (n,) s their times; f (7,) [barometer due (1/0),
-    altitude m, range due (1/0), anchor, range m, line of sight (1/0), range error m]; the rest
+    (n, 3) rad/s the IMU samples, imu_time (n,) s their times; f (8,) [barometer due (1/0),
+    altitude m, range due (1/0), anchor, range m, line of sight (1/0), range error m, reference
+    anchor of a TDOA range difference (−1: a two-way range)]; the rest
     is scratch: raw_accel, raw_gyro (n, 3), parts (B,), pos (3,), rot (3, 3), track (7,)."""
 
     accel: np.ndarray
@@ -115,7 +116,7 @@ class SensorOutput(NamedTuple):
 
 def sensor_output(n_imu: int, n_boxes: int) -> SensorOutput:
     """A fresh ``SensorOutput`` for n_imu samples a period and n_boxes obstacles."""
-    return SensorOutput(np.empty((n_imu, 3)), np.empty((n_imu, 3)), np.empty(n_imu), np.zeros(7),
+    return SensorOutput(np.empty((n_imu, 3)), np.empty((n_imu, 3)), np.empty(n_imu), np.array([0.0] * 7 + [-1.0]),
                         np.empty((n_imu, 3)), np.empty((n_imu, 3)), np.empty(n_boxes), np.empty(3), np.empty((3, 3)),
                         np.empty(7))
 
@@ -236,13 +237,16 @@ def range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out):
 @dataclass
 class RangeMeasurement:
     """One UWB range: time s, anchor index, range m, and the simulator's truth: whether the
-    anchor–tag segment was in line of sight, and the range error z − ‖p_a − p‖ (m)."""
+    anchor–tag segment was in line of sight, and the range error z − ‖p_a − p‖ (m). reference:
+    for a TDOA range difference (range = ‖p − p_anchor‖ − ‖p − p_reference‖, error its error) the
+    anchor whose distance it subtracts, −1 for a two-way range."""
 
     time: float
     anchor: int
     range: float
     los: bool
     error: float
+    reference: int = -1
 
 
 @dataclass

@@ -74,5 +74,6 @@ class SimulatorSource:
         vehicle = world.vehicle
         return SensorStep(world.time, meas.imu_time, meas.accel, meas.gyro,
                           [meas.baro] if meas.baro is not None else [],
-                          [(r.time, r.anchor, r.range, r.los)] if r is not None else [],
+                          [(r.time, r.anchor, r.range, r.los) + ((r.reference,) if r.reference >= 0 else ())]
+                          if r is not None else [],
                           None, (*vehicle.position_velocity_attitude(), vehicle.R if self.truth_rotation else None))
