@@ -17,9 +17,11 @@ from uwb_ibe.cli import main
 from uwb_ibe.flight import estimator_config_for, fly
 from uwb_ibe.importing import attitude_from_accel, gate_passes, multilaterate
 from uwb_ibe.onboard_replay import replay_flight
+from uwb_ibe.protocol.ranging import reference_or_twr
 from uwb_ibe.recording import RecordingError
 
 HEADERS = {"imu.csv": "time_s,ax_mps2,ay_mps2,az_mps2,gx_radps,gy_radps,gz_radps", "uwb.csv": "time_s,anchor_id,range_m",
+           "tdoa.csv": "time_s,anchor_a,anchor_b,diff_m",
            "baro.csv": "time_s,altitude_m", "groundtruth.csv": "time_s,x_m,y_m,z_m,qw,qx,qy,qz",
            "anchors.csv": "id,x_m,y_m,z_m"}
 ID0 = 20  # the CSV's anchor ids are 20, 21, ... (not the indices)
@@ -34,8 +36,12 @@ def export_csv(recording: Path, out: Path) -> None:
     def cat(k):
         return np.concatenate([g[k] for g in logs])
 
-    tables = {"imu.csv": np.column_stack([cat("imu_time"), cat("accel"), cat("gyro")]),
-              "uwb.csv": np.column_stack([cat("range_time"), cat("range_anchor") + ID0, cat("range")]),
+    ref = np.concatenate([reference_or_twr(g) for g in logs])
+    # a TDOA flight's ranges are differences, tdoa.csv: time, A, B, ‖p − p_B‖ − ‖p − p_A‖
+    ranges = ({"tdoa.csv": np.column_stack([cat("range_time"), ref + ID0, cat("range_anchor") + ID0, cat("range")])}
+              if np.any(ref >= 0) else
+              {"uwb.csv": np.column_stack([cat("range_time"), cat("range_anchor") + ID0, cat("range")])})
+    tables = {"imu.csv": np.column_stack([cat("imu_time"), cat("accel"), cat("gyro")]), **ranges,
               "baro.csv": np.column_stack([cat("baro_time"), cat("baro_altitude")]),
               "groundtruth.csv": np.column_stack([cat("est_time"), cat("true_position"), cat("true_quaternion")]),
               "anchors.csv": np.column_stack([np.arange(len(hello["anchors"])) + ID0, hello["anchors"]])}
@@ -226,7 +232,8 @@ CF_TYPES = {"estAcceleration": (1, [("acc.x", "f"), ("acc.y", "f"), ("acc.z", "f
             "estBarometer": (3, [("baro.asl", "f")]),
             "estDistance": (4, [("distance.id", "B"), ("distance.distance", "f")]),
             "estPose": (5, [("locSrv.x", "f"), ("locSrv.y", "f"), ("locSrv.z", "f"), ("locSrv.qx", "f"),
-                            ("locSrv.qy", "f"), ("locSrv.qz", "f"), ("locSrv.qw", "f")])}
+                            ("locSrv.qy", "f"), ("locSrv.qz", "f"), ("locSrv.qw", "f")]),
+            "estTDOA": (6, [("idA", "B"), ("idB", "B"), ("distanceDiff", "f")])}
 
 
 def export_crazyflie(recording: Path, out: Path, split: int = 2) -> list:
@@ -243,7 +250,12 @@ def export_crazyflie(recording: Path, out: Path, split: int = 2) -> list:
     for t, a, g in zip(cat("imu_time"), cat("accel") / 9.81, np.rad2deg(cat("gyro"))):
         rec += [("estAcceleration", t, tuple(a)), ("estGyroscope", t, tuple(g))]
     rec += [("estBarometer", t, (z,)) for t, z in zip(cat("baro_time"), cat("baro_altitude"))]
-    rec += [("estDistance", t, (int(a) + ID0, r)) for t, a, r in zip(cat("range_time"), cat("range_anchor"), cat("range"))]
+    ref = np.concatenate([reference_or_twr(g) for g in logs])
+    if np.any(ref >= 0):   # a TDOA flight: estTDOA (idA, idB, ‖p − p_B‖ − ‖p − p_A‖)
+        rec += [("estTDOA", t, (int(a) + ID0, int(b) + ID0, r))
+                for t, a, b, r in zip(cat("range_time"), ref, cat("range_anchor"), cat("range"))]
+    else:
+        rec += [("estDistance", t, (int(a) + ID0, r)) for t, a, r in zip(cat("range_time"), cat("range_anchor"), cat("range"))]
     q = cat("true_quaternion")
     rec += [("estPose", t, (*p, qq[1], qq[2], qq[3], qq[0])) for t, p, qq in zip(cat("est_time"), cat("true_position"), q)]
     rec.sort(key=lambda r: r[1])
@@ -306,7 +318,7 @@ def _corrupt(kind, data):
 
 @pytest.mark.parametrize("kind, needle", [("magic", "not a Crazyflie event log"), ("truncated", "CRC-32 does not match"),
                                           ("unknown id", "unknown event id 99"), ("anchor", "anchor id 25 is not in"),
-                                          ("no ranges", "no ranges (no estDistance events)")])
+                                          ("no ranges", "no ranges (no estDistance or estTDOA events)")])
 def test_bad_crazyflie_logs_get_one_line_and_nothing_is_written(tmp_path, kind, needle):
     from uwb_ibe.crazyflie import encode_usdlog
 
@@ -531,3 +543,270 @@ def test_a_crazyflie_log_with_a_fixed_rate_imu_and_the_flow_deck():
     np.testing.assert_allclose(rec.accel[0], np.float32(block[0][:3]) * 9.81, rtol=1e-6)
     np.testing.assert_allclose(rec.gyro[1], np.deg2rad(np.float32(block[1][3:6])), rtol=1e-6)
     assert rec.range.size == 40
+
+
+# ------------------------------------------------------------------------------ TDOA range differences
+#: an 8-anchor arena (m), and the ids its anchors file gives them, not in index order
+TDOA_ANCHORS = np.array([[-3.1, -4.0, 0.2], [-3.2, 3.8, 3.0], [3.7, 3.7, 0.2], [4.0, -4.4, 3.2],
+                         [-3.1, -4.4, 3.0], [3.9, -3.9, 0.2], [4.1, 3.8, 3.2], [-3.1, 3.4, 0.2]])
+TDOA_IDS = np.array([27, 20, 25, 21, 26, 22, 24, 23])
+
+
+def _tdoa_rows(n: int = 240, seed: int = 0):
+    """n exact TDOA rows on a circle (r 1.5 m, z 1.5 m): time (n,) s, A (n,), B (n,) indices
+    (B ≠ A), difference ‖p − p_B‖ − ‖p − p_A‖ (n,) m, position (n, 3) m."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0.0, 2.0, n))
+    p = np.stack([1.5 * np.cos(0.6 * t), 1.5 * np.sin(0.6 * t), np.full(n, 1.5)], axis=1)
+    a = rng.integers(0, 8, n)
+    b = (a + rng.integers(1, 8, n)) % 8
+    diff = np.linalg.norm(p - TDOA_ANCHORS[b], axis=1) - np.linalg.norm(p - TDOA_ANCHORS[a], axis=1)
+    return t, a, b, diff, p
+
+
+def _write_tdoa_csv_flight(d: Path, rows=None) -> tuple:
+    """A small CSV flight with tdoa.csv (and imu.csv, groundtruth.csv, anchors.csv) in ``d``;
+    returns _tdoa_rows's arrays."""
+    t, a, b, diff, p = rows or _tdoa_rows()
+    d.mkdir(parents=True, exist_ok=True)
+    ti = np.arange(0.0, 2.0, 0.005)
+    imu = np.column_stack([ti, np.zeros(ti.size), np.zeros(ti.size), np.full(ti.size, 9.81), np.zeros((ti.size, 3))])
+    imu[:, 1] = 1e-3 * np.arange(ti.size)          # no two IMU samples alike (none a stale repeat)
+    tables = {"imu.csv": imu, "tdoa.csv": np.column_stack([t, TDOA_IDS[a], TDOA_IDS[b], diff]),
+              "groundtruth.csv": np.column_stack([t, p, np.tile([1.0, 0, 0, 0], (t.size, 1))]),
+              "anchors.csv": np.column_stack([TDOA_IDS, TDOA_ANCHORS])}
+    for name, data in tables.items():
+        np.savetxt(d / name, data, delimiter=",", header=HEADERS[name], comments="", fmt="%.17g")
+    return t, a, b, diff, p
+
+
+def test_tdoa_multilateration_recovers_a_point_from_exact_differences():
+    """Differences of consecutive pairs (as TDoA2 gives) and of random pairs (TDoA3), from the
+    default start and from one 3 m off: the true point."""
+    from uwb_ibe.importing import robust_multilaterate
+
+    p = np.array([1.2, -0.7, 1.4])
+    for a, b in ((np.arange(8), (np.arange(8) + 1) % 8), _tdoa_rows(60, seed=3)[1:3]):
+        z = np.linalg.norm(p - TDOA_ANCHORS[b], axis=1) - np.linalg.norm(p - TDOA_ANCHORS[a], axis=1)
+        for start in (None, p + [3.0, 0.0, 0.0]):
+            np.testing.assert_allclose(multilaterate(TDOA_ANCHORS, b, z, start, reference=a), p, atol=1e-8)
+            np.testing.assert_allclose(robust_multilaterate(TDOA_ANCHORS, b, z, start, reference=a), p, atol=1e-8)
+
+
+def test_robust_tdoa_multilateration_drops_gross_outliers():
+    """A tenth of the rows metres off and one longer than its anchors' baseline (impossible):
+    robust_multilaterate still finds the true point from the rest; the plain fix does not."""
+    from uwb_ibe.importing import physical_rows, robust_multilaterate
+
+    t, a, b, z, _ = _tdoa_rows(200, seed=5)
+    p = np.array([0.4, 1.1, 1.5])
+    z = np.linalg.norm(p - TDOA_ANCHORS[b], axis=1) - np.linalg.norm(p - TDOA_ANCHORS[a], axis=1)
+    bad = z.copy()
+    bad[::10] += 3.0
+    bad[7] = 150.0
+    assert not physical_rows(TDOA_ANCHORS, b, bad, a)[7] and physical_rows(TDOA_ANCHORS, b, z, a).all()
+    np.testing.assert_allclose(robust_multilaterate(TDOA_ANCHORS, b, bad, reference=a), p, atol=1e-6)
+    assert np.linalg.norm(multilaterate(TDOA_ANCHORS, b, bad, reference=a) - p) > 0.1
+
+
+def test_tdoa_los_labels_and_counts_are_per_pair_and_per_anchor():
+    """los_labels of differences: one constant offset per pair (B, A) (the median of its true
+    errors), a row line of sight within LOS_LABEL_TOLERANCE of it; ranges_per_anchor counts a
+    difference for both its anchors."""
+    from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels, ranges_per_anchor
+
+    p = np.tile([1.0, 0.5, 1.5], (8, 1))
+    b = np.array([1, 1, 1, 1, 2, 2, 2, 1])
+    a = np.array([0, 0, 0, 0, 0, 0, 0, 2])
+    err = np.array([0.2, 0.21, 0.19, 0.2 + LOS_LABEL_TOLERANCE + 0.01, -0.1, -0.1, -0.12, 0.5])
+    z = np.linalg.norm(p - TDOA_ANCHORS[b], axis=1) - np.linalg.norm(p - TDOA_ANCHORS[a], axis=1) + err
+    labels, c = los_labels(TDOA_ANCHORS, b, z, p, a)
+    assert c.shape == (8, 8)
+    np.testing.assert_allclose([c[1, 0], c[2, 0], c[1, 2]], [0.205, -0.1, 0.5])
+    assert np.isnan(c[0, 1])
+    np.testing.assert_array_equal(labels, [True, True, True, False, True, True, True, True])
+    np.testing.assert_array_equal(ranges_per_anchor(b, a, 8), [7, 5, 4, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(ranges_per_anchor(b, np.full(8, -1), 8), [0, 5, 3, 0, 0, 0, 0, 0])
+
+
+def test_a_tdoa_csv_flight_reads_as_differences(tmp_path):
+    """tdoa.csv (time_s, anchor_a, anchor_b, diff_m; ids in the anchors file's order, not 0…):
+    range_anchor the index of anchor_b, range_reference that of anchor_a, the differences as
+    written — the model at the true point; the laps cut from it carry range_reference (int32)."""
+    from uwb_ibe.importing import _flight_log
+    from uwb_ibe.protocol.ranging import model_distance
+    from uwb_ibe.recording import read_csv_flight
+
+    t, a, b, diff, p = _write_tdoa_csv_flight(tmp_path / "csv")
+    rec = read_csv_flight(tmp_path / "csv")
+    assert rec.tdoa
+    np.testing.assert_array_equal(rec.range_anchor, b)
+    np.testing.assert_array_equal(rec.range_reference, a)
+    np.testing.assert_allclose(rec.range, diff, atol=1e-12)
+    np.testing.assert_allclose(model_distance(rec.anchors, rec.range_anchor, rec.range_reference, p), rec.range, atol=1e-12)
+    lap = _flight_log(rec, 0.5, 1.5)
+    m = (t > 0.5) & (t <= 1.5)
+    assert lap["range_reference"].dtype == np.int32
+    np.testing.assert_array_equal(lap["range_reference"], a[m])
+    np.testing.assert_array_equal(lap["range_anchor"], b[m])
+    assert "range_reference" not in _flight_log(_twr_copy(tmp_path), 0.5, 1.5)
+
+
+def _twr_copy(tmp_path):
+    """A TWR copy of the small TDOA flight (uwb.csv of the distances to B)."""
+    from uwb_ibe.recording import read_csv_flight
+
+    t, a, b, diff, p = _tdoa_rows()
+    d = tmp_path / "twr"
+    _write_tdoa_csv_flight(d)
+    (d / "tdoa.csv").unlink()
+    np.savetxt(d / "uwb.csv", np.column_stack([t, TDOA_IDS[b], np.linalg.norm(p - TDOA_ANCHORS[b], axis=1)]),
+               delimiter=",", header=HEADERS["uwb.csv"], comments="", fmt="%.17g")
+    return read_csv_flight(d)
+
+
+TDOA_BAD = [
+    ("tdoa.csv", _first_row(3, "nan"), "line 2 holds a non-finite value"),
+    ("tdoa.csv", _first_row(3, "1e4"), "line 2: diff_m 10000 is outside [-1000, 1000] m"),
+    ("tdoa.csv", _first_row(1, "20.5"), "anchor_a 20.5 is not a whole number"),
+    ("tdoa.csv", _first_row(2, "99"), "anchor id 99 is not in"),
+    ("tdoa.csv", _first_row(1, "99"), "anchor id 99 is not in"),
+    ("tdoa.csv", lambda t: t.replace("anchor_b", "anchor"), "header must be time_s,anchor_a,anchor_b,diff_m"),
+    ("tdoa.csv", lambda t: t.split("\n", 1)[0] + "\n", "tdoa.csv: no ranges"),
+    ("uwb.csv", lambda t: "time_s,anchor_id,range_m\n0.1,20,2.5\n", "has both uwb.csv and tdoa.csv"),
+    ("tdoa.csv", None, "missing uwb.csv or tdoa.csv"),
+]
+
+
+@pytest.mark.parametrize("name, change, needle", TDOA_BAD)
+def test_bad_tdoa_csv_files_get_one_line_and_nothing_is_written(tmp_path, name, change, needle):
+    """A non-finite or out-of-bounds difference, an id that is not whole or not in the anchors
+    file, a wrong header, no rows, both uwb.csv and tdoa.csv, or neither: one line naming the
+    file, nothing written."""
+    d = tmp_path / "csv"
+    _write_tdoa_csv_flight(d)
+    if change is None:
+        (d / name).unlink()
+    else:
+        (d / name).write_text(change((d / name).read_text() if (d / name).exists() else ""))
+    res = CliRunner().invoke(main, ["import", "csv", str(d), "--out", str(tmp_path / "o"), "--gate", "1.5,0,1.5"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0] and str(d) in lines[0], res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_tdoa_csv_row_of_an_anchor_with_itself_is_refused(tmp_path):
+    d = tmp_path / "csv"
+    _write_tdoa_csv_flight(d)
+    text = (d / "tdoa.csv").read_text().split("\n")
+    cells = text[3].split(",")
+    cells[2] = cells[1]
+    text[3] = ",".join(cells)
+    (d / "tdoa.csv").write_text("\n".join(text))
+    res = CliRunner().invoke(main, ["import", "csv", str(d), "--out", str(tmp_path / "o"), "--gate", "1.5,0,1.5"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code != 0 and len(lines) == 1 and "line 4: anchor_a equals anchor_b" in lines[0], res.output
+
+
+def _tdoa_events(rows=None):
+    """Records of a short TDOA log: IMU, estTDOA (ids of TDOA_IDS), estPose at the rows' times."""
+    t, a, b, diff, p = rows or _tdoa_rows(40)
+    records = [("estAcceleration", 0.001 * k, (0.001 * k, 0.0, 1.0)) for k in range(2000)]
+    records += [("estGyroscope", 0.001 * k, (0.0, 0.0, 0.0)) for k in range(2000)]
+    records += [("estTDOA", tk, (int(TDOA_IDS[ak]), int(TDOA_IDS[bk]), dk)) for tk, ak, bk, dk in zip(t, a, b, diff)]
+    records += [("estPose", tk, (*pk, 0.0, 0.0, 0.0, 1.0)) for tk, pk in zip(t, p)]
+    return sorted(records, key=lambda r: r[1])
+
+
+def test_crazyflie_estTDOA_events_decode_to_differences(tmp_path):
+    """estTDOA (idA, idB, distanceDiff) through encode_usdlog and the reader: range_anchor the
+    index of idB, range_reference that of idA, range the difference (float32 on the card); no
+    barometer needed."""
+    from uwb_ibe.crazyflie import read_crazyflie_logs
+
+    rows = _tdoa_rows(40)
+    (tmp_path / "log").write_bytes(encode_usdlog_for_tests(_tdoa_events(rows)))
+    np.savetxt(tmp_path / "anchors.csv", np.column_stack([TDOA_IDS, TDOA_ANCHORS]), delimiter=",",
+               header=HEADERS["anchors.csv"], comments="", fmt="%.17g")
+    rec = read_crazyflie_logs([tmp_path / "log"], tmp_path / "anchors.csv")
+    t, a, b, diff, _ = rows
+    assert rec.tdoa and rec.baro_time.size == 0
+    np.testing.assert_array_equal(rec.range_anchor, b)
+    np.testing.assert_array_equal(rec.range_reference, a)
+    np.testing.assert_array_equal(rec.range, np.float32(diff))
+    np.testing.assert_allclose(rec.range_time, t, atol=1e-6)
+
+
+def encode_usdlog_for_tests(records) -> bytes:
+    from uwb_ibe.crazyflie import encode_usdlog
+
+    return encode_usdlog(CF_TYPES, records)
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda r: ("estTDOA", r[1], (r[2][0], r[2][1], float("nan"))), "estTDOA sample 0"),
+    (lambda r: ("estTDOA", r[1], (r[2][0], r[2][1], 1e4)), "estTDOA sample 0"),
+    (lambda r: ("estTDOA", r[1], (r[2][0], r[2][0], 1.0)), "idA equals idB"),
+    (lambda r: ("estTDOA", r[1], (99, r[2][1], 1.0)), "anchor id 99 is not in"),
+    (lambda r: ("estDistance", r[1], (int(TDOA_IDS[0]), 2.0)), "both estDistance and estTDOA"),
+])
+def test_bad_crazyflie_tdoa_logs_get_one_line(tmp_path, change, needle):
+    """A NaN or out-of-bounds difference, a pair of an anchor with itself, an unknown id, a log
+    with both two-way ranges and differences: one line naming the file, nothing written."""
+    records = _tdoa_events()
+    k = next(i for i, r in enumerate(records) if r[0] == "estTDOA")
+    if needle.startswith("both"):
+        records.insert(k, change(records[k]))
+    else:
+        records[k] = change(records[k])
+    (tmp_path / "log").write_bytes(encode_usdlog_for_tests(records))
+    np.savetxt(tmp_path / "anchors.csv", np.column_stack([TDOA_IDS, TDOA_ANCHORS]), delimiter=",",
+               header=HEADERS["anchors.csv"], comments="", fmt="%.17g")
+    res = CliRunner().invoke(main, ["import", "crazyflie", str(tmp_path / "log"), "--anchors", str(tmp_path / "anchors.csv"),
+                                    "--out", str(tmp_path / "o"), "--gate", "1.5,0,1.5"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code != 0 and len(lines) == 1 and needle in lines[0] and str(tmp_path / "log") in lines[0], res.output
+    assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------ the UTIL TDOA flights
+UTIL_FLIGHTS = ("0426-traj1", "0426-traj5", "0426-traj7", "0426-traj13")
+
+
+def _util_tdoa() -> Path:
+    """The UTIL dataset's TDOA flights (utiasDSL/util-uwb-dataset, 2_data/sd-card-data/0426/; W. Zhao,
+    A. Goudar, X. Qiao, A. P. Schoellig, IJRR 43(10), 2024) under $UWB_IBE_REALDATA/util-tdoa."""
+    import os
+
+    root = os.environ.get("UWB_IBE_REALDATA")
+    if not root:
+        pytest.skip("UWB_IBE_REALDATA is not set (the folder of real flights)")
+    d = Path(root) / "util-tdoa"
+    if not d.is_dir():
+        pytest.skip(f"{d}: not a folder (UWB_IBE_REALDATA must hold util-tdoa/)")
+    return d
+
+
+@pytest.mark.parametrize("flight", UTIL_FLIGHTS)
+def test_the_util_tdoa_flights_decode_to_differences_that_match_their_truth(flight):
+    """Each UTIL flight's event log read as a TDOA Recording: every row a difference; against the
+    motion-capture truth (model_distance at the true position, while airborne), every pair seen
+    50 times or more has its median error within ±0.3 m — a swapped idA/idB or a wrong anchor
+    mapping would be metres off — and the median absolute error is below 0.3 m. traj13's metal
+    obstacle biases one anchor's pairs further: 0.5 m there."""
+    from uwb_ibe.crazyflie import read_crazyflie_logs
+    from uwb_ibe.protocol.ranging import model_distance
+
+    d = _util_tdoa()
+    rec = read_crazyflie_logs([d / flight], d / "anchors.csv")
+    assert rec.tdoa and np.all(rec.range_reference >= 0) and np.all(rec.range_reference != rec.range_anchor)
+    assert (rec.baro_time.size > 0) == (flight == "0426-traj1")
+    tt, pt, _ = rec.truth
+    p = np.stack([np.interp(rec.range_time, tt, pt[:, k]) for k in range(3)], axis=1)
+    air = p[:, 2] > 0.3
+    e = (rec.range - model_distance(rec.anchors, rec.range_anchor, rec.range_reference, p))[air]
+    pair = (rec.range_anchor * rec.anchors.shape[0] + rec.range_reference)[air]
+    medians = [np.median(e[pair == g]) for g in np.unique(pair) if np.sum(pair == g) >= 50]
+    bound = 0.5 if flight == "0426-traj13" else 0.3
+    assert len(medians) >= 8 and np.max(np.abs(medians)) <= bound, medians
+    assert np.median(np.abs(e)) < 0.3

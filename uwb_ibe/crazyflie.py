@@ -13,8 +13,10 @@ Bitcraze's ``tools/usdlog``), little-endian throughout:
 ``decode_usdlog(data)`` → {event name: {variable: (N,) array, "timestamp": (N,) s}};
 ``encode_usdlog`` writes the same format (for test fixtures and converters). ``recording_from_events``
 reads the estimator's event triggers: ``estAcceleration`` (acc.x/y/z, g), ``estGyroscope``
-(gyro.x/y/z, deg/s) — or a fixed-rate log block with both —, ``estDistance`` (id, distance m), the
-height channel — the flow deck's ``range.zrange`` (mm, absolute) or ``estBarometer`` (baro.asl, m),
+(gyro.x/y/z, deg/s) — or a fixed-rate log block with both —, the ranges — ``estDistance`` (id,
+distance m: two-way ranges) or ``estTDOA`` (idA, idB, distanceDiff m = ‖p − p_B‖ − ‖p − p_A‖: TDOA
+range differences, ``range_anchor`` B and ``range_reference`` A), one of the two (a log with both
+is refused: the vehicle ranges in one mode) —, the height channel — the flow deck's ``range.zrange`` (mm, absolute) or ``estBarometer`` (baro.asl, m),
 neither needed — and, as ground truth, ``estPose`` (x, y, z m, qx, qy, qz, qw).
 """
 from __future__ import annotations
@@ -157,8 +159,11 @@ def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndar
     and gyro.x/y/z (a fixed-rate log: the IMU at the log's rate). The height channel: a variable
     ``range.zrange`` (mm, the flow deck's time-of-flight height above the floor: an absolute height)
     where the log has one, else ``estBarometer``'s asl, else none."""
-    if "estDistance" not in events:
-        raise RecordingError(f"{where}: no ranges (no estDistance events)")
+    if "estDistance" not in events and "estTDOA" not in events:
+        raise RecordingError(f"{where}: no ranges (no estDistance or estTDOA events)")
+    if "estDistance" in events and "estTDOA" in events:
+        raise RecordingError(f"{where}: both estDistance and estTDOA events (two-way ranges and TDOA differences "
+                             "in one flight): a flight's ranges are of one kind")
     if "estAcceleration" in events and "estGyroscope" in events:
         acc, gyr = events["estAcceleration"], events["estGyroscope"]
         acc_name, gyr_name = "estAcceleration", "estGyroscope"
@@ -169,16 +174,11 @@ def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndar
                                  "with acc.x/y/z and gyro.x/y/z)")
         acc = gyr = events[block]
         acc_name = gyr_name = block
-    dist = events["estDistance"]
     t_imu = acc["timestamp"]
     accel = STANDARD_GRAVITY * np.stack([_column(acc, "acc." + c if acc is gyr else c, acc_name, where) for c in "xyz"], axis=1)
     g = np.stack([_column(gyr, "gyro." + c if acc is gyr else c, gyr_name, where) for c in "xyz"], axis=1)
     gyro = np.deg2rad(np.stack([np.interp(t_imu, gyr["timestamp"], g[:, k]) for k in range(3)], axis=1))
-    ids = _column(dist, "id", "estDistance", where).astype(np.int64)
-    index = {int(i): k for k, i in enumerate(anchor_ids)}
-    unknown = sorted(set(ids.tolist()) - set(index))
-    if unknown:
-        raise RecordingError(f"{where}: anchor id {unknown[0]} is not in the anchors file")
+    range_event, range_time, anchor, reference, ranges = _ranges(events, anchor_ids, where)
     zrange = _event_with(events, ("zrange",))
     if zrange is not None:
         z_time, z, absolute = events[zrange]["timestamp"], _column(events[zrange], "zrange", zrange, where) / 1000.0, True
@@ -199,15 +199,36 @@ def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndar
             raise RecordingError(f"{where}: estPose sample {k} (t {pose['timestamp'][k]:.3f} s): the quaternion "
                                  f"{np.round(q[k], 4).tolist()} is not a rotation (norm {norm[k]:.3g}, not 1)")
         truth = (pose["timestamp"], p, q / norm[:, None])
-    ranges = _column(dist, "distance", "estDistance", where)
     for event, column, values in ((acc_name, "ax_mps2", accel), (gyr_name, "gx_radps", gyro),
-                                  ("estDistance", "range_m", ranges), (zrange or "estBarometer", "altitude_m", z),
+                                  (range_event, "range_m" if reference is None else "diff_m", ranges), (zrange or "estBarometer", "altitude_m", z),
                                   ("estPose", "x_m", truth[1] if truth is not None else np.zeros((0, 3)))):
         _check_values(where, event, column, np.asarray(values, dtype=np.float64))
     return Recording(t_imu, accel, gyro, np.asarray(z_time, dtype=np.float64), np.asarray(z, dtype=np.float64),
-                     dist["timestamp"], np.array([index[int(i)] for i in ids], dtype=np.int64),
-                     ranges, np.asarray(anchors, dtype=np.float64), np.asarray(anchor_ids), truth,
-                     height_absolute=absolute)
+                     range_time, anchor, ranges, np.asarray(anchors, dtype=np.float64), np.asarray(anchor_ids), truth,
+                     height_absolute=absolute, range_reference=reference)
+
+
+def _ranges(events: dict, anchor_ids, where: str):
+    """The log's ranges: (event name, time (Nr,) s, range_anchor (Nr,) index B, range_reference
+    (Nr,) index A or None for two-way ranges, range (Nr,) m) from ``estDistance`` (id, distance)
+    or ``estTDOA`` (idA, idB, distanceDiff = ‖p − p_B‖ − ‖p − p_A‖); RecordingError for an id not
+    in the anchors file, or a difference whose two anchors are the same."""
+    from uwb_ibe.recording import anchor_indices
+
+    if "estDistance" in events:
+        ev = events["estDistance"]
+        anchor = anchor_indices(_column(ev, "id", "estDistance", where), anchor_ids, where, "the anchors file")
+        return "estDistance", ev["timestamp"], anchor, None, _column(ev, "distance", "estDistance", where)
+    ev = events["estTDOA"]
+    id_a, id_b = (_column(ev, c, "estTDOA", where) for c in ("idA", "idB"))
+    same = np.flatnonzero(id_a == id_b)
+    if same.size:
+        k = int(same[0])
+        raise RecordingError(f"{where}: estTDOA sample {k} (t {ev['timestamp'][k]:.3f} s): idA equals idB "
+                             f"({id_a[k]:g}): a difference of an anchor with itself")
+    reference = anchor_indices(id_a, anchor_ids, where, "the anchors file")
+    anchor = anchor_indices(id_b, anchor_ids, where, "the anchors file")
+    return "estTDOA", ev["timestamp"], anchor, reference, _column(ev, "distanceDiff", "estTDOA", where)
 
 
 def _check_values(where: str, event: str, column: str, values: np.ndarray) -> None:

@@ -8,13 +8,15 @@ replay``, ``uwb-ibe onboard replay`` and ``uwb-ibe calibrate --logs`` read:
 2. the ground truth, if any, moved from the body to the tag (``--tag-offset``);
 3. the onboard estimate, where the log holds none: the vehicle runner (``uwb_ibe.onboard.runner``, the
    ``base`` estimator) over the recorded sensors, started without ground truth — the position by
-   multilateration of the first ranges, roll and pitch from the accelerometer, yaw 0;
+   multilateration of the first ranges (``multilaterate``; TDOA differences, which hold gross
+   outliers, ``robust_multilaterate``), roll and pitch from the accelerometer, yaw 0;
 4. the laps: split where the vehicle passes ``gate`` in the direction of its first pass, or at
    given lap times; the waypoints given, or the average loop of the flight (ground truth where
    there is one, else a multilateration track);
 5. the files: ``hello.msgpack``, one ``lap_NNNN.msgpack`` per lap, and the ground truth in a side
    file ``groundtruth.npz`` (time, position, velocity, quaternion at the estimator times) that the
-   lap logs carry only with ``truth_in_logs``.
+   lap logs carry only with ``truth_in_logs``. A TDOA recording (``Recording.tdoa``) writes the
+   hello with ``ranging`` "tdoa" and each lap's ``range_reference``.
 
 Every problem raises ``RecordingError`` with one line naming the file and what is wrong.
 """
@@ -33,32 +35,98 @@ from uwb_ibe.onboard.runner import VehicleRunner
 from uwb_ibe.onboard.sources import RecordedSource
 from uwb_ibe.protocol.logfiles import LapLogWriter
 from uwb_ibe.protocol.path import ReferencePath
+from uwb_ibe.protocol.ranging import TWR, model_distance, model_gradient
 from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_TUNING_KEYS
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 from uwb_ibe.recording import Recording, RecordingError
 
 __all__ = ["multilaterate", "attitude_from_accel", "gate_passes", "average_loop", "read_waypoints", "import_recording",
-           "GROUNDTRUTH_FILE", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE"]
+           "GROUNDTRUTH_FILE", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE",
+           "ranges_per_anchor", "robust_multilaterate", "physical_rows"]
 
 ESTIMATOR_RATE = 200.0       # Hz, the estimator steps written as est_time
 N_WAYPOINTS = 16             # waypoints of a derived average loop
 
 
 # ------------------------------------------------------------------------------ geometry
-def multilaterate(anchors, anchor_index, ranges, start=None, iterations: int = 20) -> np.ndarray:
-    """Least-squares position (3,) m from ranges (M,) m to anchors[anchor_index] (Gauss–Newton
-    on Σ (‖a − p‖ − r)², started at the anchors' centroid raised by 1 m, or ``start``)."""
-    a = np.asarray(anchors, dtype=np.float64)[np.asarray(anchor_index)]
-    r = np.asarray(ranges, dtype=np.float64)
-    p = np.asarray(start, dtype=np.float64) if start is not None else a.mean(0) + [0.0, 0.0, 1.0]
+def multilaterate(anchors, anchor_index, ranges, start=None, iterations: int = 30, reference=None) -> np.ndarray:
+    """Least-squares position (3,) m from measurements (M,) m of anchors[anchor_index]: Gauss–Newton
+    on Σ (h_k(p) − z_k)², h the measurement model (``uwb_ibe.protocol.ranging.model_distance``:
+    ‖p − p_B‖ for a two-way range, ‖p − p_B‖ − ‖p − p_A‖ for a TDOA difference, A = ``reference``
+    (M,), None: every row two-way), started at the centroid of the rows' anchors raised by 1 m, or
+    ``start``. A step that does not lower the sum is damped (Levenberg–Marquardt: JᵀJ + λI, λ
+    raised tenfold until it does): differences from few anchor pairs, far from the anchors'
+    hull, would otherwise send a plain Gauss–Newton step off to infinity."""
+    anchors = np.asarray(anchors, dtype=np.float64)
+    b = np.asarray(anchor_index, dtype=np.int64)
+    ref = np.full(b.shape, TWR, dtype=np.int64) if reference is None else np.asarray(reference, dtype=np.int64)
+    z = np.asarray(ranges, dtype=np.float64)
+    used = np.concatenate([b, ref[ref >= 0]])   # the centroid of the rows' anchors
+    p = np.asarray(start, dtype=np.float64) if start is not None else anchors[used].mean(0) + [0.0, 0.0, 1.0]
+
+    def residual(q):
+        return z - model_distance(anchors, b, ref, np.broadcast_to(q, (b.size, 3)))
+
+    r = residual(p)
+    cost, lam = r @ r, 0.0
     for _ in range(iterations):
-        d = p - a
-        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-        J = d / n[:, None]
-        step, *_ = np.linalg.lstsq(J, r - n, rcond=None)
-        p = p + step
+        J = model_gradient(anchors, b, ref, np.broadcast_to(p, (b.size, 3)))
+        JtJ, Jtr = J.T @ J, J.T @ r
+        while True:
+            step = (np.linalg.lstsq(J, r, rcond=None)[0] if lam == 0.0
+                    else np.linalg.solve(JtJ + lam * np.eye(3), Jtr))
+            r_new = residual(p + step)
+            if r_new @ r_new <= cost or lam > 1e12:
+                break
+            lam = max(1e-3 * np.trace(JtJ) / 3.0, 10.0 * lam) if lam else 1e-3 * max(np.trace(JtJ) / 3.0, 1e-12)
+        if r_new @ r_new > cost:        # no step lowers the sum: a minimum
+            break
+        p, r, cost, lam = p + step, r_new, r_new @ r_new, lam / 10.0 if lam > 1e-9 else 0.0
         if np.linalg.norm(step) < 1e-9:
             break
+    return p
+
+
+#: rounds of ``robust_multilaterate``'s rejection, and its scale: a row is dropped where its
+#: residual exceeds this many robust standard deviations (1.4826 · MAD), and at least the floor, m
+ROBUST_ROUNDS = 3
+ROBUST_THRESHOLD = 3.0
+ROBUST_FLOOR_M = 0.3
+
+
+def physical_rows(anchors, anchor_index, ranges, reference=None) -> np.ndarray:
+    """(M,) bool: the measurements a position can explain — a two-way range ≥ 0, a TDOA difference
+    no longer than its anchors' baseline (|‖p − p_B‖ − ‖p − p_A‖| ≤ ‖p_B − p_A‖ for every p)."""
+    anchors = np.asarray(anchors, dtype=np.float64)
+    b = np.asarray(anchor_index, dtype=np.int64)
+    ref = np.full(b.shape, TWR, dtype=np.int64) if reference is None else np.asarray(reference, dtype=np.int64)
+    z = np.asarray(ranges, dtype=np.float64)
+    baseline = np.linalg.norm(anchors[b] - anchors[np.where(ref >= 0, ref, b)], axis=-1)
+    return np.where(ref >= 0, np.abs(z) <= baseline, z >= 0.0)
+
+
+def robust_multilaterate(anchors, anchor_index, ranges, start=None, reference=None) -> np.ndarray:
+    """``multilaterate`` (3,) m of the rows a position can explain (``physical_rows``), less gross
+    outliers: after each solve the rows whose residual exceeds ROBUST_THRESHOLD robust standard
+    deviations (and ROBUST_FLOOR_M) are dropped and it is solved again, ROBUST_ROUNDS times at
+    most. Real range differences (a metal obstacle, a lost clock) hold metres-off rows that would
+    pull a plain least-squares fix far away."""
+    anchors = np.asarray(anchors, dtype=np.float64)
+    b = np.asarray(anchor_index, dtype=np.int64)
+    ref = np.full(b.shape, TWR, dtype=np.int64) if reference is None else np.asarray(reference, dtype=np.int64)
+    z = np.asarray(ranges, dtype=np.float64)
+    keep = physical_rows(anchors, b, z, ref)
+    if keep.sum() < 4:
+        keep[:] = True
+    p = multilaterate(anchors, b[keep], z[keep], start, reference=ref[keep])
+    for _ in range(ROBUST_ROUNDS):
+        r = np.abs(z - model_distance(anchors, b, ref, np.broadcast_to(p, (b.size, 3))))
+        scale = 1.4826 * np.median(r[keep])
+        inliers = keep & (r <= max(ROBUST_THRESHOLD * scale, ROBUST_FLOOR_M))
+        if inliers.sum() < 4 or np.array_equal(inliers, keep):
+            break
+        keep = inliers
+        p = multilaterate(anchors, b[keep], z[keep], p, reference=ref[keep])
     return p
 
 
@@ -126,24 +194,41 @@ def average_loop(time, position, boundaries, n: int = N_WAYPOINTS) -> np.ndarray
 
 
 #: m: a range is labelled line of sight (``los_labels``) when its true error is within this of its
-#: anchor's constant offset (2 σ_uwb of a line-of-sight range)
+#: anchor's (a TDOA difference: its anchor pair's) constant offset (2 σ_uwb of a line-of-sight range)
 LOS_LABEL_TOLERANCE = 0.1
 
 
-def los_labels(anchors, range_anchor, ranges, true_position):
-    """Line-of-sight labels of real ranges from the ground truth, and the anchors' constant
-    offsets they are judged by: e_k = z_k − ‖p_a − p_true(t_k)‖ (2-2); the constant offset c_a of
-    anchor a (its antenna delay and line-of-sight excess) is the median of its e_k, and range k is
-    labelled line of sight where |e_k − c_a| ≤ LOS_LABEL_TOLERANCE. anchors (A, 3) m,
-    range_anchor (Nr,), ranges (Nr,) m, true_position (Nr, 3) m → (labels (Nr,) bool, c (A,) m;
-    nan for an anchor without ranges)."""
-    from uwb_ibe.offboard.lap_map import range_errors
-
+def los_labels(anchors, range_anchor, ranges, true_position, range_reference=None):
+    """Line-of-sight labels of real ranges from the ground truth, and the constant offsets they
+    are judged by: e_k = z_k − h_k(p_true(t_k)) (2-2; h ``uwb_ibe.protocol.ranging.model_distance``);
+    the constant offset of a group is the median of its e_k, and range k is labelled line of
+    sight where |e_k − c| ≤ LOS_LABEL_TOLERANCE. A two-way range's group is its anchor a (c_a: its
+    antenna delay and line-of-sight excess); a TDOA difference's is its pair (B, A) (c_BA: the
+    difference of the two anchors' offsets, and the clock offsets of that pair). anchors (A, 3) m,
+    range_anchor (Nr,), ranges (Nr,) m, true_position (Nr, 3) m, range_reference (Nr,) or None
+    (every range two-way) → (labels (Nr,) bool, c m: (A,) for two-way ranges, (A, A) c[B, A] for
+    TDOA differences; nan for a group without ranges)."""
     anchors = np.asarray(anchors, dtype=np.float64)
-    e = range_errors(anchors, range_anchor, np.asarray(ranges), true_position)
-    c = np.array([np.median(e[range_anchor == a]) if np.any(range_anchor == a) else np.nan
-                  for a in range(anchors.shape[0])])
-    return np.abs(e - c[range_anchor]) <= LOS_LABEL_TOLERANCE, c
+    b = np.asarray(range_anchor, dtype=np.int64)
+    n = anchors.shape[0]
+    ref = np.full(b.shape, TWR, dtype=np.int64) if range_reference is None else np.asarray(range_reference, dtype=np.int64)
+    e = np.asarray(ranges, dtype=np.float64) - model_distance(anchors, b, ref, true_position)
+    tdoa = bool(np.any(ref >= 0))
+    group = b * (n + 1) + (ref + 1)          # the anchor, or the pair (B, A)
+    c = np.full(n * (n + 1), np.nan)
+    for g in np.unique(group):
+        c[g] = np.median(e[group == g])
+    labels = np.abs(e - c[group]) <= LOS_LABEL_TOLERANCE
+    c = c.reshape(n, n + 1)
+    return labels, (c[:, 1:] if tdoa else c[:, 0])
+
+
+def ranges_per_anchor(range_anchor, range_reference, n_anchors: int) -> np.ndarray:
+    """(A,) the measurements each anchor takes part in: a two-way range counts for its anchor, a
+    TDOA difference for both its anchors B and A (each bias enters it). range_anchor (Nr,),
+    range_reference (Nr,) A or TWR."""
+    ref = np.asarray(range_reference, dtype=np.int64)
+    return np.bincount(np.concatenate([np.asarray(range_anchor, dtype=np.int64), ref[ref >= 0]]), minlength=n_anchors)
 
 
 # ------------------------------------------------------------------------------ the import
@@ -158,7 +243,9 @@ def _flight_log(rec: Recording, t0: float, t1: float) -> dict:
     return {"imu_time": rec.imu_time[mi], "accel": rec.accel[mi], "gyro": rec.gyro[mi],
             "baro_time": rec.baro_time[mz], "baro_altitude": rec.baro_altitude[mz],
             "range_time": rec.range_time[mr], "range_anchor": rec.range_anchor[mr].astype(np.int32),
-            "range": rec.range[mr], "est_time": est_t, "est_position": np.zeros((n, 3)),
+            "range": rec.range[mr],
+            **({"range_reference": rec.range_reference[mr].astype(np.int32)} if rec.tdoa else {}),
+            "est_time": est_t, "est_position": np.zeros((n, 3)),
             "est_velocity": np.zeros((n, 3)), "est_quaternion": np.tile([1.0, 0, 0, 0], (n, 1)),
             "est_eta": np.zeros(n)}
 
@@ -203,12 +290,14 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
         if up.size == 0:
             raise RecordingError(f"the vehicle is never above {airborne_above} m")
         t_start, t_end = max(t_start, up[0]), min(t_end, up[-1])
+    # the position fix of a window of ranges: TDOA differences hold gross outliers (robust_multilaterate)
+    fix = robust_multilaterate if rec.tdoa else multilaterate
     # a track to split and average: the ground truth, else multilateration in 0.2 s windows
     if rec.truth is not None:
         track_t, track_p = rec.truth[0], rec.truth[1]
     else:
         track_t = np.arange(t_start + 0.1, t_end, 0.1)
-        track_p = np.array([multilaterate(rec.anchors, rec.range_anchor[m], rec.range[m])
+        track_p = np.array([fix(rec.anchors, rec.range_anchor[m], rec.range[m], reference=rec.range_reference[m])
                             for m in (np.abs(rec.range_time - tc) <= 0.1 for tc in track_t)])
     keep = (track_t >= t_start) & (track_t <= t_end)
     track_t, track_p = track_t[keep], track_p[keep]
@@ -224,7 +313,7 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     flight = _flight_log(rec, t0, bounds[-1])
     first = (rec.range_time > flight["est_time"][0] - 1.0) & (rec.range_time <= flight["est_time"][0] + 0.5)
     p0 = (np.asarray(start_position, dtype=np.float64) if start_position is not None
-          else multilaterate(rec.anchors, rec.range_anchor[first], rec.range[first]))
+          else fix(rec.anchors, rec.range_anchor[first], rec.range[first], reference=rec.range_reference[first]))
     f0 = rec.accel[(rec.imu_time <= flight["est_time"][0] + 0.05)][-50:].mean(0)
     est = make_estimator("base", path, rec.anchors, config, p0)
     est.R = attitude_from_accel(f0)
@@ -260,10 +349,10 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
            hardware) -> dict:
     """The files of an import (see import_recording), into the directory ``out``."""
     writer = LapLogWriter(out)
-    per_anchor = np.bincount(rec.range_anchor[(rec.range_time > bounds[0]) & (rec.range_time <= bounds[1])],
-                             minlength=rec.anchors.shape[0])
+    lap1 = (rec.range_time > bounds[0]) & (rec.range_time <= bounds[1])
+    per_anchor = ranges_per_anchor(rec.range_anchor[lap1], rec.range_reference[lap1], rec.anchors.shape[0])
     writer.hello({"framework": "base", "anchors": rec.anchors, "waypoints": wp, "parametrization": "piecewise_linear",
-                  "n_basis": int(n_basis),
+                  "n_basis": int(n_basis), **({"ranging": "tdoa"} if rec.tdoa else {}),
                   "tuning": {"n_prior_samples": max(1, int(np.median(per_anchor))),
                              **({"baro_offset_prior_std": ABSOLUTE_HEIGHT_OFFSET_STD} if rec.height_absolute else {}),
                              **hardware,
@@ -272,7 +361,7 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
     velocity = np.gradient(rec.truth[1], rec.truth[0], axis=0) if rec.truth is not None else None
     in_laps = (rec.range_time > bounds[0]) & (rec.range_time <= bounds[-1])
     los = (los_labels(rec.anchors, rec.range_anchor[in_laps], rec.range[in_laps],
-                      _truth_at(rec, rec.range_time[in_laps], velocity)[0])[0]
+                      _truth_at(rec, rec.range_time[in_laps], velocity)[0], rec.range_reference[in_laps])[0]
            if rec.truth is not None and truth_in_logs else None)
     for j, (t0, t1) in enumerate(zip(bounds[:-1], bounds[1:]), 1):
         lap = _flight_log(rec, t0, t1)

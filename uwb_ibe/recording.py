@@ -3,7 +3,8 @@
 ``read_csv_flight`` reads and checks the files (``CSV_COLUMNS``, their headers, values within
 ``COLUMN_BOUNDS``, time order) into a ``Recording``; every reader of a recording also drops its
 stale log samples (``without_repeats``) and moves the ground truth from the body to the tag
-(``with_tag_offset``). ``uwb_ibe.importing`` turns a Recording into lap logs.
+(``with_tag_offset``). ``uwb_ibe.importing`` turns a Recording into lap logs. A flight's ranges
+are two-way ranges (``uwb.csv``) or TDOA range differences (``tdoa.csv``), never both.
 
 Every problem raises ``RecordingError`` with one line naming the file and what is wrong.
 """
@@ -19,7 +20,7 @@ import numpy as np
 from uwb_ibe.protocol.ranging import TWR
 from uwb_ibe.protocol.rotation import matrix_from_quat
 
-__all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "CSV_COLUMNS",
+__all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "anchor_indices", "CSV_COLUMNS",
            "COLUMN_BOUNDS", "drop_repeats", "without_repeats"]
 
 logger = logging.getLogger(__name__)
@@ -28,6 +29,7 @@ logger = logging.getLogger(__name__)
 CSV_COLUMNS = {
     "imu.csv": ("time_s", "ax_mps2", "ay_mps2", "az_mps2", "gx_radps", "gy_radps", "gz_radps"),
     "uwb.csv": ("time_s", "anchor_id", "range_m"),
+    "tdoa.csv": ("time_s", "anchor_a", "anchor_b", "diff_m"),
     "baro.csv": ("time_s", "altitude_m"),
     "height.csv": ("time_s", "height_m"),
     "flowdeck.csv": ("time_s", "flow_x", "flow_y", "zrange_m"),
@@ -37,13 +39,13 @@ CSV_COLUMNS = {
 
 
 #: physical bounds of the CSV columns: name → (low, high, unit); a range must be above its low
-#: bound (a distance), the others within both; ids are whole numbers
+#: bound (a distance), the others within both (a range difference too); ids are whole numbers
 COLUMN_BOUNDS = {
-    "range_m": (0.0, 1000.0, "m"), "altitude_m": (-1e4, 1e4, "m"), "height_m": (-10.0, 100.0, "m"),
+    "range_m": (0.0, 1000.0, "m"), "diff_m": (-1000.0, 1000.0, "m"), "altitude_m": (-1e4, 1e4, "m"), "height_m": (-10.0, 100.0, "m"),
     "zrange_m": (-10.0, 100.0, "m"), "x_m": (-1e4, 1e4, "m"), "y_m": (-1e4, 1e4, "m"), "z_m": (-1e4, 1e4, "m"),
     **{f"a{c}_mps2": (-2000.0, 2000.0, "m/s²") for c in "xyz"}, **{f"g{c}_radps": (-100.0, 100.0, "rad/s") for c in "xyz"},
 }
-ID_COLUMNS = ("anchor_id", "id")
+ID_COLUMNS = ("anchor_id", "anchor_a", "anchor_b", "id")
 
 
 def _check_bounds(path: Path, cols: tuple, data: np.ndarray) -> None:
@@ -118,7 +120,7 @@ def _read_table(path: Path, required: bool = True, layout: str | None = None, al
     cols = CSV_COLUMNS[layout or path.name]
     if not path.exists():
         if required:
-            raise RecordingError(f"{path}: missing (a CSV flight needs imu.csv and uwb.csv)")
+            raise RecordingError(f"{path}: missing (a CSV flight needs imu.csv, and uwb.csv or tdoa.csv)")
         return None
     try:
         with open(path, encoding="utf-8-sig") as fh:
@@ -181,6 +183,8 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
     ``anchors_csv`` or ``directory/anchors.csv``); ``tag_offset`` (3,) m: the tag in the body frame,
     added to the ground-truth position as R·offset.
 
+    The ranges: ``uwb.csv`` (two-way ranges) or ``tdoa.csv`` (TDOA range differences, ``diff_m``
+    = ‖p − p_b‖ − ‖p − p_a‖: ``range_anchor`` b, ``range_reference`` a), exactly one of the two.
     The height channel: ``height.csv`` or ``flowdeck.csv`` (its ``zrange_m``), an absolute height
     above the floor, where the flight has one, else ``baro.csv``, else none. Stale log samples are
     dropped (``without_repeats``). ``groundtruth.csv`` may have positions only (``time_s,x_m,y_m,
@@ -189,7 +193,8 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
     if not d.is_dir():
         raise RecordingError(f"{d}: not a directory")
     imu = _read_table(d / "imu.csv")
-    uwb = _read_table(d / "uwb.csv")
+    ranges_file = _ranges_file(d)
+    uwb = _read_table(ranges_file)
     baro = _read_table(d / "baro.csv", required=False)
     height = _read_table(d / "height.csv", required=False)
     flow = _read_table(d / "flowdeck.csv", required=False)
@@ -198,15 +203,19 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
     truth = _read_table(d / "groundtruth.csv", required=False,
                         alternatives={"full": CSV_COLUMNS["groundtruth.csv"], "position": POSITION_ONLY_TRUTH})
     if uwb.shape[0] == 0:
-        raise RecordingError(f"{d / 'uwb.csv'}: no ranges")
+        raise RecordingError(f"{ranges_file}: no ranges")
     if imu.shape[0] < 2:
         raise RecordingError(f"{d / 'imu.csv'}: fewer than 2 IMU samples")
     ids = check_anchor_ids(anchors[:, 0], apath)
-    index = {int(i): k for k, i in enumerate(ids)}
-    unknown = sorted(set(uwb[:, 1].astype(np.int64).tolist()) - set(index))
-    if unknown:
-        raise RecordingError(f"{d / 'uwb.csv'}: anchor id {unknown[0]} is not in {apath}"
-                             + (f" (nor {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
+    tdoa = ranges_file.name == "tdoa.csv"
+    # uwb.csv: time, B, range; tdoa.csv: time, A, B, difference
+    b_col, ref = (2, anchor_indices(uwb[:, 1], ids, f"{ranges_file}", f"{apath}")) if tdoa else (1, None)
+    anchor = anchor_indices(uwb[:, b_col], ids, f"{ranges_file}", f"{apath}")
+    if tdoa:
+        same = np.flatnonzero(anchor == ref)
+        if same.size:
+            raise RecordingError(f"{ranges_file}: line {int(same[0]) + 2}: anchor_a equals anchor_b "
+                                 f"({int(uwb[same[0], 1])}): a difference of an anchor with itself")
     absolute = height is not None or flow is not None
     if height is not None:
         z = height
@@ -233,10 +242,35 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
     if not attitude and np.any(np.asarray(tag_offset, dtype=np.float64) != 0):
         raise RecordingError(f"{d / 'groundtruth.csv'}: positions only (no attitude), so a --tag-offset in the "
                              "body frame cannot be applied")
-    rec = Recording(imu[:, 0], imu[:, 1:4], imu[:, 4:7], z[:, 0], z[:, 1], uwb[:, 0],
-                    np.array([index[int(i)] for i in uwb[:, 1]], dtype=np.int64), uwb[:, 2],
-                    anchors[:, 1:4], ids, tr, height_absolute=absolute, truth_attitude=attitude)
+    rec = Recording(imu[:, 0], imu[:, 1:4], imu[:, 4:7], z[:, 0], z[:, 1], uwb[:, 0], anchor, uwb[:, -1],
+                    anchors[:, 1:4], ids, tr, height_absolute=absolute, truth_attitude=attitude, range_reference=ref)
     return with_tag_offset(without_repeats(rec), tag_offset)
+
+
+def _ranges_file(d: Path) -> Path:
+    """The flight's ranges: ``uwb.csv`` (two-way ranges) or ``tdoa.csv`` (range differences),
+    exactly one of them; RecordingError if both or neither."""
+    have = [d / n for n in ("uwb.csv", "tdoa.csv") if (d / n).exists()]
+    if len(have) != 1:
+        raise RecordingError(f"{d}: " + ("has both uwb.csv and tdoa.csv (a flight's ranges are two-way or TDOA, "
+                                         "not both: keep one)" if have else
+                                         "missing uwb.csv or tdoa.csv (a CSV flight needs its ranges)"))
+    return have[0]
+
+
+def anchor_indices(ids, anchor_ids, where: str, anchors_file: str) -> np.ndarray:
+    """(N,) int64 indices into ``anchor_ids`` (A,) of the logged anchor ``ids`` (N,);
+    RecordingError naming ``where`` for an id not in ``anchors_file``."""
+    ids = np.asarray(ids).astype(np.int64)
+    anchor_ids = np.asarray(anchor_ids, dtype=np.int64)
+    order = np.argsort(anchor_ids, kind="stable")
+    pos = np.clip(np.searchsorted(anchor_ids[order], ids), 0, max(anchor_ids.size - 1, 0))
+    found = anchor_ids[order][pos] == ids if anchor_ids.size else np.zeros(ids.shape, dtype=bool)
+    if not found.all():
+        unknown = sorted(set(ids[~found].tolist()))
+        raise RecordingError(f"{where}: anchor id {unknown[0]} is not in {anchors_file}"
+                             + (f" (nor {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
+    return order[pos].astype(np.int64)
 
 
 def without_repeats(rec: Recording) -> Recording:

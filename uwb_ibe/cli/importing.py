@@ -93,8 +93,8 @@ def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, a
               help="Anchors CSV (id,x_m,y_m,z_m) [default: DIRECTORY/anchors.csv].")
 @_import_options
 def import_csv(directory, anchors, **options):
-    """Import a flight recorded as CSV files (imu.csv, uwb.csv, baro.csv, optional groundtruth.csv
-    and anchors.csv; the layout and units in docs/importing.md).
+    """Import a flight recorded as CSV files (imu.csv, uwb.csv or tdoa.csv, baro.csv, optional
+    groundtruth.csv and anchors.csv; the layout and units in docs/importing.md).
 
     The onboard estimate is computed by the vehicle runner over the recorded sensors (no ground
     truth used); the ground truth goes to OUT/groundtruth.npz, which `onboard replay` reads.
@@ -107,7 +107,7 @@ def import_csv(directory, anchors, **options):
 @import_group.command("crazyflie")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--anchors", type=click.Path(exists=True, dir_okay=False, path_type=Path), required=True,
-              help="Anchors CSV (id,x_m,y_m,z_m), the ids the estDistance events use.")
+              help="Anchors CSV (id,x_m,y_m,z_m), the ids the estDistance or estTDOA events use.")
 @click.option("--salvage", is_flag=True,
               help="A log whose CRC does not match (cut off by a flat battery): keep its whole records "
                    "before the cut and say how many bytes were dropped, instead of refusing it.")
@@ -116,7 +116,8 @@ def import_crazyflie(logs, anchors, salvage, **options):
     """Import Crazyflie micro-SD event logs (LOGS: one or more files, merged in time order).
 
     Reads the estimator's event triggers: estAcceleration (g), estGyroscope (deg/s), estBarometer
-    (baro.asl, m), estDistance (anchor id, distance m) and, as ground truth, estPose (x, y, z, qx,
+    (baro.asl, m; optional), the ranges — estDistance (anchor id, distance m: two-way) or estTDOA
+    (idA, idB, distanceDiff m: TDOA differences) — and, as ground truth, estPose (x, y, z, qx,
     qy, qz, qw). The format is decoded here (docs/importing.md); nothing of Bitcraze's is needed.
     """
     from uwb_ibe.crazyflie import read_crazyflie_logs
