@@ -810,3 +810,47 @@ def test_the_util_tdoa_flights_decode_to_differences_that_match_their_truth(flig
     bound = 0.5 if flight == "0426-traj13" else 0.3
     assert len(medians) >= 8 and np.max(np.abs(medians)) <= bound, medians
     assert np.median(np.abs(e)) < 0.3
+
+
+def _tdoa_lap_logs(tmp_path) -> Path:
+    """A TDOA recording in the lap-log format (hello ranging tdoa, two laps with range_reference
+    and the truth), made from the small TDOA CSV flight without the onboard estimate (est_* zero):
+    what the exporters read."""
+    from uwb_ibe.importing import _flight_log
+    from uwb_ibe.protocol.logfiles import LapLogWriter
+    from uwb_ibe.recording import read_csv_flight
+
+    _write_tdoa_csv_flight(tmp_path / "src")
+    rec = read_csv_flight(tmp_path / "src")
+    writer = LapLogWriter(tmp_path / "logs")
+    wp = np.stack([1.5 * np.cos(np.linspace(0, 6, 16)), 1.5 * np.sin(np.linspace(0, 6, 16)), np.full(16, 1.5)], axis=1)
+    writer.hello({"framework": "base", "anchors": rec.anchors, "waypoints": wp, "parametrization": "piecewise_linear",
+                  "n_basis": 50, "ranging": "tdoa"})
+    tt, tp, tq = rec.truth
+    for j, (t0, t1) in enumerate(((0.0, 1.0), (1.0, 1.995)), 1):
+        lap = _flight_log(rec, t0, t1)
+        t = lap["est_time"]
+        lap.update(true_position=np.stack([np.interp(t, tt, tp[:, k]) for k in range(3)], axis=1),
+                   true_velocity=np.zeros((t.size, 3)), true_quaternion=np.tile([1.0, 0, 0, 0], (t.size, 1)))
+        writer.lap({"iteration": j, "baro_offset": 0.0, **lap})
+    return tmp_path / "logs"
+
+
+def test_the_exporters_write_a_tdoa_recording_as_tdoa_csv_and_estTDOA(tmp_path):
+    """The tests' own writers of a TDOA recording: export_csv writes tdoa.csv (no uwb.csv) and
+    export_crazyflie estTDOA events; each read back holds the recording's rows (B, A, difference)."""
+    from uwb_ibe.crazyflie import read_crazyflie_logs
+    from uwb_ibe.recording import read_csv_flight
+
+    logs = _tdoa_lap_logs(tmp_path)
+    _, laps = read_recorded_flight(logs)
+    want = [np.concatenate([g[k] for g in laps]) for k in ("range_anchor", "range_reference", "range")]
+    export_csv(logs, tmp_path / "csv")
+    assert (tmp_path / "csv" / "tdoa.csv").exists() and not (tmp_path / "csv" / "uwb.csv").exists()
+    rec = read_csv_flight(tmp_path / "csv")
+    paths = export_crazyflie(logs, tmp_path / "cf")
+    cf = read_crazyflie_logs(paths, tmp_path / "cf" / "anchors.csv")
+    for got, exact in ((rec, True), (cf, False)):     # the card holds float32
+        np.testing.assert_array_equal(got.range_anchor, want[0])
+        np.testing.assert_array_equal(got.range_reference, want[1])
+        np.testing.assert_allclose(got.range, want[2], rtol=0 if exact else 1e-6, atol=0 if exact else 1e-6)
