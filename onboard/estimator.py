@@ -17,7 +17,9 @@ thesis's set-ups (A, B) have no gyro bias and fly the nine-state filter.
 * ``update_baro``: linear Kalman update with (3-3), the altitude corrected by the barometer
   offset o_bar that the offboard side estimates.
 * ``update_range``: the unscented update (3-5)–(3-9) with 2n sigma points from nP = LLᵀ, the bias
-  profile's mean b̄ and variance σ² evaluated at every sigma point's path variable η(p⁽ⁱ⁾).
+  profile's mean b̄ and variance σ² evaluated at every sigma point's path variable η(p⁽ⁱ⁾); a
+  TDOA range difference (``uwb_ibe.protocol.ranging``) the same update with the measurement
+  ‖p_B − p‖ − ‖p_A − p‖, the mean b̄_B − b̄_A and the variance σ²_B + σ²_A at every sigma point.
 
 The arithmetic of each step is compiled in ``uwb_ibe.onboard.filter_kernels``. ``FilterArrays`` is the
 estimator as compiled loops take it, and ``online_predict``, ``filter_height_update``,
@@ -33,9 +35,11 @@ import numpy as np
 from numba import njit
 
 from uwb_ibe.onboard.filter_kernels import (_NO_BIAS, apply_correction, linear_height_update, predict_state,
-                                    sigma_positions, unscented_update_from, unscented_update_no_bias)
+                                    sigma_positions, unscented_difference_update_from, unscented_update_from,
+                                    unscented_update_no_bias)
 from uwb_ibe.protocol.bias import NO_BIAS_TABLES, BiasTables, profile_mean_and_variance
 from uwb_ibe.protocol.path import PathTables, local_path_variable
+from uwb_ibe.protocol.ranging import TWR
 from uwb_ibe.protocol.spec import SettingError, check, setting
 from uwb_ibe.protocol.tuning import VEHICLE_TUNING_KEYS, TuningError, vehicle_setting
 
@@ -43,7 +47,7 @@ _I3 = np.eye(3)
 
 __all__ = ["EstimatorConfig", "OnlineEstimator", "unscented_range_update", "config_with_tuning",
            "FilterArrays", "FilterWork", "filter_work", "online_predict", "filter_height_update",
-           "online_range_update", "correct_state"]
+           "online_range_update", "online_difference_update", "correct_state", "difference_bias"]
 
 
 @dataclass(frozen=True)
@@ -101,12 +105,15 @@ def config_with_tuning(config: EstimatorConfig, tuning: dict) -> EstimatorConfig
         raise TuningError(f"tuning.{exc}") from None
 
 
-def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
+def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None, reference=None):
     """One UKF range update (3-5)–(3-9) on a state whose first three components are position.
 
     x_p: (3,) prior position, m. P: (n, n) prior covariance, position first. anchor: (3,) m.
     z: measured range, m. noise_var: Σuwb, m². bias_at: None (no bias) or a function mapping
-    sigma-point positions (k, 3) to (b̄ (k,), σ² (k,)), both in m / m².
+    sigma-point positions (k, 3) to (b̄ (k,), σ² (k,)), both in m / m². reference: None (a
+    two-way range), or the position (3,) m of a TDOA range difference's reference anchor A: z is
+    then ‖p_B − p‖ − ‖p_A − p‖ + bias, and bias_at gives the difference's mean and variance
+    (``difference_bias``).
 
     Sigma points x⁽ⁱ⁾ = x⁻ ± (columns of L), nP = LLᵀ (lower Cholesky), weights 1/(2n) (3-6).
     Computed exactly but cheaply: with position first, only the first three column pairs of L
@@ -122,7 +129,7 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
     P = np.ascontiguousarray(P, dtype=np.float64)
     dx = np.empty(P.shape[0])
     P_post = np.empty_like(P)
-    if bias_at is None:  # one compiled call
+    if bias_at is None and reference is None:  # one compiled call
         ok, innovation, P_y = unscented_update_no_bias(np.asarray(x_p, dtype=np.float64), P,
                                                        np.asarray(anchor, dtype=np.float64), float(z),
                                                        float(noise_var), dx, P_post)
@@ -141,9 +148,25 @@ def unscented_range_update(x_p, P, anchor, z, noise_var, bias_at=None):
     else:
         b_mean = b_var = _NO_BIAS
         with_bias = False
-    innovation, P_y = unscented_update_from(P, pts, chol, np.asarray(anchor, dtype=np.float64), float(z),
-                                            float(noise_var), b_mean, b_var, with_bias, dx, P_post)
+    if reference is None:
+        innovation, P_y = unscented_update_from(P, pts, chol, np.asarray(anchor, dtype=np.float64), float(z),
+                                                float(noise_var), b_mean, b_var, with_bias, dx, P_post)
+    else:
+        innovation, P_y = unscented_difference_update_from(
+            P, pts, chol, np.asarray(anchor, dtype=np.float64), np.asarray(reference, dtype=np.float64), float(z),
+            float(noise_var), b_mean, b_var, with_bias, dx, P_post)
     return dx, P_post, innovation, P_y
+
+
+def difference_bias(bias, anchor: int, reference: int, eta):
+    """The bias of a measurement at path variables eta (k,) m: (b̄ (k,) m, σ² (k,) m²) of
+    ``anchor`` (a ``BiasProfiles``) for a two-way range (reference TWR), and for a TDOA range
+    difference b̄_B − b̄_A and σ²_B + σ²_A (B = anchor, A = reference; each variance floored)."""
+    mean, var = bias.mean_and_variance(anchor, eta)
+    if reference < 0:
+        return mean, var
+    mean_a, var_a = bias.mean_and_variance(reference, eta)
+    return mean - mean_a, var + var_a
 
 
 
@@ -157,7 +180,7 @@ def not_positive_definite(P) -> np.linalg.LinAlgError:
 class FilterWork(NamedTuple):
     """Scratch of the compiled filter periods (``filter_work``): p, v (3,), R (3, 3), P (n, n),
     P9 and P9_new (9, 9), dx (n,), the sigma positions pts (7, 3), their factor chol (6,), their
-    η, b̄ and σ² (7,) each, rate (3,)."""
+    η, b̄ and σ² (7,) each, rate (3,); ref_mean, ref_var (7,): a TDOA reference anchor's b̄ and σ²."""
 
     p: np.ndarray
     v: np.ndarray
@@ -172,13 +195,15 @@ class FilterWork(NamedTuple):
     b_mean: np.ndarray
     b_var: np.ndarray
     rate: np.ndarray
+    ref_mean: np.ndarray
+    ref_var: np.ndarray
 
 
 def filter_work(n: int) -> FilterWork:
     """Fresh scratch for a filter of n states."""
     return FilterWork(np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((n, n)), np.empty((9, 9)),
                       np.empty((9, 9)), np.empty(n), np.empty((7, 3)), np.empty(6), np.empty(7), np.empty(7),
-                      np.empty(7), np.empty(3))
+                      np.empty(7), np.empty(3), np.empty(7), np.empty(7))
 
 
 class FilterArrays(NamedTuple):
@@ -306,18 +331,20 @@ class OnlineEstimator:
         self.P = P_post
 
     # -------------------------------------------------------------- range (3-4)–(3-9)
-    def update_range(self, anchor: int, z: float) -> float:
-        """Unscented range update with the measurement z (m) of anchor index ``anchor``.
+    def update_range(self, anchor: int, z: float, reference: int = TWR) -> float:
+        """Unscented range update with the measurement z (m) of anchor index ``anchor``; for a
+        TDOA range difference ``reference`` is the anchor whose distance it subtracts.
 
         Returns the innovation z − ȳ (m)."""
         bias = self.bias
         bias_at = None
         if bias is not None:
             def bias_at(pts):
-                return bias.mean_and_variance(anchor, self.path.path_variable_near(pts, self.eta, 0.5))
+                return difference_bias(bias, anchor, reference, self.path.path_variable_near(pts, self.eta, 0.5))
 
         dx, self.P, innovation, _ = unscented_range_update(
-            self.p, self.P, self.anchors[anchor], z, self._uwb_var, bias_at)
+            self.p, self.P, self.anchors[anchor], z, self._uwb_var, bias_at,
+            None if reference < 0 else self.anchors[reference])
         self._apply(dx)
         return innovation
 
@@ -435,6 +462,38 @@ def online_range_update(est, anchor, z):
         innovation, _ = unscented_update_from(P, pts, chol, anchor_p, z, c[0], b_mean, b_var, True, dx, wP)
     else:
         innovation, _ = unscented_update_from(P, pts, chol, anchor_p, z, c[0], _NO_BIAS, _NO_BIAS, False, dx, wP)
+    correct_leaves(p, v, R, extra, augmented, dx, wp, wv, wR)
+    _copy_square(wP, P)
+    return True, innovation
+
+
+@njit(cache=True, inline="always")
+def online_difference_update(est, anchor, reference, z):
+    """``online_range_update`` of a TDOA range difference z m (``uwb_ibe.protocol.ranging``):
+    ‖p_B − p‖ − ‖p_A − p‖ with B = ``anchor``, A = ``reference``, the profiles' b̄_B − b̄_A and
+    σ²_B + σ²_A at the sigma points' η. Returns (ok, z − ȳ) as ``online_range_update``."""
+    p, v, R, P, extra, f, c, augmented = est.p, est.v, est.R, est.P, est.extra, est.f, est.c, est.augmented
+    anchor_p, reference_p, bias, half, path = est.anchors[anchor], est.anchors[reference], est.bias, est.half, est.path
+    pts, chol, eta7, b_mean, b_var = est.work.pts, est.work.chol, est.work.eta7, est.work.b_mean, est.work.b_var
+    ref_mean, ref_var = est.work.ref_mean, est.work.ref_var
+    dx, wp, wv, wR, wP = est.work.dx, est.work.p, est.work.v, est.work.R, est.work.P
+    if not sigma_positions(p, P, pts, chol):
+        return False, 0.0
+    if bias.kind >= 0:
+        local_path_variable(path.padded_points, path.padded_sq, path.table, path.pad, half, path.step,
+                            path.length, pts, f[0], eta7)
+        profile_mean_and_variance(bias.kind, bias.theta[anchor], eta7, path.length, bias.scale, bias.omega,
+                                  bias.floor, b_mean, b_var)
+        profile_mean_and_variance(bias.kind, bias.theta[reference], eta7, path.length, bias.scale, bias.omega,
+                                  bias.floor, ref_mean, ref_var)
+        for i in range(7):
+            b_mean[i] -= ref_mean[i]
+            b_var[i] += ref_var[i]
+        innovation, _ = unscented_difference_update_from(P, pts, chol, anchor_p, reference_p, z, c[0], b_mean, b_var,
+                                                         True, dx, wP)
+    else:
+        innovation, _ = unscented_difference_update_from(P, pts, chol, anchor_p, reference_p, z, c[0], _NO_BIAS,
+                                                         _NO_BIAS, False, dx, wP)
     correct_leaves(p, v, R, extra, augmented, dx, wp, wv, wR)
     _copy_square(wP, P)
     return True, innovation

@@ -8,7 +8,8 @@ state; the SBE appends θ). Every kernel writes its outputs into arrays the call
   body rate, its Jacobian F and P_out = F P Fᵀ + Q;
 * ``linear_height_update``: the Kalman update (3-3) with a direct measurement of p_z;
 * ``sigma_positions``, ``unscented_update_from`` (and ``unscented_update_no_bias``, both in one
-  call): the unscented range update (3-5)–(3-9), exact with 7 distinct sigma positions;
+  call): the unscented range update (3-5)–(3-9), exact with 7 distinct sigma positions, and
+  ``unscented_difference_update_from``, the same update of a TDOA range difference;
 * ``apply_correction``: the error-state correction x ⊕ dx, R ← R exp([[δ]]×).
 
 ``uwb_ibe.onboard.estimator`` builds the filter around them (``OnlineEstimator`` and its in-place
@@ -25,7 +26,7 @@ from numba import njit
 from uwb_ibe.protocol.rotation import GRAVITY as _G, so3_exp_into
 
 __all__ = ["linear_height_update", "sigma_positions", "unscented_update_no_bias", "unscented_update_from",
-           "apply_correction", "predict_state"]
+           "unscented_difference_update_from", "apply_correction", "predict_state"]
 
 GRAVITY = np.array(_G)  # m/s², world frame (z up)
 GRAVITY_Z = float(_G[2])
@@ -101,14 +102,41 @@ def unscented_update_from(P, pts, chol, anchor, z, noise_var, b_mean, b_var, wit
     ranges ‖p_a − x⁽ⁱ⁾‖ (+ b̄ at each, with_bias), their mean ȳ and variance P_y (+ the mean σ²
     and Σuwb = noise_var), P_xy and the gain K; writes dx = K (z − ȳ) (n,) and
     P_post = P − K Kᵀ P_y (n, n). Returns (z − ȳ, P_y)."""
-    n = P.shape[0]
-    l00, l10, l20, l11, l21, l22 = chol[0], chol[1], chol[2], chol[3], chol[4], chol[5]
     y = np.empty(7)
     for i in range(7):
         d0 = anchor[0] - pts[i, 0]
         d1 = anchor[1] - pts[i, 1]
         d2 = anchor[2] - pts[i, 2]
         y[i] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return _update_from_predicted(P, chol, y, z, noise_var, b_mean, b_var, with_bias, dx, P_post)
+
+
+@njit(cache=True)
+def unscented_difference_update_from(P, pts, chol, anchor, reference, z, noise_var, b_mean, b_var, with_bias, dx,
+                                     P_post):
+    """``unscented_update_from`` for a TDOA range difference (``uwb_ibe.protocol.ranging``): the
+    predicted measurement at each sigma position is ‖p_B − x⁽ⁱ⁾‖ − ‖p_A − x⁽ⁱ⁾‖ (anchor p_B,
+    reference p_A, (3,) m each), + b̄ at each (with_bias): here the difference's mean
+    b̄_B − b̄_A (7,) m, and b_var its variance σ²_B + σ²_A (7,) m² (the anchors' profiles
+    independent). Writes dx (n,) and P_post (n, n); returns (z − ȳ, P_y)."""
+    y = np.empty(7)
+    for i in range(7):
+        d0 = anchor[0] - pts[i, 0]
+        d1 = anchor[1] - pts[i, 1]
+        d2 = anchor[2] - pts[i, 2]
+        r0 = reference[0] - pts[i, 0]
+        r1 = reference[1] - pts[i, 1]
+        r2 = reference[2] - pts[i, 2]
+        y[i] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    return _update_from_predicted(P, chol, y, z, noise_var, b_mean, b_var, with_bias, dx, P_post)
+
+
+@njit(cache=True, inline="always")
+def _update_from_predicted(P, chol, y, z, noise_var, b_mean, b_var, with_bias, dx, P_post):
+    """(3-6)–(3-9) from the bias-free predicted measurements y (7,) m at the 7 sigma positions
+    of ``sigma_positions`` (y is written: + b̄ where with_bias) and its factor chol (6,)."""
+    n = P.shape[0]
+    l00, l10, l20, l11, l21, l22 = chol[0], chol[1], chol[2], chol[3], chol[4], chol[5]
     var_mean = 0.0
     if with_bias:
         for i in range(7):

@@ -102,7 +102,8 @@ import math
 
 import numpy as np
 
-from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator, unscented_range_update
+from uwb_ibe.onboard.estimator import EstimatorConfig, OnlineEstimator, difference_bias, unscented_range_update
+from uwb_ibe.protocol.ranging import TWR
 
 __all__ = ["RobustEstimator", "geman_mcclure_rho", "geman_mcclure_psi", "geman_mcclure_weight",
            "make_robust", "RECOVERY_WINDOW", "RECOVERY_SHARE", "RECOVERY_UPDATES", "RECOVERY_WEIGHT"]
@@ -187,34 +188,43 @@ class RobustEstimator(OnlineEstimator):
         self.last_innovation = math.nan
         self.last_innovation_std = math.nan
 
-    def _bias_at(self, anchor: int):
-        """(b̄, σ²) of ``anchor`` at sigma-point positions (k, 3) → ((k,), (k,)), or None."""
+    def _bias_at(self, anchor: int, reference: int = TWR):
+        """(b̄, σ²) of the measurement of ``anchor`` (a TDOA difference: less ``reference``'s, the
+        variances summed; ``difference_bias``) at sigma-point positions (k, 3) → ((k,), (k,)), or None."""
         bias = self.bias
         if bias is None:
             return None
         def bias_at(pts):
             eta = self.path.path_variable_near(pts, self.eta, 0.5)
-            return bias.mean_and_variance(anchor, eta)
+            return difference_bias(bias, anchor, reference, eta)
 
         return bias_at
 
-    def _predicted_range(self, anchor: int, p) -> float:
-        """h at one position p (3,): ‖p_a − p‖ + b̄(η(p)) (b̄ only with ``bias``)."""
+    def _predicted_range(self, anchor: int, p, reference: int = TWR) -> float:
+        """h at one position p (3,): ‖p_a − p‖ + b̄(η(p)) (b̄ only with ``bias``); for a TDOA range
+        difference less ‖p_A − p‖ + b̄_A(η(p)) of the reference anchor A."""
         d = self.anchors[anchor] - p
         y = math.sqrt(float(d @ d))
+        if reference >= 0:
+            d = self.anchors[reference] - p
+            y -= math.sqrt(float(d @ d))
         if self.bias is not None:
             eta = self.path.track(p, self.eta)[0]
             y += float(self.bias.mean(anchor, eta)[0])
+            if reference >= 0:
+                y -= float(self.bias.mean(reference, eta)[0])
         return y
 
-    def update_range(self, anchor: int, z: float) -> float:
-        """Robust range update with z (m) of anchor index ``anchor``; returns z − ȳ (m)."""
+    def update_range(self, anchor: int, z: float, reference: int = TWR) -> float:
+        """Robust range update with z (m) of anchor index ``anchor`` (a TDOA range difference:
+        less the distance to ``reference``); returns z − ȳ (m)."""
         a = int(anchor)
+        ref = int(reference)
         z = float(z)
         var = self._uwb_var
         p0 = self.p
         dx, P_post, innovation, P_y = unscented_range_update(
-            p0, self.P, self.anchors[a], z, var, self._bias_at(a))
+            p0, self.P, self.anchors[a], z, var, self._bias_at(a, ref), None if ref < 0 else self.anchors[ref])
         S = P_y - var  # state (and bias-variance) part of the innovation variance
         if (self.plain_left == 0 and self._trigger_count is not None
                 and len(self._window) == self.recovery_window
@@ -235,7 +245,7 @@ class RobustEstimator(OnlineEstimator):
             g = 0.0  # x₀ = prior
             w = 1.0
             for _ in range(self.iterations):
-                u = (z - self._predicted_range(a, p0 + g * dx[:3])) * inv_cs
+                u = (z - self._predicted_range(a, p0 + g * dx[:3], ref)) * inv_cs
                 w = 1.0 / (1.0 + u * u) ** 2
                 g = P_y * w / (S * w + var)  # = P_y/S_w, safe for w → 0
             if self._trigger_count is not None:

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from uwb_ibe.onboard.controller import command_into
-from uwb_ibe.onboard.estimator import filter_height_update, online_predict, online_range_update
+from uwb_ibe.onboard.estimator import filter_height_update, online_difference_update, online_predict, online_range_update
 from uwb_ibe.onboard.sbe_kernels import sbe_predict, sbe_range_update
 from uwb_ibe.protocol.path import position_one, track_one
 from uwb_ibe.protocol.rotation import quaternion_matrix_into
@@ -163,9 +163,14 @@ def runner_period(runner, est, ctl, path, sensors, truth, t):
             filter_height_update(est, o[1])
     far = -1
     if o[2] != 0.0:
-        a, z = int(o[3]), o[4]
-        if math.isfinite(z) and 0 <= a < ri[2]:
-            if sbe:
+        a, z, ref = int(o[3]), o[4], int(o[7])
+        if math.isfinite(z) and 0 <= a < ri[2] and ref < ri[2] and ref != a:
+            if ref >= 0:  # a TDOA range difference (the SBE does not fly them: refused before the flight)
+                ok, innovation = online_difference_update(est, a, ref, z)
+                if not ok:
+                    return NOT_POSITIVE_DEFINITE
+                far = 1 if abs(innovation) > INNOVATION_LIMIT_M else 0
+            elif sbe:
                 status, innovation = sbe_range_update(est, a, z)
                 if status == 2:
                     return NOT_POSITIVE_DEFINITE
