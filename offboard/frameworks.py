@@ -52,6 +52,8 @@ class RangeErrors:
     antenna_offset (A,) m: the lap's constant offset per anchor (RIBE's MAP), which the session
     keeps for the next lap's classifier and MAP prior; squared_residual (M,) m²: if set, the
     targets of the variance filter instead of (e − b̄(η))² (ribe-const: one variance per anchor).
+    reference (M,): for TDOA range differences the anchor A of each row (``uwb_ibe.protocol.ranging``),
+    error then e_B − e_A.
     """
 
     anchor: np.ndarray
@@ -65,6 +67,7 @@ class RangeErrors:
     antenna_offset: np.ndarray | None = None
     squared_residual: np.ndarray | None = None
     baro_offset_std: float = float("nan")  # m, the std of baro_offset (nan: not known)
+    reference: np.ndarray | None = None  # (M,) the TDOA rows' reference anchors (None: two-way ranges)
 
 
 @runtime_checkable
@@ -82,7 +85,8 @@ def mc_pipeline(session, log) -> RangeErrors:
     if "true_position" not in log:
         raise LapRejected("framework mc needs ground truth (true_position) in the iteration log")
     p = positions_at(log["range_time"], log["est_time"], log["true_position"])
-    e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
+    reference = log.get("range_reference") if getattr(session, "tdoa", False) else None
+    e = range_errors(session.anchors, log["range_anchor"], log["range"], p, reference)
     eta = session.path.closest(p).eta
     # barometer offset from the truth: mean of altitude − true height over the lap
     if log["baro_time"].size:
@@ -92,7 +96,7 @@ def mc_pipeline(session, log) -> RangeErrors:
         baro_std = float(np.std(residual) / np.sqrt(residual.size))
     else:
         baro_offset, baro_std = session.baro_offset, float("nan")
-    return RangeErrors(log["range_anchor"], eta, e, baro_offset, baro_offset_std=baro_std)
+    return RangeErrors(log["range_anchor"], eta, e, baro_offset, baro_offset_std=baro_std, reference=reference)
 
 
 def temporal_vote(reliable, range_anchor, window: int, threshold: float) -> np.ndarray:

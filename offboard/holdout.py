@@ -43,13 +43,18 @@ def holdout_mask(range_time, share: float, block: float = BLOCK_SECONDS) -> np.n
     return index % k == k // 2
 
 
-def prediction_error(profiles, anchor, eta, error) -> np.ndarray:
+def prediction_error(profiles, anchor, eta, error, reference=None) -> np.ndarray:
     """(e − b̄(η))² per range (M,) m²: profiles a uwb_ibe.protocol.bias.BiasProfiles or None (no θ:
-    b̄ = 0), anchor (M,) int, eta (M,) m, error (M,) m."""
+    b̄ = 0), anchor (M,) int, eta (M,) m, error (M,) m; reference (M,) or None: a TDOA row's b̄ is
+    b̄_B − b̄_A (``uwb_ibe.protocol.ranging``)."""
     error = np.asarray(error, dtype=np.float64)
     if profiles is None:
         return error * error
     m = profiles.parametrization.evaluate_at(eta, profiles.theta_mean[np.asarray(anchor)])
+    if reference is not None and np.any(np.asarray(reference) >= 0):
+        tdoa = np.asarray(reference) >= 0
+        m = m - np.where(tdoa, profiles.parametrization.evaluate_at(
+            eta, profiles.theta_mean[np.where(tdoa, reference, 0)]), 0.0)
     return (error - m) ** 2
 
 
@@ -81,10 +86,11 @@ class HoldoutVerdict:
                 "holdout_score_se": self.standard_error, "holdout_verdict": self.verdict}
 
 
-def compare_on_holdout(new, current, anchor, eta, error) -> HoldoutVerdict:
-    """Score ``new`` against ``current`` (BiasProfiles or None) on held-out errors (arrays (M,))."""
-    score_new = prediction_error(new, anchor, eta, error)
-    score_current = prediction_error(current, anchor, eta, error)
+def compare_on_holdout(new, current, anchor, eta, error, reference=None) -> HoldoutVerdict:
+    """Score ``new`` against ``current`` (BiasProfiles or None) on held-out errors (arrays (M,);
+    reference: TDOA rows' reference anchors, or None)."""
+    score_new = prediction_error(new, anchor, eta, error, reference)
+    score_current = prediction_error(current, anchor, eta, error, reference)
     n = int(score_new.size)
     se = float(np.std(score_new - score_current, ddof=1) / np.sqrt(n)) if n > 1 else float("inf")
     return HoldoutVerdict(float(np.mean(score_new)), float(np.mean(score_current)), se, n)

@@ -23,10 +23,17 @@ def positions_at(times, sample_times, positions) -> np.ndarray:
     return np.column_stack([np.interp(times, sample_times, positions[:, i]) for i in range(3)])
 
 
-def range_errors(anchors, anchor_index, ranges, positions) -> np.ndarray:
-    """(2-2): e_k = z_k − ‖p_{a_k} − p_k‖ for ranges (M,), anchor_index (M,), positions (M, 3)."""
+def range_errors(anchors, anchor_index, ranges, positions, reference=None) -> np.ndarray:
+    """(2-2): e_k = z_k − ‖p_{a_k} − p_k‖ for ranges (M,), anchor_index (M,), positions (M, 3);
+    with ``reference`` (M,) (``uwb_ibe.protocol.ranging``: TDOA rows ≥ 0) a TDOA row's error is
+    e_k = z_k − (‖p_B − p_k‖ − ‖p_A − p_k‖), the difference of its anchors' errors."""
     d = anchors[anchor_index] - positions
-    return ranges - np.sqrt((d * d).sum(1))
+    e = ranges - np.sqrt((d * d).sum(1))
+    if reference is not None and np.any(reference >= 0):
+        tdoa = reference >= 0
+        d = anchors[np.where(tdoa, reference, 0)] - positions
+        e = e + np.where(tdoa, np.sqrt((d * d).sum(1)), 0.0)
+    return e
 
 
 #: Levenberg–Marquardt iterations of every lap MAP solve: IRLS converges linearly where many

@@ -18,8 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 from uwb_ibe.protocol.bias import BiasProfiles
+from uwb_ibe.protocol.ranging import difference_rows, zero_mean_gauge
 
-__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "uniform_prior_weight", "solve_stacked"]
+__all__ = ["RecursiveLeastSquares", "BiasProfileFilter", "DifferenceProfileFilter", "uniform_prior_weight",
+           "solve_stacked"]
 
 
 def uniform_prior_weight(parametrization, n_samples: int) -> np.ndarray:
@@ -120,9 +122,13 @@ class BiasProfileFilter:
         H = p.regressors(eta)
         return np.linalg.lstsq(H, np.ones(eta.size), rcond=None)[0]
 
-    def update(self, anchor, eta, error, squared_residual=None) -> BiasProfiles:
+    def update(self, anchor, eta, error, squared_residual=None, reference=None) -> BiasProfiles:
         """One lap's range-error set B(j): anchor (M,) int, eta (M,) m, error (M,) m.
-        squared_residual (M,) m²: the variance filter's targets, if not (e − Hᵀθ_b̄(j))² (5-18)."""
+        squared_residual (M,) m²: the variance filter's targets, if not (e − Hᵀθ_b̄(j))² (5-18).
+        reference: two-way ranges only (None, or every row TWR); differences take
+        ``DifferenceProfileFilter``."""
+        if reference is not None and np.any(np.asarray(reference) >= 0):
+            raise ValueError("BiasProfileFilter learns from two-way ranges; TDOA differences take DifferenceProfileFilter")
         anchor = np.asarray(anchor)
         eta = np.asarray(eta, dtype=np.float64)
         error = np.asarray(error, dtype=np.float64)
@@ -176,6 +182,82 @@ class BiasProfileFilter:
         if len(means) != self.n_anchors or len(variances) != self.n_anchors:
             raise ValueError(f"RLS state has {len(means)} anchors, the session has {self.n_anchors}")
         checked = [(f, f.checked_state(s)) for f, s in zip(self.mean + self.var, list(means) + list(variances))]
+        for f, (phi, s, theta) in checked:
+            f.phi, f.s, f.theta = phi, s, theta
+        self.iterations = iterations
+
+
+class DifferenceProfileFilter:
+    """``BiasProfileFilter`` for TDOA range differences: the mean and variance profiles of every
+    anchor learned jointly from errors of differences (``uwb_ibe.protocol.ranging``).
+
+    The error of a difference of anchors B and A at η is e = b̄_B(η) − b̄_A(η) + noise, so the
+    mean filter is one ``RecursiveLeastSquares`` over all anchors' stacked coefficients vec(θ_b̄)
+    (A·N_b,) with the regressor rows of ``difference_rows``, each anchor's prior Π₀⁻¹ = UᵀU as in
+    (5-14)–(5-16) (block diagonal). A profile common to every anchor cancels in every row; the
+    prior, centred on zero for every anchor, fixes that gauge: the solution's profiles sum to zero
+    at every coefficient (``zero_mean_gauge``; exact, with forgetting too, because the data part of
+    Φ and S is blind to the common direction). The variance filter takes the squared residuals
+    (e − (b̄_B − b̄_A))² (5-18) with rows h(η) in both anchors' blocks, σ²_B + σ²_A, the anchors'
+    profiles independent; its prior is θ̄_σ² for every anchor. Same interface as BiasProfileFilter,
+    with the rows' ``reference`` anchors an argument of ``update``.
+    """
+
+    def __init__(self, parametrization, n_anchors: int, forgetting: float = 0.9,
+                 prior_variance: float = 0.15 ** 2, n_prior_samples: int = 429,
+                 variance_floor: float = 1e-4):
+        self.parametrization = parametrization
+        self.n_anchors = int(n_anchors)
+        self.variance_floor = float(variance_floor)
+        W = np.kron(np.eye(self.n_anchors), uniform_prior_weight(parametrization, n_prior_samples))
+        unit = BiasProfileFilter._unit_coefficients(self)
+        self.mean = RecursiveLeastSquares(W, 0.0, forgetting)
+        self.var = RecursiveLeastSquares(W, np.tile(prior_variance * unit, self.n_anchors), forgetting)
+        self.iterations = 0
+
+    def update(self, anchor, eta, error, squared_residual=None, reference=None) -> BiasProfiles:
+        """One lap's errors of differences: anchor (M,) B, eta (M,) m, error (M,) m, reference (M,)
+        A (every row a difference); squared_residual (M,) m²: the variance targets, if not the
+        squared residuals of the new mean."""
+        if reference is None or np.any(np.asarray(reference) < 0):
+            raise ValueError("DifferenceProfileFilter.update needs the reference anchor of every row (TDOA)")
+        error = np.asarray(error, dtype=np.float64)
+        H = self.parametrization.regressors(np.asarray(eta, dtype=np.float64))
+        rows = difference_rows(H, anchor, reference, self.n_anchors)
+        self.mean.update(rows, error)
+        if squared_residual is None:
+            residual = error - rows @ self.mean.theta
+            target = residual * residual
+        else:
+            target = np.asarray(squared_residual, dtype=np.float64)
+        self.var.update(difference_rows(H, anchor, reference, self.n_anchors, reference_sign=1.0), target)
+        self.iterations += 1
+        return self.profiles()
+
+    def profiles(self) -> BiasProfiles:
+        """The current θ as BiasProfiles, the mean in the zero-mean gauge (variance floored when evaluated)."""
+        nb = self.parametrization.n_basis
+        return BiasProfiles(self.parametrization, zero_mean_gauge(self.mean.theta.reshape(self.n_anchors, nb)),
+                            self.var.theta.reshape(self.n_anchors, nb), variance_floor=self.variance_floor)
+
+    def state(self) -> dict:
+        return {"iterations": self.iterations, "tdoa": True, "mean": self.mean.state(), "var": self.var.state()}
+
+    def restore(self, state: dict) -> None:
+        """Go back to a ``state()`` this filter produced (unchecked: ``load_state`` for stored ones)."""
+        for f, st in ((self.mean, state["mean"]), (self.var, state["var"])):
+            f.phi, f.s, f.theta = st["phi"], st["s"], st["theta"]
+        self.iterations = state["iterations"]
+
+    def load_state(self, state: dict) -> None:
+        """Restore a ``state()``; all or nothing (ValueError for a state that does not fit)."""
+        try:
+            if not state.get("tdoa"):
+                raise ValueError("the stored filter is a two-way ranging one, the session is TDOA")
+            mean, var, iterations = state["mean"], state["var"], int(state["iterations"])
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"bias filter state is incomplete: {exc!r}") from None
+        checked = [(f, f.checked_state(s)) for f, s in ((self.mean, mean), (self.var, var))]
         for f, (phi, s, theta) in checked:
             f.phi, f.s, f.theta = phi, s, theta
         self.iterations = iterations

@@ -14,7 +14,7 @@ import numpy as np
 
 from uwb_ibe.offboard.frameworks import PIPELINES, LapRejected
 from uwb_ibe.offboard.holdout import compare_on_holdout, holdout_mask
-from uwb_ibe.offboard.rls import BiasProfileFilter
+from uwb_ibe.offboard.rls import BiasProfileFilter, DifferenceProfileFilter
 from uwb_ibe.protocol.bias import make_parametrization
 from uwb_ibe.protocol.frameworks import FRAMEWORKS, tdoa_refusal
 from uwb_ibe.protocol.limits import MAX_ITERATION_JUMP, MAX_MAP_KNOTS
@@ -115,7 +115,7 @@ class Session:
 
     def _make_filter(self, n_prior_samples: int) -> BiasProfileFilter:
         tuning = self.tuning
-        return BiasProfileFilter(self.parametrization, self.anchors.shape[0], forgetting=tuning.forgetting,
+        return (DifferenceProfileFilter if self.tdoa else BiasProfileFilter)(self.parametrization, self.anchors.shape[0], forgetting=tuning.forgetting,
                                  prior_variance=tuning.prior_variance, n_prior_samples=int(n_prior_samples),
                                  variance_floor=tuning.variance_floor)
 
@@ -192,14 +192,16 @@ class Session:
             return None
         previous = self.filter.state()
         sq = errors.squared_residual
+        ref = errors.reference
         try:
             candidate = self.filter.update(errors.anchor[~held], errors.eta[~held], errors.error[~held],
-                                           None if sq is None else sq[~held])
+                                           None if sq is None else sq[~held], reference=ref if ref is None else ref[~held])
         except np.linalg.LinAlgError:
             return None  # a weak prior (small n_prior_samples) leaves the held-out blocks' η undetermined
         finally:
             self.filter.restore(previous)
-        return compare_on_holdout(candidate, self.profiles, errors.anchor[held], errors.eta[held], errors.error[held])
+        return compare_on_holdout(candidate, self.profiles, errors.anchor[held], errors.eta[held], errors.error[held],
+                                  None if ref is None else ref[held])
 
     def _check_log(self, log: dict) -> str | None:
         """A reason why the lap cannot be used, or None."""
@@ -285,7 +287,8 @@ class Session:
         diagnostics.update(errors.diagnostics)
         if self.filter.iterations == 0 and not self.tuning.n_prior_samples:
             # N_sub counted on the first lap: its ranges per anchor (median over the anchors)
-            counted = max(1, int(np.median(np.bincount(errors.anchor, minlength=self.n_anchors))))
+            heard = errors.anchor if errors.reference is None else np.concatenate([errors.anchor, errors.reference])
+            counted = max(1, int(np.median(np.bincount(heard, minlength=self.n_anchors))))
             self.filter = self._make_filter(counted)
             diagnostics["n_prior_samples"] = counted
         verdict = self._holdout(errors, log["range_time"])
@@ -296,7 +299,8 @@ class Session:
                                      f"(rms {np.sqrt(verdict.score_new):.3f} m against {np.sqrt(verdict.score_current):.3f} m)",
                                      diagnostics=diagnostics)
         previous = self.filter.state()
-        profiles = self.filter.update(errors.anchor, errors.eta, errors.error, errors.squared_residual)
+        profiles = self.filter.update(errors.anchor, errors.eta, errors.error, errors.squared_residual,
+                                      reference=errors.reference)
         t2 = time.perf_counter()
         if not (np.all(np.isfinite(profiles.theta_mean)) and np.all(np.isfinite(profiles.theta_var))
                 and np.isfinite(errors.baro_offset)):

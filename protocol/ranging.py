@@ -73,10 +73,11 @@ def model_gradient(anchors, anchor, reference, position) -> np.ndarray:
     return g
 
 
-def difference_rows(regressors, anchor, reference, n_anchors: int) -> np.ndarray:
+def difference_rows(regressors, anchor, reference, n_anchors: int, reference_sign: float = -1.0) -> np.ndarray:
     """The regressor rows of a measurement's bias over all anchors' stacked coefficients:
     (M, A·N_b), row k = h(η_k)ᵀ in anchor B's block, minus h(η_k)ᵀ in anchor A's for a TDOA row,
-    so that row · vec(θ) = b_B(η_k) − b_A(η_k). regressors (M, N_b) = h(η_k)ᵀ."""
+    so that row · vec(θ) = b_B(η_k) − b_A(η_k). regressors (M, N_b) = h(η_k)ᵀ. reference_sign
+    +1: the rows of σ²_B + σ²_A, the variance of a difference of independent biases."""
     H = np.asarray(regressors, dtype=np.float64)
     m, nb = H.shape
     rows = np.zeros((m, n_anchors * nb))
@@ -88,7 +89,7 @@ def difference_rows(regressors, anchor, reference, n_anchors: int) -> np.ndarray
     tdoa = reference >= 0
     if np.any(tdoa):
         kt = np.flatnonzero(tdoa)[:, None]
-        rows[kt, reference[tdoa][:, None] * nb + cols] -= H[tdoa]
+        rows[kt, reference[tdoa][:, None] * nb + cols] += reference_sign * H[tdoa]
     return rows
 
 
