@@ -596,7 +596,8 @@ def test_tdoa_multilateration_recovers_a_point_from_exact_differences():
 def test_robust_tdoa_multilateration_drops_gross_outliers():
     """A tenth of the rows metres off and one longer than its anchors' baseline (impossible):
     robust_multilaterate still finds the true point from the rest; the plain fix does not."""
-    from uwb_ibe.importing import physical_rows, robust_multilaterate
+    from uwb_ibe.importing import robust_multilaterate
+    from uwb_ibe.recording import physical_rows
 
     t, a, b, z, _ = _tdoa_rows(200, seed=5)
     p = np.array([0.4, 1.1, 1.5])

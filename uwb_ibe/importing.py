@@ -38,11 +38,11 @@ from uwb_ibe.protocol.path import ReferencePath
 from uwb_ibe.protocol.ranging import TWR, model_distance, model_gradient
 from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_TUNING_KEYS
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
-from uwb_ibe.recording import Recording, RecordingError
+from uwb_ibe.recording import Recording, RecordingError, physical_rows
 
 __all__ = ["multilaterate", "attitude_from_accel", "gate_passes", "average_loop", "read_waypoints", "import_recording",
            "GROUNDTRUTH_FILE", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE",
-           "ranges_per_anchor", "robust_multilaterate", "physical_rows"]
+           "ranges_per_anchor", "robust_multilaterate"]
 
 ESTIMATOR_RATE = 200.0       # Hz, the estimator steps written as est_time
 N_WAYPOINTS = 16             # waypoints of a derived average loop
@@ -92,17 +92,6 @@ def multilaterate(anchors, anchor_index, ranges, start=None, iterations: int = 3
 ROBUST_ROUNDS = 3
 ROBUST_THRESHOLD = 3.0
 ROBUST_FLOOR_M = 0.3
-
-
-def physical_rows(anchors, anchor_index, ranges, reference=None) -> np.ndarray:
-    """(M,) bool: the measurements a position can explain — a two-way range ≥ 0, a TDOA difference
-    no longer than its anchors' baseline (|‖p − p_B‖ − ‖p − p_A‖| ≤ ‖p_B − p_A‖ for every p)."""
-    anchors = np.asarray(anchors, dtype=np.float64)
-    b = np.asarray(anchor_index, dtype=np.int64)
-    ref = np.full(b.shape, TWR, dtype=np.int64) if reference is None else np.asarray(reference, dtype=np.int64)
-    z = np.asarray(ranges, dtype=np.float64)
-    baseline = np.linalg.norm(anchors[b] - anchors[np.where(ref >= 0, ref, b)], axis=-1)
-    return np.where(ref >= 0, np.abs(z) <= baseline, z >= 0.0)
 
 
 def robust_multilaterate(anchors, anchor_index, ranges, start=None, reference=None) -> np.ndarray:
