@@ -855,3 +855,19 @@ def test_the_exporters_write_a_tdoa_recording_as_tdoa_csv_and_estTDOA(tmp_path):
         np.testing.assert_array_equal(got.range_anchor, want[0])
         np.testing.assert_array_equal(got.range_reference, want[1])
         np.testing.assert_allclose(got.range, want[2], rtol=0 if exact else 1e-6, atol=0 if exact else 1e-6)
+
+
+def test_the_truth_velocity_of_a_bursty_stream_is_the_motion_not_its_noise():
+    """A circle (0.9 m/s) sampled in bursts (steps of 25 µs to 14 ms) with mm-quantised positions,
+    as a motion-capture pose logged on arrival: truth_velocity is the circle's velocity within
+    0.05 m/s; neighbouring differences would be metres per second off."""
+    from uwb_ibe.importing import truth_velocity
+
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.choice([2.5e-5, 5e-4, 3.3e-3, 1.4e-2], 4000))
+    w, r = 0.6, 1.5
+    p = np.round(np.stack([r * np.cos(w * t), r * np.sin(w * t), np.full(t.size, 1.5)], axis=1), 3)
+    v = np.stack([-r * w * np.sin(w * t), r * w * np.cos(w * t), np.zeros(t.size)], axis=1)
+    inner = (t > t[0] + 0.05) & (t < t[-1] - 0.05)
+    assert np.max(np.linalg.norm(truth_velocity(t, p) - v, axis=1)[inner]) < 0.05
+    assert np.percentile(np.linalg.norm(np.gradient(p, t, axis=0) - v, axis=1), 95) > 1.0

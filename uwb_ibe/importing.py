@@ -42,7 +42,7 @@ from uwb_ibe.recording import Recording, RecordingError, physical_rows
 
 __all__ = ["multilaterate", "attitude_from_accel", "gate_passes", "average_loop", "read_waypoints", "import_recording",
            "GROUNDTRUTH_FILE", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE",
-           "ranges_per_anchor", "robust_multilaterate"]
+           "ranges_per_anchor", "robust_multilaterate", "truth_velocity"]
 
 ESTIMATOR_RATE = 200.0       # Hz, the estimator steps written as est_time
 N_WAYPOINTS = 16             # waypoints of a derived average loop
@@ -239,9 +239,28 @@ def _flight_log(rec: Recording, t0: float, t1: float) -> dict:
             "est_eta": np.zeros(n)}
 
 
+#: s: the ground truth's velocity is the difference of its positions this far either side — a
+#: motion-capture pose streamed to the vehicle and logged on arrival comes in bursts (steps from
+#: microseconds to tens of milliseconds), where differences of neighbouring mm-quantised
+#: positions would be noise
+TRUTH_VELOCITY_HALF_SPAN = 0.05
+
+
+def truth_velocity(time, position, half_span: float = TRUTH_VELOCITY_HALF_SPAN) -> np.ndarray:
+    """(Nt, 3) m/s: the ground truth's velocity at its own times (Nt,) s, from its positions
+    (Nt, 3) m: (p(t + h) − p(t − h)) / 2h, p linearly interpolated, h = ``half_span`` s (the span
+    cut at the recording's ends)."""
+    t = np.asarray(time, dtype=np.float64)
+    p = np.asarray(position, dtype=np.float64)
+    lo, hi = np.maximum(t - half_span, t[0]), np.minimum(t + half_span, t[-1])
+    dp = np.stack([np.interp(hi, t, p[:, k]) - np.interp(lo, t, p[:, k]) for k in range(3)], axis=1)
+    span = (hi - lo)[:, None]
+    return np.divide(dp, span, out=np.zeros_like(dp), where=span > 0)
+
+
 def _truth_at(rec: Recording, t, velocity):
     """(position, velocity, quaternion) of the ground truth at times t (linear interpolation);
-    ``velocity`` (Nt, 3) m/s: the truth's velocity at its own times (central differences, once)."""
+    ``velocity`` (Nt, 3) m/s: the truth's velocity at its own times (``truth_velocity``, once)."""
     tt, p, q = rec.truth
     pos = np.stack([np.interp(t, tt, p[:, k]) for k in range(3)], axis=1)
     vel = np.stack([np.interp(t, tt, velocity[:, k]) for k in range(3)], axis=1)
@@ -347,7 +366,7 @@ def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_
                              **hardware,
                              **{key: getattr(config, key) for key in VEHICLE_TUNING_KEYS}}})
     truth_t, truth_p, truth_v, truth_q = [], [], [], []
-    velocity = np.gradient(rec.truth[1], rec.truth[0], axis=0) if rec.truth is not None else None
+    velocity = truth_velocity(rec.truth[0], rec.truth[1]) if rec.truth is not None else None
     in_laps = (rec.range_time > bounds[0]) & (rec.range_time <= bounds[-1])
     los = (los_labels(rec.anchors, rec.range_anchor[in_laps], rec.range[in_laps],
                       _truth_at(rec, rec.range_time[in_laps], velocity)[0], rec.range_reference[in_laps])[0]
