@@ -612,18 +612,18 @@ def test_robust_tdoa_multilateration_drops_gross_outliers():
 
 def test_tdoa_los_labels_and_counts_are_per_pair_and_per_anchor():
     """los_labels of differences: one constant offset per pair (B, A) (the median of its true
-    errors), a row line of sight within LOS_LABEL_TOLERANCE of it; ranges_per_anchor counts a
-    difference for both its anchors."""
+    errors), a row line of sight within √2 LOS_LABEL_TOLERANCE of it (a difference's noise is two
+    anchors'); ranges_per_anchor counts a difference for both its anchors."""
     from uwb_ibe.importing import LOS_LABEL_TOLERANCE, los_labels, ranges_per_anchor
 
     p = np.tile([1.0, 0.5, 1.5], (8, 1))
     b = np.array([1, 1, 1, 1, 2, 2, 2, 1])
     a = np.array([0, 0, 0, 0, 0, 0, 0, 2])
-    err = np.array([0.2, 0.21, 0.19, 0.2 + LOS_LABEL_TOLERANCE + 0.01, -0.1, -0.1, -0.12, 0.5])
+    err = np.array([0.2, 0.21, 0.19, 0.2 + 1.7 * LOS_LABEL_TOLERANCE, -0.1, -0.1, -0.1 - 1.3 * LOS_LABEL_TOLERANCE, 0.5])
     z = np.linalg.norm(p - TDOA_ANCHORS[b], axis=1) - np.linalg.norm(p - TDOA_ANCHORS[a], axis=1) + err
     labels, c = los_labels(TDOA_ANCHORS, b, z, p, a)
     assert c.shape == (8, 8)
-    np.testing.assert_allclose([c[1, 0], c[2, 0], c[1, 2]], [0.205, -0.1, 0.5])
+    np.testing.assert_allclose([c[1, 0], c[2, 0], c[1, 2]], [0.205, -0.1, 0.5], atol=1e-12)
     assert np.isnan(c[0, 1])
     np.testing.assert_array_equal(labels, [True, True, True, False, True, True, True, True])
     np.testing.assert_array_equal(ranges_per_anchor(b, a, 8), [7, 5, 4, 0, 0, 0, 0, 0])
@@ -871,3 +871,29 @@ def test_the_truth_velocity_of_a_bursty_stream_is_the_motion_not_its_noise():
     inner = (t > t[0] + 0.05) & (t < t[-1] - 0.05)
     assert np.max(np.linalg.norm(truth_velocity(t, p) - v, axis=1)[inner]) < 0.05
     assert np.percentile(np.linalg.norm(np.gradient(p, t, axis=0) - v, axis=1), 95) > 1.0
+
+
+@pytest.mark.parametrize("flight", UTIL_FLIGHTS)
+def test_the_util_tdoa_flights_import_end_to_end(flight, tmp_path):
+    """`uwb-ibe import crazyflie` of each UTIL flight without a start position or a barometer
+    (three of the four have none): cut where the vehicle passes the far side of its circles
+    (the side it reaches only circling; at the start point it hovers before and after), every
+    lap one circle — its duration the commanded 2π/0.6 s —, the hello ranging tdoa, the laps'
+    range_reference int32 B ≠ A, with line-of-sight labels; the re-run onboard estimate follows
+    the truth (median error below 0.6 m)."""
+    d = _util_tdoa()
+    out = tmp_path / "imp"
+    res = CliRunner().invoke(main, ["import", "crazyflie", str(d / flight), "--anchors", str(d / "anchors.csv"),
+                                    "--out", str(out), "--gate=-1.5,0,1.5", "--gate-radius", "0.7",
+                                    "--airborne-above", "0.3", "--truth-in-logs"])
+    assert res.exit_code == 0, res.output
+    hello, laps = read_recorded_flight(out)
+    assert hello["ranging"] == "tdoa" and len(laps) == 3
+    for lap in laps:
+        assert lap["est_time"][-1] - lap["est_time"][0] == pytest.approx(2 * math.pi / 0.6, abs=0.5)
+        assert lap["range_reference"].dtype == np.int32 and lap["range_reference"].size == lap["range"].size
+        assert np.all(lap["range_reference"] != lap["range_anchor"]) and np.all(lap["range_reference"] >= 0)
+        assert 0.2 < lap["range_los"].mean() < 1.0
+    with np.load(out / "groundtruth.npz") as gt:
+        est = np.concatenate([lap["est_position"] for lap in laps])
+        assert np.median(np.linalg.norm(est - gt["position"], axis=1)) < 0.6

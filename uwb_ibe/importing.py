@@ -191,7 +191,8 @@ def los_labels(anchors, range_anchor, ranges, true_position, range_reference=Non
     """Line-of-sight labels of real ranges from the ground truth, and the constant offsets they
     are judged by: e_k = z_k − h_k(p_true(t_k)) (2-2; h ``uwb_ibe.protocol.ranging.model_distance``);
     the constant offset of a group is the median of its e_k, and range k is labelled line of
-    sight where |e_k − c| ≤ LOS_LABEL_TOLERANCE. A two-way range's group is its anchor a (c_a: its
+    sight where |e_k − c| ≤ LOS_LABEL_TOLERANCE, √2 times that for a difference (its noise the
+    sum of two anchors' variances). A two-way range's group is its anchor a (c_a: its
     antenna delay and line-of-sight excess); a TDOA difference's is its pair (B, A) (c_BA: the
     difference of the two anchors' offsets, and the clock offsets of that pair). anchors (A, 3) m,
     range_anchor (Nr,), ranges (Nr,) m, true_position (Nr, 3) m, range_reference (Nr,) or None
@@ -207,7 +208,7 @@ def los_labels(anchors, range_anchor, ranges, true_position, range_reference=Non
     c = np.full(n * (n + 1), np.nan)
     for g in np.unique(group):
         c[g] = np.median(e[group == g])
-    labels = np.abs(e - c[group]) <= LOS_LABEL_TOLERANCE
+    labels = np.abs(e - c[group]) <= LOS_LABEL_TOLERANCE * np.where(ref >= 0, np.sqrt(2.0), 1.0)
     c = c.reshape(n, n + 1)
     return labels, (c[:, 1:] if tdoa else c[:, 0])
 
