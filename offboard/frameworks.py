@@ -138,7 +138,8 @@ def _errors_from_map(session, log, result):
             "map_cost_initial": float(result.cost[0]), "map_cost_final": float(result.cost[-1]),
             **{f"map_rms_{k}": v for k, v in result.rms.items()}, **map_plausibility(session, log, result)}
     p = result.position(log["range_time"])
-    e = range_errors(session.anchors, log["range_anchor"], log["range"], p)
+    e = range_errors(session.anchors, log["range_anchor"], log["range"], p,
+                     log["range_reference"] if getattr(session, "tdoa", False) else None)
     eta = session.path.closest(p).eta
     truth = _truth_at(log, log["range_time"])
     if truth is not None:
@@ -183,12 +184,57 @@ def map_plausibility(session, log, result) -> dict:
     return diag
 
 
+def ribe_tdoa_pipeline(session, log) -> RangeErrors:
+    """RIBE on TDOA range differences (``uwb_ibe.protocol.ranging``): the spline MAP on every
+    difference of the lap (z = ‖p_B − p‖ − ‖p_A − p‖ + o_B − o_A, least squares first, then the
+    Huber loss ``huber_scale`` from its solution), the refinement that drops the differences the
+    MAP contradicts by more than ``refine_threshold`` σ_uwb and solves again, and the errors of
+    every difference from the MAP trajectory. The thesis's classifier (6-2)–(6-6) tests subsets of
+    ranges to single anchors and has no counterpart here: the robust loss and the refinement are
+    what keeps NLOS differences from pulling the trajectory. The offsets are learned as for
+    two-way ranges, in the zero-mean gauge (a common offset cancels in every difference)."""
+    import time
+
+    tun = session.tuning
+    A = session.n_anchors
+    reference = log["range_reference"]
+    heard = np.bincount(np.concatenate([log["range_anchor"], reference]), minlength=A)
+    if np.any(heard == 0):
+        raise LapRejected(f"anchor(s) {np.flatnonzero(heard == 0).tolist()} took part in no range difference this lap")
+    t_sorted = np.sort(log["range_time"])
+    gap = float(np.max(np.diff(t_sorted))) if t_sorted.size > 1 else 0.0
+    if gap > tun.max_range_gap:
+        raise LapRejected(f"a gap of {gap:.2f} s without ranges (more than max_range_gap = {tun.max_range_gap:g} s)")
+    t0 = time.perf_counter()
+    imu = _lap_imu(session, log)
+    every = np.ones(log["range"].size, bool)
+    result = _solve_lap_map(session, log, every, imu)
+    rel, result = refine_reliable(session, log, imu, every, every, result, float(tun.refine_threshold), 1)
+    t1 = time.perf_counter()
+    eta, e, diag = _errors_from_map(session, log, result)
+    t2 = time.perf_counter()
+    diag["refine_dropped"] = int((~rel).sum())
+    los = log.get("range_los")
+    if los is not None and rel.any():
+        diag["reliable_precision"] = float(np.mean(los[rel]))
+        diag["reliable_recall"] = float(np.mean(rel[los])) if los.any() else float("nan")
+    offsets = result.antenna_offset - np.mean(result.antenna_offset)
+    for a, o in enumerate(offsets):
+        diag[f"antenna_offset_{a}"] = float(o)
+    return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag, {"map": t1 - t0, "errors": t2 - t1},
+                       trajectory=result, reliable=rel, antenna_offset=offsets, baro_offset_std=result.baro_offset_std,
+                       reference=reference)
+
+
 def ribe_pipeline(session, log) -> RangeErrors:
-    """Classifier → spline MAP on the reliable ranges → range errors of all ranges (chapter 6)."""
+    """Classifier → spline MAP on the reliable ranges → range errors of all ranges (chapter 6);
+    TDOA range differences take ``ribe_tdoa_pipeline``."""
     import time
 
     from uwb_ibe.offboard.classifier import classify_reliable, subsequence_mid_times
 
+    if getattr(session, "tdoa", False):
+        return ribe_tdoa_pipeline(session, log)
     tun = session.tuning
     A = session.n_anchors
     heard = np.bincount(log["range_anchor"], minlength=A)
@@ -320,8 +366,10 @@ def ribe_const_pipeline(session, log) -> RangeErrors:
     errors = ribe_pipeline(session, log)
     e = errors.error.copy()
     sq = np.empty_like(e)
-    for a in np.unique(errors.anchor):
-        sel = errors.anchor == a
+    # per anchor; TDOA range differences per pair of anchors (their errors' constant is c_B − c_A)
+    group = errors.anchor if errors.reference is None else errors.anchor * (session.n_anchors + 1) + errors.reference
+    for a in np.unique(group):
+        sel = group == a
         e[sel] = e[sel].mean()
         sq[sel] = np.mean((errors.error[sel] - e[sel]) ** 2)
     errors.error = e

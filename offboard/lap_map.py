@@ -47,6 +47,9 @@ MAP_MAX_ITERATIONS = 30
 STRICT_REFINE_PASSES = 3
 #: σ_uwb: a range of an outlier anchor is kept where the common delay explains it within this
 ANCHOR_OUTLIER_TOLERANCE = 2.0
+#: m, the std of the zero-mean prior that fixes the common part of the antenna offsets of a TDOA
+#: lap's MAP (its differences see only o_B − o_A) until the session has learned offsets
+TDOA_OFFSET_GAUGE_STD = 1.0
 
 
 def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
@@ -61,6 +64,7 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
 
     tun = session.tuning
     t_imu, acc, gyr, count = imu
+    tdoa = bool(getattr(session, "tdoa", False))
     if bias_control_points:
         prior_std, prior_mean = float(tun.bias_prior_std), None
     else:
@@ -68,8 +72,12 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
         prior_std = float(tun.offset_prior_std) if learned is not None else 0.0
         # without the prior the offsets start at zero every lap, as (6-9)'s initial guess
         prior_mean = learned if prior_std > 0 else None
-    # the shift gauge belongs to the common-delay model (arrow_prior_rows: only with σ_d)
-    shift_std = float(tun.offset_shift_std) if not bias_control_points and tun.offset_deviation_std > 0 else 0.0
+        if tdoa and prior_std <= 0:
+            # differences see only o_B − o_A: a weak prior at zero fixes their common part
+            prior_std, prior_mean = TDOA_OFFSET_GAUGE_STD, None
+    # the shift gauge belongs to the common-delay model of two-way ranges (arrow_prior_rows: only with σ_d)
+    shift_std = (float(tun.offset_shift_std) if not bias_control_points and tun.offset_deviation_std > 0 and not tdoa
+                 else 0.0)
     problem = MapProblem(t_imu, acc, gyr, count, log["range_time"][selected], log["range_anchor"][selected],
                          log["range"][selected], log["baro_time"], log["baro_altitude"], session.anchors,
                          accel_std=tun.accel_std, gyro_std=tun.gyro_std, uwb_std=tun.uwb_std,
@@ -81,7 +89,8 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
                          baro_offset_prior_std=0.0 if bias_control_points else float(tun.baro_offset_prior_std),
                          offset_shift_std=shift_std,
                          offset_shift_directions=anchor_directions(session.anchors, log["est_position"].mean(axis=0))
-                         if shift_std > 0 else None)
+                         if shift_std > 0 else None,
+                         range_reference=log["range_reference"][selected] if tdoa else None)
     t, p, q = start if start is not None else (log["est_time"], log["est_position"], log["est_quaternion"])
     o_bar = session.baro_offset if baro_offset is None else baro_offset
     if problem.robust_scale > 0:
@@ -140,9 +149,12 @@ def _solve_again(session, log, imu, selected, result):
 
 
 def _map_residuals(session, log, result, offsets) -> np.ndarray:
-    """(Nr,) m: each range less its distance to the MAP trajectory and its anchor's ``offsets`` (A,)."""
-    return (range_errors(session.anchors, log["range_anchor"], log["range"], result.position(log["range_time"]))
-            - offsets[log["range_anchor"]])
+    """(Nr,) m: each range less its distance to the MAP trajectory and its anchor's ``offsets`` (A,)
+    (a TDOA range difference: less its model and o_B − o_A)."""
+    reference = log["range_reference"] if getattr(session, "tdoa", False) else None
+    e = (range_errors(session.anchors, log["range_anchor"], log["range"], result.position(log["range_time"]), reference)
+         - offsets[log["range_anchor"]])
+    return e if reference is None else e + offsets[reference]
 
 
 def refine_reliable(session, log, imu, classified, reliable, result, threshold: float, passes: int):

@@ -165,11 +165,14 @@ def imu_rows(x, K, seg, w0, w1, w2, acc, gyr, scale, r, J, with_jacobian):
 
 
 @njit(cache=True)
-def range_rows(x, seg, w0, bias_index, wb, anchor_position, z, inv_std, r, J, with_jacobian):
+def range_rows(x, seg, w0, bias_index, wb, anchor_position, z, inv_std, r, J, with_jacobian, reference_position,
+               tdoa):
     """(6-8) / (5-5) of every range. seg (Nr,), w0 (Nr, 4): the position spline's segment and
     weights at the range's time; bias_index (Nr, L) indices in x of the bias parameters the
     range touches, wb (Nr, L) their weights (RIBE: L = 1, weight 1; IBE: 4 local control points
-    of b_a(t)); anchor_position (Nr, 3) m; z (Nr,) m. Out: r (Nr,), J (Nr, 12 + L)."""
+    of b_a(t); a TDOA difference: L = 2, o_B and o_A with 1 and −1); anchor_position (Nr, 3) m;
+    z (Nr,) m; tdoa (Nr,) 1 for a TDOA range difference, whose model is less the distance to its
+    reference_position (Nr, 3) m, ∂/∂p adding (p − p_A)ᵀ/‖p_A − p‖. Out: r (Nr,), J (Nr, 12 + L)."""
     n_rng = seg.shape[0]
     L = bias_index.shape[1]
     for k in range(n_rng):
@@ -184,17 +187,31 @@ def range_rows(x, seg, w0, bias_index, wb, anchor_position, z, inv_std, r, J, wi
         ey = anchor_position[k, 1] - py
         ez = anchor_position[k, 2] - pz
         rho = math.sqrt(ex * ex + ey * ey + ez * ez)
+        rho_a = 0.0
+        difference = tdoa[k] != 0.0
+        if difference:
+            fx = reference_position[k, 0] - px
+            fy = reference_position[k, 1] - py
+            fz = reference_position[k, 2] - pz
+            rho_a = math.sqrt(fx * fx + fy * fy + fz * fz)
+            rho = rho - rho_a
         bias = 0.0
         for l in range(L):
             bias += wb[k, l] * x[bias_index[k, l]]
         r[k] = (z[k] - rho - bias) * inv_std
         if not with_jacobian:
             continue
-        g = inv_std / rho
+        g = inv_std / (rho + rho_a if difference else rho)
         for j in range(4):
             J[k, 3 * j] = g * w0[k, j] * ex
             J[k, 3 * j + 1] = g * w0[k, j] * ey
             J[k, 3 * j + 2] = g * w0[k, j] * ez
+        if difference:
+            h = inv_std / rho_a
+            for j in range(4):
+                J[k, 3 * j] -= h * w0[k, j] * fx
+                J[k, 3 * j + 1] -= h * w0[k, j] * fy
+                J[k, 3 * j + 2] -= h * w0[k, j] * fz
         for l in range(L):
             J[k, 12 + l] = -inv_std * wb[k, l]
 
@@ -282,10 +299,10 @@ def _evaluate(x, K, imu, rng, bar, priors, pos, H, g, with_jacobian):
     """Cost ½‖r‖² (ranges through the Huber loss) at x; with_jacobian: also H += JᵀWJ, g += JᵀWr,
     parameter i at row and column pos[i] of H and g (``ArrowSolver``'s order). The rows' tables
     as tuples: imu (segment, w0, w1, w2, acc, gyr, scale), rng (segment, w0, bias_index, wb,
-    anchor_position, z, inv_uwb, robust_scale), bar (segment, w0, o_bar, z, inv_bar), priors
+    anchor_position, z, inv_uwb, robust_scale, reference_position, tdoa), bar (segment, w0, o_bar, z, inv_bar), priors
     (cq0, norm_weight, prior_weight, bias_start, bias_count, bias_mean, bias_weight)."""
     imu_seg, imu_w0, imu_w1, imu_w2, acc, gyr, imu_scale = imu
-    rng_seg, rng_w0, rng_bias_index, rng_wb, rng_anchor_position, rng_z, inv_uwb, robust_scale = rng
+    rng_seg, rng_w0, rng_bias_index, rng_wb, rng_anchor_position, rng_z, inv_uwb, robust_scale, rng_ref, rng_tdoa = rng
     bar_seg, bar_w0, o_bar, bar_z, inv_bar = bar
     cq0, norm_weight, prior_weight, bias_start, bias_count, bias_mean, bias_weight = priors
     n_imu = imu_seg.shape[0]
@@ -298,7 +315,7 @@ def _evaluate(x, K, imu, rng, bar, priors, pos, H, g, with_jacobian):
     r_rng = np.empty(n_rng)
     J_rng = np.empty((n_rng if with_jacobian else 0, 12 + L))
     range_rows(x, rng_seg, rng_w0, rng_bias_index, rng_wb, rng_anchor_position, rng_z, inv_uwb, r_rng, J_rng,
-               with_jacobian)
+               with_jacobian, rng_ref, rng_tdoa)
     r_bar = np.empty(n_bar)
     J_bar = np.empty((n_bar if with_jacobian else 0, 5))
     baro_rows(x, bar_seg, bar_w0, o_bar, bar_z, inv_bar, r_bar, J_bar, with_jacobian)
@@ -399,13 +416,13 @@ class CompiledProblem:
         f64 = lambda a: np.ascontiguousarray(np.asarray(a, dtype=np.float64))
         i64 = lambda a: np.ascontiguousarray(np.asarray(a, dtype=np.int64))
         w0, w1, w2, acc, gyr = (f64(a) for a in asm.imu)
-        rw0, rwb, ranchor, rz = (f64(a) for a in asm.rng)
+        rw0, rwb, ranchor, rz, rref, rtdoa = (f64(a) for a in asm.rng)
         bw0, bz = (f64(a) for a in asm.bar)
         self.n = asm.n
         bias_index = asm.o_uwb + i64(asm.rng_bias_idx).reshape(len(asm.rng_i), -1)
         self._args = (asm.K, (i64(asm.imu_i), w0, w1, w2, acc, gyr, f64(asm.imu_scale)),
                       (i64(asm.rng_i), rw0, bias_index, f64(rwb.reshape(bias_index.shape)), ranchor, rz,
-                       float(asm.inv_uwb), float(asm.robust_scale)),
+                       float(asm.inv_uwb), float(asm.robust_scale), rref, rtdoa),
                       (i64(asm.bar_i), bw0, int(asm.o_bar), bz, float(asm.inv_bar)),
                       (f64(np.asarray(asm.cq0)), float(asm.norm_w), float(asm.prior_w), int(asm.o_uwb),
                        int(asm.A * asm.L), f64(asm.offset_prior_mean), float(asm.offset_prior_w)))
@@ -429,11 +446,12 @@ class CompiledProblem:
     def residuals(self, x):
         """Whitened residuals at x (n,): imu (Ni, 6), range (Nr,), baro (Nz,) — before any Huber weight."""
         x = np.ascontiguousarray(x, dtype=np.float64)
-        K, (imu_seg, w0, w1, w2, acc, gyr, scale), (rng_seg, rw0, bias_index, rwb, ranchor, rz, inv_uwb, _), \
+        K, (imu_seg, w0, w1, w2, acc, gyr, scale), (rng_seg, rw0, bias_index, rwb, ranchor, rz, inv_uwb, _, rref, rtdoa), \
             (bar_seg, bw0, o_bar, bz, inv_bar), _ = self._args
         r_imu, r_rng, r_bar = np.empty((imu_seg.size, 6)), np.empty(rng_seg.size), np.empty(bar_seg.size)
         imu_rows(x, K, imu_seg, w0, w1, w2, acc, gyr, scale, r_imu, np.empty((0, 6, 28)), False)
-        range_rows(x, rng_seg, rw0, bias_index, rwb, ranchor, rz, inv_uwb, r_rng, np.empty((0, 12 + rwb.shape[1])), False)
+        range_rows(x, rng_seg, rw0, bias_index, rwb, ranchor, rz, inv_uwb, r_rng, np.empty((0, 12 + rwb.shape[1])), False,
+                   rref, rtdoa)
         baro_rows(x, bar_seg, bw0, o_bar, bz, inv_bar, r_bar, np.empty((0, 5)), False)
         return r_imu, r_rng, r_bar
 

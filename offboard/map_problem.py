@@ -62,14 +62,17 @@ def _imu_residual(cp, cq, w0, w1, w2, acc, gyr, inv_acc, inv_gyr):
     return torch.cat([(acc - f) * inv_acc, (gyr - omega) * inv_gyr])
 
 
-def _range_residual(cp, bias, w0, wb, anchor, z, inv_std):
+def _range_residual(cp, bias, w0, wb, anchor, z, inv_std, reference, tdoa):
     """(6-8) / (5-5): cp (4, 3) local control points; bias (L,) the range-bias parameters this
     range touches with weights wb (L,): RIBE's antenna offset o_a (L = 1, wb = 1) or IBE's 4
-    local control points of the anchor's bias trajectory b_a(t)."""
+    local control points of the anchor's bias trajectory b_a(t). A TDOA range difference (tdoa
+    1, else 0): less the distance to its ``reference`` anchor (3,) m, and the offsets o_B − o_A
+    (wb = (1, −1))."""
     import torch
 
     d = anchor - w0 @ cp
-    return ((z - torch.sqrt(d @ d) - wb @ bias) * inv_std).reshape(1)
+    e = reference - w0 @ cp
+    return ((z - (torch.sqrt(d @ d) - tdoa * torch.sqrt(e @ e)) - wb @ bias) * inv_std).reshape(1)
 
 
 def _baro_residual(cpz, offset, w0, z, inv_std):
@@ -104,8 +107,8 @@ def _batched() -> SimpleNamespace:
                    in_dims=(0, 0, 0, 0, 0, 0, 0, None, None)),
         F_IMU=vmap(_imu_residual, in_dims=(0, 0, 0, 0, 0, 0, 0, None, None)),
         J_RANGE=vmap(jacfwd(_with_value(_range_residual), argnums=(0, 1), has_aux=True),
-                     in_dims=(0, 0, 0, 0, 0, 0, None)),
-        F_RANGE=vmap(_range_residual, in_dims=(0, 0, 0, 0, 0, 0, None)),
+                     in_dims=(0, 0, 0, 0, 0, 0, None, 0, 0)),
+        F_RANGE=vmap(_range_residual, in_dims=(0, 0, 0, 0, 0, 0, None, 0, 0)),
         J_BARO=vmap(jacfwd(_with_value(_baro_residual), argnums=(0, 1), has_aux=True), in_dims=(0, None, 0, 0, None)),
         F_BARO=vmap(_baro_residual, in_dims=(0, None, 0, 0, None)),
         J_NORM=vmap(jacfwd(_with_value(_norm_residual), has_aux=True), in_dims=(0, 0, None, None)),
@@ -133,6 +136,9 @@ class MapProblem:
     Huber loss ρ(r) = ½r² for |r| ≤ k, k|r| − ½k² beyond, on the whitened range residuals r
     (an addition: NLOS ranges the classifier let through pull the trajectory linearly, not
     quadratically).
+    range_reference (Nr,): TDOA range differences (``uwb_ibe.protocol.ranging``): the anchor A of
+    each row (−1: a two-way range); a difference's residual is z − (‖p_B − p‖ − ‖p_A − p‖) − o_B + o_A
+    (RIBE's offsets; with bias trajectories or regressors only two-way ranges).
     """
 
     imu_time: np.ndarray
@@ -161,6 +167,7 @@ class MapProblem:
     baro_offset_prior_mean: float = 0.0
     offset_shift_directions: np.ndarray | None = None
     offset_shift_std: float = 0.0
+    range_reference: np.ndarray | None = None
 
 
 def anchor_directions(anchors, point) -> np.ndarray:
@@ -265,7 +272,18 @@ class _Assembler:
         i, w0 = spline.basis(P.range_time, 0)
         self.rng_i = i
         self.rng_anchor = np.asarray(P.range_anchor, dtype=np.int64)
-        if regressors is not None:
+        reference = (np.full(self.rng_anchor.shape, -1, np.int64) if P.range_reference is None
+                     else np.asarray(P.range_reference, dtype=np.int64))
+        tdoa = reference >= 0
+        if tdoa.any() and (regressors is not None or self.L != 1):
+            raise ValueError("TDOA range differences take one antenna offset per anchor (no bias trajectories "
+                             "or regressors)")
+        if tdoa.any() and not tdoa.all():
+            raise ValueError("a lap's MAP takes two-way ranges or TDOA range differences, not both")
+        if tdoa.any():   # o_B − o_A
+            wb = np.stack([np.ones(len(i)), np.where(tdoa, -1.0, 0.0)], axis=1)
+            self.rng_bias_idx = np.stack([self.rng_anchor, np.where(tdoa, reference, self.rng_anchor)], axis=1)
+        elif regressors is not None:
             wb = regressors
             self.rng_bias_idx = self.rng_anchor[:, None] * self.L + np.arange(self.L)
         elif self.L == 1:
@@ -275,7 +293,8 @@ class _Assembler:
             self.bias_spline = bias_trajectory_spline(spline, self.L)
             ib, wb = self.bias_spline.basis(P.range_time, 0)
             self.rng_bias_idx = self.rng_anchor[:, None] * self.L + ib[:, None] + np.arange(4)
-        self.rng = (w0, f64(wb), f64(P.anchors[self.rng_anchor]), f64(P.range))
+        self.rng = (w0, f64(wb), f64(P.anchors[self.rng_anchor]), f64(P.range),
+                    f64(P.anchors[np.where(tdoa, reference, self.rng_anchor)]), f64(tdoa))
         self.inv_uwb = 1.0 / P.uwb_std
         # barometer
         i, w0 = spline.basis(P.baro_time, 0)
@@ -340,7 +359,7 @@ class _Assembler:
         imu, imu_scale, rng, bar = self._tensors()
         w0, w1, w2, acc, gyr = imu
         r_imu = f.F_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0) * imu_scale
-        r_rng = f.F_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)[:, 0]
+        r_rng = f.F_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb, rng[4], rng[5])[:, 0]
         r_bar = f.F_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)[:, 0]
         r_norm = f.F_NORM(cq, torch.as_tensor(self.cq0), self.norm_w, self.prior_w).reshape(-1)
         r_off = (torch.as_tensor(x)[self.o_uwb: self.o_bar] - torch.as_tensor(self.offset_prior_mean)) * self.offset_prior_w
@@ -366,7 +385,7 @@ class _Assembler:
         (J_imu_p, J_imu_q), r_imu = f.J_IMU(cpi, cqi, w0, w1, w2, acc, gyr, 1.0, 1.0)
         r_imu = r_imu * imu_scale
         J_imu = torch.cat([J_imu_p.reshape(-1, 6, 12), J_imu_q.reshape(-1, 6, 16)], dim=2) * imu_scale[:, :, None]
-        (J_rp, J_ro), r_rng = f.J_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb)
+        (J_rp, J_ro), r_rng = f.J_RANGE(cpr, o_r, rng[0], rng[1], rng[2], rng[3], self.inv_uwb, rng[4], rng[5])
         r_rng = r_rng[:, 0]
         J_rng = torch.cat([J_rp.reshape(-1, 12), J_ro.reshape(-1, self.rng[1].shape[1])], dim=1)
         (J_bp, J_bo), r_bar = f.J_BARO(cpb, o_b, bar[0], bar[1], self.inv_bar)

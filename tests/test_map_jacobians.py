@@ -37,6 +37,17 @@ IDS = ["offsets-ls", "offsets-huber-nlos", "trajectories-ls", "trajectories-hube
 def test_normal_equations_equal_autodiffs(bias_cp, huber, outliers, hardware):
     asm, x = (_assembler(bias_cp, huber, outliers=outliers) if not hardware else
               near_solution(bias_cp, huber, outliers=outliers, bias_jitter=0.01, hardware_priors=True))
+    _check_normal_equations(asm, x, huber)
+
+
+def test_normal_equations_of_tdoa_differences_equal_autodiffs():
+    """TDOA range differences with offsets o_B − o_A, the Huber loss and NLOS outliers."""
+    asm, x = near_solution(0, 2.0, outliers=0.3, bias_jitter=0.01, tdoa=True)
+    assert asm.rng[5].all() and asm.rng_bias_idx.shape[1] == 2
+    _check_normal_equations(asm, x, 2.0)
+
+
+def _check_normal_equations(asm, x, huber):
     r, J = asm.linearize(torch.as_tensor(x))          # rows already carry the IRLS weights √w
     order = solver_order(asm.K, asm.n)
     H_ref, g_ref = (J.T @ J)[np.ix_(order, order)], (J.T @ r)[order]

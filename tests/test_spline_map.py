@@ -130,6 +130,19 @@ def make_problem(t_end=T_LAP, rng=None, imu_period=IMU_PERIOD):
     return MapProblem(t, a, g, count, t_rng, anchor, rng_, t_bar, alt, ANCHORS)
 
 
+def tdoa_problem(P, rng=None):
+    """``P`` with its ranges replaced by TDOA range differences of consecutive anchors (B, B − 1),
+    ‖p − p_B‖ − ‖p − p_A‖ + o_B − o_A at the true position (with rng: plus noise of σ_uwb)."""
+    anchor = np.asarray(P.range_anchor)
+    reference = (anchor - 1) % len(ANCHORS)
+    p = true_position(P.range_time)
+    z = (np.linalg.norm(ANCHORS[anchor] - p, axis=1) - np.linalg.norm(ANCHORS[reference] - p, axis=1)
+         + ANTENNA_OFFSET[anchor] - ANTENNA_OFFSET[reference])
+    if rng is not None:
+        z = z + NOISE["uwb"] * rng.standard_normal(z.shape)
+    return dataclasses.replace(P, range=z, range_reference=reference)
+
+
 def onboard_guess(t_end=T_LAP):
     """An onboard-like start at 100 Hz: position off by a smooth error of 1–10 cm (≈ 7 cm typical),
     attitude by a smooth rotation of up to 4°."""
@@ -337,14 +350,21 @@ def test_range_baro_and_norm_residuals():
         tz = lambda v: torch.tensor(v, dtype=torch.float64)
         # RIBE: one antenna offset (L = 1, weight 1)
         r = mp._range_residual(torch.as_tensor(cp[idx]), tz([o]), torch.as_tensor(w0[k]), tz([1.0]),
-                               torch.as_tensor(a), tz(z), 1 / 0.05).numpy()
+                               torch.as_tensor(a), tz(z), 1 / 0.05, torch.as_tensor(a), tz(0.0)).numpy()
         assert r.shape == (1,)
         np.testing.assert_allclose(r[0], (z - np.linalg.norm(a - p[k]) - o) / 0.05, rtol=1e-12)
         # IBE: 4 local bias control points with their basis weights
         b, wb = rng.normal(0, 0.1, 4), rng.uniform(0, 1, 4)
         r = mp._range_residual(torch.as_tensor(cp[idx]), torch.as_tensor(b), torch.as_tensor(w0[k]),
-                               torch.as_tensor(wb), torch.as_tensor(a), tz(z), 1 / 0.05).numpy()
+                               torch.as_tensor(wb), torch.as_tensor(a), tz(z), 1 / 0.05, torch.as_tensor(a),
+                               tz(0.0)).numpy()
         np.testing.assert_allclose(r[0], (z - np.linalg.norm(a - p[k]) - wb @ b) / 0.05, rtol=1e-12)
+        # a TDOA range difference: less the distance to the reference anchor, offsets o_B − o_A
+        ref, ob = ANCHORS[k + 1], rng.normal(0, 0.1, 2)
+        r = mp._range_residual(torch.as_tensor(cp[idx]), torch.as_tensor(ob), torch.as_tensor(w0[k]), tz([1.0, -1.0]),
+                               torch.as_tensor(a), tz(z), 1 / 0.05, torch.as_tensor(ref), tz(1.0)).numpy()
+        np.testing.assert_allclose(r[0], (z - np.linalg.norm(a - p[k]) + np.linalg.norm(ref - p[k]) - ob[0] + ob[1])
+                                   / 0.05, rtol=1e-12)
         rb = mp._baro_residual(torch.as_tensor(cp[idx, 2]), tz(o), torch.as_tensor(w0[k]), tz(z), 1 / 0.44).numpy()
         np.testing.assert_allclose(rb[0], (z - p[k, 2] - o) / 0.44, rtol=1e-12)
     c, c0 = rng.standard_normal(4), rng.standard_normal(4)
@@ -354,15 +374,18 @@ def test_range_baro_and_norm_residuals():
 
 # ---------------------------------------------------------------------- 3. Jacobian
 def near_solution(bias_control_points, robust_scale=0.0, outliers=0.0, bias_jitter=0.005, seed=7,
-                  hardware_priors=False):
+                  hardware_priors=False, tdoa=False):
     """(assembler, x): a 3 s problem with noisy data, both priors active, at x = truth fit +
     perturbation; range biases as one offset per anchor (bias_control_points 0, RIBE) or as
     bias trajectories (IBE); outliers > 0 adds NLOS-like positive errors of 0.5–1.5 × outliers m
     to every 7th range (for the Huber loss, robust_scale); hardware_priors: also the offsets'
-    deviation prior and the height offset's prior (``arrow_prior_rows``)."""
+    deviation prior and the height offset's prior (``arrow_prior_rows``); tdoa: the ranges made
+    TDOA range differences to the previous anchor (``tdoa_problem``)."""
     rng = np.random.default_rng(seed)
     t_end = 3.0
     P = make_problem(t_end, rng=rng)
+    if tdoa:
+        P = tdoa_problem(P, rng)
     P.attitude_prior_std = 0.02
     P.range_bias_prior_std = 0.05
     if hardware_priors:
@@ -388,9 +411,12 @@ def near_solution(bias_control_points, robust_scale=0.0, outliers=0.0, bias_jitt
     return asm, x
 
 
-@pytest.fixture(scope="module", params=[0, 6], ids=["antenna_offsets", "bias_trajectories"])
+@pytest.fixture(scope="module", params=[0, 6, "tdoa"], ids=["antenna_offsets", "bias_trajectories", "tdoa"])
 def assembler_near_solution(request):
-    """``near_solution`` with antenna offsets (RIBE) or 6-control-point bias trajectories (IBE)."""
+    """``near_solution`` with antenna offsets (RIBE), 6-control-point bias trajectories (IBE), or
+    TDOA range differences with offsets."""
+    if request.param == "tdoa":
+        return near_solution(0, tdoa=True)
     return near_solution(request.param)
 
 
@@ -425,6 +451,13 @@ def test_assembled_range_and_baro_residuals_match_formulas(assembler_near_soluti
         knots = dt_b * np.arange(-3, L + 1)
         b = np.array([BSpline(knots, bias[a], 3)(t) for t, a in zip(P.range_time, P.range_anchor)])
     ref = (P.range - np.linalg.norm(ANCHORS[P.range_anchor] - p, axis=1) - b) / NOISE["uwb"]
+    if asm.rng_bias_idx.shape[1] == 2:   # TDOA: the same data made differences (as the fixture's)
+        rng = np.random.default_rng(7)
+        make_problem(3.0, rng=rng)
+        P = tdoa_problem(P, rng)
+        a, c = P.range_anchor, P.range_reference
+        ref = (P.range - np.linalg.norm(ANCHORS[a] - p, axis=1) + np.linalg.norm(ANCHORS[c] - p, axis=1)
+               - bias[a, 0] + bias[c, 0]) / NOISE["uwb"]
     np.testing.assert_allclose(r_rng, ref, rtol=1e-10, atol=1e-10)
     z = s.evaluate(x[:3 * K].reshape(K, 3), P.baro_time)[:, 2]
     np.testing.assert_allclose(r_bar, (P.baro_altitude - z - x[-1]) / NOISE["baro"], rtol=1e-10, atol=1e-10)
