@@ -16,8 +16,9 @@ reads the estimator's event triggers: ``estAcceleration`` (acc.x/y/z, g), ``estG
 (gyro.x/y/z, deg/s) — or a fixed-rate log block with both —, the ranges — ``estDistance`` (id,
 distance m: two-way ranges) or ``estTDOA`` (idA, idB, distanceDiff m = ‖p − p_B‖ − ‖p − p_A‖: TDOA
 range differences, ``range_anchor`` B and ``range_reference`` A), one of the two (a log with both
-is refused: the vehicle ranges in one mode) —, the height channel — the flow deck's ``range.zrange`` (mm, absolute) or ``estBarometer`` (baro.asl, m),
-neither needed — and, as ground truth, ``estPose`` (x, y, z m, qx, qy, qz, qw).
+is refused: the vehicle ranges in one mode) —, the height channel — the flow deck's
+``range.zrange`` (mm, absolute) or ``estBarometer`` (baro.asl, m), neither needed — and, as ground
+truth, ``estPose`` (x, y, z m, qx, qy, qz, qw).
 """
 from __future__ import annotations
 
@@ -200,7 +201,8 @@ def recording_from_events(events: dict, anchors: np.ndarray, anchor_ids: np.ndar
                                  f"{np.round(q[k], 4).tolist()} is not a rotation (norm {norm[k]:.3g}, not 1)")
         truth = (pose["timestamp"], p, q / norm[:, None])
     for event, column, values in ((acc_name, "ax_mps2", accel), (gyr_name, "gx_radps", gyro),
-                                  (range_event, "range_m" if reference is None else "diff_m", ranges), (zrange or "estBarometer", "altitude_m", z),
+                                  (range_event, "range_m" if reference is None else "diff_m", ranges),
+                                  (zrange or "estBarometer", "altitude_m", z),
                                   ("estPose", "x_m", truth[1] if truth is not None else np.zeros((0, 3)))):
         _check_values(where, event, column, np.asarray(values, dtype=np.float64))
     return Recording(t_imu, accel, gyro, np.asarray(z_time, dtype=np.float64), np.asarray(z, dtype=np.float64),

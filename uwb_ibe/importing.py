@@ -78,10 +78,11 @@ def multilaterate(anchors, anchor_index, ranges, start=None, iterations: int = 3
             r_new = residual(p + step)
             if r_new @ r_new <= cost or lam > 1e12:
                 break
-            lam = max(1e-3 * np.trace(JtJ) / 3.0, 10.0 * lam) if lam else 1e-3 * max(np.trace(JtJ) / 3.0, 1e-12)
+            lam = 10.0 * lam if lam else 1e-3 * max(np.trace(JtJ) / 3.0, 1e-12)
         if r_new @ r_new > cost:        # no step lowers the sum: a minimum
             break
-        p, r, cost, lam = p + step, r_new, r_new @ r_new, lam / 10.0 if lam > 1e-9 else 0.0
+        p, r, cost = p + step, r_new, r_new @ r_new
+        lam = lam / 10.0 if lam > 1e-9 else 0.0      # back towards plain Gauss–Newton
         if np.linalg.norm(step) < 1e-9:
             break
     return p
@@ -201,7 +202,8 @@ def los_labels(anchors, range_anchor, ranges, true_position, range_reference=Non
     anchors = np.asarray(anchors, dtype=np.float64)
     b = np.asarray(range_anchor, dtype=np.int64)
     n = anchors.shape[0]
-    ref = np.full(b.shape, TWR, dtype=np.int64) if range_reference is None else np.asarray(range_reference, dtype=np.int64)
+    ref = (np.full(b.shape, TWR, dtype=np.int64) if range_reference is None
+           else np.asarray(range_reference, dtype=np.int64))
     e = np.asarray(ranges, dtype=np.float64) - model_distance(anchors, b, ref, true_position)
     tdoa = bool(np.any(ref >= 0))
     group = b * (n + 1) + (ref + 1)          # the anchor, or the pair (B, A)
@@ -306,8 +308,9 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
         track_t, track_p = rec.truth[0], rec.truth[1]
     else:
         track_t = np.arange(t_start + 0.1, t_end, 0.1)
+        windows = (np.abs(rec.range_time - tc) <= 0.1 for tc in track_t)
         track_p = np.array([fix(rec.anchors, rec.range_anchor[m], rec.range[m], reference=rec.range_reference[m])
-                            for m in (np.abs(rec.range_time - tc) <= 0.1 for tc in track_t)])
+                            for m in windows])
     keep = (track_t >= t_start) & (track_t <= t_end)
     track_t, track_p = track_t[keep], track_p[keep]
     bounds = gate_passes(track_t, track_p, gate, gate_radius) if gate is not None else np.sort(np.asarray(lap_times, dtype=np.float64))

@@ -20,8 +20,8 @@ import numpy as np
 from uwb_ibe.protocol.ranging import TWR
 from uwb_ibe.protocol.rotation import matrix_from_quat
 
-__all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "anchor_indices", "CSV_COLUMNS",
-           "COLUMN_BOUNDS", "drop_repeats", "without_repeats", "physical_rows"]
+__all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "anchor_indices",
+           "CSV_COLUMNS", "COLUMN_BOUNDS", "drop_repeats", "without_repeats", "physical_rows"]
 
 logger = logging.getLogger(__name__)
 
@@ -41,7 +41,8 @@ CSV_COLUMNS = {
 #: physical bounds of the CSV columns: name → (low, high, unit); a range must be above its low
 #: bound (a distance), the others within both (a range difference too); ids are whole numbers
 COLUMN_BOUNDS = {
-    "range_m": (0.0, 1000.0, "m"), "diff_m": (-1000.0, 1000.0, "m"), "altitude_m": (-1e4, 1e4, "m"), "height_m": (-10.0, 100.0, "m"),
+    "range_m": (0.0, 1000.0, "m"), "diff_m": (-1000.0, 1000.0, "m"), "altitude_m": (-1e4, 1e4, "m"),
+    "height_m": (-10.0, 100.0, "m"),
     "zrange_m": (-10.0, 100.0, "m"), "x_m": (-1e4, 1e4, "m"), "y_m": (-1e4, 1e4, "m"), "z_m": (-1e4, 1e4, "m"),
     **{f"a{c}_mps2": (-2000.0, 2000.0, "m/s²") for c in "xyz"}, **{f"g{c}_radps": (-100.0, 100.0, "rad/s") for c in "xyz"},
 }
@@ -50,7 +51,14 @@ ID_COLUMNS = ("anchor_id", "anchor_a", "anchor_b", "id")
 
 def _check_bounds(path: Path, cols: tuple, data: np.ndarray) -> None:
     """RecordingError naming the first line (of the file) whose value lies outside its column's
-    COLUMN_BOUNDS, or whose id is not a whole number from 0 to 2³¹ − 1."""
+    COLUMN_BOUNDS, or whose id is not a whole number from 0 to 2³¹ − 1, or whose range
+    difference is one of an anchor with itself (anchor_a = anchor_b)."""
+    if "anchor_a" in cols and "anchor_b" in cols:
+        same = np.flatnonzero(data[:, cols.index("anchor_a")] == data[:, cols.index("anchor_b")])
+        if same.size:
+            row = int(same[0])
+            raise RecordingError(f"{path}: line {row + 2}: anchor_a equals anchor_b ({data[row, cols.index('anchor_a')]:g}): "
+                                 "a difference of an anchor with itself")
     for k, name in enumerate(cols):
         col = data[:, k]
         if name in ID_COLUMNS:
@@ -207,15 +215,11 @@ def read_csv_flight(directory, anchors_csv=None, tag_offset=(0.0, 0.0, 0.0)) -> 
     if imu.shape[0] < 2:
         raise RecordingError(f"{d / 'imu.csv'}: fewer than 2 IMU samples")
     ids = check_anchor_ids(anchors[:, 0], apath)
-    tdoa = ranges_file.name == "tdoa.csv"
-    # uwb.csv: time, B, range; tdoa.csv: time, A, B, difference
-    b_col, ref = (2, anchor_indices(uwb[:, 1], ids, f"{ranges_file}", f"{apath}")) if tdoa else (1, None)
-    anchor = anchor_indices(uwb[:, b_col], ids, f"{ranges_file}", f"{apath}")
-    if tdoa:
-        same = np.flatnonzero(anchor == ref)
-        if same.size:
-            raise RecordingError(f"{ranges_file}: line {int(same[0]) + 2}: anchor_a equals anchor_b "
-                                 f"({int(uwb[same[0], 1])}): a difference of an anchor with itself")
+    if ranges_file.name == "tdoa.csv":      # time, A, B, difference
+        ref = anchor_indices(uwb[:, 1], ids, str(ranges_file), str(apath))
+        anchor = anchor_indices(uwb[:, 2], ids, str(ranges_file), str(apath))
+    else:                                   # time, B, range
+        ref, anchor = None, anchor_indices(uwb[:, 1], ids, str(ranges_file), str(apath))
     absolute = height is not None or flow is not None
     if height is not None:
         z = height
