@@ -897,3 +897,43 @@ def test_the_util_tdoa_flights_import_end_to_end(flight, tmp_path):
     with np.load(out / "groundtruth.npz") as gt:
         est = np.concatenate([lap["est_position"] for lap in laps])
         assert np.median(np.linalg.norm(est - gt["position"], axis=1)) < 0.6
+
+
+# ------------------------------------------------------------------------------ a simulated TDOA flight
+@pytest.fixture(scope="module")
+def tdoa_flight(tmp_path_factory):
+    """A 6-lap base flight on A-tdoa (TDoA2 differences, seed 2), its logs and the replays of
+    its own logs (per-lap MAE p, base and ribe); skipped where the simulator has no TDOA set-up."""
+    from uwb_ibe.sim.scenario import shipped_scenarios
+
+    if "A-tdoa" not in shipped_scenarios():
+        pytest.skip("the simulator has no TDOA set-up A-tdoa")
+    d = tmp_path_factory.mktemp("tdoa-flight")
+    sc = load_scenario("A-tdoa")
+    fly(sc, "base", 6, 2, save_logs=d / "logs")
+    own = {fw: [r["mae_p"] for r in replay_flight(d / "logs", fw)["iterations"]] for fw in ("base", "ribe")}
+    return sc, d, own
+
+
+@pytest.mark.slow
+def test_a_simulated_tdoa_flight_imports_and_replays_like_its_own_logs(tdoa_flight, tmp_path):
+    """A simulated TDOA flight written by the tests' own writers as tdoa.csv and as estTDOA event
+    logs, imported (its waypoints, start, noise model; cut at its own lap times) and replayed with
+    base and ribe: hello ranging tdoa, and every lap's MAE p within 10 % of the replays of the
+    flight's own --save-logs (``_assert_replays_like_own``)."""
+    sc, d, own = tdoa_flight
+    export_csv(d / "logs", tmp_path / "csv")
+    assert (tmp_path / "csv" / "tdoa.csv").exists()
+    paths = export_crazyflie(d / "logs", tmp_path / "cf")
+    np.savetxt(tmp_path / "wp.csv", sc.waypoints, delimiter=",")
+    start = ",".join(str(x) for x in sc.waypoints[0] + sc.vehicle.start_offset)
+    routes = {"csv": ["csv", str(tmp_path / "csv")],
+              "cf": ["crazyflie", *map(str, paths), "--anchors", str(tmp_path / "cf" / "anchors.csv")]}
+    for route, args in routes.items():
+        res = CliRunner().invoke(main, ["import", *args, "--out", str(tmp_path / f"imp-{route}"), "--lap-times",
+                                        _own_lap_times(d), "--start-position", start,
+                                        "--waypoints", str(tmp_path / "wp.csv"), *_noise_settings(sc)])
+        assert res.exit_code == 0, res.output
+        hello, laps = read_recorded_flight(tmp_path / f"imp-{route}")
+        assert hello["ranging"] == "tdoa" and all(np.all(lap["range_reference"] >= 0) for lap in laps)
+        _assert_replays_like_own(tmp_path / f"imp-{route}", own, "lap-times")
