@@ -937,3 +937,45 @@ def test_a_simulated_tdoa_flight_imports_and_replays_like_its_own_logs(tdoa_flig
         hello, laps = read_recorded_flight(tmp_path / f"imp-{route}")
         assert hello["ranging"] == "tdoa" and all(np.all(lap["range_reference"] >= 0) for lap in laps)
         _assert_replays_like_own(tmp_path / f"imp-{route}", own, "lap-times")
+
+
+def test_running_median_is_the_median_of_each_centred_window():
+    from uwb_ibe.importing import running_median
+
+    x = np.random.default_rng(3).normal(size=(40, 3))
+    padded = np.concatenate([np.repeat(x[:1], 5, axis=0), x, np.repeat(x[-1:], 5, axis=0)])
+    want = np.array([np.median(padded[k:k + 11], axis=0) for k in range(40)])
+    np.testing.assert_array_equal(running_median(x, 11), want)
+
+
+@pytest.mark.parametrize("flight", UTIL_FLIGHTS)
+def test_the_util_tdoa_flights_import_without_their_truth(flight, tmp_path):
+    """Each UTIL flight, its airborne part without the ground truth (and without a start
+    position): the laps are cut on the multilateration track of the differences, at the far-side
+    gate — the same three laps as the truth's passes, each boundary within 0.3 s — and the
+    start is the robust fix of the first differences, within 0.5 m of the truth."""
+    import dataclasses
+
+    from uwb_ibe.crazyflie import read_crazyflie_logs
+    from uwb_ibe.importing import gate_passes, import_recording
+
+    d = _util_tdoa()
+    rec = read_crazyflie_logs([d / flight], d / "anchors.csv")
+    tt, pt, _ = rec.truth
+    up = tt[pt[:, 2] > 0.3]
+
+    def air(t):
+        return (t >= up[0]) & (t <= up[-1])
+
+    r, i, z = air(rec.range_time), air(rec.imu_time), air(rec.baro_time)
+    blind = dataclasses.replace(rec, truth=None, range_time=rec.range_time[r], range_anchor=rec.range_anchor[r],
+                                range=rec.range[r], range_reference=rec.range_reference[r], imu_time=rec.imu_time[i],
+                                accel=rec.accel[i], gyro=rec.gyro[i], baro_time=rec.baro_time[z],
+                                baro_altitude=rec.baro_altitude[z])
+    got = import_recording(blind, tmp_path / "imp", gate=[-1.5, 0.0, 1.5], gate_radius=0.7)
+    truth_bounds = gate_passes(tt[air(tt)], pt[air(tt)], [-1.5, 0.0, 1.5], 0.7)
+    assert got["laps"] == 3 and truth_bounds.size == 4
+    np.testing.assert_allclose(got["boundaries"], truth_bounds, atol=0.3)
+    t0 = got["boundaries"][0] - 1.0
+    truth0 = np.array([np.interp(t0, tt, pt[:, k]) for k in range(3)])
+    assert np.linalg.norm(got["initial_position"] - truth0) < 0.5

@@ -12,7 +12,7 @@ replay``, ``uwb-ibe onboard replay`` and ``uwb-ibe calibrate --logs`` read:
    outliers, ``robust_multilaterate``), roll and pitch from the accelerometer, yaw 0;
 4. the laps: split where the vehicle passes ``gate`` in the direction of its first pass, or at
    given lap times; the waypoints given, or the average loop of the flight (ground truth where
-   there is one, else a multilateration track);
+   there is one, else a multilateration track, its running median over about a second);
 5. the files: ``hello.msgpack``, one ``lap_NNNN.msgpack`` per lap, and the ground truth in a side
    file ``groundtruth.npz`` (time, position, velocity, quaternion at the estimator times) that the
    lap logs carry only with ``truth_in_logs``. A TDOA recording (``Recording.tdoa``) writes the
@@ -42,7 +42,7 @@ from uwb_ibe.recording import Recording, RecordingError, physical_rows
 
 __all__ = ["multilaterate", "attitude_from_accel", "gate_passes", "average_loop", "read_waypoints", "import_recording",
            "GROUNDTRUTH_FILE", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE",
-           "ranges_per_anchor", "robust_multilaterate", "truth_velocity"]
+           "ranges_per_anchor", "robust_multilaterate", "truth_velocity", "running_median"]
 
 ESTIMATOR_RATE = 200.0       # Hz, the estimator steps written as est_time
 N_WAYPOINTS = 16             # waypoints of a derived average loop
@@ -118,6 +118,21 @@ def robust_multilaterate(anchors, anchor_index, ranges, start=None, reference=No
         keep = inliers
         p = multilaterate(anchors, b[keep], z[keep], p, reference=ref[keep])
     return p
+
+
+#: samples (0.1 s apart) of the running median of a multilateration track
+TRACK_MEDIAN_SAMPLES = 11
+
+
+def running_median(x, n: int = TRACK_MEDIAN_SAMPLES) -> np.ndarray:
+    """(N, D) the median of each sample's window of ``n`` (odd) samples centred on it, of x (N, D);
+    the ends padded with their first and last sample."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[0] == 0:
+        return x
+    half = n // 2
+    padded = np.concatenate([np.repeat(x[:1], half, axis=0), x, np.repeat(x[-1:], half, axis=0)])
+    return np.median(np.lib.stride_tricks.sliding_window_view(padded, n, axis=0), axis=-1)
 
 
 def attitude_from_accel(accel) -> np.ndarray:
@@ -303,14 +318,16 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
         t_start, t_end = max(t_start, up[0]), min(t_end, up[-1])
     # the position fix of a window of ranges: TDOA differences hold gross outliers (robust_multilaterate)
     fix = robust_multilaterate if rec.tdoa else multilaterate
-    # a track to split and average: the ground truth, else multilateration in 0.2 s windows
+    # a track to split and average: the ground truth, else multilateration in 0.2 s windows every
+    # 0.1 s, its running median over TRACK_MEDIAN_SAMPLES (a noisy track crosses the gate's radius
+    # back and forth: one pass counted twice)
     if rec.truth is not None:
         track_t, track_p = rec.truth[0], rec.truth[1]
     else:
         track_t = np.arange(t_start + 0.1, t_end, 0.1)
         windows = (np.abs(rec.range_time - tc) <= 0.1 for tc in track_t)
-        track_p = np.array([fix(rec.anchors, rec.range_anchor[m], rec.range[m], reference=rec.range_reference[m])
-                            for m in windows])
+        track_p = running_median(np.array([fix(rec.anchors, rec.range_anchor[m], rec.range[m],
+                                                reference=rec.range_reference[m]) for m in windows]))
     keep = (track_t >= t_start) & (track_t <= t_end)
     track_t, track_p = track_t[keep], track_p[keep]
     bounds = gate_passes(track_t, track_p, gate, gate_radius) if gate is not None else np.sort(np.asarray(lap_times, dtype=np.float64))
