@@ -979,3 +979,20 @@ def test_the_util_tdoa_flights_import_without_their_truth(flight, tmp_path):
     t0 = got["boundaries"][0] - 1.0
     truth0 = np.array([np.interp(t0, tt, pt[:, k]) for k in range(3)])
     assert np.linalg.norm(got["initial_position"] - truth0) < 0.5
+
+
+def test_a_difference_longer_than_its_baseline_is_dropped_on_reading(tmp_path):
+    """A tdoa.csv row whose |diff_m| exceeds its two anchors' distance (no position explains it)
+    is dropped with the stale samples; the rows a position can explain are all kept."""
+    from uwb_ibe.recording import physical_rows, read_csv_flight
+
+    t, a, b, diff, p = _tdoa_rows()
+    baseline = np.linalg.norm(TDOA_ANCHORS[a] - TDOA_ANCHORS[b], axis=1)
+    bad = diff.copy()
+    bad[[3, 50]] = baseline[[3, 50]] * np.array([1.01, -1.5])
+    _write_tdoa_csv_flight(tmp_path / "csv", (t, a, b, bad, p))
+    rec = read_csv_flight(tmp_path / "csv")
+    keep = np.ones(t.size, dtype=bool)
+    keep[[3, 50]] = False
+    np.testing.assert_array_equal(rec.range_time, t[keep])
+    np.testing.assert_array_equal(physical_rows(TDOA_ANCHORS, b, bad, a), keep)
