@@ -159,7 +159,8 @@ def map_plausibility(session, log, result) -> dict:
     (m): ``map_departure_median``/``_p95`` — ‖p_MAP(t) − p_onboard(t)‖ over the estimator samples;
     ``map_translation_std_x/y/z`` — the std of a common shift of the trajectory
     (``MapResult.translation_std``); ``map_offset_std_max``, ``map_baro_offset_std``. Raises
-    LapRejected (with them) when the departure's 95th percentile exceeds ``max_map_departure`` or
+    LapRejected (with them) when the departure's 95th percentile exceeds ``max_map_departure`` (two-way
+    ranges) or
     a translation std exceeds ``max_translation_std`` (ribe's tuning; 0 turns a check off):
     an onboard estimate that flew the lap is rarely a metre off everywhere, and a MAP that can
     shift the whole lap freely has put the shift into the offsets."""
@@ -172,7 +173,9 @@ def map_plausibility(session, log, result) -> dict:
         diag["map_offset_std_max"] = float(np.max(result.offset_std))
     tun = session.tuning
     checks = isinstance(tun, RibeTuning)   # ibe's tuning has no such checks; 0: no check (ribe-thesis)
-    limit = tun.max_map_departure if checks else 0.0
+    # the departure guards against free offsets that took a shift of the lap; a TDOA MAP holds its
+    # offsets at zero, and its vehicle's own estimate near metal may be off by more than the limit
+    limit = tun.max_map_departure if checks and not getattr(session, "tdoa", False) else 0.0
     if limit > 0 and diag["map_departure_p95"] > limit:
         raise LapRejected(f"the MAP trajectory departs from the onboard estimate by {diag['map_departure_p95']:.2f} m "
                           f"(95th percentile), more than max_map_departure = {limit:g} m", diag)
@@ -191,16 +194,18 @@ def ribe_tdoa_pipeline(session, log) -> RangeErrors:
     MAP contradicts by more than ``refine_threshold`` σ_uwb and solves again, and the errors of
     every difference from the MAP trajectory. The thesis's classifier (6-2)–(6-6) tests subsets of
     ranges to single anchors and has no counterpart here: the robust loss and the refinement are
-    what keeps NLOS differences from pulling the trajectory. The offsets are learned as for
-    two-way ranges, in the zero-mean gauge (a common offset cancels in every difference)."""
+    what keeps NLOS differences from pulling the trajectory. The MAP's antenna offsets are held at
+    zero (``uwb_ibe.offboard.lap_map.TDOA_OFFSET_STD``): the constant part of each anchor's bias is
+    learned in its profile instead. An anchor may miss a lap (four must take part)."""
     import time
 
     tun = session.tuning
     A = session.n_anchors
     reference = log["range_reference"]
     heard = np.bincount(np.concatenate([log["range_anchor"], reference]), minlength=A)
-    if np.any(heard == 0):
-        raise LapRejected(f"anchor(s) {np.flatnonzero(heard == 0).tolist()} took part in no range difference this lap")
+    if np.count_nonzero(heard) < 4:
+        raise LapRejected(f"only anchor(s) {np.flatnonzero(heard).tolist()} took part in range differences this lap: "
+                          "a position needs four")
     t_sorted = np.sort(log["range_time"])
     gap = float(np.max(np.diff(t_sorted))) if t_sorted.size > 1 else 0.0
     if gap > tun.max_range_gap:
@@ -218,12 +223,8 @@ def ribe_tdoa_pipeline(session, log) -> RangeErrors:
     if los is not None and rel.any():
         diag["reliable_precision"] = float(np.mean(los[rel]))
         diag["reliable_recall"] = float(np.mean(rel[los])) if los.any() else float("nan")
-    offsets = result.antenna_offset - np.mean(result.antenna_offset)
-    for a, o in enumerate(offsets):
-        diag[f"antenna_offset_{a}"] = float(o)
     return RangeErrors(log["range_anchor"], eta, e, result.baro_offset, diag, {"map": t1 - t0, "errors": t2 - t1},
-                       trajectory=result, reliable=rel, antenna_offset=offsets, baro_offset_std=result.baro_offset_std,
-                       reference=reference)
+                       trajectory=result, reliable=rel, baro_offset_std=result.baro_offset_std, reference=reference)
 
 
 def ribe_pipeline(session, log) -> RangeErrors:

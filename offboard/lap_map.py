@@ -47,9 +47,12 @@ MAP_MAX_ITERATIONS = 30
 STRICT_REFINE_PASSES = 3
 #: σ_uwb: a range of an outlier anchor is kept where the common delay explains it within this
 ANCHOR_OUTLIER_TOLERANCE = 2.0
-#: m, the std of the zero-mean prior that fixes the common part of the antenna offsets of a TDOA
-#: lap's MAP (its differences see only o_B − o_A) until the session has learned offsets
-TDOA_OFFSET_GAUGE_STD = 1.0
+#: m, the std of the prior that holds the antenna offsets of a TDOA lap's MAP at zero. Differences
+#: see only o_B − o_A, and over a small loop a pattern of offsets o_a = u_a·δ (u_a the direction
+#: from anchor a to the loop) is hardly told from a shift δ of the whole lap: free offsets let the
+#: MAP shift the lap by several times their own size. Held at zero, the anchors' constant biases
+#: pull the MAP as their NLOS biases do, and the session learns them in the profiles.
+TDOA_OFFSET_STD = 0.001
 
 
 def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bias_control_points=0):
@@ -72,9 +75,8 @@ def _solve_lap_map(session, log, selected, imu, start=None, baro_offset=None, bi
         prior_std = float(tun.offset_prior_std) if learned is not None else 0.0
         # without the prior the offsets start at zero every lap, as (6-9)'s initial guess
         prior_mean = learned if prior_std > 0 else None
-        if tdoa and prior_std <= 0:
-            # differences see only o_B − o_A: a weak prior at zero fixes their common part
-            prior_std, prior_mean = TDOA_OFFSET_GAUGE_STD, None
+        if tdoa:   # the offsets of differences held at zero (TDOA_OFFSET_STD)
+            prior_std, prior_mean = TDOA_OFFSET_STD, None
     # the shift gauge belongs to the common-delay model of two-way ranges (arrow_prior_rows: only with σ_d)
     shift_std = (float(tun.offset_shift_std) if not bias_control_points and tun.offset_deviation_std > 0 and not tdoa
                  else 0.0)

@@ -18,7 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["TWR", "RANGING_MODES", "is_tdoa", "reference_or_twr", "model_distance", "model_gradient",
-           "difference_rows", "zero_mean_gauge"]
+           "difference_rows", "zero_mean_gauge", "within_baseline", "BASELINE_MARGIN_M"]
+
+#: m: how far beyond its anchors' baseline a TDOA range difference may lie (noise and bias)
+BASELINE_MARGIN_M = 1.0
 
 #: the ``range_reference`` of a two-way range (no second anchor)
 TWR = -1
@@ -99,3 +102,16 @@ def zero_mean_gauge(theta) -> np.ndarray:
     b_B − b_A, and so everything the vehicle computes from θ, is the same for all members."""
     theta = np.asarray(theta, dtype=np.float64)
     return theta - theta.mean(axis=0, keepdims=True)
+
+
+def within_baseline(anchors, anchor, reference, value, margin: float = BASELINE_MARGIN_M) -> np.ndarray:
+    """(M,) bool: the rows that a tag anywhere could have measured. A TDOA range difference
+    obeys |‖p − p_B‖ − ‖p − p_A‖| ≤ ‖p_B − p_A‖ (the triangle inequality) wherever p is; a row
+    beyond its anchors' baseline by more than ``margin`` m is a decoding or clock error, not a
+    measurement (a real receiver's outlier filter drops it). Two-way rows are always True.
+    anchors (A, 3) m, anchor (M,), reference (M,) (TWR: −1), value (M,) m."""
+    anchors = np.asarray(anchors, dtype=np.float64)
+    reference = np.asarray(reference, dtype=np.int64)
+    tdoa = reference >= 0
+    baseline = np.linalg.norm(anchors[np.asarray(anchor, dtype=np.int64)] - anchors[np.where(tdoa, reference, 0)], axis=-1)
+    return ~tdoa | (np.abs(np.asarray(value, dtype=np.float64)) <= baseline + margin)
