@@ -597,7 +597,7 @@ def test_robust_tdoa_multilateration_drops_gross_outliers():
     """A tenth of the rows metres off and one longer than its anchors' baseline (impossible):
     robust_multilaterate still finds the true point from the rest; the plain fix does not."""
     from uwb_ibe.importing import robust_multilaterate
-    from uwb_ibe.recording import physical_rows
+    from uwb_ibe.protocol.ranging import within_baseline
 
     t, a, b, z, _ = _tdoa_rows(200, seed=5)
     p = np.array([0.4, 1.1, 1.5])
@@ -605,7 +605,7 @@ def test_robust_tdoa_multilateration_drops_gross_outliers():
     bad = z.copy()
     bad[::10] += 3.0
     bad[7] = 150.0
-    assert not physical_rows(TDOA_ANCHORS, b, bad, a)[7] and physical_rows(TDOA_ANCHORS, b, z, a).all()
+    assert not within_baseline(TDOA_ANCHORS, b, a, bad)[7] and within_baseline(TDOA_ANCHORS, b, a, z).all()
     np.testing.assert_allclose(robust_multilaterate(TDOA_ANCHORS, b, bad, reference=a), p, atol=1e-6)
     assert np.linalg.norm(multilaterate(TDOA_ANCHORS, b, bad, reference=a) - p) > 0.1
 
@@ -982,17 +982,20 @@ def test_the_util_tdoa_flights_import_without_their_truth(flight, tmp_path):
 
 
 def test_a_difference_longer_than_its_baseline_is_dropped_on_reading(tmp_path):
-    """A tdoa.csv row whose |diff_m| exceeds its two anchors' distance (no position explains it)
-    is dropped with the stale samples; the rows a position can explain are all kept."""
-    from uwb_ibe.recording import physical_rows, read_csv_flight
+    """A tdoa.csv row whose |diff_m| exceeds its two anchors' distance by more than the noise
+    margin (no position explains it) is dropped with the stale samples; the rows a position can
+    explain, and one just within the margin, are all kept."""
+    from uwb_ibe.protocol.ranging import BASELINE_MARGIN_M, within_baseline
+    from uwb_ibe.recording import read_csv_flight
 
     t, a, b, diff, p = _tdoa_rows()
     baseline = np.linalg.norm(TDOA_ANCHORS[a] - TDOA_ANCHORS[b], axis=1)
     bad = diff.copy()
-    bad[[3, 50]] = baseline[[3, 50]] * np.array([1.01, -1.5])
+    bad[[3, 50]] = np.array([1.0, -1.0]) * (baseline[[3, 50]] + BASELINE_MARGIN_M + 0.01)
+    bad[7] = baseline[7] + 0.9 * BASELINE_MARGIN_M
     _write_tdoa_csv_flight(tmp_path / "csv", (t, a, b, bad, p))
     rec = read_csv_flight(tmp_path / "csv")
     keep = np.ones(t.size, dtype=bool)
     keep[[3, 50]] = False
     np.testing.assert_array_equal(rec.range_time, t[keep])
-    np.testing.assert_array_equal(physical_rows(TDOA_ANCHORS, b, bad, a), keep)
+    np.testing.assert_array_equal(within_baseline(TDOA_ANCHORS, b, a, bad), keep)

@@ -35,10 +35,10 @@ from uwb_ibe.onboard.runner import VehicleRunner
 from uwb_ibe.onboard.sources import RecordedSource
 from uwb_ibe.protocol.logfiles import LapLogWriter
 from uwb_ibe.protocol.path import ReferencePath
-from uwb_ibe.protocol.ranging import TWR, model_distance, model_gradient
+from uwb_ibe.protocol.ranging import TWR, model_distance, model_gradient, within_baseline
 from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_TUNING_KEYS
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
-from uwb_ibe.recording import Recording, RecordingError, physical_rows
+from uwb_ibe.recording import Recording, RecordingError
 
 __all__ = ["multilaterate", "attitude_from_accel", "gate_passes", "average_loop", "read_waypoints", "import_recording",
            "GROUNDTRUTH_FILE", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE",
@@ -96,7 +96,8 @@ ROBUST_FLOOR_M = 0.3
 
 
 def robust_multilaterate(anchors, anchor_index, ranges, start=None, reference=None) -> np.ndarray:
-    """``multilaterate`` (3,) m of the rows a position can explain (``physical_rows``), less gross
+    """``multilaterate`` (3,) m of the rows a tag could have measured
+    (``uwb_ibe.protocol.ranging.within_baseline``), less gross
     outliers: after each solve the rows whose residual exceeds ROBUST_THRESHOLD robust standard
     deviations (and ROBUST_FLOOR_M) are dropped and it is solved again, ROBUST_ROUNDS times at
     most. Real range differences (a metal obstacle, a lost clock) hold metres-off rows that would
@@ -105,7 +106,7 @@ def robust_multilaterate(anchors, anchor_index, ranges, start=None, reference=No
     b = np.asarray(anchor_index, dtype=np.int64)
     ref = np.full(b.shape, TWR, dtype=np.int64) if reference is None else np.asarray(reference, dtype=np.int64)
     z = np.asarray(ranges, dtype=np.float64)
-    keep = physical_rows(anchors, b, z, ref)
+    keep = within_baseline(anchors, b, ref, z)
     if keep.sum() < 4:
         keep[:] = True
     p = multilaterate(anchors, b[keep], z[keep], start, reference=ref[keep])

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from uwb_ibe.protocol.ranging import TWR
+from uwb_ibe.protocol.ranging import TWR, within_baseline
 from uwb_ibe.protocol.rotation import matrix_from_quat
 
 __all__ = ["Recording", "RecordingError", "read_csv_flight", "with_tag_offset", "check_anchor_ids", "anchor_indices",
-           "CSV_COLUMNS", "COLUMN_BOUNDS", "drop_repeats", "without_repeats", "physical_rows"]
+           "CSV_COLUMNS", "COLUMN_BOUNDS", "drop_repeats", "without_repeats"]
 
 logger = logging.getLogger(__name__)
 
@@ -277,26 +277,14 @@ def anchor_indices(ids, anchor_ids, where: str, anchors_file: str) -> np.ndarray
     return order[pos].astype(np.int64)
 
 
-def physical_rows(anchors, anchor_index, ranges, reference=None) -> np.ndarray:
-    """(M,) bool: the measurements a position can explain — a two-way range ≥ 0, a TDOA difference
-    no longer than its anchors' baseline (|‖p − p_B‖ − ‖p − p_A‖| ≤ ‖p_B − p_A‖ for every p).
-    anchors (A, 3) m, anchor_index (M,) B, ranges (M,) m, reference (M,) A or TWR (None: all TWR)."""
-    anchors = np.asarray(anchors, dtype=np.float64)
-    b = np.asarray(anchor_index, dtype=np.int64)
-    ref = np.full(b.shape, TWR, dtype=np.int64) if reference is None else np.asarray(reference, dtype=np.int64)
-    z = np.asarray(ranges, dtype=np.float64)
-    baseline = np.linalg.norm(anchors[b] - anchors[np.where(ref >= 0, ref, b)], axis=-1)
-    return np.where(ref >= 0, np.abs(z) <= baseline, z >= 0.0)
-
-
 def without_repeats(rec: Recording) -> Recording:
     """``rec`` without its stale log samples (``drop_repeats``: IMU samples, ranges per anchor,
     heights; a TDOA difference per anchor pair), without an absolute height's readings ≤ 0 (a
     rangefinder's "no return"), and without the TDOA differences longer than their anchors'
-    baseline (``physical_rows``: no position explains one; a tag's lost clock sync logs them)."""
+    baseline (``uwb_ibe.protocol.ranging.within_baseline``: no position explains one)."""
     imu = drop_repeats(np.hstack([rec.accel, rec.gyro]))
     rng = drop_repeats(rec.range, key=rec.range_anchor * (rec.anchors.shape[0] + 1) + rec.range_reference)
-    rng &= physical_rows(rec.anchors, rec.range_anchor, rec.range, rec.range_reference)
+    rng &= within_baseline(rec.anchors, rec.range_anchor, rec.range_reference, rec.range)
     z = drop_repeats(rec.baro_altitude)
     if rec.height_absolute:
         z &= rec.baro_altitude > 0.0
