@@ -2,7 +2,8 @@
 import crazyflie``'s path, ``uwb_ibe.crazyflie``), replayed with base, ribe, ribe-const, mc and robust
 (``uwb_ibe.real_flights.replay_all``: the recorded sensors re-estimated with θ(j − 1), one vehicle
 profile for every framework), and judged against the flight's motion capture. Per flight it prints
-each framework's MAE of the position per lap, its mean over laps ≥ 3 (θ from at least two laps
+each framework's MAE of the position per lap (every flight imported without its height sensor, as
+the profile has none), its mean over laps ≥ 3 (θ from at least two laps
 before) and its change against base's same laps, and ribe's reduction as a share of mc's.
 
     .venv/bin/python -m benchmarks.real_tdoa FLIGHTS --runs real-tdoa-runs \\
@@ -16,6 +17,7 @@ what ``uwb-ibe results`` puts on the results page's TDOA section. Not a test: it
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -102,7 +104,10 @@ def main(argv=None) -> int:
         logs = work / "logs"
         t0 = time.perf_counter()
         if not (logs / "hello.msgpack").exists():
-            rec = read_crazyflie_logs([src], anchors)
+            # without a height sensor, as the profile: every flight judged alike (the one UTIL flight
+            # with a barometer has it read metres off in the air, from the propellers' wash)
+            rec = dataclasses.replace(read_crazyflie_logs([src], anchors), baro_time=np.zeros(0),
+                                      baro_altitude=np.zeros(0))
             summary = import_recording(rec, logs, gate=gate, gate_radius=args.gate_radius,
                                        airborne_above=args.airborne_above, config=config)
             (work / "import.json").write_text(json.dumps({"laps": summary["laps"]}))
