@@ -68,6 +68,10 @@ def experiments(scale: float = 1.0) -> list[Experiment]:
     for fw in SMALL_LOOP_FRAMEWORKS:
         out.append(E(f"{fw} {SMALL_LOOP_SETUP}", SMALL_LOOP_SETUP, fw, n(30)))
     out.append(E(f"{FREE_OFFSETS} {SMALL_LOOP_SETUP}", SMALL_LOOP_SETUP, "ribe", n(30), (), FREE_OFFSETS_TUNING))
+    # TDOA range differences (sim/README.md, "TDOA"): the frameworks that fly them
+    for s in TDOA_SETUPS:
+        for fw in TDOA_FRAMEWORKS:
+            out.append(E(f"{fw} {s}", s, fw, n(30)))
     # what each addition of ribe buys: ribe with that one addition off (its thesis value)
     for s, additions in ABLATIONS.items():
         for name, off in additions:
@@ -95,6 +99,9 @@ SMALL_LOOP_FRAMEWORKS = ("base", "robust", "mc", "ribe-thesis", "ribe")
 FREE_OFFSETS = "ribe, free offsets"
 FREE_OFFSETS_TUNING = (("offset_deviation_std", 0.0), ("baro_offset_prior_std", 0.0))
 
+#: the TDOA section's setups and frameworks
+TDOA_SETUPS = ("A-tdoa", "B-tdoa")
+TDOA_FRAMEWORKS = ("base", "mc", "ribe", "ribe-const", "robust")
 #: the realistic section's setups and frameworks
 REALISTIC_SETUPS = ("A-real", "B-real")
 REALISTIC_FRAMEWORKS = ("base", "robust", "mc", "ribe-thesis", "ribe", "ibe", "oracle")
