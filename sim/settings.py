@@ -17,13 +17,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uwb_ibe.protocol.limits import MAX_BARO_OFFSET_M, MAX_RANGE_BIAS_M
-from uwb_ibe.protocol.spec import SettingError, check, setting
+from uwb_ibe.protocol.spec import SettingError, check, setting, show
 
-__all__ = ["CONTROL_RATE_HZ", "MAX_IMU_RATE_HZ", "UwbErrorConfig", "ImuErrorConfig", "SensorConfig",
+__all__ = ["CONTROL_RATE_HZ", "MAX_IMU_RATE_HZ", "UWB_MODES", "UwbErrorConfig", "ImuErrorConfig", "SensorConfig",
            "VehicleConfig", "readonly"]
 
 CONTROL_RATE_HZ = 200.0
 MAX_IMU_RATE_HZ = 8000.0
+#: the ``sensors.uwb_mode`` values: two-way ranges to one anchor at a time (round robin), or TDOA
+#: range differences of consecutive anchors in a fixed schedule (TDoA2) or of random pairs (TDoA3)
+UWB_MODES = ("twr", "tdoa2", "tdoa3")
 
 
 def readonly(x, shape_tail: tuple[int, ...] | None = None) -> np.ndarray:
@@ -116,13 +119,20 @@ class SensorConfig:
     baro_drift: float = setting(0.01, "m/√s", "random-walk intensity of the barometer offset", low=0.0, high=10.0)
     baro_initial_offset: float = setting(0.3, "m", "barometer offset at t = 0", low=-MAX_BARO_OFFSET_M,
                                          high=MAX_BARO_OFFSET_M)
-    uwb_rate: float = _rate(200.0, "UWB range rate (one anchor per measurement, round robin)", high=CONTROL_RATE_HZ)
+    uwb_rate: float = _rate(200.0, "UWB measurement rate (one range, or one range difference with TDOA, per measurement)", high=CONTROL_RATE_HZ)
     uwb_noise: float = setting(0.05, "m", "UWB range noise std in line of sight (the Gaussian part)", low=0.0, high=MAX_RANGE_BIAS_M)
+    uwb_mode: str = setting("twr", "-", "how the tag ranges: `twr` two-way ranges, one anchor per measurement in "
+                            "round robin; `tdoa2` range differences of consecutive anchors (k + 1, k) in a fixed "
+                            "schedule; `tdoa3` range differences of a random ordered pair", shape="choice",
+                            choices=UWB_MODES)
     uwb: UwbErrorConfig = field(default_factory=UwbErrorConfig)
     imu: ImuErrorConfig = field(default_factory=ImuErrorConfig)
 
     def __post_init__(self) -> None:
         check(self)
+        if not (isinstance(self.uwb_mode, str) and self.uwb_mode in UWB_MODES):
+            raise SettingError("uwb_mode", f"must be one of {', '.join(repr(m) for m in UWB_MODES)}, "
+                               f"got {show(self.uwb_mode)}")
         multiple = self.imu_rate / CONTROL_RATE_HZ
         if not (CONTROL_RATE_HZ <= self.imu_rate <= MAX_IMU_RATE_HZ and abs(multiple - round(multiple)) < 1e-9):
             raise SettingError("imu_rate", f"must be a whole multiple of the {CONTROL_RATE_HZ:g} Hz control rate from "
@@ -131,6 +141,11 @@ class SensorConfig:
         if not self.imu.lowpass_cutoff < 0.5 * self.imu_rate:
             raise SettingError("imu.lowpass_cutoff", f"must be below imu_rate / 2 = {0.5 * self.imu_rate:g} Hz, "
                                f"got {self.imu.lowpass_cutoff:g}")
+
+    @property
+    def tdoa(self) -> bool:
+        """Whether the tag measures TDOA range differences (``uwb_mode`` tdoa2 or tdoa3)."""
+        return self.uwb_mode != "twr"
 
 
 @dataclass(frozen=True, eq=False)

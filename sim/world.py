@@ -7,7 +7,10 @@ One control period (1/``control_rate`` s) of ``World.step(thrust, body_rate)``:
   * the barometer, when due (50 Hz), gives altitude + a slowly drifting offset (random walk) +
     white noise Σbar;
   * the UWB radio, when due (200 Hz, anchors in round robin), gives ‖p_a − p‖ + antenna offset +
-    NLOS bias + LOS white noise Σuwb + NLOS noise (``uwb_ibe.sim.bias_field``);
+    NLOS bias + LOS white noise Σuwb + NLOS noise (``uwb_ibe.sim.bias_field``); with TDOA
+    (``sensors.uwb_mode`` tdoa2 / tdoa3) the range difference of a pair (B, A) instead,
+    ‖p − p_B‖ − ‖p − p_A‖ + e_B − e_A, e_X the error a two-way range of anchor X would have then
+    (``tdoa_pair`` picks the pair);
   * with the realistic error model of the scenario (``uwb_ibe.sim.sensor_errors``, off in A and B): IMU
     biases and low-pass, and the UWB's drawn offsets, skewed excess, non-repeatable NLOS error,
     outliers, orientation bias and packet loss;
@@ -17,6 +20,11 @@ The thesis's draws come from one ``numpy.random.Generator`` seeded with ``seed``
 order; the realistic UWB and IMU models draw from their own, seeded with ``[seed, 1]`` and
 ``[seed, 2]``; so the same seed (and the same commands) gives the same flight, and switching one
 realistic part on or off never changes the draws of the others.
+
+The draws of one UWB measurement, in order: a TDoA3 pair's uniform (the UWB model's generator);
+the white normal of the range (two-way), or of anchor B then of anchor A (TDOA), from the
+thesis's stream, drawn for a lost measurement too; the loss chain's uniform; the realistic
+error's draws of the anchor (two-way), or of B then of A (TDOA).
 """
 from __future__ import annotations
 
@@ -35,9 +43,13 @@ from uwb_ibe.sim.sensor_errors import (NO_IMU_MODEL, NO_RNG, NO_UWB_MODEL, ImuEr
                                imu_enabled, imu_errors_apply, loss_step, realistic_range_error, uwb_enabled)
 
 __all__ = ["World", "Measurements", "RangeMeasurement", "CONTROL_RATE", "WorldTables", "WorldState", "WorldArrays",
-           "SensorOutput", "world_period", "sensor_output"]
+           "SensorOutput", "world_period", "sensor_output", "RANGING_CODES", "RANGING_TWR", "RANGING_TDOA2",
+           "RANGING_TDOA3", "tdoa_pair"]
 
 CONTROL_RATE = 200.0
+#: ``WorldTables.ranging``: how the tag measures (``sensors.uwb_mode``)
+RANGING_TWR, RANGING_TDOA2, RANGING_TDOA3 = 0, 1, 2
+RANGING_CODES = {"twr": RANGING_TWR, "tdoa2": RANGING_TDOA2, "tdoa3": RANGING_TDOA3}
 NORMALS_BLOCK = 4096  # standard normals of the thesis's stream drawn at once (World.normals_ahead)
 
 
@@ -47,7 +59,8 @@ class WorldTables(NamedTuple):
     σ_uwb m; σ_acc, σ_gyr per IMU sample (0 without noise); IMU samples per period; anchors A;
     half: samples on each side of the true η's ±0.5 m search; whether the thesis's noise is on,
     the orientation bias is on, the true η is tracked (``match``/``mismatch``), the realistic
-    UWB and IMU models are on; imu_dt (n,) s the IMU samples' times in a period; anchors (A, 3) m."""
+    UWB and IMU models are on; ranging: ``RANGING_TWR``, ``RANGING_TDOA2`` or ``RANGING_TDOA3``;
+    imu_dt (n,) s the IMU samples' times in a period; anchors (A, 3) m."""
 
     control_period: float
     baro_period: float
@@ -65,6 +78,7 @@ class WorldTables(NamedTuple):
     tracks_true_eta: bool
     uwb_on: bool
     imu_on: bool
+    ranging: int
     imu_dt: np.ndarray
     anchors: np.ndarray
 
@@ -72,7 +86,8 @@ class WorldTables(NamedTuple):
 class WorldState(NamedTuple):
     """The world's own mutable state (``World.state_arrays``): f (6,) [time s, next barometer
     time s, next range time s, barometer offset m, true η m, its unwrapped value m]; i (4,)
-    int64 [periods stepped, next anchor, index of the next normal in the buffer, true laps]."""
+    int64 [periods stepped, next anchor (TDoA2: next slot of the schedule), index of the next
+    normal in the buffer, true laps]."""
 
     f: np.ndarray
     i: np.ndarray
@@ -126,9 +141,10 @@ def world_period(world, uwb_rng, imu_rng, command, out):
     """``World.step`` of one control period compiled, on ``WorldArrays`` (updated in place) with
     the command (T_cmd m/s², ω_cmd (3 scalars) rad/s): the plant over the period's IMU samples
     with their white noise, the IMU model, the barometer when due, the range when due (the true
-    η first, where tracked; then ``range_measurement``); into out (``SensorOutput``). The
-    thesis's normals are taken from the buffer, which must hold 6 n + 3 of them ahead
-    (``World.normals_ahead``); uwb_rng, imu_rng: the models' generators."""
+    η first, where tracked; then ``range_measurement``, or with TDOA the pair (``tdoa_pair``) and
+    ``range_difference``); into out (``SensorOutput``). The thesis's normals are taken from the
+    buffer, which must hold ``World.normals_per_period`` of them ahead (``World.normals_ahead``);
+    uwb_rng, imu_rng: the models' generators (uwb_rng also draws TDoA3's pairs)."""
     # the fields taken out first and the tuples not read again: binding a tuple counts a reference
     # to every array it holds, and numba drops those counts only where the binding and its end
     # fall in one straight run of code (before any branch or call)
@@ -178,7 +194,38 @@ def world_period(world, uwb_rng, imu_rng, command, out):
         pos[0], pos[1], pos[2] = x[0], x[1], x[2]
         if tables.tracks_true_eta:
             track_true_eta(path, tables.half, state, pos, track)
-        range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out)
+        ranging = tables.ranging
+        if ranging == RANGING_TWR:
+            range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out)
+        else:
+            u = uwb_rng.random() if ranging == RANGING_TDOA3 else 0.0
+            b, r = tdoa_pair(ranging, a, tables.n_anchors, u)
+            range_difference(tables, state, x, normals, field, uwb, uwb_rng, b, r, out)
+
+
+@njit(cache=True)
+def white_noise_std(sigma_uwb, std):
+    """σ = hypot(σ_uwb, std) m of a range's white noise as the compiled kernels compute it (libm's
+    hypot: Python's math.hypot can differ from it in the last bit), for the Python periods of a
+    TDOA flight to give the compiled ones' numbers."""
+    return math.hypot(sigma_uwb, std)
+
+
+@njit(cache=True)
+def tdoa_pair(ranging, slot, n_anchors, u):
+    """(B, A) of a TDOA measurement among n_anchors anchors: TDoA2 (``RANGING_TDOA2``) the
+    schedule's slot k → (k + 1 mod n, k), consecutive anchors; TDoA3 the uniform draw u in
+    [0, 1) → one of the n (n − 1) ordered pairs with B ≠ A, each with probability 1/(n (n − 1))
+    (j = ⌊u n (n − 1)⌋, B = j div (n − 1), A the (j mod (n − 1))-th anchor other than B)."""
+    if ranging == RANGING_TDOA2:
+        return (slot + 1) % n_anchors, slot
+    m = n_anchors * (n_anchors - 1)
+    j = min(int(u * m), m - 1)
+    b = j // (n_anchors - 1)
+    r = j % (n_anchors - 1)
+    if r >= b:
+        r += 1
+    return b, r
 
 
 @njit(cache=True, inline="always")
@@ -232,6 +279,60 @@ def range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out):
     o[4] = true_range + err
     o[5] = 1.0 if los else 0.0
     o[6] = err
+    o[7] = -1.0
+
+
+@njit(cache=True, inline="always")
+def anchor_range_error(tables, eta, x, field, uwb, uwb_rng, a, white, pos, parts, rot):
+    """(‖p − p_a‖ m, its error m, line of sight) of a two-way range of anchor a for the tag at
+    pos (3,) m, true η m, with its white normal: the bias field's terms, σ = hypot(σ_uwb, std)
+    times white, the realistic UWB error (as ``range_measurement``, the loss chain aside);
+    parts (B,), rot (3, 3) scratch."""
+    bias, std, los = range_terms(field, a, pos, eta, parts)
+    anchors = tables.anchors
+    dx, dy, dz = anchors[a, 0] - x[0], anchors[a, 1] - x[1], anchors[a, 2] - x[2]
+    distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+    err = bias
+    if tables.noise:
+        err += math.hypot(tables.uwb_noise, std) * white
+    if tables.uwb_on:
+        if tables.orientation:
+            quaternion_matrix_into(x[6], x[7], x[8], x[9], rot)
+        err += realistic_range_error(uwb_rng, uwb, a, pos, rot, parts, field.has_random)
+    return distance, err, los
+
+
+@njit(cache=True, inline="always")
+def range_difference(tables, state, x, normals, field, uwb, uwb_rng, b, r, out):
+    """The TDOA range difference of anchor b less reference anchor r for the tag at out.pos
+    (3,) m: the white normals of b then r (drawn for a lost one too), the loss chain (one step
+    per measurement), then each anchor's error e as a two-way range's (``anchor_range_error``,
+    b first); z = (‖p − p_b‖ − ‖p − p_r‖) + (e_b − e_r), in line of sight where both are; into
+    out.f[2:8] (nothing due where lost)."""
+    f, i = state.f, state.i
+    pos, o, parts, rot = out.pos, out.f, out.parts, out.rot
+    white_b = 0.0
+    white_r = 0.0
+    if tables.noise:
+        k = i[2]
+        i[2] = k + 2
+        white_b = normals[k]
+        white_r = normals[k + 1]
+    if tables.uwb_on and uwb.noise and uwb.loss[0] > 0:  # UwbErrors.dropped
+        losing, loss = uwb.losing, uwb.loss
+        dropped = loss_step(uwb_rng, losing[0], loss[0], loss[1])
+        losing[0] = dropped
+        if dropped:
+            return
+    eta = f[4]
+    d_b, e_b, los_b = anchor_range_error(tables, eta, x, field, uwb, uwb_rng, b, white_b, pos, parts, rot)
+    d_r, e_r, los_r = anchor_range_error(tables, eta, x, field, uwb, uwb_rng, r, white_r, pos, parts, rot)
+    o[2] = 1.0
+    o[3] = b
+    o[4] = (d_b - d_r) + (e_b - e_r)
+    o[5] = 1.0 if (los_b and los_r) else 0.0
+    o[6] = e_b - e_r
+    o[7] = r
 
 
 @dataclass
@@ -270,6 +371,8 @@ class World:
     def __init__(self, scenario, path, seed: int, control_rate: float = CONTROL_RATE):
         s = scenario.sensors
         self.scenario = scenario
+        #: how the tag measures (``RANGING_CODES`` of ``sensors.uwb_mode``)
+        self.ranging = RANGING_CODES[s.uwb_mode]
         self.path = path
         self.rng = np.random.default_rng(seed)
         self.control_period = 1.0 / control_rate
@@ -304,6 +407,9 @@ class World:
                            if uwb_enabled(s.uwb) or self.bias_field.has_random else None)
         self.imu_errors = (ImuErrors(s.imu, s.imu_rate, np.random.default_rng([seed, 2]))
                            if imu_enabled(s.imu) else None)
+        # the UWB model's generator, which also draws TDoA3's pairs (its own where the model is off)
+        self._uwb_rng = (self.uwb_errors.rng if self.uwb_errors is not None
+                         else np.random.default_rng([seed, 1]) if self.ranging == RANGING_TDOA3 else None)
         self._orientation = s.uwb.orientation_amplitude > 0
         self._changes = sorted(scenario.changes, key=lambda c: c.after_lap)
         self._eta_unwrapped = self._eta if self._eta < 0.5 * path.length else self._eta - path.length
@@ -362,7 +468,7 @@ class World:
                            float(s.baro_noise), float(s.uwb_noise), float(self._acc_std), float(self._gyr_std),
                            self.imu_per_step, self.scenario.n_anchors, self.path.half_window(0.5), self.noise,
                            self._orientation, self.bias_field.mode != "field", self.uwb_errors is not None,
-                           self.imu_errors is not None, self._imu_dt,
+                           self.imu_errors is not None, self.ranging, self._imu_dt,
                            np.ascontiguousarray(self.scenario.anchor_positions, dtype=np.float64))
 
     def state_arrays(self) -> WorldState:
@@ -377,6 +483,12 @@ class World:
         f, i = state.f.tolist(), state.i.tolist()
         self.time, self._next_baro, self._next_uwb, self.baro_offset, self._eta, self._eta_unwrapped = f
         self._step_index, self._next_anchor, self._buffer_next, self.true_laps = i
+
+    @property
+    def normals_per_period(self) -> int:
+        """The most normals of the thesis's stream one period takes: 6 per IMU sample, 2 for the
+        barometer, 1 for a two-way range or 2 for a range difference."""
+        return 6 * self.imu_per_step + 2 + (1 if self.ranging == RANGING_TWR else 2)
 
     def normals_ahead(self, k: int) -> np.ndarray:
         """The buffer of the thesis's normals with at least k of them after the next one (the
@@ -396,7 +508,7 @@ class World:
                              buffer, self.bias_field.compiled_tables(),
                              uwb.state_arrays() if uwb is not None else NO_UWB_MODEL,
                              imu.state_arrays() if imu is not None else NO_IMU_MODEL, self.path.compiled_tables())
-        return arrays, (uwb.rng if uwb is not None else NO_RNG), (imu.rng if imu is not None else NO_RNG)
+        return arrays, (self._uwb_rng if self._uwb_rng is not None else NO_RNG), (imu.rng if imu is not None else NO_RNG)
 
     def load_compiled_arrays(self, arrays: WorldArrays) -> None:
         """Take back the state of ``compiled_arrays`` after the compiled periods."""
@@ -458,6 +570,8 @@ class World:
             p = state[0:3].copy()
             if self.bias_field.mode != "field" or self._changes:  # the true η: profiles, lap count
                 self._track_true_eta(p)
+            if self.ranging != RANGING_TWR:
+                return Measurements(imu_time, accel, gyro, baro, self._range_difference(t, a, p))
             white = 0.0
             if noise:  # drawn for a lost range too
                 i = self._normals(1)  # before reading the buffer: it may draw a new block
@@ -475,6 +589,36 @@ class World:
                     err += errors.error(a, p, self.vehicle.R if self._orientation else None, rnd)
                 rng_meas = RangeMeasurement(t, a, true_range + err, los, err)
         return Measurements(imu_time, accel, gyro, baro, rng_meas)
+
+    def _range_difference(self, t: float, slot: int, p) -> RangeMeasurement | None:
+        """The TDOA measurement at time t s of the schedule's slot for the tag at p (3,) m
+        (``range_difference``, in the same order of draws); None where lost."""
+        u = self._uwb_rng.random() if self.ranging == RANGING_TDOA3 else 0.0
+        b, r = tdoa_pair(self.ranging, slot, self.scenario.n_anchors, u)
+        white_b = white_r = 0.0
+        if self.noise:  # drawn for a lost measurement too
+            i = self._normals(2)
+            white_b, white_r = float(self._buffer[i]), float(self._buffer[i + 1])
+        errors = self.uwb_errors
+        if errors is not None and errors.dropped():
+            return None
+        d_b, e_b, los_b = self._anchor_range_error(b, p, white_b)
+        d_r, e_r, los_r = self._anchor_range_error(r, p, white_r)
+        return RangeMeasurement(t, int(b), (d_b - d_r) + (e_b - e_r), bool(los_b and los_r), e_b - e_r, int(r))
+
+    def _anchor_range_error(self, a: int, p, white: float):
+        """(‖p − p_a‖ m, the error m a two-way range of anchor a would have, line of sight) for
+        the tag at p (3,) m with its white normal (``anchor_range_error``)."""
+        bias, std, rnd, los = self.bias_field.terms(a, p, self._eta)
+        ax, ay, az = self._anchor_rows[a]
+        dx, dy, dz = ax - float(p[0]), ay - float(p[1]), az - float(p[2])
+        distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+        err = bias
+        if self.noise:
+            err += white_noise_std(self.scenario.sensors.uwb_noise, std) * white
+        if self.uwb_errors is not None:
+            err += self.uwb_errors.error(a, p, self.vehicle.R if self._orientation else None, rnd)
+        return distance, err, los
 
     def _track_true_eta(self, p) -> None:
         """Update the true η, count the true laps and apply the environment changes that are due."""

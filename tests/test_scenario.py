@@ -286,6 +286,10 @@ MALFORMED = {
     "slow imu": (_replace("imu_rate = 1000.0", "imu_rate = 0.5"), "sensors.imu_rate must be a whole multiple of the 200"),
     "imu not a multiple": (_replace("imu_rate = 1000.0", "imu_rate = 300.0"), "whole multiple"),
     "huge imu rate": (_replace("imu_rate = 1000.0", "imu_rate = 1e7"), "sensors.imu_rate must be a whole multiple"),
+    "unknown uwb mode": (_replace("uwb_noise = 0.05", 'uwb_noise = 0.05\nuwb_mode = "tdoa"'),
+                         "sensors.uwb_mode must be one of 'twr', 'tdoa2', 'tdoa3', got 'tdoa'"),
+    "uwb mode not a string": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nuwb_mode = 2"),
+                              "sensors.uwb_mode must be one of 'twr', 'tdoa2', 'tdoa3', got 2"),
     "uwb above the control rate": (_replace("uwb_noise = 0.05", "uwb_noise = 0.05\nuwb_rate = 400.0"),
                                    "sensors.uwb_rate must be <= 200 Hz"),
     "crawling speed": (_replace("[path]\n", "[path]\nreference_speed = 1e-6\n"), "would take 4e+06 s"),
@@ -426,3 +430,21 @@ def test_realistic_scenarios_parse_and_set_their_model():
     assert b.sensors.uwb.offset_range == (-0.38, -0.22)
     np.testing.assert_array_equal(b.anchor_positions, load_scenario("B").anchor_positions)
     np.testing.assert_array_equal(a.waypoints, load_scenario("A").waypoints)
+
+
+def test_the_tdoa_setups_are_their_twr_setups_measured_by_tdoa():
+    """A-tdoa and B-tdoa: A and B with TDoA2 and TDoA3 and nothing else changed; C-tdoa: 8
+    anchors, TDoA3 with the realistic errors; every other set-up two-way, the default."""
+    for name, twr, mode in (("A-tdoa", "A", "tdoa2"), ("B-tdoa", "B", "tdoa3")):
+        tdoa, base = load_scenario(name), load_scenario(twr)
+        assert tdoa.sensors.uwb_mode == mode and tdoa.sensors.tdoa
+        assert tdoa.sensors == dataclasses.replace(base.sensors, uwb_mode=mode)
+        np.testing.assert_array_equal(tdoa.anchor_positions, base.anchor_positions)
+        np.testing.assert_array_equal(tdoa.waypoints, base.waypoints)
+        np.testing.assert_array_equal(tdoa.obstacles.lower, base.obstacles.lower)
+    c = load_scenario("C-tdoa")
+    assert c.sensors.uwb_mode == "tdoa3" and c.n_anchors == 8 and c.sensors.uwb.drop_probability > 0
+    assert sorted(np.round(c.anchor_positions[:, 2]).tolist()) == [0.0] * 4 + [3.0] * 4
+    for name in shipped_scenarios():
+        assert load_scenario(name).sensors.tdoa == name.endswith("-tdoa"), name
+    assert parse_scenario(BASE).sensors.uwb_mode == "twr"

@@ -135,6 +135,23 @@ def test_the_simulator_takes_zero_noise_but_not_a_negative_one():
         VehicleConfig(drag=-1)
 
 
+def test_the_uwb_mode_is_one_of_three_on_every_route():
+    """sensors.uwb_mode: twr by default; tdoa2 and tdoa3 taken; anything else refused with the
+    same words built directly, by dataclasses.replace or from a scenario file."""
+    assert SensorConfig().uwb_mode == "twr" and not SensorConfig().tdoa
+    assert SensorConfig(uwb_mode="tdoa2").tdoa and SensorConfig(uwb_mode="tdoa3").tdoa
+    words = "uwb_mode must be one of 'twr', 'tdoa2', 'tdoa3', got 'TDOA'"
+    with pytest.raises(SettingError, match=re.escape(words)):
+        SensorConfig(uwb_mode="TDOA")
+    with pytest.raises(SettingError, match=re.escape(words)):
+        dataclasses.replace(SensorConfig(), uwb_mode="TDOA")
+    with pytest.raises(SettingError, match=re.escape("uwb_mode must be one of 'twr', 'tdoa2', 'tdoa3', got true")):
+        SensorConfig(uwb_mode=True)
+    text = (scenarios_dir() / "A.toml").read_text().replace("[sensors]", '[sensors]\nuwb_mode = "TDOA"', 1)
+    with pytest.raises(ScenarioError, match=re.escape("sensors." + words)):
+        parse_scenario(text)
+
+
 def test_every_shipped_scenario_still_parses():
     for path in sorted(scenarios_dir().glob("*.toml")):
         assert load_scenario(path).sensors.uwb_noise > 0

@@ -365,3 +365,170 @@ def test_profile_modes_follow_the_fitted_along_path_profile(scenario_a, path, mo
                                                        theta[anchors])
     np.testing.assert_allclose(errs, expected, rtol=0, atol=1e-6)
     assert np.abs(errs - sc.antenna_offsets[anchors]).max() > 0.05   # the profile is not trivially 0
+
+
+# ------------------------------------------------------------------ TDOA range differences
+
+def with_mode(scenario, mode, **sensors):
+    return dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors, uwb_mode=mode, **sensors))
+
+
+def tdoa_rows(world, steps):
+    """(time, B, z, los, error, A) of each measurement over ``steps`` periods of ``manoeuvre``, and
+    the true position (3,) at each."""
+    rows, pos = [], []
+    for k in range(steps):
+        r = world.step(*manoeuvre(k)).range
+        if r is not None:
+            rows.append((r.time, r.anchor, r.range, float(r.los), r.error, r.reference))
+            pos.append(world.position.copy())
+    return np.array(rows).reshape(-1, 6), np.array(pos).reshape(-1, 3)
+
+
+def test_tdoa2_pairs_are_consecutive_anchors_in_a_fixed_schedule():
+    """A-tdoa (7 anchors, no losses): measurement k is (B, A) = (k + 1 mod 7, k mod 7), and the
+    same for every seed."""
+    sc = load_scenario("A-tdoa")
+    assert sc.sensors.uwb_mode == "tdoa2" and sc.n_anchors == 7
+    path = ReferencePath(sc.waypoints)
+    rows, _ = tdoa_rows(World(sc, path, seed=1), 100)
+    k = np.arange(len(rows))
+    assert len(rows) == 100   # 200 Hz: one a period
+    np.testing.assert_array_equal(rows[:, 1], (k + 1) % 7)
+    np.testing.assert_array_equal(rows[:, 5], k % 7)
+    other, _ = tdoa_rows(World(sc, path, seed=2), 100)
+    np.testing.assert_array_equal(other[:, [1, 5]], rows[:, [1, 5]])
+    assert not np.allclose(other[:, 2], rows[:, 2])
+
+
+def test_tdoa3_pairs_are_uniform_over_the_ordered_pairs():
+    """B-tdoa (8 anchors): 5600 measurements' (B, A) over the 56 ordered pairs B ≠ A pass a
+    chi-square test of uniformity; another seed draws other pairs."""
+    sc = dataclasses.replace(load_scenario("B-tdoa"), bias_noise=False)
+    path = ReferencePath(sc.waypoints)
+    world = World(sc, path, seed=4)
+    pairs = []
+    for _ in range(5600):
+        r = world.step(*HOVER).range
+        pairs.append((r.anchor, r.reference))
+    pairs = np.array(pairs)
+    assert np.all(pairs[:, 0] != pairs[:, 1]) and pairs.min() == 0 and pairs.max() == 7
+    counts = np.zeros((8, 8))
+    np.add.at(counts, (pairs[:, 0], pairs[:, 1]), 1)
+    observed = counts[~np.eye(8, dtype=bool)]
+    assert observed.shape == (56,) and observed.min() > 0
+    expected = len(pairs) / 56
+    chi2 = float(np.sum((observed - expected) ** 2 / expected))
+    assert chi2 < 93.2   # the 0.999 quantile of chi-square with 55 degrees of freedom
+    other = World(sc, path, seed=5)
+    second = np.array([(r.anchor, r.reference) for r in (other.step(*HOVER).range for _ in range(200))])
+    assert np.mean(np.all(second == pairs[:200], axis=1)) < 0.2
+
+
+@pytest.mark.parametrize("mode", ["tdoa2", "tdoa3"])
+def test_a_range_difference_is_the_difference_of_the_two_anchors_ranges(scenario_a, path, mode):
+    """Noise off, setup A's trolleys: each row is ‖p − p_B‖ − ‖p − p_A‖ + e_B − e_A at the true
+    position, e_X = antenna offset + the segment's length in the boxes × bias_per_m (computed here
+    with the vectorised slab method), in line of sight where both segments are."""
+    from uwb_ibe.sim.nlos import line_of_sight, nlos_bias_and_std
+
+    sc = dataclasses.replace(with_mode(scenario_a, mode), bias_noise=False)
+    rows, pos = tdoa_rows(World(sc, path, seed=6), 800)
+    b, a = rows[:, 1].astype(int), rows[:, 5].astype(int)
+    anchors, obs = sc.anchor_positions, sc.obstacles
+
+    def error_and_los(idx):
+        e, los = np.empty(len(idx)), np.empty(len(idx), dtype=bool)
+        for j in range(sc.n_anchors):
+            sel = idx == j
+            if np.any(sel):
+                e[sel] = nlos_bias_and_std(anchors[j], pos[sel], obs.lower, obs.upper, obs.bias_per_m,
+                                           obs.noise_per_m)[0] + sc.antenna_offsets[j]
+                los[sel] = line_of_sight(anchors[j], pos[sel], obs.lower, obs.upper)
+        return e, los
+
+    e_b, los_b = error_and_los(b)
+    e_a, los_a = error_and_los(a)
+    distance = np.linalg.norm(pos - anchors[b], axis=1) - np.linalg.norm(pos - anchors[a], axis=1)
+    assert np.all(a >= 0) and np.all(a != b)
+    np.testing.assert_allclose(rows[:, 4], e_b - e_a, atol=1e-9)
+    np.testing.assert_allclose(rows[:, 2], distance + e_b - e_a, atol=1e-9)
+    np.testing.assert_array_equal(rows[:, 3].astype(bool), los_b & los_a)
+    assert 0 < np.mean(los_b & los_a) < 1 and np.any(np.abs(e_b - e_a) > 0.05)   # the trolleys are crossed
+
+
+def test_the_white_noise_of_a_difference_is_one_normal_per_anchor(scenario_a, path):
+    """No obstacles, TDoA2: the error of a difference is σ_uwb (w_B − w_A), the thesis's normals
+    w taken in the documented order, B's then A's; its std is σ_uwb √2."""
+    sc = with_mode(dataclasses.replace(no_obstacles(scenario_a), antenna_offsets=np.zeros(scenario_a.n_anchors)),
+                   "tdoa2")
+    rows, _ = tdoa_rows(World(sc, path, seed=8), 4000)
+    sigma = sc.sensors.uwb_noise
+    assert np.std(rows[:, 4]) == pytest.approx(sigma * np.sqrt(2), rel=0.05)
+    # the order of draws: 6 n for the IMU, 2 for a due barometer, then w_B, w_A (World doc)
+    world = World(sc, path, seed=8)
+    stream = np.random.default_rng(8).standard_normal(200 * (6 * world.imu_per_step + 4))
+    used = 0
+    for k in range(40):
+        m = world.step(*manoeuvre(k))
+        used += 6 * world.imu_per_step + (2 if m.baro is not None else 0)
+        w_b, w_a = stream[used], stream[used + 1]
+        used += 2
+        assert m.range.error == pytest.approx(sigma * (w_b - w_a), abs=1e-12)
+
+
+def _compiled_world_rows(world, steps):
+    """The measurements of ``steps`` periods of ``manoeuvre`` flown by the compiled
+    ``world_period``: IMU samples (k n, 6), barometer rows (m, 2), range rows (r, 6)."""
+    from uwb_ibe.sim.world import sensor_output, world_period
+
+    arrays, uwb_rng, imu_rng = world.compiled_arrays(world.compiled_tables(), world.normals_per_period * steps)
+    out = sensor_output(world.imu_per_step, world.bias_field.compiled_tables().lower.shape[0])
+    imu, baro, ranges = [], [], []
+    for k in range(steps):
+        thrust, rate = manoeuvre(k)
+        world_period(arrays, uwb_rng, imu_rng, (thrust, *rate), out)
+        o, t = out.f, arrays.state.f[0]
+        imu.append(np.hstack([out.accel, out.gyro]))
+        if o[0]:
+            baro.append((t, o[1]))
+        if o[2]:
+            ranges.append((t, o[3], o[4], o[5], o[6], o[7]))
+    world.load_compiled_arrays(arrays)
+    return np.concatenate(imu), np.array(baro).reshape(-1, 2), np.array(ranges).reshape(-1, 6)
+
+
+def _python_world_rows(world, steps):
+    imu, baro, ranges = [], [], []
+    for k in range(steps):
+        m = world.step(*manoeuvre(k))
+        imu.append(np.hstack([m.accel, m.gyro]))
+        if m.baro is not None:
+            baro.append(m.baro)
+        if m.range is not None:
+            r = m.range
+            ranges.append((r.time, r.anchor, r.range, float(r.los), r.error, r.reference))
+    return np.concatenate(imu), np.array(baro).reshape(-1, 2), np.array(ranges).reshape(-1, 6)
+
+
+@pytest.mark.parametrize("setup, mode", [("A-real", "twr"), ("A-tdoa", "tdoa2"), ("B-tdoa", "tdoa3"),
+                                         ("C-tdoa", "tdoa3"), ("A-real", "tdoa3")])
+def test_the_compiled_world_measures_what_the_python_world_does(setup, mode):
+    """``world_period`` against ``World.step``, 600 periods of the same commands and seed: the
+    same IMU samples, barometer and range rows bit for bit (the references −1 for two-way
+    ranges), and the same state after; the realistic models (C-tdoa, A-real: offsets, random
+    NLOS errors, outliers, orientation bias, packet loss) drawn in the same order."""
+    sc = with_mode(load_scenario(setup), mode)
+    path = ReferencePath(sc.waypoints)
+    python, compiled = World(sc, path, seed=9), World(sc, path, seed=9)
+    a, b = _python_world_rows(python, 600), _compiled_world_rows(compiled, 600)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    ranges = a[2]
+    assert np.all(ranges[:, 5] == -1) if mode == "twr" else np.all(ranges[:, 5] >= 0)
+    if sc.sensors.uwb.drop_probability > 0:   # a lost measurement is not due
+        assert 0.03 < 1 - len(ranges) / (600 * sc.sensors.uwb_rate / 200) < 0.2
+    np.testing.assert_array_equal(python.position, compiled.position)
+    i, j = python.state_arrays().i, compiled.state_arrays().i
+    assert i[[0, 1, 3]].tolist() == j[[0, 1, 3]].tolist()   # i[2] indexes each one's own buffer
+    np.testing.assert_array_equal(python.state_arrays().f, compiled.state_arrays().f)

@@ -83,7 +83,8 @@ class LapLog(NamedTuple):
     """The lap log of a block (``lap_log``), one row per period (k at most, n IMU samples each),
     barometer and range rows as they come: imu_t (k n,) s, acc (k n, 3) m/s², gyr (k n, 3) rad/s;
     baro (k, 2) [time s, altitude m]; ranges (k, 3) [time s, range m, line of sight (1/0)],
-    range_anchor (k,); est (k, 17) [time s, p (3,) m, v (3,) m/s, R (row major), η m]; truth (k, 10)
+    range_anchor (k,), range_reference (k,) (a TDOA range difference's reference anchor, −1: a
+    two-way range); est (k, 17) [time s, p (3,) m, v (3,) m/s, R (row major), η m]; truth (k, 10)
     [p, v, q]; counts (4,) ← [periods flown, barometer rows, range rows, status]."""
 
     imu_t: np.ndarray
@@ -92,6 +93,7 @@ class LapLog(NamedTuple):
     baro: np.ndarray
     ranges: np.ndarray
     range_anchor: np.ndarray
+    range_reference: np.ndarray
     est: np.ndarray
     truth: np.ndarray
     counts: np.ndarray
@@ -100,7 +102,8 @@ class LapLog(NamedTuple):
 def lap_log(k: int, n: int) -> LapLog:
     """A fresh ``LapLog`` for k periods of n IMU samples."""
     return LapLog(np.empty(k * n), np.empty((k * n, 3)), np.empty((k * n, 3)), np.empty((k, 2)), np.empty((k, 3)),
-                  np.empty(k, dtype=np.int64), np.empty((k, 17)), np.empty((k, 10)), np.zeros(4, dtype=np.int64))
+                  np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64), np.empty((k, 17)), np.empty((k, 10)),
+                  np.zeros(4, dtype=np.int64))
 
 
 @njit(cache=True)
@@ -119,7 +122,7 @@ def advance_block(max_steps, duration, world, uwb_rng, imu_rng, runner, est, ctl
     cmd = runner.cmd
     imu_time, accel, gyro, o = sensors.imu_time, sensors.accel, sensors.gyro, sensors.f
     log_imu_t, log_acc, log_gyr, log_baro, log_ranges = log.imu_t, log.acc, log.gyr, log.baro, log.ranges
-    log_anchor, log_est, log_truth = log.range_anchor, log.est, log.truth
+    log_anchor, log_reference, log_est, log_truth = log.range_anchor, log.range_reference, log.est, log.truth
     p, v, R = est.p, est.v, est.R
     n_baro = 0
     n_range = 0
@@ -148,6 +151,7 @@ def advance_block(max_steps, duration, world, uwb_rng, imu_rng, runner, est, ctl
             log_ranges[n_range, 1] = o[4]
             log_ranges[n_range, 2] = o[5]
             log_anchor[n_range] = int(o[3])
+            log_reference[n_range] = int(o[7])
             n_range += 1
         log_est[k, 0] = t
         for c in range(3):
@@ -179,7 +183,7 @@ class FastLoop:
         self.static_reason = static_reason(world, runner)
         self._tables = world.compiled_tables()
         n = self._tables.imu_per_step
-        self._normals_per_period = 6 * n + 3  # 6 per IMU sample, 2 for the barometer, 1 for the range
+        self._normals_per_period = world.normals_per_period
         self._sensors = sensor_output(n, world.bias_field.compiled_tables().lower.shape[0])
 
     def advance(self, command, steps: int, lap_start: float, duration_s, max_steps: int = BLOCK_STEPS):
@@ -212,7 +216,8 @@ class FastLoop:
         runner.load_compiled_arrays(run, steps, t)
         n = self._tables.imu_per_step
         runner.logger.add_block(log.imu_t[:steps * n], log.acc[:steps * n], log.gyr[:steps * n], log.baro[:n_baro],
-                                log.ranges[:n_range], log.range_anchor[:n_range], log.est[:steps], log.truth[:steps])
+                                log.ranges[:n_range], log.range_anchor[:n_range], log.est[:steps], log.truth[:steps],
+                                range_reference=log.range_reference[:n_range])
         cmd = run.cmd
         last = cmd.tolist()
         command = ControlCommand(thrust=last[0], body_rate=cmd[1:4].copy(), eta=last[4], eta_dot=last[5],
