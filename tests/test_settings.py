@@ -152,6 +152,18 @@ def test_the_uwb_mode_is_one_of_three_on_every_route():
         parse_scenario(text)
 
 
+def test_a_tdoa_vehicle_says_so_in_its_hello():
+    """hello_body: ranging "tdoa" for a TDOA scenario, which the server takes for a framework that
+    flies range differences; no ranging field for a two-way one (as before)."""
+    assert "ranging" not in hello_body(load_scenario("A"), "ribe")
+    for name in ("A-tdoa", "B-tdoa", "C-tdoa"):
+        hello = hello_body(load_scenario(name), "ribe")
+        assert hello["ranging"] == "tdoa"
+        Session("v", hello)
+    with pytest.raises(ProtocolError, match="does not support TDOA"):
+        Session("v", hello_body(load_scenario("A-tdoa"), "ribe-thesis"))
+
+
 def test_every_shipped_scenario_still_parses():
     for path in sorted(scenarios_dir().glob("*.toml")):
         assert load_scenario(path).sensors.uwb_noise > 0

@@ -78,7 +78,8 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     """The ``hello`` body for a scenario: geometry, parametrization (piece-wise linear, N_b = 50,
     thesis 5-1-1) and the tuning keys the framework takes (uwb_ibe.protocol.tuning) that describe this
     vehicle: N_sub = expected ranges per anchor per lap and the sensor noise. A framework without
-    server tuning (onboard) records them all."""
+    server tuning (onboard) records them all. A scenario whose tag measures TDOA range
+    differences (``sensors.uwb_mode``) says ``ranging: "tdoa"``."""
     path_length = ReferencePath(scenario.waypoints).length
     lap_time = path_length / scenario.reference_speed
     s = scenario.sensors
@@ -92,9 +93,12 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     if scenario.vehicle.absolute_height:
         vehicle["baro_offset_prior_std"] = ABSOLUTE_HEIGHT_OFFSET_STD
     tuning = keys_taken(get_framework(framework).tuning, vehicle)
-    return {"framework": framework, "setup": scenario.name,
+    body = {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),
             "parametrization": parametrization, "n_basis": int(n_basis), "tuning": tuning}
+    if s.tdoa:  # a two-way vehicle's hello has no such field
+        body["ranging"] = "tdoa"
+    return body
 
 
 #: the SBE's settings a run may change (``fly``'s ``sbe_tuning``; the thesis tunes both per simulation)
