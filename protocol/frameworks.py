@@ -83,7 +83,7 @@ _ALL = (
               ground_truth="state", thesis="appendix D", tdoa=True),
     Framework("base", ONBOARD, "no bias estimation: the online estimator alone", thesis="3-1", tdoa=True),
     Framework("oracle", ONBOARD, "the estimator is given the true along-path bias profile (an upper bound)",
-              applies=("mean", "variance"), ground_truth="bias"),
+              applies=("mean", "variance"), ground_truth="bias", tdoa=True),
     Framework("sbe", ONBOARD, "sequential bias estimation onboard, Fourier N_b = 11", thesis="chapter 4"),
     Framework("sbe-3", ONBOARD, "sequential bias estimation onboard, Fourier N_b = 3", thesis="chapter 4"),
     Framework("sbe-const", ONBOARD, "sequential bias estimation onboard, a constant bias per anchor (N_b = 1)",

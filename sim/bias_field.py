@@ -10,7 +10,8 @@ In ``match``/``mismatch`` the extra NLOS noise std is the field's along-path std
 The antenna offset of each anchor adds a constant to every range in all modes.
 
 ``true_profiles`` gives the along-path truth that the ``oracle`` framework hands the estimator: the
-mean range error (bias + antenna offset) and its variance, fitted piece-wise linear with N_b = 50.
+mean range error (bias + antenna offset) and its variance, fitted piece-wise linear with N_b = 50;
+per anchor, also for TDOA, where the vehicle takes a difference's b_B − b_A and σ²_B + σ²_A.
 """
 from __future__ import annotations
 

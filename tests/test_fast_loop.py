@@ -36,11 +36,13 @@ def _assert_same_flight(a, b):
 
 @pytest.mark.parametrize("setup, framework, laps", [("A", "base", 2), ("A", "oracle", 1), ("A", "truth", 1),
                                                    ("A", "sbe", 1), ("A", "sbe-const-md", 1), ("A-real", "base", 2),
-                                                   ("B-real", "oracle", 1), ("A-real", "sbe-3", 1)])
+                                                   ("B-real", "oracle", 1), ("A-real", "sbe-3", 1),
+                                                   ("A-tdoa", "base", 1), ("C-tdoa", "oracle", 1)])
 @pytest.mark.slow
 def test_the_compiled_flight_is_the_python_flight_bit_for_bit(monkeypatch, setup, framework, laps):
     """A-real and B-real: the realistic error models (their own generators, drawn in the same
-    order), the barometer zeroed in Python periods first."""
+    order), the barometer zeroed in Python periods first. A-tdoa, C-tdoa: TDOA range differences
+    (TDoA2; TDoA3 with the realistic errors), their reference anchors in the lap log."""
     scenario = SCENARIO if setup == "A" else load_scenario(setup)
     reference = _fly(monkeypatch, False, framework, laps, scenario=scenario)
     compiled = _fly(monkeypatch, True, framework, laps, scenario=scenario)
@@ -168,3 +170,18 @@ def test_what_the_compiled_loop_does_not_fly_is_said_and_flown_in_python(monkeyp
                                    world_a.position)
     assert "estimator" in fast_loop.supported(world_a, VehicleRunner(path, robust, framework="robust"))
     assert fast_loop.supported(world_a, VehicleRunner(path, est)) == ""
+
+
+def test_a_tdoa_flight_logs_each_difference_and_its_reference_and_the_oracle_uses_them(monkeypatch):
+    """A-tdoa, one lap compiled: the lap log's range_reference is TDoA2's schedule (A = B − 1 mod 7)
+    and each logged difference is the one the world measured; the oracle, given each anchor's true
+    profile, flies well below base (it takes b_B − b_A)."""
+    scenario = load_scenario("A-tdoa")
+    base = _fly(monkeypatch, True, "base", 1, scenario=scenario)
+    log = base.logs[0]
+    anchor, reference = log["range_anchor"].astype(int), log["range_reference"].astype(int)
+    assert len(anchor) > 1000 and base.timing["compiled"] > 0
+    np.testing.assert_array_equal(reference, (anchor - 1) % 7)
+    np.testing.assert_array_equal(anchor[1:], (anchor[:-1] + 1) % 7)   # nothing lost in A
+    oracle = _fly(monkeypatch, True, "oracle", 1, scenario=scenario)
+    assert oracle.iterations[0]["mae_p"] < 0.5 * base.iterations[0]["mae_p"]

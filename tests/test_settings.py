@@ -162,6 +162,13 @@ def test_a_tdoa_vehicle_says_so_in_its_hello():
         Session("v", hello)
     with pytest.raises(ProtocolError, match="does not support TDOA"):
         Session("v", hello_body(load_scenario("A-tdoa"), "ribe-thesis"))
+    from uwb_ibe.flight import fly
+    with pytest.raises(ValueError, match=re.escape("scenario A-tdoa measures TDOA range differences: framework sbe "
+                                                   "does not support TDOA")):
+        fly(load_scenario("A-tdoa"), "sbe", 1, 0)
+    res = CliRunner().invoke(main, ["onboard", "fly", "--setup", "A-tdoa", "--framework", "sbe", "--iterations", "1"])
+    assert res.exit_code != 0 and "framework sbe does not support TDOA range differences" in res.output
+    assert "Traceback" not in res.output
 
 
 def test_every_shipped_scenario_still_parses():

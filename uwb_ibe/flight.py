@@ -20,7 +20,7 @@ from uwb_ibe.onboard.estimator import EstimatorConfig
 from uwb_ibe.onboard.estimators import make_estimator
 from uwb_ibe.onboard.runner import FlightDiverged, RunResult, VehicleRunner
 from uwb_ibe.onboard.sbe import SBE_FRAMEWORKS
-from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.frameworks import get_framework, tdoa_refusal
 from uwb_ibe.protocol.logfiles import LapLogWriter
 from uwb_ibe.protocol.path import ReferencePath
 from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, SENSOR_NOISE_KEYS, VEHICLE_FILTER_KEYS, keys_taken
@@ -142,8 +142,12 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         (applied as the framework applies profiles: give it to ``oracle`` to fly a chosen θ).
     sbe_tuning: the SBE's P̃0 and Σbias for this flight (``sbe_options``), else ``SBE_SIM_TUNING``.
     estimator_config: the vehicle's EstimatorConfig instead of ``estimator_config_for(scenario)``.
+    A TDOA scenario (``sensors.uwb_mode``) with a framework that does not fly range differences:
+    ValueError, one line naming those that do (``uwb_ibe.protocol.frameworks.tdoa_refusal``).
     """
     entry = get_framework(framework)
+    if scenario.sensors.tdoa and (refusal := tdoa_refusal(framework)):
+        raise ValueError(f"scenario {scenario.name} measures TDOA range differences: {refusal}")
     options = sbe_options(framework, sbe_tuning)
     path = ReferencePath(scenario.waypoints)
     world = World(scenario, path, seed)

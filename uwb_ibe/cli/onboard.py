@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from uwb_ibe.protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS
+from uwb_ibe.protocol.frameworks import FRAMEWORK_NAMES, FRAMEWORKS, tdoa_refusal
 from uwb_ibe.cli.options import (FRAMEWORKS_OFFBOARD, SEED, Endpoint, FiniteFloatRange, OutputDir, VehicleId,
                                  frameworks_help, load_scenario, tuning_options, tuning_overrides)
 
@@ -56,6 +56,8 @@ def onboard_fly(setup, framework, iterations, seed, server, mode, timeout, vehic
     from uwb_ibe.flight import FlightDiverged, fly_to_dir
 
     scenario = load_scenario(setup)
+    if scenario.sensors.tdoa and (refusal := tdoa_refusal(framework)):
+        raise click.ClickException(f"scenario {scenario.name} measures TDOA range differences: {refusal}")
     if FRAMEWORKS[framework].needs_server and server is None:
         raise click.ClickException(f"framework {framework} learns offboard: give --server URL "
                                    "(start a server with `uwb-ibe offboard serve`)")
