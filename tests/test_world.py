@@ -511,14 +511,16 @@ def _python_world_rows(world, steps):
     return np.concatenate(imu), np.array(baro).reshape(-1, 2), np.array(ranges).reshape(-1, 6)
 
 
-@pytest.mark.parametrize("setup, mode", [("A-real", "twr"), ("A-tdoa", "tdoa2"), ("B-tdoa", "tdoa3"),
-                                         ("C-tdoa", "tdoa3"), ("A-real", "tdoa3")])
-def test_the_compiled_world_measures_what_the_python_world_does(setup, mode):
+@pytest.mark.parametrize("setup, mode, bias", [("A-real", "twr", "field"), ("A-tdoa", "tdoa2", "field"),
+                                               ("B-tdoa", "tdoa3", "field"), ("C-tdoa", "tdoa3", "field"),
+                                               ("A-real", "tdoa3", "field"), ("B-tdoa", "tdoa2", "match")])
+def test_the_compiled_world_measures_what_the_python_world_does(setup, mode, bias):
     """``world_period`` against ``World.step``, 600 periods of the same commands and seed: the
     same IMU samples, barometer and range rows bit for bit (the references −1 for two-way
     ranges), and the same state after; the realistic models (C-tdoa, A-real: offsets, random
-    NLOS errors, outliers, orientation bias, packet loss) drawn in the same order."""
-    sc = with_mode(load_scenario(setup), mode)
+    NLOS errors, outliers, orientation bias, packet loss) drawn in the same order; the thesis's
+    ``match`` profile at the true η of each anchor of a pair."""
+    sc = dataclasses.replace(with_mode(load_scenario(setup), mode), bias_mode=bias)
     path = ReferencePath(sc.waypoints)
     python, compiled = World(sc, path, seed=9), World(sc, path, seed=9)
     a, b = _python_world_rows(python, 600), _compiled_world_rows(compiled, 600)

@@ -19,8 +19,9 @@ source contract: ``SimulatorSource.advance`` (``uwb_ibe.onboard.runner``). ``sup
 applies: the online estimator of section 3-1 (with or without θ, with or without its gyro-bias
 state) or the SBE of chapter 4 (its compiled steps), the path-following controller, a lockstep
 or no link, one path object for the world and the vehicle; any bias mode (the field of
-obstacles, the thesis's match/mismatch profiles) and the realistic error models of
-``uwb_ibe.sim.sensor_errors`` (A-real, B-real). Anything else flies the Python periods: the robust
+obstacles, the thesis's match/mismatch profiles), the realistic error models of
+``uwb_ibe.sim.sensor_errors`` (A-real, B-real) and TDOA range differences (A-tdoa, each row's
+reference anchor logged). Anything else flies the Python periods: the robust
 estimator, the SBE's numpy reference, realtime pacing, and — while they last — obstacles still
 to move and a barometer being zeroed.
 """
