@@ -18,7 +18,7 @@ from uwb_ibe.protocol.path import ReferencePath
 from uwb_ibe.sim.calibration import REAL_ARENA, check, flight_statistics, range_error_sample, rows
 from uwb_ibe.flight import FlightDiverged, estimator_config_for, fly
 
-__all__ = ["calibrate", "recorded_report", "recorded_flight_report", "constant_truth", "format_table",
+__all__ = ["calibrate", "calibration_refusal", "recorded_report", "recorded_flight_report", "constant_truth", "format_table",
            "report_document", "all_rows_hold"]
 
 
@@ -50,9 +50,21 @@ def _fly_mae(scenario, framework, laps, seed, notes, label, **kw) -> float:
         return float("inf")
 
 
+def calibration_refusal(scenario) -> str | None:
+    """The one line refusing to calibrate ``scenario``, or None: the statistics are those of two-way
+    ranges to each anchor, which a TDOA scenario does not measure."""
+    if scenario.sensors.tdoa:
+        return (f"scenario {scenario.name} measures TDOA range differences; the calibration's statistics are of "
+                "two-way ranges (calibrate its two-way twin, sensors.uwb_mode = \"twr\")")
+    return None
+
+
 def calibrate(scenario, laps: int = 20, seed: int = 0, progress=None) -> dict:
     """The calibration report of ``scenario`` (see module doc): {"stats", "values", "checks",
-    "mae_p"} with checks {row: (values, holds)} for every row of uwb_ibe.sim.calibration.REAL_ARENA."""
+    "mae_p"} with checks {row: (values, holds)} for every row of uwb_ibe.sim.calibration.REAL_ARENA.
+    ValueError for a scenario ``calibration_refusal`` refuses."""
+    if refusal := calibration_refusal(scenario):
+        raise ValueError(refusal)
     say = progress or (lambda text: None)
     # the real flight's behaviour rows were measured with the thesis's nine-state filter re-run
     # over its recorded sensors: the simulated ones fly the same filter

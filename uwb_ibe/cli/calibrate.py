@@ -33,7 +33,7 @@ def calibrate(setup, laps, seed, json_out, logs):
     each beside the real flight's value and the band a realistic scenario must fall in
     (sim/README.md, "Calibration"). Exits 1 if a row is outside its band.
     """
-    from uwb_ibe.calibrate import (all_rows_hold, calibrate as run_calibration, format_table,
+    from uwb_ibe.calibrate import (all_rows_hold, calibrate as run_calibration, calibration_refusal, format_table,
                                    recorded_flight_report, report_document)
     from uwb_ibe.metrics import write_json_atomic
 
@@ -44,6 +44,8 @@ def calibrate(setup, laps, seed, json_out, logs):
             raise click.ClickException(str(exc) if str(logs) in str(exc) else f"{logs}: {exc}") from None
     else:
         scenario = load_scenario(setup)
+        if refusal := calibration_refusal(scenario):
+            raise click.ClickException(refusal)
         report = run_calibration(scenario, laps, seed, progress=lambda text: click.echo(text, err=True))
     click.echo(format_table(report))
     if json_out is not None:
