@@ -119,7 +119,8 @@ class SensorConfig:
     baro_drift: float = setting(0.01, "m/√s", "random-walk intensity of the barometer offset", low=0.0, high=10.0)
     baro_initial_offset: float = setting(0.3, "m", "barometer offset at t = 0", low=-MAX_BARO_OFFSET_M,
                                          high=MAX_BARO_OFFSET_M)
-    uwb_rate: float = _rate(200.0, "UWB measurement rate (one range, or one range difference with TDOA, per measurement)", high=CONTROL_RATE_HZ)
+    uwb_rate: float = _rate(200.0, "UWB measurement rate (one range, or one range difference with TDOA, per "
+                            "measurement)", high=CONTROL_RATE_HZ)
     uwb_noise: float = setting(0.05, "m", "UWB range noise std in line of sight (the Gaussian part)", low=0.0, high=MAX_RANGE_BIAS_M)
     uwb_mode: str = setting("twr", "-", "how the tag ranges: `twr` two-way ranges, one anchor per measurement in "
                             "round robin; `tdoa2` range differences of consecutive anchors (k + 1, k) in a fixed "

@@ -508,7 +508,8 @@ class World:
                              buffer, self.bias_field.compiled_tables(),
                              uwb.state_arrays() if uwb is not None else NO_UWB_MODEL,
                              imu.state_arrays() if imu is not None else NO_IMU_MODEL, self.path.compiled_tables())
-        return arrays, (self._uwb_rng if self._uwb_rng is not None else NO_RNG), (imu.rng if imu is not None else NO_RNG)
+        uwb_rng = self._uwb_rng if self._uwb_rng is not None else NO_RNG
+        return arrays, uwb_rng, (imu.rng if imu is not None else NO_RNG)
 
     def load_compiled_arrays(self, arrays: WorldArrays) -> None:
         """Take back the state of ``compiled_arrays`` after the compiled periods."""

@@ -170,7 +170,8 @@ def test_a_tdoa_vehicle_says_so_in_its_hello():
     assert res.exit_code != 0 and "framework sbe does not support TDOA range differences" in res.output
     assert "Traceback" not in res.output
     res = CliRunner().invoke(main, ["calibrate", "--setup", "C-tdoa", "--laps", "2"])
-    assert res.exit_code == 1 and "C-tdoa measures TDOA range differences" in res.output and "Traceback" not in res.output
+    assert res.exit_code == 1 and "C-tdoa measures TDOA range differences" in res.output
+    assert "Traceback" not in res.output
 
 
 def test_every_shipped_scenario_still_parses():

@@ -18,8 +18,8 @@ from uwb_ibe.protocol.path import ReferencePath
 from uwb_ibe.sim.calibration import REAL_ARENA, check, flight_statistics, range_error_sample, rows
 from uwb_ibe.flight import FlightDiverged, estimator_config_for, fly
 
-__all__ = ["calibrate", "calibration_refusal", "recorded_report", "recorded_flight_report", "constant_truth", "format_table",
-           "report_document", "all_rows_hold"]
+__all__ = ["calibrate", "calibration_refusal", "recorded_report", "recorded_flight_report", "constant_truth",
+           "format_table", "report_document", "all_rows_hold"]
 
 
 def constant_truth(logs, scenario, with_variance: bool = True) -> BiasProfiles:
