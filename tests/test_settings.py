@@ -135,6 +135,45 @@ def test_the_simulator_takes_zero_noise_but_not_a_negative_one():
         VehicleConfig(drag=-1)
 
 
+def test_the_uwb_mode_is_one_of_three_on_every_route():
+    """sensors.uwb_mode: twr by default; tdoa2 and tdoa3 taken; anything else refused with the
+    same words built directly, by dataclasses.replace or from a scenario file."""
+    assert SensorConfig().uwb_mode == "twr" and not SensorConfig().tdoa
+    assert SensorConfig(uwb_mode="tdoa2").tdoa and SensorConfig(uwb_mode="tdoa3").tdoa
+    words = "uwb_mode must be one of 'twr', 'tdoa2', 'tdoa3', got 'TDOA'"
+    with pytest.raises(SettingError, match=re.escape(words)):
+        SensorConfig(uwb_mode="TDOA")
+    with pytest.raises(SettingError, match=re.escape(words)):
+        dataclasses.replace(SensorConfig(), uwb_mode="TDOA")
+    with pytest.raises(SettingError, match=re.escape("uwb_mode must be one of 'twr', 'tdoa2', 'tdoa3', got true")):
+        SensorConfig(uwb_mode=True)
+    text = (scenarios_dir() / "A.toml").read_text().replace("[sensors]", '[sensors]\nuwb_mode = "TDOA"', 1)
+    with pytest.raises(ScenarioError, match=re.escape("sensors." + words)):
+        parse_scenario(text)
+
+
+def test_a_tdoa_vehicle_says_so_in_its_hello():
+    """hello_body: ranging "tdoa" for a TDOA scenario, which the server takes for a framework that
+    flies range differences; no ranging field for a two-way one (as before)."""
+    assert "ranging" not in hello_body(load_scenario("A"), "ribe")
+    for name in ("A-tdoa", "B-tdoa", "C-tdoa"):
+        hello = hello_body(load_scenario(name), "ribe")
+        assert hello["ranging"] == "tdoa"
+        Session("v", hello)
+    with pytest.raises(ProtocolError, match="does not support TDOA"):
+        Session("v", hello_body(load_scenario("A-tdoa"), "ribe-thesis"))
+    from uwb_ibe.flight import fly
+    with pytest.raises(ValueError, match=re.escape("scenario A-tdoa measures TDOA range differences: framework sbe "
+                                                   "does not support TDOA")):
+        fly(load_scenario("A-tdoa"), "sbe", 1, 0)
+    res = CliRunner().invoke(main, ["onboard", "fly", "--setup", "A-tdoa", "--framework", "sbe", "--iterations", "1"])
+    assert res.exit_code != 0 and "framework sbe does not support TDOA range differences" in res.output
+    assert "Traceback" not in res.output
+    res = CliRunner().invoke(main, ["calibrate", "--setup", "C-tdoa", "--laps", "2"])
+    assert res.exit_code == 1 and "C-tdoa measures TDOA range differences" in res.output
+    assert "Traceback" not in res.output
+
+
 def test_every_shipped_scenario_still_parses():
     for path in sorted(scenarios_dir().glob("*.toml")):
         assert load_scenario(path).sensors.uwb_noise > 0

@@ -20,7 +20,7 @@ from uwb_ibe.onboard.estimator import EstimatorConfig
 from uwb_ibe.onboard.estimators import make_estimator
 from uwb_ibe.onboard.runner import FlightDiverged, RunResult, VehicleRunner
 from uwb_ibe.onboard.sbe import SBE_FRAMEWORKS
-from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.frameworks import get_framework, tdoa_refusal
 from uwb_ibe.protocol.logfiles import LapLogWriter
 from uwb_ibe.protocol.path import ReferencePath
 from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, SENSOR_NOISE_KEYS, VEHICLE_FILTER_KEYS, keys_taken
@@ -78,7 +78,8 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     """The ``hello`` body for a scenario: geometry, parametrization (piece-wise linear, N_b = 50,
     thesis 5-1-1) and the tuning keys the framework takes (uwb_ibe.protocol.tuning) that describe this
     vehicle: N_sub = expected ranges per anchor per lap and the sensor noise. A framework without
-    server tuning (onboard) records them all."""
+    server tuning (onboard) records them all. A scenario whose tag measures TDOA range
+    differences (``sensors.uwb_mode``) says ``ranging: "tdoa"``."""
     path_length = ReferencePath(scenario.waypoints).length
     lap_time = path_length / scenario.reference_speed
     s = scenario.sensors
@@ -92,9 +93,12 @@ def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str
     if scenario.vehicle.absolute_height:
         vehicle["baro_offset_prior_std"] = ABSOLUTE_HEIGHT_OFFSET_STD
     tuning = keys_taken(get_framework(framework).tuning, vehicle)
-    return {"framework": framework, "setup": scenario.name,
+    body = {"framework": framework, "setup": scenario.name,
             "anchors": np.array(scenario.anchor_positions), "waypoints": np.array(scenario.waypoints),
             "parametrization": parametrization, "n_basis": int(n_basis), "tuning": tuning}
+    if s.tdoa:  # a two-way vehicle's hello has no such field
+        body["ranging"] = "tdoa"
+    return body
 
 
 #: the SBE's settings a run may change (``fly``'s ``sbe_tuning``; the thesis tunes both per simulation)
@@ -138,8 +142,12 @@ def fly(scenario, framework: str, iterations: int, seed: int, *, link=None, on_l
         (applied as the framework applies profiles: give it to ``oracle`` to fly a chosen θ).
     sbe_tuning: the SBE's P̃0 and Σbias for this flight (``sbe_options``), else ``SBE_SIM_TUNING``.
     estimator_config: the vehicle's EstimatorConfig instead of ``estimator_config_for(scenario)``.
+    A TDOA scenario (``sensors.uwb_mode``) with a framework that does not fly range differences:
+    ValueError, one line naming those that do (``uwb_ibe.protocol.frameworks.tdoa_refusal``).
     """
     entry = get_framework(framework)
+    if scenario.sensors.tdoa and (refusal := tdoa_refusal(framework)):
+        raise ValueError(f"scenario {scenario.name} measures TDOA range differences: {refusal}")
     options = sbe_options(framework, sbe_tuning)
     path = ReferencePath(scenario.waypoints)
     world = World(scenario, path, seed)
