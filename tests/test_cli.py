@@ -45,7 +45,8 @@ def test_console_script_error_has_no_traceback(tmp_path):
 
 def test_unknown_setup_names_the_shipped_ones():
     res = CliRunner().invoke(main, ["onboard", "fly", "--setup", "Z"])
-    assert res.exit_code != 0 and "A, A-real, B, B-real" in res.output
+    shipped = sorted(p.stem for p in (Path(__file__).resolve().parent.parent / "sim" / "scenarios").glob("*.toml"))
+    assert res.exit_code != 0 and ", ".join(shipped) in res.output and "A, A-real" in res.output
 
 
 def test_fly_writes_metrics(tmp_path):

@@ -77,13 +77,15 @@ def estimator_config_for(scenario, gyro_bias: bool = True) -> EstimatorConfig:
 def hello_body(scenario, framework: str, n_basis: int = 50, parametrization: str = "piecewise_linear") -> dict:
     """The ``hello`` body for a scenario: geometry, parametrization (piece-wise linear, N_b = 50,
     thesis 5-1-1) and the tuning keys the framework takes (uwb_ibe.protocol.tuning) that describe this
-    vehicle: N_sub = expected ranges per anchor per lap and the sensor noise. A framework without
+    vehicle: N_sub = expected ranges per anchor per lap (a TDOA difference counted for both its
+    anchors) and the sensor noise. A framework without
     server tuning (onboard) records them all. A scenario whose tag measures TDOA range
     differences (``sensors.uwb_mode``) says ``ranging: "tdoa"``."""
     path_length = ReferencePath(scenario.waypoints).length
     lap_time = path_length / scenario.reference_speed
     s = scenario.sensors
-    ranges_per_s = s.uwb_rate * (1.0 - s.uwb.drop_probability) / scenario.n_anchors
+    # a TDOA difference takes part for both its anchors (as the import counts it)
+    ranges_per_s = s.uwb_rate * (1.0 - s.uwb.drop_probability) / scenario.n_anchors * (2 if s.tdoa else 1)
     config = estimator_config_for(scenario, gyro_bias=False)
     vehicle = {"n_prior_samples": max(1, int(round(lap_time * ranges_per_s))),
                **{k: getattr(config, k) for k in SENSOR_NOISE_KEYS}}
