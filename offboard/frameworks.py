@@ -29,6 +29,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from uwb_ibe.offboard.tdoa_classifier import classify_differences
 from uwb_ibe.offboard.lap_map import (STRICT_REFINE_PASSES, _lap_imu, _solve_again, _solve_lap_map, drop_outlier_anchors,
                               identified_offsets, positions_at, range_errors, refine_reliable)
 from uwb_ibe.protocol.tuning import RibeTuning
@@ -190,13 +191,14 @@ def map_plausibility(session, log, result) -> dict:
 def ribe_tdoa_pipeline(session, log) -> RangeErrors:
     """RIBE on TDOA range differences (``uwb_ibe.protocol.ranging``): the spline MAP on every
     difference of the lap (z = ‖p_B − p‖ − ‖p_A − p‖ + o_B − o_A, least squares first, then the
-    Huber loss ``huber_scale`` from its solution), the refinement that drops the differences the
-    MAP contradicts by more than ``refine_threshold`` σ_uwb and solves again, and the errors of
-    every difference from the MAP trajectory. The thesis's classifier (6-2)–(6-6) tests subsets of
-    ranges to single anchors and has no counterpart here: the robust loss and the refinement are
-    what keeps NLOS differences from pulling the trajectory. The MAP's antenna offsets are held at
-    zero (``uwb_ibe.offboard.lap_map.TDOA_OFFSET_STD``): the constant part of each anchor's bias is
-    learned in its profile instead. An anchor may miss a lap (four must take part)."""
+    Huber loss ``huber_scale`` from its solution); the classifier of differences on its trajectory
+    (``uwb_ibe.offboard.tdoa_classifier``: per window the set of ``n_reliable`` anchors whose
+    differences agree best, where the window's differences disagree); the MAP again on the reliable
+    differences, the refinement that drops those the MAP contradicts by more than
+    ``refine_threshold`` σ_uwb, and the errors of every difference from the MAP trajectory. The
+    MAP's antenna offsets are held at zero (``uwb_ibe.offboard.lap_map.TDOA_OFFSET_STD``): the
+    constant part of each anchor's bias is learned in its profile instead. An anchor may miss a lap
+    (four must take part)."""
     import time
 
     tun = session.tuning
@@ -214,11 +216,23 @@ def ribe_tdoa_pipeline(session, log) -> RangeErrors:
     imu = _lap_imu(session, log)
     every = np.ones(log["range"].size, bool)
     result = _solve_lap_map(session, log, every, imu)
-    rel, result = refine_reliable(session, log, imu, every, every, result, float(tun.refine_threshold), 1)
+    classified, cls_diag = every, {}
+    if result.converged:
+        # the classifier on the first MAP's trajectory, then the MAP on the reliable differences from it
+        n_rel = tun.n_reliable if tun.n_reliable else max(3, A - 2)
+        if n_rel >= A:
+            raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({A})")
+        cls = classify_differences(log["range_time"], log["range_anchor"], reference, log["range"], session.anchors,
+                                   result.position(log["range_time"]), n_rel, float(tun.uwb_std))
+        if cls.reliable.sum() >= 4:
+            classified, cls_diag = cls.reliable, cls.diagnostics
+            result = _solve_again(session, log, imu, classified, result)
+    rel, result = refine_reliable(session, log, imu, classified, classified, result, float(tun.refine_threshold), 1)
     t1 = time.perf_counter()
     eta, e, diag = _errors_from_map(session, log, result)
     t2 = time.perf_counter()
-    diag["refine_dropped"] = int((~rel).sum())
+    diag.update({f"classifier_{k}": v for k, v in cls_diag.items()})
+    diag["refine_dropped"] = int(classified.sum() - rel.sum())
     los = log.get("range_los")
     if los is not None and rel.any():
         diag["reliable_precision"] = float(np.mean(los[rel]))

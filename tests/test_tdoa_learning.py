@@ -14,7 +14,7 @@ from uwb_ibe.offboard.holdout import prediction_error
 from uwb_ibe.offboard.lap_map import range_errors
 from uwb_ibe.offboard.rls import DifferenceProfileFilter, uniform_prior_weight
 from uwb_ibe.protocol.bias import Fourier, PiecewiseLinear
-from uwb_ibe.protocol.ranging import difference_rows, model_distance
+from uwb_ibe.protocol.ranging import difference_rows, model_distance, model_gradient
 
 A, NB, L = 5, 8, 12.0
 
@@ -188,3 +188,68 @@ def test_a_lap_that_contradicts_the_hello_is_kept_with_the_reason():
     assert "range_reference" in Session("x", _hello(ANCHORS8, "mc")).process(lap)["reason"]
     lap = dict(par_lap, range_reference=par_lap["range_anchor"].copy())
     assert "itself" in Session("y", _hello(ANCHORS8, "mc")).process(lap)["reason"]
+
+
+# ---------------------------------------------------------------------- the classifier of differences
+
+
+def _classifier_case(seed=7, biased_anchor=3, bias=0.6):
+    """2 s of TDoA2 differences at 400 Hz along a circle; anchor ``biased_anchor`` NLOS by
+    ``bias`` m in the last 0.6 s (a minority of the lap: its pairs' medians are line of sight); linearised about the truth shifted by 3 cm (which each
+    window's correction takes)."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0, 2.0, 800))
+    w = 2 * np.pi / 10.0
+    p = np.stack([1.5 * np.cos(w * t), 1.5 * np.sin(w * t), np.full_like(t, 1.5)], axis=1)
+    a = np.arange(t.size) % 8          # TDoA2: consecutive pairs, ~100 rows each over the 2 s
+    b = (a + 1) % 8
+    z = model_distance(ANCHORS8, b, a, p) + rng.normal(0, 0.05, t.size)
+    nlos = t > 1.4
+    z = z + bias * (nlos & (b == biased_anchor)) - bias * (nlos & (a == biased_anchor))
+    return t, b, a, z, p + 0.03
+
+
+def _brute_force_choice(t, b, a, z, positions, n_out, uwb_std, window):
+    """Per window: the residual per degree of freedom of every set of ``n_out`` anchors left out,
+    by np.linalg.lstsq on that set's rows (residuals less each pair's median over the lap)."""
+    from itertools import combinations
+
+    rho = z - model_distance(ANCHORS8, b, a, positions)
+    for pair in set(zip(b.tolist(), a.tolist())):
+        m = (b == pair[0]) & (a == pair[1])
+        rho[m] -= np.median(rho[m])
+    g = model_gradient(ANCHORS8, b, a, positions)
+    win = np.floor((t - t.min()) / window).astype(int)
+    out = {}
+    for k in np.unique(win):
+        best = None
+        for left in combinations(range(8), n_out):
+            m = (win == k) & ~np.isin(b, left) & ~np.isin(a, left)
+            if m.sum() < 4:
+                continue
+            x, *_ = np.linalg.lstsq(g[m] / uwb_std, rho[m] / uwb_std, rcond=None)
+            cost = np.sum((rho[m] / uwb_std - g[m] @ x / uwb_std) ** 2) / (m.sum() - 3)
+            if best is None or cost < best[0]:
+                best = (cost, left)
+        out[k] = best
+    return out
+
+
+def test_the_classifier_leaves_out_the_nlos_anchor_where_the_differences_disagree():
+    from uwb_ibe.offboard.tdoa_classifier import classify_differences
+
+    t, b, a, z, lin = _classifier_case()
+    cls = classify_differences(t, b, a, z, ANCHORS8, lin, n_reliable=7, uwb_std=0.05, window_s=0.1)
+    win = np.floor((t - t.min()) / 0.1).astype(int)
+    late = np.unique(win[t > 1.45])
+    early = np.unique(win[t < 1.35])
+    assert np.all(cls.excluded[late, 0] == 3)                  # the NLOS anchor, where it is NLOS
+    assert np.mean(cls.excluded[early, 0] == -1) >= 0.8        # elsewhere nothing left out (consistent)
+    involved = (b == 3) | (a == 3)
+    assert not cls.reliable[(t > 1.45) & involved].any()
+    assert cls.reliable[(t < 1.35) & ~involved].mean() > 0.95
+    # the winning set and its residual per degree of freedom against the brute force
+    ref = _brute_force_choice(t, b, a, z, lin, 1, 0.05, 0.1)
+    for k in late:
+        assert ref[k][1] == (int(cls.excluded[k, 0]),)
+        np.testing.assert_allclose(cls.residual[k], ref[k][0], rtol=1e-8)

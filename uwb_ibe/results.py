@@ -215,8 +215,9 @@ def tdoa_section(docs: dict, summary_path: Path) -> list[str]:
                   "anchor pairs in a fixed schedule; TDoA3: random pairs; sim/README.md). The vehicle's update takes the "
                   "difference's mean b̄_B − b̄_A and variance σ²_B + σ²_A at every sigma point; the server learns every "
                   "anchor's profiles jointly from the differences, in the gauge where they sum to zero (a profile common "
-                  "to all anchors cancels in every difference). RIBE on differences has no classifier: the MAP's Huber "
-                  "loss and refinement on every difference (offboard/README.md).", "",
+                  "to all anchors cancels in every difference). RIBE's classifier on differences leaves out, per 0.1 s "
+                  "window whose differences disagree, the anchors whose removal makes the rest agree best; then the MAP "
+                  "with the Huber loss and the refinement (offboard/README.md).", "",
                   "| framework | " + " | ".join(f"MAE ξ {s} (m) | below base {s}" for s in sims) + " |",
                   "|---|" + "---|---|" * len(sims)]
         for fw in TDOA_FRAMEWORKS:
