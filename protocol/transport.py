@@ -196,6 +196,10 @@ class _AuthLog:
         self.logger.error(msg, *args)
 
 
+#: s, how long ``server_curve`` waits for the ZAP endpoint of a just-stopped authenticator
+ZAP_REBIND_S = 2.0
+
+
 def server_curve(directory, context=None):
     """Start pyzmq's ZAP authenticator accepting the public keys in DIR/authorized and return
     (authenticator, (server_public, server_secret)) for ``ServerTransport(curve=...)``.
@@ -218,8 +222,23 @@ def server_curve(directory, context=None):
         raise CurveKeyError(f"{authorized} holds no vehicle public key (*.key): no vehicle could connect")
     for key in keys:
         _load(key, secret=False)
+    import time
+
     auth = ThreadAuthenticator(context or zmq.Context.instance(), log=_AuthLog(logging.getLogger("uwb_ibe.offboard.server")))
-    auth.start()
+    deadline = time.monotonic() + ZAP_REBIND_S
+    while True:
+        try:
+            auth.start()
+            break
+        except zmq.ZMQError as exc:
+            # the ZAP endpoint is one per context: an authenticator of this context stopped a moment
+            # ago may still hold it until its socket is reaped
+            if exc.errno != zmq.EADDRINUSE or time.monotonic() > deadline:
+                raise
+            if getattr(auth, "zap_socket", None) is not None:
+                auth.zap_socket.close()
+                auth.zap_socket = None
+            time.sleep(0.02)
     auth.configure_curve(domain="*", location=str(authorized))
     return auth, (public, secret)
 

@@ -313,3 +313,32 @@ def test_two_flights_on_the_fleet_key_with_one_id_keep_their_own_sessions(tmp_pa
         two.close()
     finally:
         close()
+
+
+def test_the_authenticator_waits_for_the_zap_endpoint_a_stopped_one_still_holds(tmp_path):
+    """The ZAP endpoint is one per context: a server's authenticator started while the socket of
+    one stopped a moment ago still holds it waits for it (up to ZAP_REBIND_S), instead of failing
+    with EADDRINUSE; one that stays held is the error."""
+    import threading
+
+    from uwb_ibe.protocol import transport as tr
+
+    keys = tmp_path / "keys"
+    generate_keys(keys)
+    ctx = zmq.Context()
+    try:
+        holder = ctx.socket(zmq.REP)
+        holder.bind("inproc://zeromq.zap.01")
+        threading.Timer(0.3, holder.close).start()
+        t0 = time.monotonic()
+        auth, _ = tr.server_curve(keys, context=ctx)
+        assert 0.25 < time.monotonic() - t0 < tr.ZAP_REBIND_S
+        auth.stop()
+        time.sleep(0.2)
+        holder = ctx.socket(zmq.REP)
+        holder.bind("inproc://zeromq.zap.01")
+        with pytest.raises(zmq.ZMQError):
+            tr.server_curve(keys, context=ctx)
+        holder.close()
+    finally:
+        ctx.term()
