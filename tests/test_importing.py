@@ -948,6 +948,7 @@ def test_running_median_is_the_median_of_each_centred_window():
     np.testing.assert_array_equal(running_median(x, 11), want)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flight", UTIL_FLIGHTS)
 def test_the_util_tdoa_flights_import_without_their_truth(flight, tmp_path):
     """Each UTIL flight, its airborne part without the ground truth (and without a start
