@@ -188,6 +188,14 @@ def map_plausibility(session, log, result) -> dict:
     return diag
 
 
+def _check_range_gap(log, max_gap: float) -> None:
+    """LapRejected where the lap's ranges leave a gap longer than ``max_gap`` s (RIBE's max_range_gap)."""
+    t_sorted = np.sort(log["range_time"])
+    gap = float(np.max(np.diff(t_sorted))) if t_sorted.size > 1 else 0.0
+    if gap > max_gap:
+        raise LapRejected(f"a gap of {gap:.2f} s without ranges (more than max_range_gap = {max_gap:g} s)")
+
+
 def ribe_tdoa_pipeline(session, log) -> RangeErrors:
     """RIBE on TDOA range differences (``uwb_ibe.protocol.ranging``): the spline MAP on every
     difference of the lap (z = ‖p_B − p‖ − ‖p_A − p‖ + o_B − o_A, least squares first, then the
@@ -208,10 +216,7 @@ def ribe_tdoa_pipeline(session, log) -> RangeErrors:
     if np.count_nonzero(heard) < 4:
         raise LapRejected(f"only anchor(s) {np.flatnonzero(heard).tolist()} took part in range differences this lap: "
                           "a position needs four")
-    t_sorted = np.sort(log["range_time"])
-    gap = float(np.max(np.diff(t_sorted))) if t_sorted.size > 1 else 0.0
-    if gap > tun.max_range_gap:
-        raise LapRejected(f"a gap of {gap:.2f} s without ranges (more than max_range_gap = {tun.max_range_gap:g} s)")
+    _check_range_gap(log, tun.max_range_gap)
     t0 = time.perf_counter()
     imu = _lap_imu(session, log)
     every = np.ones(log["range"].size, bool)
@@ -256,10 +261,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
     if np.any(heard == 0):
         raise LapRejected(f"anchor(s) {np.flatnonzero(heard == 0).tolist()} sent no range this lap: "
                           "the classifier's subsequences need every anchor")
-    t_sorted = np.sort(log["range_time"])
-    gap = float(np.max(np.diff(t_sorted))) if t_sorted.size > 1 else 0.0
-    if gap > tun.max_range_gap:
-        raise LapRejected(f"a gap of {gap:.2f} s without ranges (more than max_range_gap = {tun.max_range_gap:g} s)")
+    _check_range_gap(log, tun.max_range_gap)
     n_rel = tun.n_reliable if tun.n_reliable else max(3, A - 2)
     if n_rel >= A:
         raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({A})")

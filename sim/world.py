@@ -263,17 +263,7 @@ def range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out):
         losing[0] = dropped
         if dropped:
             return
-    bias, std, los = range_terms(field, a, pos, f[4], parts)
-    anchors = tables.anchors
-    dx, dy, dz = anchors[a, 0] - x[0], anchors[a, 1] - x[1], anchors[a, 2] - x[2]
-    true_range = math.sqrt(dx * dx + dy * dy + dz * dz)
-    err = bias
-    if tables.noise:
-        err += math.hypot(tables.uwb_noise, std) * white
-    if tables.uwb_on:
-        if tables.orientation:
-            quaternion_matrix_into(x[6], x[7], x[8], x[9], rot)
-        err += realistic_range_error(uwb_rng, uwb, a, pos, rot, parts, field.has_random)
+    true_range, err, los = anchor_range_error(tables, f[4], x, field, uwb, uwb_rng, a, white, pos, parts, rot)
     o[2] = 1.0
     o[3] = a
     o[4] = true_range + err
