@@ -198,3 +198,16 @@ def test_a_recorded_update_of_another_lap_is_refused(tmp_path):
     with pytest.raises(ValueError, match="holds the update of lap 3, its name says lap 2"):
         RecordedLink(tmp_path).end_of_lap(2, {}, 0.0)
     assert RecordedLink(tmp_path).end_of_lap(1, {}, 0.0) is None
+
+
+def test_a_tdoa_recording_replays_with_a_tdoa_framework_and_refuses_another_in_one_line(tmp_path):
+    """A simulated TDOA flight's logs (A-tdoa): base replays them as it flew them (per-lap MAE p
+    within 0.1 %: the replay starts from the first recorded estimate, one period late), the SBE — which flies no differences — is refused in one line naming TDOA."""
+    run = fly(load_scenario("A-tdoa"), "base", 2, 1, save_logs=tmp_path / "logs")
+    doc = replay_flight(tmp_path / "logs", "base")
+    np.testing.assert_allclose([r["mae_p"] for r in doc["iterations"]][:2],
+                               [r["mae_p"] for r in run.iterations][:2], rtol=1e-3)
+    res = CliRunner().invoke(main, ["onboard", "replay", str(tmp_path / "logs"), "--framework", "sbe",
+                                    "--out", str(tmp_path / "out")])
+    assert res.exit_code != 0 and "TDOA" in res.output and "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) == 1

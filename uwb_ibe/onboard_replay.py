@@ -27,7 +27,7 @@ from uwb_ibe.onboard.estimator import EstimatorConfig, config_with_tuning
 from uwb_ibe.onboard.estimators import make_estimator
 from uwb_ibe.onboard.runner import VehicleRunner
 from uwb_ibe.onboard.sources import RecordedSource, read_recorded_flight
-from uwb_ibe.protocol.frameworks import get_framework
+from uwb_ibe.protocol.frameworks import get_framework, tdoa_refusal
 from uwb_ibe.protocol.path import ReferencePath
 from uwb_ibe.protocol.tuning import VEHICLE_TUNING_KEYS, keys_taken
 
@@ -170,6 +170,8 @@ def replay_flight(directory, framework: str, *, link=None, vehicle_id: str | Non
         hello = {**hello, "tuning": {**(hello.get("tuning") or {}), **check_tuning(framework, tuning)}}
     attitude = _attach_side_truth(directory, logs)
     entry = get_framework(framework)
+    if hello.get("ranging") == "tdoa" and (refusal := tdoa_refusal(framework)):
+        raise ValueError(f"{directory}: the recording holds TDOA range differences, and {refusal}")
     if entry.ground_truth == "bias":
         raise ValueError(f"framework {framework} needs the simulator's true bias profile; a recording has none")
     if entry.ground_truth == "state" and "true_position" not in logs[0]:
