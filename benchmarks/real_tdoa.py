@@ -3,7 +3,7 @@ import crazyflie``'s path, ``uwb_ibe.crazyflie``), replayed with base, ribe, rib
 (``uwb_ibe.real_flights.replay_all``: the recorded sensors re-estimated with θ(j − 1), one vehicle
 profile for every framework), and judged against the flight's motion capture. Per flight it prints
 each framework's MAE of the position per lap (every flight imported without its height sensor, as
-the profile has none), its mean over laps ≥ 3 (θ from at least two laps
+the profile has none), its mean over laps ≥ ``real_flights.FIRST_SCORED_LAP`` (θ from at least two laps
 before) and its change against base's same laps, and ribe's reduction as a share of mc's.
 
     .venv/bin/python -m benchmarks.real_tdoa FLIGHTS --runs real-tdoa-runs \\
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         rep = tdoa_report(src.name, runs, n_laps)
         reports.append(rep)
         print(f"\n{src.name}: {n_laps} laps ({time.perf_counter() - t0:.0f} s)")
-        print("  framework    MAE p per lap (m)                  laps ≥ 3   vs base   share of mc")
+        print(f"  framework    MAE p per lap (m)                  laps ≥ {rf.FIRST_SCORED_LAP}   vs base   share of mc")
         for fw, row in rep["frameworks"].items():
             if "error" in row:
                 print(f"  {fw:<12} {row['error']}")

@@ -188,6 +188,14 @@ def map_plausibility(session, log, result) -> dict:
     return diag
 
 
+def _n_reliable(tun, n_anchors: int) -> int:
+    """N_rel of the classifier: the tuning's ``n_reliable``, or max(3, A − 2); LapRejected unless below A."""
+    n_rel = tun.n_reliable if tun.n_reliable else max(3, n_anchors - 2)
+    if n_rel >= n_anchors:
+        raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({n_anchors})")
+    return n_rel
+
+
 def _check_range_gap(log, max_gap: float) -> None:
     """LapRejected where the lap's ranges leave a gap longer than ``max_gap`` s (RIBE's max_range_gap)."""
     t_sorted = np.sort(log["range_time"])
@@ -217,6 +225,7 @@ def ribe_tdoa_pipeline(session, log) -> RangeErrors:
         raise LapRejected(f"only anchor(s) {np.flatnonzero(heard).tolist()} took part in range differences this lap: "
                           "a position needs four")
     _check_range_gap(log, tun.max_range_gap)
+    n_rel = _n_reliable(tun, A)
     t0 = time.perf_counter()
     imu = _lap_imu(session, log)
     every = np.ones(log["range"].size, bool)
@@ -224,9 +233,6 @@ def ribe_tdoa_pipeline(session, log) -> RangeErrors:
     classified, cls_diag = every, {}
     if result.converged:
         # the classifier on the first MAP's trajectory, then the MAP on the reliable differences from it
-        n_rel = tun.n_reliable if tun.n_reliable else max(3, A - 2)
-        if n_rel >= A:
-            raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({A})")
         cls = classify_differences(log["range_time"], log["range_anchor"], reference, log["range"], session.anchors,
                                    result.position(log["range_time"]), n_rel, float(tun.uwb_std))
         if cls.reliable.sum() >= 4:
@@ -262,9 +268,7 @@ def ribe_pipeline(session, log) -> RangeErrors:
         raise LapRejected(f"anchor(s) {np.flatnonzero(heard == 0).tolist()} sent no range this lap: "
                           "the classifier's subsequences need every anchor")
     _check_range_gap(log, tun.max_range_gap)
-    n_rel = tun.n_reliable if tun.n_reliable else max(3, A - 2)
-    if n_rel >= A:
-        raise LapRejected(f"n_reliable = {n_rel} must be below the number of anchors ({A})")
+    n_rel = _n_reliable(tun, A)
     t0 = time.perf_counter()
     mid = subsequence_mid_times(log["range_time"], A)
     if mid.size == 0:

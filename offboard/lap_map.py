@@ -13,6 +13,8 @@ import dataclasses
 
 import numpy as np
 
+from uwb_ibe.protocol.ranging import model_distance
+
 __all__ = ["positions_at", "range_errors", "identified_offsets", "refine_reliable", "drop_outlier_anchors",
            "MAP_MAX_ITERATIONS"]
 
@@ -27,13 +29,10 @@ def range_errors(anchors, anchor_index, ranges, positions, reference=None) -> np
     """(2-2): e_k = z_k − ‖p_{a_k} − p_k‖ for ranges (M,), anchor_index (M,), positions (M, 3);
     with ``reference`` (M,) (``uwb_ibe.protocol.ranging``: TDOA rows ≥ 0) a TDOA row's error is
     e_k = z_k − (‖p_B − p_k‖ − ‖p_A − p_k‖), the difference of its anchors' errors."""
-    d = anchors[anchor_index] - positions
-    e = ranges - np.sqrt((d * d).sum(1))
     if reference is not None and np.any(reference >= 0):
-        tdoa = reference >= 0
-        d = anchors[np.where(tdoa, reference, 0)] - positions
-        e = e + np.where(tdoa, np.sqrt((d * d).sum(1)), 0.0)
-    return e
+        return ranges - model_distance(anchors, anchor_index, reference, positions)
+    d = anchors[anchor_index] - positions
+    return ranges - np.sqrt((d * d).sum(1))
 
 
 #: Levenberg–Marquardt iterations of every lap MAP solve: IRLS converges linearly where many

@@ -118,7 +118,8 @@ def replay(hello: dict, lap_files, out_dir, framework: str | None = None, progre
         if errors is not None:
             np.savez(out / f"range_errors_{j:04d}.npz", time=body["range_time"], anchor=errors.anchor,
                      eta=errors.eta, error=errors.error,
-                     reliable=errors.reliable if errors.reliable is not None else np.ones(errors.error.size, bool))
+                     reliable=errors.reliable if errors.reliable is not None else np.ones(errors.error.size, bool),
+                     **({"reference": errors.reference} if errors.reference is not None else {}))
             traj = errors.trajectory
             if traj is not None:
                 t = body["est_time"]

@@ -41,6 +41,14 @@ def solve_stacked(filters) -> None:
         f.theta = t + f.prior_mean
 
 
+def unit_coefficients(parametrization) -> np.ndarray:
+    """θ (N_b,) of the constant profile 1 (all ones for piece-wise linear, e₁ for Fourier)."""
+    p = parametrization
+    eta = np.linspace(0.0, p.path_length, 4 * p.n_basis, endpoint=False)
+    H = p.regressors(eta)
+    return np.linalg.lstsq(H, np.ones(eta.size), rcond=None)[0]
+
+
 class RecursiveLeastSquares:
     """One profile θ (N_b,) of one anchor: (5-15)/(5-16).
 
@@ -116,11 +124,7 @@ class BiasProfileFilter:
         self.iterations = 0
 
     def _unit_coefficients(self) -> np.ndarray:
-        """θ of the constant profile 1 (all ones for piece-wise linear, e₁ for Fourier)."""
-        p = self.parametrization
-        eta = np.linspace(0.0, p.path_length, 4 * p.n_basis, endpoint=False)
-        H = p.regressors(eta)
-        return np.linalg.lstsq(H, np.ones(eta.size), rcond=None)[0]
+        return unit_coefficients(self.parametrization)
 
     def update(self, anchor, eta, error, squared_residual=None, reference=None) -> BiasProfiles:
         """One lap's range-error set B(j): anchor (M,) int, eta (M,) m, error (M,) m.
@@ -210,7 +214,7 @@ class DifferenceProfileFilter:
         self.n_anchors = int(n_anchors)
         self.variance_floor = float(variance_floor)
         W = np.kron(np.eye(self.n_anchors), uniform_prior_weight(parametrization, n_prior_samples))
-        unit = BiasProfileFilter._unit_coefficients(self)
+        unit = unit_coefficients(parametrization)
         self.mean = RecursiveLeastSquares(W, 0.0, forgetting)
         self.var = RecursiveLeastSquares(W, np.tile(prior_variance * unit, self.n_anchors), forgetting)
         self.iterations = 0

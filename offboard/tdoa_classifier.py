@@ -36,8 +36,8 @@ WINDOW_S = 0.1
 
 @dataclass
 class DifferenceClassification:
-    """reliable (Nr,) bool; excluded (W, A − N_rel) the anchors left out in each window (−1: the
-    window had too few rows to choose); residual (W,) the winning set's residual per degree of
+    """reliable (Nr,) bool; excluded (W, A − N_rel) the anchors left out in each window (−1: none,
+    the window's rows agree, or it had too few to choose); residual (W,) the winning set's residual per degree of
     freedom, dimensionless (σ_uwb² units); diagnostics."""
 
     reliable: np.ndarray
@@ -95,7 +95,8 @@ def classify_differences(range_time, anchor, reference, values, anchors, positio
     chosen = (cost[best, np.arange(n_win)] < np.inf) if n_win else np.zeros(0, bool)
     excluded = np.where(chosen[:, None], sets[best], -1)
     out_rows = excluded[w]                                   # (Nr, A − N_rel)
-    reliable = chosen[w] & ~np.any((out_rows == anchor[:, None]) | (out_rows == reference[:, None]), axis=1)
+    # a window too short to judge keeps its rows, as one whose rows agree
+    reliable = ~chosen[w] | ~np.any((out_rows == anchor[:, None]) | (out_rows == reference[:, None]), axis=1)
     residual = np.where(chosen & (best > 0), cost[best, np.arange(n_win)], np.nan)
     left_out = excluded[chosen & (best > 0)].ravel()
     counts = np.bincount(left_out, minlength=n_anchors) if left_out.size else np.zeros(n_anchors, int)

@@ -249,7 +249,7 @@ def range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out):
     ``WorldState``, the vehicle's state x (14,) and the thesis's normals: its white normal
     (drawn for a lost range too), the loss chain, the bias field's terms (``FieldTables``
     field), σ = hypot(σ_uwb, std) of the white noise, the realistic UWB error (``UwbModel``
-    uwb); into out.f[2:7] (nothing due where lost)."""
+    uwb); into out.f[2:8] (nothing due where lost)."""
     f, i = state.f, state.i
     pos, o, parts, rot = out.pos, out.f, out.parts, out.rot
     white = 0.0

@@ -211,3 +211,19 @@ def test_a_tdoa_recording_replays_with_a_tdoa_framework_and_refuses_another_in_o
                                     "--out", str(tmp_path / "out")])
     assert res.exit_code != 0 and "TDOA" in res.output and "Traceback" not in res.output
     assert len(res.output.strip().splitlines()) == 1
+    from uwb_ibe.calibrate import recorded_flight_report
+
+    with pytest.raises(ValueError, match="TDOA"):   # its statistics are of two-way ranges
+        recorded_flight_report(tmp_path / "logs")
+
+
+def test_the_noise_of_a_simulated_difference_is_two_anchors_noise():
+    """A TDOA row carries each anchor's white noise (sim/world.py): the vehicle's and the hello's
+    σ of a difference is √2 times the two-way set-up's σ of a range."""
+    import math
+
+    from uwb_ibe.flight import estimator_config_for, hello_body
+
+    twr, tdoa = load_scenario("A"), load_scenario("A-tdoa")
+    assert estimator_config_for(tdoa).uwb_std == pytest.approx(math.sqrt(2.0) * estimator_config_for(twr).uwb_std)
+    assert hello_body(tdoa, "ribe")["tuning"]["uwb_std"] == pytest.approx(estimator_config_for(tdoa).uwb_std)

@@ -105,6 +105,9 @@ def recorded_flight_report(directory) -> dict:
     from uwb_ibe.onboard.sources import read_recorded_flight
 
     hello, logs = read_recorded_flight(directory)
+    if hello.get("ranging") == "tdoa":
+        raise ValueError(f"{directory}: a recording of TDOA range differences; the calibration's statistics are "
+                         "of two-way ranges to each anchor")
     return recorded_report(logs, np.asarray(hello["anchors"], dtype=np.float64), str(directory))
 
 

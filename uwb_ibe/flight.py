@@ -9,6 +9,8 @@ and the estimator's noise model taken from the scenario.
 """
 from __future__ import annotations
 
+import math
+
 import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,7 +63,8 @@ BARO_ZERO_SAMPLES = 10                         # readings a vehicle with zero_ba
 def estimator_config_for(scenario, gyro_bias: bool = True) -> EstimatorConfig:
     """The estimator's noise model from the scenario's sensor model: the IMU's per-sample white
     noise (from its density where given), the barometer's noise and the LOS range noise std
-    √(σ_uwb² + τ²) (appendix C values in A and B), and the barometer's drift. The barometer offset
+    √(σ_uwb² + τ²) (appendix C values in A and B; a TDOA difference carries two anchors' noise, √2
+    times it), and the barometer's drift. The barometer offset
     stays the thesis's: fixed onboard, learned offboard. The realistic model's range biases, outliers and NLOS errors are
     what the frameworks are there to learn; they are not given to the estimator. The gyroscope's
     turn-on bias std and walk become the estimator's gyro-bias state (none where the scenario has
@@ -69,7 +72,8 @@ def estimator_config_for(scenario, gyro_bias: bool = True) -> EstimatorConfig:
     s = scenario.sensors
     return EstimatorConfig(accel_std=s.accel_noise, gyro_std=s.gyro_noise,
                            imu_samples_per_step=int(round(s.imu_rate / CONTROL_RATE)),
-                           baro_std=s.baro_noise, uwb_std=los_noise_std(s), baro_drift=s.baro_drift,
+                           baro_std=s.baro_noise, uwb_std=los_noise_std(s) * (math.sqrt(2.0) if s.tdoa else 1.0),
+                           baro_drift=s.baro_drift,
                            gyro_bias_std=s.imu.gyro_bias_std if gyro_bias else 0.0,
                            gyro_bias_walk=s.imu.gyro_bias_walk if gyro_bias else 0.0)
 
