@@ -257,12 +257,8 @@ def range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out):
         k = i[2]
         i[2] = k + 1
         white = normals[k]
-    if tables.uwb_on and uwb.noise and uwb.loss[0] > 0:  # UwbErrors.dropped
-        losing, loss = uwb.losing, uwb.loss
-        dropped = loss_step(uwb_rng, losing[0], loss[0], loss[1])
-        losing[0] = dropped
-        if dropped:
-            return
+    if range_lost(tables, uwb, uwb_rng):
+        return
     true_range, err, los = anchor_range_error(tables, f[4], x, field, uwb, uwb_rng, a, white, pos, parts, rot)
     o[2] = 1.0
     o[3] = a
@@ -270,6 +266,18 @@ def range_measurement(tables, state, x, normals, field, uwb, uwb_rng, a, out):
     o[5] = 1.0 if los else 0.0
     o[6] = err
     o[7] = -1.0
+
+
+@njit(cache=True, inline="always")
+def range_lost(tables, uwb, uwb_rng):
+    """One step of the realistic model's loss chain (``UwbErrors.dropped``) where it is on: whether
+    this range (or range difference) is lost; the chain's state advanced in ``uwb``."""
+    if tables.uwb_on and uwb.noise and uwb.loss[0] > 0:
+        losing, loss = uwb.losing, uwb.loss
+        dropped = loss_step(uwb_rng, losing[0], loss[0], loss[1])
+        losing[0] = dropped
+        return dropped
+    return False
 
 
 @njit(cache=True, inline="always")
@@ -308,12 +316,8 @@ def range_difference(tables, state, x, normals, field, uwb, uwb_rng, b, r, out):
         i[2] = k + 2
         white_b = normals[k]
         white_r = normals[k + 1]
-    if tables.uwb_on and uwb.noise and uwb.loss[0] > 0:  # UwbErrors.dropped
-        losing, loss = uwb.losing, uwb.loss
-        dropped = loss_step(uwb_rng, losing[0], loss[0], loss[1])
-        losing[0] = dropped
-        if dropped:
-            return
+    if range_lost(tables, uwb, uwb_rng):
+        return
     eta = f[4]
     d_b, e_b, los_b = anchor_range_error(tables, eta, x, field, uwb, uwb_rng, b, white_b, pos, parts, rot)
     d_r, e_r, los_r = anchor_range_error(tables, eta, x, field, uwb, uwb_rng, r, white_r, pos, parts, rot)
