@@ -17,7 +17,10 @@ and every set are sums over rows (``np.bincount``), vectorised over all of them 
 A window whose differences all agree (their residual per degree of freedom within
 ``consistency_sigmas`` standard deviations of its χ² value) keeps them all: anchors are left out
 only where the rows disagree. What it cannot see: an anchor NLOS over most of the lap, whose
-pairs' medians are then NLOS, so that its line-of-sight part looks biased instead.
+pairs' medians are then NLOS, so that its line-of-sight part looks biased instead; and anchors of
+one height layer obstructed together (obstacles standing on the floor, the lower anchors behind
+them): their excess enters every difference to an upper anchor with the sign of a climb, the
+first MAP climbs there, and linearised about it the window's differences agree.
 """
 from __future__ import annotations
 
