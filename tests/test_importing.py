@@ -1000,3 +1000,84 @@ def test_a_difference_longer_than_its_baseline_is_dropped_on_reading(tmp_path):
     keep[[3, 50]] = False
     np.testing.assert_array_equal(rec.range_time, t[keep])
     np.testing.assert_array_equal(within_baseline(TDOA_ANCHORS, b, a, bad), keep)
+
+
+# ------------------------------------------------------------------------------ the accelerometer's scale
+def _imu_segments(rng, segments):
+    """IMU samples at 500 Hz of consecutive segments (seconds, z reading m/s², tilt rad about x,
+    accelerometer noise m/s², gyro noise rad/s) → (time, accel, gyro, still: the segment is a rest)."""
+    t, f, w, still, t0 = [], [], [], [], 0.0
+    for seconds, reading, tilt, accel_noise, gyro_noise in segments:
+        n = int(seconds * 500)
+        t.append(t0 + np.arange(n) / 500.0)
+        f.append(reading * np.array([0.0, np.sin(tilt), np.cos(tilt)]) + accel_noise * rng.standard_normal((n, 3)))
+        w.append(gyro_noise * rng.standard_normal((n, 3)))
+        still.append(np.full(n, accel_noise < 0.05 and gyro_noise < 0.01))
+        t0 += seconds
+    return np.concatenate(t), np.concatenate(f), np.concatenate(w), np.concatenate(still)
+
+
+def test_the_accelerometer_scale_is_its_reading_at_rest_not_in_flight():
+    """A z axis reading 0.6 % low: at rest before take-off (2 s) and after landing (1.5 s, tilted
+    3°), with a hover between whose vibration reads higher still; the scale is g over the rest's
+    reading (the hover left out) within 2e-4, from the rest's samples only."""
+    from uwb_ibe.importing import accelerometer_scale, rest_samples
+    from uwb_ibe.protocol.rotation import STANDARD_GRAVITY
+
+    rng = np.random.default_rng(4)
+    low = STANDARD_GRAVITY / 1.006
+    t, f, w, still = _imu_segments(rng, [(2.0, low, 0.0, 0.01, 0.003), (6.0, low * 1.004, 0.02, 0.3, 0.2),
+                                         (1.5, low, math.radians(3.0), 0.01, 0.003)])
+    rest = rest_samples(t, f, w)
+    assert not np.any(rest & ~still) and rest.sum() >= 0.8 * still.sum()
+    scale, n = accelerometer_scale(t, f, w)
+    assert scale == pytest.approx(1.006, abs=2e-4) and n == rest.sum()
+
+
+@pytest.mark.parametrize("segment", [(3.0, 9.81, 0.0, 0.3, 0.01),             # vibrating (motors on)
+                                     (3.0, 9.81, 0.0, 0.01, 0.2),             # turning
+                                     (3.0, 9.81, math.radians(30), 0.01, 0.003)],  # resting tilted 30°
+                         ids=["vibrating", "turning", "tilted"])
+def test_a_vehicle_that_is_not_at_rest_upright_calibrates_nothing(segment):
+    from uwb_ibe.importing import accelerometer_scale, rest_samples
+
+    t, f, w, _ = _imu_segments(np.random.default_rng(5), [segment])
+    assert not rest_samples(t, f, w).any()
+    assert accelerometer_scale(t, f, w) == (1.0, 0)
+
+
+def test_a_reading_at_rest_far_from_g_is_kept_as_logged_with_a_warning(caplog):
+    """5 m/s² at rest is no scale error (a unit, an axis): the scale stays 1 and a warning names it."""
+    from uwb_ibe.importing import accelerometer_scale
+
+    t, f, w, _ = _imu_segments(np.random.default_rng(6), [(2.0, 5.0, 0.0, 0.01, 0.003)])
+    with caplog.at_level("WARNING", logger="uwb_ibe.importing"):
+        assert accelerometer_scale(t, f, w) == (1.0, 0)
+    assert "5.000 m/s² at rest" in caplog.text and "kept as logged" in caplog.text
+
+
+def test_the_util_tdoa_flights_accelerometer_is_scaled_by_its_rest_unless_raw(tmp_path):
+    """A UTIL flight (it stands still after landing): the import's lap logs hold the logged
+    accelerometer with its z axis times the scale the rest gives (within 0.1 % of g), x and y as
+    logged; with --raw-accel exactly as logged."""
+    from uwb_ibe.crazyflie import read_crazyflie_logs
+    from uwb_ibe.importing import accelerometer_scale
+
+    d = _util_tdoa()
+    flight = UTIL_FLIGHTS[0]
+    rec = read_crazyflie_logs([d / flight], d / "anchors.csv")
+    scale, n = accelerometer_scale(rec.imu_time, rec.accel, rec.gyro)
+    assert n >= 100 and 1.0 < scale < 1.01
+    laps = {}
+    for flag in ([], ["--raw-accel"]):
+        out = tmp_path / ("raw" if flag else "scaled")
+        res = CliRunner().invoke(main, ["import", "crazyflie", str(d / flight), "--anchors", str(d / "anchors.csv"),
+                                        "--out", str(out), "--gate=-1.5,0,1.5", "--gate-radius", "0.7",
+                                        "--airborne-above", "0.3", *flag])
+        assert res.exit_code == 0, res.output
+        assert ("accelerometer z scaled by" in res.output) == (not flag)
+        laps[bool(flag)] = read_recorded_flight(out)[1][0]
+    assert np.array_equal(laps[True]["imu_time"], laps[False]["imu_time"])
+    np.testing.assert_allclose(laps[False]["accel"], laps[True]["accel"] * np.array([1.0, 1.0, scale]), rtol=1e-12)
+    i = np.searchsorted(rec.imu_time, laps[True]["imu_time"][0])
+    np.testing.assert_allclose(laps[True]["accel"][:50], rec.accel[i:i + 50], rtol=1e-12)

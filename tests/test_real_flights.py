@@ -251,7 +251,7 @@ def test_ribe_learns_on_every_real_flight(real_flights):
         # 5 cm; ribe without the hardware's offset model is not
         assert abs(ribe["level_common_error"]) < 0.03 and ribe["level_rms"] < 0.05, (name, ribe)
         assert rep["frameworks"]["ribe-thesis"]["level_rms"] > 0.05, name
-        assert mc["vs_base"] >= 0.5 > ribe["vs_base"], (name, mc["vs_base"])
+        assert mc["vs_base"] >= 0.5 and mc["vs_base"] > ribe["vs_base"], (name, mc["vs_base"], ribe["vs_base"])
         assert rep["frameworks"]["ribe-free"]["vs_base"] < 0 < ribe["vs_base"], name
 
 

@@ -6,14 +6,16 @@ replay``, ``uwb-ibe onboard replay`` and ``uwb-ibe calibrate --logs`` read:
 1. its raw samples as a ``Recording`` (``uwb_ibe.recording.read_csv_flight``; the layout in
    docs/importing.md);
 2. the ground truth, if any, moved from the body to the tag (``--tag-offset``);
-3. the onboard estimate, where the log holds none: the vehicle runner (``uwb_ibe.onboard.runner``, the
+3. the accelerometer's scale, as a Crazyflie's firmware sets it: the body z axis scaled so that
+   its mean reading at rest (before take-off, after landing) is g (``accelerometer_scale``);
+4. the onboard estimate, where the log holds none: the vehicle runner (``uwb_ibe.onboard.runner``, the
    ``base`` estimator) over the recorded sensors, started without ground truth — the position by
    multilateration of the first ranges (``multilaterate``; TDOA differences, which hold gross
    outliers, ``robust_multilaterate``), roll and pitch from the accelerometer, yaw 0;
-4. the laps: split where the vehicle passes ``gate`` in the direction of its first pass, or at
+5. the laps: split where the vehicle passes ``gate`` in the direction of its first pass, or at
    given lap times; the waypoints given, or the average loop of the flight (ground truth where
    there is one, else a multilateration track, its running median over about a second);
-5. the files: ``hello.msgpack``, one ``lap_NNNN.msgpack`` per lap, and the ground truth in a side
+6. the files: ``hello.msgpack``, one ``lap_NNNN.msgpack`` per lap, and the ground truth in a side
    file ``groundtruth.npz`` (time, position, velocity, quaternion at the estimator times) that the
    lap logs carry only with ``truth_in_logs``. A TDOA recording (``Recording.tdoa``) writes the
    hello with ``ranging`` "tdoa" and each lap's ``range_reference``.
@@ -22,6 +24,8 @@ Every problem raises ``RecordingError`` with one line naming the file and what i
 """
 from __future__ import annotations
 
+import dataclasses
+import logging
 import os
 import shutil
 import tempfile
@@ -36,13 +40,17 @@ from uwb_ibe.onboard.sources import RecordedSource
 from uwb_ibe.protocol.logfiles import LapLogWriter
 from uwb_ibe.protocol.path import ReferencePath
 from uwb_ibe.protocol.ranging import TWR, model_distance, model_gradient, within_baseline
+from uwb_ibe.protocol.rotation import STANDARD_GRAVITY
 from uwb_ibe.protocol.tuning import ABSOLUTE_HEIGHT_OFFSET_STD, VEHICLE_TUNING_KEYS
 from uwb_ibe.onboard_replay import GROUNDTRUTH_FILE
 from uwb_ibe.recording import Recording, RecordingError
 
 __all__ = ["multilaterate", "attitude_from_accel", "gate_passes", "average_loop", "read_waypoints", "import_recording",
            "GROUNDTRUTH_FILE", "ABSOLUTE_HEIGHT_OFFSET_STD", "los_labels", "LOS_LABEL_TOLERANCE",
-           "ranges_per_anchor", "robust_multilaterate", "truth_velocity", "running_median"]
+           "ranges_per_anchor", "robust_multilaterate", "truth_velocity", "running_median", "rest_samples",
+           "accelerometer_scale"]
+
+logger = logging.getLogger(__name__)
 
 ESTIMATOR_RATE = 200.0       # Hz, the estimator steps written as est_time
 N_WAYPOINTS = 16             # waypoints of a derived average loop
@@ -287,10 +295,73 @@ def _truth_at(rec: Recording, t, velocity):
     return pos, vel, q[idx]
 
 
+#: s: the windows in which the accelerometer is judged at rest (``rest_samples``)
+REST_WINDOW_S = 0.25
+#: rad/s: a window at rest has a mean angular rate below this
+REST_GYRO_RADPS = 0.03
+#: m/s²: and its accelerometer magnitude's standard deviation below this (a hovering vehicle's
+#: vibration is several times larger)
+REST_ACCEL_STD = 0.1
+#: the cosine of the largest tilt of a vehicle at rest upright (10°)
+REST_UPRIGHT_COS = float(np.cos(np.radians(10.0)))
+#: accelerometer samples at rest that a calibration needs (fewer: the scale is left at 1)
+REST_MIN_SAMPLES = 50
+#: the most the reading at rest may differ from g and be taken for a scale error
+MAX_ACCEL_SCALE_ERROR = 0.05
+
+
+def rest_samples(imu_time, accel, gyro) -> np.ndarray:
+    """(Ni,) bool: the IMU samples in windows of ``REST_WINDOW_S`` in which the vehicle stands still
+    and upright — the mean rate below ``REST_GYRO_RADPS``, the accelerometer's magnitude steady within
+    ``REST_ACCEL_STD`` and its mean within 10° of the body z axis (before take-off, after landing).
+    imu_time (Ni,) s, accel (Ni, 3) m/s², gyro (Ni, 3) rad/s."""
+    t = np.asarray(imu_time, dtype=np.float64)
+    if t.size == 0:
+        return np.zeros(0, bool)
+    f = np.asarray(accel, dtype=np.float64)
+    w = np.floor((t - t[0]) / REST_WINDOW_S).astype(np.int64)
+    n = np.bincount(w).astype(np.float64)
+    per = lambda x: np.bincount(w, weights=x, minlength=n.size) / np.maximum(n, 1.0)  # noqa: E731
+    rate = per(np.linalg.norm(np.asarray(gyro, dtype=np.float64), axis=1))
+    magnitude = np.linalg.norm(f, axis=1)
+    spread = np.sqrt(np.maximum(per(magnitude ** 2) - per(magnitude) ** 2, 0.0))
+    mean = np.stack([per(f[:, k]) for k in range(3)], axis=1)
+    upright = mean[:, 2] > REST_UPRIGHT_COS * np.linalg.norm(mean, axis=1)
+    still = (n >= 5) & (rate < REST_GYRO_RADPS) & (spread < REST_ACCEL_STD) & upright
+    return still[w]
+
+
+def accelerometer_scale(imu_time, accel, gyro) -> tuple[float, int]:
+    """The scale g/‖f̄‖ of the accelerometer's body z axis (g = STANDARD_GRAVITY, the models'
+    value), ‖f̄‖ its reading at rest (``rest_samples``: per window the magnitude of the mean, then
+    their mean): upright at rest the specific force is g along body z, and a Crazyflie's firmware
+    divides its readings by their magnitude at rest. imu_time (Ni,) s, accel (Ni, 3) m/s², gyro (Ni, 3) rad/s → (scale, the samples it took);
+    (1.0, 0) with fewer than ``REST_MIN_SAMPLES`` at rest, or where ‖f̄‖ is more than
+    ``MAX_ACCEL_SCALE_ERROR`` from g (not a scale error: units, an axis; a warning says so)."""
+    rest = rest_samples(imu_time, accel, gyro)
+    n = int(rest.sum())
+    if n < REST_MIN_SAMPLES:
+        return 1.0, 0
+    # per window the magnitude of the mean reading (its noise averaged out), then their mean over
+    # the samples: rests apart (before take-off, after landing) may tilt the vehicle differently
+    t = np.asarray(imu_time, dtype=np.float64)[rest]
+    f = np.asarray(accel, dtype=np.float64)[rest]
+    w = np.unique(np.floor((t - np.asarray(imu_time)[0]) / REST_WINDOW_S).astype(np.int64), return_inverse=True)[1]
+    count = np.bincount(w).astype(np.float64)
+    mean = np.stack([np.bincount(w, weights=f[:, k]) for k in range(3)], axis=1) / count[:, None]
+    magnitude = float(np.sum(np.linalg.norm(mean, axis=1) * count) / n)
+    if abs(magnitude / STANDARD_GRAVITY - 1.0) > MAX_ACCEL_SCALE_ERROR:
+        logger.warning("the accelerometer reads %.3f m/s² at rest (%d samples), %.0f %% from g: kept as logged "
+                       "(a unit or an axis?)", magnitude, n, 100 * abs(magnitude / STANDARD_GRAVITY - 1.0))
+        return 1.0, 0
+    return STANDARD_GRAVITY / magnitude, n
+
+
 def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoints=None,
                      airborne_above: float | None = None, truth_in_logs: bool = False,
                      config: EstimatorConfig | None = None, n_basis: int = 50,
-                     gate_radius: float = GATE_RADIUS, start_position=None, hardware: dict | None = None) -> dict:
+                     gate_radius: float = GATE_RADIUS, start_position=None, hardware: dict | None = None,
+                     raw_accel: bool = False) -> dict:
     """Write ``rec`` as a recorded flight in ``out`` (see the module doc); returns a summary
     {laps, waypoints, boundaries, initial_position}. Laps by ``gate`` (3,) m (passes within
     ``gate_radius`` m) or ``lap_times`` (K,) s (boundaries). ``config``: the vehicle's noise model
@@ -300,8 +371,14 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     instead of the multilateration of the first ranges — which the ranges' own offsets bias, and
     with it the barometer's zero (the first readings minus the start height). ``hardware``: keys of
     ``uwb_ibe.protocol.tuning.HARDWARE_KEYS`` the vehicle's profile gives (e.g. ``offset_deviation_std``),
-    written into the hello's tuning with the noise model."""
+    written into the hello's tuning with the noise model. The accelerometer's z axis is scaled to
+    read g at rest (``accelerometer_scale``; the summary's ``accel_scale``, 1 where the recording has
+    no rest to calibrate on), unless ``raw_accel``."""
     config = config or EstimatorConfig()
+    scale, n_rest = (1.0, 0) if raw_accel else accelerometer_scale(rec.imu_time, rec.accel, rec.gyro)
+    if n_rest:
+        rec = dataclasses.replace(rec, accel=rec.accel * np.array([1.0, 1.0, scale]))
+        logger.info("accelerometer z scaled by %.5f (its reading at rest, %d samples)", scale, n_rest)
     if gate is None and lap_times is None:
         raise RecordingError("give the lap boundaries: a gate point (--gate x,y,z) or lap times (--lap-times)")
     t_start = max(rec.imu_time[0], rec.range_time[0])
@@ -372,7 +449,8 @@ def import_recording(rec: Recording, out, *, gate=None, lap_times=None, waypoint
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
         raise
-    return {**summary, "waypoints": wp, "boundaries": bounds, "initial_position": p0}
+    return {**summary, "waypoints": wp, "boundaries": bounds, "initial_position": p0, "accel_scale": scale,
+            "accel_rest_samples": n_rest}
 
 
 def _write(rec, out, bounds, wp, n_basis, config, est, est_t, est_p, est_v, est_q, est_eta, truth_in_logs,

@@ -33,6 +33,9 @@ def _import_options(f):
                      help="Use only the time the vehicle is above Z m (ground truth, else the barometer above its start)."),
         click.option("--start-position", default=None, metavar="X,Y,Z",
                      help="Where the vehicle stood at the start, m [default: multilateration of the first ranges]."),
+        click.option("--raw-accel", is_flag=True, help="Keep the accelerometer as logged [default: its z axis "
+                     "scaled to read g where the vehicle stands still and upright (before take-off, after landing), "
+                     "as a Crazyflie's firmware scales it; none where it never does]."),
         click.option("--truth-in-logs", is_flag=True, help="Also put the ground truth into the lap logs (true_*), and "
                      "line-of-sight labels of the ranges from it (range_los: the classifier's precision and recall)."),
         click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
@@ -51,7 +54,7 @@ def _import_options(f):
 
 
 def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, airborne_above, start_position,
-               truth_in_logs, settings, tuning_file):
+               raw_accel, truth_in_logs, settings, tuning_file):
     """Read a Recording with ``read(tag_offset)`` and import it (uwb_ibe.importing)."""
     from uwb_ibe.importing import import_recording, read_waypoints
     from uwb_ibe.onboard.runner import FlightDiverged
@@ -75,7 +78,7 @@ def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, a
         rec = read(vector(tag_offset, "--tag-offset") if tag_offset else (0.0, 0.0, 0.0))
         summary = import_recording(rec, out, gate=vector(gate, "--gate"), lap_times=times, waypoints=wp,
                                    airborne_above=airborne_above, truth_in_logs=truth_in_logs, config=config,
-                                   hardware=hardware,
+                                   hardware=hardware, raw_accel=raw_accel,
                                    gate_radius=gate_radius, start_position=vector(start_position, "--start-position"))
     except (RecordingError, ValueError, OSError) as exc:
         raise click.ClickException(" ".join(str(exc).split())) from None
@@ -84,7 +87,9 @@ def _do_import(read, out, tag_offset, gate, gate_radius, lap_times, waypoints, a
                                    "cannot localise the vehicle there (a gap in a sensor, too few anchors in "
                                    "range, a wrong anchors file or --start-position); nothing was written") from None
     click.echo(f"wrote {out}: {summary['laps']} laps, {rec.anchors.shape[0]} anchors"
-               + (", ground truth in groundtruth.npz" if rec.truth is not None else ""))
+               + (", ground truth in groundtruth.npz" if rec.truth is not None else "")
+               + (f", accelerometer z scaled by {summary['accel_scale']:.4f} (its reading at rest, "
+                  f"{summary['accel_rest_samples']} samples)" if summary["accel_rest_samples"] else ""))
 
 
 @import_group.command("csv")
