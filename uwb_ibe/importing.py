@@ -304,10 +304,32 @@ REST_GYRO_RADPS = 0.03
 REST_ACCEL_STD = 0.1
 #: the cosine of the largest tilt of a vehicle at rest upright (10°)
 REST_UPRIGHT_COS = float(np.cos(np.radians(10.0)))
+#: samples a window needs to be judged at rest
+REST_WINDOW_MIN_SAMPLES = 5
 #: accelerometer samples at rest that a calibration needs (fewer: the scale is left at 1)
 REST_MIN_SAMPLES = 50
 #: the most the reading at rest may differ from g and be taken for a scale error
 MAX_ACCEL_SCALE_ERROR = 0.05
+
+
+def _rest_windows(imu_time, accel, gyro):
+    """The IMU samples' windows of ``REST_WINDOW_S``: (window (Ni,) of each sample, samples (W,),
+    at rest (W,) bool, mean reading (W, 3) m/s²); see ``rest_samples``."""
+    t = np.asarray(imu_time, dtype=np.float64)
+    f = np.asarray(accel, dtype=np.float64)
+    w = np.floor((t - t[0]) / REST_WINDOW_S).astype(np.int64) if t.size else np.zeros(0, np.int64)
+    n = np.bincount(w).astype(np.float64)
+
+    def per(x):
+        return np.bincount(w, weights=x, minlength=n.size) / np.maximum(n, 1.0)
+
+    rate = per(np.linalg.norm(np.asarray(gyro, dtype=np.float64), axis=1))
+    magnitude = np.linalg.norm(f, axis=1)
+    spread = np.sqrt(np.maximum(per(magnitude ** 2) - per(magnitude) ** 2, 0.0))
+    mean = np.stack([per(f[:, k]) for k in range(3)], axis=1).reshape(-1, 3)
+    upright = mean[:, 2] > REST_UPRIGHT_COS * np.linalg.norm(mean, axis=1)
+    still = (n >= REST_WINDOW_MIN_SAMPLES) & (rate < REST_GYRO_RADPS) & (spread < REST_ACCEL_STD) & upright
+    return w, n, still, mean
 
 
 def rest_samples(imu_time, accel, gyro) -> np.ndarray:
@@ -315,41 +337,24 @@ def rest_samples(imu_time, accel, gyro) -> np.ndarray:
     and upright — the mean rate below ``REST_GYRO_RADPS``, the accelerometer's magnitude steady within
     ``REST_ACCEL_STD`` and its mean within 10° of the body z axis (before take-off, after landing).
     imu_time (Ni,) s, accel (Ni, 3) m/s², gyro (Ni, 3) rad/s."""
-    t = np.asarray(imu_time, dtype=np.float64)
-    if t.size == 0:
-        return np.zeros(0, bool)
-    f = np.asarray(accel, dtype=np.float64)
-    w = np.floor((t - t[0]) / REST_WINDOW_S).astype(np.int64)
-    n = np.bincount(w).astype(np.float64)
-    per = lambda x: np.bincount(w, weights=x, minlength=n.size) / np.maximum(n, 1.0)  # noqa: E731
-    rate = per(np.linalg.norm(np.asarray(gyro, dtype=np.float64), axis=1))
-    magnitude = np.linalg.norm(f, axis=1)
-    spread = np.sqrt(np.maximum(per(magnitude ** 2) - per(magnitude) ** 2, 0.0))
-    mean = np.stack([per(f[:, k]) for k in range(3)], axis=1)
-    upright = mean[:, 2] > REST_UPRIGHT_COS * np.linalg.norm(mean, axis=1)
-    still = (n >= 5) & (rate < REST_GYRO_RADPS) & (spread < REST_ACCEL_STD) & upright
+    w, _, still, _ = _rest_windows(imu_time, accel, gyro)
     return still[w]
 
 
 def accelerometer_scale(imu_time, accel, gyro) -> tuple[float, int]:
     """The scale g/‖f̄‖ of the accelerometer's body z axis (g = STANDARD_GRAVITY, the models'
-    value), ‖f̄‖ its reading at rest (``rest_samples``: per window the magnitude of the mean, then
-    their mean): upright at rest the specific force is g along body z, and a Crazyflie's firmware
-    divides its readings by their magnitude at rest. imu_time (Ni,) s, accel (Ni, 3) m/s², gyro (Ni, 3) rad/s → (scale, the samples it took);
-    (1.0, 0) with fewer than ``REST_MIN_SAMPLES`` at rest, or where ‖f̄‖ is more than
+    value), ‖f̄‖ its reading at rest (``rest_samples``): per window the magnitude of the mean
+    reading (its noise averaged out), then their mean over the samples — rests apart (before
+    take-off, after landing) may tilt the vehicle differently. Upright at rest the specific force
+    is g along body z, and a Crazyflie's firmware divides its readings by their magnitude at rest.
+    imu_time (Ni,) s, accel (Ni, 3) m/s², gyro (Ni, 3) rad/s → (scale, the samples it took); (1.0,
+    0) with fewer than ``REST_MIN_SAMPLES`` at rest, or where ‖f̄‖ is more than
     ``MAX_ACCEL_SCALE_ERROR`` from g (not a scale error: units, an axis; a warning says so)."""
-    rest = rest_samples(imu_time, accel, gyro)
-    n = int(rest.sum())
+    _, count, still, mean = _rest_windows(imu_time, accel, gyro)
+    n = int(count[still].sum())
     if n < REST_MIN_SAMPLES:
         return 1.0, 0
-    # per window the magnitude of the mean reading (its noise averaged out), then their mean over
-    # the samples: rests apart (before take-off, after landing) may tilt the vehicle differently
-    t = np.asarray(imu_time, dtype=np.float64)[rest]
-    f = np.asarray(accel, dtype=np.float64)[rest]
-    w = np.unique(np.floor((t - np.asarray(imu_time)[0]) / REST_WINDOW_S).astype(np.int64), return_inverse=True)[1]
-    count = np.bincount(w).astype(np.float64)
-    mean = np.stack([np.bincount(w, weights=f[:, k]) for k in range(3)], axis=1) / count[:, None]
-    magnitude = float(np.sum(np.linalg.norm(mean, axis=1) * count) / n)
+    magnitude = float(np.sum(np.linalg.norm(mean[still], axis=1) * count[still]) / n)
     if abs(magnitude / STANDARD_GRAVITY - 1.0) > MAX_ACCEL_SCALE_ERROR:
         logger.warning("the accelerometer reads %.3f m/s² at rest (%d samples), %.0f %% from g: kept as logged "
                        "(a unit or an axis?)", magnitude, n, 100 * abs(magnitude / STANDARD_GRAVITY - 1.0))
