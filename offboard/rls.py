@@ -118,13 +118,10 @@ class BiasProfileFilter:
         self.n_anchors = int(n_anchors)
         self.variance_floor = float(variance_floor)
         W = uniform_prior_weight(parametrization, n_prior_samples)
+        unit = unit_coefficients(parametrization)
         self.mean = [RecursiveLeastSquares(W, 0.0, forgetting) for _ in range(self.n_anchors)]
-        self.var = [RecursiveLeastSquares(W, prior_variance * self._unit_coefficients(), forgetting)
-                    for _ in range(self.n_anchors)]
+        self.var = [RecursiveLeastSquares(W, prior_variance * unit, forgetting) for _ in range(self.n_anchors)]
         self.iterations = 0
-
-    def _unit_coefficients(self) -> np.ndarray:
-        return unit_coefficients(self.parametrization)
 
     def update(self, anchor, eta, error, squared_residual=None, reference=None) -> BiasProfiles:
         """One lap's range-error set B(j): anchor (M,) int, eta (M,) m, error (M,) m.

@@ -9,7 +9,7 @@ and statistical tolerances derived from the sampling design.
 import numpy as np
 import pytest
 
-from uwb_ibe.offboard.rls import BiasProfileFilter, RecursiveLeastSquares, uniform_prior_weight
+from uwb_ibe.offboard.rls import BiasProfileFilter, RecursiveLeastSquares, uniform_prior_weight, unit_coefficients
 from uwb_ibe.protocol.bias import BiasProfiles, Fourier, PiecewiseLinear
 
 L = 23.7  # metres, deliberately not a round number
@@ -476,7 +476,7 @@ def test_filter_stacked_solve_is_the_per_anchor_update_bit_for_bit(param):
     n_anchors = 5
     filt = BiasProfileFilter(param, n_anchors=n_anchors, forgetting=LAM, n_prior_samples=N_SUB)
     W = uniform_prior_weight(param, N_SUB)
-    unit = filt._unit_coefficients()
+    unit = unit_coefficients(param)
     mean = [RecursiveLeastSquares(W, 0.0, LAM) for _ in range(n_anchors)]
     var = [RecursiveLeastSquares(W, PRIOR_VAR * unit, LAM) for _ in range(n_anchors)]
     for lap in range(6):

@@ -10,7 +10,6 @@ and the estimator's noise model taken from the scenario.
 from __future__ import annotations
 
 import math
-
 import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
